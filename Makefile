@@ -1,0 +1,21 @@
+# Two entry points for a fresh machine (see README quick start):
+#   make demo   - set up .venv, build both FMUs, run the paper's scenarios into out/
+#   make test   - set up .venv and run the test suite
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+
+.PHONY: demo test venv
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip >/dev/null
+
+venv: $(PY)
+	$(PY) -m pip install ".[test]"
+
+demo: venv
+	$(PY) -m harness controllability --out out/
+
+test: venv
+	$(PY) -m pytest -q
