@@ -103,16 +103,6 @@ def _rotation(axis, angle):
     return ca.SX.eye(3) + ca.sin(angle) * K + (1 - ca.cos(angle)) * (K @ K)
 
 
-def _rot_x(a):
-    c, s = ca.cos(a), ca.sin(a)
-    return ca.vertcat(ca.horzcat(1, 0, 0), ca.horzcat(0, c, -s), ca.horzcat(0, s, c))
-
-
-def _rot_z(a):
-    c, s = ca.cos(a), ca.sin(a)
-    return ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
-
-
 def _vee(S):
     """Axial vector of a skew-symmetric matrix."""
     return ca.vertcat(S[2, 1], S[0, 2], S[1, 0])
@@ -380,7 +370,10 @@ class SymbolicModel:
         m_T = (par["n_links"] - k) * par["m0"]
         r0, grav = par["r0"], par["g"]
 
-        R_rel = _rot_x(psi0) @ _rot_z(theta) @ _rot_x(-psi0)
+        # Rx(psi0) Rz(theta) Rx(-psi0) is the rotation by theta about the passive
+        # axis Rx(psi0) e_z; Rodrigues' form of it gives a smaller graph.
+        passive_axis = ca.vertcat(0, -ca.sin(psi0), ca.cos(psi0))
+        R_rel = _rotation(passive_axis, theta)
         R_dot = ca.reshape(ca.jtimes(ca.vec(R_rel), q, qd), 3, 3)
         com_L = R_rel @ c_L
         # cart displacement -r0*psi0*Y, in L coordinates -r0*psi0*v
