@@ -1,18 +1,31 @@
 """Command line of the harness.
 
-Every failure a user can cause (bad option, missing file, invalid parameter)
-ends with exit status 2 and one readable line on stderr, no traceback.
+Every failure a user can cause (bad option, missing file, invalid parameter,
+an FMU rejecting its input) ends with exit status 2 and one readable line on
+stderr, no traceback.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 
 class UserError(Exception):
     """An error caused by the command's input, reported as one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but its errors are one line like ours (no usage block)."""
+
+    def error(self, message):
+        print(f"error: {message} (see {self.prog} --help)", file=sys.stderr)
+        sys.exit(2)
+
+
+MODES = {"nslqc": 0, "nmpc": 1}
 
 
 def _cmd_controllability(args) -> None:
@@ -24,25 +37,114 @@ def _cmd_controllability(args) -> None:
     print(json.dumps(summary, indent=2))
 
 
+def parse_params(items: list[str] | None) -> dict[str, float]:
+    """``["q_theta=1e7", ...]`` -> ``{"q_theta": 1e7}``."""
+    params = {}
+    for item in items or []:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise UserError(f"--param expects NAME=VALUE, got {item!r}")
+        try:
+            value = float(text)
+        except ValueError:
+            raise UserError(f"--param {name}: {text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise UserError(f"--param {name}: value must be finite, got {text!r}")
+        params[name] = value
+    return params
+
+
+def _run_config(args, params):
+    from harness.cosim import RunConfig
+    return RunConfig(dt=args.dt, t_end=args.t_end, params=params,
+                     plant_interface=args.plant_interface, rtol=args.rtol,
+                     label=f"run {args.mode or ''}".strip())
+
+
+def _cmd_run(args) -> None:
+    from harness.cosim import run_cosimulation
+    from harness.interface import parse_mapping, read_fmu
+    from harness.results import plot_runs, run_summary, write_csv, write_metrics
+
+    params = parse_params(args.param)
+    _run_config(args, params).validate()  # option errors before any FMU is opened
+    plant = read_fmu(args.plant, "plant", parse_mapping(args.plant_map, "plant"))
+    controller = read_fmu(args.controller, "controller", parse_mapping(args.controller_map, "controller"))
+    if args.mode is not None:
+        if not controller.has("mode", "parameter"):
+            raise UserError(f"--mode {args.mode}: controller FMU {controller.path.name} has no 'mode' "
+                            f"parameter (leave --mode out for a controller with one law)")
+        params.setdefault("mode", float(MODES[args.mode]))
+    config = _run_config(args, params)
+    result = run_cosimulation(plant, controller, config)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "result.csv", result.data)
+    summary = run_summary(result, config, plant.path, controller.path)
+    summary["mode"] = args.mode
+    write_metrics(out / "metrics.json", summary)
+    label = args.mode.upper() if args.mode else controller.path.stem
+    plot_runs(out / "result.png", [(label, result.data, "-")],
+              f"{label}: {plant.path.name} + {controller.path.name}, dt = {args.dt:g} s")
+    print(json.dumps(summary, indent=2))
+
+
+def _add_run_options(p) -> None:
+    from harness.interface import DEFAULT_CONTROLLER_FMU, DEFAULT_PLANT_FMU
+    p.add_argument("--plant", type=Path, default=DEFAULT_PLANT_FMU,
+                   help=f"plant FMU (default {DEFAULT_PLANT_FMU})")
+    p.add_argument("--controller", type=Path, default=DEFAULT_CONTROLLER_FMU,
+                   help=f"controller FMU (default {DEFAULT_CONTROLLER_FMU})")
+    p.add_argument("--dt", type=float, default=1e-3, help="communication step in s (default 0.001)")
+    p.add_argument("--t-end", type=float, default=10.0, help="stop time in s (default 10)")
+    p.add_argument("--param", action="extend", nargs="+", metavar="NAME=VALUE",
+                   help="set a parameter (or a plant state's start value) in every FMU that has it")
+    p.add_argument("--plant-interface", choices=("me", "cs"), default=None,
+                   help="integrate the plant as Model Exchange with CVode (default when it has ME) "
+                        "or step its Co-Simulation interface")
+    p.add_argument("--rtol", type=float, default=1e-10,
+                   help="CVode tolerance for an ME plant, relative and (x nominal) absolute (default 1e-10)")
+    p.add_argument("--plant-map", action="extend", nargs="+", metavar="NAME=FMU_NAME",
+                   help="plant variable playing an interface role, e.g. theta=q_passive")
+    p.add_argument("--controller-map", action="extend", nargs="+", metavar="NAME=FMU_NAME",
+                   help="controller variable playing an interface role, e.g. u=roll_acc")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m harness",
-                                     description="Snake-robot rolling control: FMU harness")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog="python -m harness",
+                     description="Snake-robot rolling control: FMU co-simulation harness")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     p = sub.add_parser("controllability", help="uniform controllability along the gait (Figs. 10-11)")
     p.add_argument("--out", default="out", help="output folder (default: out)")
     p.add_argument("--k", type=int, default=5, help="passive joint index (default 5)")
     p.add_argument("--points", type=int, default=400, help="number of s_h samples (default 400)")
     p.set_defaults(func=_cmd_controllability)
+
+    p = sub.add_parser("run", help="one closed-loop co-simulation of a plant FMU and a controller FMU")
+    p.add_argument("--mode", choices=tuple(MODES), default=None,
+                   help="controller law (sets the controller FMU's 'mode' parameter); "
+                        "default: the FMU's own default")
+    _add_run_options(p)
+    p.add_argument("--out", required=True, help="output folder: result.csv, metrics.json, result.png")
+    p.set_defaults(func=_cmd_run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    from harness.cosim import CosimError
+    from harness.interface import InterfaceError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         args.func(args)
-    except (UserError, ValueError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (UserError, InterfaceError, CosimError, ValueError, FileNotFoundError) as exc:
+        print("error: " + "; ".join(line.strip() for line in str(exc).splitlines() if line.strip()),
+              file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
     return 0

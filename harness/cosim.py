@@ -1,0 +1,401 @@
+"""Co-simulation master: a plant FMU and a controller FMU in a sampled loop.
+
+At every communication point t_n the master
+
+1. reads the plant's state outputs x(t_n) and gives them to the controller,
+2. steps the controller from t_n to t_n + dt (it samples x(t_n) and returns the
+   command for the coming interval),
+3. holds the controller's ``u`` and ``s_h`` constant over [t_n, t_n + dt]
+   (zero-order hold) and advances the plant to t_n + dt: a Model Exchange plant
+   with fmpy's CVode, restarted at every communication point because the held
+   inputs jump there; a Co-Simulation plant with its own ``fmi2DoStep``.
+
+Row n of the result holds x(t_n) and the command applied on [t_n, t_n+1].  The
+last row (t_end) has no step after it: its controller columns repeat the
+command held up to t_end and its ``solve_time`` is 0.
+"""
+from __future__ import annotations
+
+import collections
+import functools
+import math
+import shutil
+import sys
+import time as wallclock
+from ctypes import byref, c_double, c_int, c_void_p
+from dataclasses import dataclass, field
+
+import numpy as np
+from fmpy import extract
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+from fmpy import calloc, free
+
+from harness.interface import (CONTROLLER_OPTIONAL_OUTPUTS, PLANT_OPTIONAL_OUTPUTS, STATE_NAMES,
+                               FmuInterface, InterfaceError)
+
+
+class CosimError(Exception):
+    """An FMU failed during the run (its status and last log message, one line)."""
+
+
+@dataclass
+class RunConfig:
+    dt: float = 1e-3
+    t_end: float = 10.0
+    t_start: float = 0.0
+    params: dict[str, float] = field(default_factory=dict)
+    plant_interface: str | None = None   # "me", "cs" or None = ME when the FMU has it
+    rtol: float = 1e-10                  # CVode relative (and, times the nominals, absolute) tolerance
+    progress: bool | None = None         # None: a bar on a terminal, for runs longer than a second
+    label: str = "co-simulation"
+
+    def validate(self) -> None:
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise InterfaceError(f"--dt must be a positive number of seconds, got {self.dt:g}")
+        if not (math.isfinite(self.t_end) and self.t_end > self.t_start):
+            raise InterfaceError(f"--t-end must be after the start time {self.t_start:g} s, got {self.t_end:g}")
+        if self.plant_interface not in (None, "me", "cs"):
+            raise InterfaceError(f"plant interface must be 'me' or 'cs', got {self.plant_interface!r}")
+        if not (0 < self.rtol < 1):
+            raise InterfaceError(f"--rtol must be in (0, 1), got {self.rtol:g}")
+
+
+@dataclass
+class RunResult:
+    data: np.ndarray            # structured array, one row per communication point
+    plant_interface: str
+    wall_s: float               # whole run, initialisation included
+    controller_step_wall_s: np.ndarray   # per step: wall time inside the controller's fmi2DoStep
+    plant_step_wall_s: np.ndarray        # per step: wall time advancing the plant
+    log: list[str]
+
+
+def route_parameters(params: dict[str, float], plant: FmuInterface, controller: FmuInterface):
+    """Send each --param to every FMU that has it (robot parameters go to both)."""
+    plant_tunable, controller_tunable = plant.tunable(), controller.tunable()
+    to_plant, to_controller, unknown = {}, {}, []
+    for name, value in params.items():
+        hit = False
+        if name in plant_tunable:
+            to_plant[name] = value
+            hit = True
+        if name in controller_tunable:
+            to_controller[name] = value
+            hit = True
+        if not hit:
+            unknown.append(name)
+    if unknown:
+        known = sorted(set(plant_tunable) | set(controller_tunable))
+        raise InterfaceError(f"unknown --param {', '.join(unknown)}: neither FMU has it "
+                             f"(known: {', '.join(known)})")
+    return to_plant, to_controller
+
+
+class _Instance:
+    """An fmpy FMI 2.0 instance with its own extraction folder and log buffer."""
+
+    def __init__(self, fmu: FmuInterface, fmu_class, model_identifier: str, instance_name: str):
+        self.fmu_if = fmu
+        self.role = fmu.role
+        self.unzipdir = extract(str(fmu.path))
+        self.messages = collections.deque(maxlen=20)
+        self.callbacks = fmi2CallbackFunctions()
+        self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
+        self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:  # formats the FMU's printf-style arguments, which ctypes cannot
+            from fmpy.logging import addLoggerProxy
+            addLoggerProxy(byref(self.callbacks))
+        except Exception:
+            pass
+        self.fmu = fmu_class(guid=fmu.description.guid, unzipDirectory=self.unzipdir,
+                             modelIdentifier=model_identifier, instanceName=instance_name)
+        self.instantiated = False
+
+    def _log(self, env, instance_name, status, category, message):
+        text = message.decode("utf-8", "replace") if message else ""
+        self.messages.append(" ".join(text.split()))
+
+    def call(self, what: str, fn, *args, t: float | None = None):
+        try:
+            return fn(*args)
+        except FMICallException as exc:
+            at = f" at t = {t:.6g} s" if t is not None else ""
+            last = f": {self.messages[-1]}" if self.messages else ""
+            raise CosimError(f"{self.role} FMU {self.fmu_if.path.name}: {what} failed{at} ({exc}){last}") from None
+
+    def instantiate(self, start_time: float, stop_time: float, tolerance: float | None = None):
+        self.call("instantiate", lambda: self.fmu.instantiate(callbacks=self.callbacks))
+        self.instantiated = True
+        self.call("setupExperiment", self.fmu.setupExperiment, tolerance, start_time, stop_time)
+
+    def set_values(self, values: dict[str, float]) -> None:
+        """Set variables by FMU name, by their declared type."""
+        for name, value in values.items():
+            var = self.fmu_if.variables[name]
+            if var.type == "Real":
+                self.call(f"setting {name}", self.fmu.setReal, [var.valueReference], [float(value)])
+            elif var.type in ("Integer", "Enumeration"):
+                if float(value) != int(value):
+                    raise InterfaceError(f"{name} is an Integer parameter; got {value:g}")
+                self.call(f"setting {name}", self.fmu.setInteger, [var.valueReference], [int(value)])
+            elif var.type == "Boolean":
+                self.call(f"setting {name}", self.fmu.setBoolean, [var.valueReference], [bool(value)])
+            else:
+                raise InterfaceError(f"{name} has type {var.type}, which --param cannot set")
+
+    def close(self) -> None:
+        if self.instantiated:
+            try:
+                self.fmu.terminate()
+            except Exception:
+                pass
+            try:
+                self.fmu.freeInstance()
+            except Exception:
+                pass
+            self.instantiated = False
+        shutil.rmtree(self.unzipdir, ignore_errors=True)
+
+
+@functools.lru_cache(maxsize=None)
+def _cvode_set_stop_time():
+    """CVodeSetStopTime from fmpy's SUNDIALS library (fmpy does not wrap it)."""
+    from fmpy.sundials.libraries import sundials_cvode
+    fn = sundials_cvode.CVodeSetStopTime
+    fn.argtypes = [c_void_p, c_double]
+    fn.restype = c_int
+    return fn
+
+
+class _NoInput:
+    """fmpy's CVodeSolver calls input.apply() in its root function; the plant has no events."""
+
+    def apply(self, *args, **kwargs):
+        pass
+
+
+class _MEPlant(_Instance):
+    """Model Exchange plant integrated with fmpy's CVode between communication points."""
+
+    interface = "me"
+
+    def __init__(self, fmu: FmuInterface, rtol: float):
+        super().__init__(fmu, FMU2Model, fmu.description.modelExchange.modelIdentifier, "plant")
+        self.rtol = rtol
+        self.nx = fmu.description.numberOfContinuousStates
+        self.solver = None
+
+    def initialize(self, start_time, stop_time, params, inputs):
+        self.instantiate(start_time, stop_time, self.rtol)
+        self.set_values(params)
+        self.call("enterInitializationMode", self.fmu.enterInitializationMode)
+        self.set_values(inputs)
+        self.call("exitInitializationMode", self.fmu.exitInitializationMode)
+        while True:
+            needed, terminate, *_ = self.call("newDiscreteStates", self.fmu.newDiscreteStates)
+            if terminate:
+                raise CosimError("plant FMU requested termination during initialisation")
+            if not needed:
+                break
+        self.call("enterContinuousTimeMode", self.fmu.enterContinuousTimeMode)
+        if self.nx == 0:
+            return
+        from fmpy.sundials import CVodeSolver
+        self.solver = CVodeSolver(
+            nx=self.nx, nz=0,
+            get_x=self.fmu.getContinuousStates, set_x=self.fmu.setContinuousStates,
+            get_dx=self.fmu.getDerivatives, get_z=self.fmu.getEventIndicators,
+            get_nominals=self.fmu.getNominalsOfContinuousStates, set_time=self.fmu.setTime,
+            input=_NoInput(), startTime=start_time, relativeTolerance=self.rtol, maxNumSteps=100_000)
+        self._set_stop_time = _cvode_set_stop_time()
+
+    def advance(self, t: float, t_next: float) -> None:
+        if self.solver is not None:
+            # The held inputs jumped at t: restart the multistep history there,
+            # and stop exactly at t_next instead of overshooting and interpolating.
+            self.solver.reset(t)
+            self._set_stop_time(self.solver.cvode_mem, t_next)
+            try:
+                _, _, t_reached = self.solver.step(t, t_next)
+            except FMICallException as exc:
+                last = f": {self.messages[-1]}" if self.messages else ""
+                raise CosimError(f"plant FMU {self.fmu_if.path.name}: derivative evaluation failed "
+                                 f"between t = {t:.6g} and {t_next:.6g} s ({exc}){last}") from None
+            except RuntimeError as exc:
+                raise CosimError(f"plant FMU {self.fmu_if.path.name}: CVode failed between "
+                                 f"t = {t:.6g} and {t_next:.6g} s ({exc})") from None
+        self.call("setTime", self.fmu.setTime, t_next, t=t_next)
+        if self.fmu_if.description.modelExchange.needsCompletedIntegratorStep:
+            step_event, terminate = self.call("completedIntegratorStep", self.fmu.completedIntegratorStep,
+                                              t=t_next)
+            if terminate:
+                raise CosimError(f"plant FMU requested termination at t = {t_next:.6g} s")
+
+    def close(self):
+        self.solver = None  # frees CVode memory before the FMU goes
+        super().close()
+
+
+class _CSInstance(_Instance):
+    """A Co-Simulation instance (the controller, or the plant by option)."""
+
+    def __init__(self, fmu: FmuInterface, instance_name: str):
+        super().__init__(fmu, FMU2Slave, fmu.description.coSimulation.modelIdentifier, instance_name)
+
+    def initialize(self, start_time, stop_time, params, inputs):
+        self.instantiate(start_time, stop_time)
+        self.set_values(params)
+        self.call("enterInitializationMode", self.fmu.enterInitializationMode)
+        self.set_values(inputs)
+        self.call("exitInitializationMode", self.fmu.exitInitializationMode)
+
+    def advance(self, t: float, t_next: float) -> None:
+        self.call("doStep", self.fmu.doStep, t, t_next - t, t=t)
+
+
+class _CSPlant(_CSInstance):
+    interface = "cs"
+
+    def __init__(self, fmu: FmuInterface):
+        super().__init__(fmu, "plant")
+
+
+def _start_value(fmu: FmuInterface, interface_name: str, overrides: dict[str, float]) -> float:
+    name = fmu.fmu_name(interface_name)
+    if name in overrides:
+        return float(overrides[name])
+    start = fmu.variables[name].start
+    return float(start) if start is not None else 0.0
+
+
+def _progress_bar(total: int, config: RunConfig):
+    from tqdm import tqdm
+    enabled = sys.stderr.isatty() if config.progress is None else config.progress
+    # delay: a bar appears only once the run has lasted a second
+    return tqdm(total=total, desc=config.label, unit="step", disable=not enabled,
+                delay=1.0 if config.progress is None else 0.0, leave=False, file=sys.stderr)
+
+
+def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunConfig) -> RunResult:
+    """Run the closed loop; see the module docstring for the sampling convention."""
+    config.validate()
+    if config.plant_interface == "me" and not plant.supports_me:
+        raise InterfaceError(f"plant FMU {plant.path.name} has no Model Exchange interface; use --plant-interface cs")
+    if config.plant_interface == "cs" and not plant.supports_cs:
+        raise InterfaceError(f"plant FMU {plant.path.name} has no Co-Simulation interface; use --plant-interface me")
+    interface = config.plant_interface or ("me" if plant.supports_me else "cs")
+    plant_params, controller_params = route_parameters(config.params, plant, controller)
+
+    # Extra connections by name: controller inputs the plant provides (e.g. a
+    # third-party controller reading psi0_ref), plant inputs the controller provides.
+    to_controller = [n for n in STATE_NAMES]
+    to_controller += [v.name for v in controller.description.modelVariables
+                      if v.causality == "input" and v.type == "Real" and v.name not in
+                      {controller.fmu_name(s) for s in STATE_NAMES} and plant.has(v.name, "output")]
+    to_plant = ["u", "s_h"]
+    to_plant += [v.name for v in plant.description.modelVariables
+                 if v.causality == "input" and v.type == "Real" and v.name not in
+                 {plant.fmu_name("u"), plant.fmu_name("s_h")} and controller.has(v.name, "output")]
+    plant_out_vr = [plant.vr(n) for n in to_controller]
+    controller_in_vr = [controller.vr(n) for n in to_controller]
+    controller_out_vr = [controller.vr(n) for n in to_plant]
+    plant_in_vr = [plant.vr(n) for n in to_plant]
+
+    plant_extra = [n for n in PLANT_OPTIONAL_OUTPUTS if plant.has(n, "output")]
+    controller_extra = [n for n in CONTROLLER_OPTIONAL_OUTPUTS if controller.has(n, "output")]
+    columns = ["time", *STATE_NAMES, "u", "s_h", "psi0_ref"]
+    columns += [n for n in ("solve_time", "residual") if n in controller_extra]
+    columns += [n for n in plant_extra if n != "psi0_ref"]
+    if "psi0_ref" not in plant_extra and "psi0_ref" not in controller_extra:
+        columns.remove("psi0_ref")
+    # the reference tracked is the controller's own; a plant's psi0_ref is the fallback
+    psi0_ref_source = ("controller" if "psi0_ref" in controller_extra
+                       else "plant" if "psi0_ref" in plant_extra else None)
+
+    n_steps = max(1, int(math.ceil((config.t_end - config.t_start) / config.dt - 1e-9)))
+    times = config.t_start + config.dt * np.arange(n_steps + 1)
+    times[-1] = config.t_end
+    data = np.zeros(n_steps + 1, dtype=[(c, np.float64) for c in columns])
+    data["time"] = times
+    ctrl_wall = np.zeros(n_steps)
+    plant_wall = np.zeros(n_steps)
+
+    wall_start = wallclock.perf_counter()
+    plant_inst = _MEPlant(plant, config.rtol) if interface == "me" else _CSPlant(plant)
+    ctrl_inst = _CSInstance(controller, "controller")
+    ctrl_out_names = to_plant + controller_extra
+    ctrl_read_vr = controller_out_vr + [controller.vr(n) for n in controller_extra]
+    plant_read_names = to_controller + [n for n in plant_extra if n not in to_controller]
+    plant_read_vr = [plant.vr(n) for n in plant_read_names]
+    try:
+        # The controller is initialised first with the plant's start state, so the
+        # plant can start with the controller's s_h(t_start) (a valid gait position
+        # even when --param moves the valid interval).
+        x0 = {controller.fmu_name(n): _start_value(plant, n, plant_params) for n in STATE_NAMES}
+        ctrl_inst.initialize(config.t_start, config.t_end, controller_params, x0)
+        held = dict(zip(ctrl_out_names, ctrl_inst.fmu.getReal(ctrl_read_vr)))
+        plant_inputs = {plant.fmu_name(n): held[n] for n in to_plant}
+        plant_inst.initialize(config.t_start, config.t_end, plant_params, plant_inputs)
+
+        bar = _progress_bar(n_steps, config)
+        chunk = max(1, n_steps // 200)
+        try:
+            for n in range(n_steps):
+                t, t_next = times[n], times[n + 1]
+                plant_values = plant_inst.call("getReal", plant_inst.fmu.getReal, plant_read_vr, t=t)
+                plant_row = dict(zip(plant_read_names, plant_values))
+                tic = wallclock.perf_counter()
+                ctrl_inst.call("setReal", ctrl_inst.fmu.setReal, controller_in_vr,
+                               plant_values[:len(to_controller)], t=t)
+                ctrl_inst.advance(t, t_next)
+                ctrl_wall[n] = wallclock.perf_counter() - tic
+                ctrl_values = ctrl_inst.call("getReal", ctrl_inst.fmu.getReal, ctrl_read_vr, t=t)
+                held = dict(zip(ctrl_out_names, ctrl_values))
+                _check_finite(held, controller, t)
+                _fill_row(data[n], plant_row, held, psi0_ref_source)
+                tic = wallclock.perf_counter()
+                plant_inst.call("setReal", plant_inst.fmu.setReal, plant_in_vr,
+                                [held[k] for k in to_plant], t=t)
+                plant_inst.advance(t, t_next)
+                plant_wall[n] = wallclock.perf_counter() - tic
+                if (n + 1) % chunk == 0:
+                    bar.update(chunk)
+        finally:
+            bar.close()
+        plant_values = plant_inst.call("getReal", plant_inst.fmu.getReal, plant_read_vr, t=config.t_end)
+        held = dict(held, solve_time=0.0)
+        _fill_row(data[n_steps], dict(zip(plant_read_names, plant_values)), held, psi0_ref_source)
+    finally:
+        ctrl_inst.close()
+        plant_inst.close()
+    wall = wallclock.perf_counter() - wall_start
+    return RunResult(data=data, plant_interface=interface, wall_s=wall,
+                     controller_step_wall_s=ctrl_wall, plant_step_wall_s=plant_wall,
+                     log=list(plant_inst.messages) + list(ctrl_inst.messages))
+
+
+def _check_finite(values: dict[str, float], controller: FmuInterface, t: float) -> None:
+    for name in ("u", "s_h"):
+        if not math.isfinite(values[name]):
+            raise CosimError(f"controller FMU {controller.path.name} returned {name} = {values[name]} "
+                             f"at t = {t:.6g} s")
+
+
+def _fill_row(row, plant_row: dict, held: dict, psi0_ref_source: str | None) -> None:
+    for name in STATE_NAMES:
+        row[name] = plant_row[name]
+    row["u"] = held["u"]
+    row["s_h"] = held["s_h"]
+    if psi0_ref_source == "controller":
+        row["psi0_ref"] = held["psi0_ref"]
+    elif psi0_ref_source == "plant":
+        row["psi0_ref"] = plant_row["psi0_ref"]
+    names = row.dtype.names
+    for name in ("solve_time", "residual"):
+        if name in names:
+            row[name] = held[name]
+    if "head_z" in names:
+        row["head_z"] = plant_row["head_z"]

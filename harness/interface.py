@@ -1,0 +1,128 @@
+"""The variables by which the plant and controller FMUs fit together.
+
+Names follow ``shared/spec/INTERFACES.md``.  An FMU whose variables are named
+differently can still be used: a mapping ``{interface name: FMU name}`` says
+which of its variables plays which role.
+"""
+from __future__ import annotations
+
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fmpy import read_model_description
+from fmpy.model_description import ModelDescription, ScalarVariable
+
+STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
+
+# (role, interface name) -> causality the FMU must give it
+PLANT_REQUIRED = {"u": "input", "s_h": "input",
+                  "theta": "output", "psi0": "output", "dtheta": "output", "dpsi0": "output"}
+CONTROLLER_REQUIRED = {"theta": "input", "psi0": "input", "dtheta": "input", "dpsi0": "input",
+                       "u": "output", "s_h": "output"}
+# Recorded when present, never required.
+PLANT_OPTIONAL_OUTPUTS = ("psi0_ref", "head_z")
+CONTROLLER_OPTIONAL_OUTPUTS = ("psi0_ref", "solve_time", "residual")
+
+DEFAULT_PLANT_FMU = Path("build") / "SnakePassiveJoint.fmu"
+DEFAULT_CONTROLLER_FMU = Path("build") / "RollingController.fmu"
+
+
+class InterfaceError(Exception):
+    """An FMU that cannot take its role (missing file, not an FMU, missing variables)."""
+
+
+@dataclass
+class FmuInterface:
+    """One FMU, read and checked for a role ("plant" or "controller")."""
+
+    role: str
+    path: Path
+    description: ModelDescription
+    mapping: dict[str, str] = field(default_factory=dict)
+    variables: dict[str, ScalarVariable] = field(default_factory=dict)
+
+    def fmu_name(self, interface_name: str) -> str:
+        return self.mapping.get(interface_name, interface_name)
+
+    def has(self, interface_name: str, causality: str | None = None) -> bool:
+        var = self.variables.get(self.fmu_name(interface_name))
+        return var is not None and (causality is None or var.causality == causality)
+
+    def vr(self, interface_name: str) -> int:
+        return self.variables[self.fmu_name(interface_name)].valueReference
+
+    @property
+    def supports_me(self) -> bool:
+        return self.description.modelExchange is not None
+
+    @property
+    def supports_cs(self) -> bool:
+        return self.description.coSimulation is not None
+
+    def tunable(self) -> dict[str, ScalarVariable]:
+        """Variables a user may set with --param: parameters, and states' start values."""
+        names = {}
+        for var in self.description.modelVariables:
+            if var.causality == "parameter" and var.variability in ("fixed", "tunable"):
+                names[var.name] = var
+            elif (self.role == "plant" and var.name in {self.fmu_name(s) for s in STATE_NAMES}
+                  and var.initial == "exact"):
+                names[var.name] = var
+        return names
+
+
+def parse_mapping(items: list[str] | None, role: str) -> dict[str, str]:
+    """``["theta=q", ...]`` -> ``{"theta": "q"}``; keys must be interface names."""
+    known = set(PLANT_REQUIRED) | set(CONTROLLER_REQUIRED) | set(PLANT_OPTIONAL_OUTPUTS) \
+        | set(CONTROLLER_OPTIONAL_OUTPUTS)
+    mapping = {}
+    for item in items or []:
+        name, sep, fmu_name = item.partition("=")
+        name, fmu_name = name.strip(), fmu_name.strip()
+        if not sep or not name or not fmu_name:
+            raise InterfaceError(f"--{role}-map expects NAME=FMU_VARIABLE, got {item!r}")
+        if name not in known:
+            raise InterfaceError(f"--{role}-map: {name!r} is not an interface variable; "
+                                 f"known: {', '.join(sorted(known))}")
+        mapping[name] = fmu_name
+    return mapping
+
+
+def read_fmu(path, role: str, mapping: dict[str, str] | None = None) -> FmuInterface:
+    """Read an FMU's model description and check it has every variable its role needs."""
+    path = Path(path)
+    if not path.is_file():
+        hint = " (build it with `python build_fmu.py`)" if path.name in (
+            DEFAULT_PLANT_FMU.name, DEFAULT_CONTROLLER_FMU.name) else ""
+        raise InterfaceError(f"{role} FMU not found: {path}{hint}")
+    if not zipfile.is_zipfile(path):
+        raise InterfaceError(f"{role} FMU {path} is not an FMU (not a zip archive)")
+    try:
+        description = read_model_description(str(path), validate=False)
+    except Exception as exc:  # fmpy raises plain Exception / KeyError / XML errors
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InterfaceError(f"{role} FMU {path} has no readable modelDescription.xml: {first_line}")
+    if description.fmiVersion != "2.0":
+        raise InterfaceError(f"{role} FMU {path} is FMI {description.fmiVersion}; the harness runs FMI 2.0")
+    fmu = FmuInterface(role=role, path=path, description=description, mapping=dict(mapping or {}),
+                       variables={v.name: v for v in description.modelVariables})
+    required = PLANT_REQUIRED if role == "plant" else CONTROLLER_REQUIRED
+    problems = []
+    for name, causality in required.items():
+        fmu_name = fmu.fmu_name(name)
+        var = fmu.variables.get(fmu_name)
+        shown = name if fmu_name == name else f"{name} (mapped to {fmu_name})"
+        if var is None:
+            problems.append(f"{shown}: missing")
+        elif var.type != "Real":
+            problems.append(f"{shown}: is {var.type}, needs Real")
+        elif var.causality != causality:
+            problems.append(f"{shown}: is {var.causality}, needs {causality}")
+    if problems:
+        raise InterfaceError(f"{role} FMU {path.name} lacks the {role} interface: " + "; ".join(problems))
+    if role == "controller" and not fmu.supports_cs:
+        raise InterfaceError(f"controller FMU {path.name} has no Co-Simulation interface")
+    if role == "plant" and not (fmu.supports_me or fmu.supports_cs):
+        raise InterfaceError(f"plant FMU {path.name} has neither Model Exchange nor Co-Simulation")
+    return fmu
