@@ -1,0 +1,1053 @@
+/*
+ * Generic, strict FMI 2.0 layer: see fmi2_wrapper.h for what a model provides.
+ *
+ * Error policy
+ *  - A call that is out of sequence or has bad arguments (unknown value
+ *    reference, NaN/inf value, value the model rejects, bad step) is
+ *    *rejected*: fmi2Error plus a logged message, and the instance is left
+ *    exactly as it was.
+ *  - A failure while computing (invalid parameters found at
+ *    fmi2ExitInitializationMode, non-finite derivatives, a diverging step)
+ *    puts the instance into the error state, where only fmi2Get*,
+ *    fmi2SetFMUstate, the serialisation functions, fmi2Reset and
+ *    fmi2FreeInstance are accepted (FMI 2.0, section 2.1.3).
+ * Errors are always passed to the logger; other categories only when logging
+ * is on and the category is enabled.
+ *
+ * No mutable globals: everything lives in the heap-allocated Instance.
+ */
+#include <float.h>
+#include <math.h>
+#include <stdarg.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "fmi2_wrapper.h"
+
+/* ---------------------------------------------------------------------------
+ * states of the FMI 2.0 call sequence (bit flags, so a set is an OR)
+ * ------------------------------------------------------------------------ */
+typedef enum {
+    STATE_INSTANTIATED = 1u << 0,
+    STATE_INITIALIZATION = 1u << 1,
+    STATE_EVENT = 1u << 2,           /* ME */
+    STATE_CONTINUOUS_TIME = 1u << 3, /* ME */
+    STATE_STEP_COMPLETE = 1u << 4,   /* CS */
+    STATE_TERMINATED = 1u << 5,
+    STATE_ERROR = 1u << 6
+} ModelState;
+
+#define STATES_ANY 0x7Fu
+#define STATES_RUNNING (STATE_EVENT | STATE_CONTINUOUS_TIME | STATE_STEP_COMPLETE)
+#define STATES_SETTABLE (STATE_INSTANTIATED | STATE_INITIALIZATION | STATES_RUNNING)
+#define STATES_READABLE (STATE_INITIALIZATION | STATES_RUNNING | STATE_TERMINATED | STATE_ERROR)
+#define STATES_BEFORE_RUNNING (STATE_INSTANTIATED | STATE_INITIALIZATION)
+
+static const char *state_name(ModelState state) {
+    switch (state) {
+    case STATE_INSTANTIATED: return "Instantiated";
+    case STATE_INITIALIZATION: return "Initialization Mode";
+    case STATE_EVENT: return "Event Mode";
+    case STATE_CONTINUOUS_TIME: return "Continuous-Time Mode";
+    case STATE_STEP_COMPLETE: return "Step Complete";
+    case STATE_TERMINATED: return "Terminated";
+    case STATE_ERROR: return "Error";
+    }
+    return "?";
+}
+
+static int is_valid_state(uint32_t state) {
+    return state != 0 && (state & (state - 1)) == 0 && (state & STATES_ANY) == state;
+}
+
+/* ---------------------------------------------------------------------------
+ * log categories (listed in modelDescription.xml in this order)
+ * ------------------------------------------------------------------------ */
+typedef enum { LOG_EVENTS, LOG_STATUS_WARNING, LOG_STATUS_ERROR, LOG_CALLS, N_LOG_CATEGORIES } LogCategory;
+
+static const char *const LOG_CATEGORY_NAMES[N_LOG_CATEGORIES] = {
+    "logEvents", "logStatusWarning", "logStatusError", "logCalls"};
+
+struct Instance {
+    fmi2CallbackFunctions callbacks;
+    char *name;
+    fmi2Type type;
+    ModelState state;
+    fmi2Boolean logging_on;
+    int category_enabled[N_LOG_CATEGORIES];
+
+    double time;
+    fmi2Boolean stop_time_defined;
+    double stop_time;
+    double *values; /* indexed by value reference */
+    int derivatives_stale;
+    int outputs_stale;
+
+    void *model_work;
+    /* scratch of fmi2DoStep and fmi2GetDirectionalDerivative */
+    double *stage_values;
+    double *seed;
+    double *sensitivity;
+    double *rk_start;
+    double *rk_sum;
+};
+
+/* ---------------------------------------------------------------------------
+ * logging
+ * ------------------------------------------------------------------------ */
+/* The logger is printf-like: escape '%' so messages that contain it (e.g. a
+ * value reference list) are printed verbatim. */
+static void escape_percent(const char *text, char *out, size_t out_size) {
+    size_t j = 0;
+    for (size_t i = 0; text[i] != '\0' && j + 2 < out_size; i++) {
+        if (text[i] == '%') out[j++] = '%';
+        out[j++] = text[i];
+    }
+    out[j] = '\0';
+}
+
+static void log_va(const fmi2CallbackFunctions *callbacks, const char *instance_name, fmi2Status status,
+                   LogCategory category, const char *format, va_list args) {
+    char text[1024];
+    char escaped[2 * sizeof text];
+    if (callbacks == NULL || callbacks->logger == NULL) return;
+    vsnprintf(text, sizeof text, format, args);
+    escape_percent(text, escaped, sizeof escaped);
+    callbacks->logger(callbacks->componentEnvironment, instance_name ? instance_name : "?", status,
+                      LOG_CATEGORY_NAMES[category], escaped);
+}
+
+static int category_active(const Instance *inst, LogCategory category) {
+    return inst->logging_on && inst->category_enabled[category];
+}
+
+static void log_event(Instance *inst, const char *format, ...) {
+    va_list args;
+    if (!category_active(inst, LOG_EVENTS)) return;
+    va_start(args, format);
+    log_va(&inst->callbacks, inst->name, fmi2OK, LOG_EVENTS, format, args);
+    va_end(args);
+}
+
+void fmu_log_error(Instance *inst, const char *format, ...) {
+    va_list args;
+    va_start(args, format);
+    log_va(&inst->callbacks, inst->name, fmi2Error, LOG_STATUS_ERROR, format, args);
+    va_end(args);
+}
+
+/* Rejected call: log, leave the instance untouched. */
+static fmi2Status reject(Instance *inst, const char *format, ...) {
+    va_list args;
+    va_start(args, format);
+    log_va(&inst->callbacks, inst->name, fmi2Error, LOG_STATUS_ERROR, format, args);
+    va_end(args);
+    return fmi2Error;
+}
+
+/* Failure while computing: log and enter the error state. */
+static fmi2Status fail(Instance *inst, const char *format, ...) {
+    va_list args;
+    va_start(args, format);
+    log_va(&inst->callbacks, inst->name, fmi2Error, LOG_STATUS_ERROR, format, args);
+    va_end(args);
+    inst->state = STATE_ERROR;
+    return fmi2Error;
+}
+
+/* Trace of every FMI call (category logCalls, off unless enabled). */
+static void log_call(Instance *inst, const char *function) {
+    const fmi2CallbackFunctions *callbacks = &inst->callbacks;
+    if (!category_active(inst, LOG_CALLS) || callbacks->logger == NULL) return;
+    callbacks->logger(callbacks->componentEnvironment, inst->name, fmi2OK, LOG_CATEGORY_NAMES[LOG_CALLS],
+                      function); /* function names contain no '%' */
+}
+
+/* Entry check of every instance function: known instance, allowed state. */
+static int call_allowed(Instance *inst, const char *function, unsigned allowed_states) {
+    if (inst == NULL) return 0; /* nobody to log to */
+    log_call(inst, function);
+    if (!(inst->state & allowed_states)) {
+        reject(inst, "%s: not allowed in state %s", function, state_name(inst->state));
+        return 0;
+    }
+    return 1;
+}
+
+#define ENTER(function, allowed_states)                                        \
+    Instance *inst = (Instance *)c;                                            \
+    if (!call_allowed(inst, function, (allowed_states))) return fmi2Error
+
+#define REQUIRE_TYPE(function, fmu_type)                                       \
+    if (inst->type != (fmu_type))                                              \
+    return reject(inst, "%s: only available for %s", function,                \
+                  (fmu_type) == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation")
+
+#define REQUIRE_POINTER(function, pointer)                                     \
+    if ((pointer) == NULL) return reject(inst, "%s: argument %s is NULL", function, #pointer)
+
+/* ---------------------------------------------------------------------------
+ * memory
+ * ------------------------------------------------------------------------ */
+static void *allocate(const fmi2CallbackFunctions *callbacks, size_t count, size_t size) {
+    return callbacks->allocateMemory(count, size); /* zero-initialised (calloc semantics) */
+}
+
+static void release(const fmi2CallbackFunctions *callbacks, void *pointer) {
+    if (pointer != NULL) callbacks->freeMemory(pointer);
+}
+
+static void free_instance(Instance *inst) {
+    const fmi2CallbackFunctions callbacks = inst->callbacks;
+    release(&callbacks, inst->name);
+    release(&callbacks, inst->values);
+    release(&callbacks, inst->model_work);
+    release(&callbacks, inst->stage_values);
+    release(&callbacks, inst->seed);
+    release(&callbacks, inst->sensitivity);
+    release(&callbacks, inst->rk_start);
+    release(&callbacks, inst->rk_sum);
+    release(&callbacks, inst);
+}
+
+/* ---------------------------------------------------------------------------
+ * variables
+ * ------------------------------------------------------------------------ */
+static const char *variable_name(fmi2ValueReference vr) {
+    return vr < MODEL_INFO.n_variables ? MODEL_INFO.variables[vr].name : "?";
+}
+
+static VariableKind variable_kind(fmi2ValueReference vr) { return MODEL_INFO.variables[vr].kind; }
+
+static void set_start_values(Instance *inst) {
+    for (size_t vr = 0; vr < MODEL_INFO.n_variables; vr++) inst->values[vr] = MODEL_INFO.variables[vr].start;
+    inst->derivatives_stale = 1;
+    inst->outputs_stale = 1;
+}
+
+static fmi2Status refresh_derivatives(Instance *inst, const char *function) {
+    if (!inst->derivatives_stale) return fmi2OK;
+    if (MODEL_INFO.compute_derivatives(inst, inst->values, inst->model_work) != 0)
+        return fail(inst, "%s: the model failed to compute the derivatives", function);
+    for (size_t i = 0; i < MODEL_INFO.n_states; i++) {
+        const fmi2ValueReference vr = MODEL_INFO.first_derivative + (fmi2ValueReference)i;
+        if (!isfinite(inst->values[vr]))
+            return fail(inst, "%s: %s = %g at t = %.17g (states or inputs outside the model's domain)",
+                        function, variable_name(vr), inst->values[vr], inst->time);
+    }
+    inst->derivatives_stale = 0;
+    return fmi2OK;
+}
+
+static fmi2Status refresh_outputs(Instance *inst, const char *function) {
+    if (!inst->outputs_stale) return fmi2OK;
+    if (MODEL_INFO.compute_outputs(inst, inst->values, inst->model_work) != 0)
+        return fail(inst, "%s: the model failed to compute the outputs", function);
+    for (fmi2ValueReference vr = 0; vr < MODEL_INFO.n_variables; vr++) {
+        if (variable_kind(vr) == VAR_OUTPUT && !isfinite(inst->values[vr]))
+            return fail(inst, "%s: output %s = %g at t = %.17g", function, variable_name(vr), inst->values[vr],
+                        inst->time);
+    }
+    inst->outputs_stale = 0;
+    return fmi2OK;
+}
+
+/* Why a variable of this kind cannot be set now (NULL if it can). */
+static const char *not_settable_reason(const Instance *inst, VariableKind kind) {
+    switch (kind) {
+    case VAR_PARAMETER:
+        return (inst->state & STATES_BEFORE_RUNNING) ? NULL : "parameters are fixed after initialization";
+    case VAR_STATE:
+        if (inst->state & STATES_BEFORE_RUNNING) return NULL;
+        return inst->type == fmi2ModelExchange ? "states are set with fmi2SetContinuousStates in Continuous-Time Mode"
+                                               : "states are outputs of the Co-Simulation FMU";
+    case VAR_INPUT:
+        return (inst->state & STATES_SETTABLE) ? NULL : "inputs cannot be set in this state";
+    case VAR_DERIVATIVE:
+    case VAR_OUTPUT:
+        return "computed variables cannot be set";
+    }
+    return "unknown variable kind";
+}
+
+/* ---------------------------------------------------------------------------
+ * inquire platform and version, logging
+ * ------------------------------------------------------------------------ */
+const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
+
+const char *fmi2GetVersion(void) { return fmi2Version; }
+
+fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
+                               const fmi2String categories[]) {
+    int enabled[N_LOG_CATEGORIES];
+    ENTER("fmi2SetDebugLogging", STATES_ANY);
+    memcpy(enabled, inst->category_enabled, sizeof enabled);
+    if (nCategories == 0) {
+        for (int i = 0; i < N_LOG_CATEGORIES; i++) enabled[i] = loggingOn ? 1 : 0;
+    } else {
+        REQUIRE_POINTER("fmi2SetDebugLogging", categories);
+    }
+    for (size_t j = 0; j < nCategories; j++) {
+        int found = 0;
+        if (categories[j] == NULL) return reject(inst, "fmi2SetDebugLogging: category %zu is NULL", j);
+        if (strcmp(categories[j], "logAll") == 0) {
+            for (int i = 0; i < N_LOG_CATEGORIES; i++) enabled[i] = loggingOn ? 1 : 0;
+            continue;
+        }
+        for (int i = 0; i < N_LOG_CATEGORIES; i++) {
+            if (strcmp(categories[j], LOG_CATEGORY_NAMES[i]) == 0) {
+                enabled[i] = loggingOn ? 1 : 0;
+                found = 1;
+            }
+        }
+        if (!found) return reject(inst, "fmi2SetDebugLogging: unknown log category \"%s\"", categories[j]);
+    }
+    memcpy(inst->category_enabled, enabled, sizeof enabled);
+    inst->logging_on = loggingOn ? fmi2True : fmi2False;
+    return fmi2OK;
+}
+
+/* ---------------------------------------------------------------------------
+ * creation and destruction
+ * ------------------------------------------------------------------------ */
+static void log_without_instance(const fmi2CallbackFunctions *callbacks, const char *name, const char *format, ...) {
+    va_list args;
+    va_start(args, format);
+    log_va(callbacks, name, fmi2Error, LOG_STATUS_ERROR, format, args);
+    va_end(args);
+}
+
+fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
+                              fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
+                              fmi2Boolean visible, fmi2Boolean loggingOn) {
+    Instance *inst;
+    const size_t n = MODEL_INFO.n_variables;
+    const size_t nx = MODEL_INFO.n_states;
+    (void)fmuResourceLocation; /* no resources */
+    (void)visible;             /* no user interface */
+    if (functions == NULL) return NULL;
+    if (functions->allocateMemory == NULL || functions->freeMemory == NULL) {
+        log_without_instance(functions, instanceName, "fmi2Instantiate: allocateMemory and freeMemory are required");
+        return NULL;
+    }
+    if (instanceName == NULL || instanceName[0] == '\0') {
+        log_without_instance(functions, "?", "fmi2Instantiate: instanceName must be a non-empty string");
+        return NULL;
+    }
+    if (fmuType != fmi2ModelExchange && fmuType != fmi2CoSimulation) {
+        log_without_instance(functions, instanceName, "fmi2Instantiate: unknown fmuType %d", (int)fmuType);
+        return NULL;
+    }
+    if (fmuGUID == NULL || strcmp(fmuGUID, MODEL_INFO.guid) != 0) {
+        log_without_instance(functions, instanceName,
+                             "fmi2Instantiate: GUID \"%s\" does not match the binary's \"%s\" "
+                             "(modelDescription.xml and binary from different builds?)",
+                             fmuGUID ? fmuGUID : "(null)", MODEL_INFO.guid);
+        return NULL;
+    }
+    inst = allocate(functions, 1, sizeof *inst);
+    if (inst == NULL) {
+        log_without_instance(functions, instanceName, "fmi2Instantiate: out of memory");
+        return NULL;
+    }
+    inst->callbacks = *functions;
+    inst->name = allocate(functions, strlen(instanceName) + 1, 1);
+    inst->values = allocate(functions, n, sizeof(double));
+    inst->model_work = allocate(functions, MODEL_INFO.workspace_bytes ? MODEL_INFO.workspace_bytes : 1, 1);
+    inst->stage_values = allocate(functions, n, sizeof(double));
+    inst->seed = allocate(functions, n, sizeof(double));
+    inst->sensitivity = allocate(functions, n, sizeof(double));
+    inst->rk_start = allocate(functions, nx, sizeof(double));
+    inst->rk_sum = allocate(functions, nx, sizeof(double));
+    if (!inst->name || !inst->values || !inst->model_work || !inst->stage_values || !inst->seed ||
+        !inst->sensitivity || !inst->rk_start || !inst->rk_sum) {
+        log_without_instance(functions, instanceName, "fmi2Instantiate: out of memory");
+        free_instance(inst);
+        return NULL;
+    }
+    memcpy(inst->name, instanceName, strlen(instanceName) + 1);
+    inst->type = fmuType;
+    inst->state = STATE_INSTANTIATED;
+    inst->logging_on = loggingOn ? fmi2True : fmi2False;
+    for (int i = 0; i < N_LOG_CATEGORIES; i++) inst->category_enabled[i] = 1;
+    set_start_values(inst);
+    log_event(inst, "instantiated as %s", fmuType == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation");
+    return inst;
+}
+
+void fmi2FreeInstance(fmi2Component c) {
+    Instance *inst = (Instance *)c;
+    if (inst == NULL) return;
+    (void)call_allowed(inst, "fmi2FreeInstance", STATES_ANY);
+    free_instance(inst);
+}
+
+/* ---------------------------------------------------------------------------
+ * initialization, termination, reset
+ * ------------------------------------------------------------------------ */
+fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
+                               fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
+    ENTER("fmi2SetupExperiment", STATE_INSTANTIATED);
+    (void)toleranceDefined; /* no internal error control */
+    (void)tolerance;
+    if (!isfinite(startTime)) return reject(inst, "fmi2SetupExperiment: startTime = %g is not finite", startTime);
+    if (stopTimeDefined && !(stopTime >= startTime))
+        return reject(inst, "fmi2SetupExperiment: stopTime = %g is before startTime = %g", stopTime, startTime);
+    inst->time = startTime;
+    inst->stop_time_defined = stopTimeDefined ? fmi2True : fmi2False;
+    inst->stop_time = stopTimeDefined ? stopTime : 0.0;
+    return fmi2OK;
+}
+
+fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
+    ENTER("fmi2EnterInitializationMode", STATE_INSTANTIATED);
+    inst->state = STATE_INITIALIZATION;
+    log_event(inst, "entered Initialization Mode at t = %g", inst->time);
+    return fmi2OK;
+}
+
+fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
+    const char *function = "fmi2ExitInitializationMode";
+    double max_step;
+    fmi2Status status;
+    ENTER(function, STATE_INITIALIZATION);
+    max_step = inst->values[MODEL_INFO.cs_max_step];
+    if (!(max_step > 0.0))
+        return fail(inst, "%s: %s = %g must be > 0", function, variable_name(MODEL_INFO.cs_max_step), max_step);
+    if (MODEL_INFO.check_initialization && MODEL_INFO.check_initialization(inst, inst->values, inst->model_work) != 0)
+        return fail(inst, "%s: invalid start values or parameters (see the messages above)", function);
+    status = refresh_derivatives(inst, function);
+    if (status == fmi2OK) status = refresh_outputs(inst, function);
+    if (status != fmi2OK) return status;
+    inst->state = inst->type == fmi2ModelExchange ? STATE_EVENT : STATE_STEP_COMPLETE;
+    log_event(inst, "initialization done, now in %s", state_name(inst->state));
+    return fmi2OK;
+}
+
+fmi2Status fmi2Terminate(fmi2Component c) {
+    ENTER("fmi2Terminate", STATES_RUNNING);
+    inst->state = STATE_TERMINATED;
+    log_event(inst, "terminated at t = %g", inst->time);
+    return fmi2OK;
+}
+
+fmi2Status fmi2Reset(fmi2Component c) {
+    ENTER("fmi2Reset", STATES_ANY);
+    set_start_values(inst);
+    inst->time = 0.0;
+    inst->stop_time_defined = fmi2False;
+    inst->stop_time = 0.0;
+    inst->state = STATE_INSTANTIATED;
+    log_event(inst, "reset to the start values");
+    return fmi2OK;
+}
+
+/* ---------------------------------------------------------------------------
+ * getting and setting variable values
+ * ------------------------------------------------------------------------ */
+static fmi2Status check_value_references(Instance *inst, const char *function, const fmi2ValueReference vr[],
+                                         size_t nvr) {
+    for (size_t i = 0; i < nvr; i++) {
+        if (vr[i] >= MODEL_INFO.n_variables)
+            return reject(inst, "%s: unknown value reference %u", function, (unsigned)vr[i]);
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
+    const char *function = "fmi2GetReal";
+    ENTER(function, STATES_READABLE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vr);
+    REQUIRE_POINTER(function, value);
+    if (check_value_references(inst, function, vr, nvr) != fmi2OK) return fmi2Error;
+    for (size_t i = 0; i < nvr; i++) {
+        const VariableKind kind = variable_kind(vr[i]);
+        if (kind == VAR_DERIVATIVE && refresh_derivatives(inst, function) != fmi2OK) return fmi2Error;
+        if (kind == VAR_OUTPUT && refresh_outputs(inst, function) != fmi2OK) return fmi2Error;
+        value[i] = inst->values[vr[i]];
+    }
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
+    const char *function = "fmi2SetReal";
+    int parameters_fixed;
+    ENTER(function, STATES_SETTABLE);
+    parameters_fixed = !(inst->state & STATES_BEFORE_RUNNING);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vr);
+    REQUIRE_POINTER(function, value);
+    if (check_value_references(inst, function, vr, nvr) != fmi2OK) return fmi2Error;
+    /* all or nothing: validate every value before storing any */
+    for (size_t i = 0; i < nvr; i++) {
+        const char *reason = not_settable_reason(inst, variable_kind(vr[i]));
+        if (reason != NULL)
+            return reject(inst, "%s: %s (value reference %u) cannot be set in %s: %s", function,
+                          variable_name(vr[i]), (unsigned)vr[i], state_name(inst->state), reason);
+        if (!isfinite(value[i]))
+            return reject(inst, "%s: %s = %g rejected (values must be finite)", function, variable_name(vr[i]),
+                          value[i]);
+        if (MODEL_INFO.check_value &&
+            MODEL_INFO.check_value(inst, inst->values, vr[i], value[i], parameters_fixed, inst->model_work) != 0)
+            return reject(inst, "%s: %s = %.17g rejected", function, variable_name(vr[i]), value[i]);
+    }
+    for (size_t i = 0; i < nvr; i++) inst->values[vr[i]] = value[i];
+    inst->derivatives_stale = 1;
+    inst->outputs_stale = 1;
+    return fmi2OK;
+}
+
+/* The model has only Real variables: any other value reference is unknown. */
+static fmi2Status no_variables_of_type(fmi2Component c, const char *function, unsigned allowed_states, size_t nvr,
+                                       const fmi2ValueReference vr[]) {
+    ENTER(function, allowed_states);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vr);
+    return reject(inst, "%s: unknown value reference %u (the model has no variables of this type)", function,
+                  (unsigned)vr[0]);
+}
+
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2GetInteger", STATES_READABLE, nvr, vr);
+}
+
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2GetBoolean", STATES_READABLE, nvr, vr);
+}
+
+fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2GetString", STATES_READABLE, nvr, vr);
+}
+
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2SetInteger", STATES_SETTABLE, nvr, vr);
+}
+
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2SetBoolean", STATES_SETTABLE, nvr, vr);
+}
+
+fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2SetString", STATES_SETTABLE, nvr, vr);
+}
+
+/* ---------------------------------------------------------------------------
+ * FMU state: snapshots and their serialisation
+ * ------------------------------------------------------------------------ */
+#define SNAPSHOT_MAGIC 0x46574d5553544131ull /* "FWMUSTA1" */
+
+typedef struct {
+    uint64_t magic;
+    uint32_t type;
+    uint32_t state;
+    double time;
+    uint32_t stop_time_defined;
+    double stop_time;
+    uint32_t derivatives_stale;
+    uint32_t outputs_stale;
+    double values[]; /* n_variables */
+} Snapshot;
+
+static size_t snapshot_bytes(void) { return sizeof(Snapshot) + MODEL_INFO.n_variables * sizeof(double); }
+
+static void take_snapshot(const Instance *inst, Snapshot *snapshot) {
+    snapshot->magic = SNAPSHOT_MAGIC;
+    snapshot->type = (uint32_t)inst->type;
+    snapshot->state = (uint32_t)inst->state;
+    snapshot->time = inst->time;
+    snapshot->stop_time_defined = (uint32_t)inst->stop_time_defined;
+    snapshot->stop_time = inst->stop_time;
+    snapshot->derivatives_stale = (uint32_t)inst->derivatives_stale;
+    snapshot->outputs_stale = (uint32_t)inst->outputs_stale;
+    memcpy(snapshot->values, inst->values, MODEL_INFO.n_variables * sizeof(double));
+}
+
+static fmi2Status check_snapshot(Instance *inst, const char *function, const Snapshot *snapshot) {
+    if (snapshot->magic != SNAPSHOT_MAGIC)
+        return reject(inst, "%s: not an FMU state of this model (or already freed)", function);
+    if (snapshot->type != (uint32_t)inst->type)
+        return reject(inst, "%s: FMU state of a %s instance cannot be set in a %s instance", function,
+                      snapshot->type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation",
+                      inst->type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation");
+    if (!is_valid_state(snapshot->state)) return reject(inst, "%s: corrupt FMU state", function);
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    const char *function = "fmi2GetFMUstate";
+    Snapshot *snapshot;
+    ENTER(function, STATES_ANY & ~STATE_ERROR);
+    REQUIRE_POINTER(function, FMUstate);
+    snapshot = (Snapshot *)*FMUstate;
+    if (snapshot != NULL) { /* overwrite a state obtained earlier */
+        if (snapshot->magic != SNAPSHOT_MAGIC)
+            return reject(inst, "%s: *FMUstate is neither NULL nor an FMU state of this model", function);
+    } else {
+        snapshot = allocate(&inst->callbacks, 1, snapshot_bytes());
+        if (snapshot == NULL) return reject(inst, "%s: out of memory", function);
+    }
+    take_snapshot(inst, snapshot);
+    *FMUstate = snapshot;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
+    const char *function = "fmi2SetFMUstate";
+    const Snapshot *snapshot = (const Snapshot *)FMUstate;
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, FMUstate);
+    if (check_snapshot(inst, function, snapshot) != fmi2OK) return fmi2Error;
+    inst->state = (ModelState)snapshot->state;
+    inst->time = snapshot->time;
+    inst->stop_time_defined = snapshot->stop_time_defined ? fmi2True : fmi2False;
+    inst->stop_time = snapshot->stop_time;
+    inst->derivatives_stale = (int)snapshot->derivatives_stale;
+    inst->outputs_stale = (int)snapshot->outputs_stale;
+    memcpy(inst->values, snapshot->values, MODEL_INFO.n_variables * sizeof(double));
+    log_event(inst, "FMU state restored (t = %g, %s)", inst->time, state_name(inst->state));
+    return fmi2OK;
+}
+
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    const char *function = "fmi2FreeFMUstate";
+    Snapshot *snapshot;
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, FMUstate);
+    snapshot = (Snapshot *)*FMUstate;
+    if (snapshot == NULL) return fmi2OK;
+    if (snapshot->magic != SNAPSHOT_MAGIC) return reject(inst, "%s: not an FMU state of this model", function);
+    snapshot->magic = 0; /* catches a second free or use of the freed state, best effort */
+    release(&inst->callbacks, snapshot);
+    *FMUstate = NULL;
+    return fmi2OK;
+}
+
+/* Serialised layout (host byte order): magic, GUID length and bytes, then the
+ * snapshot's fields in declaration order and the values. The GUID binds the
+ * bytes to one build of the model. */
+static const char SERIAL_MAGIC[8] = {'S', 'N', 'K', 'F', 'M', 'U', 'S', '1'};
+
+static size_t serialized_bytes(void) {
+    const size_t guid_length = strlen(MODEL_INFO.guid);
+    return sizeof SERIAL_MAGIC + sizeof(uint32_t) + guid_length + 4 * sizeof(uint32_t) + sizeof(uint64_t) +
+           2 * sizeof(double) + sizeof(uint32_t) + MODEL_INFO.n_variables * sizeof(double);
+}
+
+typedef struct {
+    unsigned char *data;
+    size_t size;
+    size_t position;
+    int overflow;
+} ByteCursor;
+
+static void put_bytes(ByteCursor *cursor, const void *source, size_t n) {
+    if (cursor->position + n > cursor->size) {
+        cursor->overflow = 1;
+        return;
+    }
+    memcpy(cursor->data + cursor->position, source, n);
+    cursor->position += n;
+}
+
+static void get_bytes(ByteCursor *cursor, void *target, size_t n) {
+    if (cursor->position + n > cursor->size) {
+        cursor->overflow = 1;
+        memset(target, 0, n);
+        return;
+    }
+    memcpy(target, cursor->data + cursor->position, n);
+    cursor->position += n;
+}
+
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
+    const char *function = "fmi2SerializedFMUstateSize";
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, FMUstate);
+    REQUIRE_POINTER(function, size);
+    if (check_snapshot(inst, function, (const Snapshot *)FMUstate) != fmi2OK) return fmi2Error;
+    *size = serialized_bytes();
+    return fmi2OK;
+}
+
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
+    const char *function = "fmi2SerializeFMUstate";
+    const Snapshot *snapshot = (const Snapshot *)FMUstate;
+    ByteCursor cursor;
+    uint32_t guid_length;
+    uint64_t n_variables = MODEL_INFO.n_variables;
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, FMUstate);
+    REQUIRE_POINTER(function, serializedState);
+    if (check_snapshot(inst, function, snapshot) != fmi2OK) return fmi2Error;
+    if (size < serialized_bytes())
+        return reject(inst, "%s: buffer of %zu bytes, %zu needed", function, size, serialized_bytes());
+    cursor.data = (unsigned char *)serializedState;
+    cursor.size = size;
+    cursor.position = 0;
+    cursor.overflow = 0;
+    guid_length = (uint32_t)strlen(MODEL_INFO.guid);
+    put_bytes(&cursor, SERIAL_MAGIC, sizeof SERIAL_MAGIC);
+    put_bytes(&cursor, &guid_length, sizeof guid_length);
+    put_bytes(&cursor, MODEL_INFO.guid, guid_length);
+    put_bytes(&cursor, &snapshot->type, sizeof snapshot->type);
+    put_bytes(&cursor, &snapshot->state, sizeof snapshot->state);
+    put_bytes(&cursor, &snapshot->derivatives_stale, sizeof snapshot->derivatives_stale);
+    put_bytes(&cursor, &snapshot->outputs_stale, sizeof snapshot->outputs_stale);
+    put_bytes(&cursor, &n_variables, sizeof n_variables);
+    put_bytes(&cursor, &snapshot->time, sizeof snapshot->time);
+    put_bytes(&cursor, &snapshot->stop_time, sizeof snapshot->stop_time);
+    put_bytes(&cursor, &snapshot->stop_time_defined, sizeof snapshot->stop_time_defined);
+    put_bytes(&cursor, snapshot->values, MODEL_INFO.n_variables * sizeof(double));
+    if (cursor.overflow) return reject(inst, "%s: internal error, serialised size mismatch", function);
+    return fmi2OK;
+}
+
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
+                                   fmi2FMUstate *FMUstate) {
+    const char *function = "fmi2DeSerializeFMUstate";
+    ByteCursor cursor;
+    char magic[sizeof SERIAL_MAGIC];
+    uint32_t guid_length = 0;
+    uint64_t n_variables = 0;
+    Snapshot *snapshot;
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, serializedState);
+    REQUIRE_POINTER(function, FMUstate);
+    if (size != serialized_bytes())
+        return reject(inst, "%s: %zu bytes given, a serialised state of this model has %zu", function, size,
+                      serialized_bytes());
+    cursor.data = (unsigned char *)serializedState; /* only read */
+    cursor.size = size;
+    cursor.position = 0;
+    cursor.overflow = 0;
+    get_bytes(&cursor, magic, sizeof magic);
+    get_bytes(&cursor, &guid_length, sizeof guid_length);
+    if (memcmp(magic, SERIAL_MAGIC, sizeof magic) != 0 || guid_length != strlen(MODEL_INFO.guid) ||
+        cursor.position + guid_length > size ||
+        memcmp(cursor.data + cursor.position, MODEL_INFO.guid, guid_length) != 0)
+        return reject(inst, "%s: the bytes are not a serialised state of this model build", function);
+    cursor.position += guid_length;
+    snapshot = allocate(&inst->callbacks, 1, snapshot_bytes());
+    if (snapshot == NULL) return reject(inst, "%s: out of memory", function);
+    snapshot->magic = SNAPSHOT_MAGIC;
+    get_bytes(&cursor, &snapshot->type, sizeof snapshot->type);
+    get_bytes(&cursor, &snapshot->state, sizeof snapshot->state);
+    get_bytes(&cursor, &snapshot->derivatives_stale, sizeof snapshot->derivatives_stale);
+    get_bytes(&cursor, &snapshot->outputs_stale, sizeof snapshot->outputs_stale);
+    get_bytes(&cursor, &n_variables, sizeof n_variables);
+    get_bytes(&cursor, &snapshot->time, sizeof snapshot->time);
+    get_bytes(&cursor, &snapshot->stop_time, sizeof snapshot->stop_time);
+    get_bytes(&cursor, &snapshot->stop_time_defined, sizeof snapshot->stop_time_defined);
+    get_bytes(&cursor, snapshot->values, MODEL_INFO.n_variables * sizeof(double));
+    {
+        int finite = isfinite(snapshot->time) && isfinite(snapshot->stop_time);
+        for (size_t i = 0; i < MODEL_INFO.n_variables; i++) finite = finite && isfinite(snapshot->values[i]);
+        if (cursor.overflow || n_variables != MODEL_INFO.n_variables || !finite ||
+            check_snapshot(inst, function, snapshot) != fmi2OK) {
+            snapshot->magic = 0;
+            release(&inst->callbacks, snapshot);
+            return reject(inst, "%s: corrupt serialised state", function);
+        }
+    }
+    *FMUstate = snapshot;
+    return fmi2OK;
+}
+
+/* ---------------------------------------------------------------------------
+ * directional derivatives
+ * ------------------------------------------------------------------------ */
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
+                                        const fmi2ValueReference vKnown_ref[], size_t nKnown,
+                                        const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
+    const char *function = "fmi2GetDirectionalDerivative";
+    const size_t n = MODEL_INFO.n_variables;
+    ENTER(function, STATES_READABLE & ~STATE_ERROR);
+    if (nUnknown == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vUnknown_ref);
+    REQUIRE_POINTER(function, dvUnknown);
+    if (nKnown > 0) {
+        REQUIRE_POINTER(function, vKnown_ref);
+        REQUIRE_POINTER(function, dvKnown);
+    }
+    if (check_value_references(inst, function, vUnknown_ref, nUnknown) != fmi2OK ||
+        check_value_references(inst, function, vKnown_ref, nKnown) != fmi2OK)
+        return fmi2Error;
+    memset(inst->seed, 0, n * sizeof(double));
+    for (size_t j = 0; j < nKnown; j++) {
+        const VariableKind kind = variable_kind(vKnown_ref[j]);
+        if (kind != VAR_STATE && kind != VAR_INPUT && kind != VAR_PARAMETER)
+            return reject(inst, "%s: %s cannot be a known (only states, inputs and parameters)", function,
+                          variable_name(vKnown_ref[j]));
+        if (!isfinite(dvKnown[j]))
+            return reject(inst, "%s: seed for %s = %g is not finite", function, variable_name(vKnown_ref[j]),
+                          dvKnown[j]);
+        inst->seed[vKnown_ref[j]] += dvKnown[j]; /* linear in the seed: repeated knowns add up */
+    }
+    for (size_t i = 0; i < nUnknown; i++) {
+        const VariableKind kind = variable_kind(vUnknown_ref[i]);
+        if (kind != VAR_DERIVATIVE && kind != VAR_OUTPUT && kind != VAR_STATE)
+            return reject(inst, "%s: %s cannot be an unknown (only derivatives and outputs)", function,
+                          variable_name(vUnknown_ref[i]));
+    }
+    memset(inst->sensitivity, 0, n * sizeof(double));
+    if (MODEL_INFO.compute_sensitivities(inst, inst->values, inst->seed, inst->sensitivity, inst->model_work) != 0)
+        return fail(inst, "%s: the model failed to compute the sensitivities", function);
+    for (size_t i = 0; i < nUnknown; i++) {
+        const fmi2ValueReference vr = vUnknown_ref[i];
+        /* a state output is its own known: d x / d x = seed */
+        dvUnknown[i] = variable_kind(vr) == VAR_STATE ? inst->seed[vr] : inst->sensitivity[vr];
+        if (!isfinite(dvUnknown[i]))
+            return fail(inst, "%s: derivative of %s is not finite", function, variable_name(vr));
+    }
+    return fmi2OK;
+}
+
+/* ---------------------------------------------------------------------------
+ * Model Exchange
+ * ------------------------------------------------------------------------ */
+fmi2Status fmi2EnterEventMode(fmi2Component c) {
+    ENTER("fmi2EnterEventMode", STATE_CONTINUOUS_TIME);
+    REQUIRE_TYPE("fmi2EnterEventMode", fmi2ModelExchange);
+    inst->state = STATE_EVENT;
+    log_event(inst, "entered Event Mode at t = %g", inst->time);
+    return fmi2OK;
+}
+
+fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *eventInfo) {
+    ENTER("fmi2NewDiscreteStates", STATE_EVENT);
+    REQUIRE_TYPE("fmi2NewDiscreteStates", fmi2ModelExchange);
+    REQUIRE_POINTER("fmi2NewDiscreteStates", eventInfo);
+    /* no discrete states, no time events */
+    eventInfo->newDiscreteStatesNeeded = fmi2False;
+    eventInfo->terminateSimulation = fmi2False;
+    eventInfo->nominalsOfContinuousStatesChanged = fmi2False;
+    eventInfo->valuesOfContinuousStatesChanged = fmi2False;
+    eventInfo->nextEventTimeDefined = fmi2False;
+    eventInfo->nextEventTime = 0.0;
+    return fmi2OK;
+}
+
+fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) {
+    ENTER("fmi2EnterContinuousTimeMode", STATE_EVENT);
+    REQUIRE_TYPE("fmi2EnterContinuousTimeMode", fmi2ModelExchange);
+    inst->state = STATE_CONTINUOUS_TIME;
+    return fmi2OK;
+}
+
+fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStatePriorToCurrentPoint,
+                                       fmi2Boolean *enterEventMode, fmi2Boolean *terminateSimulation) {
+    ENTER("fmi2CompletedIntegratorStep", STATE_CONTINUOUS_TIME);
+    REQUIRE_TYPE("fmi2CompletedIntegratorStep", fmi2ModelExchange);
+    REQUIRE_POINTER("fmi2CompletedIntegratorStep", enterEventMode);
+    REQUIRE_POINTER("fmi2CompletedIntegratorStep", terminateSimulation);
+    (void)noSetFMUStatePriorToCurrentPoint;
+    *enterEventMode = fmi2False;
+    *terminateSimulation = fmi2False;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
+    ENTER("fmi2SetTime", STATE_EVENT | STATE_CONTINUOUS_TIME);
+    REQUIRE_TYPE("fmi2SetTime", fmi2ModelExchange);
+    if (!isfinite(time)) return reject(inst, "fmi2SetTime: time = %g is not finite", time);
+    inst->time = time; /* autonomous model: no recomputation needed */
+    return fmi2OK;
+}
+
+static fmi2Status check_state_count(Instance *inst, const char *function, size_t nx) {
+    if (nx != MODEL_INFO.n_states)
+        return reject(inst, "%s: nx = %zu, the model has %zu states", function, nx, MODEL_INFO.n_states);
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx) {
+    const char *function = "fmi2SetContinuousStates";
+    ENTER(function, STATE_CONTINUOUS_TIME);
+    REQUIRE_TYPE(function, fmi2ModelExchange);
+    if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
+    REQUIRE_POINTER(function, x);
+    for (size_t i = 0; i < nx; i++) {
+        if (!isfinite(x[i]))
+            return reject(inst, "%s: %s = %g rejected (states must be finite)", function,
+                          variable_name(MODEL_INFO.first_state + (fmi2ValueReference)i), x[i]);
+    }
+    memcpy(inst->values + MODEL_INFO.first_state, x, nx * sizeof(double));
+    inst->derivatives_stale = 1;
+    inst->outputs_stale = 1;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
+    const char *function = "fmi2GetDerivatives";
+    ENTER(function, STATES_READABLE);
+    REQUIRE_TYPE(function, fmi2ModelExchange);
+    if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
+    REQUIRE_POINTER(function, derivatives);
+    if (refresh_derivatives(inst, function) != fmi2OK) return fmi2Error;
+    memcpy(derivatives, inst->values + MODEL_INFO.first_derivative, nx * sizeof(double));
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], size_t ni) {
+    ENTER("fmi2GetEventIndicators", STATES_READABLE);
+    REQUIRE_TYPE("fmi2GetEventIndicators", fmi2ModelExchange);
+    (void)eventIndicators;
+    if (ni != 0) return reject(inst, "fmi2GetEventIndicators: ni = %zu, the model has no event indicators", ni);
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
+    const char *function = "fmi2GetContinuousStates";
+    ENTER(function, STATES_READABLE);
+    REQUIRE_TYPE(function, fmi2ModelExchange);
+    if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
+    REQUIRE_POINTER(function, x);
+    memcpy(x, inst->values + MODEL_INFO.first_state, nx * sizeof(double));
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
+    const char *function = "fmi2GetNominalsOfContinuousStates";
+    ENTER(function, STATES_ANY);
+    REQUIRE_TYPE(function, fmi2ModelExchange);
+    if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
+    REQUIRE_POINTER(function, x_nominal);
+    for (size_t i = 0; i < nx; i++) x_nominal[i] = 1.0; /* angles and rates of order one */
+    return fmi2OK;
+}
+
+/* ---------------------------------------------------------------------------
+ * Co-Simulation
+ * ------------------------------------------------------------------------ */
+fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                       const fmi2Integer order[], const fmi2Real value[]) {
+    ENTER("fmi2SetRealInputDerivatives", STATES_ANY);
+    (void)vr; (void)nvr; (void)order; (void)value;
+    return reject(inst, "fmi2SetRealInputDerivatives: not supported (canInterpolateInputs = false)");
+}
+
+fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                        const fmi2Integer order[], fmi2Real value[]) {
+    ENTER("fmi2GetRealOutputDerivatives", STATES_ANY);
+    (void)vr; (void)nvr; (void)order; (void)value;
+    return reject(inst, "fmi2GetRealOutputDerivatives: not supported (maxOutputDerivativeOrder = 0)");
+}
+
+/* One RK4 step of length dt on the states of inst->stage_values. */
+static int rk4_step(Instance *inst, double dt) {
+    const size_t nx = MODEL_INFO.n_states;
+    double *x = inst->stage_values + MODEL_INFO.first_state;
+    const double *dx = inst->stage_values + MODEL_INFO.first_derivative;
+    /* stage weights and the fraction of dt at which the next stage is evaluated */
+    static const double weight[4] = {1.0, 2.0, 2.0, 1.0};
+    static const double next_stage[3] = {0.5, 0.5, 1.0};
+    memcpy(inst->rk_start, x, nx * sizeof(double));
+    for (int stage = 0; stage < 4; stage++) {
+        if (MODEL_INFO.compute_derivatives(inst, inst->stage_values, inst->model_work) != 0) return -1;
+        for (size_t i = 0; i < nx; i++) {
+            inst->rk_sum[i] = (stage == 0 ? 0.0 : inst->rk_sum[i]) + weight[stage] * dx[i];
+            x[i] = stage < 3 ? inst->rk_start[i] + next_stage[stage] * dt * dx[i]
+                             : inst->rk_start[i] + dt / 6.0 * inst->rk_sum[i];
+        }
+    }
+    for (size_t i = 0; i < nx; i++) {
+        if (!isfinite(x[i])) return -1;
+    }
+    return 0;
+}
+
+fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
+                      fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
+    const char *function = "fmi2DoStep";
+    const double t = currentCommunicationPoint;
+    const double h = communicationStepSize;
+    double max_step, substeps_real, dt;
+    size_t substeps;
+    ENTER(function, STATE_STEP_COMPLETE);
+    REQUIRE_TYPE(function, fmi2CoSimulation);
+    (void)noSetFMUStatePriorToCurrentPoint;
+    if (!isfinite(h) || !(h > 0.0))
+        return reject(inst, "%s: communicationStepSize = %g must be > 0", function, h);
+    /* the importer's clock and ours agree up to rounding of t + h sums */
+    if (!isfinite(t) || fabs(t - inst->time) > 1e-9 * fmax(1.0, fabs(inst->time)))
+        return reject(inst, "%s: currentCommunicationPoint = %.17g but the FMU is at t = %.17g", function, t,
+                      inst->time);
+    if (inst->stop_time_defined && t + h > inst->stop_time + 1e-9 * fmax(1.0, fabs(inst->stop_time)))
+        return reject(inst, "%s: step to t = %.17g goes past stopTime = %.17g", function, t + h, inst->stop_time);
+    max_step = inst->values[MODEL_INFO.cs_max_step];
+    /* fewest equal substeps no longer than max_step; the small slack keeps
+     * h = N * max_step at N steps despite rounding */
+    substeps_real = ceil(h / max_step * (1.0 - 1e-12));
+    if (substeps_real > 1e9)
+        return reject(inst, "%s: communicationStepSize = %g would need %.3g RK4 steps of %s = %g", function, h,
+                      substeps_real, variable_name(MODEL_INFO.cs_max_step), max_step);
+    substeps = substeps_real < 1.0 ? 1 : (size_t)substeps_real;
+    dt = h / (double)substeps;
+    memcpy(inst->stage_values, inst->values, MODEL_INFO.n_variables * sizeof(double));
+    for (size_t step = 0; step < substeps; step++) {
+        if (rk4_step(inst, dt) != 0)
+            return fail(inst, "%s: the states became non-finite between t = %.17g and %.17g", function,
+                        t + (double)step * dt, t + (double)(step + 1) * dt);
+    }
+    memcpy(inst->values + MODEL_INFO.first_state, inst->stage_values + MODEL_INFO.first_state,
+           MODEL_INFO.n_states * sizeof(double));
+    inst->derivatives_stale = 1;
+    inst->outputs_stale = 1;
+    inst->time = t + h;
+    return fmi2OK;
+}
+
+fmi2Status fmi2CancelStep(fmi2Component c) {
+    ENTER("fmi2CancelStep", STATES_ANY);
+    return reject(inst, "fmi2CancelStep: fmi2DoStep never runs asynchronously");
+}
+
+fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
+    ENTER("fmi2GetStatus", STATES_ANY);
+    REQUIRE_TYPE("fmi2GetStatus", fmi2CoSimulation);
+    (void)s;
+    (void)value;
+    return fmi2Discard; /* fmi2DoStep never returns fmi2Pending */
+}
+
+fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
+    ENTER("fmi2GetRealStatus", STATES_ANY);
+    REQUIRE_TYPE("fmi2GetRealStatus", fmi2CoSimulation);
+    REQUIRE_POINTER("fmi2GetRealStatus", value);
+    if (s != fmi2LastSuccessfulTime) return fmi2Discard;
+    *value = inst->time;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
+    ENTER("fmi2GetIntegerStatus", STATES_ANY);
+    REQUIRE_TYPE("fmi2GetIntegerStatus", fmi2CoSimulation);
+    (void)s;
+    (void)value;
+    return fmi2Discard;
+}
+
+fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
+    ENTER("fmi2GetBooleanStatus", STATES_ANY);
+    REQUIRE_TYPE("fmi2GetBooleanStatus", fmi2CoSimulation);
+    REQUIRE_POINTER("fmi2GetBooleanStatus", value);
+    if (s != fmi2Terminated) return fmi2Discard;
+    *value = fmi2False; /* the FMU never asks to stop */
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
+    ENTER("fmi2GetStringStatus", STATES_ANY);
+    REQUIRE_TYPE("fmi2GetStringStatus", fmi2CoSimulation);
+    (void)s;
+    (void)value;
+    return fmi2Discard;
+}
