@@ -1,0 +1,183 @@
+"""Build ``RollingController.fmu`` (FMI 2.0 Co-Simulation, pythonfmu).
+
+The FMU's ``resources/`` folder is self-contained apart from numpy, scipy and
+casadi in the host interpreter:
+
+* the slave script ``snake_rolling_controller_slave.py``;
+* a copy of the controller package under ``VENDORED_PACKAGE`` (its imports are
+  relative, so it works under another name, and the host's own ``controller``
+  package, if any, is never touched);
+* the controller bundle exported by the library for the passive joint k
+  (serialised CasADi functions and the compiled C/GMRES update for this
+  platform);
+* a manifest with k, the robot parameter table and the bundle's location.
+
+The pythonfmu step runs in a fresh interpreter: the builder imports the slave
+and leaves it, and ``sys.path`` entries, behind, which would otherwise shadow
+the FMU's own copy when the caller loads the FMU in the same process.
+
+    python -m controller.fmu.build --out build/ [--k 5]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import zipfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO_ROOT = HERE.parents[1]
+DEFAULT_CONTROLLER_PACKAGE = HERE.parent
+SLAVE_SCRIPT = HERE / "snake_rolling_controller_slave.py"
+FMU_FILE_NAME = "RollingController.fmu"
+VENDORED_PACKAGE = "snake_rolling_controller_fmu_lib"
+BUNDLE_DIR = "controller_bundle"
+MANIFEST_NAME = "rolling_controller_manifest.json"  # read by the slave script
+# pythonfmu ships binaries for linux64 and win64; the compiled controller
+# update in the bundle is for this platform only, so only its binary is kept.
+PYTHONFMU_PLATFORMS = {"Linux": "linux64", "Windows": "win64"}
+# Controller settings exposed as FMU parameters (shared/spec/INTERFACES.md).
+SETTINGS_NAMES = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end",
+                  "s_h_start", "s_h_end", "horizon", "alpha", "n_horizon", "zeta", "kmax", "u_max")
+
+
+class ControllerFmuBuildError(RuntimeError):
+    pass
+
+
+def build_controller_fmu(out_dir, k: int = 5, controller_package=None) -> Path:
+    """Build RollingController.fmu into ``out_dir`` and return its path.
+
+    ``controller_package`` is the folder of the controller package to vendor
+    (default: this repository's ``controller/``).
+    """
+    out_dir = Path(out_dir).resolve()
+    command = [sys.executable, "-m", "controller.fmu.build", "--out", str(out_dir), "--k", str(k)]
+    if controller_package is not None:
+        command += ["--controller-package", str(Path(controller_package).resolve())]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+    result = subprocess.run(command, cwd=REPO_ROOT, env=env, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise ControllerFmuBuildError(
+            f"building {FMU_FILE_NAME} failed (exit {result.returncode}):\n"
+            f"{result.stdout}\n{result.stderr}")
+    return out_dir / FMU_FILE_NAME
+
+
+def _vendor_package(source: Path, target: Path):
+    """Copy the controller package without the FMU builder (this folder) and caches."""
+    def ignore(folder, names):
+        skipped = {name for name in names if name == "__pycache__" or name.endswith(".pyc")}
+        if Path(folder).resolve() == source.resolve() and "fmu" in names:
+            skipped.add("fmu")
+        return skipped
+    shutil.copytree(source, target, ignore=ignore)
+
+
+def _robot_parameter_table():
+    from fmu_src.model import PARAMETERS
+    return [{"name": p.name, "default": p.default, "unit": p.unit, "description": p.description}
+            for p in PARAMETERS]
+
+
+def _export_bundle(staging: Path, k: int) -> dict:
+    """Export the bundle with the vendored copy itself, so code and bundle match.
+    Returns the FMU parameters' defaults (the library's, schedule resolved)."""
+    from fmu_src.model import SnakeModel
+    sys.path.insert(0, str(staging))
+    try:
+        library = importlib.import_module(VENDORED_PACKAGE)
+        model = SnakeModel(k=k)
+        settings = library.ControllerSettings()
+        controller = library.RollingController.from_model(model, settings)
+        controller.export_bundle(str(staging / BUNDLE_DIR))
+        return {name: getattr(settings, name) for name in SETTINGS_NAMES}
+    finally:
+        sys.path.remove(str(staging))
+
+
+def _tree_digest(*folders: Path) -> str:
+    """Hash of file names and contents: tells one build's vendored code from another's."""
+    digest = hashlib.sha256()
+    for folder in folders:
+        for path in sorted(p for p in folder.rglob("*") if p.is_file() and "__pycache__" not in p.parts):
+            digest.update(str(path.relative_to(folder)).encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _keep_only_this_platform(fmu_path: Path):
+    this_platform = PYTHONFMU_PLATFORMS.get(platform.system())
+    if this_platform is None:
+        raise ControllerFmuBuildError(f"pythonfmu has no binary for {platform.system()}")
+    kept = fmu_path.with_suffix(".tmp")
+    with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(kept, "w", zipfile.ZIP_DEFLATED) as target:
+        for item in source.infolist():
+            parts = item.filename.split("/")
+            if parts[0] == "binaries" and len(parts) > 2 and parts[1] != this_platform:
+                continue
+            target.writestr(item, source.read(item.filename))
+    kept.replace(fmu_path)
+
+
+def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> Path:
+    import casadi
+    from fmpy.validation import validate_fmu
+    from pythonfmu import FmuBuilder
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fmu_path = out_dir / FMU_FILE_NAME
+    with tempfile.TemporaryDirectory(prefix="rolling_controller_fmu_") as tmp:
+        staging = Path(tmp)
+        _vendor_package(controller_package, staging / VENDORED_PACKAGE)
+        settings_defaults = _export_bundle(staging, k)
+        manifest = {
+            "k": k,
+            "build_id": _tree_digest(staging / VENDORED_PACKAGE, staging / BUNDLE_DIR),
+            "vendored_package": VENDORED_PACKAGE,
+            "settings_defaults": settings_defaults,
+            "bundle_dir": BUNDLE_DIR,
+            "robot_parameters": _robot_parameter_table(),
+            "casadi_version": casadi.__version__,
+            "platform": f"{platform.system()}-{platform.machine()}",
+        }
+        (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+        script = staging / SLAVE_SCRIPT.name
+        shutil.copy2(SLAVE_SCRIPT, script)
+        FmuBuilder.build_FMU(
+            script, dest=fmu_path,
+            project_files=[staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME],
+            needsExecutionTool=False,              # --no-external-tool
+            canGetAndSetFMUstate=True,             # the slave saves the whole controller
+            canSerializeFMUstate=True,
+            canHandleVariableCommunicationStepSize=True,
+        )
+    _keep_only_this_platform(fmu_path)
+    problems = validate_fmu(str(fmu_path))
+    if problems:
+        raise ControllerFmuBuildError(f"{fmu_path} fails fmpy validation:\n" + "\n".join(problems))
+    return fmu_path
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=f"Build {FMU_FILE_NAME} with pythonfmu")
+    parser.add_argument("--out", default="build", help="output folder (default: build/)")
+    parser.add_argument("--k", type=int, default=5, help="passive joint index (default: 5)")
+    parser.add_argument("--controller-package", default=str(DEFAULT_CONTROLLER_PACKAGE),
+                        help="controller package folder to vendor (default: this repository's)")
+    args = parser.parse_args(argv)
+    path = _build_in_this_process(Path(args.out).resolve(), args.k, Path(args.controller_package))
+    print(path)
+
+
+if __name__ == "__main__":
+    main()
