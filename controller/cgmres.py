@@ -1,0 +1,329 @@
+"""NMPC by C/GMRES (Ohtsuka 2004) as CasADi functions, ready for code generation.
+
+Optimal control problem at time t (paper eqs. 33-37), horizon T(t), N steps
+of length dtau = T/N, forward Euler prediction, no terminal cost:
+
+    x_0 = x(t),  x_{i+1} = x_i + dtau f(x_i, u_i, G_i),   G_i = geometry(s_h(t + i dtau))
+    J   = sum_i dtau L_i,   L_i = (x_i - x_d,i)' Q (x_i - x_d,i) + r u_i^2
+
+Stationarity of the discretised problem: with H_i = L_i + lam_{i+1}' f_i,
+lam_N = 0, lam_i = lam_{i+1} + dtau dH_i/dx, the residual is
+F_i(U, x, t) = dH_i/du, which equals dJ/du_i / dtau.  C/GMRES keeps F = 0
+along time by solving dF/dt = -zeta F for U-dot every update:
+
+    F_U Udot = -zeta F - F_x xdot - F_t,
+
+matrix-free by GMRES with kmax iterations, warm-started from the previous
+U-dot, and U is advanced by the sampling step.
+
+Input bound |u| <= u_max (optional): the dummy-input method of the C/GMRES
+literature.  Per stage the unknowns are (u, v, mu), the equality constraint
+C = u^2 + v^2 - u_max^2 = 0 is adjoined with multiplier mu, and the dummy v
+gets a small linear penalty -r_v v so that it stays away from 0 (where the
+constraint's Jacobian is singular); F_i = (dH/du, dH/dv, C).
+
+Two ways to get the directional derivatives (settings.derivative):
+* "exact": during the one nominal backward sweep each stage also returns its
+  Jacobian f_z and Hessian H_zz (z = x, w), by CasADi AD.  F_U v is then a
+  linear forward/backward recursion with these small matrices, a few hundred
+  flops per stage, so a GMRES iteration costs almost nothing compared with a
+  model evaluation; F_x xdot + F_t comes from forward-mode tangents carried
+  through the same two sweeps (the time enters through G_i(t), dtau(t) and
+  the reference).
+* "difference": Ohtsuka's forward differences, F_U v ~ (F(U + h v, x + h xdot,
+  t + h) - F(U, x + h xdot, t + h)) / h, i.e. one nonlinear F evaluation per
+  GMRES iteration plus three per update.
+
+In both, everything that depends on time only (geometry and reference per
+stage) is computed once per update (twice, at t and t + h, for the
+difference variant), and the model parameter vector p is a compile-time
+constant, so CasADi folds every p-only subexpression (about half of the
+geometry's operations) into numbers.
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .gmres import CASADI_OPS, gmres_fixed
+from .model_functions import ModelFunctions
+from .schedule import symbolic_horizon, symbolic_s_h, symbolic_s_h_rate
+from .settings import RUNTIME_PARAMETER_NAMES
+
+__all__ = ["CGMRESBuilder", "UPDATE_INPUTS", "UPDATE_OUTPUTS", "initial_guess"]
+
+NX = 4
+_PAR = {name: i for i, name in enumerate(RUNTIME_PARAMETER_NAMES)}
+NPAR = len(RUNTIME_PARAMETER_NAMES)
+
+# Signature of the update function (one call per controller step).
+UPDATE_INPUTS = ("U_prev", "Udot_prev", "x", "t", "elapsed", "params")
+UPDATE_OUTPUTS = ("U", "Udot", "u", "residual", "gmres_residual", "s_h", "psi0_ref")
+
+
+def initial_guess(n_horizon: int, u_max: float, dummy_weight: float) -> np.ndarray:
+    """Exact solution of F = 0 for a zero-length horizon: u = 0, and for the
+    bounded variant v = u_max (the dummy takes the whole slack) with
+    mu = r_v / (2 v) so that dH/dv = -r_v + 2 mu v = 0."""
+    if u_max > 0:
+        stage = [0.0, u_max, dummy_weight / (2.0 * u_max)]
+    else:
+        stage = [0.0]
+    return np.tile(np.array(stage, dtype=float), int(n_horizon))
+
+
+class CGMRESBuilder:
+    """Builds the C/GMRES CasADi functions for one model and one structure
+    (n_horizon, kmax, bounded or not, derivative method).  Every numeric
+    setting (weights, horizon, zeta, schedule, u_max) stays a run-time input."""
+
+    def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int,
+                 bounded: bool = False, derivative: str = "exact"):
+        if derivative not in ("exact", "difference"):
+            raise ValueError(f"derivative must be 'exact' or 'difference', got {derivative!r}")
+        self.model = model
+        self.N = int(n_horizon)
+        self.kmax = int(kmax)
+        self.bounded = bool(bounded)
+        self.derivative = derivative
+        self.nw = 3 if self.bounded else 1
+        self.nU = self.nw * self.N
+        self.NG = model.n_geometry
+        self._p = ca.DM(model.p)
+        self._build_stage_functions()
+
+    # ------------------------------------------------------------------------
+    # per-stage SX functions
+    # ------------------------------------------------------------------------
+    def _hamiltonian(self, x, w, lam, G, weights):
+        q, r, u_max, r_dummy = weights[0:4], weights[4], weights[5], weights[6]
+        u = w[0]
+        x_ref = ca.vertcat(0, G[self.model.g_psi0_ref], 0, 0)
+        err = x - x_ref
+        L = ca.dot(q, err * err) + r * u * u
+        f = self.model.dynamics(x, u, G, self._p)
+        H = L + ca.dot(lam, f)
+        if self.bounded:
+            v, mu = w[1], w[2]
+            H = H - r_dummy * v + mu * (u * u + v * v - u_max * u_max)
+        return H, f, L
+
+    def _build_stage_functions(self):
+        nw, NG = self.nw, self.NG
+        x, dx = ca.SX.sym("x", NX), ca.SX.sym("dx", NX)
+        lam, dlam = ca.SX.sym("lam", NX), ca.SX.sym("dlam", NX)
+        w = ca.SX.sym("w", nw)
+        G, dG = ca.SX.sym("G", NG), ca.SX.sym("dG", NG)
+        s, ds = ca.SX.sym("s_h"), ca.SX.sym("ds_h")
+        dtau, ddtau = ca.SX.sym("dtau"), ca.SX.sym("ddtau")
+        weights = ca.SX.sym("weights", 7)  # q(4), r, u_max, dummy_weight
+        self._weights_index = [_PAR[n] for n in
+                               ("q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "u_max", "dummy_weight")]
+
+        def fn(name, ins, outs):
+            return ca.Function(name, ins, ca.cse([ca.SX(o) for o in outs]))
+
+        # geometry and its time tangent dG = dG/ds_h * ds_h/dt along the stage time
+        G_s = self.model.geometry(s, self._p)
+        self.geometry_stage = fn("cg_geometry", [s, ds], [G_s, ca.jtimes(G_s, s, ds)])
+        self.geometry_plain = fn("cg_geometry_plain", [s], [G_s])
+
+        f = self.model.dynamics(x, w[0], G, self._p)
+        self.dynamics_stage = fn("cg_dynamics", [x, w, G], [f])
+
+        # plain sweeps (residual F; the difference variant and the tests)
+        self.forward_plain = fn("cg_forward", [x, w, G, dtau], [x + dtau * f, x])
+        H, _, L = self._hamiltonian(x, w, lam, G, weights)
+        z = ca.vertcat(x, w)
+        Hz = ca.gradient(H, z)
+        self.backward_plain = fn("cg_backward", [lam, x, w, G, dtau, weights],
+                                 [lam + dtau * Hz[:NX], Hz[NX:]])
+        # discretised stage cost (+ adjoined constraint), for optimality checks
+        L_aug = L
+        if self.bounded:
+            L_aug = L - weights[6] * w[1] + w[2] * (w[0] ** 2 + w[1] ** 2 - weights[5] ** 2)
+        self.stage_cost = fn("cg_stage_cost", [x, w, G, weights], [L_aug])
+
+        if self.derivative != "exact":
+            return
+        # forward sweep with the time tangent: d/dt x_{i+1} = d/dt x_i
+        #   + ddtau f + dtau (f_x dx + f_G dG)   (U held fixed)
+        df = ca.jtimes(f, ca.vertcat(x, G), ca.vertcat(dx, dG))
+        self.forward_tangent = fn("cg_forward_t", [x, dx, w, G, dG, dtau, ddtau],
+                                  [x + dtau * f, dx + ddtau * f + dtau * df, x, dx])
+        # backward sweep: nominal costate and F, their time tangents, and the
+        # stage data (f_z, H_zz) for the linear recursion F_U v.
+        fz = ca.jacobian(f, z)
+        Hzz = ca.hessian(H, z)[0]
+        # dHz = H_zx dx + f_z' dlam + dHz/dG dG  (H is linear in lam: dHz/dlam = f_z')
+        dHz = Hzz[:, :NX] @ dx + fz.T @ dlam + ca.jtimes(Hz, G, dG)
+        self._fz_sparsity = fz.sparsity()
+        self._Hzz_sparsity = Hzz.sparsity()
+        self.n_stage_data = self._fz_sparsity.nnz() + self._Hzz_sparsity.nnz()
+        self.backward_tangent = fn(
+            "cg_backward_t", [lam, dlam, x, dx, w, G, dG, dtau, ddtau, weights],
+            [lam + dtau * Hz[:NX], dlam + ddtau * Hz[:NX] + dtau * dHz[:NX],
+             Hz[NX:], dHz[NX:], ca.vertcat(*fz.nonzeros(), *Hzz.nonzeros())])
+        self.gmres_linear = self._linear_gmres_function()
+
+    # ------------------------------------------------------------------------
+    def _stage_matrices(self, D_column):
+        n_fz = self._fz_sparsity.nnz()
+        fz = ca.SX(self._fz_sparsity, D_column[:n_fz])
+        Hzz = ca.SX(self._Hzz_sparsity, D_column[n_fz:])
+        return fz, Hzz
+
+    def _linear_gmres_function(self):
+        """GMRES on F_U Udot = b with F_U v by the stage-matrix recursion:
+        dx_0 = 0, dx_{i+1} = dx_i + dtau f_z,i [dx_i; v_i];
+        dlam_N = 0, dz_i = H_zz,i [dx_i; v_i] + f_z,i' dlam_{i+1},
+        dF_i = dz_i[w], dlam_i = dlam_{i+1} + dtau dz_i[x]."""
+        N, nw = self.N, self.nw
+        D = ca.SX.sym("D", self.n_stage_data, N)
+        F = ca.SX.sym("F", nw, N)
+        dF = ca.SX.sym("dF_time", nw, N)
+        guess = ca.SX.sym("Udot_guess", self.nU)
+        dtau, zeta = ca.SX.sym("dtau"), ca.SX.sym("zeta")
+        mats = [self._stage_matrices(D[:, i]) for i in range(N)]
+
+        def matvec(v):
+            dx = ca.SX.zeros(NX)
+            dz_in = []
+            for i in range(N):
+                zi = ca.vertcat(dx, v[i * nw:(i + 1) * nw])
+                dz_in.append(zi)
+                dx = dx + dtau * (mats[i][0] @ zi)
+            dlam = ca.SX.zeros(NX)
+            out = [None] * N
+            for i in reversed(range(N)):
+                dz = mats[i][1] @ dz_in[i] + mats[i][0].T @ dlam
+                out[i] = dz[NX:]
+                dlam = dlam + dtau * dz[:NX]
+            return ca.vertcat(*out)
+
+        b = -zeta * ca.vec(F) - ca.vec(dF)
+        Udot, est = gmres_fixed(matvec, b, guess, self.kmax, CASADI_OPS)
+        return ca.Function("cg_gmres", [D, F, dF, guess, dtau, zeta],
+                           ca.cse([Udot, est]), ["D", "F", "dF_time", "Udot_guess", "dtau", "zeta"],
+                           ["Udot", "gmres_residual"])
+
+    # ------------------------------------------------------------------------
+    # time-only quantities of one update (MX)
+    # ------------------------------------------------------------------------
+    def _stage_schedule(self, t, par):
+        """Stage times' s_h and d s_h/dt, plus dtau and d dtau/dt, at time t."""
+        N = self.N
+        T, T_rate = symbolic_horizon(t, par[_PAR["t_start"]], par[_PAR["horizon"]], par[_PAR["alpha"]])
+        dtau, ddtau = T / N, T_rate / N
+        sched = [par[_PAR[n]] for n in ("t_start", "t_end", "s_h_start", "s_h_end")]
+        idx = ca.DM(list(range(N))).T
+        t_stage = t + idx * dtau
+        s = symbolic_s_h(t_stage, *sched)
+        ds = symbolic_s_h_rate(t_stage, *sched) * (1 + idx * ddtau)
+        return s, ds, dtau, ddtau
+
+    def _weights(self, par):
+        return ca.vertcat(*[par[i] for i in self._weights_index])
+
+    def _residual(self, U, x, G, dtau, weights):
+        """F(U, x, t) for given stage geometry G (NG x N)."""
+        N = self.N
+        W = ca.reshape(U, self.nw, N)
+        _, X = self.forward_plain.mapaccum(N)(x, W, G, dtau)
+        rev = list(range(N - 1, -1, -1))
+        _, F_rev = self.backward_plain.mapaccum(N)(ca.MX.zeros(NX), X[:, rev], W[:, rev], G[:, rev],
+                                                    dtau, weights)
+        return ca.vec(F_rev[:, rev])
+
+    def _symbols(self):
+        return (ca.MX.sym("U_prev", self.nU), ca.MX.sym("Udot_prev", self.nU), ca.MX.sym("x", NX),
+                ca.MX.sym("t"), ca.MX.sym("elapsed"), ca.MX.sym("params", NPAR))
+
+    def _outputs(self, U, Udot, residual_norm, gres, s, G, par):
+        u = U[0]
+        if self.bounded:
+            # the dummy-input constraint holds only to the continuation's accuracy
+            u_max = par[_PAR["u_max"]]
+            u = ca.fmin(ca.fmax(u, -u_max), u_max)
+        return [U, Udot, u, residual_norm, gres, s[0], G[self.model.g_psi0_ref, 0]]
+
+    # ------------------------------------------------------------------------
+    # public functions
+    # ------------------------------------------------------------------------
+    def residual_function(self) -> ca.Function:
+        """F(U, x, t, params) -> F (nU), the C/GMRES optimality residual."""
+        U, x, t, par = ca.MX.sym("U", self.nU), ca.MX.sym("x", NX), ca.MX.sym("t"), ca.MX.sym("params", NPAR)
+        s, _, dtau, _ = self._stage_schedule(t, par)
+        G = self.geometry_plain.map(self.N)(s)
+        return ca.Function("cg_residual", [U, x, t, par], [self._residual(U, x, G, dtau, self._weights(par))],
+                           ["U", "x", "t", "params"], ["F"])
+
+    def cost_function(self) -> ca.Function:
+        """Discretised cost sum_i dtau L_i (with the adjoined bound for the
+        bounded variant): dJ/dU / dtau must equal F."""
+        N = self.N
+        U, x, t, par = ca.MX.sym("U", self.nU), ca.MX.sym("x", NX), ca.MX.sym("t"), ca.MX.sym("params", NPAR)
+        s, _, dtau, _ = self._stage_schedule(t, par)
+        G = self.geometry_plain.map(N)(s)
+        W = ca.reshape(U, self.nw, N)
+        _, X = self.forward_plain.mapaccum(N)(x, W, G, dtau)
+        costs = self.stage_cost.map(N)(X, W, G, self._weights(par))
+        return ca.Function("cg_cost", [U, x, t, par], [dtau * ca.sum2(costs)], ["U", "x", "t", "params"], ["J"])
+
+    def update_function(self) -> ca.Function:
+        """One C/GMRES update: advance U by the elapsed time, solve for U-dot.
+
+        (U_prev, Udot_prev, x, t, elapsed, params) ->
+        (U, Udot, u = U[0], |F(U, x, t)|, GMRES residual, s_h(t), psi0_d(s_h(t)))
+        """
+        if self.derivative == "exact":
+            return self._update_exact()
+        return self._update_difference()
+
+    def _update_exact(self) -> ca.Function:
+        N = self.N
+        U_prev, Udot_prev, x, t, elapsed, par = self._symbols()
+        U = U_prev + elapsed * Udot_prev
+        weights = self._weights(par)
+        s, ds, dtau, ddtau = self._stage_schedule(t, par)
+        G, dG = self.geometry_stage.map(N)(s, ds)
+        W = ca.reshape(U, self.nw, N)
+        xdot = self.dynamics_stage(x, W[:, 0], G[:, 0])  # plant rate with the applied input
+        _, _, X, dX = self.forward_tangent.mapaccum("cg_forward_sweep", N, 2, {})(x, xdot, W, G, dG, dtau, ddtau)
+        rev = list(range(N - 1, -1, -1))
+        _, _, F_rev, dF_rev, D_rev = self.backward_tangent.mapaccum("cg_backward_sweep", N, 2, {})(
+            ca.MX.zeros(NX), ca.MX.zeros(NX), X[:, rev], dX[:, rev], W[:, rev], G[:, rev], dG[:, rev],
+            dtau, ddtau, weights)
+        F, dF, D = F_rev[:, rev], dF_rev[:, rev], D_rev[:, rev]
+        Udot, gres = self.gmres_linear(D, F, dF, Udot_prev, dtau, par[_PAR["zeta"]])
+        outs = self._outputs(U, Udot, ca.norm_2(ca.vec(F)), gres, s, G, par)
+        return ca.Function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par], outs,
+                           list(UPDATE_INPUTS), list(UPDATE_OUTPUTS))
+
+    def _update_difference(self) -> ca.Function:
+        N = self.N
+        U_prev, Udot_prev, x, t, elapsed, par = self._symbols()
+        U = U_prev + elapsed * Udot_prev
+        weights = self._weights(par)
+        h, zeta = par[_PAR["fd_step"]], par[_PAR["zeta"]]
+        s0, _, dtau0, _ = self._stage_schedule(t, par)
+        s1, _, dtau1, _ = self._stage_schedule(t + h, par)
+        geometry = self.geometry_plain.map(N)
+        G0, G1 = geometry(s0), geometry(s1)
+        W = ca.reshape(U, self.nw, N)
+        xdot = self.dynamics_stage(x, W[:, 0], G0[:, 0])
+        x1 = x + h * xdot
+        F0 = self._residual(U, x, G0, dtau0, weights)
+        F1 = self._residual(U, x1, G1, dtau1, weights)
+        F2 = self._residual(U + h * Udot_prev, x1, G1, dtau1, weights)
+        # b = -zeta F0 - (F1 - F0)/h;  r0 = b - (F2 - F1)/h (Ohtsuka's saving)
+        r0 = (1 / h - zeta) * F0 - F2 / h
+        b = -zeta * F0 - (F1 - F0) / h
+
+        def matvec(v):
+            return (self._residual(U + h * v, x1, G1, dtau1, weights) - F1) / h
+
+        Udot, gres = gmres_fixed(matvec, b, Udot_prev, self.kmax, CASADI_OPS, r0=r0)
+        outs = self._outputs(U, Udot, ca.norm_2(F0), gres, s0, G0, par)
+        return ca.Function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par], outs,
+                           list(UPDATE_INPUTS), list(UPDATE_OUTPUTS))

@@ -1,0 +1,292 @@
+"""RollingController: the run-time object of both controllers.
+
+Construction:
+    RollingController.from_model(model, settings)   # a model per fmu_src/CONTRACT.md
+    RollingController.from_bundle(directory)        # serialised functions (+ compiled library)
+    ctrl.export_bundle(directory)
+
+Use:
+    u, info = ctrl.step(t, x)      # x = [theta, psi0, dtheta, dpsi0]; any sampling
+    state = ctrl.get_state()       # plain dict (lists, floats): FMU get/set state
+    ctrl.set_state(state)
+
+Only numpy, scipy, casadi and this package (relative imports) are needed at
+run time, so the directory can be copied elsewhere (e.g. into an FMU).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import math
+import shutil
+import time
+import warnings
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from . import native
+from .cgmres import CGMRESBuilder, initial_guess
+from .model_functions import ModelFunctions
+from .nslqc import NSLQC
+from .schedule import GaitSchedule, horizon_length
+from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
+
+__all__ = ["RollingController", "StepInfo", "update_key"]
+
+log = logging.getLogger(__name__)
+
+BUNDLE_FORMAT = 1
+_BUNDLE_FILE = "bundle.json"
+_UPDATE_NAME = "cg_update"
+# Sources whose text defines the generated update: part of the cache key, so
+# editing them never reuses a stale library.
+_GRAPH_SOURCES = ("cgmres.py", "gmres.py", "schedule.py", "settings.py")
+# Fallback events logged individually before switching to every 1000th.
+_LOGGED_FALLBACKS = 10
+# Newton iterations when the first step comes after t_start (horizon > 0).
+_INITIAL_NEWTON_ITERATIONS = 20
+
+
+class StepInfo(NamedTuple):
+    solve_time: float      # s, CPU time of this step (thread time)
+    residual: float        # |F(U, x, t)| of C/GMRES (0 for NSLQC)
+    fallback: bool         # NMPC replaced by the NSLQC law in this step
+    s_h: float             # gait schedule s_h(t)
+    psi0_ref: float        # psi0_d(s_h(t))
+    gmres_residual: float  # GMRES residual estimate (0 for NSLQC)
+
+
+def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
+    """Hash identifying the compiled update: model functions and parameters,
+    structural settings, and the text of the code that builds the graph."""
+    digest = hashlib.sha256(model.key().encode())
+    digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
+                  f"derivative={settings.derivative}".encode())
+    here = Path(__file__).resolve().parent
+    for name in _GRAPH_SOURCES:
+        digest.update((here / name).read_bytes())
+    return digest.hexdigest()
+
+
+class RollingController:
+    """NSLQC or NMPC (C/GMRES) for the passive joint, per ``settings.mode``."""
+
+    def __init__(self, model: ModelFunctions, settings: ControllerSettings | None = None, *,
+                 backend: str = "auto", cache_dir=None, search_dirs=()):
+        settings = ControllerSettings() if settings is None else settings
+        self.model = model
+        self.settings = settings.resolved(model.s_h_range_values)
+        self.schedule = GaitSchedule.from_settings(self.settings)
+        self._params = self.settings.runtime_vector()
+        # NSLQC is the law in mode 0 and the fallback of NMPC.
+        self.nslqc = NSLQC(model, self.settings)
+        self._update = None
+        self._key = None
+        if self.settings.mode_id == NMPC:
+            self._key = update_key(model, self.settings)
+            s = self.settings
+            self._update = native.load_or_compile(
+                lambda: CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative).update_function(),
+                _UPDATE_NAME, self._key, cache_dir=cache_dir, backend=backend, search_dirs=search_dirs)
+        self.reset()
+
+    # -- construction ---------------------------------------------------------------
+    @classmethod
+    def from_model(cls, model, settings: ControllerSettings | None = None, **options) -> "RollingController":
+        """From a model object of fmu_src/CONTRACT.md (or ModelFunctions)."""
+        return cls(ModelFunctions.from_model(model), settings, **options)
+
+    @classmethod
+    def from_bundle(cls, directory, settings: ControllerSettings | None = None,
+                    **options) -> "RollingController":
+        """From a directory written by export_bundle; ``settings`` default to
+        the exported ones.  A shipped compiled library is used when it matches
+        (model, structural settings, code); otherwise the update is compiled
+        into the cache (or run in the virtual machine without a compiler)."""
+        directory = Path(directory)
+        meta = json.loads((directory / _BUNDLE_FILE).read_text())
+        if meta.get("format") != BUNDLE_FORMAT:
+            raise ValueError(f"{directory}: unsupported bundle format {meta.get('format')!r}")
+        model = ModelFunctions.load(directory / "model")
+        if settings is None:
+            settings = ControllerSettings.from_dict(meta["settings"])
+        options.setdefault("search_dirs", (directory / "native",))
+        return cls(model, settings, **options)
+
+    def export_bundle(self, directory) -> Path:
+        """Write serialised model functions, settings and (NMPC) the compiled
+        update library plus its C source into ``directory``."""
+        directory = Path(directory)
+        self.model.save(directory / "model")
+        meta = {"format": BUNDLE_FORMAT, "settings": self.settings.to_dict(),
+                "update_key": self._key, "library": None, "c_source": None}
+        if self._update is not None:
+            native_dir = directory / "native"
+            native_dir.mkdir(parents=True, exist_ok=True)
+            s = self.settings
+            function = self._update.function or CGMRESBuilder(
+                self.model, s.n_horizon, s.kmax, s.bounded, s.derivative).update_function()
+            meta["c_source"] = native.generate_c(function, native_dir, _UPDATE_NAME).name
+            if self._update.path is not None:
+                shipped = native.library_name(_UPDATE_NAME, self._key, None)
+                shutil.copyfile(self._update.path, native_dir / shipped)
+                meta["library"] = shipped
+        (directory / _BUNDLE_FILE).write_text(json.dumps(meta, indent=1))
+        return directory
+
+    # -- properties -------------------------------------------------------------------
+    @property
+    def mode(self) -> int:
+        return self.settings.mode_id
+
+    @property
+    def backend(self) -> str:
+        return "python" if self._update is None else self._update.backend
+
+    @property
+    def fallback_count(self) -> int:
+        return self._fallbacks
+
+    @property
+    def n_steps(self) -> int:
+        return self._steps
+
+    def s_h(self, t: float) -> float:
+        return self.schedule.s_h(t)
+
+    def psi0_ref(self, t: float) -> float:
+        return self.nslqc.reference(t)[1]
+
+    # -- state ------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to the zero-horizon start (C/GMRES) and zero counters."""
+        s = self.settings
+        self._U = initial_guess(s.n_horizon, s.u_max, s.dummy_weight)
+        self._Udot = np.zeros_like(self._U)
+        self._t_last = None
+        self._steps = 0
+        self._fallbacks = 0
+
+    def get_state(self) -> dict:
+        """Everything step() depends on besides its arguments, as plain data."""
+        return {"U": self._U.tolist(), "Udot": self._Udot.tolist(), "t_last": self._t_last,
+                "steps": self._steps, "fallbacks": self._fallbacks, "mode": self.mode,
+                "n_horizon": self.settings.n_horizon, "stage_inputs": self.settings.stage_inputs}
+
+    def set_state(self, state: dict) -> None:
+        state = copy.deepcopy(state)
+        U = np.asarray(state["U"], dtype=float)
+        if (state.get("mode", self.mode) != self.mode or U.shape != self._U.shape
+                or state.get("stage_inputs", self.settings.stage_inputs) != self.settings.stage_inputs):
+            raise ValueError("controller state does not match this controller's mode/structure")
+        self._U = U.copy()
+        self._Udot = np.asarray(state["Udot"], dtype=float).reshape(U.shape).copy()
+        self._t_last = None if state["t_last"] is None else float(state["t_last"])
+        self._steps = int(state["steps"])
+        self._fallbacks = int(state["fallbacks"])
+
+    # -- stepping ------------------------------------------------------------------------
+    def step(self, t: float, x) -> tuple[float, StepInfo]:
+        """Control input u = d2 psi0/dt2 for the measured state x at time t.
+
+        NMPC: U is first advanced from the previous call by (t - t_previous)
+        times the previous U-dot (so the caller's sampling is the continuation
+        step), then U-dot is solved for; u = first element of U.
+        """
+        started = time.thread_time()
+        t = float(t)
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.size != 4:
+            raise ValueError(f"state must have 4 entries (theta, psi0, dtheta, dpsi0), got {x.size}")
+        if self._update is None:
+            u, s_h, psi_ref = self.nslqc.law(t, x)
+            self._t_last = t
+            self._steps += 1
+            return u, StepInfo(time.thread_time() - started, 0.0, False, s_h, psi_ref, 0.0)
+        return self._step_nmpc(t, x, started)
+
+    def _step_nmpc(self, t, x, started):
+        if self._t_last is None:
+            elapsed = 0.0
+            if horizon_length(t, self.settings.t_start, self.settings.horizon, self.settings.alpha) > 0:
+                self._initial_solve(t, x)
+        else:
+            elapsed = t - self._t_last
+            if elapsed < 0:
+                warnings.warn(f"controller stepped backwards in time ({self._t_last} -> {t}); "
+                              "U is not advanced (restore a saved state to roll back)", RuntimeWarning)
+                elapsed = 0.0
+        U, Udot, u, residual, gres, s_h, psi_ref = self._update(
+            self._U, self._Udot, x, t, elapsed, self._params)
+        u, residual, gres = float(u[0]), float(residual[0]), float(gres[0])
+        reason = self._rejection(U, Udot, u, residual, x)
+        if reason is None:
+            self._U[:] = U
+            self._Udot[:] = Udot
+            fallback = False
+        else:
+            u = self._fallback(t, x, reason)
+            fallback = True
+        self._t_last = t
+        self._steps += 1
+        return u, StepInfo(time.thread_time() - started, residual, fallback,
+                           float(s_h[0]), float(psi_ref[0]), gres)
+
+    def _rejection(self, U, Udot, u, residual, x):
+        """Why this NMPC solution must not reach the plant (None if it may)."""
+        if not np.all(np.isfinite(x)):
+            return "non-finite measured state"
+        if not (math.isfinite(u) and math.isfinite(residual) and np.all(np.isfinite(U))
+                and np.all(np.isfinite(Udot))):
+            return "non-finite NMPC solution"
+        if residual > self.settings.fallback_residual:
+            return f"residual |F| = {residual:.3g} > fallback_residual"
+        if abs(u) > self.settings.fallback_input:
+            return f"|u| = {abs(u):.3g} > fallback_input"
+        return None
+
+    def _fallback(self, t, x, reason):
+        self._fallbacks += 1
+        if self._fallbacks <= _LOGGED_FALLBACKS or self._fallbacks % 1000 == 0:
+            log.warning("NMPC step at t = %.6g s rejected (%s): NSLQC law used (event %d)",
+                        t, reason, self._fallbacks)
+        if not np.all(np.isfinite(x)):
+            return 0.0  # nothing sensible to feed back
+        u, _, _ = self.nslqc.law(t, x)
+        # restart the continuation from the applied input on every stage
+        s = self.settings
+        stage = [u] if not s.bounded else self._bounded_stage(u)
+        self._U = np.tile(np.asarray(stage, dtype=float), s.n_horizon)
+        self._Udot = np.zeros_like(self._U)
+        if s.bounded:
+            u = min(max(u, -s.u_max), s.u_max)
+        return u
+
+    def _bounded_stage(self, u):
+        s = self.settings
+        u = min(max(u, -s.u_max), s.u_max)
+        v = max(math.sqrt(max(s.u_max ** 2 - u * u, 0.0)), 1e-3 * s.u_max)
+        return [u, v, s.dummy_weight / (2 * v)]
+
+    def _initial_solve(self, t, x):
+        """First step after t_start: the horizon is not zero, so U = 0 does not
+        solve F = 0.  Newton iterations by the same update with a pseudo step
+        h and zeta = 1/h (U + h Udot = U - F_U^-1 F up to O(h) time terms)."""
+        h = 1e-9
+        params = self._params.copy()
+        params[RUNTIME_PARAMETER_NAMES.index("zeta")] = 1.0 / h
+        U, best_U, best = self._U, self._U, math.inf
+        for _ in range(_INITIAL_NEWTON_ITERATIONS):
+            _, Udot, _, residual, _, _, _ = self._update(U, np.zeros_like(U), x, t, 0.0, params)
+            residual = float(residual[0])
+            if not residual < best:
+                break  # stalled or not finite: keep the best U so far
+            best_U, best = U, residual
+            if not np.all(np.isfinite(Udot)):
+                break
+            U = U + h * Udot
+        self._U = np.array(best_U, dtype=float)

@@ -1,0 +1,215 @@
+"""Controller settings: the controller FMU's parameters plus a few numerics.
+
+Field names are those of the controller FMU (shared/spec/INTERFACES.md):
+mode, q_theta, q_psi0, q_dtheta, q_dpsi0, r, t_start, t_end, s_h_start,
+s_h_end, horizon, alpha, n_horizon, zeta, kmax, u_max.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ControllerSettings", "NSLQC", "NMPC", "RECOMMENDED_SAMPLING_PERIOD",
+           "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE"]
+
+NSLQC, NMPC = 0, 1
+_MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC}
+
+# Sampling period the defaults below are tuned for (and the bench's default).
+# 10 ms: the fastest closed-loop mode (the unstable passive joint, |eig| up to
+# about 9 rad/s) is sampled about 10 times per time constant, and the N = 10,
+# kmax = 5 defaults then stay within a few percent of max|theta| of the
+# N = 20, kmax = 5, 1 ms run (see `python -m controller.bench`).
+RECOMMENDED_SAMPLING_PERIOD = 0.01
+
+# A schedule end may exceed the model's valid s_h interval by this much
+# (2*pi*r_c is irrational, a user's 0.846 should not be rejected).
+S_H_TOLERANCE = 1e-3
+
+# Numeric settings passed to the compiled update at run time, in this order.
+# Changing any of them needs no recompilation (structural ones are n_horizon,
+# kmax, u_max > 0 or not, and the derivative method).
+RUNTIME_PARAMETER_NAMES = (
+    "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r",
+    "horizon", "alpha", "zeta",
+    "t_start", "t_end", "s_h_start", "s_h_end",
+    "u_max", "dummy_weight", "fd_step",
+)
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """All settings of both controllers; defaults = the paper's NMPC scenario.
+
+    mode: 0 / "nslqc" (nonstationary LQ) or 1 / "nmpc" (C/GMRES).
+    q_*, r: state weights Q = diag(q_theta, q_psi0, q_dtheta, q_dpsi0) on
+        x - x_d and input weight r (cost x~'Q x~ + r u^2, paper eqs. 29, 33).
+    t_start, t_end, s_h_start, s_h_end: the linear gait schedule s_h(t),
+        held constant outside [t_start, t_end]; None = the model's valid
+        interval [k*l0, 2*pi*r_c].
+    horizon (T_f), alpha: prediction horizon T(t) = T_f (1 - exp(-alpha (t - t_start))).
+    n_horizon (N): discretisation steps of the horizon.
+    zeta: stabilisation rate of the continuation dF/dt = -zeta F (1/s).
+    kmax: GMRES iterations per update.
+    u_max: input bound |u| <= u_max by the dummy-input method; 0 = unbounded.
+    dummy_weight: weight r_v of the dummy input's linear penalty -r_v v
+        (keeps the dummy away from 0 where the bound's Jacobian is singular).
+    derivative: "exact" (directional derivatives by CasADi AD, per-stage
+        linearisation) or "difference" (Ohtsuka's forward differences, step fd_step).
+    fallback_residual, fallback_input: an NMPC step whose residual |F| or
+        |u| exceeds these (or is not finite) is replaced by the NSLQC law.
+    """
+
+    mode: int | str = NMPC
+    q_theta: float = 1e5
+    q_psi0: float = 2e5
+    q_dtheta: float = 5e3
+    q_dpsi0: float = 1.0
+    r: float = 1.0
+    t_start: float = 0.0
+    t_end: float = 10.0
+    s_h_start: float | None = None
+    s_h_end: float | None = None
+    horizon: float = 1.0
+    alpha: float = 1.0
+    # N = 10 (tau step 0.1 s) and kmax = 5: see RECOMMENDED_SAMPLING_PERIOD and
+    # the bench; with the exact derivative an extra GMRES iteration costs a
+    # few hundred flops, so kmax is not where the time goes.
+    n_horizon: int = 10
+    zeta: float = 50.0
+    kmax: int = 5
+    u_max: float = 0.0
+    dummy_weight: float = 0.1
+    derivative: str = "exact"
+    fd_step: float = 1e-6
+    fallback_residual: float = 1e8
+    fallback_input: float = 1e4
+
+    # -- constructors for the paper's scenarios ---------------------------------
+    @classmethod
+    def paper_nslqc(cls, q_theta: float = 1e7, **overrides) -> "ControllerSettings":
+        """Section 5.3: r = 1, Q = diag(q_theta, 1, 1, 1)."""
+        base = dict(mode=NSLQC, q_theta=q_theta, q_psi0=1.0, q_dtheta=1.0, q_dpsi0=1.0, r=1.0)
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def paper_nmpc(cls, **overrides) -> "ControllerSettings":
+        """Section 5.4: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1."""
+        return cls(**overrides)
+
+    def replace(self, **changes) -> "ControllerSettings":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ControllerSettings":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown controller setting(s) {unknown}")
+        return cls(**data)
+
+    # -- derived ----------------------------------------------------------------
+    @property
+    def mode_id(self) -> int:
+        return _mode_id(self.mode)
+
+    @property
+    def bounded(self) -> bool:
+        return self.u_max > 0
+
+    @property
+    def stage_inputs(self) -> int:
+        """Unknowns per horizon stage: u, or (u, dummy v, multiplier mu)."""
+        return 3 if self.bounded else 1
+
+    @property
+    def Q(self) -> np.ndarray:
+        return np.diag([self.q_theta, self.q_psi0, self.q_dtheta, self.q_dpsi0]).astype(float)
+
+    def resolved(self, s_h_range) -> "ControllerSettings":
+        """Validated copy with the schedule ends filled in from the model's
+        valid interval and clamped onto it (within S_H_TOLERANCE)."""
+        lo, hi = (float(v) for v in s_h_range)
+        s_start = lo if self.s_h_start is None else float(self.s_h_start)
+        s_end = hi if self.s_h_end is None else float(self.s_h_end)
+        out = self.replace(s_h_start=s_start, s_h_end=s_end, mode=self.mode_id,
+                           n_horizon=_as_int(self.n_horizon, "n_horizon"),
+                           kmax=_as_int(self.kmax, "kmax"))
+        out.validate(s_h_range)
+        return out.replace(s_h_start=min(max(s_start, lo), hi), s_h_end=min(max(s_end, lo), hi))
+
+    def validate(self, s_h_range=None) -> None:
+        """Raise ValueError naming the first bad parameter."""
+        _mode_id(self.mode)
+        for name in ("q_theta", "q_psi0", "q_dtheta", "q_dpsi0"):
+            _require(name, getattr(self, name), lambda v: v >= 0, ">= 0")
+        _require("r", self.r, lambda v: v > 0, "> 0")
+        _require("t_start", self.t_start, lambda v: True, "finite")
+        _require("t_end", self.t_end, lambda v: v > self.t_start, f"> t_start = {self.t_start}")
+        _require("horizon", self.horizon, lambda v: v > 0, "> 0 (T_f)")
+        _require("alpha", self.alpha, lambda v: v > 0, "> 0")
+        _require("zeta", self.zeta, lambda v: v > 0, "> 0")
+        _require("n_horizon", _as_int(self.n_horizon, "n_horizon"), lambda v: v >= 1, ">= 1")
+        _require("kmax", _as_int(self.kmax, "kmax"), lambda v: v >= 1, ">= 1")
+        _require("u_max", self.u_max, lambda v: v >= 0, ">= 0 (0 = unbounded)")
+        _require("dummy_weight", self.dummy_weight, lambda v: v > 0, "> 0")
+        _require("fd_step", self.fd_step, lambda v: v > 0, "> 0")
+        _require("fallback_residual", self.fallback_residual, lambda v: v > 0, "> 0")
+        _require("fallback_input", self.fallback_input, lambda v: v > 0, "> 0")
+        if self.derivative not in ("exact", "difference"):
+            raise ValueError(f"derivative must be 'exact' or 'difference', got {self.derivative!r}")
+        if s_h_range is not None:
+            lo, hi = (float(v) for v in s_h_range)
+            for name in ("s_h_start", "s_h_end"):
+                value = getattr(self, name)
+                if value is None:
+                    continue
+                _require(name, value,
+                         lambda v: lo - S_H_TOLERANCE <= v <= hi + S_H_TOLERANCE,
+                         f"inside the valid interval [k*l0, 2*pi*r_c] = [{lo:.6g}, {hi:.6g}] m")
+
+    def runtime_vector(self) -> np.ndarray:
+        """Numeric settings in RUNTIME_PARAMETER_NAMES order (schedule resolved)."""
+        if self.s_h_start is None or self.s_h_end is None:
+            raise ValueError("resolve the schedule first (ControllerSettings.resolved)")
+        return np.array([float(getattr(self, n)) for n in RUNTIME_PARAMETER_NAMES])
+
+
+def _mode_id(mode) -> int:
+    if isinstance(mode, str):
+        key = mode.strip().lower()
+        if key in _MODE_NAMES:
+            return _MODE_NAMES[key]
+        try:
+            mode = float(key)
+        except ValueError:
+            raise ValueError(f"mode must be 0/'nslqc' or 1/'nmpc', got {mode!r}") from None
+    if mode in (NSLQC, NMPC):
+        return int(mode)
+    raise ValueError(f"mode must be 0/'nslqc' or 1/'nmpc', got {mode!r}")
+
+
+def _as_int(value, name) -> int:
+    try:
+        as_float = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an integer, got {value!r}") from None
+    if not math.isfinite(as_float) or as_float != int(as_float):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    return int(as_float)
+
+
+def _require(name, value, ok, expectation):
+    try:
+        as_float = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(as_float) or not ok(as_float):
+        raise ValueError(f"{name} must be {expectation}, got {value!r}")
