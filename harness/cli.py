@@ -103,8 +103,8 @@ def _add_run_options(p) -> None:
     p.add_argument("--plant-interface", choices=("me", "cs"), default=None,
                    help="integrate the plant as Model Exchange with CVode (default when it has ME) "
                         "or step its Co-Simulation interface")
-    p.add_argument("--rtol", type=float, default=1e-10,
-                   help="CVode tolerance for an ME plant, relative and (x nominal) absolute (default 1e-10)")
+    p.add_argument("--rtol", type=float, default=1e-12,
+                   help="CVode tolerance for an ME plant, relative and (x nominal) absolute (default 1e-12)")
     p.add_argument("--plant-map", action="extend", nargs="+", metavar="NAME=FMU_NAME",
                    help="plant variable playing an interface role, e.g. theta=q_passive")
     p.add_argument("--controller-map", action="extend", nargs="+", metavar="NAME=FMU_NAME",

@@ -5,14 +5,29 @@ At every communication point t_n the master
 1. reads the plant's state outputs x(t_n) and gives them to the controller,
 2. steps the controller from t_n to t_n + dt (it samples x(t_n) and returns the
    command for the coming interval),
-3. holds the controller's ``u`` and ``s_h`` constant over [t_n, t_n + dt]
-   (zero-order hold) and advances the plant to t_n + dt: a Model Exchange plant
-   with fmpy's CVode, restarted at every communication point because the held
+3. holds the controller's ``u`` constant over [t_n, t_n + dt] (zero-order
+   hold) and advances the plant to t_n + dt: a Model Exchange plant with
+   fmpy's CVode, restarted at every communication point because the held
    inputs jump there; a Co-Simulation plant with its own ``fmi2DoStep``.
+
+``s_h`` is the gait's head position, which moves continuously.  When the
+controller tells its rate (an ``s_h_rate`` output, or the linear schedule
+parameters ``t_start``, ``t_end``, ``s_h_start``, ``s_h_end`` of INTERFACES.md)
+the plant gets the ramp s_h(t_n) + rate * (t - t_n) over the interval
+(``s_h_hold="auto"``, the default): exactly for an ME plant (set at every CVode
+evaluation), by midpoint substeps for a CS plant.  Otherwise, or with
+``s_h_hold="zoh"``, s_h is held like u.  Holding s_h lags the gait by half a
+step on average, which on the paper's runs moves theta by about 1e-3 rad at
+dt = 1 ms, far more than the integration error.
 
 Row n of the result holds x(t_n) and the command applied on [t_n, t_n+1].  The
 last row (t_end) has no step after it: its controller columns repeat the
 command held up to t_end and its ``solve_time`` is 0.
+
+``coupling="jacobi"`` instead steps both FMUs from the values exchanged at t_n,
+as fmpy's SSP master does: the plant then applies on [t_n, t_n+1] the command
+computed at t_n-1 (the controller's initial outputs on the first interval);
+the controller columns of row n are still the controller's outputs at t_n.
 """
 from __future__ import annotations
 
@@ -47,9 +62,11 @@ class RunConfig:
     t_start: float = 0.0
     params: dict[str, float] = field(default_factory=dict)
     plant_interface: str | None = None   # "me", "cs" or None = ME when the FMU has it
-    rtol: float = 1e-10                  # CVode relative (and, times the nominals, absolute) tolerance
+    rtol: float = 1e-12                  # CVode relative (and, times the nominals, absolute) tolerance
     progress: bool | None = None         # None: a bar on a terminal, for runs longer than a second
     label: str = "co-simulation"
+    coupling: str = "gauss-seidel"       # or "jacobi" (one-step input delay, as fmpy.ssp)
+    s_h_hold: str = "auto"               # "auto": ramp when the rate is known; "zoh": always hold
 
     def validate(self) -> None:
         if not (math.isfinite(self.dt) and self.dt > 0):
@@ -58,6 +75,10 @@ class RunConfig:
             raise InterfaceError(f"--t-end must be after the start time {self.t_start:g} s, got {self.t_end:g}")
         if self.plant_interface not in (None, "me", "cs"):
             raise InterfaceError(f"plant interface must be 'me' or 'cs', got {self.plant_interface!r}")
+        if self.s_h_hold not in ("auto", "zoh"):
+            raise InterfaceError(f"s_h hold must be 'auto' or 'zoh', got {self.s_h_hold!r}")
+        if self.coupling not in ("gauss-seidel", "jacobi"):
+            raise InterfaceError(f"coupling must be 'gauss-seidel' or 'jacobi', got {self.coupling!r}")
         if not (0 < self.rtol < 1):
             raise InterfaceError(f"--rtol must be in (0, 1), got {self.rtol:g}")
 
@@ -177,6 +198,45 @@ class _NoInput:
         pass
 
 
+@dataclass
+class SHRamp:
+    """s_h(t) = s_h + rate * (t - t0) on one communication interval (first-order hold)."""
+
+    vr: int
+    t0: float
+    s_h: float
+    rate: float
+
+    def at(self, t: float) -> float:
+        return self.s_h + self.rate * (t - self.t0)
+
+
+def _guarded_cvode_class():
+    """fmpy's CVodeSolver whose right-hand side reports FMU failures to CVode.
+
+    fmpy's own callback lets an FMICallException escape into ctypes, which
+    prints a traceback and returns success; here the failure is kept and the
+    callback returns -1, so CVode stops and the master can say what happened.
+    """
+    from fmpy.sundials import CVodeSolver
+    from fmpy.sundials.nvector_serial import NV_DATA_S
+
+    class GuardedCVodeSolver(CVodeSolver):
+        failure = None
+
+        def f(self, t, y, ydot, user_data):
+            try:
+                self.set_time(t)
+                self.set_x(NV_DATA_S(y), self.nx)
+                self.get_dx(NV_DATA_S(ydot), self.nx)
+            except Exception as exc:  # anything raised here would be lost in ctypes
+                self.failure = exc
+                return -1
+            return 0
+
+    return GuardedCVodeSolver
+
+
 class _MEPlant(_Instance):
     """Model Exchange plant integrated with fmpy's CVode between communication points."""
 
@@ -187,6 +247,12 @@ class _MEPlant(_Instance):
         self.rtol = rtol
         self.nx = fmu.description.numberOfContinuousStates
         self.solver = None
+        self.ramp: SHRamp | None = None
+
+    def _set_time(self, t):
+        self.fmu.setTime(t)
+        if self.ramp is not None:
+            self.fmu.setReal([self.ramp.vr], [self.ramp.at(t)])
 
     def initialize(self, start_time, stop_time, params, inputs):
         self.instantiate(start_time, stop_time, self.rtol)
@@ -203,31 +269,31 @@ class _MEPlant(_Instance):
         self.call("enterContinuousTimeMode", self.fmu.enterContinuousTimeMode)
         if self.nx == 0:
             return
-        from fmpy.sundials import CVodeSolver
-        self.solver = CVodeSolver(
+        self.solver = _guarded_cvode_class()(
             nx=self.nx, nz=0,
             get_x=self.fmu.getContinuousStates, set_x=self.fmu.setContinuousStates,
             get_dx=self.fmu.getDerivatives, get_z=self.fmu.getEventIndicators,
-            get_nominals=self.fmu.getNominalsOfContinuousStates, set_time=self.fmu.setTime,
+            get_nominals=self.fmu.getNominalsOfContinuousStates, set_time=self._set_time,
             input=_NoInput(), startTime=start_time, relativeTolerance=self.rtol, maxNumSteps=100_000)
         self._set_stop_time = _cvode_set_stop_time()
 
-    def advance(self, t: float, t_next: float) -> None:
+    def advance(self, t: float, t_next: float, ramp: SHRamp | None = None) -> None:
+        self.ramp = ramp
         if self.solver is not None:
             # The held inputs jumped at t: restart the multistep history there,
             # and stop exactly at t_next instead of overshooting and interpolating.
+            self.solver.failure = None
             self.solver.reset(t)
             self._set_stop_time(self.solver.cvode_mem, t_next)
             try:
-                _, _, t_reached = self.solver.step(t, t_next)
-            except FMICallException as exc:
-                last = f": {self.messages[-1]}" if self.messages else ""
-                raise CosimError(f"plant FMU {self.fmu_if.path.name}: derivative evaluation failed "
-                                 f"between t = {t:.6g} and {t_next:.6g} s ({exc}){last}") from None
+                self.solver.step(t, t_next)
             except RuntimeError as exc:
-                raise CosimError(f"plant FMU {self.fmu_if.path.name}: CVode failed between "
-                                 f"t = {t:.6g} and {t_next:.6g} s ({exc})") from None
-        self.call("setTime", self.fmu.setTime, t_next, t=t_next)
+                cause = self.solver.failure
+                last = f": {self.messages[-1]}" if self.messages else ""
+                what = f"model evaluation failed ({cause})" if cause is not None else f"CVode failed ({exc})"
+                raise CosimError(f"plant FMU {self.fmu_if.path.name}: {what} between t = {t:.6g} "
+                                 f"and {t_next:.6g} s{last}") from None
+        self.call("setTime", self._set_time, t_next, t=t_next)
         if self.fmu_if.description.modelExchange.needsCompletedIntegratorStep:
             step_event, terminate = self.call("completedIntegratorStep", self.fmu.completedIntegratorStep,
                                               t=t_next)
@@ -258,9 +324,37 @@ class _CSInstance(_Instance):
 
 class _CSPlant(_CSInstance):
     interface = "cs"
+    # A CS plant cannot take a ramp input (FMI 2.0 canInterpolateInputs is rare):
+    # the interval is split into substeps of at most this length, each holding
+    # s_h at its midpoint value (error ~ substep squared).
+    RAMP_SUBSTEP = 2.5e-4
 
     def __init__(self, fmu: FmuInterface):
         super().__init__(fmu, "plant")
+
+    def advance(self, t: float, t_next: float, ramp: SHRamp | None = None) -> None:
+        if ramp is None or ramp.rate == 0.0:
+            return super().advance(t, t_next)
+        n_sub = max(1, math.ceil((t_next - t) / self.RAMP_SUBSTEP - 1e-9))
+        edges = np.linspace(t, t_next, n_sub + 1)
+        for a, b in zip(edges[:-1], edges[1:]):
+            self.call("setReal", self.fmu.setReal, [ramp.vr], [ramp.at(0.5 * (a + b))], t=a)
+            self.call("doStep", self.fmu.doStep, a, b - a, t=a)
+
+
+SCHEDULE_PARAMETERS = ("t_start", "t_end", "s_h_start", "s_h_end")
+
+
+def _s_h_rate_source(controller: FmuInterface, ctrl_inst: _Instance):
+    """How the controller's s_h moves between samples: a function (t, held) -> rate, or None."""
+    if controller.has("s_h_rate", "output"):
+        return lambda t, held: held["s_h_rate"]
+    if all(controller.has(n, "parameter") for n in SCHEDULE_PARAMETERS):
+        t_start, t_end, s_start, s_end = ctrl_inst.fmu.getReal([controller.vr(n) for n in SCHEDULE_PARAMETERS])
+        slope = (s_end - s_start) / (t_end - t_start)
+        # right derivative: the rate over the interval that starts at t
+        return lambda t, held: slope if t_start <= t < t_end else 0.0
+    return None
 
 
 def _start_value(fmu: FmuInterface, interface_name: str, overrides: dict[str, float]) -> float:
@@ -306,7 +400,8 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
 
     plant_extra = [n for n in PLANT_OPTIONAL_OUTPUTS if plant.has(n, "output")]
     controller_extra = [n for n in CONTROLLER_OPTIONAL_OUTPUTS if controller.has(n, "output")]
-    columns = ["time", *STATE_NAMES, "u", "s_h", "psi0_ref"]
+    # s_h_rate: slope of the s_h ramp the plant got over [t_n, t_n+1] (0: held)
+    columns = ["time", *STATE_NAMES, "u", "s_h", "s_h_rate", "psi0_ref"]
     columns += [n for n in ("solve_time", "residual") if n in controller_extra]
     columns += [n for n in plant_extra if n != "psi0_ref"]
     if "psi0_ref" not in plant_extra and "psi0_ref" not in controller_extra:
@@ -339,6 +434,11 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         held = dict(zip(ctrl_out_names, ctrl_inst.fmu.getReal(ctrl_read_vr)))
         plant_inputs = {plant.fmu_name(n): held[n] for n in to_plant}
         plant_inst.initialize(config.t_start, config.t_end, plant_params, plant_inputs)
+        applied = [held[k] for k in to_plant]  # what the plant holds (jacobi: one step late)
+        rate_of = (_s_h_rate_source(controller, ctrl_inst)
+                   if config.s_h_hold == "auto" and config.coupling == "gauss-seidel" else None)
+        s_h_vr = plant.vr("s_h")
+        ramp = None
 
         bar = _progress_bar(n_steps, config)
         chunk = max(1, n_steps // 200)
@@ -356,11 +456,18 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
                 held = dict(zip(ctrl_out_names, ctrl_values))
                 _check_finite(held, controller, t)
                 _fill_row(data[n], plant_row, held, psi0_ref_source)
+                if config.coupling == "gauss-seidel":
+                    applied = [held[k] for k in to_plant]
+                if rate_of is not None:
+                    rate = rate_of(t, held)
+                    data["s_h_rate"][n] = rate
+                    ramp = SHRamp(s_h_vr, t, held["s_h"], rate)
                 tic = wallclock.perf_counter()
-                plant_inst.call("setReal", plant_inst.fmu.setReal, plant_in_vr,
-                                [held[k] for k in to_plant], t=t)
-                plant_inst.advance(t, t_next)
+                plant_inst.call("setReal", plant_inst.fmu.setReal, plant_in_vr, applied, t=t)
+                plant_inst.advance(t, t_next, ramp)
                 plant_wall[n] = wallclock.perf_counter() - tic
+                if config.coupling == "jacobi":
+                    applied = [held[k] for k in to_plant]
                 if (n + 1) % chunk == 0:
                     bar.update(chunk)
         finally:

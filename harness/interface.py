@@ -22,7 +22,7 @@ CONTROLLER_REQUIRED = {"theta": "input", "psi0": "input", "dtheta": "input", "dp
                        "u": "output", "s_h": "output"}
 # Recorded when present, never required.
 PLANT_OPTIONAL_OUTPUTS = ("psi0_ref", "head_z")
-CONTROLLER_OPTIONAL_OUTPUTS = ("psi0_ref", "solve_time", "residual")
+CONTROLLER_OPTIONAL_OUTPUTS = ("psi0_ref", "solve_time", "residual", "s_h_rate")
 
 DEFAULT_PLANT_FMU = Path("build") / "SnakePassiveJoint.fmu"
 DEFAULT_CONTROLLER_FMU = Path("build") / "RollingController.fmu"

@@ -191,3 +191,43 @@ def toy_closed_loop(dt, t_end, theta0=0.1, g=9.81, length=0.5, coupling=2.0, max
             x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
         psi0_ref = 2.0 * (s_h - 0.35)
     return np.array(rows)
+
+
+# Gains of HarnessPdController for the swap test on our plant: LQR at s_h = 0.62 m
+# (Q = diag(1e4, 1e2, 10, 1), r = 1), stable along s_h in [0.6, 0.8] m, where
+# the input gain b(s_h) keeps one sign (it crosses zero near 0.45 m).
+PD_ON_SNAKE = dict(k_theta=-352.27, k_psi0=391.18, k_dtheta=-40.67, k_dpsi0=21.62,
+                   s_h_start=0.6, s_h_end=0.8, t_ramp=2.0)
+
+
+def pd_on_snake_model(model, params, x0, dt, t_end, rtol=1e-12):
+    """HarnessPdController on the Python model, sampled as the master does.
+
+    The PD law reads the plant's psi0_ref output, which at t_n reflects the
+    s_h the plant held on the interval before (s_h(t_0) at the start).
+    """
+    from scipy.integrate import solve_ivp
+
+    k = [params[n] for n in ("k_theta", "k_psi0", "k_dtheta", "k_dpsi0")]
+    n_steps = int(math.ceil(t_end / dt - 1e-9))
+    x = np.array(x0, dtype=float)
+
+    def schedule(t):
+        frac = min(max(t / params["t_ramp"], 0.0), 1.0)
+        return params["s_h_start"] + frac * (params["s_h_end"] - params["s_h_start"])
+
+    previous_s_h = schedule(0.0)
+    rows = []
+    for n in range(n_steps + 1):
+        t = n * dt
+        psi0_ref = model.psi0_ref(previous_s_h)
+        s_h = schedule(t)
+        u = -(k[0] * x[0] + k[1] * (x[1] - psi0_ref) + k[2] * x[2] + k[3] * x[3])
+        rows.append((t, *x, u, s_h))
+        if n == n_steps:
+            break
+        sol = solve_ivp(lambda _t, y: model.rhs(y, u, s_h), (t, min(t + dt, t_end)), x,
+                        method="DOP853", rtol=rtol, atol=rtol)
+        x = sol.y[:, -1]
+        previous_s_h = s_h
+    return np.array(rows)
