@@ -164,10 +164,18 @@ static void log_call(Instance *inst, const char *function) {
                       function); /* function names contain no '%' */
 }
 
-/* Entry check of every instance function: known instance, allowed state. */
-static int call_allowed(Instance *inst, const char *function, unsigned allowed_states) {
+/* Entry check of every instance function: known instance, right interface
+ * (ANY_TYPE, fmi2ModelExchange or fmi2CoSimulation), allowed state. */
+#define ANY_TYPE (-1)
+
+static int call_allowed(Instance *inst, const char *function, int required_type, unsigned allowed_states) {
     if (inst == NULL) return 0; /* nobody to log to */
     log_call(inst, function);
+    if (required_type != ANY_TYPE && (int)inst->type != required_type) {
+        reject(inst, "%s: only available for %s", function,
+               required_type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation");
+        return 0;
+    }
     if (!(inst->state & allowed_states)) {
         reject(inst, "%s: not allowed in state %s", function, state_name(inst->state));
         return 0;
@@ -175,14 +183,11 @@ static int call_allowed(Instance *inst, const char *function, unsigned allowed_s
     return 1;
 }
 
-#define ENTER(function, allowed_states)                                        \
+#define ENTER_FOR(function, required_type, allowed_states)                     \
     Instance *inst = (Instance *)c;                                            \
-    if (!call_allowed(inst, function, (allowed_states))) return fmi2Error
+    if (!call_allowed(inst, function, (required_type), (allowed_states))) return fmi2Error
 
-#define REQUIRE_TYPE(function, fmu_type)                                       \
-    if (inst->type != (fmu_type))                                              \
-    return reject(inst, "%s: only available for %s", function,                \
-                  (fmu_type) == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation")
+#define ENTER(function, allowed_states) ENTER_FOR(function, ANY_TYPE, allowed_states)
 
 #define REQUIRE_POINTER(function, pointer)                                     \
     if ((pointer) == NULL) return reject(inst, "%s: argument %s is NULL", function, #pointer)
@@ -379,7 +384,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
 void fmi2FreeInstance(fmi2Component c) {
     Instance *inst = (Instance *)c;
     if (inst == NULL) return;
-    (void)call_allowed(inst, "fmi2FreeInstance", STATES_ANY);
+    (void)call_allowed(inst, "fmi2FreeInstance", ANY_TYPE, STATES_ANY);
     free_instance(inst);
 }
 
@@ -717,10 +722,14 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     char magic[sizeof SERIAL_MAGIC];
     uint32_t guid_length = 0;
     uint64_t n_variables = 0;
-    Snapshot *snapshot;
+    Snapshot *snapshot, *previous;
+    int finite;
     ENTER(function, STATES_ANY);
     REQUIRE_POINTER(function, serializedState);
     REQUIRE_POINTER(function, FMUstate);
+    previous = (Snapshot *)*FMUstate; /* a state obtained earlier is overwritten, as in fmi2GetFMUstate */
+    if (previous != NULL && previous->magic != SNAPSHOT_MAGIC)
+        return reject(inst, "%s: *FMUstate is neither NULL nor an FMU state of this model", function);
     if (size != serialized_bytes())
         return reject(inst, "%s: %zu bytes given, a serialised state of this model has %zu", function, size,
                       serialized_bytes());
@@ -735,6 +744,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
         memcmp(cursor.data + cursor.position, MODEL_INFO.guid, guid_length) != 0)
         return reject(inst, "%s: the bytes are not a serialised state of this model build", function);
     cursor.position += guid_length;
+    /* decode into new memory first, so a corrupt buffer leaves *FMUstate intact */
     snapshot = allocate(&inst->callbacks, 1, snapshot_bytes());
     if (snapshot == NULL) return reject(inst, "%s: out of memory", function);
     snapshot->magic = SNAPSHOT_MAGIC;
@@ -747,15 +757,18 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     get_bytes(&cursor, &snapshot->stop_time, sizeof snapshot->stop_time);
     get_bytes(&cursor, &snapshot->stop_time_defined, sizeof snapshot->stop_time_defined);
     get_bytes(&cursor, snapshot->values, MODEL_INFO.n_variables * sizeof(double));
-    {
-        int finite = isfinite(snapshot->time) && isfinite(snapshot->stop_time);
-        for (size_t i = 0; i < MODEL_INFO.n_variables; i++) finite = finite && isfinite(snapshot->values[i]);
-        if (cursor.overflow || n_variables != MODEL_INFO.n_variables || !finite ||
-            check_snapshot(inst, function, snapshot) != fmi2OK) {
-            snapshot->magic = 0;
-            release(&inst->callbacks, snapshot);
-            return reject(inst, "%s: corrupt serialised state", function);
-        }
+    finite = isfinite(snapshot->time) && isfinite(snapshot->stop_time);
+    for (size_t i = 0; i < MODEL_INFO.n_variables; i++) finite = finite && isfinite(snapshot->values[i]);
+    if (cursor.overflow || n_variables != MODEL_INFO.n_variables || !finite ||
+        check_snapshot(inst, function, snapshot) != fmi2OK) {
+        snapshot->magic = 0;
+        release(&inst->callbacks, snapshot);
+        return reject(inst, "%s: corrupt serialised state", function);
+    }
+    if (previous != NULL) {
+        memcpy(previous, snapshot, snapshot_bytes());
+        release(&inst->callbacks, snapshot);
+        snapshot = previous;
     }
     *FMUstate = snapshot;
     return fmi2OK;
@@ -814,16 +827,14 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
  * Model Exchange
  * ------------------------------------------------------------------------ */
 fmi2Status fmi2EnterEventMode(fmi2Component c) {
-    ENTER("fmi2EnterEventMode", STATE_CONTINUOUS_TIME);
-    REQUIRE_TYPE("fmi2EnterEventMode", fmi2ModelExchange);
+    ENTER_FOR("fmi2EnterEventMode", fmi2ModelExchange, STATE_CONTINUOUS_TIME);
     inst->state = STATE_EVENT;
     log_event(inst, "entered Event Mode at t = %g", inst->time);
     return fmi2OK;
 }
 
 fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *eventInfo) {
-    ENTER("fmi2NewDiscreteStates", STATE_EVENT);
-    REQUIRE_TYPE("fmi2NewDiscreteStates", fmi2ModelExchange);
+    ENTER_FOR("fmi2NewDiscreteStates", fmi2ModelExchange, STATE_EVENT);
     REQUIRE_POINTER("fmi2NewDiscreteStates", eventInfo);
     /* no discrete states, no time events */
     eventInfo->newDiscreteStatesNeeded = fmi2False;
@@ -836,16 +847,14 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *eventInfo) {
 }
 
 fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) {
-    ENTER("fmi2EnterContinuousTimeMode", STATE_EVENT);
-    REQUIRE_TYPE("fmi2EnterContinuousTimeMode", fmi2ModelExchange);
+    ENTER_FOR("fmi2EnterContinuousTimeMode", fmi2ModelExchange, STATE_EVENT);
     inst->state = STATE_CONTINUOUS_TIME;
     return fmi2OK;
 }
 
 fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStatePriorToCurrentPoint,
                                        fmi2Boolean *enterEventMode, fmi2Boolean *terminateSimulation) {
-    ENTER("fmi2CompletedIntegratorStep", STATE_CONTINUOUS_TIME);
-    REQUIRE_TYPE("fmi2CompletedIntegratorStep", fmi2ModelExchange);
+    ENTER_FOR("fmi2CompletedIntegratorStep", fmi2ModelExchange, STATE_CONTINUOUS_TIME);
     REQUIRE_POINTER("fmi2CompletedIntegratorStep", enterEventMode);
     REQUIRE_POINTER("fmi2CompletedIntegratorStep", terminateSimulation);
     (void)noSetFMUStatePriorToCurrentPoint;
@@ -855,8 +864,7 @@ fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStat
 }
 
 fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
-    ENTER("fmi2SetTime", STATE_EVENT | STATE_CONTINUOUS_TIME);
-    REQUIRE_TYPE("fmi2SetTime", fmi2ModelExchange);
+    ENTER_FOR("fmi2SetTime", fmi2ModelExchange, STATE_EVENT | STATE_CONTINUOUS_TIME);
     if (!isfinite(time)) return reject(inst, "fmi2SetTime: time = %g is not finite", time);
     inst->time = time; /* autonomous model: no recomputation needed */
     return fmi2OK;
@@ -870,8 +878,7 @@ static fmi2Status check_state_count(Instance *inst, const char *function, size_t
 
 fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx) {
     const char *function = "fmi2SetContinuousStates";
-    ENTER(function, STATE_CONTINUOUS_TIME);
-    REQUIRE_TYPE(function, fmi2ModelExchange);
+    ENTER_FOR(function, fmi2ModelExchange, STATE_CONTINUOUS_TIME);
     if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
     REQUIRE_POINTER(function, x);
     for (size_t i = 0; i < nx; i++) {
@@ -887,8 +894,7 @@ fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t n
 
 fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
     const char *function = "fmi2GetDerivatives";
-    ENTER(function, STATES_READABLE);
-    REQUIRE_TYPE(function, fmi2ModelExchange);
+    ENTER_FOR(function, fmi2ModelExchange, STATES_READABLE);
     if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
     REQUIRE_POINTER(function, derivatives);
     if (refresh_derivatives(inst, function) != fmi2OK) return fmi2Error;
@@ -897,8 +903,7 @@ fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx
 }
 
 fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], size_t ni) {
-    ENTER("fmi2GetEventIndicators", STATES_READABLE);
-    REQUIRE_TYPE("fmi2GetEventIndicators", fmi2ModelExchange);
+    ENTER_FOR("fmi2GetEventIndicators", fmi2ModelExchange, STATES_READABLE);
     (void)eventIndicators;
     if (ni != 0) return reject(inst, "fmi2GetEventIndicators: ni = %zu, the model has no event indicators", ni);
     return fmi2OK;
@@ -906,8 +911,7 @@ fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], s
 
 fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
     const char *function = "fmi2GetContinuousStates";
-    ENTER(function, STATES_READABLE);
-    REQUIRE_TYPE(function, fmi2ModelExchange);
+    ENTER_FOR(function, fmi2ModelExchange, STATES_READABLE);
     if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
     REQUIRE_POINTER(function, x);
     memcpy(x, inst->values + MODEL_INFO.first_state, nx * sizeof(double));
@@ -916,8 +920,7 @@ fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
 
 fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
     const char *function = "fmi2GetNominalsOfContinuousStates";
-    ENTER(function, STATES_ANY);
-    REQUIRE_TYPE(function, fmi2ModelExchange);
+    ENTER_FOR(function, fmi2ModelExchange, STATES_ANY);
     if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
     REQUIRE_POINTER(function, x_nominal);
     for (size_t i = 0; i < nx; i++) x_nominal[i] = 1.0; /* angles and rates of order one */
@@ -971,8 +974,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     const double h = communicationStepSize;
     double max_step, substeps_real, dt;
     size_t substeps;
-    ENTER(function, STATE_STEP_COMPLETE);
-    REQUIRE_TYPE(function, fmi2CoSimulation);
+    ENTER_FOR(function, fmi2CoSimulation, STATE_STEP_COMPLETE);
     (void)noSetFMUStatePriorToCurrentPoint;
     if (!isfinite(h) || !(h > 0.0))
         return reject(inst, "%s: communicationStepSize = %g must be > 0", function, h);
@@ -1011,16 +1013,14 @@ fmi2Status fmi2CancelStep(fmi2Component c) {
 }
 
 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
-    ENTER("fmi2GetStatus", STATES_ANY);
-    REQUIRE_TYPE("fmi2GetStatus", fmi2CoSimulation);
+    ENTER_FOR("fmi2GetStatus", fmi2CoSimulation, STATES_ANY);
     (void)s;
     (void)value;
     return fmi2Discard; /* fmi2DoStep never returns fmi2Pending */
 }
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    ENTER("fmi2GetRealStatus", STATES_ANY);
-    REQUIRE_TYPE("fmi2GetRealStatus", fmi2CoSimulation);
+    ENTER_FOR("fmi2GetRealStatus", fmi2CoSimulation, STATES_ANY);
     REQUIRE_POINTER("fmi2GetRealStatus", value);
     if (s != fmi2LastSuccessfulTime) return fmi2Discard;
     *value = inst->time;
@@ -1028,16 +1028,14 @@ fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *
 }
 
 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
-    ENTER("fmi2GetIntegerStatus", STATES_ANY);
-    REQUIRE_TYPE("fmi2GetIntegerStatus", fmi2CoSimulation);
+    ENTER_FOR("fmi2GetIntegerStatus", fmi2CoSimulation, STATES_ANY);
     (void)s;
     (void)value;
     return fmi2Discard;
 }
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    ENTER("fmi2GetBooleanStatus", STATES_ANY);
-    REQUIRE_TYPE("fmi2GetBooleanStatus", fmi2CoSimulation);
+    ENTER_FOR("fmi2GetBooleanStatus", fmi2CoSimulation, STATES_ANY);
     REQUIRE_POINTER("fmi2GetBooleanStatus", value);
     if (s != fmi2Terminated) return fmi2Discard;
     *value = fmi2False; /* the FMU never asks to stop */
@@ -1045,8 +1043,7 @@ fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boo
 }
 
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
-    ENTER("fmi2GetStringStatus", STATES_ANY);
-    REQUIRE_TYPE("fmi2GetStringStatus", fmi2CoSimulation);
+    ENTER_FOR("fmi2GetStringStatus", fmi2CoSimulation, STATES_ANY);
     (void)s;
     (void)value;
     return fmi2Discard;
