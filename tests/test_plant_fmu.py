@@ -677,6 +677,32 @@ def test_invalid_robot_detected_at_exit_initialization(instance, kind, parameter
     assert all(math.isfinite(v) for v in inst.get("der(dtheta)", "head_z"))
 
 
+def test_diverging_step_enters_error_state_and_fmu_state_recovers(instance, scenario):
+    """A finite but absurd input makes the states overflow: fmi2Error, no NaN
+    handed out; a state saved earlier brings the instance back."""
+    inst = instance()
+    inst.initialize()
+    saved = inst.fmu.getFMUstate()
+    expected = co_simulate(inst, scenario, 0.0, 0.5)
+    inst.fmu.setFMUstate(saved)
+    inst.set(u=1e308)
+    expect_error(inst, inst.fmu.doStep, 0.0, 0.01, match="non-finite")
+    assert all(math.isfinite(v) for v in inst.get(*STATES))  # the states before the failed step
+    expect_error(inst, inst.fmu.doStep, 0.0, 0.01, match="not allowed in state Error")
+    inst.fmu.setFMUstate(saved)
+    np.testing.assert_array_equal(co_simulate(inst, scenario, 0.0, 0.5), expected)
+    inst.fmu.freeFMUstate(saved)
+
+    me = instance("ModelExchange", name="me")
+    me.initialize()
+    me.fmu.enterContinuousTimeMode()
+    fast = np.array([0.0, 0.0, 1e200, 1e200])  # finite, but the Coriolis terms overflow
+    me.fmu.setContinuousStates(fast.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), 4)
+    dx = np.zeros(4)
+    expect_error(me, me.fmu.getDerivatives, dx.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), 4,
+                 match="der(")
+
+
 def test_unknown_value_references_are_rejected(instance):
     inst = instance()
     inst.initialize()
