@@ -38,7 +38,6 @@ CONFIG_HEADER = "snake_model_config.h"
 # in the order of LOG_CATEGORY_NAMES in fmi2_wrapper.c
 LOG_CATEGORIES = (
     ("logEvents", "mode changes, initialization, reset"),
-    ("logStatusWarning", "warnings"),
     ("logStatusError", "errors (always reported)"),
     ("logCalls", "every FMI function call"),
 )

@@ -8,6 +8,7 @@ from __future__ import annotations
 import ctypes
 import gc
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -293,8 +294,11 @@ def test_co_simulation_variable_steps_and_internal_step_parameter(instance):
     assert coarse_error > 100 * fine_error
 
 
-def test_rebuilt_from_sources_gives_the_same_results(unzipdir, tmp_path, scenario, reference):
+def test_rebuilt_from_sources_gives_the_same_results(unzipdir, tmp_path, scenario, reference, monkeypatch):
     from fmpy.build import build_platform_binary
+
+    # fmpy calls `cmake`; the PyPI cmake that fmpy depends on lives next to python
+    monkeypatch.setenv("PATH", str(Path(sys.executable).parent) + os.pathsep + os.environ.get("PATH", ""))
 
     rebuilt = tmp_path / "rebuilt"
     shutil.copytree(unzipdir, rebuilt)
@@ -549,18 +553,22 @@ def test_log_categories(instance, md):
     inst.initialize()
     inst.fmu.doStep(0.0, 0.01)
     assert inst.messages == []  # nothing but errors is logged while logging is off
-    inst.fmu.setDebugLogging(True, [c.name for c in md.logCategories])
+    inst.fmu.setDebugLogging(True, ["logEvents"])  # just this category
     inst.fmu.doStep(0.01, 0.01)
-    assert ("logCalls", "fmi2DoStep") in [(cat, text) for _, cat, text in inst.messages]
+    inst.fmu.terminate()
+    categories = {cat for _, cat, _ in inst.messages}
+    assert categories == {"logEvents"}
+    inst.fmu.setDebugLogging(True, [c.name for c in md.logCategories])  # every declared one is known
+    inst.fmu.reset()
+    assert ("logCalls", "fmi2Reset") in [(cat, text) for _, cat, text in inst.messages]
+    assert any(cat == "logEvents" and "reset" in text for _, cat, text in inst.messages)
     inst.fmu.setDebugLogging(False, ["logCalls"])
     count = len(inst.messages)
-    inst.fmu.doStep(0.02, 0.01)
+    inst.fmu.setupExperiment()
     assert len(inst.messages) == count
-    inst.fmu.terminate()
     expect_error(inst, inst.fmu.setDebugLogging, True, ["noSuchCategory"], match="noSuchCategory")
-    inst.fmu.setDebugLogging(True, [])  # all categories
-    inst.fmu.reset()
-    assert any(cat == "logEvents" and "reset" in text for _, cat, text in inst.messages)
+    inst.fmu.setDebugLogging(False, [])  # all off; errors are still reported
+    expect_error(inst, inst.fmu.doStep, 0.0, 0.01)
 
 
 # ---------------------------------------------------------------------------

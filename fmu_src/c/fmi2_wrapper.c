@@ -11,8 +11,9 @@
  *    puts the instance into the error state, where only fmi2Get*,
  *    fmi2SetFMUstate, the serialisation functions, fmi2Reset and
  *    fmi2FreeInstance are accepted (FMI 2.0, section 2.1.3).
- * Errors are always passed to the logger; other categories only when logging
- * is on and the category is enabled.
+ * Errors are always passed to the logger; other categories when enabled
+ * (loggingOn of fmi2Instantiate sets all, fmi2SetDebugLogging all or the
+ * listed ones).
  *
  * No mutable globals: everything lives in the heap-allocated Instance.
  */
@@ -64,18 +65,16 @@ static int is_valid_state(uint32_t state) {
 /* ---------------------------------------------------------------------------
  * log categories (listed in modelDescription.xml in this order)
  * ------------------------------------------------------------------------ */
-typedef enum { LOG_EVENTS, LOG_STATUS_WARNING, LOG_STATUS_ERROR, LOG_CALLS, N_LOG_CATEGORIES } LogCategory;
+typedef enum { LOG_EVENTS, LOG_STATUS_ERROR, LOG_CALLS, N_LOG_CATEGORIES } LogCategory;
 
-static const char *const LOG_CATEGORY_NAMES[N_LOG_CATEGORIES] = {
-    "logEvents", "logStatusWarning", "logStatusError", "logCalls"};
+static const char *const LOG_CATEGORY_NAMES[N_LOG_CATEGORIES] = {"logEvents", "logStatusError", "logCalls"};
 
 struct Instance {
     fmi2CallbackFunctions callbacks;
     char *name;
     fmi2Type type;
     ModelState state;
-    fmi2Boolean logging_on;
-    int category_enabled[N_LOG_CATEGORIES];
+    int category_enabled[N_LOG_CATEGORIES]; /* set by loggingOn and fmi2SetDebugLogging */
 
     double time;
     fmi2Boolean stop_time_defined;
@@ -119,7 +118,7 @@ static void log_va(const fmi2CallbackFunctions *callbacks, const char *instance_
 }
 
 static int category_active(const Instance *inst, LogCategory category) {
-    return inst->logging_on && inst->category_enabled[category];
+    return inst->category_enabled[category];
 }
 
 static void log_event(Instance *inst, const char *format, ...) {
@@ -309,7 +308,6 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
         if (!found) return reject(inst, "fmi2SetDebugLogging: unknown log category \"%s\"", categories[j]);
     }
     memcpy(inst->category_enabled, enabled, sizeof enabled);
-    inst->logging_on = loggingOn ? fmi2True : fmi2False;
     return fmi2OK;
 }
 
@@ -374,8 +372,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     memcpy(inst->name, instanceName, strlen(instanceName) + 1);
     inst->type = fmuType;
     inst->state = STATE_INSTANTIATED;
-    inst->logging_on = loggingOn ? fmi2True : fmi2False;
-    for (int i = 0; i < N_LOG_CATEGORIES; i++) inst->category_enabled[i] = 1;
+    for (int i = 0; i < N_LOG_CATEGORIES; i++) inst->category_enabled[i] = loggingOn ? 1 : 0;
     set_start_values(inst);
     log_event(inst, "instantiated as %s", fmuType == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation");
     return inst;
