@@ -59,16 +59,16 @@ def _run_config(args, params):
     from harness.cosim import RunConfig
     return RunConfig(dt=args.dt, t_end=args.t_end, params=params,
                      plant_interface=args.plant_interface, rtol=args.rtol,
+                     s_h_hold=args.s_h_hold, coupling=args.coupling,
                      label=f"run {args.mode or ''}".strip())
 
 
-def _cmd_run(args) -> None:
-    from harness.cosim import run_cosimulation
+def _open_fmus(args):
+    """(plant, controller, params) from the common options; option errors before any FMU is opened."""
     from harness.interface import parse_mapping, read_fmu
-    from harness.results import plot_runs, run_summary, write_csv, write_metrics
 
     params = parse_params(args.param)
-    _run_config(args, params).validate()  # option errors before any FMU is opened
+    _run_config(args, params).validate()
     plant = read_fmu(args.plant, "plant", parse_mapping(args.plant_map, "plant"))
     controller = read_fmu(args.controller, "controller", parse_mapping(args.controller_map, "controller"))
     if args.mode is not None:
@@ -76,6 +76,14 @@ def _cmd_run(args) -> None:
             raise UserError(f"--mode {args.mode}: controller FMU {controller.path.name} has no 'mode' "
                             f"parameter (leave --mode out for a controller with one law)")
         params.setdefault("mode", float(MODES[args.mode]))
+    return plant, controller, params
+
+
+def _cmd_run(args) -> None:
+    from harness.cosim import run_cosimulation
+    from harness.results import plot_runs, run_summary, write_csv, write_metrics
+
+    plant, controller, params = _open_fmus(args)
     config = _run_config(args, params)
     result = run_cosimulation(plant, controller, config)
     out = Path(args.out)
@@ -88,6 +96,54 @@ def _cmd_run(args) -> None:
     plot_runs(out / "result.png", [(label, result.data, "-")],
               f"{label}: {plant.path.name} + {controller.path.name}, dt = {args.dt:g} s")
     print(json.dumps(summary, indent=2))
+
+
+def _cmd_ssp(args) -> None:
+    from harness.cosim import route_parameters
+    from harness.ssp import check_ssp, write_ssp
+
+    plant, controller, params = _open_fmus(args)
+    plant_params, controller_params = route_parameters(params, plant, controller)
+    out = Path(args.out)
+    path = write_ssp(out, plant, controller, plant_params, controller_params, args.t_end, args.dt)
+    print(f"wrote {path}")
+    if args.no_check:
+        return
+    report = check_ssp(path, plant, controller, params, args.dt, args.t_end)
+    with open(out / "ssp_check.json", "w") as fh:
+        json.dump(report, fh, indent=2)
+    same, default = report["vs_harness_same_coupling"], report["vs_harness_default"]
+    print(f"fmpy.ssp.simulation.simulate_ssp, {same['steps_compared']} "
+          f"steps of {args.dt:g} s: max |theta difference| {same['max_abs_diff_theta']:.3g} rad against the "
+          f"harness with the same coupling ({report['harness_same_coupling']}; tolerance "
+          f"{report['tolerance_theta_rad']:g} rad), {default['max_abs_diff_theta']:.3g} rad against the "
+          f"harness default ({report['harness_default']})")
+    if not report["matches"]:
+        raise UserError(f"the SSP run differs from the harness by {same['max_abs_diff_theta']:.3g} rad in theta, "
+                        f"more than {report['tolerance_theta_rad']:g} rad (see {out / 'ssp_check.json'})")
+
+
+def _cmd_paper(args) -> None:
+    from harness.paper import run_paper
+
+    if not (args.dt > 0):
+        raise UserError(f"--dt must be a positive number of seconds, got {args.dt:g}")
+    result = run_paper(Path(args.out), args.plant, args.controller, dt=args.dt, t_end=args.t_end,
+                       plant_interface=args.plant_interface, rtol=args.rtol)
+    for row in result["claims"]:
+        print(f"[{'holds' if row['holds'] else 'FAILS'}] {row['section']} {row['claim']}: {row['measured']}")
+    print(f"{result['claims_holding']} of {result['claims_total']} claims hold; report: {Path(args.out) / 'report.md'}")
+
+
+def _cmd_bench(args) -> None:
+    from harness.bench import run_bench
+
+    if not (args.dt > 0):
+        raise UserError(f"--dt must be a positive number of seconds, got {args.dt:g}")
+    summary = run_bench(args.plant, args.controller, dt=args.dt,
+                        log=lambda line: print(line, flush=True))
+    if args.json:
+        print(json.dumps(summary, separators=(",", ":")))
 
 
 def _add_run_options(p) -> None:
@@ -105,6 +161,12 @@ def _add_run_options(p) -> None:
                         "or step its Co-Simulation interface")
     p.add_argument("--rtol", type=float, default=1e-12,
                    help="CVode tolerance for an ME plant, relative and (x nominal) absolute (default 1e-12)")
+    p.add_argument("--s-h-hold", choices=("auto", "zoh"), default="auto",
+                   help="auto (default): s_h as a ramp over each step when the controller tells its rate "
+                        "(s_h_rate output or schedule parameters), else held; zoh: always held")
+    p.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
+                   help="gauss-seidel (default): the plant gets the command computed at the same instant; "
+                        "jacobi: one step later, as fmpy's SSP master")
     p.add_argument("--plant-map", action="extend", nargs="+", metavar="NAME=FMU_NAME",
                    help="plant variable playing an interface role, e.g. theta=q_passive")
     p.add_argument("--controller-map", action="extend", nargs="+", metavar="NAME=FMU_NAME",
@@ -129,6 +191,36 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     p.add_argument("--out", required=True, help="output folder: result.csv, metrics.json, result.png")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("ssp", help="write SnakeRollingSystem.ssp (both FMUs, connections, parameters) "
+                                   "and check it with fmpy.ssp")
+    p.add_argument("--mode", choices=tuple(MODES), default=None,
+                   help="controller law stored in the SSP's parameter set (default: the FMU's own)")
+    _add_run_options(p)
+    p.add_argument("--no-check", action="store_true", help="only write the SSP, do not run it")
+    p.add_argument("--out", required=True, help="output folder: SnakeRollingSystem.ssp, ssp_check.json")
+    p.set_defaults(func=_cmd_ssp)
+
+    from harness.interface import DEFAULT_CONTROLLER_FMU, DEFAULT_PLANT_FMU
+    p = sub.add_parser("paper", help="the paper's Section 5 (Figs. 10-13) with both FMUs, and report.md")
+    p.add_argument("--out", default="out", help="output folder (default: out)")
+    p.add_argument("--plant", type=Path, default=DEFAULT_PLANT_FMU, help=f"plant FMU (default {DEFAULT_PLANT_FMU})")
+    p.add_argument("--controller", type=Path, default=DEFAULT_CONTROLLER_FMU,
+                   help=f"controller FMU (default {DEFAULT_CONTROLLER_FMU})")
+    p.add_argument("--dt", type=float, default=1e-3, help="communication step in s (default 0.001)")
+    p.add_argument("--t-end", type=float, default=10.0, help="stop time in s (default 10, the paper's)")
+    p.add_argument("--plant-interface", choices=("me", "cs"), default=None,
+                   help="plant as Model Exchange with CVode (default) or Co-Simulation")
+    p.add_argument("--rtol", type=float, default=1e-12, help="CVode tolerance for an ME plant (default 1e-12)")
+    p.set_defaults(func=_cmd_paper)
+
+    p = sub.add_parser("bench", help="controller timing, co-simulation wall time and FMU overheads")
+    p.add_argument("--json", action="store_true", help="end with one line holding all figures as JSON")
+    p.add_argument("--plant", type=Path, default=DEFAULT_PLANT_FMU, help=f"plant FMU (default {DEFAULT_PLANT_FMU})")
+    p.add_argument("--controller", type=Path, default=DEFAULT_CONTROLLER_FMU,
+                   help=f"controller FMU (default {DEFAULT_CONTROLLER_FMU})")
+    p.add_argument("--dt", type=float, default=1e-3, help="co-simulation step in s (default 0.001)")
+    p.set_defaults(func=_cmd_bench)
     return parser
 
 

@@ -91,6 +91,8 @@ class RunResult:
     controller_step_wall_s: np.ndarray   # per step: wall time inside the controller's fmi2DoStep
     plant_step_wall_s: np.ndarray        # per step: wall time advancing the plant
     log: list[str]
+    controller_init_wall_s: float = 0.0  # instantiate to exitInitializationMode (NSLQC: the Riccati solve)
+    s_h_ramp: bool = False               # whether the plant got s_h as a ramp
 
 
 def route_parameters(params: dict[str, float], plant: FmuInterface, controller: FmuInterface):
@@ -430,7 +432,9 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         # plant can start with the controller's s_h(t_start) (a valid gait position
         # even when --param moves the valid interval).
         x0 = {controller.fmu_name(n): _start_value(plant, n, plant_params) for n in STATE_NAMES}
+        tic = wallclock.perf_counter()
         ctrl_inst.initialize(config.t_start, config.t_end, controller_params, x0)
+        ctrl_init_wall = wallclock.perf_counter() - tic
         held = dict(zip(ctrl_out_names, ctrl_inst.fmu.getReal(ctrl_read_vr)))
         plant_inputs = {plant.fmu_name(n): held[n] for n in to_plant}
         plant_inst.initialize(config.t_start, config.t_end, plant_params, plant_inputs)
@@ -481,7 +485,8 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     wall = wallclock.perf_counter() - wall_start
     return RunResult(data=data, plant_interface=interface, wall_s=wall,
                      controller_step_wall_s=ctrl_wall, plant_step_wall_s=plant_wall,
-                     log=list(plant_inst.messages) + list(ctrl_inst.messages))
+                     log=list(plant_inst.messages) + list(ctrl_inst.messages),
+                     controller_init_wall_s=ctrl_init_wall, s_h_ramp=rate_of is not None)
 
 
 def _check_finite(values: dict[str, float], controller: FmuInterface, t: float) -> None:

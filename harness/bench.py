@@ -1,0 +1,125 @@
+"""`python -m harness bench`: timing figures of the controllers and of the FMUs.
+
+* the controllers' own figures (the paper's NMPC scenario, 10 s): microseconds
+  per C/GMRES update and total controller CPU at the library's default
+  N, kmax and sampling period, and at N = 20, kmax = 5, 1 ms; the NSLQC's
+  Riccati solve time.  From ``controller.bench`` when it provides
+  ``benchmark()``, otherwise measured here on the reference closed loop with
+  the same library;
+* the co-simulation wall time of the 10 s NMPC run with both FMUs (plant as
+  ME with CVode, and as CS), at the harness's 1 ms step;
+* the FMU overheads: per controller doStep, the wall time beyond the
+  controller's own solve_time, and per plant step the time to advance it.
+
+With ``--json`` the last line of the output is one JSON object.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from harness.cosim import RunConfig, run_cosimulation
+from harness.interface import read_fmu
+from harness.paper import CASES
+
+NMPC_PAPER = CASES["nmpc_fig13"]
+
+
+def _library_figures() -> dict:
+    """The controllers' benchmark: theirs if available, else the same figures measured here."""
+    try:
+        from controller import bench as controller_bench
+        if hasattr(controller_bench, "benchmark"):
+            return dict(controller_bench.benchmark(), source="controller.bench.benchmark()")
+    except ImportError:
+        pass
+    from controller.closed_loop import simulate
+    from controller.model_functions import ModelFunctions
+    from controller.nslqc import solve_riccati
+    from controller.schedule import GaitSchedule
+    from controller.settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings
+    from fmu_src.model import SnakeModel
+
+    model = ModelFunctions.from_model(SnakeModel())
+    figures = {"source": "harness.bench (controller.bench has no benchmark())"}
+    for label, overrides, dt in (("default", {}, RECOMMENDED_SAMPLING_PERIOD),
+                                 ("n20_k5_1ms", dict(n_horizon=20, kmax=5), 1e-3)):
+        settings = ControllerSettings.paper_nmpc(**overrides)
+        result = simulate(model, settings, dt=dt)
+        updates_us = result.solve_time[1:] * 1e6  # the first step also sets up the zero-horizon start
+        figures[f"nmpc_{label}"] = {
+            "n_horizon": settings.n_horizon, "kmax": settings.kmax, "dt_s": dt,
+            "total_cpu_s": float(np.sum(result.solve_time)),
+            "update_us_median": float(np.median(updates_us)), "update_us_max": float(np.max(updates_us)),
+            "max_abs_theta_rad": result.max_abs_theta(), "backend": result.backend,
+        }
+    settings = ControllerSettings.paper_nslqc(1e7).resolved(model.s_h_range_values)
+    schedule = GaitSchedule.from_settings(settings)
+    figures["nslqc_riccati_s"] = min(solve_riccati(model, schedule, settings.Q, settings.r,
+                                                   use_cache=False).solve_time for _ in range(3))
+    return figures
+
+
+def _cosim_figures(plant_path, controller_path, dt: float, t_end: float) -> dict:
+    plant = read_fmu(plant_path, "plant")
+    controller = read_fmu(controller_path, "controller")
+    out = {}
+    for interface in ("me", "cs"):
+        config = RunConfig(dt=dt, t_end=t_end, params=dict(NMPC_PAPER), plant_interface=interface,
+                           label=f"bench nmpc {interface}")
+        result = run_cosimulation(plant, controller, config)
+        solve = result.data["solve_time"][:-1]
+        overhead_us = (result.controller_step_wall_s - solve) * 1e6
+        out[interface] = {
+            "wall_s": result.wall_s,
+            "controller_cpu_s": float(np.sum(solve)),
+            "controller_init_s": result.controller_init_wall_s,
+            "controller_fmu_overhead_us_median": float(np.median(overhead_us)),
+            "controller_fmu_overhead_us_mean": float(np.mean(overhead_us)),
+            "controller_do_step_us_median": float(np.median(result.controller_step_wall_s * 1e6)),
+            "plant_step_us_median": float(np.median(result.plant_step_wall_s * 1e6)),
+            "max_abs_theta_rad": float(np.max(np.abs(result.data["theta"]))),
+        }
+    return out
+
+
+def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0, log=print) -> dict:
+    started = time.perf_counter()
+    log("controllers (library) ...")
+    lib = _library_figures()
+    default, fine = lib.get("nmpc_default", {}), lib.get("nmpc_n20_k5_1ms", {})
+    for label, fig in (("NMPC, library defaults", default), ("NMPC, N = 20, kmax = 5, 1 ms", fine)):
+        if fig:
+            log(f"  {label} (N = {fig['n_horizon']}, kmax = {fig['kmax']}, dt = {fig['dt_s']:g} s): "
+                f"update {fig['update_us_median']:.1f} us median, {fig['update_us_max']:.1f} us max; "
+                f"total {fig['total_cpu_s']:.3f} s for 10 s; max |theta| {fig['max_abs_theta_rad']:.4g} rad")
+    log(f"  NSLQC Riccati solve: {lib['nslqc_riccati_s'] * 1e3:.1f} ms   [{lib['source']}]")
+
+    log(f"co-simulation, NMPC paper scenario, both FMUs, dt = {dt:g} s, {t_end:g} s ...")
+    cosim = _cosim_figures(plant_path, controller_path, dt, t_end)
+    for interface, fig in cosim.items():
+        log(f"  plant {interface.upper()}: wall {fig['wall_s']:.2f} s (controller CPU {fig['controller_cpu_s']:.3f} s, "
+            f"init {fig['controller_init_s']:.2f} s); controller doStep {fig['controller_do_step_us_median']:.1f} us "
+            f"= FMU overhead {fig['controller_fmu_overhead_us_median']:.1f} us + controller; plant step "
+            f"{fig['plant_step_us_median']:.1f} us  [medians]")
+
+    summary = {
+        "nmpc_total_s": default.get("total_cpu_s"),
+        "nmpc_update_us_median": default.get("update_us_median"),
+        "nmpc_update_us_max": default.get("update_us_max"),
+        "nmpc_n20_k5_1ms_total_s": fine.get("total_cpu_s"),
+        "nmpc_n20_k5_1ms_update_us_median": fine.get("update_us_median"),
+        "nslqc_riccati_s": lib["nslqc_riccati_s"],
+        "cosim_wall_s": cosim["me"]["wall_s"],
+        "cosim_wall_cs_plant_s": cosim["cs"]["wall_s"],
+        "cosim_controller_cpu_s": cosim["me"]["controller_cpu_s"],
+        "controller_fmu_overhead_us": cosim["me"]["controller_fmu_overhead_us_median"],
+        "plant_me_step_us": cosim["me"]["plant_step_us_median"],
+        "plant_cs_step_us": cosim["cs"]["plant_step_us_median"],
+        "cosim_dt_s": dt,
+        "bench_wall_s": time.perf_counter() - started,
+        "library": lib,
+        "cosim": cosim,
+    }
+    return summary

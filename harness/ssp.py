@@ -1,0 +1,246 @@
+"""The closed loop as an SSP 1.0 file (SnakeRollingSystem.ssp), and its check.
+
+The SSP holds both FMUs under ``resources/``, a ``SystemStructure.ssd`` with one
+component per FMU, the connections of INTERFACES.md, the scenario's
+parameter values inline (``controller.mode``, ``plant.l0``, ...) and a
+DefaultExperiment.
+
+Running it with ``fmpy.ssp.simulation.simulate_ssp`` (fixed step, Co-Simulation
+only) needs two things the SSD cannot express to fmpy 0.3.32:
+
+* simulate_ssp applies only the parameter set given as an argument, not the
+  SSD's bindings: :func:`scenario_parameters` reads them back from the file;
+* simulate_ssp starts every connector at 0.0 and exchanges values only after
+  the first step, so the plant's first step would see s_h = 0 m, outside its
+  valid range [k*l0, 2*pi*r_c] (the plant FMU rejects it with fmi2Error).
+  :func:`simulate_ssp_file` therefore seeds each input connector with the
+  initial value of the output connected to it, right after the FMUs are
+  initialised (a wrapper around fmpy's own ``instantiate_fmu``); the stepping
+  loop is fmpy's, unchanged.
+
+fmpy's loop is a Jacobi scheme: both FMUs step from the values exchanged at
+t_n, so the plant applies the command computed one step earlier.  The harness
+reproduces it with ``coupling="jacobi"`` (the SSP result then matches it to
+rounding), and the one-step delay is what separates it from the harness's
+default loop.
+"""
+from __future__ import annotations
+
+import contextlib
+import zipfile
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from harness.interface import STATE_NAMES, FmuInterface
+
+SSP_NAME = "SnakeRollingSystem"
+CONNECTIONS = [("controller", "u", "plant", "u"), ("controller", "s_h", "plant", "s_h")] + \
+    [("plant", name, "controller", name) for name in STATE_NAMES]
+
+
+def _connectors(fmu: FmuInterface, names: list[str]) -> str:
+    lines = []
+    for name in names:
+        var = fmu.variables[fmu.fmu_name(name)]
+        unit = f" unit={quoteattr(var.unit)}" if getattr(var, "unit", None) else ""
+        lines.append(f'          <ssd:Connector name={quoteattr(var.name)} kind="{var.causality}">'
+                     f'<ssc:Real{unit}/></ssd:Connector>')
+    return "\n".join(lines)
+
+
+def _parameter_set(params: dict[str, tuple[str, float]]) -> str:
+    lines = []
+    for name, (var_type, value) in params.items():
+        tag = "Integer" if var_type in ("Integer", "Enumeration") else "Real"
+        text = str(int(value)) if tag == "Integer" else repr(float(value))
+        lines.append(f'              <ssv:Parameter name={quoteattr(name)}><ssv:{tag} value="{text}"/>'
+                     f'</ssv:Parameter>')
+    return "\n".join(lines)
+
+
+def system_structure(plant: FmuInterface, controller: FmuInterface, parameters: dict,
+                     t_end: float, dt: float) -> str:
+    """SystemStructure.ssd; ``parameters`` maps 'component.variable' to (type, value)."""
+    plant_names = ["u", "s_h", *STATE_NAMES]
+    controller_names = [*STATE_NAMES, "u", "s_h"]
+    connections = "\n".join(
+        f'      <ssd:Connection startElement="{a}" startConnector={quoteattr(_fmu_name(plant, controller, a, x))} '
+        f'endElement="{b}" endConnector={quoteattr(_fmu_name(plant, controller, b, y))}/>'
+        for a, x, b, y in CONNECTIONS)
+    bindings = ""
+    if parameters:
+        bindings = f"""    <ssd:ParameterBindings>
+      <ssd:ParameterBinding>
+        <ssd:ParameterValues>
+          <ssv:ParameterSet version="1.0" name="scenario">
+            <ssv:Parameters>
+{_parameter_set(parameters)}
+            </ssv:Parameters>
+          </ssv:ParameterSet>
+        </ssd:ParameterValues>
+      </ssd:ParameterBinding>
+    </ssd:ParameterBindings>
+"""
+    # Components in this order: fmpy steps them in document order.
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<ssd:SystemStructureDescription version="1.0" name="{SSP_NAME}"
+    xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon"
+    xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription"
+    xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues">
+  <ssd:System name="{SSP_NAME}" description="passive-joint snake robot controlled by rolling, sampled every {dt:g} s">
+{bindings}    <ssd:Elements>
+      <ssd:Component name="controller" type="application/x-fmu-sharedlibrary" source="resources/{controller.path.name}">
+        <ssd:Connectors>
+{_connectors(controller, controller_names)}
+        </ssd:Connectors>
+      </ssd:Component>
+      <ssd:Component name="plant" type="application/x-fmu-sharedlibrary" source="resources/{plant.path.name}">
+        <ssd:Connectors>
+{_connectors(plant, plant_names)}
+        </ssd:Connectors>
+      </ssd:Component>
+    </ssd:Elements>
+    <ssd:Connections>
+{connections}
+    </ssd:Connections>
+  </ssd:System>
+  <ssd:DefaultExperiment startTime="0" stopTime="{t_end!r}"/>
+</ssd:SystemStructureDescription>
+"""
+
+
+def _fmu_name(plant, controller, element, name):
+    return (plant if element == "plant" else controller).fmu_name(name)
+
+
+def write_ssp(out_dir: Path, plant: FmuInterface, controller: FmuInterface,
+              plant_params: dict[str, float], controller_params: dict[str, float],
+              t_end: float, dt: float) -> Path:
+    """Write SnakeRollingSystem.ssp with both FMUs and the scenario's parameters."""
+    if plant.path.name == controller.path.name:
+        raise ValueError("plant and controller FMU files must have different names inside the SSP")
+    parameters = {}
+    for prefix, fmu, params in (("controller", controller, controller_params), ("plant", plant, plant_params)):
+        for name, value in params.items():
+            parameters[f"{prefix}.{name}"] = (fmu.variables[name].type, value)
+    # A plant start state also starts the controller's inputs, as in the harness,
+    # so the controller's initial command is computed from the same x(0).
+    for state in STATE_NAMES:
+        if plant.fmu_name(state) in plant_params:
+            name = controller.fmu_name(state)
+            parameters[f"controller.{name}"] = ("Real", plant_params[plant.fmu_name(state)])
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{SSP_NAME}.ssp"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("SystemStructure.ssd", system_structure(plant, controller, parameters, t_end, dt))
+        for fmu in (controller, plant):
+            zf.write(fmu.path, f"resources/{fmu.path.name}")
+    return path
+
+
+def scenario_parameters(ssp_path: Path):
+    """The SSD's inline parameter set, as the ParameterSet simulate_ssp takes."""
+    from fmpy.ssp.ssd import ParameterSet, read_ssd
+    ssd = read_ssd(str(ssp_path))
+    merged = ParameterSet(name="scenario")
+    for binding in ssd.system.parameterBindings:
+        for parameter_set in binding.parameterValues:
+            merged.parameters += parameter_set.parameters
+    return merged
+
+
+@contextlib.contextmanager
+def _connectors_seeded_from_initial_values():
+    """Wrap fmpy.ssp.simulation.instantiate_fmu: once every component of a
+    system is initialised, give each input connector the current value of the
+    output it is connected to (instead of fmpy's 0.0)."""
+    import fmpy.ssp.simulation as ssp_simulation
+    from fmpy.ssp.ssd import Component
+
+    original = ssp_simulation.instantiate_fmu
+    ready = []
+
+    def instantiate_and_seed(component, *args, **kwargs):
+        original(component, *args, **kwargs)
+        for connector in component.connectors:
+            if connector.kind == "output":
+                connector.value = ssp_simulation.get_value(component, connector.name)
+        ready.append(component)
+        system = component.parent
+        siblings = [e for e in system.elements if isinstance(e, Component)]
+        if not all(any(s is r for r in ready) for s in siblings):
+            return
+        by_name = {c.name: {k.name: k for k in c.connectors} for c in siblings}
+        for connection in system.connections:
+            if connection.startElement in by_name and connection.endElement in by_name:
+                start = by_name[connection.startElement][connection.startConnector]
+                end = by_name[connection.endElement][connection.endConnector]
+                end.value = start.value
+
+    ssp_simulation.instantiate_fmu = instantiate_and_seed
+    try:
+        yield
+    finally:
+        ssp_simulation.instantiate_fmu = original
+
+
+def simulate_ssp_file(ssp_path: Path, dt: float, t_end: float) -> np.ndarray:
+    """fmpy.ssp.simulation.simulate_ssp on the file (see the module docstring).
+
+    fmpy's result as it comes: row n, labelled with the step's start time t_n,
+    holds the connector values after that step, i.e. the plant's x(t_n+1) and
+    the controller's command computed at t_n.
+    """
+    from fmpy.ssp.simulation import simulate_ssp
+
+    with _connectors_seeded_from_initial_values():
+        return simulate_ssp(str(ssp_path), start_time=0.0, stop_time=t_end, step_size=dt,
+                            parameter_set=scenario_parameters(ssp_path))
+
+
+def compare_with_harness(ssp_result: np.ndarray, harness_data: np.ndarray) -> dict:
+    """Largest differences between the SSP run and a harness run of the same system."""
+    n = min(len(ssp_result), len(harness_data) - 1)
+    diff = {}
+    for name in STATE_NAMES:
+        diff[f"max_abs_diff_{name}"] = float(np.max(np.abs(ssp_result[f"plant.{name}"][:n]
+                                                             - harness_data[name][1:n + 1])))
+    for name in ("u", "s_h"):
+        diff[f"max_abs_diff_{name}"] = float(np.max(np.abs(ssp_result[f"controller.{name}"][:n]
+                                                             - harness_data[name][:n])))
+    diff["steps_compared"] = int(n)
+    return diff
+
+
+# The SSP run and the harness run with fmpy's coupling make the same FMI calls
+# in the same order with the same values, up to how the step times are
+# accumulated, so they agree to rounding; this is the bound the check states.
+SAME_COUPLING_TOLERANCE_RAD = 1e-9
+
+
+def check_ssp(ssp_path: Path, plant: FmuInterface, controller: FmuInterface, params: dict,
+              dt: float, t_end: float) -> dict:
+    """simulate_ssp on the file against the harness, with fmpy's coupling and with the default one."""
+    from harness.cosim import RunConfig, run_cosimulation
+
+    ssp_result = simulate_ssp_file(ssp_path, dt, t_end)
+    same = run_cosimulation(plant, controller, RunConfig(dt=dt, t_end=t_end, params=params, plant_interface="cs",
+                                                         coupling="jacobi", s_h_hold="zoh", label="ssp check"))
+    default = run_cosimulation(plant, controller, RunConfig(dt=dt, t_end=t_end, params=params,
+                                                            label="ssp check (default)"))
+    vs_same = compare_with_harness(ssp_result, same.data)
+    vs_default = compare_with_harness(ssp_result, default.data)
+    return {
+        "ssp": str(ssp_path),
+        "dt_s": dt, "t_end_s": t_end,
+        "tolerance_theta_rad": SAME_COUPLING_TOLERANCE_RAD,
+        "matches": vs_same["max_abs_diff_theta"] <= SAME_COUPLING_TOLERANCE_RAD,
+        "vs_harness_same_coupling": vs_same,
+        "vs_harness_default": vs_default,
+        "harness_same_coupling": "CS plant, Jacobi coupling (plant one step behind), s_h held",
+        "harness_default": f"{default.plant_interface.upper()} plant, Gauss-Seidel coupling, s_h "
+                           f"{'ramp' if default.s_h_ramp else 'held'}",
+    }
