@@ -320,11 +320,13 @@ def write_sources(sources_dir: Path, k: int = model.DEFAULT_K):
 def compile_binary(sources_dir: Path, c_files: list[str], output: Path, extra_flags: list[str] = ()) -> None:
     """gcc build of the shared library (Linux)."""
     output.parent.mkdir(parents=True, exist_ok=True)
-    command = ["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-Wextra",
+    command = ["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-Wall",
                # export only the fmi2 API (FMI2_Export marks it visible)
                "-fvisibility=hidden", *extra_flags,
                "-I", str(sources_dir), *[str(sources_dir / f) for f in c_files], "-o", str(output), "-lm"]
-    subprocess.run(command, check=True, capture_output=True, text=True)
+    completed = subprocess.run(command, capture_output=True, text=True)
+    if completed.returncode != 0:
+        raise RuntimeError(f"compiling the plant FMU failed:\n{' '.join(command)}\n{completed.stderr}")
 
 
 def build_plant_fmu(out_dir: str | Path = "build", k: int = model.DEFAULT_K) -> Path:

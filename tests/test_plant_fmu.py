@@ -230,6 +230,14 @@ def test_only_the_fmi_api_is_exported(unzipdir):
     assert exported and all(s.startswith("fmi2") for s in exported), exported
 
 
+def test_wrapper_and_model_compile_without_warnings(unzipdir):
+    sources = unzipdir / "sources"
+    completed = subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-fsyntax-only",
+                                "-I", str(sources), str(sources / "fmi2_wrapper.c"), str(sources / "snake_model.c")],
+                               capture_output=True, text=True)
+    assert completed.returncode == 0, completed.stderr
+
+
 def test_build_for_another_passive_joint(tmp_path):
     path = plant_fmu.build_plant_fmu(tmp_path, k=4)
     md4 = read_model_description(path)
