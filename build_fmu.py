@@ -1,10 +1,12 @@
-"""Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5]``.
+"""Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5] [--only plant|controller]``.
 
-Currently the plant, SnakePassiveJoint.fmu (with its FMI cross-check files).
+The plant, SnakePassiveJoint.fmu (with its FMI cross-check files), and the
+controller, RollingController.fmu (pythonfmu); both unless --only names one.
 """
 import argparse
 from pathlib import Path
 
+from controller.fmu.build import build_controller_fmu
 from fmu_src.model import DEFAULT_K
 from fmu_src.plant_fmu import build_plant_fmu
 
@@ -14,8 +16,12 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=Path("build"), help="output folder (default: build/)")
     parser.add_argument("--k", type=int, default=DEFAULT_K,
                         help=f"index of the passive joint, counted from the head (default: {DEFAULT_K})")
+    parser.add_argument("--only", choices=("plant", "controller"), help="build just this FMU")
     args = parser.parse_args(argv)
-    print(build_plant_fmu(args.out, k=args.k))
+    if args.only in (None, "plant"):
+        print(build_plant_fmu(args.out, k=args.k))
+    if args.only in (None, "controller"):
+        print(build_controller_fmu(args.out, k=args.k))
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 """What the FMU wrapping costs around the controller: microseconds per doStep
 beyond the controller's own ``solve_time``.
 
-The controller is fed a fixed state near the schedule's start (no plant), so
-the figures are the FMU's and the controller's alone.  ``python -m
+The controller is fed the reference state it reports (psi0 = psi0_ref of the
+previous step, a small theta offset; no plant), so the figures are the FMU's
+and the controller's alone.  ``python -m
 controller.fmu.bench build/RollingController.fmu`` prints them.
 """
 from __future__ import annotations
@@ -37,6 +38,7 @@ def measure_fmu_overhead(fmu_path, mode: int = 1, n_steps: int = 300, dt: float 
             after_step = time.perf_counter()
             outputs = fmu.outputs()
             after_get = time.perf_counter()
+            x = [0.001, outputs["psi0_ref"], 0.0, 0.0]
             if n >= warmup_steps:
                 set_inputs.append(after_set - start)
                 do_step.append(after_step - after_set)

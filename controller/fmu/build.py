@@ -10,7 +10,7 @@ casadi in the host interpreter:
 * the controller bundle exported by the library for the passive joint k
   (serialised CasADi functions and the compiled C/GMRES update for this
   platform);
-* a manifest with k, the robot parameter table and the bundle's location.
+* a manifest with k, the parameter tables and defaults, and the file names.
 
 The pythonfmu step runs in a fresh interpreter: the builder imports the slave
 and leaves it, and ``sys.path`` entries, behind, which would otherwise shadow
@@ -90,19 +90,22 @@ def _robot_parameter_table():
 
 
 def _export_bundle(staging: Path, k: int) -> dict:
-    """Export the bundle with the vendored copy itself, so code and bundle match.
-    Returns the FMU parameters' defaults (the library's, schedule resolved)."""
+    """Export the controller bundle with the vendored copy itself (so the
+    compiled update's key matches the code that will load it).  Returns the
+    FMU parameters' defaults and the default step size for the manifest."""
     from fmu_src.model import SnakeModel
     sys.path.insert(0, str(staging))
     try:
         library = importlib.import_module(VENDORED_PACKAGE)
         model = SnakeModel(k=k)
-        settings = library.ControllerSettings()
-        controller = library.RollingController.from_model(model, settings)
-        controller.export_bundle(str(staging / BUNDLE_DIR))
-        return {name: getattr(settings, name) for name in SETTINGS_NAMES}
+        controller = library.RollingController.from_model(model, library.ControllerSettings())
+        controller.export_bundle(staging / BUNDLE_DIR)
+        settings = controller.settings  # defaults with the schedule resolved for k
+        defaults = {name: getattr(settings, name) for name in SETTINGS_NAMES}
+        default_step_size = library.RECOMMENDED_SAMPLING_PERIOD
     finally:
         sys.path.remove(str(staging))
+    return {"settings_defaults": defaults, "default_step_size": default_step_size}
 
 
 def _tree_digest(*folders: Path) -> str:
@@ -139,13 +142,13 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
     with tempfile.TemporaryDirectory(prefix="rolling_controller_fmu_") as tmp:
         staging = Path(tmp)
         _vendor_package(controller_package, staging / VENDORED_PACKAGE)
-        settings_defaults = _export_bundle(staging, k)
+        exported = _export_bundle(staging, k)
         manifest = {
             "k": k,
             "build_id": _tree_digest(staging / VENDORED_PACKAGE, staging / BUNDLE_DIR),
             "vendored_package": VENDORED_PACKAGE,
-            "settings_defaults": settings_defaults,
             "bundle_dir": BUNDLE_DIR,
+            **exported,
             "robot_parameters": _robot_parameter_table(),
             "casadi_version": casadi.__version__,
             "platform": f"{platform.system()}-{platform.machine()}",

@@ -23,17 +23,20 @@ a zero-order-hold loop without extra delay.
 from __future__ import annotations
 
 import copy
-import importlib
+import ctypes
+import functools
 import importlib.util
 import json
+import logging
 import math
 import pickle
-import pkgutil
 import sys
+import warnings
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
 
-from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu import (DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability,
+                       Integer, Real)
 from pythonfmu.enums import Fmi2Status
 
 MANIFEST_NAME = "rolling_controller_manifest.json"
@@ -86,6 +89,36 @@ SETTINGS = {  # name -> (unit, description); defaults are the library's, from th
     "u_max": ("rad/s2", "NMPC input bound |u| <= u_max, 0 = unbounded"),
 }
 INTEGER_SETTINGS = ("mode", "n_horizon", "kmax")
+# NMPC fallbacks reported in the FMU log: the first few, then every 1000th.
+LOGGED_FALLBACKS = 10
+
+
+# Slave methods pythonfmu calls; an exception in any of them becomes fmi2Fatal.
+FMI_ENTRY_POINTS = (
+    "setup_experiment", "enter_initialization_mode", "exit_initialization_mode", "do_step",
+    "terminate", "get_real", "get_integer", "get_boolean", "get_string", "set_real",
+    "set_integer", "set_boolean", "set_string", "_get_fmu_state", "_set_fmu_state",
+)
+
+
+def _balance_pythonfmu_exception_cleanup(method):
+    """Let an exception reach pythonfmu without corrupting reference counts.
+
+    pythonfmu 0.7 (PySlaveInstance::handle_py_exception) releases its
+    references to the slave class, the instance and its log queue when a
+    call raises, and its destructor releases them again: the host then
+    crashes at the next garbage collection.  One extra reference per escaping
+    exception makes the count come out exact when the instance is freed.
+    """
+    @functools.wraps(method)
+    def guarded(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except BaseException:
+            for obj in (self, type(self), self.log_queue):
+                ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
+            raise
+    return guarded
 
 
 class _RealWithUnit(Real):
@@ -107,8 +140,9 @@ def _load_vendored_library(resources: Path, manifest: dict):
 
     Reused when the process already holds it from the same build and its
     files still exist (fmpy deletes a freed instance's folder); otherwise
-    loaded afresh from ``resources``, submodules included, so nothing is
-    imported lazily from a folder that may disappear.
+    loaded afresh from ``resources``.  The package's ``__init__`` imports
+    every run-time module, so nothing is imported later from a folder that
+    may disappear (the tool modules, e.g. closed_loop, are never loaded).
     """
     name, build_id = manifest["vendored_package"], manifest["build_id"]
     loaded = sys.modules.get(name)
@@ -123,8 +157,11 @@ def _load_vendored_library(resources: Path, manifest: dict):
     package = importlib.util.module_from_spec(spec)
     sys.modules[name] = package
     spec.loader.exec_module(package)
-    for info in pkgutil.walk_packages(package.__path__, prefix=name + "."):
-        importlib.import_module(info.name)
+    # The slave reports fallbacks through the FMI logger; without this the
+    # library's own warnings would also reach the host's stderr.
+    library_log = logging.getLogger(name)
+    library_log.addHandler(logging.NullHandler())
+    library_log.propagate = False
     setattr(package, BUILD_ID_ATTRIBUTE, build_id)
     return package
 
@@ -132,16 +169,24 @@ def _load_vendored_library(resources: Path, manifest: dict):
 class _ControllerLibrary:
     """Every call the slave makes into the controller library, in one place."""
 
-    def __init__(self, package, manifest: dict, bundle_dir: Path):
+    def __init__(self, package, manifest: dict, resources: Path):
         self.package = package
         self.manifest = manifest
-        self.bundle_dir = bundle_dir
+        self.bundle_dir = resources / manifest["bundle_dir"]
 
-    def make_controller(self, settings: dict, robot: dict, start_time: float):
+    def parameter_vector(self, robot: dict):
         import numpy as np
-        p = np.array([robot[par["name"]] for par in self.manifest["robot_parameters"]], dtype=float)
-        return self.package.RollingController.from_bundle(
-            str(self.bundle_dir), self.package.ControllerSettings(**settings), p)
+        return np.array([robot[par["name"]] for par in self.manifest["robot_parameters"]], dtype=float)
+
+    def make_controller(self, settings: dict, robot: dict):
+        """(controller, warnings it raised).  The library raises ValueError
+        naming the parameter for bad settings and robot parameters."""
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            controller = self.package.RollingController.from_bundle(
+                self.bundle_dir, self.package.ControllerSettings(**settings),
+                p=self.parameter_vector(robot))
+        return controller, [str(w.message) for w in caught]
 
     @staticmethod
     def schedule(controller, t: float):
@@ -149,8 +194,13 @@ class _ControllerLibrary:
         return controller.reference(t)
 
     @staticmethod
-    def step(controller, t: float, dt: float, x):
+    def step(controller, t: float, x):
+        """(u, info): info has solve_time, residual, fallback, s_h, psi0_ref."""
         return controller.step(t, x)
+
+    @staticmethod
+    def fallback_count(controller) -> int:
+        return controller.fallback_count
 
     @staticmethod
     def get_state(controller):
@@ -179,6 +229,10 @@ class SnakeRollingControllerSlave(Fmi2Slave):
             "schedule. It samples at the communication step it is given: doStep(t, h) reads "
             "the plant state at t and holds u (and s_h) over [t, t + h]; the NMPC advances by "
             "the time elapsed since its previous step. Parameters are read at initialisation.")
+        defaults = self._manifest["settings_defaults"]
+        self.default_experiment = DefaultExperiment(
+            start_time=defaults["t_start"], stop_time=defaults["t_end"],
+            step_size=self._manifest["default_step_size"])
         self._robot_names = [par["name"] for par in self._manifest["robot_parameters"]]
         self._library = None      # loaded at initialisation
         self._controller = None
@@ -195,7 +249,6 @@ class SnakeRollingControllerSlave(Fmi2Slave):
             self.register_variable(_RealWithUnit(
                 name, unit=unit, description=description, causality=Fmi2Causality.output,
                 variability=Fmi2Variability.discrete, initial=Fmi2Initial.calculated))
-        defaults = self._manifest["settings_defaults"]
         for name, (unit, description) in SETTINGS.items():
             self._register_parameter(name, defaults[name], unit, description)
         for par in self._manifest["robot_parameters"]:
@@ -273,14 +326,14 @@ class SnakeRollingControllerSlave(Fmi2Slave):
     def _build_controller(self):
         if self._library is None:
             package = _load_vendored_library(self._resources, self._manifest)
-            self._library = _ControllerLibrary(package, self._manifest,
-                                               self._resources / self._manifest["bundle_dir"])
+            self._library = _ControllerLibrary(package, self._manifest, self._resources)
         values = self._parameter_values()
-        self._controller = self._library.make_controller(
+        self._controller, caught = self._library.make_controller(
             {name: values[name] for name in SETTINGS},
-            {name: values[name] for name in self._robot_names},
-            start_time=self._start_time)
+            {name: values[name] for name in self._robot_names})
         self._controller_key = values
+        for message in caught:
+            self.log(message, Fmi2Status.warning)
 
     def _refresh_schedule_outputs(self, t):
         self.s_h, self.psi0_ref = self._library.schedule(self._controller, t)
@@ -297,7 +350,7 @@ class SnakeRollingControllerSlave(Fmi2Slave):
                      f"u stays {self.u}", Fmi2Status.error)
             return False
         try:
-            u, info = self._library.step(self._controller, current_time, step_size, x)
+            u, info = self._library.step(self._controller, current_time, x)
         except (ValueError, ArithmeticError) as exc:
             self.log(f"controller step failed at t = {current_time}: {exc}", Fmi2Status.error)
             return False
@@ -305,13 +358,17 @@ class SnakeRollingControllerSlave(Fmi2Slave):
             self.log(f"controller produced a non-finite command at t = {current_time}: "
                      f"step discarded, u stays {self.u}", Fmi2Status.error)
             return False
-        if info.get("fallback"):
-            self.log(f"NMPC solution rejected at t = {current_time}; NSLQC command used",
-                     Fmi2Status.warning)
+        if info.fallback:
+            count = self._library.fallback_count(self._controller)
+            if count <= LOGGED_FALLBACKS or count % 1000 == 0:
+                self.log(f"NMPC solution rejected at t = {current_time} (residual |F| = "
+                         f"{info.residual:.3g}, or |u| or a non-finite value over its limit): "
+                         f"NSLQC command used (event {count})", Fmi2Status.warning)
         self.u = float(u)
-        self.solve_time = float(info.get("solve_time", 0.0))
-        self.residual = float(info.get("residual", 0.0))
-        self._refresh_schedule_outputs(current_time)
+        self.solve_time = info.solve_time
+        self.residual = info.residual
+        self.s_h = info.s_h
+        self.psi0_ref = info.psi0_ref
         return True
 
     # -- FMU state: the variables plus the whole controller state -------------
@@ -344,3 +401,9 @@ class SnakeRollingControllerSlave(Fmi2Slave):
     @staticmethod
     def _fmu_state_from_bytes(data: bytes):
         return pickle.loads(data)
+
+
+for _name in FMI_ENTRY_POINTS:
+    setattr(SnakeRollingControllerSlave, _name,
+            _balance_pythonfmu_exception_cleanup(getattr(SnakeRollingControllerSlave, _name)))
+del _name

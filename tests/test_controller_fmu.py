@@ -1,0 +1,321 @@
+"""RollingController.fmu (issue 5): description, closed loop against the
+library's reference, several instances, FMU state, bad input, self-containment."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import textwrap
+import zipfile
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.validation import validate_fmu
+
+from controller import ControllerSettings, ModelFunctions, RollingController, StepInfo
+from controller.closed_loop import plant_interval_function, simulate
+from controller.fmu.bench import measure_fmu_overhead
+from controller.fmu.build import (FMU_FILE_NAME, REPO_ROOT, SETTINGS_NAMES, VENDORED_PACKAGE,
+                                  build_controller_fmu)
+from controller.fmu.runner import ControllerFmu
+from fmu_src.model import PARAMETERS, SnakeModel
+
+DT = 0.01
+T_END = 1.0
+FMI_DISCARD, FMI_ERROR = 2, 3
+
+# INTERFACES.md, controller table: name -> (causality, unit)
+INTERFACE = {
+    "theta": ("input", "rad"), "psi0": ("input", "rad"),
+    "dtheta": ("input", "rad/s"), "dpsi0": ("input", "rad/s"),
+    "u": ("output", "rad/s2"), "s_h": ("output", "m"), "psi0_ref": ("output", "rad"),
+    "solve_time": ("output", "s"), "residual": ("output", None),
+    "t_start": ("parameter", "s"), "t_end": ("parameter", "s"),
+    "s_h_start": ("parameter", "m"), "s_h_end": ("parameter", "m"),
+    "horizon": ("parameter", "s"), "alpha": ("parameter", "1/s"), "zeta": ("parameter", "1/s"),
+    "u_max": ("parameter", "rad/s2"),
+}
+
+
+@pytest.fixture(scope="module")
+def fmu_path(tmp_path_factory):
+    return build_controller_fmu(tmp_path_factory.mktemp("controller_fmu"), k=5)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SnakeModel(k=5)
+
+
+def fmu_parameters(settings: ControllerSettings) -> dict:
+    return {name: getattr(settings, name) for name in SETTINGS_NAMES}
+
+
+NSLQC_SETTINGS = ControllerSettings.paper_nslqc(q_theta=1e7)
+NMPC_SETTINGS = ControllerSettings.paper_nmpc()
+
+
+class FmuAsController:
+    """The FMU behind the library's controller interface, so the library's own
+    closed loop (closed_loop.simulate: same plant, same sampling) can run it."""
+
+    def __init__(self, fmu: ControllerFmu, reference: RollingController, dt: float):
+        self.fmu, self.dt = fmu, dt
+        self.settings, self.schedule = reference.settings, reference.schedule
+        self.backend = "fmu"
+
+    def step(self, t, x):
+        out = self.fmu.step(t, self.dt, x)
+        return out["u"], StepInfo(out["solve_time"], out["residual"], False,
+                                  out["s_h"], out["psi0_ref"], 0.0)
+
+
+def initialised(fmu_path, settings, x0, name="controller", **kwargs) -> ControllerFmu:
+    fmu = ControllerFmu(fmu_path, instance_name=name, **kwargs)
+    fmu.initialize(settings.t_start, x0, fmu_parameters(settings))
+    return fmu
+
+
+def perturbed_start(model):
+    return np.array([0.01, model.psi0_ref(0.35) - 0.02, 0.0, 0.0])
+
+
+# -- model description --------------------------------------------------------
+
+def test_validate_fmu_reports_no_problem(fmu_path):
+    assert validate_fmu(str(fmu_path)) == []
+
+
+def test_variables_units_and_capabilities_follow_interfaces(fmu_path):
+    md = read_model_description(str(fmu_path))
+    cs = md.coSimulation
+    assert md.fmiVersion == "2.0" and md.modelExchange is None
+    assert cs.modelIdentifier == "RollingController" and fmu_path.name == FMU_FILE_NAME
+    assert cs.needsExecutionTool is False
+    assert cs.canGetAndSetFMUstate is True and cs.canSerializeFMUstate is True
+    assert "samples at the communication step" in md.description
+    variables = {v.name: v for v in md.modelVariables}
+    robot = {p.name: p for p in PARAMETERS}
+    assert set(variables) == {*INTERFACE, *SETTINGS_NAMES, *robot}
+    for name, (causality, unit) in INTERFACE.items():
+        assert (variables[name].causality, variables[name].unit) == (causality, unit), name
+    for name in SETTINGS_NAMES:
+        assert variables[name].causality == "parameter" and variables[name].variability == "fixed"
+    for name in ("mode", "n_horizon", "kmax"):
+        assert variables[name].type == "Integer"
+    for name, par in robot.items():  # same names, defaults and units as the plant's
+        var = variables[name]
+        assert var.causality == "parameter" and float(var.start) == par.default, name
+        assert var.unit == (par.unit or None), name
+    assert all(v.description for v in md.modelVariables)
+    defaults = RollingController.from_model(SnakeModel(k=5)).settings
+    for name in SETTINGS_NAMES:
+        assert float(variables[name].start) == pytest.approx(float(getattr(defaults, name)), rel=1e-15), name
+    outputs = {v.name for v in md.modelVariables if v.causality == "output"}
+    assert {u.variable.name for u in md.outputs} == outputs
+    assert {u.variable.name for u in md.initialUnknowns} == outputs
+    assert {u.name for u in md.unitDefinitions} >= {"rad", "rad/s", "rad/s2", "m", "s", "kg"}
+
+
+def test_resources_are_self_contained(fmu_path):
+    with zipfile.ZipFile(fmu_path) as zf:
+        names = zf.namelist()
+        manifest = json.loads(zf.read("resources/rolling_controller_manifest.json"))
+    assert f"resources/{VENDORED_PACKAGE}/rolling.py" in names
+    assert not any(n.startswith(("resources/controller/", "resources/fmu_src/")) for n in names)
+    assert not any(n.startswith(f"resources/{VENDORED_PACKAGE}/fmu/") for n in names)
+    # the compiled C/GMRES update for this platform, next to the serialised functions
+    assert any(n.startswith("resources/controller_bundle/native/cg_update_") and n.endswith(".so")
+               for n in names)
+    assert "resources/controller_bundle/model/dynamics.casadi" in names
+    assert [n for n in names if n.startswith("binaries/")] == ["binaries/linux64/RollingController.so"]
+    assert manifest["k"] == 5
+
+
+# -- closed loop against the library's reference --------------------------------
+
+@pytest.mark.parametrize("settings", [NSLQC_SETTINGS, NMPC_SETTINGS], ids=["nslqc", "nmpc"])
+def test_closed_loop_matches_library_reference(fmu_path, model, settings):
+    x0 = perturbed_start(model)
+    reference = simulate(model, settings, dt=DT, t_end=T_END, x0=x0)
+    library_controller = RollingController.from_model(model, settings)
+    with initialised(fmu_path, settings, x0) as fmu:
+        run = simulate(model, dt=DT, t_end=T_END, x0=x0,
+                       controller=FmuAsController(fmu, library_controller, DT))
+        assert not [m for m in fmu.messages if m[0] in ("ERROR", "FATAL")], fmu.log_text()
+    assert np.max(np.abs(reference.u)) > 0.1  # the loop is doing something
+    np.testing.assert_allclose(run.u, reference.u, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(run.s_h, reference.s_h, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(run.psi0_ref, reference.psi0_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(run.residual, reference.residual, rtol=1e-6, atol=1e-9)
+    if settings.mode_id == 0:
+        assert np.all(run.residual == 0)
+    assert np.all(run.solve_time > 0)
+
+
+def _run_with_plant(fmus, x0, plant, n_steps):
+    """Step several controller FMUs, each on its own copy of the plant, in lockstep."""
+    states = [np.array(x0, dtype=float) for _ in fmus]
+    commands = [[] for _ in fmus]
+    for k in range(n_steps + 1):
+        t = k * DT
+        for i, fmu in enumerate(fmus):
+            u = fmu.step(t, DT, states[i])["u"]
+            commands[i].append(u)
+            if k < n_steps:
+                states[i] = np.asarray(plant(states[i], u, t)).reshape(-1)
+    return [np.array(c) for c in commands]
+
+
+def test_two_instances_side_by_side_keep_their_own_results(fmu_path, model):
+    x0 = perturbed_start(model)
+    n_steps = int(round(T_END / DT))
+    references = [simulate(model, s, dt=DT, t_end=T_END, x0=x0).u for s in (NSLQC_SETTINGS, NMPC_SETTINGS)]
+    assert np.max(np.abs(references[0] - references[1])) > 1e-3  # distinguishable
+    functions = ModelFunctions.from_model(model)
+    plant = plant_interval_function(functions, RollingController(functions, NMPC_SETTINGS).schedule, DT)
+    nslqc = initialised(fmu_path, NSLQC_SETTINGS, x0, name="nslqc")
+    # the second instance shares the first one's extracted folder (one loaded binary)
+    nmpc = initialised(fmu_path, NMPC_SETTINGS, x0, name="nmpc", unzip_dir=nslqc.unzip_dir)
+    try:
+        u_nslqc, u_nmpc = _run_with_plant([nslqc, nmpc], x0, plant, n_steps)
+    finally:
+        nmpc.close()
+        nslqc.close()
+    np.testing.assert_allclose(u_nslqc, references[0], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(u_nmpc, references[1], rtol=0, atol=1e-8)
+
+
+# -- FMU state ---------------------------------------------------------------------
+
+def _continue(fmu, x, t0, n, plant):
+    us = []
+    for k in range(n):
+        t = t0 + k * DT
+        u = fmu.step(t, DT, x)["u"]
+        us.append(u)
+        x = np.asarray(plant(x, u, t)).reshape(-1)
+    return np.array(us)
+
+
+def test_fmu_state_round_trip_restores_the_whole_controller(fmu_path, model):
+    x0 = perturbed_start(model)
+    functions = ModelFunctions.from_model(model)
+    plant = plant_interval_function(functions, RollingController(functions, NMPC_SETTINGS).schedule, DT)
+    with initialised(fmu_path, NMPC_SETTINGS, x0, name="original") as fmu:
+        x = x0
+        for k in range(30):
+            u = fmu.step(k * DT, DT, x)["u"]
+            x = np.asarray(plant(x, u, k * DT)).reshape(-1)
+        t_saved, x_saved = 30 * DT, x.copy()
+        saved = fmu.slave.getFMUstate()
+        first = _continue(fmu, x_saved, t_saved, 20, plant)
+        fmu.slave.setFMUstate(saved)
+        again = _continue(fmu, x_saved, t_saved, 20, plant)
+        np.testing.assert_array_equal(again, first)
+
+        # serialised, into another instance that was set up as NSLQC
+        fmu.slave.setFMUstate(saved)
+        data = fmu.slave.serializeFMUstate(saved)
+        fmu.slave.freeFMUstate(saved)
+        with initialised(fmu_path, NSLQC_SETTINGS, x0, name="receiver") as other:
+            restored = other.slave.deSerializeFMUstate(data)
+            other.slave.setFMUstate(restored)
+            other.slave.freeFMUstate(restored)
+            np.testing.assert_array_equal(_continue(other, x_saved, t_saved, 20, plant), first)
+
+    # U, U-dot and the step counter matter: a controller started afresh at the
+    # saved point (zero-horizon start) gives another command sequence.
+    fresh = RollingController.from_model(model, NMPC_SETTINGS)
+    assert abs(fresh.step(t_saved, x_saved)[0] - first[0]) > 1e-6
+
+
+# -- bad input -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name, value", [
+    ("q_theta", -1.0), ("r", 0.0), ("n_horizon", 0), ("kmax", 0), ("zeta", 0.0), ("horizon", -1.0),
+    ("t_end", -1.0), ("s_h_end", 2.0), ("mode", 2), ("q_psi0", math.nan), ("l0", -0.07),
+])
+def test_bad_parameter_fails_exit_initialization_naming_it(fmu_path, name, value):
+    with ControllerFmu(fmu_path, instance_name=f"bad_{name}") as fmu:
+        fmu.slave.setupExperiment(startTime=0.0)
+        fmu.slave.enterInitializationMode()
+        fmu.set_parameters({name: value})
+        with pytest.raises(FMICallException) as failure:
+            fmu.slave.exitInitializationMode()
+        # pythonfmu 0.7 reports every Python exception as fmi2Fatal (4)
+        assert failure.value.status >= FMI_ERROR
+        assert name in fmu.log_text(), fmu.log_text()
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_non_finite_input_discards_the_step_and_keeps_u(fmu_path, model, bad):
+    x0 = [0.0, model.psi0_ref(0.35), 0.0, 0.0]
+    with initialised(fmu_path, NMPC_SETTINGS, x0, name="nan_input") as fmu:
+        before = fmu.step(0.0, DT, x0)
+        with pytest.raises(FMICallException) as failure:
+            fmu.step(DT, DT, [0.0, bad, 0.0, 0.0])
+        assert failure.value.status == FMI_DISCARD
+        assert "psi0" in fmu.messages[-1][1] and fmu.messages[-1][0] == "ERROR"
+        after = fmu.outputs()
+        assert math.isfinite(after["u"]) and after["u"] == before["u"]
+        # the discarded step left the controller untouched: it goes on normally
+        recovered = fmu.step(DT, DT, x0)
+        assert all(math.isfinite(v) for v in recovered.values())
+
+
+# -- self-contained: runs without the project's packages --------------------------
+
+def test_runs_without_the_project_packages(fmu_path, tmp_path):
+    script = textwrap.dedent(f"""
+        import importlib.abc, json, math, sys
+        BLOCKED = ("controller", "fmu_src", "harness")
+
+        class BlockProject(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in BLOCKED:
+                    raise ImportError("project package " + name + " must not be imported")
+
+        sys.meta_path.insert(0, BlockProject())
+        # neither the repository nor the installed copy of its packages
+        sys.path = [p for p in sys.path if p not in ("", ".", {str(REPO_ROOT)!r})]
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        path = {str(fmu_path)!r}
+        md = read_model_description(path)
+        vr = {{v.name: v.valueReference for v in md.modelVariables}}
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier="RollingController",
+                        instanceName="isolated")
+        fmu.instantiate()
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.setInteger([vr["mode"]], [1])
+        fmu.exitInitializationMode()
+        us = []
+        for k in range(5):
+            fmu.setReal([vr[n] for n in ("theta", "psi0", "dtheta", "dpsi0")], [0.01, 0.0, 0.0, 0.0])
+            fmu.doStep(k * 0.01, 0.01)
+            us.append(fmu.getReal([vr["u"]])[0])
+        library = sys.modules["{VENDORED_PACKAGE}"]
+        print(json.dumps({{"u": us, "library_file": library.__file__,
+                          "project_modules": [m for m in sys.modules if m.split(".")[0] in BLOCKED]}}))
+        fmu.terminate()
+        fmu.freeInstance()
+    """)
+    result = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["project_modules"] == []
+    assert "/resources/" in report["library_file"]
+    assert not report["library_file"].startswith(str(REPO_ROOT))
+    assert all(math.isfinite(u) for u in report["u"]) and any(u != 0 for u in report["u"])
+
+
+def test_overhead_benchmark_reports_microseconds(fmu_path):
+    result = measure_fmu_overhead(fmu_path, mode=0, n_steps=20, warmup_steps=5)
+    assert result["do_step_us"] > result["solve_us"] > 0
+    assert 0 < result["overhead_us"] < result["do_step_us"]
