@@ -16,6 +16,11 @@ along time by solving dF/dt = -zeta F for U-dot every update:
 matrix-free by GMRES with kmax iterations, warm-started from the previous
 U-dot, and U is advanced by the sampling step.
 
+The horizon starts from zero at ``horizon_start`` (t_start, or a later
+(re)start): with T = 0 the stationarity conditions decouple and U = 0 (see
+initial_guess) is their exact solution for any state, which is the
+zero-horizon start of C/GMRES.
+
 Input bound |u| <= u_max (optional): the dummy-input method of the C/GMRES
 literature.  Per stage the unknowns are (u, v, mu), the equality constraint
 C = u^2 + v^2 - u_max^2 = 0 is adjoined with multiplier mu, and the dummy v
@@ -213,7 +218,7 @@ class CGMRESBuilder:
     def _stage_schedule(self, t, par):
         """Stage times' s_h and d s_h/dt, plus dtau and d dtau/dt, at time t."""
         N = self.N
-        T, T_rate = symbolic_horizon(t, par[_PAR["t_start"]], par[_PAR["horizon"]], par[_PAR["alpha"]])
+        T, T_rate = symbolic_horizon(t, par[_PAR["horizon_start"]], par[_PAR["horizon"]], par[_PAR["alpha"]])
         dtau, ddtau = T / N, T_rate / N
         sched = [par[_PAR[n]] for n in ("t_start", "t_end", "s_h_start", "s_h_end")]
         idx = ca.DM(list(range(N))).T

@@ -34,6 +34,8 @@ class ModelFunctions:
     k: int                     # passive joint index
     g_psi0_ref: int            # index of psi0_d(s_h) in G
     parameter_names: tuple = ()
+    constraints: ca.Function | None = None   # (p) -> c, valid iff every c_i > 0
+    constraint_messages: tuple = ()
 
     # -- construction -------------------------------------------------------------
     @classmethod
@@ -50,11 +52,19 @@ class ModelFunctions:
         names = tuple(getattr(module, "PARAMETER_NAMES", ())) if module is not None else ()
         out = cls(sym.geometry, sym.dynamics, sym.ode, sym.linearize, sym.s_h_range,
                   p, int(getattr(model, "k", getattr(sym, "k", 0))),
-                  -1 if index is None else int(index), names)
+                  -1 if index is None else int(index), names,
+                  getattr(sym, "constraints", None), tuple(getattr(sym, "CONSTRAINT_MESSAGES", ())))
         return out._checked(getattr(sym, "psi0_ref", None))
 
     def _checked(self, psi0_ref_function=None) -> "ModelFunctions":
-        """Verify (or find) the psi0_d entry of G against psi0_ref(s_h, p)."""
+        """Check p against the model's constraints, and verify (or find) the
+        psi0_d entry of G against psi0_ref(s_h, p)."""
+        if self.constraints is not None:
+            ok = np.asarray(self.constraints(self.p)).reshape(-1)
+            failed = [self.constraint_messages[i] if i < len(self.constraint_messages) else f"constraint {i}"
+                      for i, flag in enumerate(ok) if not flag > 0]
+            if failed:
+                raise ValueError("invalid robot parameters: " + "; ".join(failed))
         lo, hi = self.s_h_range_values
         probes = [lo + (hi - lo) * f for f in (0.2, 0.5, 0.8)]
         G = np.column_stack([np.asarray(self.geometry(s, self.p)).reshape(-1) for s in probes])
@@ -101,8 +111,11 @@ class ModelFunctions:
         directory.mkdir(parents=True, exist_ok=True)
         for name in _FUNCTION_NAMES:
             getattr(self, name).save(str(directory / f"{name}.casadi"))
+        if self.constraints is not None:
+            self.constraints.save(str(directory / "constraints.casadi"))
         meta = {"p": [float(v) for v in self.p], "k": self.k, "g_psi0_ref": self.g_psi0_ref,
-                "parameter_names": list(self.parameter_names)}
+                "parameter_names": list(self.parameter_names),
+                "constraint_messages": list(self.constraint_messages)}
         (directory / _META_FILE).write_text(json.dumps(meta, indent=1))
 
     @classmethod
@@ -110,16 +123,22 @@ class ModelFunctions:
         directory = Path(directory)
         meta = json.loads((directory / _META_FILE).read_text())
         functions = {name: ca.Function.load(str(directory / f"{name}.casadi")) for name in _FUNCTION_NAMES}
+        constraints_file = directory / "constraints.casadi"
         return cls(p=np.asarray(meta["p"], dtype=float), k=int(meta["k"]),
                    g_psi0_ref=int(meta["g_psi0_ref"]),
-                   parameter_names=tuple(meta.get("parameter_names", ())), **functions)._checked()
+                   parameter_names=tuple(meta.get("parameter_names", ())),
+                   constraints=ca.Function.load(str(constraints_file)) if constraints_file.exists() else None,
+                   constraint_messages=tuple(meta.get("constraint_messages", ())), **functions)._checked()
 
     def with_parameters(self, p=None, **by_name) -> "ModelFunctions":
         """Copy with another parameter vector (by vector or by name)."""
         new_p = np.array(self.p if p is None else p, dtype=float).reshape(-1)
+        if new_p.size != self.p.size:
+            raise ValueError(f"parameter vector must have {self.p.size} entries, got {new_p.size}")
         for name, value in by_name.items():
             if name not in self.parameter_names:
                 raise ValueError(f"unknown model parameter {name!r}; known: {list(self.parameter_names)}")
             new_p[self.parameter_names.index(name)] = float(value)
         return ModelFunctions(self.geometry, self.dynamics, self.ode, self.linearize, self.s_h_range,
-                              new_p, self.k, self.g_psi0_ref, self.parameter_names)
+                              new_p, self.k, self.g_psi0_ref, self.parameter_names,
+                              self.constraints, self.constraint_messages)._checked()

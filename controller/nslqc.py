@@ -140,6 +140,11 @@ class NSLQC:
         self.riccati = solve_riccati(model, self.schedule, self.Q, self.r, **riccati_options)
         self._terms = _linearization(model)
 
+    def linearization(self, s_h: float):
+        """(A, B) at s_h."""
+        A, B, _ = self._terms(s_h)
+        return np.asarray(A), np.asarray(B)
+
     def reference(self, t: float):
         """(s_h(t), psi0_d(s_h(t)))"""
         s = self.schedule.s_h(t)

@@ -32,7 +32,7 @@ from . import native
 from .cgmres import CGMRESBuilder, initial_guess
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC
-from .schedule import GaitSchedule, horizon_length
+from .schedule import GaitSchedule
 from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
 
 __all__ = ["RollingController", "StepInfo", "update_key"]
@@ -47,8 +47,6 @@ _UPDATE_NAME = "cg_update"
 _GRAPH_SOURCES = ("cgmres.py", "gmres.py", "schedule.py", "settings.py")
 # Fallback events logged individually before switching to every 1000th.
 _LOGGED_FALLBACKS = 10
-# Newton iterations when the first step comes after t_start (horizon > 0).
-_INITIAL_NEWTON_ITERATIONS = 20
 
 
 class StepInfo(NamedTuple):
@@ -58,6 +56,10 @@ class StepInfo(NamedTuple):
     s_h: float             # gait schedule s_h(t)
     psi0_ref: float        # psi0_d(s_h(t))
     gmres_residual: float  # GMRES residual estimate (0 for NSLQC)
+
+    def get(self, name, default=None):
+        """Mapping-style access (info.get("fallback"))."""
+        return getattr(self, name, default)
 
 
 def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
@@ -87,12 +89,27 @@ class RollingController:
         self._update = None
         self._key = None
         if self.settings.mode_id == NMPC:
+            self._warn_if_horizon_step_is_coarse()
             self._key = update_key(model, self.settings)
             s = self.settings
             self._update = native.load_or_compile(
                 lambda: CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative).update_function(),
                 _UPDATE_NAME, self._key, cache_dir=cache_dir, backend=backend, search_dirs=search_dirs)
         self.reset()
+
+    def _warn_if_horizon_step_is_coarse(self):
+        """Forward Euler over tau steps T_f/N mispredicts an unstable mode of
+        rate lambda once lambda*T_f/N > 1 (N = 5 and 8 let the head fall on the
+        paper's scenario while C/GMRES converged happily); say so up front."""
+        lo, hi = sorted((self.schedule.s_h_start, self.schedule.s_h_end))
+        rates = [np.max(np.real(np.linalg.eigvals(np.asarray(self.nslqc.linearization(s)[0]))))
+                 for s in np.linspace(lo, hi, 25)]
+        step = self.settings.horizon / self.settings.n_horizon
+        if max(rates) * step > 1.0:
+            warnings.warn(f"NMPC horizon step T_f/N = {step:.3g} s is coarse for the plant's unstable "
+                          f"mode ({max(rates):.3g} 1/s): the Euler prediction is poor; use "
+                          f"n_horizon >= {int(np.ceil(max(rates) * self.settings.horizon))}",
+                          RuntimeWarning, stacklevel=3)
 
     # -- construction ---------------------------------------------------------------
     @classmethod
@@ -101,17 +118,22 @@ class RollingController:
         return cls(ModelFunctions.from_model(model), settings, **options)
 
     @classmethod
-    def from_bundle(cls, directory, settings: ControllerSettings | None = None,
+    def from_bundle(cls, directory, settings: ControllerSettings | None = None, p=None,
                     **options) -> "RollingController":
-        """From a directory written by export_bundle; ``settings`` default to
-        the exported ones.  A shipped compiled library is used when it matches
-        (model, structural settings, code); otherwise the update is compiled
-        into the cache (or run in the virtual machine without a compiler)."""
+        """From a directory written by export_bundle.
+
+        settings: default the exported ones.  p: robot parameter vector
+        (model PARAMETERS order), default the exported one.  A shipped
+        compiled library is used when it matches (model and p, structural
+        settings, code); otherwise the update is compiled into the cache (or
+        run in the virtual machine without a compiler)."""
         directory = Path(directory)
         meta = json.loads((directory / _BUNDLE_FILE).read_text())
         if meta.get("format") != BUNDLE_FORMAT:
             raise ValueError(f"{directory}: unsupported bundle format {meta.get('format')!r}")
         model = ModelFunctions.load(directory / "model")
+        if p is not None and not np.array_equal(np.asarray(p, dtype=float).reshape(-1), model.p):
+            model = model.with_parameters(p)
         if settings is None:
             settings = ControllerSettings.from_dict(meta["settings"])
         options.setdefault("search_dirs", (directory / "native",))
@@ -149,7 +171,13 @@ class RollingController:
 
     @property
     def fallback_count(self) -> int:
+        """Rejected NMPC solutions (each restarts C/GMRES)."""
         return self._fallbacks
+
+    @property
+    def fallback_steps(self) -> int:
+        """Steps whose output was the NSLQC law (rejections and hold periods)."""
+        return self._fallback_steps
 
     @property
     def n_steps(self) -> int:
@@ -161,21 +189,28 @@ class RollingController:
     def psi0_ref(self, t: float) -> float:
         return self.nslqc.reference(t)[1]
 
+    def reference(self, t: float) -> tuple[float, float]:
+        """(s_h(t), psi0_d(s_h(t))) of the schedule."""
+        return self.nslqc.reference(t)
+
     # -- state ------------------------------------------------------------------------
     def reset(self) -> None:
-        """Back to the zero-horizon start (C/GMRES) and zero counters."""
-        s = self.settings
-        self._U = initial_guess(s.n_horizon, s.u_max, s.dummy_weight)
-        self._Udot = np.zeros_like(self._U)
+        """Back to the zero-horizon start at t_start (C/GMRES) and zero counters."""
+        self._restart(self.settings.t_start)
         self._t_last = None
         self._steps = 0
         self._fallbacks = 0
+        self._fallback_steps = 0
+        self._hold_until = -math.inf
 
     def get_state(self) -> dict:
         """Everything step() depends on besides its arguments, as plain data."""
         return {"U": self._U.tolist(), "Udot": self._Udot.tolist(), "t_last": self._t_last,
-                "steps": self._steps, "fallbacks": self._fallbacks, "mode": self.mode,
-                "n_horizon": self.settings.n_horizon, "stage_inputs": self.settings.stage_inputs}
+                "horizon_start": self._horizon_start,
+                "hold_until": None if self._hold_until == -math.inf else self._hold_until,
+                "steps": self._steps, "fallbacks": self._fallbacks, "fallback_steps": self._fallback_steps,
+                "mode": self.mode, "n_horizon": self.settings.n_horizon,
+                "stage_inputs": self.settings.stage_inputs}
 
     def set_state(self, state: dict) -> None:
         state = copy.deepcopy(state)
@@ -186,8 +221,11 @@ class RollingController:
         self._U = U.copy()
         self._Udot = np.asarray(state["Udot"], dtype=float).reshape(U.shape).copy()
         self._t_last = None if state["t_last"] is None else float(state["t_last"])
+        self._horizon_start = float(state["horizon_start"])
+        self._hold_until = -math.inf if state["hold_until"] is None else float(state["hold_until"])
         self._steps = int(state["steps"])
         self._fallbacks = int(state["fallbacks"])
+        self._fallback_steps = int(state["fallback_steps"])
 
     # -- stepping ------------------------------------------------------------------------
     def step(self, t: float, x) -> tuple[float, StepInfo]:
@@ -195,7 +233,12 @@ class RollingController:
 
         NMPC: U is first advanced from the previous call by (t - t_previous)
         times the previous U-dot (so the caller's sampling is the continuation
-        step), then U-dot is solved for; u = first element of U.
+        step), then U-dot is solved for; u = first element of U.  The horizon
+        is zero at t_start, or at the first step if that comes later.  A
+        rejected solution (non-finite, |F| > fallback_residual or
+        |u| > fallback_input) is replaced by the NSLQC law, logged, counted,
+        and C/GMRES restarts from a zero horizon; the NSLQC law stays in
+        charge for fallback_hold seconds while the horizon regrows.
         """
         started = time.thread_time()
         t = float(t)
@@ -212,14 +255,15 @@ class RollingController:
     def _step_nmpc(self, t, x, started):
         if self._t_last is None:
             elapsed = 0.0
-            if horizon_length(t, self.settings.t_start, self.settings.horizon, self.settings.alpha) > 0:
-                self._initial_solve(t, x)
+            if t > self.settings.t_start:  # late start: zero horizon from now on
+                self._restart(t)
         else:
             elapsed = t - self._t_last
             if elapsed < 0:
                 warnings.warn(f"controller stepped backwards in time ({self._t_last} -> {t}); "
                               "U is not advanced (restore a saved state to roll back)", RuntimeWarning)
                 elapsed = 0.0
+        self._params[_HORIZON_START] = self._horizon_start
         U, Udot, u, residual, gres, s_h, psi_ref = self._update(
             self._U, self._Udot, x, t, elapsed, self._params)
         u, residual, gres = float(u[0]), float(residual[0]), float(gres[0])
@@ -227,10 +271,21 @@ class RollingController:
         if reason is None:
             self._U[:] = U
             self._Udot[:] = Udot
-            fallback = False
+            fallback = t < self._hold_until  # C/GMRES still regrowing after a fallback
         else:
-            u = self._fallback(t, x, reason)
+            self._fallbacks += 1
+            if self._fallbacks <= _LOGGED_FALLBACKS or self._fallbacks % 1000 == 0:
+                log.warning("NMPC step at t = %.6g s rejected (%s): NSLQC law used, C/GMRES restarted "
+                            "(event %d)", t, reason, self._fallbacks)
+            self._restart(t)
+            self._hold_until = t + self.settings.fallback_hold
             fallback = True
+        if fallback:
+            self._fallback_steps += 1
+            # no sensible feedback from a non-finite measurement
+            u = self.nslqc.law(t, x)[0] if np.all(np.isfinite(x)) else 0.0
+            if self.settings.bounded:
+                u = min(max(u, -self.settings.u_max), self.settings.u_max)
         self._t_last = t
         self._steps += 1
         return u, StepInfo(time.thread_time() - started, residual, fallback,
@@ -249,44 +304,14 @@ class RollingController:
             return f"|u| = {abs(u):.3g} > fallback_input"
         return None
 
-    def _fallback(self, t, x, reason):
-        self._fallbacks += 1
-        if self._fallbacks <= _LOGGED_FALLBACKS or self._fallbacks % 1000 == 0:
-            log.warning("NMPC step at t = %.6g s rejected (%s): NSLQC law used (event %d)",
-                        t, reason, self._fallbacks)
-        if not np.all(np.isfinite(x)):
-            return 0.0  # nothing sensible to feed back
-        u, _, _ = self.nslqc.law(t, x)
-        # restart the continuation from the applied input on every stage
+    def _restart(self, t):
+        """Zero-horizon start of C/GMRES at time t: with T(t) = 0 the initial
+        guess solves F = 0 exactly whatever the state, and the horizon then
+        grows as T_f (1 - exp(-alpha (t' - t)))."""
         s = self.settings
-        stage = [u] if not s.bounded else self._bounded_stage(u)
-        self._U = np.tile(np.asarray(stage, dtype=float), s.n_horizon)
+        self._U = initial_guess(s.n_horizon, s.u_max, s.dummy_weight)
         self._Udot = np.zeros_like(self._U)
-        if s.bounded:
-            u = min(max(u, -s.u_max), s.u_max)
-        return u
+        self._horizon_start = float(t)
 
-    def _bounded_stage(self, u):
-        s = self.settings
-        u = min(max(u, -s.u_max), s.u_max)
-        v = max(math.sqrt(max(s.u_max ** 2 - u * u, 0.0)), 1e-3 * s.u_max)
-        return [u, v, s.dummy_weight / (2 * v)]
 
-    def _initial_solve(self, t, x):
-        """First step after t_start: the horizon is not zero, so U = 0 does not
-        solve F = 0.  Newton iterations by the same update with a pseudo step
-        h and zeta = 1/h (U + h Udot = U - F_U^-1 F up to O(h) time terms)."""
-        h = 1e-9
-        params = self._params.copy()
-        params[RUNTIME_PARAMETER_NAMES.index("zeta")] = 1.0 / h
-        U, best_U, best = self._U, self._U, math.inf
-        for _ in range(_INITIAL_NEWTON_ITERATIONS):
-            _, Udot, _, residual, _, _, _ = self._update(U, np.zeros_like(U), x, t, 0.0, params)
-            residual = float(residual[0])
-            if not residual < best:
-                break  # stalled or not finite: keep the best U so far
-            best_U, best = U, residual
-            if not np.all(np.isfinite(Udot)):
-                break
-            U = U + h * Udot
-        self._U = np.array(best_U, dtype=float)
+_HORIZON_START = RUNTIME_PARAMETER_NAMES.index("horizon_start")

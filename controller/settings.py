@@ -19,15 +19,25 @@ NSLQC, NMPC = 0, 1
 _MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC}
 
 # Sampling period the defaults below are tuned for (and the bench's default).
-# 10 ms: the fastest closed-loop mode (the unstable passive joint, |eig| up to
-# about 9 rad/s) is sampled about 10 times per time constant, and the N = 10,
-# kmax = 5 defaults then stay within a few percent of max|theta| of the
-# N = 20, kmax = 5, 1 ms run (see `python -m controller.bench`).
+# Measured on the paper's NMPC scenario (python -m controller.bench and the
+# sweep quoted in its docstring): max|theta| is set by the horizon
+# discretisation N (forward Euler with tau step T/N: N = 10 -> 0.063 rad,
+# 15 -> 0.049, 20 -> 0.044), hardly by the sampling (1, 5, 10, 20 ms within
+# 3 %), zeta (10..1000 within 1 %) or kmax >= 3.  10 ms samples the unstable
+# passive-joint mode (|eig| up to ~9 rad/s) about 11 times per time
+# constant; at 10 ms the continuation (explicit Euler in U) is stable up to
+# N ~ 20 (N = 30 needs <= 5 ms).
 RECOMMENDED_SAMPLING_PERIOD = 0.01
 
 # A schedule end may exceed the model's valid s_h interval by this much
 # (2*pi*r_c is irrational, a user's 0.846 should not be rejected).
 S_H_TOLERANCE = 1e-3
+
+# Paper defaults of the schedule ends (INTERFACES.md): k*l0 and 2*pi*r_c of
+# the default robot and gait (k = 5, l0 = 0.07, h_c = 0.25, w_c = 0.2).  Set
+# them to None to take the valid interval of whatever model is used.
+DEFAULT_S_H_START = 5 * 0.07
+DEFAULT_S_H_END = 2 * math.pi * 0.5 * math.sqrt(0.25 ** 2 + (0.2 / 2) ** 2)
 
 # Numeric settings passed to the compiled update at run time, in this order.
 # Changing any of them needs no recompilation (structural ones are n_horizon,
@@ -37,6 +47,7 @@ RUNTIME_PARAMETER_NAMES = (
     "horizon", "alpha", "zeta",
     "t_start", "t_end", "s_h_start", "s_h_end",
     "u_max", "dummy_weight", "fd_step",
+    "horizon_start",  # time at which T = 0: t_start, or a later (re)start of C/GMRES
 )
 
 
@@ -48,8 +59,9 @@ class ControllerSettings:
     q_*, r: state weights Q = diag(q_theta, q_psi0, q_dtheta, q_dpsi0) on
         x - x_d and input weight r (cost x~'Q x~ + r u^2, paper eqs. 29, 33).
     t_start, t_end, s_h_start, s_h_end: the linear gait schedule s_h(t),
-        held constant outside [t_start, t_end]; None = the model's valid
-        interval [k*l0, 2*pi*r_c].
+        held constant outside [t_start, t_end]; defaults 0.35 m and
+        2*pi*r_c = 0.8459 m of the default robot; None = the ends of the
+        model's valid interval [k*l0, 2*pi*r_c].
     horizon (T_f), alpha: prediction horizon T(t) = T_f (1 - exp(-alpha (t - t_start))).
     n_horizon (N): discretisation steps of the horizon.
     zeta: stabilisation rate of the continuation dF/dt = -zeta F (1/s).
@@ -61,6 +73,9 @@ class ControllerSettings:
         linearisation) or "difference" (Ohtsuka's forward differences, step fd_step).
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
+    fallback_hold: after such a step the NSLQC law stays in charge this long
+        (s) while C/GMRES restarts from a zero horizon and regrows it in the
+        background; 0 = only the rejected step itself.
     """
 
     mode: int | str = NMPC
@@ -71,22 +86,31 @@ class ControllerSettings:
     r: float = 1.0
     t_start: float = 0.0
     t_end: float = 10.0
-    s_h_start: float | None = None
-    s_h_end: float | None = None
+    s_h_start: float | None = DEFAULT_S_H_START
+    s_h_end: float | None = DEFAULT_S_H_END
     horizon: float = 1.0
     alpha: float = 1.0
-    # N = 10 (tau step 0.1 s) and kmax = 5: see RECOMMENDED_SAMPLING_PERIOD and
-    # the bench; with the exact derivative an extra GMRES iteration costs a
-    # few hundred flops, so kmax is not where the time goes.
-    n_horizon: int = 10
+    # N = 15 (tau step 67 ms): max|theta| within 1.13x of the N = 20, kmax = 5,
+    # 1 ms reference at 3/4 of its cost per update (see above).  kmax = 5:
+    # 2 diverges at N = 15, 3 is the minimum; with the exact derivative a
+    # GMRES iteration is a few hundred flops, so the margin is nearly free.
+    # zeta = 50 1/s: zeta*dt = 0.5 at 10 ms (explicit Euler in U needs < 2).
+    n_horizon: int = 15
     zeta: float = 50.0
     kmax: int = 5
     u_max: float = 0.0
-    dummy_weight: float = 0.1
+    # r_v = 1: with 0.1 the dummy collapsed to 0 when the bound became active
+    # (u_max = 3 for the paper's NMPC scenario diverged); 1 and 10 both work.
+    dummy_weight: float = 1.0
     derivative: str = "exact"
     fd_step: float = 1e-6
-    fallback_residual: float = 1e8
-    fallback_input: float = 1e4
+    # Healthy runs of the paper scenarios stay below |F| ~ 1e4 and |u| ~ 10
+    # rad/s2; a diverging continuation passes these within one or two steps.
+    fallback_residual: float = 1e6
+    fallback_input: float = 100.0
+    # T(t) regrows to 63 % of T_f in 1/alpha = 1 s: handing back earlier means a
+    # short-horizon NMPC (weak feedback) on a plant that was just disturbed.
+    fallback_hold: float = 1.0
 
     # -- constructors for the paper's scenarios ---------------------------------
     @classmethod
@@ -163,6 +187,7 @@ class ControllerSettings:
         _require("fd_step", self.fd_step, lambda v: v > 0, "> 0")
         _require("fallback_residual", self.fallback_residual, lambda v: v > 0, "> 0")
         _require("fallback_input", self.fallback_input, lambda v: v > 0, "> 0")
+        _require("fallback_hold", self.fallback_hold, lambda v: v >= 0, ">= 0")
         if self.derivative not in ("exact", "difference"):
             raise ValueError(f"derivative must be 'exact' or 'difference', got {self.derivative!r}")
         if s_h_range is not None:
@@ -179,7 +204,9 @@ class ControllerSettings:
         """Numeric settings in RUNTIME_PARAMETER_NAMES order (schedule resolved)."""
         if self.s_h_start is None or self.s_h_end is None:
             raise ValueError("resolve the schedule first (ControllerSettings.resolved)")
-        return np.array([float(getattr(self, n)) for n in RUNTIME_PARAMETER_NAMES])
+        values = {n: getattr(self, n) for n in RUNTIME_PARAMETER_NAMES if n != "horizon_start"}
+        values["horizon_start"] = self.t_start
+        return np.array([float(values[n]) for n in RUNTIME_PARAMETER_NAMES])
 
 
 def _mode_id(mode) -> int:

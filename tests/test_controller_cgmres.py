@@ -1,0 +1,137 @@
+"""C/GMRES pieces on their own: residual F, continuation equation, compiled update."""
+import casadi as ca
+import numpy as np
+import pytest
+
+from controller import native
+from controller.cgmres import CGMRESBuilder, initial_guess
+from controller.model_functions import ModelFunctions
+from controller.settings import ControllerSettings
+from fmu_src.model import SnakeModel
+
+N_SMALL = 6
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ModelFunctions.from_model(SnakeModel())
+
+
+def _params(model, **overrides):
+    return ControllerSettings(**overrides).resolved(model.s_h_range_values).runtime_vector()
+
+
+def _random_point(nU, bounded, seed=0):
+    rng = np.random.default_rng(seed)
+    U = 0.5 * rng.normal(size=nU)
+    if bounded:  # (u, v, mu) per stage with v > 0, mu > 0
+        U = U.reshape(-1, 3)
+        U[:, 1] = 1.0 + np.abs(U[:, 1])
+        U[:, 2] = 0.2 + np.abs(U[:, 2])
+        U = U.reshape(-1)
+    x = np.array([0.02, 0.9, -0.1, 0.3])
+    return U, x, 2.0  # t = 2 s: horizon 0.86 s, schedule moving
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_residual_is_the_scaled_gradient_of_the_discretised_cost(model, bounded):
+    """F_i = dJ/du_i / dtau for J = sum_i dtau L_i (with the adjoined bound)."""
+    builder = CGMRESBuilder(model, N_SMALL, 3, bounded=bounded)
+    par = _params(model, u_max=3.0 if bounded else 0.0)
+    U, x, t = _random_point(builder.nU, bounded)
+    F = np.asarray(builder.residual_function()(U, x, t, par)).ravel()
+    Us = ca.MX.sym("U", builder.nU)
+    J = builder.cost_function()(Us, x, t, par)
+    grad = np.asarray(ca.Function("g", [Us], [ca.gradient(J, Us)])(U)).ravel()
+    dtau = (1 - np.exp(-t)) / N_SMALL  # T_f = 1, alpha = 1, t_start = 0
+    assert np.max(np.abs(F)) > 1.0  # a non-trivial point
+    assert np.max(np.abs(grad / dtau - F)) < 1e-9 * np.max(np.abs(F))
+
+
+def _continuation_target(builder, model, U, x, t, par):
+    """(F_U, -zeta F - F_x xdot - F_t) from the residual function by AD."""
+    R = builder.residual_function()
+    Us, xs, ts = ca.MX.sym("U", builder.nU), ca.MX.sym("x", 4), ca.MX.sym("t")
+    F = R(Us, xs, ts, par)
+    s_h = ControllerSettings().resolved(model.s_h_range_values)
+    xdot = np.asarray(model.ode(x, U[0], 0.35 + (s_h.s_h_end - 0.35) * t / 10, model.p)).ravel()
+    jac = ca.Function("j", [Us, xs, ts], [ca.jacobian(F, Us), ca.jtimes(F, ca.vertcat(xs, ts), ca.vertcat(xdot, 1)), F])
+    F_U, dF_time, F_val = (np.asarray(v) for v in jac(U, x, t))
+    zeta = par[7]
+    return F_U, (-zeta * F_val - dF_time).ravel()
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_exact_update_solves_the_continuation_equation(model, bounded):
+    """With kmax = dim U, U-dot solves F_U Udot = -zeta F - F_x xdot - F_t exactly."""
+    builder = CGMRESBuilder(model, N_SMALL, 3 * N_SMALL if bounded else N_SMALL, bounded=bounded)
+    par = _params(model, u_max=3.0 if bounded else 0.0)
+    U, x, t = _random_point(builder.nU, bounded, seed=1)
+    update = builder.update_function()
+    out = update(U, np.zeros(builder.nU), x, t, 0.0, par)
+    Udot = np.asarray(out[1]).ravel()
+    F_U, rhs = _continuation_target(builder, model, U, x, t, par)
+    assert np.linalg.norm(F_U @ Udot - rhs) < 1e-8 * np.linalg.norm(rhs)
+    assert float(out[3]) == pytest.approx(np.linalg.norm(np.asarray(builder.residual_function()(U, x, t, par))))
+
+
+def test_difference_update_agrees_with_exact(model):
+    exact = CGMRESBuilder(model, N_SMALL, N_SMALL, derivative="exact").update_function()
+    diff = CGMRESBuilder(model, N_SMALL, N_SMALL, derivative="difference").update_function()
+    par = _params(model)
+    U, x, t = _random_point(N_SMALL, False, seed=2)
+    guess = np.zeros(N_SMALL)
+    a = np.asarray(exact(U, guess, x, t, 0.0, par)[1]).ravel()
+    b = np.asarray(diff(U, guess, x, t, 0.0, par)[1]).ravel()
+    assert np.linalg.norm(a - b) < 1e-4 * np.linalg.norm(a)
+
+
+def test_update_advances_U_by_the_elapsed_time(model):
+    update = CGMRESBuilder(model, N_SMALL, 3).update_function()
+    par = _params(model)
+    U, x, t = _random_point(N_SMALL, False, seed=3)
+    Udot_prev = np.linspace(-1, 1, N_SMALL)
+    out = update(U, Udot_prev, x, t, 0.01, par)
+    assert np.allclose(np.asarray(out[0]).ravel(), U + 0.01 * Udot_prev, rtol=0, atol=1e-15)
+    assert float(out[2]) == pytest.approx(U[0] + 0.01 * Udot_prev[0], abs=1e-15)
+
+
+@pytest.mark.parametrize("bounded", [False, True])
+def test_zero_horizon_start_is_an_exact_solution(model, bounded):
+    u_max = 3.0 if bounded else 0.0
+    builder = CGMRESBuilder(model, N_SMALL, 3, bounded=bounded)
+    par = _params(model, u_max=u_max)
+    U0 = initial_guess(N_SMALL, u_max, 1.0)
+    x_eq = np.array([0.0, 0.0, 0.0, 0.0])  # psi0_d(0.35) = 0
+    F = np.asarray(builder.residual_function()(U0, x_eq, 0.0, par)).ravel()
+    assert np.max(np.abs(F)) < 1e-14
+    update = builder.update_function()
+    # at the equilibrium nothing moves; off it, the growing horizon (dT/dt =
+    # T_f alpha at t_start) makes U-dot non-zero
+    assert np.max(np.abs(np.asarray(update(U0, 0 * U0, x_eq, 0.0, 0.0, par)[1]))) == 0.0
+    x_off = np.array([0.01, 0.0, 0.1, 0.2])  # velocity errors act first (f_u = [0, 0, b, 1])
+    Udot = np.asarray(update(U0, 0 * U0, x_off, 0.0, 0.0, par)[1]).ravel()
+    assert np.all(np.isfinite(Udot)) and np.max(np.abs(Udot)) > 1.0
+
+
+def test_compiled_update_equals_virtual_machine(model, tmp_path):
+    builder = CGMRESBuilder(model, 5, 3)
+    function = builder.update_function()
+    compiled = native.load_or_compile(lambda: function, "cg_update", "test-key", cache_dir=tmp_path,
+                                      backend="compiled")
+    vm = native.VirtualMachineFunction(function)
+    assert compiled.backend == "compiled" and compiled.path.startswith(str(tmp_path))
+    par = _params(model)
+    rng = np.random.default_rng(4)
+    for trial in range(5):
+        U, Udot = 0.3 * rng.normal(size=5), rng.normal(size=5)
+        x = np.array([0.01, 0.5, 0.0, 0.1]) + 0.05 * rng.normal(size=4)
+        t, elapsed = 0.5 + 2 * trial, 0.01
+        a = [v.copy() for v in compiled(U, Udot, x, t, elapsed, par)]
+        b = vm(U, Udot, x, t, elapsed, par)
+        for got, want in zip(a, b):
+            assert np.max(np.abs(got - want)) <= 1e-10 * max(1.0, np.max(np.abs(want)))
+    # a second load finds the cached library without building the graph
+    again = native.load_or_compile(lambda: pytest.fail("rebuilt"), "cg_update", "test-key",
+                                   cache_dir=tmp_path, backend="compiled")
+    assert again.path == compiled.path

@@ -1,0 +1,195 @@
+"""RollingController as a run-time object: step API, state, bundles, fallbacks."""
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller import ControllerSettings, RollingController, StepInfo, native
+from controller.closed_loop import equilibrium_state
+from fmu_src.model import SnakeModel
+
+CONTROLLER_DIR = Path(__file__).resolve().parents[1] / "controller"
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SnakeModel()
+
+
+@pytest.fixture(scope="module")
+def nmpc(model):
+    return RollingController.from_model(model, ControllerSettings())
+
+
+def _drive(ctrl, t0=0.0, n=60, dt=0.01, x=None):
+    """Step along a fixed synthetic state trajectory (no plant): a perturbed equilibrium."""
+    us = []
+    for k in range(n):
+        t = t0 + k * dt
+        s, psi = ctrl.reference(t)
+        state = np.array([0.01 * np.sin(3 * t), psi + 0.02, 0.03 * np.cos(3 * t), 0.0]) if x is None else x
+        u, info = ctrl.step(t, state)
+        us.append(u)
+    return np.array(us), info
+
+
+def test_step_returns_input_and_info(nmpc):
+    nmpc.reset()
+    u, info = nmpc.step(0.0, [0.0, 0.0, 0.0, 0.0])
+    assert isinstance(u, float) and isinstance(info, StepInfo)
+    assert u == 0.0 and info.residual == 0.0 and not info.fallback  # zero-horizon start at equilibrium
+    us, info = _drive(nmpc, t0=0.01)
+    assert np.all(np.isfinite(us)) and info.solve_time > 0 and info.residual > 0
+    s_h, psi_ref = nmpc.reference(0.6)
+    assert info.s_h == pytest.approx(s_h) and info.psi0_ref == pytest.approx(psi_ref)
+    assert info.get("fallback") is False and info.get("missing", 3) == 3
+    assert nmpc.backend == "compiled" and nmpc.n_steps == 61
+
+
+def test_state_round_trip_reproduces_the_run(nmpc):
+    nmpc.reset()
+    _drive(nmpc, n=30)
+    saved = nmpc.get_state()
+    json.dumps(saved)  # plain data
+    first, _ = _drive(nmpc, t0=0.3, n=20)
+    nmpc.set_state(saved)
+    again, _ = _drive(nmpc, t0=0.3, n=20)
+    assert np.array_equal(first, again)
+    saved["U"] = saved["U"][:-1]
+    with pytest.raises(ValueError, match="structure"):
+        nmpc.set_state(saved)
+
+
+def test_bundle_reproduces_the_controller(model, nmpc, tmp_path):
+    nmpc.reset()
+    ref, _ = _drive(nmpc)
+    nmpc.export_bundle(tmp_path / "bundle")
+    meta = json.loads((tmp_path / "bundle" / "bundle.json").read_text())
+    assert meta["library"] and (tmp_path / "bundle" / "native" / meta["c_source"]).exists()
+    loaded = RollingController.from_bundle(tmp_path / "bundle")
+    assert loaded.settings == nmpc.settings
+    assert Path(loaded._update.path).parent == tmp_path / "bundle" / "native"  # shipped library used
+    got, _ = _drive(loaded)
+    assert np.array_equal(got, ref)
+    # NSLQC from a bundle, with settings given at load time
+    lq_settings = ControllerSettings.paper_nslqc(1e7)
+    lq = RollingController.from_model(model, lq_settings)
+    from_bundle = RollingController.from_bundle(tmp_path / "bundle", lq_settings)
+    assert np.array_equal(_drive(lq)[0], _drive(from_bundle)[0])
+
+
+def test_bundle_with_other_robot_parameters(model, nmpc, tmp_path):
+    nmpc.export_bundle(tmp_path / "b")
+    other = SnakeModel(h_c=0.27)
+    ctrl = RollingController.from_bundle(tmp_path / "b", ControllerSettings(mode=0), other.p)
+    assert ctrl.reference(5.0)[1] == pytest.approx(other.psi0_ref(ctrl.reference(5.0)[0]), abs=1e-12)
+    bad = other.p.copy()
+    bad[3] = -0.07  # l0
+    with pytest.raises(ValueError, match="l0"):
+        RollingController.from_bundle(tmp_path / "b", ControllerSettings(mode=0), bad)
+
+
+def test_vendored_copy_runs_without_the_project_packages(nmpc, tmp_path):
+    """The run-time core under another package name, in a fresh interpreter
+    that cannot see this repository: only numpy, scipy, casadi."""
+    nmpc.reset()
+    ref, _ = _drive(nmpc, n=10)
+    nmpc.export_bundle(tmp_path / "bundle")
+    vendored = tmp_path / "site" / "some_other_name"
+    vendored.mkdir(parents=True)
+    for source in CONTROLLER_DIR.glob("*.py"):
+        shutil.copy2(source, vendored / source.name)
+    script = textwrap.dedent(f"""
+        import json, sys
+        import numpy as np
+        import some_other_name as lib
+        ctrl = lib.RollingController.from_bundle({str(tmp_path / 'bundle')!r})
+        us = []
+        for k in range(10):
+            t = 0.01 * k
+            s, psi = ctrl.reference(t)
+            u, info = ctrl.step(t, [0.01 * np.sin(3 * t), psi + 0.02, 0.03 * np.cos(3 * t), 0.0])
+            us.append(u)
+        leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('controller', 'fmu_src', 'harness'))
+        print(json.dumps({{"u": us, "leaked": leaked, "backend": ctrl.backend}}))
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True,
+                          env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin",
+                               "HOME": str(tmp_path)}, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["leaked"] == [] and out["backend"] == "compiled"
+    assert np.array_equal(np.array(out["u"]), ref)
+
+
+def test_non_finite_solution_falls_back_to_nslqc(model, caplog):
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_hold=0.05))
+    _drive(ctrl, n=20)
+    state = ctrl.get_state()
+    state["U"][0] = float("nan")
+    ctrl.set_state(state)
+    t = 0.2
+    s_h, psi = ctrl.reference(t)
+    x = np.array([0.01, psi + 0.02, 0.0, 0.0])
+    with caplog.at_level("WARNING", logger="controller.rolling"):
+        u, info = ctrl.step(t, x)
+    assert info.fallback and ctrl.fallback_count == 1 and ctrl.fallback_steps == 1
+    assert u == pytest.approx(ctrl.nslqc.law(t, x)[0], rel=1e-12)
+    assert "non-finite" in caplog.text
+    # C/GMRES restarted from a zero horizon at t: exact (F = 0) there
+    assert ctrl.get_state()["horizon_start"] == t and np.all(np.array(ctrl.get_state()["U"]) == 0)
+    # NSLQC holds for fallback_hold while C/GMRES runs in the background ...
+    holds = [ctrl.step(t + 0.01 * k, x) for k in range(1, 5)]
+    assert all(info.fallback for _, info in holds) and ctrl.fallback_count == 1
+    assert all(u == pytest.approx(ctrl.nslqc.law(t + 0.01 * k, x)[0]) for k, (u, _) in enumerate(holds, 1))
+    # ... then hands back
+    u2, info2 = ctrl.step(t + 0.06, x)
+    assert not info2.fallback and np.isfinite(u2) and ctrl.fallback_steps == 5
+
+
+def test_residual_and_input_limits_trigger_fallback(model):
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_residual=1e-30))
+    us, info = _drive(ctrl, n=5)
+    # every step after the zero-residual start is rejected (also during the hold)
+    assert ctrl.fallback_count == 4 and info.fallback
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_input=1e-9, fallback_hold=0.0))
+    _drive(ctrl, n=5)
+    assert ctrl.fallback_count == 2  # t = 0.01, 0.03: each restart gives u = 0 one step later
+    u, info = ctrl.step(1.0, [np.nan, 0, 0, 0])
+    assert u == 0.0 and info.fallback
+
+
+def test_first_step_after_t_start_is_a_zero_horizon_start(nmpc):
+    nmpc.reset()
+    t = 3.0
+    s, psi = nmpc.reference(t)
+    u, info = nmpc.step(t, [0.01, psi, 0.0, 0.0])
+    assert u == 0.0 and info.residual == 0.0 and not info.fallback
+    assert nmpc.get_state()["horizon_start"] == t
+    us, info = _drive(nmpc, t0=t + 0.01, n=30)
+    assert info.residual > 0 and not info.fallback
+
+
+def test_stepping_backwards_warns(nmpc):
+    nmpc.reset()
+    nmpc.step(0.5, [0, 0, 0, 0])
+    with pytest.warns(RuntimeWarning, match="backwards"):
+        nmpc.step(0.4, [0, 0, 0, 0])
+
+
+def test_without_compiler_the_virtual_machine_gives_the_same_updates(model, nmpc, monkeypatch, tmp_path):
+    monkeypatch.setattr(native, "find_compiler", lambda: None)
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        vm = RollingController.from_model(model, ControllerSettings(), cache_dir=tmp_path)
+    assert vm.backend == "virtual machine"
+    nmpc.reset()
+    a, _ = _drive(nmpc, n=100)
+    b, _ = _drive(vm, n=100)
+    assert np.max(np.abs(a - b)) <= 1e-10 * max(1.0, np.max(np.abs(a)))
+    assert np.allclose(nmpc.get_state()["U"], vm.get_state()["U"], rtol=1e-10, atol=1e-10)
