@@ -104,7 +104,13 @@ class NativeFunction:
             incref()
         checkout = getattr(self._lib, f"{name}_checkout", None)
         self._mem = int(checkout()) if checkout is not None else 0
+        self._release = getattr(self._lib, f"{name}_release", None)
         self.function = function
+
+    def __del__(self):
+        release = getattr(self, "_release", None)
+        if release is not None:
+            release(self._mem)
 
     @staticmethod
     def _nnz(sp) -> int:

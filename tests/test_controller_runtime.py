@@ -193,3 +193,11 @@ def test_without_compiler_the_virtual_machine_gives_the_same_updates(model, nmpc
     b, _ = _drive(vm, n=100)
     assert np.max(np.abs(a - b)) <= 1e-10 * max(1.0, np.max(np.abs(a)))
     assert np.allclose(nmpc.get_state()["U"], vm.get_state()["U"], rtol=1e-10, atol=1e-10)
+
+
+def test_coarse_horizon_step_warns(model):
+    with pytest.warns(RuntimeWarning, match="n_horizon >= 9"):
+        RollingController.from_model(model, ControllerSettings(n_horizon=5), backend="vm")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        RollingController.from_model(model, ControllerSettings(n_horizon=10), backend="vm")
