@@ -3,7 +3,7 @@
 Run-time core (numpy, scipy, casadi; relative imports only):
 ``settings``, ``schedule``, ``gmres``, ``model_functions``, ``nslqc``,
 ``cgmres``, ``native``, ``rolling``.  ``closed_loop`` (reference simulation)
-and ``bench`` are tools on top.
+and ``bench`` are tools on top.  See README.md for the API in five lines.
 """
 from .model_functions import ModelFunctions
 from .rolling import RollingController, StepInfo
