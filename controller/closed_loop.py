@@ -74,18 +74,23 @@ def equilibrium_state(model: ModelFunctions, s_h: float) -> np.ndarray:
 
 
 def plant_interval_function(model: ModelFunctions, schedule: GaitSchedule, dt: float,
-                            max_substep: float = 2.5e-4) -> ca.Function:
+                            max_substep: float = 2.5e-4, s_h_input: str = "continuous") -> ca.Function:
     """(x, u, t0) -> x(t0 + dt) by RK4 with ceil(dt / max_substep) substeps.
 
     The geometry is evaluated at the three distinct stage times of a substep
     and fed to the lean dynamics(x, u, G), which is the ode() the plant FMU
-    uses (ode = dynamics(x, u, geometry(s_h)))."""
+    uses (ode = dynamics(x, u, geometry(s_h))).  s_h_input: "continuous"
+    (s_h(t) inside the interval) or "hold" (s_h(t0), like a zero-order-held
+    s_h input of the plant FMU)."""
+    if s_h_input not in ("continuous", "hold"):
+        raise ValueError(f"s_h_input must be 'continuous' or 'hold', got {s_h_input!r}")
     n_sub = max(1, math.ceil(dt / max_substep - 1e-9))
     h = dt / n_sub
-    x, u, t = ca.SX.sym("x", 4), ca.SX.sym("u"), ca.SX.sym("t")
+    x, u, t, t_sample = ca.SX.sym("x", 4), ca.SX.sym("u"), ca.SX.sym("t"), ca.SX.sym("t_sample")
     p = ca.DM(model.p)
 
     def geometry(tt):
+        tt = t_sample if s_h_input == "hold" else tt
         s = symbolic_s_h(tt, schedule.t_start, schedule.t_end, schedule.s_h_start, schedule.s_h_end)
         return model.geometry(s, p)
 
@@ -98,18 +103,19 @@ def plant_interval_function(model: ModelFunctions, schedule: GaitSchedule, dt: f
     k3 = f(x + 0.5 * h * k2, G_half)
     k4 = f(x + h * k3, G1)
     z_next = ca.vertcat(x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), t + h)
-    substep = ca.Function("rk4", [ca.vertcat(x, t), u], ca.cse([z_next]))
+    substep = ca.Function("rk4", [ca.vertcat(x, t), u, t_sample], ca.cse([z_next]))
     x0, u0, t0 = ca.MX.sym("x", 4), ca.MX.sym("u"), ca.MX.sym("t0")
-    z_end = substep.fold(n_sub)(ca.vertcat(x0, t0), u0)
+    z_end = substep.fold(n_sub)(ca.vertcat(x0, t0), u0, t0)
     return ca.Function("plant_interval", [x0, u0, t0], [z_end[:4]], ["x", "u", "t0"], ["x_next"])
 
 
-def _plant(functions, schedule, dt, max_substep, options):
+def _plant(functions, schedule, dt, max_substep, s_h_input, options):
     """The interval map compiled like the controller (cached on disk)."""
     here = Path(__file__).resolve()
-    key = hashlib.sha256(f"{functions.key()}|{schedule}|{dt!r}|{max_substep!r}".encode()
+    key = hashlib.sha256(f"{functions.key()}|{schedule}|{dt!r}|{max_substep!r}|{s_h_input}".encode()
                          + here.read_bytes()).hexdigest()
-    return native.load_or_compile(lambda: plant_interval_function(functions, schedule, dt, max_substep),
+    return native.load_or_compile(lambda: plant_interval_function(functions, schedule, dt, max_substep,
+                                                                  s_h_input),
                                   "plant_interval", key, cache_dir=options.get("cache_dir"),
                                   backend=options.get("backend", "auto"))
 
@@ -117,7 +123,7 @@ def _plant(functions, schedule, dt, max_substep, options):
 def simulate(model, settings: ControllerSettings | None = None, dt: float = 1e-3,
              t_end: float | None = None, x0=None, t0: float | None = None,
              controller: RollingController | None = None, max_substep: float = 2.5e-4,
-             **controller_options) -> ClosedLoopResult:
+             s_h_input: str = "continuous", **controller_options) -> ClosedLoopResult:
     """Closed loop of the controller of ``settings`` on the model.
 
     model: a model object (fmu_src/CONTRACT.md) or ModelFunctions.
@@ -125,6 +131,8 @@ def simulate(model, settings: ControllerSettings | None = None, dt: float = 1e-3
     t0, t_end: default settings.t_start, settings.t_end.
     x0: default the equilibrium [0, psi0_d(s_h(t0)), 0, 0] (the paper's start).
     controller: an existing RollingController (then settings are its own).
+    s_h_input: "continuous" (the gait moves inside the interval, default) or
+        "hold" (s_h held at its sampled value, like a zero-order hold).
     controller_options: backend, cache_dir for RollingController.
     """
     started = time.perf_counter()
@@ -141,7 +149,7 @@ def simulate(model, settings: ControllerSettings | None = None, dt: float = 1e-3
     n = int(round((t_end - t0) / dt))
     schedule = controller.schedule
     x = equilibrium_state(functions, schedule.s_h(t0)) if x0 is None else np.asarray(x0, float).reshape(4)
-    plant = _plant(functions, schedule, dt, max_substep, controller_options)
+    plant = _plant(functions, schedule, dt, max_substep, s_h_input, controller_options)
 
     t = t0 + dt * np.arange(n + 1)
     X = np.empty((n + 1, 4))

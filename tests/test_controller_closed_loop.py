@@ -47,6 +47,18 @@ def test_plant_interval_is_tightly_integrated(model):
     assert np.max(np.abs(rk4 - ref)) < 1e-11
 
 
+def test_held_s_h_input(model):
+    functions = ModelFunctions.from_model(model)
+    schedule = GaitSchedule(0.0, 10.0, *functions.s_h_range_values)
+    held = plant_interval_function(functions, schedule, 0.01, s_h_input="hold")
+    x, u, t0 = np.array([0.05, 0.8, -0.3, 0.4]), 1.7, 2.0
+    ode = lambda t, y: np.asarray(functions.ode(y, u, schedule.s_h(t0), functions.p)).ravel()
+    ref = solve_ivp(ode, (t0, t0 + 0.01), x, method="DOP853", rtol=1e-13, atol=1e-14).y[:, -1]
+    assert np.max(np.abs(np.asarray(held(x, u, t0)).ravel() - ref)) < 1e-11
+    with pytest.raises(ValueError, match="s_h_input"):
+        plant_interval_function(functions, schedule, 0.01, s_h_input="ramp")
+
+
 def test_result_arrays(runs, model):
     r = runs["nmpc"]
     n = 1001
