@@ -191,6 +191,11 @@ class _Gait:
 class SymbolicModel:
     """The CasADi graph of the model for one passive joint index ``k``."""
 
+    # layout of the geometry vector G, also reachable from an instance
+    NG = NG
+    G_SLICES = G_SLICES
+    G_PSI0_REF = G_PSI0_REF
+
     def __init__(self, k: int = DEFAULT_K):
         if int(k) != k or k < 1:
             raise ValueError(f"k (passive joint index) must be a positive integer, got {k!r}")
