@@ -140,7 +140,9 @@ def _cmd_bench(args) -> None:
 
     if not (args.dt > 0):
         raise UserError(f"--dt must be a positive number of seconds, got {args.dt:g}")
-    summary = run_bench(args.plant, args.controller, dt=args.dt,
+    if not (args.t_end > 0):
+        raise UserError(f"--t-end must be positive, got {args.t_end:g}")
+    summary = run_bench(args.plant, args.controller, dt=args.dt, t_end=args.t_end,
                         log=lambda line: print(line, flush=True))
     if args.json:
         print(json.dumps(summary, separators=(",", ":")))
@@ -220,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", type=Path, default=DEFAULT_CONTROLLER_FMU,
                    help=f"controller FMU (default {DEFAULT_CONTROLLER_FMU})")
     p.add_argument("--dt", type=float, default=1e-3, help="co-simulation step in s (default 0.001)")
+    p.add_argument("--t-end", type=float, default=10.0,
+                   help="length of the co-simulation runs in s (default 10, the paper's; "
+                        "the controllers' own figures always cover 10 s)")
     p.set_defaults(func=_cmd_bench)
     return parser
 

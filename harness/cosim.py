@@ -34,6 +34,7 @@ from __future__ import annotations
 import collections
 import functools
 import math
+import re
 import shutil
 import sys
 import time as wallclock
@@ -93,6 +94,7 @@ class RunResult:
     log: list[str]
     controller_init_wall_s: float = 0.0  # instantiate to exitInitializationMode (NSLQC: the Riccati solve)
     s_h_ramp: bool = False               # whether the plant got s_h as a ramp
+    param_targets: dict = field(default_factory=dict)  # --param name -> the FMUs it was given to
 
 
 def route_parameters(params: dict[str, float], plant: FmuInterface, controller: FmuInterface):
@@ -138,8 +140,10 @@ class _Instance:
         self.instantiated = False
 
     def _log(self, env, instance_name, status, category, message):
-        text = message.decode("utf-8", "replace") if message else ""
-        self.messages.append(" ".join(text.split()))
+        text = " ".join((message.decode("utf-8", "replace") if message else "").split())
+        # pythonfmu wraps a slave's exception in C-API detail; keep the exception
+        text = re.sub(r"^Fatal py exception encountered: \[\w+\] PyObject_CallMethod ", "", text)
+        self.messages.append(text)
 
     def call(self, what: str, fn, *args, t: float | None = None):
         try:
@@ -150,8 +154,16 @@ class _Instance:
             raise CosimError(f"{self.role} FMU {self.fmu_if.path.name}: {what} failed{at} ({exc}){last}") from None
 
     def instantiate(self, start_time: float, stop_time: float, tolerance: float | None = None):
-        self.call("instantiate", lambda: self.fmu.instantiate(callbacks=self.callbacks))
+        # pythonfmu FMUs log nothing unless logging is on, and report a Python
+        # exception under no category, so they get everything; other FMUs get
+        # their problem categories only (all of them could mean per-call tracing).
+        pythonfmu = (self.fmu_if.description.generationTool or "").startswith("PythonFMU")
+        self.call("instantiate", lambda: self.fmu.instantiate(callbacks=self.callbacks, loggingOn=pythonfmu))
         self.instantiated = True
+        problems = [c.name for c in self.fmu_if.description.logCategories
+                    if any(word in c.name.lower() for word in ("warning", "discard", "error", "fatal"))]
+        if problems and not pythonfmu:
+            self.call("setDebugLogging", self.fmu.setDebugLogging, True, problems)
         self.call("setupExperiment", self.fmu.setupExperiment, tolerance, start_time, stop_time)
 
     def set_values(self, values: dict[str, float]) -> None:
@@ -226,6 +238,17 @@ def _guarded_cvode_class():
     class GuardedCVodeSolver(CVodeSolver):
         failure = None
 
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            # SUNDIALS' default handler prints every error to stderr; keep only
+            # fmpy's, which records it for the exception message.
+            from fmpy.sundials.sundials_context import SUNContext_PushErrHandler, sundials_core
+            clear = sundials_core.SUNContext_ClearErrHandlers
+            clear.argtypes = [type(self.sunctx)]
+            clear.restype = c_int
+            clear(self.sunctx)
+            SUNContext_PushErrHandler(self.sunctx, self.ehfun_, None)
+
         def f(self, t, y, ydot, user_data):
             try:
                 self.set_time(t)
@@ -292,7 +315,10 @@ class _MEPlant(_Instance):
             except RuntimeError as exc:
                 cause = self.solver.failure
                 last = f": {self.messages[-1]}" if self.messages else ""
-                what = f"model evaluation failed ({cause})" if cause is not None else f"CVode failed ({exc})"
+                info = getattr(self.solver, "error_info", None)
+                detail = info[-1].strip().rstrip(".") if info else str(exc)
+                what = (f"model evaluation failed ({cause})" if cause is not None
+                        else f"CVode failed ({detail}; is the closed loop diverging?)")
                 raise CosimError(f"plant FMU {self.fmu_if.path.name}: {what} between t = {t:.6g} "
                                  f"and {t_next:.6g} s{last}") from None
         self.call("setTime", self._set_time, t_next, t=t_next)
@@ -486,7 +512,10 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     return RunResult(data=data, plant_interface=interface, wall_s=wall,
                      controller_step_wall_s=ctrl_wall, plant_step_wall_s=plant_wall,
                      log=list(plant_inst.messages) + list(ctrl_inst.messages),
-                     controller_init_wall_s=ctrl_init_wall, s_h_ramp=rate_of is not None)
+                     controller_init_wall_s=ctrl_init_wall, s_h_ramp=rate_of is not None,
+                     param_targets={name: [role for role, given in (("plant", plant_params),
+                                                                    ("controller", controller_params))
+                                           if name in given] for name in config.params})
 
 
 def _check_finite(values: dict[str, float], controller: FmuInterface, t: float) -> None:

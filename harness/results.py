@@ -73,6 +73,7 @@ def run_summary(result, config, plant_path, controller_path) -> dict:
         "plant_fmu": str(plant_path),
         "controller_fmu": str(controller_path),
         "params": dict(config.params),
+        "param_targets": dict(result.param_targets),
         "controller_step_us_median": float(np.median(ctrl_us)),
         "plant_step_us_median": float(np.median(result.plant_step_wall_s * 1e6)),
     })

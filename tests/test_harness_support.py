@@ -231,3 +231,15 @@ def pd_on_snake_model(model, params, x0, dt, t_end, rtol=1e-12):
         x = sol.y[:, -1]
         previous_s_h = s_h
     return np.array(rows)
+
+
+def project_fmus(base_dir: Path, k: int = 5) -> tuple[Path, Path]:
+    """Our plant and controller FMUs for passive joint k, built once per session."""
+    key = ("project", k)
+    if key not in _BUILT:
+        from controller.fmu.build import build_controller_fmu
+        from fmu_src.plant_fmu import build_plant_fmu
+
+        out = base_dir / f"project_k{k}"
+        _BUILT[key] = (Path(build_plant_fmu(out, k=k)), Path(build_controller_fmu(out, k=k)))
+    return _BUILT[key]
