@@ -44,13 +44,15 @@ def _params(params: dict) -> list[str]:
     return ["--param", *(f"{k}={v!r}" for k, v in params.items())]
 
 
-def _reference(settings_overrides: dict, t_end: float, dt: float = 1e-3, k: int = 5, **model_params):
+def _reference(settings_overrides: dict, t_end: float, dt: float = 1e-3, k: int = 5,
+               s_h_input: str = "continuous", **model_params):
     """controller.closed_loop.simulate: the controllers' ground truth on the Python model."""
     from controller.closed_loop import simulate
     from controller.settings import ControllerSettings
     from fmu_src.model import SnakeModel
 
-    return simulate(SnakeModel(k=k, **model_params), ControllerSettings(**settings_overrides), dt=dt, t_end=t_end)
+    return simulate(SnakeModel(k=k, **model_params), ControllerSettings(**settings_overrides), dt=dt, t_end=t_end,
+                    s_h_input=s_h_input)
 
 
 @pytest.mark.parametrize("mode, params", [("nslqc", PAPER_NSLQC), ("nmpc", PAPER_NMPC)])
@@ -88,16 +90,21 @@ def test_cs_plant_matches_the_reference_too(fmus, tmp_path):
     assert np.max(np.abs(data["theta"] - reference.x[:, 0])) < 1e-6
 
 
-def test_holding_s_h_is_what_the_ramp_avoids(fmus, tmp_path):
-    """A held s_h lags the gait by half a step: visibly off the ground truth."""
-    result = _harness("run", "--mode", "nslqc", "--plant", fmus[0], "--controller", fmus[1], "--t-end", 1,
+def test_held_s_h_matches_the_held_reference_and_not_the_moving_one(fmus, tmp_path):
+    """--s-h-hold zoh: the zero-order hold of u and s_h, against the reference with s_h held too.
+
+    Holding s_h lags the gait by half a step on average, which the moving-gait
+    ground truth shows clearly: the reason the default is the ramp."""
+    result = _harness("run", "--mode", "nslqc", "--plant", fmus[0], "--controller", fmus[1], "--t-end", 2,
                       "--s-h-hold", "zoh", *_params({k: v for k, v in PAPER_NSLQC.items() if k != "mode"}),
                       "--out", tmp_path)
     assert result.returncode == 0, result.stderr
     data = read_csv(tmp_path / "result.csv")
-    reference = _reference(PAPER_NSLQC, t_end=1.0)
-    assert np.max(np.abs(data["theta"] - reference.x[:, 0])) > 1e-5
     assert np.all(data["s_h_rate"] == 0.0)
+    held = _reference(PAPER_NSLQC, t_end=2.0, s_h_input="hold")
+    assert np.max(np.abs(data["theta"] - held.x[:, 0])) < 1e-6
+    moving = _reference(PAPER_NSLQC, t_end=2.0)
+    assert np.max(np.abs(data["theta"] - moving.x[:, 0])) > 1e-5
 
 
 def test_our_plant_under_a_different_controller_fmu(fmus, pd_fmu, tmp_path):
