@@ -1,11 +1,9 @@
 """`python -m harness bench`: timing figures of the controllers and of the FMUs.
 
-* the controllers' own figures (the paper's NMPC scenario, 10 s): microseconds
-  per C/GMRES update and total controller CPU at the library's default
-  N, kmax and sampling period, and at N = 20, kmax = 5, 1 ms; the NSLQC's
-  Riccati solve time.  From ``controller.bench`` when it provides
-  ``benchmark()``, otherwise measured here on the reference closed loop with
-  the same library;
+* the controllers' own figures (``controller.bench`` on the paper's NMPC
+  scenario, 10 s): microseconds per controller step and total controller CPU
+  at the library's default N, kmax and sampling period, and at N = 20,
+  kmax = 5, 1 ms; the NSLQC's Riccati solve time (median of 3);
 * the co-simulation wall time of the 10 s NMPC run with both FMUs (plant as
   ME with CVode, and as CS), at the harness's 1 ms step;
 * the FMU overheads: per controller doStep, the wall time beyond the
@@ -27,37 +25,25 @@ NMPC_PAPER = CASES["nmpc_fig13"]
 
 
 def _library_figures() -> dict:
-    """The controllers' benchmark: theirs if available, else the same figures measured here."""
-    try:
-        from controller import bench as controller_bench
-        if hasattr(controller_bench, "benchmark"):
-            return dict(controller_bench.benchmark(), source="controller.bench.benchmark()")
-    except ImportError:
-        pass
-    from controller.closed_loop import simulate
-    from controller.model_functions import ModelFunctions
-    from controller.nslqc import solve_riccati
-    from controller.schedule import GaitSchedule
+    """The controllers' own benchmark (controller.bench), on the reference closed loop."""
+    from controller import bench as controller_bench
     from controller.settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings
     from fmu_src.model import SnakeModel
 
-    model = ModelFunctions.from_model(SnakeModel())
-    figures = {"source": "harness.bench (controller.bench has no benchmark())"}
-    for label, overrides, dt in (("default", {}, RECOMMENDED_SAMPLING_PERIOD),
-                                 ("n20_k5_1ms", dict(n_horizon=20, kmax=5), 1e-3)):
-        settings = ControllerSettings.paper_nmpc(**overrides)
-        result = simulate(model, settings, dt=dt)
-        updates_us = result.solve_time[1:] * 1e6  # the first step also sets up the zero-horizon start
+    model = SnakeModel()
+    defaults = ControllerSettings()
+    figures = {"source": "controller.bench"}
+    for label, settings, dt in (("default", defaults, RECOMMENDED_SAMPLING_PERIOD),
+                                ("n20_k5_1ms", defaults.replace(n_horizon=20, kmax=5), 1e-3)):
+        run = controller_bench.run_nmpc(model, settings, dt)
         figures[f"nmpc_{label}"] = {
-            "n_horizon": settings.n_horizon, "kmax": settings.kmax, "dt_s": dt,
-            "total_cpu_s": float(np.sum(result.solve_time)),
-            "update_us_median": float(np.median(updates_us)), "update_us_max": float(np.max(updates_us)),
-            "max_abs_theta_rad": result.max_abs_theta(), "backend": result.backend,
+            "n_horizon": run["n_horizon"], "kmax": run["kmax"], "dt_s": run["dt"],
+            "total_cpu_s": run["total_cpu_s"],
+            "update_us_median": run["step_us_median"], "update_us_max": run["step_us_max"],
+            "native_update_us_median": run["native_us_median"],
+            "max_abs_theta_rad": run["max_abs_theta"], "backend": run["backend"],
         }
-    settings = ControllerSettings.paper_nslqc(1e7).resolved(model.s_h_range_values)
-    schedule = GaitSchedule.from_settings(settings)
-    figures["nslqc_riccati_s"] = min(solve_riccati(model, schedule, settings.Q, settings.r,
-                                                   use_cache=False).solve_time for _ in range(3))
+    figures["nslqc_riccati_s"] = controller_bench.riccati_time(model, 1e7)
     return figures
 
 
