@@ -34,6 +34,7 @@ from __future__ import annotations
 import collections
 import functools
 import math
+import os
 import re
 import shutil
 import sys
@@ -396,9 +397,17 @@ def _start_value(fmu: FmuInterface, interface_name: str, overrides: dict[str, fl
 def _progress_bar(total: int, config: RunConfig):
     from tqdm import tqdm
     enabled = sys.stderr.isatty() if config.progress is None else config.progress
+    size = {}
+    if enabled:
+        try:  # a terminal that reports no size (e.g. a fresh pty) would get no bar from tqdm
+            columns, lines = os.get_terminal_size(sys.stderr.fileno())
+        except OSError:
+            columns = lines = 0
+        if columns == 0 or lines == 0:
+            size = {"ncols": 80, "nrows": 24}
     # delay: a bar appears only once the run has lasted a second
     return tqdm(total=total, desc=config.label, unit="step", disable=not enabled,
-                delay=1.0 if config.progress is None else 0.0, leave=False, file=sys.stderr)
+                delay=1.0 if config.progress is None else 0.0, leave=False, file=sys.stderr, **size)
 
 
 def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunConfig) -> RunResult:

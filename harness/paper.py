@@ -152,6 +152,8 @@ def closed_loop_claims(m: dict, fast: dict, fast_dt: float, dt: float,
         measured += (f"; {_fmt(fast_mpc['controller_cpu_s'], 's')} at the controller's recommended "
                      f"dt = {fast_dt:g} s (max abs theta there {_fmt(fast_mpc['max_abs_theta_rad'], 'rad')})")
     reference = fast_mpc if fast_mpc is not None else mpc
+    if fast_mpc is not None and cpu > PAPER_NMPC_CPU_S:
+        measured += f"; at dt = {dt:g} s it is above {PAPER_NMPC_CPU_S} s"
     rows.append(dict(section="5.4", claim=f"Solving the NMPC took {PAPER_NMPC_CPU_S} s for the whole 10 s",
                      measured=measured,
                      criterion=f"<= {PAPER_NMPC_CPU_S} s at the controller's recommended sampling period "
@@ -174,6 +176,8 @@ def closed_loop_claims(m: dict, fast: dict, fast_dt: float, dt: float,
     if fast_mpc is not None and fast_lq is not None:
         measured += "; " + totals(fast_lq, fast_mpc, fast_dt)
         compare_lq, compare_mpc = fast_lq, fast_mpc
+        if ricc + lq["controller_cpu_s"] <= cpu:
+            measured += f" (at dt = {dt:g} s the NSLQC total is the smaller one)"
     rows.append(dict(section="5.4", claim="NSLQC requires more calculation (it solves the Riccati differential "
                                           "equation) than NMPC",
                      measured=measured,

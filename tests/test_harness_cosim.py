@@ -146,3 +146,31 @@ def test_missing_variables_are_all_listed(tmp_path):
     for name in ("s_h", "psi0", "dtheta", "dpsi0"):
         assert f"{name}: missing" in text
     assert "theta: missing" not in text.replace("dtheta: missing", "")
+
+
+def test_progress_bar_on_a_terminal_for_runs_longer_than_a_second(toy_fmus, tmp_path):
+    import os
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        # 40 000 steps of the toy loop: a few seconds, so the bar (delayed by 1 s) shows
+        process = subprocess.Popen(
+            [sys.executable, "-m", "harness", "run", "--plant", str(toy_fmus[0]), "--controller", str(toy_fmus[1]),
+             "--dt", "1e-4", "--t-end", "4", "--out", str(tmp_path)],
+            stdout=subprocess.DEVNULL, stderr=slave)
+        os.close(slave)
+        chunks = []
+        while True:
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:  # the child closed the terminal
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+        assert process.wait(timeout=300) == 0
+    finally:
+        os.close(master)
+    shown = b"".join(chunks).decode("utf-8", "replace")
+    assert "step" in shown and "%" in shown, shown
