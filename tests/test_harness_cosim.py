@@ -14,7 +14,7 @@ import pytest
 from harness.cosim import RunConfig, run_cosimulation
 from harness.interface import InterfaceError, read_fmu
 from harness.results import metrics, read_csv
-from test_harness_support import pd_controller_fmu, toy_closed_loop, toy_plant_fmu
+from test_harness_support import pd_controller_fmu, renamed_toy_plant_fmu, toy_closed_loop, toy_plant_fmu
 
 
 @pytest.fixture(scope="session")
@@ -74,6 +74,17 @@ def test_mapping_lets_a_differently_named_fmu_take_the_role(toy_fmus, tmp_path):
     assert fmu.has("u", "output")
     with pytest.raises(InterfaceError, match="NAME=FMU_VARIABLE"):
         parse_mapping(["theta"], "plant")
+
+
+def test_plant_with_other_names_runs_through_the_mapping_option(toy_fmus, tmp_path_factory, tmp_path):
+    renamed = renamed_toy_plant_fmu(tmp_path_factory.getbasetemp() / "harness_fmus")
+    base = ["--plant", renamed, "--controller", toy_fmus[1], "--t-end", 0.5, "--out", tmp_path]
+    unmapped = _harness("run", *base)
+    assert unmapped.returncode == 2 and "theta: missing" in unmapped.stderr
+    result = _harness("run", *base, "--plant-map", "theta=passive_angle", "--param", "passive_angle=0.1")
+    assert result.returncode == 0, result.stderr
+    data = read_csv(tmp_path / "result.csv")
+    np.testing.assert_allclose(data["theta"], toy_closed_loop(1e-3, 0.5, theta0=0.1)[:, 1], atol=1e-12)
 
 
 def test_run_command_writes_csv_metrics_and_plot(toy_fmus, tmp_path):

@@ -243,3 +243,15 @@ def project_fmus(base_dir: Path, k: int = 5) -> tuple[Path, Path]:
         out = base_dir / f"project_k{k}"
         _BUILT[key] = (Path(build_plant_fmu(out, k=k)), Path(build_controller_fmu(out, k=k)))
     return _BUILT[key]
+
+
+def renamed_toy_plant_fmu(base_dir: Path) -> Path:
+    """The toy plant with its passive joint angle called ``passive_angle`` instead of ``theta``."""
+    import re
+
+    key = ("renamed_toy_plant",)
+    if key not in _BUILT:
+        source = re.sub(r"\btheta\b", "passive_angle", TOY_PLANT_SOURCE).replace(
+            "class HarnessToyPlant", "class HarnessRenamedToyPlant")
+        _BUILT[key] = _build_pythonfmu(source, "harness_test_renamed_toy_plant", base_dir / "renamed_toy_plant")
+    return _BUILT[key]
