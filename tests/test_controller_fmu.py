@@ -156,6 +156,22 @@ def test_closed_loop_matches_library_reference(fmu_path, model, settings):
     assert np.all(run.solve_time > 0)
 
 
+def test_robot_parameters_reach_the_controller(fmu_path):
+    """A non-default gait height, as FMU parameter, gives the library's loop for that robot."""
+    robot = SnakeModel(k=5, h_c=0.27)
+    settings = NSLQC_SETTINGS.replace(s_h_end=0.8)  # inside both robots' valid interval
+    x0 = perturbed_start(robot)
+    reference = simulate(robot, settings, dt=DT, t_end=0.5, x0=x0)
+    default_robot = simulate(SnakeModel(k=5), settings, dt=DT, t_end=0.5, x0=x0)
+    assert np.max(np.abs(reference.u - default_robot.u)) > 1e-3
+    fmu = ControllerFmu(fmu_path, instance_name="h_c")
+    with fmu:
+        fmu.initialize(0.0, x0, {**fmu_parameters(settings), "h_c": 0.27})
+        run = simulate(robot, dt=DT, t_end=0.5, x0=x0,
+                       controller=FmuAsController(fmu, RollingController.from_model(robot, settings), DT))
+    np.testing.assert_allclose(run.u, reference.u, rtol=0, atol=1e-8)
+
+
 def _run_with_plant(fmus, x0, plant, n_steps):
     """Step several controller FMUs, each on its own copy of the plant, in lockstep."""
     states = [np.array(x0, dtype=float) for _ in fmus]
@@ -267,7 +283,7 @@ def test_non_finite_input_discards_the_step_and_keeps_u(fmu_path, model, bad):
         assert all(math.isfinite(v) for v in recovered.values())
 
 
-# -- self-contained: runs without the project's packages --------------------------
+# -- self-contained, and a good guest in the host's interpreter ----------------------
 
 def test_runs_without_the_project_packages(fmu_path, tmp_path):
     script = textwrap.dedent(f"""
@@ -300,16 +316,21 @@ def test_runs_without_the_project_packages(fmu_path, tmp_path):
             fmu.doStep(k * 0.01, 0.01)
             us.append(fmu.getReal([vr["u"]])[0])
         library = sys.modules["{VENDORED_PACKAGE}"]
-        print(json.dumps({{"u": us, "library_file": library.__file__,
-                          "project_modules": [m for m in sys.modules if m.split(".")[0] in BLOCKED]}}))
         fmu.terminate()
         fmu.freeInstance()
+        print(json.dumps({{"u": us, "library_file": library.__file__,
+                          "project_modules": [m for m in sys.modules if m.split(".")[0] in BLOCKED],
+                          "resources_on_path": [p for p in sys.path if p.rstrip("/").endswith("resources")],
+                          "pythonfmu": getattr(sys.modules.get("pythonfmu"), "__file__", None)}}))
     """)
     result = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True,
                             text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report["project_modules"] == []
+    # pythonfmu's side effects undone: no resources folder left on sys.path,
+    # and the FMU's copy of pythonfmu is not the process's ``pythonfmu``
+    assert report["resources_on_path"] == [] and report["pythonfmu"] is None
     assert "/resources/" in report["library_file"]
     assert not report["library_file"].startswith(str(REPO_ROOT))
     assert all(math.isfinite(u) for u in report["u"]) and any(u != 0 for u in report["u"])

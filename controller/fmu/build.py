@@ -118,10 +118,15 @@ def _tree_digest(*folders: Path) -> str:
     return digest.hexdigest()[:16]
 
 
-def _keep_only_this_platform(fmu_path: Path):
+def _this_platform() -> str:
     this_platform = PYTHONFMU_PLATFORMS.get(platform.system())
     if this_platform is None:
         raise ControllerFmuBuildError(f"pythonfmu has no binary for {platform.system()}")
+    return this_platform
+
+
+def _keep_only_this_platform(fmu_path: Path):
+    this_platform = _this_platform()
     kept = fmu_path.with_suffix(".tmp")
     with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(kept, "w", zipfile.ZIP_DEFLATED) as target:
         for item in source.infolist():
@@ -148,6 +153,7 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
             "build_id": _tree_digest(staging / VENDORED_PACKAGE, staging / BUNDLE_DIR),
             "vendored_package": VENDORED_PACKAGE,
             "bundle_dir": BUNDLE_DIR,
+            "binary_platform": _this_platform(),
             **exported,
             "robot_parameters": _robot_parameter_table(),
             "casadi_version": casadi.__version__,

@@ -22,6 +22,7 @@ a zero-order-hold loop without extra delay.
 """
 from __future__ import annotations
 
+import atexit
 import copy
 import ctypes
 import functools
@@ -29,6 +30,7 @@ import importlib.util
 import json
 import logging
 import math
+import os
 import pickle
 import sys
 import warnings
@@ -121,6 +123,45 @@ def _balance_pythonfmu_exception_cleanup(method):
     return guarded
 
 
+def _undo_pythonfmu_import_side_effects(resources: Path):
+    """Leave the host's import system as it was before this FMU.
+
+    pythonfmu puts the resources folder first on sys.path for good, so the
+    copy of pythonfmu in it becomes the process's ``pythonfmu`` (its builder
+    then looks for binaries in a folder fmpy deletes).  This module keeps its
+    own references to what it imported, so both can go.
+    """
+    folder = os.path.normpath(str(resources))
+    sys.path[:] = [p for p in sys.path if os.path.normpath(p) != folder]
+    embedded = sys.modules.get("pythonfmu")
+    origin = getattr(embedded, "__file__", None)
+    if origin and os.path.normpath(origin).startswith(folder + os.sep):
+        for name in [n for n in sys.modules if n == "pythonfmu" or n.startswith("pythonfmu.")]:
+            del sys.modules[name]
+
+
+def _guard_pythonfmu_exit(binary: Path):
+    """Release pythonfmu's global interpreter state before the process exits.
+
+    pythonfmu 0.7 keeps a static std::shared_ptr<PyState> and resets it from
+    a library destructor that runs after the C++ static destructors freed it:
+    a write into freed memory at exit ("corrupted double-linked list" in
+    about half of our NMPC co-simulations).  Its exported
+    finalizePythonInterpreter() resets the pointer early; from a Python
+    atexit hook (before the C exit handlers) the destructors then find it
+    empty.  In a Python host PyState's worker thread has already ended
+    (Python was initialised), so this neither finalises nor blocks.
+    """
+    guarded = globals().setdefault("_EXIT_GUARDED_BINARIES", set())  # survives pythonfmu's re-runs
+    if str(binary) in guarded:
+        return
+    finalize = getattr(ctypes.CDLL(str(binary)), "finalizePythonInterpreter", None)
+    if finalize is not None:
+        finalize.argtypes, finalize.restype = [], None
+        atexit.register(finalize)
+    guarded.add(str(binary))
+
+
 class _RealWithUnit(Real):
     """pythonfmu's Real has no unit attribute; add it to the <Real> element."""
 
@@ -191,7 +232,7 @@ class _ControllerLibrary:
     @staticmethod
     def schedule(controller, t: float):
         """(s_h(t), psi0_d(s_h(t))) of the controller's gait schedule."""
-        return controller.reference(t)
+        return controller.s_h(t), controller.psi0_ref(t)
 
     @staticmethod
     def step(controller, t: float, x):
@@ -223,6 +264,12 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         with open(self._resources / MANIFEST_NAME, encoding="utf-8") as f:
             self._manifest = json.load(f)
         self.modelName = "RollingController"
+        # the binary running this instance; absent when pythonfmu's builder instantiates
+        binary = (self._resources.parent / "binaries" / self._manifest["binary_platform"]
+                  / f"{self.modelName}.so")
+        if binary.is_file():
+            _undo_pythonfmu_import_side_effects(self._resources)
+            _guard_pythonfmu_exit(binary)
         self.description = (
             f"Roll controller of the passive-joint snake robot (passive joint k = {self._manifest['k']}): "
             "nonstationary LQ (mode 0) or NMPC by C/GMRES (mode 1) along a linear crawler-gait "
