@@ -15,7 +15,8 @@ venv: $(PY)
 	$(PY) -m pip install ".[test]"
 
 demo: venv
-	$(PY) -m harness controllability --out out/
+	$(PY) build_fmu.py --out build/
+	$(PY) -m harness paper --out out/
 
 test: venv
 	$(PY) -m pytest -q
