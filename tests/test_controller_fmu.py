@@ -267,6 +267,16 @@ def test_bad_parameter_fails_exit_initialization_naming_it(fmu_path, name, value
         assert name in fmu.log_text(), fmu.log_text()
 
 
+def test_parameters_are_fixed_after_initialisation(fmu_path, model):
+    x0 = perturbed_start(model)
+    with initialised(fmu_path, NSLQC_SETTINGS, x0, name="changed") as changed, \
+            initialised(fmu_path, NSLQC_SETTINGS, x0, name="unchanged") as unchanged:
+        changed.set_parameters({"q_theta": 1.0, "mode": 1})
+        assert "q_theta is fixed after initialisation" in changed.log_text()
+        for k in range(5):
+            assert changed.step(k * DT, DT, x0)["u"] == unchanged.step(k * DT, DT, x0)["u"]
+
+
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
 def test_non_finite_input_discards_the_step_and_keeps_u(fmu_path, model, bad):
     x0 = [0.0, model.psi0_ref(0.35), 0.0, 0.0]

@@ -31,7 +31,6 @@ import json
 import logging
 import math
 import os
-import pickle
 import sys
 import warnings
 from pathlib import Path
@@ -274,8 +273,9 @@ class SnakeRollingControllerSlave(Fmi2Slave):
             f"Roll controller of the passive-joint snake robot (passive joint k = {self._manifest['k']}): "
             "nonstationary LQ (mode 0) or NMPC by C/GMRES (mode 1) along a linear crawler-gait "
             "schedule. It samples at the communication step it is given: doStep(t, h) reads "
-            "the plant state at t and holds u (and s_h) over [t, t + h]; the NMPC advances by "
-            "the time elapsed since its previous step. Parameters are read at initialisation.")
+            "the plant state at t and outputs the command u to hold over [t, t + h] and the "
+            "schedule value s_h(t); the NMPC advances by the time elapsed since its previous "
+            "step. Parameters are read at initialisation.")
         defaults = self._manifest["settings_defaults"]
         self.default_experiment = DefaultExperiment(
             start_time=defaults["t_start"], stop_time=defaults["t_end"],
@@ -440,14 +440,8 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         if self._controller is None or state["controller_key"] != self._controller_key:
             self._build_controller()  # saved with other parameter values
         self._library.set_state(self._controller, copy.deepcopy(state["controller"]))
-
-    @staticmethod
-    def _fmu_state_to_bytes(state) -> bytes:
-        return pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
-
-    @staticmethod
-    def _fmu_state_from_bytes(data: bytes):
-        return pickle.loads(data)
+    # The state is plain data (numbers, lists, None): pythonfmu's JSON
+    # serialisation (_fmu_state_to_bytes / _from_bytes) round-trips it exactly.
 
 
 for _name in FMI_ENTRY_POINTS:
