@@ -272,9 +272,11 @@ def test_parameters_are_fixed_after_initialisation(fmu_path, model):
     with initialised(fmu_path, NSLQC_SETTINGS, x0, name="changed") as changed, \
             initialised(fmu_path, NSLQC_SETTINGS, x0, name="unchanged") as unchanged:
         changed.set_parameters({"q_theta": 1.0, "mode": 1})
-        assert "q_theta is fixed after initialisation" in changed.log_text()
         for k in range(5):
             assert changed.step(k * DT, DT, x0)["u"] == unchanged.step(k * DT, DT, x0)["u"]
+        # (pythonfmu passes on messages logged in fmi2SetReal with the next doStep)
+        assert "q_theta is fixed after initialisation" in changed.log_text()
+        assert "mode is fixed after initialisation" in changed.log_text()
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf])

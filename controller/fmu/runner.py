@@ -6,7 +6,6 @@ for plant + controller co-simulation.
 from __future__ import annotations
 
 import shutil
-from ctypes import byref
 from pathlib import Path
 
 from fmpy import calloc, extract, free, read_model_description
@@ -37,8 +36,9 @@ class ControllerFmu:
         self._callbacks.logger = fmi2CallbackLoggerTYPE(self._on_log)
         self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        from fmpy.logging import addLoggerProxy  # formats printf-style messages
-        addLoggerProxy(byref(self._callbacks))
+        # No fmpy.logging.addLoggerProxy: it keeps one target for the whole
+        # process (every instance's messages would reach the last one), and
+        # pythonfmu passes finished text, not printf formats.
         self.slave = FMU2Slave(guid=self.description.guid, unzipDirectory=self.unzip_dir,
                                modelIdentifier=self.description.coSimulation.modelIdentifier,
                                instanceName=instance_name)
