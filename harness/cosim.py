@@ -430,7 +430,6 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     to_plant += [v.name for v in plant.description.modelVariables
                  if v.causality == "input" and v.type == "Real" and v.name not in
                  {plant.fmu_name("u"), plant.fmu_name("s_h")} and controller.has(v.name, "output")]
-    plant_out_vr = [plant.vr(n) for n in to_controller]
     controller_in_vr = [controller.vr(n) for n in to_controller]
     controller_out_vr = [controller.vr(n) for n in to_plant]
     plant_in_vr = [plant.vr(n) for n in to_plant]
