@@ -31,7 +31,9 @@ the controller columns of row n are still the controller's outputs at t_n.
 """
 from __future__ import annotations
 
+import atexit
 import collections
+import ctypes
 import functools
 import math
 import os
@@ -39,7 +41,7 @@ import re
 import shutil
 import sys
 import time as wallclock
-from ctypes import byref, c_double, c_int, c_void_p
+from ctypes import c_double, c_int, c_void_p
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -119,6 +121,26 @@ def route_parameters(params: dict[str, float], plant: FmuInterface, controller: 
     return to_plant, to_controller
 
 
+_EXIT_GUARDED = set()
+
+
+def _guard_pythonfmu_exit(binary: str) -> None:
+    """Reset a pythonfmu 0.7 binary's interpreter state from an atexit hook.
+
+    Its library destructor otherwise writes into a static the C++ static
+    destructors have already freed, which aborts the process at exit
+    ("corrupted double-linked list") in a fair share of runs.  Holding our own
+    handle also keeps fmpy's freeInstance from unloading the library.
+    """
+    if binary in _EXIT_GUARDED:
+        return
+    finalize = getattr(ctypes.CDLL(binary), "finalizePythonInterpreter", None)
+    if finalize is not None:
+        finalize.argtypes, finalize.restype = [], None
+        atexit.register(finalize)
+    _EXIT_GUARDED.add(binary)
+
+
 class _Instance:
     """An fmpy FMI 2.0 instance with its own extraction folder and log buffer."""
 
@@ -127,43 +149,54 @@ class _Instance:
         self.role = fmu.role
         self.unzipdir = extract(str(fmu.path))
         self.messages = collections.deque(maxlen=20)
+        self.logged = 0  # messages received in all (the deque keeps the last 20)
         self.callbacks = fmi2CallbackFunctions()
         self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
         self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        try:  # formats the FMU's printf-style arguments, which ctypes cannot
-            from fmpy.logging import addLoggerProxy
-            addLoggerProxy(byref(self.callbacks))
-        except Exception:
-            pass
+        # No fmpy.logging.addLoggerProxy (it formats printf arguments): it keeps
+        # one target per process, so one instance's messages would reach another
+        # instance's logger, possibly after that one was freed.  Our plant and
+        # pythonfmu pass finished text.
         self.fmu = fmu_class(guid=fmu.description.guid, unzipDirectory=self.unzipdir,
                              modelIdentifier=model_identifier, instanceName=instance_name)
+        self.pythonfmu = (fmu.description.generationTool or "").startswith("PythonFMU")
+        if self.pythonfmu:
+            _guard_pythonfmu_exit(self.fmu.dll._name)
         self.instantiated = False
 
     def _log(self, env, instance_name, status, category, message):
-        text = " ".join((message.decode("utf-8", "replace") if message else "").split())
+        # the message is a format string without arguments: %% stands for %
+        text = " ".join((message.decode("utf-8", "replace") if message else "").split()).replace("%%", "%")
         # pythonfmu wraps a slave's exception in C-API detail; keep the exception
         text = re.sub(r"^Fatal py exception encountered: \[\w+\] PyObject_CallMethod ", "", text)
         self.messages.append(text)
+        self.logged += 1
+
+    def explain(self, since: int = 0) -> str:
+        """': messages' logged since message number ``since`` (the last one when none)."""
+        logged = list(self.messages)[since:] or list(self.messages)[-1:]
+        return (": " + "; ".join(dict.fromkeys(logged))) if logged else ""
 
     def call(self, what: str, fn, *args, t: float | None = None):
+        before = self.logged
         try:
             return fn(*args)
         except FMICallException as exc:
             at = f" at t = {t:.6g} s" if t is not None else ""
-            last = f": {self.messages[-1]}" if self.messages else ""
-            raise CosimError(f"{self.role} FMU {self.fmu_if.path.name}: {what} failed{at} ({exc}){last}") from None
+            since = len(self.messages) - (self.logged - before)
+            raise CosimError(f"{self.role} FMU {self.fmu_if.path.name}: {what} failed{at} ({exc})"
+                             f"{self.explain(max(0, since))}") from None
 
     def instantiate(self, start_time: float, stop_time: float, tolerance: float | None = None):
         # pythonfmu FMUs log nothing unless logging is on, and report a Python
         # exception under no category, so they get everything; other FMUs get
         # their problem categories only (all of them could mean per-call tracing).
-        pythonfmu = (self.fmu_if.description.generationTool or "").startswith("PythonFMU")
-        self.call("instantiate", lambda: self.fmu.instantiate(callbacks=self.callbacks, loggingOn=pythonfmu))
+        self.call("instantiate", lambda: self.fmu.instantiate(callbacks=self.callbacks, loggingOn=self.pythonfmu))
         self.instantiated = True
         problems = [c.name for c in self.fmu_if.description.logCategories
                     if any(word in c.name.lower() for word in ("warning", "discard", "error", "fatal"))]
-        if problems and not pythonfmu:
+        if problems and not self.pythonfmu:
             self.call("setDebugLogging", self.fmu.setDebugLogging, True, problems)
         self.call("setupExperiment", self.fmu.setupExperiment, tolerance, start_time, stop_time)
 
@@ -309,13 +342,14 @@ class _MEPlant(_Instance):
             # The held inputs jumped at t: restart the multistep history there,
             # and stop exactly at t_next instead of overshooting and interpolating.
             self.solver.failure = None
+            before = self.logged
             self.solver.reset(t)
             self._set_stop_time(self.solver.cvode_mem, t_next)
             try:
                 self.solver.step(t, t_next)
             except RuntimeError as exc:
                 cause = self.solver.failure
-                last = f": {self.messages[-1]}" if self.messages else ""
+                last = self.explain(max(0, len(self.messages) - (self.logged - before)))
                 info = getattr(self.solver, "error_info", None)
                 detail = info[-1].strip().rstrip(".") if info else str(exc)
                 what = (f"model evaluation failed ({cause})" if cause is not None

@@ -172,6 +172,17 @@ def test_bad_parameter_value_is_the_fmus_one_line_error(fmus, tmp_path):
     assert "Traceback" not in result.stderr
 
 
+@pytest.mark.parametrize("interface", ["me", "cs"])
+def test_plant_rejecting_s_h_is_a_one_line_error_with_its_reason(fmus, pd_fmu, tmp_path, interface):
+    """A controller driving s_h beyond 2*pi*r_c: the plant's fmi2Error and its log message."""
+    result = _harness("run", "--plant", fmus[0], "--controller", pd_fmu, "--plant-interface", interface,
+                      *_params(dict(PD_ON_SNAKE, s_h_end=0.95, t_ramp=1.0)), "--t-end", 1, "--out", tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
+    assert lines[0].startswith("error: plant FMU SnakePassiveJoint.fmu") and "outside the valid range" in lines[0]
+
+
 def test_unknown_param_names_the_known_ones(fmus, tmp_path):
     result = _harness("run", "--plant", fmus[0], "--controller", fmus[1], "--param", "q_tehta=1",
                       "--out", tmp_path)
