@@ -176,7 +176,7 @@ def test_bad_parameter_value_is_the_fmus_one_line_error(fmus, tmp_path):
 def test_plant_rejecting_s_h_is_a_one_line_error_with_its_reason(fmus, pd_fmu, tmp_path, interface):
     """A controller driving s_h beyond 2*pi*r_c: the plant's fmi2Error and its log message."""
     result = _harness("run", "--plant", fmus[0], "--controller", pd_fmu, "--plant-interface", interface,
-                      *_params(dict(PD_ON_SNAKE, s_h_end=0.95, t_ramp=1.0)), "--t-end", 1, "--out", tmp_path)
+                      *_params(dict(s_h_start=0.6, s_h_end=0.95, t_ramp=1.0)), "--t-end", 1, "--out", tmp_path)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
