@@ -163,9 +163,10 @@ def _add_run_options(p) -> None:
                         "or step its Co-Simulation interface")
     p.add_argument("--rtol", type=float, default=1e-12,
                    help="CVode tolerance for an ME plant, relative and (x nominal) absolute (default 1e-12)")
-    p.add_argument("--s-h-hold", choices=("auto", "zoh"), default="auto",
-                   help="auto (default): s_h as a ramp over each step when the controller tells its rate "
-                        "(s_h_rate output or schedule parameters), else held; zoh: always held")
+    p.add_argument("--s-h-hold", choices=("zoh", "auto"), default="zoh",
+                   help="zoh (default): s_h held over each step like u, as an FMI importer does; "
+                        "auto: s_h as a ramp over each step when the controller tells its rate "
+                        "(s_h_rate output or schedule parameters), else held")
     p.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="gauss-seidel",
                    help="gauss-seidel (default): the plant gets the command computed at the same instant; "
                         "jacobi: one step later, as fmpy's SSP master")

@@ -10,15 +10,16 @@ At every communication point t_n the master
    fmpy's CVode, restarted at every communication point because the held
    inputs jump there; a Co-Simulation plant with its own ``fmi2DoStep``.
 
-``s_h`` is the gait's head position, which moves continuously.  When the
-controller tells its rate (an ``s_h_rate`` output, or the linear schedule
-parameters ``t_start``, ``t_end``, ``s_h_start``, ``s_h_end`` of INTERFACES.md)
-the plant gets the ramp s_h(t_n) + rate * (t - t_n) over the interval
-(``s_h_hold="auto"``, the default): exactly for an ME plant (set at every CVode
-evaluation), by midpoint substeps for a CS plant.  Otherwise, or with
-``s_h_hold="zoh"``, s_h is held like u.  Holding s_h lags the gait by half a
-step on average, which on the paper's runs moves theta by about 1e-3 rad at
-dt = 1 ms, far more than the integration error.
+``s_h`` is held like u by default (``s_h_hold="zoh"``): that is what any FMI
+importer does with a connection, so a run here is what a user's own tool
+gets.  The gait's head position really moves continuously, though, and the
+hold lags it by half a step on average (on the paper's runs about 1e-3 rad
+in theta at dt = 1 ms).  With ``s_h_hold="auto"``, when the controller tells
+its rate (an ``s_h_rate`` output, or the linear schedule parameters
+``t_start``, ``t_end``, ``s_h_start``, ``s_h_end`` of INTERFACES.md), the plant
+gets the ramp s_h(t_n) + rate * (t - t_n) over the interval instead: exactly
+for an ME plant (set at every CVode evaluation), by midpoint substeps for a
+CS plant.
 
 Row n of the result holds x(t_n) and the command applied on [t_n, t_n+1].  The
 last row (t_end) has no step after it: its controller columns repeat the
@@ -70,7 +71,7 @@ class RunConfig:
     progress: bool | None = None         # None: a bar on a terminal, for runs longer than a second
     label: str = "co-simulation"
     coupling: str = "gauss-seidel"       # or "jacobi" (one-step input delay, as fmpy.ssp)
-    s_h_hold: str = "auto"               # "auto": ramp when the rate is known; "zoh": always hold
+    s_h_hold: str = "zoh"                # "zoh": held like u; "auto": ramp when the rate is known
 
     def validate(self) -> None:
         if not (math.isfinite(self.dt) and self.dt > 0):

@@ -45,8 +45,9 @@ def _params(params: dict) -> list[str]:
 
 
 def _reference(settings_overrides: dict, t_end: float, dt: float = 1e-3, k: int = 5,
-               s_h_input: str = "continuous", **model_params):
-    """controller.closed_loop.simulate: the controllers' ground truth on the Python model."""
+               s_h_input: str = "hold", **model_params):
+    """controller.closed_loop.simulate: the controllers' ground truth on the Python model
+    (s_h held over each step by default, like the harness's default)."""
     from controller.closed_loop import simulate
     from controller.settings import ControllerSettings
     from fmu_src.model import SnakeModel
@@ -73,7 +74,7 @@ def test_cosimulation_matches_the_reference_closed_loop(fmus, tmp_path, mode, pa
     np.testing.assert_allclose(data["u"][:-1], reference.u[:-1], atol=1e-5)
     np.testing.assert_allclose(data["psi0_ref"][:-1], reference.psi0_ref[:-1], atol=1e-12)
     summary = json.loads((out / "metrics.json").read_text())
-    assert summary["plant_interface"] == "me" and summary["s_h_input"] == "ramp"
+    assert summary["plant_interface"] == "me" and summary["s_h_input"] == "held"
     assert summary["param_targets"]["q_theta"] == ["controller"]
     assert summary["max_abs_theta_rad"] == pytest.approx(reference.max_abs_theta(), abs=1e-6)
     assert summary["controller_cpu_s"] > 0 and summary["wall_s"] > 0
@@ -90,21 +91,23 @@ def test_cs_plant_matches_the_reference_too(fmus, tmp_path):
     assert np.max(np.abs(data["theta"] - reference.x[:, 0])) < 1e-6
 
 
-def test_held_s_h_matches_the_held_reference_and_not_the_moving_one(fmus, tmp_path):
-    """--s-h-hold zoh: the zero-order hold of u and s_h, against the reference with s_h held too.
+def test_s_h_ramp_matches_the_moving_reference_and_not_the_held_one(fmus, tmp_path):
+    """--s-h-hold auto: s_h as a ramp over each step (the gait moves continuously),
+    against the reference with a continuously moving s_h.
 
-    Holding s_h lags the gait by half a step on average, which the moving-gait
-    ground truth shows clearly: the reason the default is the ramp."""
+    Holding s_h lags the gait by half a step on average, which the two ground
+    truths tell apart clearly."""
     result = _harness("run", "--mode", "nslqc", "--plant", fmus[0], "--controller", fmus[1], "--t-end", 2,
-                      "--s-h-hold", "zoh", *_params({k: v for k, v in PAPER_NSLQC.items() if k != "mode"}),
+                      "--s-h-hold", "auto", *_params({k: v for k, v in PAPER_NSLQC.items() if k != "mode"}),
                       "--out", tmp_path)
     assert result.returncode == 0, result.stderr
     data = read_csv(tmp_path / "result.csv")
-    assert np.all(data["s_h_rate"] == 0.0)
+    assert np.all(data["s_h_rate"][:-1] > 0.0)
+    assert json.loads((tmp_path / "metrics.json").read_text())["s_h_input"] == "ramp"
+    moving = _reference(PAPER_NSLQC, t_end=2.0, s_h_input="continuous")
+    assert np.max(np.abs(data["theta"] - moving.x[:, 0])) < 1e-6
     held = _reference(PAPER_NSLQC, t_end=2.0, s_h_input="hold")
-    assert np.max(np.abs(data["theta"] - held.x[:, 0])) < 1e-6
-    moving = _reference(PAPER_NSLQC, t_end=2.0)
-    assert np.max(np.abs(data["theta"] - moving.x[:, 0])) > 1e-5
+    assert np.max(np.abs(data["theta"] - held.x[:, 0])) > 1e-5
 
 
 def test_our_plant_under_a_different_controller_fmu(fmus, pd_fmu, tmp_path):
