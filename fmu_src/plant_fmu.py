@@ -29,6 +29,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from fmu_src import codegen, model
+from fmu_src.units import UNIT_EXPONENTS
 
 MODEL_IDENTIFIER = "SnakePassiveJoint"
 C_SOURCE_DIR = Path(__file__).parent / "c"
@@ -44,18 +45,6 @@ LOG_CATEGORIES = (
 DEFAULT_CS_MAX_STEP = 1e-3  # s
 STOP_TIME = 10.0
 
-# FMI 2.0 unit definitions: SI base-unit exponents of every unit used.
-UNITS = {
-    "rad": {"rad": 1},
-    "rad/s": {"rad": 1, "s": -1},
-    "rad/s2": {"rad": 1, "s": -2},
-    "m": {"m": 1},
-    "m/s2": {"m": 1, "s": -2},
-    "s": {"s": 1},
-    "kg": {"kg": 1},
-    "N.m": {"kg": 1, "m": 2, "s": -2},
-    "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
-}
 
 # kind -> (causality, variability, initial); kinds as in fmi2_wrapper.h
 _FMI_ATTRIBUTES = {
@@ -135,7 +124,7 @@ def variable_layout(k: int = model.DEFAULT_K) -> VariableLayout:
     variables.append(Variable("cs_max_step", "parameter", "s",
                               "Co-Simulation: largest internal RK4 step of fmi2DoStep", DEFAULT_CS_MAX_STEP))
     for v in variables:
-        if v.unit and v.unit not in UNITS:
+        if v.unit and v.unit not in UNIT_EXPONENTS:
             raise ValueError(f"unit {v.unit!r} of {v.name} has no unit definition")
     return VariableLayout(tuple(variables), 0, first_derivative, u, s_h, first_output,
                           first_parameter, cs_max_step)
@@ -240,7 +229,10 @@ def model_description(layout: VariableLayout, generated: codegen.GeneratedModel,
         "",
         "  <UnitDefinitions>",
     ]
-    for unit, exponents in UNITS.items():
+    used_units = {v.unit for v in layout.variables if v.unit}
+    for unit, exponents in UNIT_EXPONENTS.items():
+        if unit not in used_units:
+            continue
         base = " ".join(f'{name}="{exp}"' for name, exp in exponents.items())
         lines.append(f'    <Unit name="{unit}"><BaseUnit {base}/></Unit>')
     lines += ["  </UnitDefinitions>", "", "  <LogCategories>"]

@@ -33,6 +33,8 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from fmu_src.units import UNIT_EXPONENTS
+
 HERE = Path(__file__).resolve().parent
 REPO_ROOT = HERE.parents[1]
 DEFAULT_CONTROLLER_PACKAGE = HERE.parent
@@ -156,6 +158,7 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
             "binary_platform": _this_platform(),
             **exported,
             "robot_parameters": _robot_parameter_table(),
+            "unit_exponents": UNIT_EXPONENTS,
             "casadi_version": casadi.__version__,
             "platform": f"{platform.system()}-{platform.machine()}",
         }

@@ -44,19 +44,6 @@ MANIFEST_NAME = "rolling_controller_manifest.json"
 # Attribute stamped on the loaded library package, to tell builds apart.
 BUILD_ID_ATTRIBUTE = "_rolling_controller_fmu_build_id"
 
-# Units used by the interface, as SI base-unit exponents (FMI 2.0 UnitDefinitions).
-UNIT_EXPONENTS = {
-    "rad": {"rad": 1},
-    "rad/s": {"rad": 1, "s": -1},
-    "rad/s2": {"rad": 1, "s": -2},
-    "m": {"m": 1},
-    "m/s2": {"m": 1, "s": -2},
-    "s": {"s": 1},
-    "1/s": {"s": -1},
-    "kg": {"kg": 1},
-    "N.m": {"kg": 1, "m": 2, "s": -2},
-    "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
-}
 
 INPUTS = (  # name, unit, description
     ("theta", "rad", "measured passive joint deviation theta"),
@@ -334,7 +321,7 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         units = Element("UnitDefinitions")
         for name in used:
             unit = SubElement(units, "Unit", {"name": name})
-            SubElement(unit, "BaseUnit", {k: str(v) for k, v in UNIT_EXPONENTS[name].items()})
+            SubElement(unit, "BaseUnit", {k: str(v) for k, v in self._manifest["unit_exponents"][name].items()})
         # schema order: CoSimulation, UnitDefinitions, TypeDefinitions, LogCategories, ...
         position = list(root).index(root.find("CoSimulation")) + 1
         root.insert(position, units)
