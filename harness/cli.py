@@ -148,14 +148,19 @@ def _cmd_bench(args) -> None:
         print(json.dumps(summary, separators=(",", ":")))
 
 
-def _add_run_options(p) -> None:
+def _add_fmu_and_time_options(p, t_end_help: str = "stop time in s (default 10, the paper's)") -> None:
+    """--plant, --controller, --dt, --t-end: common to every closed-loop command."""
     from harness.interface import DEFAULT_CONTROLLER_FMU, DEFAULT_PLANT_FMU
     p.add_argument("--plant", type=Path, default=DEFAULT_PLANT_FMU,
                    help=f"plant FMU (default {DEFAULT_PLANT_FMU})")
     p.add_argument("--controller", type=Path, default=DEFAULT_CONTROLLER_FMU,
                    help=f"controller FMU (default {DEFAULT_CONTROLLER_FMU})")
     p.add_argument("--dt", type=float, default=1e-3, help="communication step in s (default 0.001)")
-    p.add_argument("--t-end", type=float, default=10.0, help="stop time in s (default 10)")
+    p.add_argument("--t-end", type=float, default=10.0, help=t_end_help)
+
+
+def _add_run_options(p) -> None:
+    _add_fmu_and_time_options(p)
     p.add_argument("--param", action="extend", nargs="+", metavar="NAME=VALUE",
                    help="set a parameter (or a plant state's start value) in every FMU that has it")
     p.add_argument("--plant-interface", choices=("me", "cs"), default=None,
@@ -204,14 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder: SnakeRollingSystem.ssp, ssp_check.json")
     p.set_defaults(func=_cmd_ssp)
 
-    from harness.interface import DEFAULT_CONTROLLER_FMU, DEFAULT_PLANT_FMU
     p = sub.add_parser("paper", help="the paper's Section 5 (Figs. 10-13) with both FMUs, and report.md")
     p.add_argument("--out", default="out", help="output folder (default: out)")
-    p.add_argument("--plant", type=Path, default=DEFAULT_PLANT_FMU, help=f"plant FMU (default {DEFAULT_PLANT_FMU})")
-    p.add_argument("--controller", type=Path, default=DEFAULT_CONTROLLER_FMU,
-                   help=f"controller FMU (default {DEFAULT_CONTROLLER_FMU})")
-    p.add_argument("--dt", type=float, default=1e-3, help="communication step in s (default 0.001)")
-    p.add_argument("--t-end", type=float, default=10.0, help="stop time in s (default 10, the paper's)")
+    _add_fmu_and_time_options(p)
     p.add_argument("--plant-interface", choices=("me", "cs"), default=None,
                    help="plant as Model Exchange with CVode (default) or Co-Simulation")
     p.add_argument("--rtol", type=float, default=1e-12, help="CVode tolerance for an ME plant (default 1e-12)")
@@ -219,13 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="controller timing, co-simulation wall time and FMU overheads")
     p.add_argument("--json", action="store_true", help="end with one line holding all figures as JSON")
-    p.add_argument("--plant", type=Path, default=DEFAULT_PLANT_FMU, help=f"plant FMU (default {DEFAULT_PLANT_FMU})")
-    p.add_argument("--controller", type=Path, default=DEFAULT_CONTROLLER_FMU,
-                   help=f"controller FMU (default {DEFAULT_CONTROLLER_FMU})")
-    p.add_argument("--dt", type=float, default=1e-3, help="co-simulation step in s (default 0.001)")
-    p.add_argument("--t-end", type=float, default=10.0,
-                   help="length of the co-simulation runs in s (default 10, the paper's; "
-                        "the controllers' own figures always cover 10 s)")
+    _add_fmu_and_time_options(p, t_end_help="length of the co-simulation runs in s (default 10, the paper's; "
+                                            "the controllers' own figures always cover 10 s)")
     p.set_defaults(func=_cmd_bench)
     return parser
 
