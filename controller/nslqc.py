@@ -19,6 +19,7 @@ solution) and S(t_start) before t_start.
 """
 from __future__ import annotations
 
+import bisect
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -37,6 +38,7 @@ __all__ = ["RiccatiSolution", "solve_riccati", "NSLQC"]
 NX = 4
 _CACHE: "OrderedDict[tuple, RiccatiSolution]" = OrderedDict()
 _CACHE_SIZE = 16
+_ZERO = np.zeros((NX, NX))
 
 
 @dataclass
@@ -55,6 +57,35 @@ class RiccatiSolution:
         if t <= sch.t_start:
             return self.S_start
         return self.spline(t).reshape(NX, NX)
+
+    def S_and_rate(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(S(t), dS/dt) as 4 x 4 arrays; the rate is 0 outside the schedule
+        interval where S is held (right derivative at t_start; at t_end it is
+        0 from both sides since S_f solves the algebraic equation there)."""
+        block, h = self.piece(t)
+        h2 = h * h
+        both = np.array([[h2 * h, h2, h, 1.0], [3.0 * h2, 2.0 * h, 1.0, 0.0]]) @ block
+        return both[0].reshape(NX, NX), both[1].reshape(NX, NX)
+
+    def piece(self, t: float) -> tuple[np.ndarray, float]:
+        """(C, h) with vec S(t) = [h^3, h^2, h, 1] @ C (C: 4 x 16, the
+        spline's cubic on the interval holding t, h = t - its left knot), so
+        that S and its rate cost one small product (this runs at every NMPC
+        step).  Outside [t_start, t_end) the held S as a constant cubic."""
+        pieces = self.__dict__.get("_pieces_cache")
+        if pieces is None:
+            held_end, held_start = np.zeros((4, NX * NX)), np.zeros((4, NX * NX))
+            held_end[3], held_start[3] = self.S_f.reshape(-1), self.S_start.reshape(-1)
+            pieces = self.__dict__["_pieces_cache"] = (
+                list(map(float, self.spline.x)), np.ascontiguousarray(self.spline.c), held_end, held_start)
+        knots, coefficients, held_end, held_start = pieces
+        sch = self.schedule
+        if t >= sch.t_end:
+            return held_end, 0.0
+        if t < sch.t_start:
+            return held_start, 0.0
+        i = min(max(bisect.bisect_right(knots, t) - 1, 0), len(knots) - 2)
+        return coefficients[:, i, :], t - knots[i]  # PPoly order: highest power first
 
 
 def _linearization(model: ModelFunctions) -> ca.Function:

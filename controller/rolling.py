@@ -6,6 +6,7 @@ Construction:
     ctrl.export_bundle(directory)
 
 Use:
+    ctrl.start(t0, x0)             # optional: zero-horizon start at (t0, x0) now
     u, info = ctrl.step(t, x)      # x = [theta, psi0, dtheta, dpsi0]; any sampling
     state = ctrl.get_state()       # plain dict (lists, floats): FMU get/set state
     ctrl.set_state(state)
@@ -29,13 +30,13 @@ from typing import NamedTuple
 import numpy as np
 
 from . import native
-from .cgmres import CGMRESBuilder, initial_guess
+from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC
-from .schedule import GaitSchedule
+from .schedule import GaitSchedule, horizon_length, horizon_rate
 from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
 
-__all__ = ["RollingController", "StepInfo", "update_key"]
+__all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "update_key"]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +50,15 @@ _GRAPH_SOURCES = ("cgmres.py", "gmres.py", "schedule.py", "settings.py")
 _LOGGED_FALLBACKS = 10
 
 
+# Why a step's output is the NSLQC law instead of NMPC (StepInfo.fallback_reason):
+#   "non-finite-state"  the measured state has a NaN or inf
+#   "non-finite"        the NMPC solution (U, U-dot, u or |F|) is not finite
+#   "residual"          |F(U, x, t)| > fallback_residual
+#   "input"             |u| > fallback_input
+#   "hold"              within fallback_hold after one of the above (C/GMRES idle)
+FALLBACK_REASONS = ("non-finite-state", "non-finite", "residual", "input", "hold")
+
+
 class StepInfo(NamedTuple):
     solve_time: float      # s, CPU time of this step (thread time)
     residual: float        # |F(U, x, t)| of C/GMRES (0 for NSLQC)
@@ -56,6 +66,7 @@ class StepInfo(NamedTuple):
     s_h: float             # gait schedule s_h(t)
     psi0_ref: float        # psi0_d(s_h(t))
     gmres_residual: float  # GMRES residual estimate (0 for NSLQC)
+    fallback_reason: str | None = None  # None, or one of FALLBACK_REASONS
 
     def get(self, name, default=None):
         """Mapping-style access (info.get("fallback"))."""
@@ -86,6 +97,8 @@ class RollingController:
         self._params = self.settings.runtime_vector()
         # NSLQC is the law in mode 0 and the fallback of NMPC.
         self.nslqc = NSLQC(model, self.settings)
+        self._terminal_buffer = terminal_vector(np.zeros((4, 4)))
+        self._terminal_rows = self._terminal_buffer.reshape(2, 16)  # a view: (S_T row, rate row)
         self._update = None
         self._key = None
         if self.settings.mode_id == NMPC:
@@ -195,13 +208,36 @@ class RollingController:
 
     # -- state ------------------------------------------------------------------------
     def reset(self) -> None:
-        """Back to the zero-horizon start at t_start (C/GMRES) and zero counters."""
-        self._restart(self.settings.t_start)
+        """Zero counters; the next step() starts C/GMRES (see start())."""
+        self._restart(self.settings.t_start, None)
         self._t_last = None
         self._steps = 0
         self._fallbacks = 0
         self._fallback_steps = 0
         self._hold_until = -math.inf
+
+    def start(self, t0: float, x0) -> None:
+        """Zero-horizon start of C/GMRES at (t0, x0), now.
+
+        The horizon T is zero at max(t0, t_start) and grows from there; U is
+        the exact solution of F(U, x0, t0) = 0 for that zero horizon (with the
+        terminal cost: the LQ law on x0 in every stage, or its bounded
+        version by a scalar Newton solve; without: U = 0).  The next step(t,
+        x) with t >= t0 then continues from it (U advanced by t - t0).  step()
+        does the same by itself at its first call; start() lets a caller do it
+        at a chosen moment (e.g. an FMU in exit_initialization_mode when its
+        run begins after t_start).  Counters are kept; a pending fallback
+        hold is cleared.  NSLQC: only records t0 (the law has no state)."""
+        t0 = float(t0)
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if x0.size != 4:
+            raise ValueError(f"state must have 4 entries (theta, psi0, dtheta, dpsi0), got {x0.size}")
+        if not (math.isfinite(t0) and np.all(np.isfinite(x0))):
+            raise ValueError(f"start needs a finite time and state, got t0 = {t0}, x0 = {x0.tolist()}")
+        if self._update is not None:
+            self._restart(max(t0, self.settings.t_start), x0, t0)
+        self._hold_until = -math.inf
+        self._t_last = t0
 
     def get_state(self) -> dict:
         """Everything step() depends on besides its arguments, as plain data."""
@@ -236,9 +272,12 @@ class RollingController:
         step), then U-dot is solved for; u = first element of U.  The horizon
         is zero at t_start, or at the first step if that comes later.  A
         rejected solution (non-finite, |F| > fallback_residual or
-        |u| > fallback_input) is replaced by the NSLQC law, logged, counted,
-        and C/GMRES restarts from a zero horizon; the NSLQC law stays in
-        charge for fallback_hold seconds while the horizon regrows.
+        |u| > fallback_input) is replaced by the NSLQC law (limited to
+        +-fallback_input), logged, counted, and C/GMRES restarts from a zero
+        horizon at the current state, whose first command is the LQ law on
+        it (the terminal cost); with fallback_hold > 0 the NSLQC law stays in
+        charge that long, C/GMRES idle, and the restart happens when it ends.
+        info.fallback_reason says why (None, or one of FALLBACK_REASONS).
         """
         started = time.thread_time()
         t = float(t)
@@ -255,63 +294,134 @@ class RollingController:
     def _step_nmpc(self, t, x, started):
         if self._t_last is None:
             elapsed = 0.0
-            if t > self.settings.t_start:  # late start: zero horizon from now on
-                self._restart(t)
+            if np.all(np.isfinite(x)):
+                self.start(t, x)  # zero horizon from max(t, t_start), exact at (t, x)
+            else:
+                self._restart(max(t, self.settings.t_start), None)
         else:
             elapsed = t - self._t_last
             if elapsed < 0:
                 warnings.warn(f"controller stepped backwards in time ({self._t_last} -> {t}); "
                               "U is not advanced (restore a saved state to roll back)", RuntimeWarning)
                 elapsed = 0.0
+        if self._hold_until > -math.inf:
+            if t < self._hold_until:  # NSLQC in charge after a rejection; C/GMRES idle
+                self._fallback_steps += 1
+                self._t_last = t
+                self._steps += 1
+                s_h, psi_ref = self.nslqc.reference(t)
+                return self._fallback_input(t, x), StepInfo(time.thread_time() - started, 0.0, True,
+                                                            s_h, psi_ref, 0.0, "hold")
+            # end of the hold: zero-horizon start at the current state
+            self._hold_until = -math.inf
+            self._restart(max(t, self.settings.t_start), x if np.all(np.isfinite(x)) else None, t)
         self._params[_HORIZON_START] = self._horizon_start
         U, Udot, u, residual, gres, s_h, psi_ref = self._update(
-            self._U, self._Udot, x, t, elapsed, self._params)
+            self._U, self._Udot, x, t, elapsed, self._params, self._terminal(t))
         u, residual, gres = float(u[0]), float(residual[0]), float(gres[0])
-        reason = self._rejection(U, Udot, u, residual, x)
+        reason, detail = self._rejection(U, Udot, u, residual, x)
         if reason is None:
             self._U[:] = U
             self._Udot[:] = Udot
-            fallback = t < self._hold_until  # C/GMRES still regrowing after a fallback
         else:
             self._fallbacks += 1
             if self._fallbacks <= _LOGGED_FALLBACKS or self._fallbacks % 1000 == 0:
                 log.warning("NMPC step at t = %.6g s rejected (%s): NSLQC law used, C/GMRES restarted "
-                            "(event %d)", t, reason, self._fallbacks)
-            self._restart(t)
-            self._hold_until = t + self.settings.fallback_hold
-            fallback = True
-        if fallback:
+                            "(event %d)", t, detail, self._fallbacks)
+            if self.settings.fallback_hold > 0:
+                self._hold_until = t + self.settings.fallback_hold  # restart when it ends
+            else:
+                self._restart(t, x if np.all(np.isfinite(x)) else None)
+        if reason is not None:
             self._fallback_steps += 1
-            # no sensible feedback from a non-finite measurement
-            u = self.nslqc.law(t, x)[0] if np.all(np.isfinite(x)) else 0.0
-            if self.settings.bounded:
-                u = min(max(u, -self.settings.u_max), self.settings.u_max)
-        self._t_last = t
+            u = self._fallback_input(t, x)
+        # after a non-finite measurement the next finite one starts afresh
+        # (start(t, x): zero horizon, exact at that state)
+        self._t_last = None if reason == "non-finite-state" else t
         self._steps += 1
-        return u, StepInfo(time.thread_time() - started, residual, fallback,
-                           float(s_h[0]), float(psi_ref[0]), gres)
+        return u, StepInfo(time.thread_time() - started, residual, reason is not None,
+                           float(s_h[0]), float(psi_ref[0]), gres, reason)
+
+    def _fallback_input(self, t, x):
+        """The NSLQC law, limited to what an NMPC output may be (+-fallback_input,
+        and +-u_max if bounded): far from the reference the linear law's
+        command grows without bound (|u| ~ 1e8 on a fallen robot), which no
+        actuator follows and which only drives the model's states to overflow."""
+        if not np.all(np.isfinite(x)):
+            return 0.0  # no sensible feedback from a non-finite measurement
+        s = self.settings
+        limit = min(s.fallback_input, s.u_max) if s.bounded else s.fallback_input
+        return min(max(self.nslqc.law(t, x)[0], -limit), limit)
 
     def _rejection(self, U, Udot, u, residual, x):
-        """Why this NMPC solution must not reach the plant (None if it may)."""
+        """(reason, message) why this NMPC solution must not reach the plant
+        ((None, None) if it may); reason is one of FALLBACK_REASONS."""
         if not np.all(np.isfinite(x)):
-            return "non-finite measured state"
+            return "non-finite-state", "non-finite measured state"
         if not (math.isfinite(u) and math.isfinite(residual) and np.all(np.isfinite(U))
                 and np.all(np.isfinite(Udot))):
-            return "non-finite NMPC solution"
+            return "non-finite", "non-finite NMPC solution"
         if residual > self.settings.fallback_residual:
-            return f"residual |F| = {residual:.3g} > fallback_residual"
+            return "residual", f"residual |F| = {residual:.3g} > fallback_residual"
         if abs(u) > self.settings.fallback_input:
-            return f"|u| = {abs(u):.3g} > fallback_input"
-        return None
+            return "input", f"|u| = {abs(u):.3g} > fallback_input"
+        return None, None
 
-    def _restart(self, t):
-        """Zero-horizon start of C/GMRES at time t: with T(t) = 0 the initial
-        guess solves F = 0 exactly whatever the state, and the horizon then
-        grows as T_f (1 - exp(-alpha (t' - t)))."""
+    def _restart(self, horizon_start, x, t=None):
+        """Zero-horizon start of C/GMRES: T = 0 at horizon_start, growing as
+        T_f (1 - exp(-alpha (t' - horizon_start))) after it; U solves F = 0
+        exactly at (t, x) (t default horizon_start) for that zero horizon.
+        x = None (state unknown yet, or not finite): the solution without
+        terminal cost (U = 0, exact only at the equilibrium); step() calls
+        start() at its first step anyway."""
         s = self.settings
-        self._U = initial_guess(s.n_horizon, s.u_max, s.dummy_weight)
+        horizon_start = float(horizon_start)
+        t = horizon_start if t is None else float(t)
+        self._horizon_start = horizon_start
+        if x is None or s.terminal_weight == 0 or not np.all(np.isfinite(x)):
+            self._U = initial_guess(s.n_horizon, s.u_max, s.dummy_weight)
+        else:
+            self._U = zero_horizon_solution(s.n_horizon, s.u_max, s.dummy_weight, s.r,
+                                            self._zero_horizon_costate_input(t, x))
         self._Udot = np.zeros_like(self._U)
-        self._horizon_start = float(t)
+
+    def _zero_horizon_costate_input(self, t, x):
+        """g = lam_N' f_u(x, G(t)) with lam_N = 2 w_T S(t) (x - x_d(t)): the
+        terminal costate of a zero horizon times the input direction of the
+        dynamics (which are affine in u: f_u = f(x, 1) - f(x, 0))."""
+        m = self.model
+        G = np.asarray(m.geometry(self.schedule.s_h(t), m.p)).reshape(-1)
+        f_u = (np.asarray(m.dynamics(x, 1.0, G, m.p)) - np.asarray(m.dynamics(x, 0.0, G, m.p))).reshape(-1)
+        error = np.array(x, dtype=float)
+        error[1] -= G[m.g_psi0_ref]
+        lam = 2.0 * self.settings.terminal_weight * (self.nslqc.riccati.S(t) @ error)
+        return float(lam @ f_u)
+
+    def _terminal(self, t):
+        """The update's terminal input: the faded terminal matrix
+        (1 - T/T_f) S(t + T) and its time derivative along t (T = T(t)).
+
+        The fade makes the terminal cost a homotopy from the LQ law (T = 0:
+        the zero-horizon start gives the NSLQC command on the measured
+        state) to the paper's NMPC without terminal cost (T -> T_f).  A short
+        horizon needs the tail cost (it cannot see the passive joint); a
+        long one must not keep it: single shooting through the unstable
+        mode then weights the most sensitive state, x_N, with S ~ 1e5, F_U's
+        eigenvalues spread from 2 to 1e8 and turn negative, and C/GMRES
+        diverges (t ~ 2.5-3 s of the paper run at every sampling tried)."""
+        s = self.settings
+        T = horizon_length(t, self._horizon_start, s.horizon, s.alpha)
+        T_rate = horizon_rate(t, self._horizon_start, s.horizon, s.alpha)
+        fade = max(1.0 - T / s.horizon, 0.0)
+        block, h = self.nslqc.riccati.piece(t + T)
+        # vec S(t + T) = [h^3, h^2, h, 1] C; d/dt [fade S(t + T)] =
+        # fade (1 + dT/dt) dS/dt - (dT/dt / T_f) S  (S symmetric: any vec order)
+        h2 = h * h
+        a, b = fade * (1.0 + T_rate), T_rate / s.horizon
+        weights = np.array([[fade * h2 * h, fade * h2, fade * h, fade],
+                            [3.0 * a * h2 - b * h2 * h, 2.0 * a * h - b * h2, a - b * h, -b]])
+        np.dot(weights, block, out=self._terminal_rows)
+        return self._terminal_buffer
 
 
 _HORIZON_START = RUNTIME_PARAMETER_NAMES.index("horizon_start")

@@ -46,7 +46,7 @@ RUNTIME_PARAMETER_NAMES = (
     "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r",
     "horizon", "alpha", "zeta",
     "t_start", "t_end", "s_h_start", "s_h_end",
-    "u_max", "dummy_weight", "fd_step",
+    "u_max", "dummy_weight", "fd_step", "terminal_weight",
     "horizon_start",  # time at which T = 0: t_start, or a later (re)start of C/GMRES
 )
 
@@ -73,9 +73,17 @@ class ControllerSettings:
         linearisation) or "difference" (Ohtsuka's forward differences, step fd_step).
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
-    fallback_hold: after such a step the NSLQC law stays in charge this long
-        (s) while C/GMRES restarts from a zero horizon and regrows it in the
-        background; 0 = only the rejected step itself.
+    fallback_hold: after such a step C/GMRES restarts from a zero horizon at
+        the current state (whose first command is the LQ law there, see
+        terminal_weight); with a hold > 0 the NSLQC law stays in charge this
+        long (s) and the restart happens at its end.  The NSLQC command of a
+        fallback is limited to +-fallback_input (and +-u_max if bounded).
+    terminal_weight: w_T of the NMPC terminal cost w_T e_N' S(t + T) e_N, S the
+        NSLQC Riccati solution for the same Q and r (the LQ cost-to-go of the
+        rest of the schedule).  1 (default) = that cost-to-go; 0 = the paper's
+        eq. 33 without terminal cost, which cannot start from a state away from
+        the equilibrium (the horizon grows from zero, and a short horizon does
+        not see the passive joint; controller/README.md).
     """
 
     mode: int | str = NMPC
@@ -108,9 +116,16 @@ class ControllerSettings:
     # rad/s2; a diverging continuation passes these within one or two steps.
     fallback_residual: float = 1e6
     fallback_input: float = 100.0
-    # T(t) regrows to 63 % of T_f in 1/alpha = 1 s: handing back earlier means a
-    # short-horizon NMPC (weak feedback) on a plant that was just disturbed.
-    fallback_hold: float = 1.0
+    # 0: the restart's zero-horizon solution is already the LQ law on the
+    # measured state (terminal cost), so there is no weak short-horizon phase
+    # to bridge.  (Before the terminal cost this was 1 s of NSLQC while C/GMRES
+    # regrew in the background, tracking a trajectory driven by another input.)
+    fallback_hold: float = 0.0
+    # w_T = 1: the LQ cost-to-go.  From theta(0) = 0.02 rad, psi0(0) = psi0_d - 0.05
+    # rad the paper's formulation (0) falls over at every N, kmax and sampling
+    # tried (the exact solution of its discretised problem does too); 1 brings
+    # theta back within 0.5 s and changes the paper run's max|theta| by ~5 %.
+    terminal_weight: float = 1.0
 
     # -- constructors for the paper's scenarios ---------------------------------
     @classmethod
@@ -188,6 +203,7 @@ class ControllerSettings:
         _require("fallback_residual", self.fallback_residual, lambda v: v > 0, "> 0")
         _require("fallback_input", self.fallback_input, lambda v: v > 0, "> 0")
         _require("fallback_hold", self.fallback_hold, lambda v: v >= 0, ">= 0")
+        _require("terminal_weight", self.terminal_weight, lambda v: v >= 0, ">= 0 (0 = no terminal cost)")
         if self.derivative not in ("exact", "difference"):
             raise ValueError(f"derivative must be 'exact' or 'difference', got {self.derivative!r}")
         if s_h_range is not None:

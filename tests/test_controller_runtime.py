@@ -139,41 +139,92 @@ def test_non_finite_solution_falls_back_to_nslqc(model, caplog):
     x = np.array([0.01, psi + 0.02, 0.0, 0.0])
     with caplog.at_level("WARNING", logger="controller.rolling"):
         u, info = ctrl.step(t, x)
-    assert info.fallback and ctrl.fallback_count == 1 and ctrl.fallback_steps == 1
+    assert info.fallback and info.fallback_reason == "non-finite"
+    assert ctrl.fallback_count == 1 and ctrl.fallback_steps == 1
     assert u == pytest.approx(ctrl.nslqc.law(t, x)[0], rel=1e-12)
     assert "non-finite" in caplog.text
-    # C/GMRES restarted from a zero horizon at t: exact (F = 0) there
-    assert ctrl.get_state()["horizon_start"] == t and np.all(np.array(ctrl.get_state()["U"]) == 0)
-    # NSLQC holds for fallback_hold while C/GMRES runs in the background ...
+    # NSLQC holds for fallback_hold with C/GMRES idle ...
     holds = [ctrl.step(t + 0.01 * k, x) for k in range(1, 5)]
-    assert all(info.fallback for _, info in holds) and ctrl.fallback_count == 1
+    assert all(info.fallback_reason == "hold" and info.residual == 0.0 for _, info in holds)
+    assert ctrl.fallback_count == 1
     assert all(u == pytest.approx(ctrl.nslqc.law(t + 0.01 * k, x)[0]) for k, (u, _) in enumerate(holds, 1))
-    # ... then hands back
-    u2, info2 = ctrl.step(t + 0.06, x)
-    assert not info2.fallback and np.isfinite(u2) and ctrl.fallback_steps == 5
+    # ... then C/GMRES restarts from a zero horizon at the current time and
+    # state: exact there (F = 0), and its command is the LQ law on the state
+    t2 = t + 0.06
+    u2, info2 = ctrl.step(t2, x)
+    assert not info2.fallback and info2.fallback_reason is None and ctrl.fallback_steps == 5
+    assert ctrl.get_state()["horizon_start"] == t2 and info2.residual < 1e-9
+    assert u2 == pytest.approx(ctrl.nslqc.law(t2, x)[0], rel=0.05)
 
 
 def test_residual_and_input_limits_trigger_fallback(model):
     ctrl = RollingController.from_model(model, ControllerSettings(fallback_residual=1e-30))
     us, info = _drive(ctrl, n=5)
-    # every step after the zero-residual start is rejected (also during the hold)
-    assert ctrl.fallback_count == 4 and info.fallback
-    ctrl = RollingController.from_model(model, ControllerSettings(fallback_input=1e-9, fallback_hold=0.0))
-    _drive(ctrl, n=5)
-    assert ctrl.fallback_count == 2  # t = 0.01, 0.03: each restart gives u = 0 one step later
+    # every step is rejected, the exact start too (|F| ~ 1e-14 > 1e-30); with
+    # no hold (the default) C/GMRES restarts at once each time
+    assert ctrl.fallback_count == 5 and info.fallback_reason == "residual"
+    # with a hold: rejection, hold, rejection (the restart at the hold's end), ...
+    # (off the equilibrium the zero-horizon command is the non-zero LQ law)
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_input=1e-9, fallback_hold=0.015))
+    reasons = [ctrl.step(0.01 * k, [0.01, 0.0, 0.0, 0.0])[1].fallback_reason for k in range(5)]
+    assert reasons == ["input", "hold", "input", "hold", "input"] and ctrl.fallback_count == 3
+    # the input limit; the fallback's own command is limited to it as well
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_input=1e-9))
+    us, info = _drive(ctrl, n=5)
+    assert ctrl.fallback_count == 5 and info.fallback_reason == "input"
+    assert np.max(np.abs(us)) <= 1e-9 and np.max(np.abs(us)) > 0
     u, info = ctrl.step(1.0, [np.nan, 0, 0, 0])
-    assert u == 0.0 and info.fallback
+    assert u == 0.0 and info.fallback and info.fallback_reason == "non-finite-state"
 
 
-def test_first_step_after_t_start_is_a_zero_horizon_start(nmpc):
+def test_first_step_after_t_start_is_a_zero_horizon_start(model, nmpc):
     nmpc.reset()
     t = 3.0
     s, psi = nmpc.reference(t)
-    u, info = nmpc.step(t, [0.01, psi, 0.0, 0.0])
-    assert u == 0.0 and info.residual == 0.0 and not info.fallback
+    x = [0.01, psi, 0.0, 0.0]
+    u, info = nmpc.step(t, x)
+    # exact (F = 0) for the zero horizon; the command is the LQ law on the state
+    assert info.residual < 1e-9 and not info.fallback and info.fallback_reason is None
+    # (the input gain b is taken at the state, not at x_d: ~10 % apart at theta = 0.01)
+    assert u == pytest.approx(nmpc.nslqc.law(t, x)[0], rel=0.15) and abs(u) > 1.0
     assert nmpc.get_state()["horizon_start"] == t
     us, info = _drive(nmpc, t0=t + 0.01, n=30)
     assert info.residual > 0 and not info.fallback
+    # without the terminal cost the zero-horizon solution is U = 0
+    paper = RollingController.from_model(model, ControllerSettings(terminal_weight=0.0))
+    u, info = paper.step(t, x)
+    assert u == 0.0 and info.residual == 0.0
+
+
+def test_start_is_the_first_step_s_start_done_explicitly(model, nmpc):
+    """start(t0, x0) does at once what the first step() would do; the next
+    step continues from it (the controller FMU calls it at initialisation)."""
+    t0 = 4.0
+    s, psi = nmpc.reference(t0)
+    x0 = np.array([0.03, psi - 0.02, 0.1, 0.0])
+    nmpc.reset()
+    implicit = [nmpc.step(t0 + 0.01 * k, x0)[0] for k in range(10)]
+    nmpc.reset()
+    nmpc.start(t0, x0)
+    state = nmpc.get_state()
+    assert state["horizon_start"] == t0 and state["t_last"] == t0 and np.all(np.array(state["Udot"]) == 0)
+    explicit = [nmpc.step(t0 + 0.01 * k, x0)[0] for k in range(10)]
+    assert np.array_equal(implicit, explicit)
+    # started earlier than the first step: U is advanced from t0
+    nmpc.reset()
+    nmpc.start(t0 - 0.01, x0)
+    later, info = nmpc.step(t0, x0)
+    assert nmpc.get_state()["horizon_start"] == t0 - 0.01 and info.residual > 0
+    # before t_start the horizon stays zero until t_start (as for step())
+    nmpc.start(-1.0, x0)
+    assert nmpc.get_state()["horizon_start"] == nmpc.settings.t_start
+    with pytest.raises(ValueError, match="finite"):
+        nmpc.start(0.0, [np.nan, 0, 0, 0])
+    with pytest.raises(ValueError, match="4 entries"):
+        nmpc.start(0.0, [0, 0, 0])
+    lq = RollingController.from_model(model, ControllerSettings(mode="nslqc"))
+    lq.start(1.0, x0)  # the law has no state: accepted, nothing to do
+    assert lq.step(1.0, x0)[0] == pytest.approx(lq.nslqc.law(1.0, x0)[0])
 
 
 def test_stepping_backwards_warns(nmpc):
