@@ -20,13 +20,14 @@ _MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC}
 
 # Sampling period the defaults below are tuned for (and the bench's default).
 # Measured on the paper's NMPC scenario (python -m controller.bench and the
-# sweep quoted in its docstring): max|theta| is set by the horizon
-# discretisation N (forward Euler with tau step T/N: N = 10 -> 0.063 rad,
-# 15 -> 0.049, 20 -> 0.044), hardly by the sampling (1, 5, 10, 20 ms within
-# 3 %), zeta (10..1000 within 1 %) or kmax >= 3.  10 ms samples the unstable
+# sweep quoted in its docstring; with the terminal cost): max|theta| is set
+# by the horizon discretisation N (forward Euler with tau step T/N: N = 8 ->
+# 0.023 rad, 10 -> 0.0133, 15 -> 0.0107, 20 -> 0.0105), hardly by the
+# sampling (1, 5, 10, 20 ms: 0.0106 .. 0.0108), zeta (10, 50, 100 within
+# 1 %; 10 has one fallback) or kmax >= 3.  10 ms samples the unstable
 # passive-joint mode (|eig| up to ~9 rad/s) about 11 times per time
 # constant; at 10 ms the continuation (explicit Euler in U) is stable up to
-# N ~ 20 (N = 30 needs <= 5 ms).
+# N ~ 20 (N = 30 has a fallback at 3.8 s; 5 ms is fine).
 RECOMMENDED_SAMPLING_PERIOD = 0.01
 
 # A schedule end may exceed the model's valid s_h interval by this much
@@ -98,18 +99,25 @@ class ControllerSettings:
     s_h_end: float | None = DEFAULT_S_H_END
     horizon: float = 1.0
     alpha: float = 1.0
-    # N = 15 (tau step 67 ms): max|theta| within 1.13x of the N = 20, kmax = 5,
-    # 1 ms reference at 3/4 of its cost per update (see above).  kmax = 5:
-    # 2 diverges at N = 15, 3 is the minimum; with the exact derivative a
-    # GMRES iteration is a few hundred flops, so the margin is nearly free.
+    # N = 15 (tau step 67 ms): max|theta| within 1.03x of the N = 20, kmax = 5,
+    # 1 ms reference (N = 10: 1.28x) at 3/4 of its cost per update (see above).
+    # kmax = 5: 1 diverges at N = 15, 2 falls back once on the paper run and
+    # does not recover the perturbed start, 3 is the minimum; with the exact
+    # derivative a GMRES iteration is a few hundred flops, so the margin is
+    # nearly free.
     # zeta = 50 1/s: zeta*dt = 0.5 at 10 ms (explicit Euler in U needs < 2).
     n_horizon: int = 15
     zeta: float = 50.0
     kmax: int = 5
     u_max: float = 0.0
-    # r_v = 1: with 0.1 the dummy collapsed to 0 when the bound became active
-    # (u_max = 3 for the paper's NMPC scenario diverged); 1 and 10 both work.
-    dummy_weight: float = 1.0
+    # r_v = 100: the terminal cost puts the costates (and dH/du) at ~1e3-1e4,
+    # and the dummy's penalty must count against that or v collapses to 0
+    # where the bound is active: from theta0 = 0.02, psi0_d - 0.05 with
+    # u_max = 10, r_v = 1, 10, 30 fall over, 100 and 300 recover (max|theta|
+    # 0.107, 0.126; the IPOPT open-loop optimum 0.095).  Larger r_v keeps u
+    # further inside the bound (max|u| 9.93 at 100, 8.56 at 1000); the paper
+    # run with u_max = 3 gives max|theta| 0.028 (r_v = 1), 0.036 (100).
+    dummy_weight: float = 100.0
     derivative: str = "exact"
     fd_step: float = 1e-6
     # Healthy runs of the paper scenarios stay below |F| ~ 1e4 and |u| ~ 10
@@ -121,10 +129,14 @@ class ControllerSettings:
     # to bridge.  (Before the terminal cost this was 1 s of NSLQC while C/GMRES
     # regrew in the background, tracking a trajectory driven by another input.)
     fallback_hold: float = 0.0
-    # w_T = 1: the LQ cost-to-go.  From theta(0) = 0.02 rad, psi0(0) = psi0_d - 0.05
-    # rad the paper's formulation (0) falls over at every N, kmax and sampling
-    # tried (the exact solution of its discretised problem does too); 1 brings
-    # theta back within 0.5 s and changes the paper run's max|theta| by ~5 %.
+    # w_T = 1: the LQ cost-to-go (faded by 1 - T/T_f as the horizon grows, see
+    # RollingController._terminal).  From theta(0) = 0.02 rad, psi0(0) = psi0_d
+    # - 0.05 rad the paper's formulation (0) falls over at N = 15 (10 and 1 ms)
+    # and the exact solution of its discretised problem does too; N = 20 at 1
+    # ms survives with theta up to 0.27 rad.  With 1 theta peaks at 0.053 and is
+    # back on the unperturbed run within ~1 s; the paper run (start at the
+    # equilibrium) improves from max|theta| 0.049 to 0.011 rad, as its maximum
+    # was also in the short-horizon phase.
     terminal_weight: float = 1.0
 
     # -- constructors for the paper's scenarios ---------------------------------

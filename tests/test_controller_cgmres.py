@@ -126,7 +126,8 @@ def test_zero_horizon_start_is_an_exact_solution(model, bounded):
     update = builder.update_function()
     # without terminal cost: U = initial_guess at any state
     par0 = _params(model, u_max=u_max, terminal_weight=0.0)
-    U0 = initial_guess(N_SMALL, u_max, 1.0)
+    r_v = ControllerSettings().dummy_weight
+    U0 = initial_guess(N_SMALL, u_max, r_v)
     x_eq = np.array([0.0, 0.0, 0.0, 0.0])  # psi0_d(0.35) = 0
     term = _terminal()
     assert np.max(np.abs(np.asarray(residual(U0, x_eq, 0.0, par0, term)))) < 1e-14
@@ -143,7 +144,7 @@ def test_zero_horizon_start_is_an_exact_solution(model, bounded):
     for x in (np.array([0.02, -0.05, 0.0, 0.0]), np.array([-0.3, 0.2, 1.0, -2.0])):
         f_u = (np.asarray(model.dynamics(x, 1.0, G, model.p)) - np.asarray(model.dynamics(x, 0.0, G, model.p))).ravel()
         g = float((2 * 0.7 * S_T @ (x - [0, G[model.g_psi0_ref], 0, 0])) @ f_u)
-        U = zero_horizon_solution(N_SMALL, u_max, 1.0, 1.0, g)
+        U = zero_horizon_solution(N_SMALL, u_max, r_v, 1.0, g)
         F = np.asarray(residual(U, x, 0.0, par, term)).ravel()
         # bounded and far out, u sits within ~1e-8 of u_max and dF/du ~ r_v u^2 / v^3
         # ~ 1e12: there F is resolved to machine precision in u only

@@ -1,0 +1,143 @@
+"""Both controllers from states away from the equilibrium (the reported
+problem: theta(0) = 0.02 rad, psi0(0) = psi0_d(0.35) - 0.05, paper schedule
+and NMPC weights, made the NMPC fall over at ~1.5 s and the NSLQC fallback
+then command |u| ~ 8e7).
+
+"Converges back" is measured against the run from the equilibrium with the
+same controller: the perturbed run's theta must approach it.  The sizes
+handled are in controller/README.md; these tests pin a few of them.
+"""
+import logging
+
+import numpy as np
+import pytest
+
+from controller import ControllerSettings, RollingController
+from controller.closed_loop import simulate
+from fmu_src.model import SnakeModel
+
+PSI_OFFSET = -0.05
+THETA0 = 0.02
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SnakeModel()
+
+
+def _perturbed(model, t0=0.0, theta=THETA0, psi_error=PSI_OFFSET, settings=None):
+    s_h = 0.35 if settings is None else RollingController.from_model(model, settings).s_h(t0)
+    return np.array([theta, model.psi0_ref(s_h) + psi_error, 0.0, 0.0])
+
+
+def _after(result, t):
+    return result.t >= t - 1e-9
+
+
+def _assert_recovers(run, reference, settle, theta_tol, u_bound, u_late=None, final_tol=1e-4):
+    """theta and the psi0 error of ``run`` return to those of ``reference``
+    (same controller from the equilibrium): within theta_tol (5 theta_tol)
+    after ``settle`` s and within final_tol at the end; u finite and bounded
+    throughout (and by u_late after settle)."""
+    assert np.all(np.isfinite(run.x)) and np.all(np.isfinite(run.u))
+    assert run.max_abs_u() <= u_bound
+    late = _after(run, run.t[0] + settle)
+    assert np.max(np.abs(run.theta[late] - reference.theta[late])) < theta_tol
+    assert np.max(np.abs(run.psi0_error[late] - reference.psi0_error[late])) < 5 * theta_tol
+    if u_late is not None:
+        assert np.max(np.abs(run.u[late])) < u_late
+    # and the gap keeps shrinking to the end
+    assert abs(run.theta[-1] - reference.theta[-1]) < final_tol
+
+
+@pytest.mark.parametrize("n_horizon,dt", [(15, 0.01), (15, 1e-3), (20, 0.01), (20, 1e-3)],
+                         ids=["N15-10ms", "N15-1ms", "N20-10ms", "N20-1ms"])
+def test_nmpc_recovers_from_the_reported_start(model, n_horizon, dt):
+    settings = ControllerSettings(n_horizon=n_horizon)  # paper Q = diag(1e5, 2e5, 5e3, 1)
+    t_end = 2.0 if dt < 0.005 else 3.0
+    run = simulate(model, settings, dt=dt, t_end=t_end, x0=_perturbed(model))
+    reference = simulate(model, settings, dt=dt, t_end=t_end)
+    assert not run.fallback.any()
+    # theta first grows (the psi0 error tilts the head part), then returns
+    assert run.max_abs_theta() < 0.07
+    _assert_recovers(run, reference, settle=1.0, theta_tol=5e-3, u_bound=70.0, u_late=3.0)
+
+
+def test_the_paper_formulation_cannot_start_there(model, caplog):
+    """The cause, kept visible: without terminal cost (terminal_weight = 0,
+    the paper's eq. 33) the short horizon of the zero-horizon start does not
+    see the passive joint and theta runs away; the fallback then limits its
+    own command (the unbounded LQ law asked for ~1e8 on the fallen robot)."""
+    settings = ControllerSettings(terminal_weight=0.0)
+    with caplog.at_level(logging.ERROR, logger="controller.rolling"):
+        run = simulate(model, settings, dt=0.01, t_end=2.0, x0=_perturbed(model))
+    early = run.t <= 1.0
+    assert np.max(np.abs(run.theta[early])) > 0.3  # already far off before any fallback
+    assert run.max_abs_u() <= settings.fallback_input
+
+
+def test_nslqc_recovers_from_the_reported_start(model):
+    settings = ControllerSettings.paper_nslqc(1e7)
+    run = simulate(model, settings, dt=1e-3, t_end=2.0, x0=_perturbed(model))
+    reference = simulate(model, settings, dt=1e-3, t_end=2.0)
+    assert run.max_abs_theta() < 0.06
+    _assert_recovers(run, reference, settle=1.0, theta_tol=2e-3, u_bound=300.0)
+
+
+@pytest.mark.parametrize("mode", ["nmpc", "nslqc"])
+def test_late_start_from_a_perturbed_state(model, mode):
+    """A run that begins at t0 = 5 s (as an FMU started mid-schedule), from
+    theta = 0.05, psi0 = psi0_d + 0.05: the zero-horizon start is at t0."""
+    settings = ControllerSettings() if mode == "nmpc" else ControllerSettings.paper_nslqc(1e7)
+    dt = 0.01 if mode == "nmpc" else 1e-3
+    t0 = 5.0
+    x0 = _perturbed(model, t0, theta=0.05, psi_error=0.05, settings=settings)
+    run = simulate(model, settings, dt=dt, t0=t0, t_end=t0 + 2.0, x0=x0)
+    equilibrium = run.x[0] - [0.05, 0.05, 0, 0]
+    reference = simulate(model, settings, dt=dt, t0=t0, t_end=t0 + 2.0, x0=equilibrium)
+    assert not run.fallback.any()
+    assert run.max_abs_theta() < 0.1
+    _assert_recovers(run, reference, settle=1.0, theta_tol=2e-3, u_bound=300.0)
+
+
+@pytest.mark.parametrize("kick", [[0.1, -0.05, 0.0, 0.0], [0.0, 0.0, 0.5, 0.0]], ids=["theta-psi0", "dtheta"])
+def test_nmpc_recovers_from_a_disturbance_mid_run(model, kick):
+    """The state jumps at t = 4 s under a running NMPC (horizon ~ T_f): the
+    continuation cannot follow a jump (|F| leaps), the step is rejected,
+    and the restart at the new state (first command: the LQ law there)
+    brings theta back."""
+    settings = ControllerSettings()
+    ctrl = RollingController.from_model(model, settings)
+    first = simulate(model, controller=ctrl, dt=0.01, t_end=4.0)
+    run = simulate(model, controller=ctrl, dt=0.01, t0=4.0, t_end=6.0, x0=first.x[-1] + kick)
+    reference = simulate(model, settings, dt=0.01, t_end=6.0)
+    reference_tail = simulate(model, settings, dt=0.01, t0=4.0, t_end=6.0, x0=first.x[-1])
+    assert np.allclose(reference.x[-1], reference_tail.x[-1], atol=1e-3)  # same loop, restarted
+    assert ctrl.fallback_count <= 2 and run.max_abs_theta() < 0.15
+    _assert_recovers(run, reference_tail, settle=1.0, theta_tol=5e-3, u_bound=settings.fallback_input)
+
+
+def test_bounded_nmpc_from_the_reported_start(model):
+    """With |u| <= 10 (dummy input): the bound holds and theta returns (the
+    open-loop optimum under this bound, by IPOPT, reaches max|theta| = 0.095)."""
+    settings = ControllerSettings(u_max=10.0)
+    run = simulate(model, settings, dt=0.01, t_end=3.0, x0=_perturbed(model))
+    reference = simulate(model, settings, dt=0.01, t_end=3.0)
+    assert run.max_abs_u() <= 10.0 + 1e-12 and not run.fallback.any()
+    assert run.max_abs_theta() < 0.15
+    _assert_recovers(run, reference, settle=2.0, theta_tol=2e-3, u_bound=10.0 + 1e-12)
+
+
+def test_larger_perturbations_within_the_documented_range(model):
+    """README: NMPC (defaults, 10 ms) recovers |theta(0)| <= 0.3 rad and
+    |psi0(0) - psi0_d| <= 0.2 rad at t0 = 0; the fallback's command stays
+    within fallback_input while it does."""
+    settings = ControllerSettings()
+    ctrl = RollingController.from_model(model, settings)
+    for x0 in (_perturbed(model, theta=0.3, psi_error=0.0), _perturbed(model, theta=-0.3, psi_error=0.0),
+               _perturbed(model, theta=0.0, psi_error=0.2), _perturbed(model, theta=0.0, psi_error=-0.2)):
+        ctrl.reset()
+        run = simulate(model, controller=ctrl, dt=0.01, t_end=3.0, x0=x0)
+        assert np.all(np.isfinite(run.x)) and run.max_abs_u() <= settings.fallback_input
+        assert run.max_abs_theta() < 0.4 and abs(run.theta[-1]) < 0.01, x0
+        assert np.max(np.abs(run.theta[_after(run, 2.0)])) < 0.01, x0
