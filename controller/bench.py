@@ -9,19 +9,25 @@ prints per update: the CPU time of RollingController.step() (what a caller
 such as the FMU pays, median and max) and of the native update call alone,
 the total controller CPU for the 10 s, and max|theta|.  Then the same
 defaults with Ohtsuka's forward-difference directional derivatives instead
-of the exact ones, and the NSLQC Riccati solve time (paper Q = diag(1e7, 1, 1, 1)).
+of the exact ones, the defaults from the perturbed start theta(0) = 0.02 rad,
+psi0(0) = psi0_d - 0.05 rad, and the NSLQC Riccati solve time (paper Q =
+diag(1e7, 1, 1, 1)).
 
 Why the defaults (N = 15, kmax = 5, 10 ms; measured with this command and a
 sweep of N in {5, 8, 10, 15, 20, 30}, kmax in {1, 2, 3, 5}, zeta in
-{10 .. 1000}, sampling in {1, 5, 10, 20} ms): max|theta| is set by N (Euler
-step T/N of the prediction: 0.063 rad at N = 10, 0.049 at 15, 0.044 at 20),
-barely by sampling (3 %), zeta (1 %) or kmax >= 3, so N = 15 is the
-smallest horizon within 1.2x of the N = 20 reference, kmax = 5 keeps a
-margin over the minimum of 3, and 10 ms is about 11 samples per time
-constant of the unstable passive-joint mode.
+{10, 50, 100}, sampling in {1, 5, 10, 20} ms, with the faded terminal cost):
+max|theta| is set by N (Euler step T/N of the prediction: 0.023 rad at N =
+8, 0.0133 at 10, 0.0107 at 15, 0.0105 at 20; N = 5 reaches 0.18), barely
+by sampling (2 %), zeta (1 %) or kmax >= 3, so N = 15 is the smallest
+horizon within 1.2x of the N = 20 reference (N = 10: 1.28x), kmax = 5
+keeps a margin over the minimum of 3 (2 does not bring the perturbed start
+back), and 10 ms is about 11 samples per time constant of the unstable
+passive-joint mode.  (Without the terminal cost: 0.063, 0.049, 0.044 rad at
+N = 10, 15, 20, the maximum always in the short-horizon phase t < 1 s.)
 
 Exact versus forward-difference directional derivatives (native us per
-update at N = 15, 10 ms; same max|theta|): kmax = 3: 61 vs 47, kmax = 5:
+update at N = 15, 10 ms; same max|theta|; measured without the terminal
+cost, which adds one 4 x 4 product per sweep): kmax = 3: 61 vs 47, kmax = 5:
 62 vs 56, kmax = 10: 66 vs 82.  The exact variant pays once per update for
 the per-stage Hessians and then a few hundred flops per GMRES iteration;
 forward differences pay a nonlinear F evaluation per iteration.  The exact
@@ -68,11 +74,15 @@ class _TimedUpdate:
         return out
 
 
-def run_nmpc(model, settings: ControllerSettings, dt: float) -> dict:
+# The start reported to diverge before the terminal cost (robustness figure).
+PERTURBED_START = (0.02, -0.05)  # theta(0), psi0(0) - psi0_d(s_h(0))
+
+
+def run_nmpc(model, settings: ControllerSettings, dt: float, x0=None) -> dict:
     ctrl = RollingController.from_model(model, settings)
     timed = _TimedUpdate(ctrl._update)
     ctrl._update = timed
-    result = simulate(model, controller=ctrl, dt=dt)
+    result = simulate(model, controller=ctrl, dt=dt, x0=x0)
     step_us = result.solve_time * 1e6
     native_us = np.array(timed.durations) * 1e6
     return {
@@ -123,6 +133,10 @@ def main(argv=None):
     ref = run_nmpc(model, defaults.replace(**REFERENCE), REFERENCE_DT)
     print(_line("defaults", ours))
     print(_line("reference (N=20, kmax=5, 1 ms)", ref))
+    theta0, psi_error0 = PERTURBED_START
+    x0 = [theta0, model.psi0_ref(defaults.s_h_start) + psi_error0, 0.0, 0.0]
+    perturbed = run_nmpc(model, defaults, RECOMMENDED_SAMPLING_PERIOD, x0=x0)
+    print(_line(f"defaults, start ({theta0:g}, psi0_d{psi_error0:+g})", perturbed))
     ratio = ours["max_abs_theta"] / ref["max_abs_theta"]
     print(f"max|theta| ratio defaults/reference = {ratio:.3f} (target <= {THETA_TOLERANCE}); "
           f"total NMPC CPU at defaults {ours['total_cpu_s']:.4f} s (target <= {PAPER_CPU_S} s, "
@@ -135,8 +149,8 @@ def main(argv=None):
     print(f"NSLQC Riccati solve (S_f by CARE + backward CVODES to rtol 1e-12 + spline): "
           f"{t7:.4f} s for Q = diag(1e7,1,1,1), {t8:.4f} s for diag(1e8,1,1,1)")
     print("Defaults: N = 15 is the smallest horizon within 1.2x of the reference's max|theta| "
-          "(N = 10 gives 1.44x); kmax = 5 (3 is the minimum that converges at N = 15); 10 ms "
-          "sampling changes max|theta| by < 3 % against 1 ms at a tenth of the updates.")
+          "(N = 10 gives 1.28x); kmax = 5 (3 is the minimum that converges at N = 15); 10 ms "
+          "sampling changes max|theta| by < 2 % against 1 ms at a tenth of the updates.")
     if args.json:
         figures = {"nmpc_total_s": ours["total_cpu_s"], "nmpc_update_us_median": ours["step_us_median"],
                    "nslqc_riccati_s": t7,
@@ -144,6 +158,8 @@ def main(argv=None):
                    "nmpc_max_abs_theta": ours["max_abs_theta"],
                    "reference_total_s": ref["total_cpu_s"], "reference_update_us_median": ref["step_us_median"],
                    "reference_max_abs_theta": ref["max_abs_theta"], "theta_ratio": ratio,
+                   "perturbed_max_abs_theta": perturbed["max_abs_theta"],
+                   "perturbed_fallbacks": perturbed["fallbacks"],
                    "defaults": {"n_horizon": ours["n_horizon"], "kmax": ours["kmax"], "dt": ours["dt"]}}
         if diff is not None:
             figures["difference_total_s"] = diff["total_cpu_s"]
