@@ -330,8 +330,8 @@ class RollingController:
                             "(event %d)", t, detail, self._fallbacks)
             if self.settings.fallback_hold > 0:
                 self._hold_until = t + self.settings.fallback_hold  # restart when it ends
-            else:
-                self._restart(t, x if np.all(np.isfinite(x)) else None)
+            else:  # (horizon from t_start at the earliest, as in start())
+                self._restart(max(t, self.settings.t_start), x if np.all(np.isfinite(x)) else None, t)
         if reason is not None:
             self._fallback_steps += 1
             u = self._fallback_input(t, x)
