@@ -9,7 +9,8 @@ prints per update: the CPU time of RollingController.step() (what a caller
 such as the FMU pays, median and max) and of the native update call alone,
 the total controller CPU for the 10 s, and max|theta|.  Then the same
 defaults with Ohtsuka's forward-difference directional derivatives instead
-of the exact ones, the defaults from the perturbed start theta(0) = 0.02 rad,
+of the exact ones, the defaults with the faded terminal cost
+(terminal_weight = 1) from the perturbed start theta(0) = 0.02 rad,
 psi0(0) = psi0_d - 0.05 rad, and the NSLQC Riccati solve time (paper Q =
 diag(1e7, 1, 1, 1)).
 
@@ -22,8 +23,10 @@ by sampling (2 %), zeta (1 %) or kmax >= 3, so N = 15 is the smallest
 horizon within 1.2x of the N = 20 reference (N = 10: 1.28x), kmax = 5
 keeps a margin over the minimum of 3 (2 does not bring the perturbed start
 back), and 10 ms is about 11 samples per time constant of the unstable
-passive-joint mode.  (Without the terminal cost: 0.063, 0.049, 0.044 rad at
-N = 10, 15, 20, the maximum always in the short-horizon phase t < 1 s.)
+passive-joint mode.  Without the terminal cost (the paper's formulation,
+terminal_weight = 0, the default): 0.063, 0.049, 0.044 rad at N = 10, 15,
+20, the maximum always in the short-horizon phase t < 1 s, so N = 15 is
+again the smallest horizon within 1.2x (1.11x).
 
 Exact versus forward-difference directional derivatives (native us per
 update at N = 15, 10 ms; same max|theta|; measured without the terminal
@@ -135,8 +138,8 @@ def main(argv=None):
     print(_line("reference (N=20, kmax=5, 1 ms)", ref))
     theta0, psi_error0 = PERTURBED_START
     x0 = [theta0, model.psi0_ref(defaults.s_h_start) + psi_error0, 0.0, 0.0]
-    perturbed = run_nmpc(model, defaults, RECOMMENDED_SAMPLING_PERIOD, x0=x0)
-    print(_line(f"defaults, start ({theta0:g}, psi0_d{psi_error0:+g})", perturbed))
+    perturbed = run_nmpc(model, defaults.replace(terminal_weight=1.0), RECOMMENDED_SAMPLING_PERIOD, x0=x0)
+    print(_line(f"terminal_weight=1, start ({theta0:g}, psi0_d{psi_error0:+g})", perturbed))
     ratio = ours["max_abs_theta"] / ref["max_abs_theta"]
     print(f"max|theta| ratio defaults/reference = {ratio:.3f} (target <= {THETA_TOLERANCE}); "
           f"total NMPC CPU at defaults {ours['total_cpu_s']:.4f} s (target <= {PAPER_CPU_S} s, "

@@ -81,10 +81,11 @@ class ControllerSettings:
         fallback is limited to +-fallback_input (and +-u_max if bounded).
     terminal_weight: w_T of the NMPC terminal cost w_T e_N' S(t + T) e_N, S the
         NSLQC Riccati solution for the same Q and r (the LQ cost-to-go of the
-        rest of the schedule).  1 (default) = that cost-to-go; 0 = the paper's
-        eq. 33 without terminal cost, which cannot start from a state away from
-        the equilibrium (the horizon grows from zero, and a short horizon does
-        not see the passive joint; controller/README.md).
+        rest of the schedule).  0 (default) = the paper's eq. 33 without
+        terminal cost (MODEL.md), which cannot start from a state away from the
+        equilibrium (the horizon grows from zero, and a short horizon does not
+        see the passive joint; controller/README.md); 1 = that cost-to-go,
+        recommended whenever the loop may start off the equilibrium.
     """
 
     mode: int | str = NMPC
@@ -110,14 +111,17 @@ class ControllerSettings:
     zeta: float = 50.0
     kmax: int = 5
     u_max: float = 0.0
-    # r_v = 100: the terminal cost puts the costates (and dH/du) at ~1e3-1e4,
-    # and the dummy's penalty must count against that or v collapses to 0
-    # where the bound is active: from theta0 = 0.02, psi0_d - 0.05 with
-    # u_max = 10, r_v = 1, 10, 30 fall over, 100 and 300 recover (max|theta|
-    # 0.107, 0.126; the IPOPT open-loop optimum 0.095).  Larger r_v keeps u
-    # further inside the bound (max|u| 9.93 at 100, 8.56 at 1000); the paper
-    # run with u_max = 3 gives max|theta| 0.028 (r_v = 1), 0.036 (100).
-    dummy_weight: float = 100.0
+    # r_v depends on the terminal cost (measured, bounded variant, 10 ms):
+    # * paper formulation (terminal_weight = 0, the default): r_v = 1; the
+    #   paper run with u_max = 3 gives max|theta| 0.060 (r_v = 10: 0.088,
+    #   r_v = 100 falls over);
+    # * terminal_weight = 1: use r_v = 100.  The terminal cost puts the
+    #   costates (and dH/du) at ~1e3-1e4 and the dummy's penalty must count
+    #   against that or v collapses to 0 where the bound is active: from
+    #   theta0 = 0.02, psi0_d - 0.05 with u_max = 10, r_v = 1, 10, 30 fall
+    #   over, 100 and 300 recover (max|theta| 0.107, 0.126; the IPOPT
+    #   open-loop optimum 0.095); the paper run with u_max = 3 gives 0.036.
+    dummy_weight: float = 1.0
     derivative: str = "exact"
     fd_step: float = 1e-6
     # Healthy runs of the paper scenarios stay below |F| ~ 1e4 and |u| ~ 10
@@ -129,15 +133,16 @@ class ControllerSettings:
     # to bridge.  (Before the terminal cost this was 1 s of NSLQC while C/GMRES
     # regrew in the background, tracking a trajectory driven by another input.)
     fallback_hold: float = 0.0
-    # w_T = 1: the LQ cost-to-go (faded by 1 - T/T_f as the horizon grows, see
-    # RollingController._terminal).  From theta(0) = 0.02 rad, psi0(0) = psi0_d
+    # Default 0: the paper's formulation, so the paper's scenarios and the
+    # FMU's defaults are the paper's.  w_T = 1: the LQ cost-to-go (faded by
+    # 1 - T/T_f as the horizon grows, see RollingController._terminal).  From theta(0) = 0.02 rad, psi0(0) = psi0_d
     # - 0.05 rad the paper's formulation (0) falls over at N = 15 (10 and 1 ms)
     # and the exact solution of its discretised problem does too; N = 20 at 1
     # ms survives with theta up to 0.27 rad.  With 1 theta peaks at 0.053 and is
     # back on the unperturbed run within ~1 s; the paper run (start at the
     # equilibrium) improves from max|theta| 0.049 to 0.011 rad, as its maximum
     # was also in the short-horizon phase.
-    terminal_weight: float = 1.0
+    terminal_weight: float = 0.0
 
     # -- constructors for the paper's scenarios ---------------------------------
     @classmethod

@@ -18,6 +18,8 @@ def model():
 
 
 def _params(model, **overrides):
+    # with the terminal cost on unless a test says otherwise, so its terms are checked too
+    overrides.setdefault("terminal_weight", 1.0)
     return ControllerSettings(**overrides).resolved(model.s_h_range_values).runtime_vector()
 
 

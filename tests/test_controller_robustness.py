@@ -53,7 +53,7 @@ def _assert_recovers(run, reference, settle, theta_tol, u_bound, u_late=None, fi
 @pytest.mark.parametrize("n_horizon,dt", [(15, 0.01), (15, 1e-3), (20, 0.01), (20, 1e-3)],
                          ids=["N15-10ms", "N15-1ms", "N20-10ms", "N20-1ms"])
 def test_nmpc_recovers_from_the_reported_start(model, n_horizon, dt):
-    settings = ControllerSettings(n_horizon=n_horizon)  # paper Q = diag(1e5, 2e5, 5e3, 1)
+    settings = ControllerSettings(n_horizon=n_horizon, terminal_weight=1.0)  # paper Q = diag(1e5, 2e5, 5e3, 1)
     t_end = 2.0 if dt < 0.005 else 3.0
     run = simulate(model, settings, dt=dt, t_end=t_end, x0=_perturbed(model))
     reference = simulate(model, settings, dt=dt, t_end=t_end)
@@ -88,7 +88,7 @@ def test_nslqc_recovers_from_the_reported_start(model):
 def test_late_start_from_a_perturbed_state(model, mode):
     """A run that begins at t0 = 5 s (as an FMU started mid-schedule), from
     theta = 0.05, psi0 = psi0_d + 0.05: the zero-horizon start is at t0."""
-    settings = ControllerSettings() if mode == "nmpc" else ControllerSettings.paper_nslqc(1e7)
+    settings = ControllerSettings(terminal_weight=1.0) if mode == "nmpc" else ControllerSettings.paper_nslqc(1e7)
     dt = 0.01 if mode == "nmpc" else 1e-3
     t0 = 5.0
     x0 = _perturbed(model, t0, theta=0.05, psi_error=0.05, settings=settings)
@@ -106,7 +106,7 @@ def test_nmpc_recovers_from_a_disturbance_mid_run(model, kick):
     continuation cannot follow a jump (|F| leaps), the step is rejected,
     and the restart at the new state (first command: the LQ law there)
     brings theta back."""
-    settings = ControllerSettings()
+    settings = ControllerSettings(terminal_weight=1.0)
     ctrl = RollingController.from_model(model, settings)
     first = simulate(model, controller=ctrl, dt=0.01, t_end=4.0)
     run = simulate(model, controller=ctrl, dt=0.01, t0=4.0, t_end=6.0, x0=first.x[-1] + kick)
@@ -120,7 +120,7 @@ def test_nmpc_recovers_from_a_disturbance_mid_run(model, kick):
 def test_bounded_nmpc_from_the_reported_start(model):
     """With |u| <= 10 (dummy input): the bound holds and theta returns (the
     open-loop optimum under this bound, by IPOPT, reaches max|theta| = 0.095)."""
-    settings = ControllerSettings(u_max=10.0)
+    settings = ControllerSettings(u_max=10.0, terminal_weight=1.0, dummy_weight=100.0)
     run = simulate(model, settings, dt=0.01, t_end=3.0, x0=_perturbed(model))
     reference = simulate(model, settings, dt=0.01, t_end=3.0)
     assert run.max_abs_u() <= 10.0 + 1e-12 and not run.fallback.any()
@@ -132,7 +132,7 @@ def test_larger_perturbations_within_the_documented_range(model):
     """README: NMPC (defaults, 10 ms) recovers |theta(0)| <= 0.3 rad and
     |psi0(0) - psi0_d| <= 0.2 rad at t0 = 0; the fallback's command stays
     within fallback_input while it does."""
-    settings = ControllerSettings()
+    settings = ControllerSettings(terminal_weight=1.0)
     ctrl = RollingController.from_model(model, settings)
     for x0 in (_perturbed(model, theta=0.3, psi_error=0.0), _perturbed(model, theta=-0.3, psi_error=0.0),
                _perturbed(model, theta=0.0, psi_error=0.2), _perturbed(model, theta=0.0, psi_error=-0.2)):

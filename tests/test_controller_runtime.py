@@ -24,7 +24,8 @@ def model():
 
 @pytest.fixture(scope="module")
 def nmpc(model):
-    return RollingController.from_model(model, ControllerSettings())
+    # with the terminal cost: its LQ start and restart behaviour are checked below
+    return RollingController.from_model(model, ControllerSettings(terminal_weight=1.0))
 
 
 def _drive(ctrl, t0=0.0, n=60, dt=0.01, x=None):
@@ -129,7 +130,7 @@ def test_vendored_copy_runs_without_the_project_packages(nmpc, tmp_path):
 
 
 def test_non_finite_solution_falls_back_to_nslqc(model, caplog):
-    ctrl = RollingController.from_model(model, ControllerSettings(fallback_hold=0.05))
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_hold=0.05, terminal_weight=1.0))
     _drive(ctrl, n=20)
     state = ctrl.get_state()
     state["U"][0] = float("nan")
@@ -158,18 +159,18 @@ def test_non_finite_solution_falls_back_to_nslqc(model, caplog):
 
 
 def test_residual_and_input_limits_trigger_fallback(model):
-    ctrl = RollingController.from_model(model, ControllerSettings(fallback_residual=1e-30))
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_residual=1e-30, terminal_weight=1.0))
     us, info = _drive(ctrl, n=5)
     # every step is rejected, the exact start too (|F| ~ 1e-14 > 1e-30); with
     # no hold (the default) C/GMRES restarts at once each time
     assert ctrl.fallback_count == 5 and info.fallback_reason == "residual"
     # with a hold: rejection, hold, rejection (the restart at the hold's end), ...
     # (off the equilibrium the zero-horizon command is the non-zero LQ law)
-    ctrl = RollingController.from_model(model, ControllerSettings(fallback_input=1e-9, fallback_hold=0.015))
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_input=1e-9, fallback_hold=0.015, terminal_weight=1.0))
     reasons = [ctrl.step(0.01 * k, [0.01, 0.0, 0.0, 0.0])[1].fallback_reason for k in range(5)]
     assert reasons == ["input", "hold", "input", "hold", "input"] and ctrl.fallback_count == 3
     # the input limit; the fallback's own command is limited to it as well
-    ctrl = RollingController.from_model(model, ControllerSettings(fallback_input=1e-9))
+    ctrl = RollingController.from_model(model, ControllerSettings(fallback_input=1e-9, terminal_weight=1.0))
     us, info = _drive(ctrl, n=5)
     assert ctrl.fallback_count == 5 and info.fallback_reason == "input"
     assert np.max(np.abs(us)) <= 1e-9 and np.max(np.abs(us)) > 0
@@ -237,7 +238,7 @@ def test_stepping_backwards_warns(nmpc):
 def test_without_compiler_the_virtual_machine_gives_the_same_updates(model, nmpc, monkeypatch, tmp_path):
     monkeypatch.setattr(native, "find_compiler", lambda: None)
     with pytest.warns(RuntimeWarning, match="no C compiler"):
-        vm = RollingController.from_model(model, ControllerSettings(), cache_dir=tmp_path)
+        vm = RollingController.from_model(model, ControllerSettings(terminal_weight=1.0), cache_dir=tmp_path)
     assert vm.backend == "virtual machine"
     nmpc.reset()
     a, _ = _drive(nmpc, n=100)

@@ -33,6 +33,7 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from controller.fmu.snake_rolling_controller_slave import SETTINGS as _SLAVE_SETTINGS
 from fmu_src.units import UNIT_EXPONENTS
 
 HERE = Path(__file__).resolve().parent
@@ -46,9 +47,8 @@ MANIFEST_NAME = "rolling_controller_manifest.json"  # read by the slave script
 # pythonfmu ships binaries for linux64 and win64; the compiled controller
 # update in the bundle is for this platform only, so only its binary is kept.
 PYTHONFMU_PLATFORMS = {"Linux": "linux64", "Windows": "win64"}
-# Controller settings exposed as FMU parameters (shared/spec/INTERFACES.md).
-SETTINGS_NAMES = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end",
-                  "s_h_start", "s_h_end", "horizon", "alpha", "n_horizon", "zeta", "kmax", "u_max")
+# Controller settings exposed as FMU parameters: the slave's table (INTERFACES.md, plus terminal_weight).
+SETTINGS_NAMES = tuple(_SLAVE_SETTINGS)
 
 
 class ControllerFmuBuildError(RuntimeError):

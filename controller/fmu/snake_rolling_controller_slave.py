@@ -75,6 +75,9 @@ SETTINGS = {  # name -> (unit, description); defaults are the library's, from th
     "zeta": ("1/s", "C/GMRES continuation stabilisation rate"),
     "kmax": ("", "C/GMRES number of GMRES iterations per update"),
     "u_max": ("rad/s2", "NMPC input bound |u| <= u_max, 0 = unbounded"),
+    # beyond INTERFACES.md: the paper's NMPC has no terminal cost (0, default)
+    "terminal_weight": ("", "NMPC terminal cost weight on the LQ cost-to-go, faded as the horizon "
+                            "grows; 0 = the paper's formulation, 1 = recommended off the equilibrium"),
 }
 INTEGER_SETTINGS = ("mode", "n_horizon", "kmax")
 # NMPC fallbacks reported in the FMU log: the first few, then every 1000th.
@@ -221,6 +224,11 @@ class _ControllerLibrary:
         return controller.s_h(t), controller.psi0_ref(t)
 
     @staticmethod
+    def start(controller, t: float, x):
+        """Zero-horizon start of the NMPC at (t, x) (nothing for NSLQC)."""
+        controller.start(t, x)
+
+    @staticmethod
     def step(controller, t: float, x):
         """(u, info): info has solve_time, residual, fallback, s_h, psi0_ref."""
         return controller.step(t, x)
@@ -349,6 +357,11 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         # fmi2ExitInitializationMode with its message (naming the parameter)
         # logged; a self.log() call just before would swallow that message.
         self._build_controller()
+        x = [self.theta, self.psi0, self.dtheta, self.dpsi0]
+        if all(math.isfinite(v) for v in x):
+            # the NMPC's zero-horizon start at the initial state, here rather
+            # than in the first step (a non-finite state is reported there)
+            self._library.start(self._controller, self._start_time, x)
         self.u = 0.0
         self.solve_time = 0.0
         self.residual = 0.0
@@ -395,9 +408,9 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         if info.fallback:
             count = self._library.fallback_count(self._controller)
             if count <= LOGGED_FALLBACKS or count % 1000 == 0:
-                self.log(f"NMPC solution rejected at t = {current_time} (residual |F| = "
-                         f"{info.residual:.3g}, or |u| or a non-finite value over its limit): "
-                         f"NSLQC command used (event {count})", Fmi2Status.warning)
+                reason = getattr(info, "fallback_reason", None) or "rejected"
+                self.log(f"NMPC solution not used at t = {current_time} ({reason}; residual |F| = "
+                         f"{info.residual:.3g}): NSLQC command used (event {count})", Fmi2Status.warning)
         self.u = float(u)
         self.solve_time = info.solve_time
         self.residual = info.residual
