@@ -410,6 +410,10 @@ class RollingController:
         eigenvalues spread from 2 to 1e8 and turn negative, and C/GMRES
         diverges (t ~ 2.5-3 s of the paper run at every sampling tried)."""
         s = self.settings
+        if s.terminal_weight == 0:
+            # the update multiplies this input by w_T: skip the spline on the
+            # per-step path (the buffer is only ever written below, so stays 0)
+            return self._terminal_buffer
         T = horizon_length(t, self._horizon_start, s.horizon, s.alpha)
         T_rate = horizon_rate(t, self._horizon_start, s.horizon, s.alpha)
         fade = max(1.0 - T / s.horizon, 0.0)
