@@ -54,20 +54,31 @@ def _cosim_figures(plant_path, controller_path, dt: float, t_end: float) -> dict
     for interface in ("me", "cs"):
         config = RunConfig(dt=dt, t_end=t_end, params=dict(NMPC_PAPER), plant_interface=interface,
                            label=f"bench nmpc {interface}")
-        result = run_cosimulation(plant, controller, config)
-        solve = result.data["solve_time"][:-1]
-        overhead_us = (result.controller_step_wall_s - solve) * 1e6
-        out[interface] = {
-            "wall_s": result.wall_s,
-            "controller_cpu_s": float(np.sum(solve)),
-            "controller_init_s": result.controller_init_wall_s,
-            "controller_fmu_overhead_us_median": float(np.median(overhead_us)),
-            "controller_fmu_overhead_us_mean": float(np.mean(overhead_us)),
-            "controller_do_step_us_median": float(np.median(result.controller_step_wall_s * 1e6)),
-            "plant_step_us_median": float(np.median(result.plant_step_wall_s * 1e6)),
-            "max_abs_theta_rad": float(np.max(np.abs(result.data["theta"]))),
-        }
+        out[interface] = cosim_figures(run_cosimulation(plant, controller, config))
     return out
+
+
+def cosim_figures(result) -> dict:
+    """The timing figures of one co-simulation run (a harness.cosim.RunResult).
+
+    Per step n the master measured the wall time around the controller's
+    fmi2DoStep; the controller reported its own CPU time as solve_time in row
+    n (the last row, t_end, has no step).  The FMU overhead of a step is the
+    difference of the two."""
+    solve = result.data["solve_time"][:-1]
+    overhead_us = (result.controller_step_wall_s - solve) * 1e6
+    return {
+        "wall_s": result.wall_s,
+        "controller_cpu_s": float(np.sum(solve)),
+        "controller_init_s": result.controller_init_wall_s,
+        "controller_fmu_overhead_us_median": float(np.median(overhead_us)),
+        "controller_fmu_overhead_us_mean": float(np.mean(overhead_us)),
+        "controller_do_step_us_median": float(np.median(result.controller_step_wall_s * 1e6)),
+        "controller_do_step_us_mean": float(np.mean(result.controller_step_wall_s * 1e6)),
+        "controller_solve_us_mean": float(np.mean(solve) * 1e6),
+        "plant_step_us_median": float(np.median(result.plant_step_wall_s * 1e6)),
+        "max_abs_theta_rad": float(np.max(np.abs(result.data["theta"]))),
+    }
 
 
 def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0, log=print) -> dict:

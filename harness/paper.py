@@ -10,7 +10,10 @@ Runs (paper schedule s_h: 0.35 m -> 2*pi*r_c over 10 s, start at equilibrium):
   computation-time claim (the paper does not state its sampling period).
 
 Each claim of Sections 5.2-5.4 becomes a row of report.md: the claim, the
-figure measured here, and whether it holds, by a criterion stated in the row.
+figure measured here, and whether it holds, by a criterion stated in the row
+(its numbers all in CRITERIA).  Every run, the recommended-sampling ones too,
+is written to runs/<name>/result.csv, so the verdicts can be recomputed from
+the files (tests/paper_check.py does).
 """
 from __future__ import annotations
 
@@ -31,9 +34,22 @@ CASES = {  # name -> controller FMU parameters
     "nslqc_fig13": dict(mode=0, **Q_FIG13),
     "nmpc_fig13": dict(mode=1, horizon=1.0, alpha=1.0, **Q_FIG13),
 }
-PAPER_NMPC_CPU_S = 0.53
-# Our reading of "closely follow": a small fraction of the 3 rad roll sweep.
-THETA_CLOSE_RAD = 0.05
+# Every number the report's verdicts are judged by, in one place (each claim
+# row below cites the entries it uses; tests/paper_check.py recomputes the
+# verdicts from the run files with its own copy of these values).
+CRITERIA = {
+    # §5.2, Fig. 10: where the paper sees det Q_C come close to 0, and how close
+    "det_min_s_h_m": 0.44,
+    "det_min_s_h_tolerance_m": 0.02,
+    "det_small_fraction_of_median": 0.1,   # "close to 0": below this share of the median |det|
+    # §5.3, Fig. 12: our reading of "closely follow": a small fraction of the 3 rad roll sweep
+    "theta_close_rad": 0.05,
+    # §5.4: the paper's NMPC computation time for the whole 10 s
+    "paper_nmpc_cpu_s": 0.53,
+}
+# former names, for importers; the rows read CRITERIA
+PAPER_NMPC_CPU_S = CRITERIA["paper_nmpc_cpu_s"]
+THETA_CLOSE_RAD = CRITERIA["theta_close_rad"]
 RECOMMENDED_SAMPLING_FALLBACK = 0.01
 
 
@@ -80,20 +96,27 @@ def controllability_claims(out_dir: Path) -> tuple[list[dict], dict]:
     det_min = _near(s_h, np.abs(det), where)
     det_end = float(abs(det[-1]))
     ic_min_point, ic_end = _near(s_h, inv_cond, where), float(inv_cond[-1])
+    c = CRITERIA
     rows = [
-        dict(section="5.2", claim="det Q_C < 0 for every s_h in [0.35, 0.846] m: the linearised system is "
-                                  "uniformly controllable (Fig. 10)",
+        dict(id="controllable", section="5.2",
+             claim="det Q_C < 0 for every s_h in [0.35, 0.846] m: the linearised system is "
+                   "uniformly controllable (Fig. 10)",
              measured=f"det Q_C ranges over [{det.min():.4g}, {det.max():.4g}] on {len(s_h)} points",
              criterion="det < 0 at every point",
              holds=bool(np.all(det < 0))),
-        dict(section="5.2", claim="det Q_C comes close to 0 around s_h = 0.44 m and 0.85 m (Fig. 10)",
+        dict(id="det_close_to_zero", section="5.2",
+             claim="det Q_C comes close to 0 around s_h = 0.44 m and 0.85 m (Fig. 10)",
              measured=f"interior minimum of |det| at s_h = {where:.3f} m (|det| = {det_min:.4g}, "
                       f"{100 * det_min / median_det:.1f} % of the median |det|); at s_h = {s_h[-1]:.3f} m "
                       f"|det| = {det_end:.4g} ({100 * det_end / median_det:.1f} %)",
-             criterion="minimum within 0.02 m of 0.44 m, both below 10 % of the median |det|",
-             holds=bool(abs(where - 0.44) <= 0.02 and det_min < 0.1 * median_det and det_end < 0.1 * median_det)),
-        dict(section="5.2", claim="1/cond(Q_C) is rather large at those points: Q_C is not close to singular "
-                                  "(Fig. 11)",
+             criterion=f"minimum within {c['det_min_s_h_tolerance_m']:g} m of {c['det_min_s_h_m']:g} m, both below "
+                       f"{100 * c['det_small_fraction_of_median']:g} % of the median |det|",
+             holds=bool(abs(where - c["det_min_s_h_m"]) <= c["det_min_s_h_tolerance_m"]
+                        and det_min < c["det_small_fraction_of_median"] * median_det
+                        and det_end < c["det_small_fraction_of_median"] * median_det)),
+        dict(id="inv_cond_large", section="5.2",
+             claim="1/cond(Q_C) is rather large at those points: Q_C is not close to singular "
+                   "(Fig. 11)",
              measured=f"1/cond = {ic_min_point:.3g} at {where:.3f} m and {ic_end:.3g} at {s_h[-1]:.3f} m; "
                       f"median over the interval {median_ic:.3g}, minimum {inv_cond.min():.3g}",
              criterion="1/cond at both points at least the median over the interval",
@@ -109,37 +132,44 @@ def _fmt(x, unit=""):
 def closed_loop_claims(m: dict, fast: dict, fast_dt: float, dt: float,
                        riccati_s: float | None, t_end: float) -> list[dict]:
     q7, q8, lq, mpc = m["nslqc_q1e7"], m["nslqc_q1e8"], m["nslqc_fig13"], m["nmpc_fig13"]
+    theta_close, cpu_paper = CRITERIA["theta_close_rad"], CRITERIA["paper_nmpc_cpu_s"]
     rows = [
-        dict(section="5.3", claim="With NSLQC the realised theta closely follows the reference theta_d = 0 "
-                                  "(Fig. 12)",
+        dict(id="nslqc_theta_close", section="5.3",
+             claim="With NSLQC the realised theta closely follows the reference theta_d = 0 "
+                   "(Fig. 12)",
              measured=f"max |theta| = {_fmt(q7['max_abs_theta_rad'], 'rad')} (Q = diag(1e7,1,1,1)), "
                       f"{_fmt(q8['max_abs_theta_rad'], 'rad')} (diag(1e8,1,1,1)); RMS "
                       f"{_fmt(q7['rms_theta_rad'])}, {_fmt(q8['rms_theta_rad'])} rad",
-             criterion=f"max |theta| < {THETA_CLOSE_RAD} rad in both cases, while psi0 sweeps about 3 rad",
-             holds=bool(max(q7["max_abs_theta_rad"], q8["max_abs_theta_rad"]) < THETA_CLOSE_RAD)),
-        dict(section="5.3", claim="There is a relatively large tracking error in d(psi0)/dt (Fig. 12)",
+             criterion=f"max |theta| < {theta_close} rad in both cases, while psi0 sweeps about 3 rad",
+             holds=bool(max(q7["max_abs_theta_rad"], q8["max_abs_theta_rad"]) < theta_close)),
+        dict(id="nslqc_dpsi0_error_large", section="5.3",
+             claim="There is a relatively large tracking error in d(psi0)/dt (Fig. 12)",
              measured=f"max |dpsi0 - 0| = {_fmt(q7['max_abs_dpsi0'], 'rad/s')} and "
                       f"{_fmt(q8['max_abs_dpsi0'], 'rad/s')}; max |dtheta| = {_fmt(q7['max_abs_dtheta'], 'rad/s')} "
                       f"and {_fmt(q8['max_abs_dtheta'], 'rad/s')}",
              criterion="the d(psi0)/dt error exceeds the d(theta)/dt error in both cases",
              holds=bool(q7["max_abs_dpsi0"] > q7["max_abs_dtheta"] and q8["max_abs_dpsi0"] > q8["max_abs_dtheta"])),
-        dict(section="5.3", claim="Increasing the weight on theta reduces the tracking error (Fig. 12)",
+        dict(id="weight_reduces_error", section="5.3",
+             claim="Increasing the weight on theta reduces the tracking error (Fig. 12)",
              measured=f"max |theta| {_fmt(q7['max_abs_theta_rad'])} -> {_fmt(q8['max_abs_theta_rad'])} rad, "
                       f"RMS {_fmt(q7['rms_theta_rad'])} -> {_fmt(q8['rms_theta_rad'])} rad (1e7 -> 1e8)",
              criterion="both smaller with 1e8",
              holds=bool(q8["max_abs_theta_rad"] < q7["max_abs_theta_rad"]
                         and q8["rms_theta_rad"] < q7["rms_theta_rad"])),
-        dict(section="5.4", claim="NMPC achieves a smaller error in theta than NSLQC with the same Q (Fig. 13)",
+        dict(id="nmpc_smaller_theta", section="5.4",
+             claim="NMPC achieves a smaller error in theta than NSLQC with the same Q (Fig. 13)",
              measured=f"max |theta| NMPC {_fmt(mpc['max_abs_theta_rad'], 'rad')}, "
                       f"NSLQC {_fmt(lq['max_abs_theta_rad'], 'rad')}",
              criterion="NMPC < NSLQC",
              holds=bool(mpc["max_abs_theta_rad"] < lq["max_abs_theta_rad"])),
-        dict(section="5.4", claim="NMPC achieves a smaller error in psi0 than NSLQC (Fig. 13)",
+        dict(id="nmpc_smaller_psi0", section="5.4",
+             claim="NMPC achieves a smaller error in psi0 than NSLQC (Fig. 13)",
              measured=f"max |psi0 - psi0_d| NMPC {_fmt(mpc['max_abs_psi0_error_rad'], 'rad')}, "
                       f"NSLQC {_fmt(lq['max_abs_psi0_error_rad'], 'rad')}",
              criterion="NMPC < NSLQC",
              holds=bool(mpc["max_abs_psi0_error_rad"] < lq["max_abs_psi0_error_rad"])),
-        dict(section="5.4", claim="... with a smaller input (Fig. 13)",
+        dict(id="nmpc_smaller_input", section="5.4",
+             claim="... with a smaller input (Fig. 13)",
              measured=f"max |u| NMPC {_fmt(mpc['max_abs_u_rad_s2'], 'rad/s2')}, "
                       f"NSLQC {_fmt(lq['max_abs_u_rad_s2'], 'rad/s2')}",
              criterion="NMPC < NSLQC",
@@ -152,14 +182,16 @@ def closed_loop_claims(m: dict, fast: dict, fast_dt: float, dt: float,
         measured += (f"; {_fmt(fast_mpc['controller_cpu_s'], 's')} at the controller's recommended "
                      f"dt = {fast_dt:g} s (max abs theta there {_fmt(fast_mpc['max_abs_theta_rad'], 'rad')})")
     reference = fast_mpc if fast_mpc is not None else mpc
-    if fast_mpc is not None and cpu > PAPER_NMPC_CPU_S:
-        measured += f"; at dt = {dt:g} s it is above {PAPER_NMPC_CPU_S} s"
-    rows.append(dict(section="5.4", claim=f"Solving the NMPC took {PAPER_NMPC_CPU_S} s for the whole 10 s",
+    if fast_mpc is not None and cpu > cpu_paper:
+        measured += f"; at dt = {dt:g} s it is above {cpu_paper} s"
+    rows.append(dict(id="nmpc_cpu_paper", section="5.4",
+                     claim=f"Solving the NMPC took {cpu_paper} s for the whole 10 s",
                      measured=measured,
-                     criterion=f"<= {PAPER_NMPC_CPU_S} s at the controller's recommended sampling period "
+                     criterion=f"<= {cpu_paper} s at the controller's recommended sampling period "
                                f"({fast_dt:g} s; the paper does not state its own)",
-                     holds=bool(reference["controller_cpu_s"] <= PAPER_NMPC_CPU_S)))
-    rows.append(dict(section="5.4", claim="... therefore NMPC can be used in real time",
+                     holds=bool(reference["controller_cpu_s"] <= cpu_paper)))
+    rows.append(dict(id="nmpc_real_time", section="5.4",
+                     claim="... therefore NMPC can be used in real time",
                      measured=f"{_fmt(cpu, 's')} of controller CPU for {t_end:g} s simulated at dt = {dt:g} s; "
                               f"longest single update {_fmt(mpc['max_solve_time_s'] * 1e3, 'ms')}",
                      criterion="total CPU below the simulated time and every update shorter than dt",
@@ -178,8 +210,9 @@ def closed_loop_claims(m: dict, fast: dict, fast_dt: float, dt: float,
         compare_lq, compare_mpc = fast_lq, fast_mpc
         if ricc + lq["controller_cpu_s"] <= cpu:
             measured += f" (at dt = {dt:g} s the NSLQC total is the smaller one)"
-    rows.append(dict(section="5.4", claim="NSLQC requires more calculation (it solves the Riccati differential "
-                                          "equation) than NMPC",
+    rows.append(dict(id="nslqc_more_calculation", section="5.4",
+                     claim="NSLQC requires more calculation (it solves the Riccati differential "
+                           "equation) than NMPC",
                      measured=measured,
                      criterion="NSLQC total (Riccati + online) above the NMPC total, at the recommended "
                                "sampling period as for the 0.53 s claim",
@@ -269,6 +302,11 @@ def run_paper(out_dir: Path, plant_path, controller_path, dt: float = 1e-3, t_en
             fast[name] = run_summary(result, config, plant.path, controller.path)
             fast[name].update(_extra_metrics(result.data))
             summaries[f"{name}_dt{fast_dt:g}"] = fast[name]
+            # written too, so every figure of the report can be recomputed from files
+            run_dir = out_dir / "runs" / f"{name}_dt{fast_dt:g}"
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_csv(run_dir / "result.csv", result.data)
+            write_metrics(run_dir / "metrics.json", fast[name])
 
     plot_runs(out_dir / "fig12_nslqc.png",
               [("NSLQC, Q = diag(1e7,1,1,1)", data["nslqc_q1e7"], "--"),
@@ -286,7 +324,8 @@ def run_paper(out_dir: Path, plant_path, controller_path, dt: float = 1e-3, t_en
                     plant_interface=first["plant_interface"], rtol=rtol, s_h_input=first["s_h_input"])
     write_report(out_dir / "report.md", rows, summaries, settings)
     result = {"claims_total": len(rows), "claims_holding": int(sum(r["holds"] for r in rows)),
-              "claims": rows, "controllability": controllability, "runs": summaries,
+              "claims": rows, "criteria": dict(CRITERIA), "fast_dt": fast_dt if fast else None,
+              "controllability": controllability, "runs": summaries,
               "riccati_solve_s": riccati_s, "settings": settings}
     with open(out_dir / "paper_summary.json", "w") as fh:
         json.dump(result, fh, indent=2)

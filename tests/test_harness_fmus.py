@@ -231,6 +231,14 @@ def test_paper_reproduces_every_claim(fmus, tmp_path):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 50_000
     for run in ("nslqc_q1e7", "nslqc_q1e8", "nslqc_fig13", "nmpc_fig13"):
         assert (tmp_path / "runs" / run / "result.csv").exists()
+    # every verdict (the timed ones too) recomputed from the run CSVs with the documented criteria
+    from paper_check import check_report
+
+    assert check_report(tmp_path) == []
+    # ... and the recomputation notices a report that disagrees with its files
+    summary["claims"][3]["holds"] = not summary["claims"][3]["holds"]
+    (tmp_path / "paper_summary.json").write_text(json.dumps(summary))
+    assert any(p.startswith(summary["claims"][3]["id"]) for p in check_report(tmp_path))
 
 
 def test_bench_json_last_line(fmus):
