@@ -1,11 +1,12 @@
 # Two entry points for a fresh machine (see README quick start):
 #   make demo   - set up .venv, build both FMUs, run the paper's scenarios into out/
 #   make test   - set up .venv and run the test suite
+#   make mutation - seed single errors into a copy of the tree and report which the tests catch (not CI)
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 
-.PHONY: demo test venv
+.PHONY: demo test venv mutation
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -20,3 +21,6 @@ demo: venv
 
 test: venv
 	$(PY) -m pytest -q
+
+mutation: venv
+	$(PY) dev/mutation.py
