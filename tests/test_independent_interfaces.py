@@ -175,6 +175,26 @@ def _derivative_unit(unit: str) -> str:
     return unit + "/s"
 
 
+_BASE = {"rad": {"rad": 1}, "s": {"s": 1}, "m": {"m": 1}, "kg": {"kg": 1},
+         "N": {"kg": 1, "m": 1, "s": -2}, "1": {}}
+
+
+def si_exponents(unit: str) -> dict[str, int]:
+    """Base-unit exponents of an FMI unit name as INTERFACES.md writes them
+    ("N.m.s/rad", "rad/s2", "1/s"): factors joined by ".", one "/", trailing digits = power."""
+    numerator, _, denominator = unit.partition("/")
+    total: dict[str, int] = {}
+    for sign, part in ((1, numerator), (-1, denominator)):
+        for factor in filter(None, part.split(".")):
+            if factor.isdigit():  # "1/s"
+                continue
+            name = factor.rstrip("0123456789")
+            power = int(factor[len(name):] or 1)
+            for base, exp in _BASE[name].items():
+                total[base] = total.get(base, 0) + sign * power * exp
+    return {k: v for k, v in total.items() if v}
+
+
 def check_model_description(xml_text: str, role: str, spec: dict) -> list[str]:
     """Every difference between a modelDescription.xml and the spec table of its role."""
     root = ET.fromstring(xml_text)
@@ -185,6 +205,12 @@ def check_model_description(xml_text: str, role: str, spec: dict) -> list[str]:
             problems.append(f"{var.get('name')}: declared twice")
         by_name[var.get("name")] = (index, var)
     declared_units = {u.get("name") for u in root.iter("Unit")}
+    for unit in root.iter("Unit"):
+        base = unit.find("BaseUnit")
+        declared = {k: int(v) for k, v in (base.attrib if base is not None else {}).items()
+                    if k not in ("factor", "offset") and int(v)}
+        if declared != si_exponents(unit.get("name")):
+            problems.append(f"unit {unit.get('name')}: BaseUnit {declared}, expected {si_exponents(unit.get('name'))}")
     expected = spec[role]
     fmu_is_controller = role == "controller"
 
@@ -327,6 +353,20 @@ SEEDED_XML_ERRORS = [
      "solve_time: output variability 'continuous'"),
     ("plant", "der(theta)", 'derivative="1"', 'derivative="2"', "der(theta): derivative='2'"),
 ]
+
+
+def test_unit_names_parse_to_their_si_exponents():
+    assert si_exponents("N.m.s/rad") == {"kg": 1, "m": 2, "s": -1, "rad": -1}
+    assert si_exponents("rad/s2") == {"rad": 1, "s": -2} and si_exponents("1/s") == {"s": -1}
+    assert si_exponents("m/s2") == {"m": 1, "s": -2} and si_exponents("N.m") == {"kg": 1, "m": 2, "s": -2}
+
+
+def test_checker_reports_a_wrong_unit_definition(spec, built):
+    text = _model_description(built("plant"))
+    bad = text.replace('<Unit name="rad/s2"><BaseUnit rad="1" s="-2"/>',
+                       '<Unit name="rad/s2"><BaseUnit rad="1" s="-1"/>')
+    assert bad != text
+    assert any(p.startswith("unit rad/s2: BaseUnit") for p in check_model_description(bad, "plant", spec))
 
 
 @pytest.mark.parametrize("fmu_id, name, old, new, expected", SEEDED_XML_ERRORS,
