@@ -27,11 +27,6 @@ def model():
     return SnakeModel()
 
 
-@pytest.fixture(scope="module")
-def nmpc_terminal(model):
-    return RollingController.from_model(model, ControllerSettings(terminal_weight=1.0))
-
-
 def _drive(ctrl, t0: float, n: int, dt: float = 0.01) -> np.ndarray:
     """Step along a fixed synthetic measured trajectory (a perturbed equilibrium), no plant."""
     us = []
@@ -64,16 +59,20 @@ def test_restore_after_a_restart_reproduces_the_run(model, terminal_weight):
 
 # --- the faded terminal cost's time rate --------------------------------------------------
 
-def test_terminal_rate_row_is_the_time_derivative_of_the_terminal_matrix(nmpc_terminal):
+@pytest.mark.parametrize("alpha", [1.0, 2.5])
+def test_terminal_rate_row_is_the_time_derivative_of_the_terminal_matrix(model, alpha):
     """The update gets (1 - T/T_f) S(t + T) and d/dt of it; the second must be the first's
-    derivative along t (central differences; the horizon start held fixed)."""
-    ctrl = nmpc_terminal
+    derivative along t (central differences; the horizon start held fixed).  alpha != 1
+    as well, where a rate missing the factor alpha shows."""
+    ctrl = RollingController.from_model(model, ControllerSettings(terminal_weight=1.0, alpha=alpha))
     ctrl.reset()
     ctrl.start(0.0, [0.0, ctrl.reference(0.0)[1], 0.0, 0.0])
     assert hasattr(ctrl, "_terminal"), "RollingController._terminal (the terminal input) was renamed"
     h = 1e-5
     checked = 0
-    for t in np.linspace(0.05, 9.0, 17):
+    # up to where the fade exp(-alpha t) is 1e-3 or more: beyond, 1 - T/T_f cancels and the
+    # central difference is rounding noise
+    for t in np.linspace(0.05, min(9.0, math.log(1e3) / alpha), 17):
         value = np.array(ctrl._terminal(t)).reshape(2, 16)[0].copy()
         rate = np.array(ctrl._terminal(t)).reshape(2, 16)[1].copy()
         plus = np.array(ctrl._terminal(t + h)).reshape(2, 16)[0].copy()
@@ -184,3 +183,27 @@ def test_metrics_cpu_total_on_a_hand_made_run():
     assert m["max_abs_psi0_error_rad"] == pytest.approx(0.05)
     assert m["max_abs_u_rad_s2"] == 4.0 and m["rms_u_rad_s2"] == pytest.approx(math.sqrt(30.25 / 5))
     assert m["controller_cpu_s"] == pytest.approx(0.015, rel=1e-15)
+
+
+# --- the NMPC rejection rule at its limit ------------------------------------------------------
+
+def test_a_step_is_rejected_exactly_when_its_residual_exceeds_the_limit(model):
+    """Rejection iff |F| > fallback_residual, per step, with the limit inside the range of the
+    residuals the run produces (the other tests use limits far away from them)."""
+    free = RollingController.from_model(model, ControllerSettings(terminal_weight=1.0))
+    residuals = []
+    for i in range(40):
+        t = 0.01 * i
+        _, psi = free.reference(t)
+        x = [0.01 * math.sin(3 * t), psi + 0.02, 0.03 * math.cos(3 * t), 0.0]
+        residuals.append(free.step(t, x)[1].residual)
+    limit = float(np.median(residuals[1:]))
+    ctrl = RollingController.from_model(model, ControllerSettings(terminal_weight=1.0, fallback_residual=limit))
+    rejected = 0
+    for i in range(40):
+        t = 0.01 * i
+        _, psi = ctrl.reference(t)
+        _, info = ctrl.step(t, [0.01 * math.sin(3 * t), psi + 0.02, 0.03 * math.cos(3 * t), 0.0])
+        assert (info.fallback_reason == "residual") == (info.residual > limit), (t, info.residual, limit)
+        rejected += info.fallback_reason == "residual"
+    assert 0 < rejected < 40
