@@ -36,12 +36,10 @@ PARAMETER_SETS = [
 ]
 
 
-def _load_model_module(source: str, name: str):
+def _load_model_module(source: str, name: str, folder: Path):
     """Import a (possibly mutated) copy of fmu_src/model.py as its own module."""
     import sys
-    import tempfile
 
-    folder = Path(tempfile.mkdtemp(prefix="model_mutant_"))
     path = folder / f"{name}.py"
     path.write_text(source)
     spec = importlib.util.spec_from_file_location(name, path)
@@ -133,11 +131,11 @@ SEEDED_ERRORS = {
 
 
 @pytest.mark.parametrize("name", sorted(SEEDED_ERRORS))
-def test_mujoco_comparison_catches_seeded_error(name):
+def test_mujoco_comparison_catches_seeded_error(name, tmp_path):
     pattern, replacement, params = SEEDED_ERRORS[name]
     source = MODEL_PY.read_text()
     assert source.count(pattern) == 1, f"seeded error {name}: pattern {pattern!r} not found once in model.py"
-    mutant = _load_model_module(source.replace(pattern, replacement), f"model_mutant_{name}")
+    mutant = _load_model_module(source.replace(pattern, replacement), f"model_mutant_{name}", tmp_path)
     model = mutant.SnakeModel(k=5, **params)
     error = max_relative_error(model, 5, seed=7, n_s_h=3, n_states=4)
     assert error > 100 * REL_TOL, f"the MuJoCo comparison misses {name} (max relative error {error:.3g})"
