@@ -248,3 +248,16 @@ def test_bench_json_last_line(fmus):
     for key in ("nmpc_total_s", "nmpc_update_us_median", "nslqc_riccati_s", "cosim_wall_s",
                 "controller_fmu_overhead_us"):
         assert isinstance(figures[key], float) and figures[key] > 0, key
+    # relations between the figures that hold exactly whatever the machine's load
+    for label in ("nmpc_default", "nmpc_n20_k5_1ms"):
+        run = figures["library"][label]
+        steps = round(10.0 / run["dt_s"]) + 1
+        # a total of per-update times: at least half of them are >= the median, none > the max
+        assert 0.5 * steps * run["update_us_median"] * 1e-6 <= run["total_cpu_s"] <= steps * run["update_us_max"] * 1e-6
+        assert run["native_update_us_median"] <= run["update_us_median"] <= run["update_us_max"]  # call inside step
+    me = figures["cosim"]["me"]
+    assert figures["cosim_controller_cpu_s"] == me["controller_cpu_s"]
+    assert figures["controller_fmu_overhead_us"] == me["controller_fmu_overhead_us_median"]
+    assert me["controller_fmu_overhead_us_mean"] == pytest.approx(
+        me["controller_do_step_us_mean"] - me["controller_solve_us_mean"], rel=1e-9)
+    assert me["controller_cpu_s"] == pytest.approx(me["controller_solve_us_mean"] * 1e-6 * 500, rel=1e-9)  # 0.5 s
