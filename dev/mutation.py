@@ -153,11 +153,10 @@ MUTANTS = (
            '"theta_close_rad": 0.5,', (REPORT,), "the paper report's criterion constants loosened tenfold"),
     Mutant("paper-det-criterion-loosened", "harness/paper.py", '"det_small_fraction_of_median": 0.1,',
            '"det_small_fraction_of_median": 1.0,', (REPORT,), "the report's 'close to 0' loosened tenfold"),
-    Mutant("paper-input-verdict-inverted", "harness/paper.py",
-           'holds=bool(mpc["max_abs_u_rad_s2"] < lq["max_abs_u_rad_s2"])',
-           'holds=bool(mpc["max_abs_u_rad_s2"] <= 10 * lq["max_abs_u_rad_s2"])',
+    Mutant("paper-cpu-verdict-wrong-runs", "harness/paper.py",
+           "compare_lq, compare_mpc = fast_lq, fast_mpc", "compare_lq, compare_mpc = lq, mpc",
            ("tests/test_harness_fmus.py::test_paper_reproduces_every_claim",),
-           "a verdict computed by a looser rule than its row states"),
+           "a (timed) verdict judged on other runs than its row states: only the recomputation sees it"),
     Mutant("bench-overhead-sum", "harness/bench.py", "overhead_us = (result.controller_step_wall_s - solve) * 1e6",
            "overhead_us = (result.controller_step_wall_s + solve) * 1e6", (REPORT,),
            "the FMU overhead as a sum instead of the difference of the two figures"),
@@ -215,13 +214,14 @@ def run_tests(tree: Path, tests, timeout: float) -> tuple[int, str, float]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("-k", default="", help="only mutants whose id contains this text")
+    parser.add_argument("-k", default="", help="only mutants whose id contains this text (a,b: either)")
     parser.add_argument("--list", action="store_true", help="list the mutants and exit")
     parser.add_argument("--check", action="store_true", help="only check that every pattern is found once")
     parser.add_argument("--no-baseline", action="store_true", help="skip the unmutated run of the tests")
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per test run")
     args = parser.parse_args(argv)
-    mutants = [m for m in MUTANTS if args.k in m.id]
+    wanted = args.k.split(",")
+    mutants = [m for m in MUTANTS if any(w in m.id for w in wanted)]
     if args.list:
         for m in mutants:
             print(f"{m.id:42s} {m.path}: {m.why}  [{' '.join(m.tests)}]")
