@@ -7,12 +7,13 @@
 * a Co-Simulation plant gets the s_h ramp at each substep's midpoint (seeded:
   sampled at the substep start; error vs the moving reference 4e-8 -> 1e-4 rad);
 * the CPU total is the sum of the per-step solve times, the last row (no step
-  after it) counting zero (seeded: the last row's solve_time counted twice).
+  after it) counting zero (seeded: the last row's solve_time counted twice);
+* an NMPC step is rejected exactly when its residual exceeds the limit (the
+  existing tests use limits far from the residuals, so a loosened rule passed).
 """
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -151,7 +152,7 @@ def test_cpu_total_is_the_sum_of_the_step_solve_times(fmus):
     metrics()' controller CPU is then exactly the sum of the per-step times."""
     from harness.cosim import RunConfig, run_cosimulation
     from harness.interface import read_fmu
-    from harness.results import metrics, read_csv, write_csv
+    from harness.results import metrics
 
     plant, controller = read_fmu(fmus[0], "plant"), read_fmu(fmus[1], "controller")
     config = RunConfig(dt=1e-2, t_end=0.5, params=dict(mode=1), plant_interface="cs", progress=False)
