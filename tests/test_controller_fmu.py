@@ -18,7 +18,7 @@ from fmpy.validation import validate_fmu
 from controller import ControllerSettings, ModelFunctions, RollingController, StepInfo
 from controller.closed_loop import plant_interval_function, simulate
 from controller.fmu.bench import measure_fmu_overhead
-from controller.fmu.build import (FMU_FILE_NAME, REPO_ROOT, SETTINGS_NAMES, VENDORED_PACKAGE,
+from controller.fmu.build import (FMU_FILE_NAME, PYTHONFMU_BINARY, REPO_ROOT, SETTINGS_NAMES, VENDORED_PACKAGE,
                                   build_controller_fmu)
 from controller.fmu.runner import ControllerFmu
 from fmu_src.model import PARAMETERS, SnakeModel
@@ -33,6 +33,7 @@ INTERFACE = {
     "dtheta": ("input", "rad/s"), "dpsi0": ("input", "rad/s"),
     "u": ("output", "rad/s2"), "s_h": ("output", "m"), "psi0_ref": ("output", "rad"),
     "solve_time": ("output", "s"), "residual": ("output", None),
+    "fallbacks": ("output", None),  # beyond INTERFACES.md: count of NMPC fallbacks (Integer)
     "t_start": ("parameter", "s"), "t_end": ("parameter", "s"),
     "s_h_start": ("parameter", "m"), "s_h_end": ("parameter", "m"),
     "horizon": ("parameter", "s"), "alpha": ("parameter", "1/s"), "zeta": ("parameter", "1/s"),
@@ -104,7 +105,7 @@ def test_variables_units_and_capabilities_follow_interfaces(fmu_path):
         assert (variables[name].causality, variables[name].unit) == (causality, unit), name
     for name in SETTINGS_NAMES:
         assert variables[name].causality == "parameter" and variables[name].variability == "fixed"
-    for name in ("mode", "n_horizon", "kmax"):
+    for name in ("mode", "n_horizon", "kmax", "fallbacks"):
         assert variables[name].type == "Integer"
     for name, par in robot.items():  # same names, defaults and units as the plant's
         var = variables[name]
@@ -131,7 +132,9 @@ def test_resources_are_self_contained(fmu_path):
     assert any(n.startswith("resources/controller_bundle/native/cg_update_") and n.endswith(".so")
                for n in names)
     assert "resources/controller_bundle/model/dynamics.casadi" in names
-    assert [n for n in names if n.startswith("binaries/")] == ["binaries/linux64/RollingController.so"]
+    # the FMU's binary (controller/fmu/shim) and pythonfmu's beside it
+    assert sorted(n for n in names if n.startswith("binaries/")) == [
+        "binaries/linux64/RollingController.so", f"binaries/linux64/{PYTHONFMU_BINARY}"]
     assert manifest["k"] == 5
 
 
@@ -259,11 +262,14 @@ def test_bad_parameter_fails_exit_initialization_naming_it(fmu_path, name, value
     with ControllerFmu(fmu_path, instance_name=f"bad_{name}") as fmu:
         fmu.slave.setupExperiment(startTime=0.0)
         fmu.slave.enterInitializationMode()
-        fmu.set_parameters({name: value})
-        with pytest.raises(FMICallException) as failure:
-            fmu.slave.exitInitializationMode()
-        # pythonfmu 0.7 reports every Python exception as fmi2Fatal (4)
-        assert failure.value.status >= FMI_ERROR
+        try:
+            fmu.set_parameters({name: value})
+        except FMICallException as rejected:  # NaN is rejected by fmi2SetReal already
+            assert rejected.status == FMI_ERROR
+        else:
+            with pytest.raises(FMICallException) as failure:
+                fmu.slave.exitInitializationMode()
+            assert failure.value.status == FMI_ERROR  # not fmi2Fatal: the instance is still usable
         assert name in fmu.log_text(), fmu.log_text()
 
 
@@ -271,12 +277,13 @@ def test_parameters_are_fixed_after_initialisation(fmu_path, model):
     x0 = perturbed_start(model)
     with initialised(fmu_path, NSLQC_SETTINGS, x0, name="changed") as changed, \
             initialised(fmu_path, NSLQC_SETTINGS, x0, name="unchanged") as unchanged:
-        changed.set_parameters({"q_theta": 1.0, "mode": 1})
+        for name, value in (("q_theta", 1.0), ("mode", 1)):
+            with pytest.raises(FMICallException) as failure:
+                changed.set_parameters({name: value})
+            assert failure.value.status == FMI_ERROR
+            assert f"{name} is a fixed parameter" in changed.log_text()
         for k in range(5):
             assert changed.step(k * DT, DT, x0)["u"] == unchanged.step(k * DT, DT, x0)["u"]
-        # (pythonfmu passes on messages logged in fmi2SetReal with the next doStep)
-        assert "q_theta is fixed after initialisation" in changed.log_text()
-        assert "mode is fixed after initialisation" in changed.log_text()
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
@@ -287,7 +294,7 @@ def test_non_finite_input_discards_the_step_and_keeps_u(fmu_path, model, bad):
         with pytest.raises(FMICallException) as failure:
             fmu.step(DT, DT, [0.0, bad, 0.0, 0.0])
         assert failure.value.status == FMI_DISCARD
-        assert "psi0" in fmu.messages[-1][1] and fmu.messages[-1][0] == "ERROR"
+        assert "psi0" in fmu.messages[-1][1] and fmu.messages[-1][0] == "DISCARD"
         after = fmu.outputs()
         assert math.isfinite(after["u"]) and after["u"] == before["u"]
         # the discarded step left the controller untouched: it goes on normally

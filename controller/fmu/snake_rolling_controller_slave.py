@@ -45,43 +45,25 @@ MANIFEST_NAME = "rolling_controller_manifest.json"
 BUILD_ID_ATTRIBUTE = "_rolling_controller_fmu_build_id"
 
 
-INPUTS = (  # name, unit, description
-    ("theta", "rad", "measured passive joint deviation theta"),
-    ("psi0", "rad", "measured roll angle psi0"),
-    ("dtheta", "rad/s", "measured passive joint rate d(theta)/dt"),
-    ("dpsi0", "rad/s", "measured roll rate d(psi0)/dt"),
-)
-OUTPUTS = (
-    ("u", "rad/s2", "roll acceleration command d2(psi0)/dt2, held over the communication step"),
-    ("s_h", "m", "gait schedule s_h(t) at the sampling instant, to drive the plant"),
-    ("psi0_ref", "rad", "equilibrium roll angle psi0_d(s_h(t)) used by the controller"),
-    ("solve_time", "s", "CPU time the controller spent in the last step"),
-    ("residual", "", "NMPC optimality residual norm |F| after the last update (0 for NSLQC)"),
-)
-SETTINGS = {  # name -> (unit, description); defaults are the library's, from the manifest
-    "mode": ("", "controller: 0 = nonstationary LQ (NSLQC), 1 = NMPC by C/GMRES"),
-    "q_theta": ("", "state weight on the theta error"),
-    "q_psi0": ("", "state weight on the psi0 - psi0_d error"),
-    "q_dtheta": ("", "state weight on d(theta)/dt"),
-    "q_dpsi0": ("", "state weight on d(psi0)/dt"),
-    "r": ("", "input weight on u"),
-    "t_start": ("s", "start time of the linear gait schedule"),
-    "t_end": ("s", "end time of the linear gait schedule"),
-    "s_h_start": ("m", "head position parameter s_h at t_start (default k*l0)"),
-    "s_h_end": ("m", "head position parameter s_h at t_end (default 2*pi*r_c of the default gait)"),
-    "horizon": ("s", "NMPC final horizon length T_f"),
-    "alpha": ("1/s", "NMPC horizon growth rate: T(t) = T_f*(1 - exp(-alpha*(t - t_start)))"),
-    "n_horizon": ("", "NMPC number of horizon steps N"),
-    "zeta": ("1/s", "C/GMRES continuation stabilisation rate"),
-    "kmax": ("", "C/GMRES number of GMRES iterations per update"),
-    "u_max": ("rad/s2", "NMPC input bound |u| <= u_max, 0 = unbounded"),
-    # beyond INTERFACES.md: the paper's NMPC has no terminal cost (0, default)
-    "terminal_weight": ("", "NMPC terminal cost weight on the LQ cost-to-go, faded as the horizon "
-                            "grows; 0 = the paper's formulation, 1 = recommended off the equilibrium"),
-}
-INTEGER_SETTINGS = ("mode", "n_horizon", "kmax")
+# The variables come from the manifest (controller/fmu/variables.py at build
+# time, shared with the native controller FMU), in value-reference order.
+# Settings of the controller library (the rest of the parameters are robot parameters):
+SETTINGS = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end", "s_h_start",
+            "s_h_end", "horizon", "alpha", "n_horizon", "zeta", "kmax", "u_max", "terminal_weight")
+STATE_INPUTS = ("theta", "psi0", "dtheta", "dpsi0")
 # NMPC fallbacks reported in the FMU log: the first few, then every 1000th.
 LOGGED_FALLBACKS = 10
+# Largest NMPC structures accepted: the C/GMRES update for them is generated
+# and compiled at fmi2ExitInitializationMode when neither the bundle nor the
+# cache holds it.  Measured on a 2-core machine with
+# ``python -m controller.fmu.compile_limits N:KMAX`` (README, "limits of the
+# pythonfmu controller FMU"): at the maxima together the build stays below
+# 60 s and 2 GB.
+MAX_N_HORIZON = 40
+MAX_KMAX = 20
+# where a compiled update is built and cached (read by the vendored library)
+CACHE_ENVIRONMENT_VARIABLE = "SNAKE_ROLLING_CACHE"
+FALLBACK_CATEGORY = "logFallback"
 
 
 # Slave methods pythonfmu calls; an exception in any of them becomes fmi2Fatal.
@@ -203,10 +185,11 @@ class _ControllerLibrary:
         self.package = package
         self.manifest = manifest
         self.bundle_dir = resources / manifest["bundle_dir"]
+        self._model = None  # the bundle's model functions, for the outputs in Initialization Mode
 
     def parameter_vector(self, robot: dict):
         import numpy as np
-        return np.array([robot[par["name"]] for par in self.manifest["robot_parameters"]], dtype=float)
+        return np.array([robot[name] for name in self.manifest["robot_parameters"]], dtype=float)
 
     def make_controller(self, settings: dict, robot: dict):
         """(controller, warnings it raised).  The library raises ValueError
@@ -217,6 +200,16 @@ class _ControllerLibrary:
                 self.bundle_dir, self.package.ControllerSettings(**settings),
                 p=self.parameter_vector(robot))
         return controller, [str(w.message) for w in caught]
+
+    def reference(self, settings: dict, robot: dict, t: float):
+        """(s_h(t), psi0_d(s_h(t))) of the schedule these values give, without
+        building a controller (no Riccati solve, no compilation)."""
+        if self._model is None:
+            self._model = self.package.ModelFunctions.load(self.bundle_dir / "model")
+        model = self._model.with_parameters(self.parameter_vector(robot))
+        resolved = self.package.ControllerSettings(**settings).resolved(model.s_h_range_values)
+        s_h = self.package.GaitSchedule.from_settings(resolved).s_h(t)
+        return s_h, model.psi0_ref(s_h)
 
     @staticmethod
     def schedule(controller, t: float):
@@ -247,10 +240,19 @@ class _ControllerLibrary:
 
 
 class SnakeRollingControllerSlave(Fmi2Slave):
-    """Co-Simulation slave around the vendored controller library (see module docstring)."""
+    """Co-Simulation slave around the vendored controller library (see module docstring).
+
+    Failures are reported by logging them with Fmi2Status.error (or discard)
+    and returning normally: the FMU's binary (controller/fmu/shim/fmi2_shim.c)
+    turns that into the call's status.  An exception would reach pythonfmu,
+    which can only answer fmi2Fatal.
+    """
 
     author = "snake-rolling-fmu"
     version = "0.1.0"
+    log_categories = {**Fmi2Slave.log_categories,
+                      FALLBACK_CATEGORY: "NMPC steps whose solution was rejected and the NSLQC law used "
+                                         "(the output fallbacks counts them)"}
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -258,9 +260,9 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         with open(self._resources / MANIFEST_NAME, encoding="utf-8") as f:
             self._manifest = json.load(f)
         self.modelName = "RollingController"
-        # the binary running this instance; absent when pythonfmu's builder instantiates
+        # pythonfmu's own binary (beside the FMU's binary); absent when pythonfmu's builder instantiates
         binary = (self._resources.parent / "binaries" / self._manifest["binary_platform"]
-                  / f"{self.modelName}.so")
+                  / self._manifest["pythonfmu_binary"])
         if binary.is_file():
             _undo_pythonfmu_import_side_effects(self._resources)
             _guard_pythonfmu_exit(binary)
@@ -270,50 +272,47 @@ class SnakeRollingControllerSlave(Fmi2Slave):
             "schedule. It samples at the communication step it is given: doStep(t, h) reads "
             "the plant state at t and outputs the command u to hold over [t, t + h] and the "
             "schedule value s_h(t); the NMPC advances by the time elapsed since its previous "
-            "step. Parameters are read at initialisation.")
-        defaults = self._manifest["settings_defaults"]
+            "step. Parameters are read at initialisation; s_h and psi0_ref follow them already "
+            "in Initialization Mode (u is 0 until the first doStep).")
+        defaults = {var["name"]: var["start"] for var in self._manifest["variables"]}
         self.default_experiment = DefaultExperiment(
             start_time=defaults["t_start"], stop_time=defaults["t_end"],
             step_size=self._manifest["default_step_size"])
-        self._robot_names = [par["name"] for par in self._manifest["robot_parameters"]]
-        self._library = None      # loaded at initialisation
+        self._robot_names = list(self._manifest["robot_parameters"])
+        self._library = None      # loaded at Initialization Mode
         self._controller = None
         self._controller_key = None  # parameter values the live controller was built from
         self._start_time = 0.0
+        self._initializing = False
+        self._reference_stale = True  # s_h, psi0_ref to recompute from the parameters (Initialization Mode)
+        for var in self._manifest["variables"]:
+            self._register(var)
 
-        for name, unit, description in INPUTS:
-            setattr(self, name, 0.0)
-            self.register_variable(_RealWithUnit(
-                name, unit=unit, description=description, causality=Fmi2Causality.input,
-                variability=Fmi2Variability.continuous))
-        for name, unit, description in OUTPUTS:
-            setattr(self, name, 0.0)
-            self.register_variable(_RealWithUnit(
-                name, unit=unit, description=description, causality=Fmi2Causality.output,
-                variability=Fmi2Variability.discrete, initial=Fmi2Initial.calculated))
-        for name, (unit, description) in SETTINGS.items():
-            self._register_parameter(name, defaults[name], unit, description)
-        for par in self._manifest["robot_parameters"]:
-            self._register_parameter(par["name"], par["default"], par["unit"], par["description"])
-
-    def _register_parameter(self, name, default, unit, description):
-        setattr(self, name, int(default) if name in INTEGER_SETTINGS else float(default))
-        common = dict(description=description, causality=Fmi2Causality.parameter,
-                      variability=Fmi2Variability.fixed, initial=Fmi2Initial.exact,
-                      setter=self._parameter_setter(name))
-        if name in INTEGER_SETTINGS:
+    def _register(self, var: dict):
+        name, causality, integer = var["name"], var["causality"], var["type"] == "Integer"
+        setattr(self, name, int(var["start"]) if integer else float(var["start"]))
+        common = dict(description=var["description"])
+        if causality == "input":
+            common.update(causality=Fmi2Causality.input, variability=Fmi2Variability.continuous)
+        elif causality == "output":
+            common.update(causality=Fmi2Causality.output, variability=Fmi2Variability.discrete,
+                          initial=Fmi2Initial.calculated)
+        else:
+            common.update(causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
+                          initial=Fmi2Initial.exact, setter=self._parameter_setter(name))
+        if integer:
             self.register_variable(Integer(name, **common))
         else:
-            self.register_variable(_RealWithUnit(name, unit=unit, **common))
+            self.register_variable(_RealWithUnit(name, unit=var["unit"], **common))
 
     def _parameter_setter(self, name):
         def set_parameter(value):
             if self._controller is not None:
-                # fixed parameters: the controller was built from the values at initialisation
-                self.log(f"parameter {name} is fixed after initialisation; new value {value} ignored",
-                         Fmi2Status.warning)
+                # the FMU's binary rejects this before Python; kept for other front ends
+                self.log(f"parameter {name} is fixed after initialisation", Fmi2Status.error)
                 return
             setattr(self, name, value)
+            self._reference_stale = True
         return set_parameter
 
     # -- model description: what pythonfmu 0.7 leaves out ---------------------
@@ -352,12 +351,54 @@ class SnakeRollingControllerSlave(Fmi2Slave):
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._start_time = float(start_time)
 
+    def enter_initialization_mode(self):
+        self._initializing = True
+        self._reference_stale = True
+
+    def _load_library(self):
+        if self._library is None:
+            package = _load_vendored_library(self._resources, self._manifest)
+            self._library = _ControllerLibrary(package, self._manifest, self._resources)
+        return self._library
+
+    def _refresh_initial_outputs(self):
+        """u, s_h, psi0_ref in Initialization Mode, from the parameters set so
+        far (importers read them there and pass s_h on to the plant)."""
+        self._reference_stale = False
+        values = self._parameter_values()
+        try:
+            self.s_h, self.psi0_ref = self._load_library().reference(
+                {name: values[name] for name in SETTINGS}, {name: values[name] for name in self._robot_names},
+                self._start_time)
+        except (ValueError, ArithmeticError, TypeError) as exc:
+            # reported at fmi2ExitInitializationMode, which validates everything
+            self.log(f"s_h and psi0_ref not yet defined: {exc}", Fmi2Status.warning)
+            self.s_h = self.psi0_ref = math.nan
+        self.u = 0.0
+
+    def get_real(self, vrs):
+        if self._initializing and self._reference_stale:
+            self._refresh_initial_outputs()
+        return super().get_real(vrs)
+
     def exit_initialization_mode(self):
-        # pythonfmu turns an exception here into the failed status of
-        # fmi2ExitInitializationMode with its message (naming the parameter)
-        # logged; a self.log() call just before would swallow that message.
-        self._build_controller()
-        x = [self.theta, self.psi0, self.dtheta, self.dpsi0]
+        # a failure is logged as an error naming the parameter: the FMU's
+        # binary returns fmi2Error and enters the error state
+        problem = self._structure_problem()
+        if problem is not None:
+            self.log(problem, Fmi2Status.error)
+            return
+        try:
+            self._build_controller()
+        except (ValueError, TypeError, ArithmeticError) as exc:
+            self.log(f"fmi2ExitInitializationMode: {exc}", Fmi2Status.error)
+            return
+        except OSError as exc:  # compiling the NMPC update into the cache
+            self.log(f"fmi2ExitInitializationMode: building the NMPC update failed ({exc}); the build "
+                     f"directory is ${CACHE_ENVIRONMENT_VARIABLE} (default ~/.cache/snake_rolling)",
+                     Fmi2Status.error)
+            return
+        x = [getattr(self, name) for name in STATE_INPUTS]
         if all(math.isfinite(v) for v in x):
             # the NMPC's zero-horizon start at the initial state, here rather
             # than in the first step (a non-finite state is reported there)
@@ -365,17 +406,29 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         self.u = 0.0
         self.solve_time = 0.0
         self.residual = 0.0
+        self.fallbacks = 0
+        self._initializing = False
         self._refresh_schedule_outputs(self._start_time)
+
+    def _structure_problem(self):
+        """A message if n_horizon or kmax exceed what may be compiled here."""
+        if int(self.mode) != 1:
+            return None  # NSLQC compiles nothing
+        for name, maximum in (("n_horizon", MAX_N_HORIZON), ("kmax", MAX_KMAX)):
+            value = getattr(self, name)
+            if value > maximum:
+                return (f"fmi2ExitInitializationMode: {name} = {value} is above its maximum {maximum} "
+                        f"(the C/GMRES update is compiled here at initialisation; larger structures "
+                        f"take minutes and gigabytes)")
+        return None
 
     def _parameter_values(self) -> dict:
         return {name: getattr(self, name) for name in (*SETTINGS, *self._robot_names)}
 
     def _build_controller(self):
-        if self._library is None:
-            package = _load_vendored_library(self._resources, self._manifest)
-            self._library = _ControllerLibrary(package, self._manifest, self._resources)
+        library = self._load_library()
         values = self._parameter_values()
-        self._controller, caught = self._library.make_controller(
+        self._controller, caught = library.make_controller(
             {name: values[name] for name in SETTINGS},
             {name: values[name] for name in self._robot_names})
         self._controller_key = values
@@ -385,59 +438,94 @@ class SnakeRollingControllerSlave(Fmi2Slave):
     def _refresh_schedule_outputs(self, t):
         self.s_h, self.psi0_ref = self._library.schedule(self._controller, t)
 
+    def terminate(self):
+        self._initializing = False
+
     def do_step(self, current_time, step_size):
+        # sequence, time line and step size are checked by the FMU's binary
         if self._controller is None:
             self.log("doStep called before the controller was initialised", Fmi2Status.error)
             return False
-        x = [self.theta, self.psi0, self.dtheta, self.dpsi0]
-        bad = [name for (name, _, _), value in zip(INPUTS, x) if not math.isfinite(value)]
+        x = [getattr(self, name) for name in STATE_INPUTS]
+        bad = [name for name, value in zip(STATE_INPUTS, x) if not math.isfinite(value)]
         if bad:
             values = ", ".join(f"{name} = {getattr(self, name)}" for name in bad)
             self.log(f"non-finite input ({values}) at t = {current_time}: step discarded, "
-                     f"u stays {self.u}", Fmi2Status.error)
+                     f"u stays {self.u}", Fmi2Status.discard)
             return False
-        try:
-            u, info = self._library.step(self._controller, current_time, x)
-        except (ValueError, ArithmeticError) as exc:
-            self.log(f"controller step failed at t = {current_time}: {exc}", Fmi2Status.error)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                u, info = self._library.step(self._controller, current_time, x)
+            except (ValueError, ArithmeticError) as exc:
+                self.log(f"controller step failed at t = {current_time}: {exc}", Fmi2Status.error)
+                return False
+        for warning in caught:  # numpy's RuntimeWarnings and the like: to the FMI logger, not stderr
+            self.log(f"t = {current_time}: {warning.message}", Fmi2Status.warning)
+        outputs = {"u": u, "solve_time": info.solve_time, "residual": info.residual,
+                   "s_h": info.s_h, "psi0_ref": info.psi0_ref}
+        bad = [name for name, value in outputs.items() if not math.isfinite(value)]
+        if bad:
+            self.log(f"controller produced non-finite {', '.join(bad)} at t = {current_time} "
+                     f"(inputs {dict(zip(STATE_INPUTS, x))}): step rejected, outputs keep their values "
+                     f"(u = {self.u})", Fmi2Status.error)
             return False
-        if not math.isfinite(u):
-            self.log(f"controller produced a non-finite command at t = {current_time}: "
-                     f"step discarded, u stays {self.u}", Fmi2Status.error)
-            return False
+        self.fallbacks = int(self._library.fallback_count(self._controller))
         if info.fallback:
-            count = self._library.fallback_count(self._controller)
+            count = self.fallbacks
             if count <= LOGGED_FALLBACKS or count % 1000 == 0:
                 reason = getattr(info, "fallback_reason", None) or "rejected"
                 self.log(f"NMPC solution not used at t = {current_time} ({reason}; residual |F| = "
-                         f"{info.residual:.3g}): NSLQC command used (event {count})", Fmi2Status.warning)
+                         f"{info.residual:.3g}): NSLQC command used (event {count})",
+                         Fmi2Status.ok, category=FALLBACK_CATEGORY)
         self.u = float(u)
-        self.solve_time = info.solve_time
-        self.residual = info.residual
-        self.s_h = info.s_h
-        self.psi0_ref = info.psi0_ref
+        self.solve_time = float(info.solve_time)
+        self.residual = float(info.residual)
+        self.s_h = float(info.s_h)
+        self.psi0_ref = float(info.psi0_ref)
         return True
 
     # -- FMU state: the variables plus the whole controller state -------------
+    _STATE_KEYS = {"variables", "start_time", "initializing", "controller_key", "controller"}
+
     def _get_fmu_state(self):
         # pythonfmu keeps the returned object itself as the fmi2FMUstate:
         # it must share no mutable data with the live instance.
         return {
             "variables": {var.name: getattr(self, var.name) for var in self.vars.values()},
             "start_time": self._start_time,
+            "initializing": self._initializing,
             "controller_key": copy.deepcopy(self._controller_key),
             "controller": (None if self._controller is None
                            else copy.deepcopy(self._library.get_state(self._controller))),
         }
 
     def _set_fmu_state(self, state):
+        names = {var.name for var in self.vars.values()}
+        if (not isinstance(state, dict) or set(state) != self._STATE_KEYS
+                or not isinstance(state["variables"], dict) or set(state["variables"]) != names):
+            self.log("fmi2SetFMUstate: not an FMU state of this controller", Fmi2Status.error)
+            return
+        previous = self._get_fmu_state()
+        try:
+            self._restore(state)
+        except (ValueError, TypeError, KeyError, ArithmeticError) as exc:
+            self._restore(previous)
+            self.log(f"fmi2SetFMUstate: state rejected ({exc})", Fmi2Status.error)
+
+    def _restore(self, state):
         for name, value in state["variables"].items():
             setattr(self, name, value)
-        self._start_time = state["start_time"]
+        self._start_time = float(state["start_time"])
+        self._initializing = bool(state["initializing"])
+        self._reference_stale = self._initializing
         if state["controller_key"] is None:  # saved before initialisation
             self._controller, self._controller_key = None, None
             return
         if self._controller is None or state["controller_key"] != self._controller_key:
+            self._controller_key = None
+            for name, value in state["controller_key"].items():
+                setattr(self, name, value)
             self._build_controller()  # saved with other parameter values
         self._library.set_state(self._controller, copy.deepcopy(state["controller"]))
     # The state is plain data (numbers, lists, None): pythonfmu's JSON

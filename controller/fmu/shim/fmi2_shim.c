@@ -1,0 +1,900 @@
+/*
+ * Strict FMI 2.0 Co-Simulation front of RollingController.fmu.
+ *
+ * pythonfmu 0.7's exported binary runs the Python slave but leaves the FMI
+ * rules to it, and some it cannot meet from Python: an exception in the
+ * slave becomes fmi2Fatal, fmi2ExitInitializationMode and the setters have no
+ * failure status, doStep can only say OK or Discard, the GUID and fmuType
+ * are not checked, fmi2FreeFMUstate keeps the caller's pointer and a second
+ * free releases whatever Python object lives there now, and in a C host the
+ * interpreter is finalised at exit by pythonfmu's worker thread after
+ * libcasadi's static destructors ran (a segfault).
+ *
+ * This file is the FMU's binary (binaries/<platform>/RollingController.so);
+ * pythonfmu's binary sits beside it under another name and is called for
+ * the work.  This layer owns, before anything reaches Python:
+ *  - the call-sequence state machine (as fmu_src/c/fmi2_wrapper.c: a call out
+ *    of sequence or with bad arguments is *rejected*: fmi2Error, a logged
+ *    message, the instance unchanged; a failure while computing puts the
+ *    instance in the error state, left by fmi2Reset or fmi2SetFMUstate);
+ *  - GUID, fmuType, value references, types, causality rules of the setters,
+ *    finite parameter values, the doStep time line;
+ *  - FMU states: a registry per instance, so a freed, foreign or garbage
+ *    pointer is never dereferenced; serialised states carry a header with
+ *    the GUID, the length and a checksum, checked before Python parses them;
+ *  - statuses: the slave reports a failure by logging it (fmi2Error or
+ *    fmi2Discard); the layer intercepts pythonfmu's logger, forwards the
+ *    messages and returns the worst status logged.  pythonfmu's fmi2Fatal
+ *    for an exception is turned into fmi2Error plus the error state (the
+ *    slave keeps its reference counts exact, so the instance stays usable
+ *    after fmi2Reset);
+ *  - the interpreter: in a host without Python running (a C host that
+ *    preloads libpython) it initialises Python itself, so pythonfmu never
+ *    finalises it; the interpreter lives until the process ends and no
+ *    CasADi destructor runs during exit.
+ * Logging: errors always reach the host's logger; other messages when
+ * loggingOn (fmi2Instantiate) or fmi2SetDebugLogging enables their category.
+ */
+#define _GNU_SOURCE
+#include <dlfcn.h>
+#include <math.h>
+#include <pthread.h>
+#include <stdarg.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "fmi2Functions.h"
+#include "shim_config.h" /* generated: SHIM_GUID, SHIM_INNER_LIBRARY, SHIM_VARIABLES, SHIM_CATEGORIES */
+
+/* ---------------------------------------------------------------------------
+ * pythonfmu's binary, loaded once per process (a process-wide library
+ * handle is the one global state here; instances share nothing else)
+ * ------------------------------------------------------------------------ */
+typedef struct {
+    fmi2InstantiateTYPE *Instantiate;
+    fmi2FreeInstanceTYPE *FreeInstance;
+    fmi2SetupExperimentTYPE *SetupExperiment;
+    fmi2EnterInitializationModeTYPE *EnterInitializationMode;
+    fmi2ExitInitializationModeTYPE *ExitInitializationMode;
+    fmi2TerminateTYPE *Terminate;
+    fmi2ResetTYPE *Reset;
+    fmi2GetRealTYPE *GetReal;
+    fmi2GetIntegerTYPE *GetInteger;
+    fmi2SetRealTYPE *SetReal;
+    fmi2SetIntegerTYPE *SetInteger;
+    fmi2GetFMUstateTYPE *GetFMUstate;
+    fmi2SetFMUstateTYPE *SetFMUstate;
+    fmi2FreeFMUstateTYPE *FreeFMUstate;
+    fmi2SerializedFMUstateSizeTYPE *SerializedFMUstateSize;
+    fmi2SerializeFMUstateTYPE *SerializeFMUstate;
+    fmi2DeSerializeFMUstateTYPE *DeSerializeFMUstate;
+    fmi2DoStepTYPE *DoStep;
+} Inner;
+
+static Inner INNER;
+static char INNER_ERROR[1024];
+static pthread_once_t INNER_ONCE = PTHREAD_ONCE_INIT;
+
+typedef int (*PyIsInitializedTYPE)(void);
+typedef void (*PyInitializeExTYPE)(int);
+typedef void *(*PyEvalSaveThreadTYPE)(void);
+
+/* A C host that preloads libpython has not started the interpreter:
+ * start it here (no signal handlers) and release the GIL, so that
+ * pythonfmu's worker thread sees it running and never finalises it. */
+static void start_python_if_needed(void) {
+    PyIsInitializedTYPE is_initialized = (PyIsInitializedTYPE)dlsym(RTLD_DEFAULT, "Py_IsInitialized");
+    PyInitializeExTYPE initialize = (PyInitializeExTYPE)dlsym(RTLD_DEFAULT, "Py_InitializeEx");
+    PyEvalSaveThreadTYPE save_thread = (PyEvalSaveThreadTYPE)dlsym(RTLD_DEFAULT, "PyEval_SaveThread");
+    if (is_initialized == NULL || initialize == NULL || save_thread == NULL) return; /* reported by dlopen */
+    if (is_initialized()) return;
+    initialize(0);
+    (void)save_thread();
+}
+
+static void load_inner(void) {
+    Dl_info info;
+    char path[4096];
+    const char *slash;
+    void *handle;
+    if (dladdr((void *)&load_inner, &info) == 0 || info.dli_fname == NULL) {
+        snprintf(INNER_ERROR, sizeof INNER_ERROR, "cannot locate this FMU's binary");
+        return;
+    }
+    slash = strrchr(info.dli_fname, '/');
+    snprintf(path, sizeof path, "%.*s/%s", slash ? (int)(slash - info.dli_fname) : 1,
+             slash ? info.dli_fname : ".", SHIM_INNER_LIBRARY);
+    if (dlsym(RTLD_DEFAULT, "Py_IsInitialized") == NULL) {
+        snprintf(INNER_ERROR, sizeof INNER_ERROR,
+                 "libpython is not loaded in this process: a C host must preload it "
+                 "(LD_PRELOAD=libpython3.X.so, PYTHONHOME/PYTHONPATH naming an interpreter with numpy, scipy, casadi)");
+        return;
+    }
+    start_python_if_needed();
+    /* never unloaded: Python objects keep pointers into it */
+    handle = dlopen(path, RTLD_NOW | RTLD_LOCAL | RTLD_NODELETE);
+    if (handle == NULL) {
+        snprintf(INNER_ERROR, sizeof INNER_ERROR, "cannot load %s: %s", path, dlerror());
+        return;
+    }
+#define BIND(name)                                                                           \
+    INNER.name = (fmi2##name##TYPE *)dlsym(handle, "fmi2" #name);                            \
+    if (INNER.name == NULL) {                                                                \
+        snprintf(INNER_ERROR, sizeof INNER_ERROR, "%s has no fmi2" #name, path);             \
+        INNER.Instantiate = NULL;                                                            \
+        return;                                                                              \
+    }
+    BIND(FreeInstance) BIND(SetupExperiment) BIND(EnterInitializationMode) BIND(ExitInitializationMode)
+    BIND(Terminate) BIND(Reset) BIND(GetReal) BIND(GetInteger) BIND(SetReal) BIND(SetInteger)
+    BIND(GetFMUstate) BIND(SetFMUstate) BIND(FreeFMUstate) BIND(SerializedFMUstateSize)
+    BIND(SerializeFMUstate) BIND(DeSerializeFMUstate) BIND(DoStep)
+    BIND(Instantiate) /* last: non-NULL means every symbol is bound */
+#undef BIND
+}
+
+/* ---------------------------------------------------------------------------
+ * states, variables
+ * ------------------------------------------------------------------------ */
+typedef enum {
+    STATE_INSTANTIATED = 1u << 0,
+    STATE_INITIALIZATION = 1u << 1,
+    STATE_STEP_COMPLETE = 1u << 2,
+    STATE_TERMINATED = 1u << 3,
+    STATE_ERROR = 1u << 4
+} ShimState;
+
+#define STATES_ANY 0x1Fu
+#define STATES_SETTABLE (STATE_INSTANTIATED | STATE_INITIALIZATION | STATE_STEP_COMPLETE)
+#define STATES_READABLE (STATE_INITIALIZATION | STATE_STEP_COMPLETE | STATE_TERMINATED | STATE_ERROR)
+#define STATES_BEFORE_RUNNING (STATE_INSTANTIATED | STATE_INITIALIZATION)
+
+static const char *state_name(unsigned state) {
+    switch (state) {
+    case STATE_INSTANTIATED: return "Instantiated";
+    case STATE_INITIALIZATION: return "Initialization Mode";
+    case STATE_STEP_COMPLETE: return "Step Complete";
+    case STATE_TERMINATED: return "Terminated";
+    case STATE_ERROR: return "Error";
+    default: return "?";
+    }
+}
+
+static int is_valid_state(uint32_t state) {
+    return state != 0 && (state & (state - 1)) == 0 && (state & STATES_ANY) == state;
+}
+
+typedef enum { TYPE_REAL, TYPE_INTEGER } VariableType;
+typedef enum { CAUSALITY_INPUT, CAUSALITY_OUTPUT, CAUSALITY_PARAMETER } Causality;
+typedef struct {
+    const char *name;
+    VariableType type;
+    Causality causality;
+} Variable;
+
+static const Variable VARIABLES[] = {SHIM_VARIABLES};
+#define N_VARIABLES (sizeof VARIABLES / sizeof VARIABLES[0])
+static const char *const CATEGORIES[] = {SHIM_CATEGORIES};
+#define N_CATEGORIES (sizeof CATEGORIES / sizeof CATEGORIES[0])
+
+/* ---------------------------------------------------------------------------
+ * instance
+ * ------------------------------------------------------------------------ */
+typedef struct Snapshot Snapshot;
+
+typedef struct {
+    fmi2Component inner;
+    fmi2CallbackFunctions callbacks;       /* the host's */
+    fmi2CallbackFunctions inner_callbacks; /* ours, given to pythonfmu */
+    char *name;
+    unsigned state;
+    double time;       /* communication point the next doStep must start at */
+    double start_time; /* from fmi2SetupExperiment */
+    int logging_on;
+    int category_on[N_CATEGORIES];
+    fmi2Status worst_logged; /* worst status pythonfmu logged during the current call */
+    Snapshot **snapshots;    /* live FMU states of this instance */
+    size_t n_snapshots, snapshot_capacity;
+} Shim;
+
+#define SNAPSHOT_MAGIC 0x524353484d535431ull /* "RCSHMST1" */
+
+struct Snapshot {
+    uint64_t magic;
+    uint32_t state;
+    double time;
+    double start_time;
+    fmi2FMUstate inner; /* pythonfmu's state (a Python object) */
+};
+
+/* ---------------------------------------------------------------------------
+ * logging
+ * ------------------------------------------------------------------------ */
+static int category_index(const char *category) {
+    for (size_t i = 0; category != NULL && i < N_CATEGORIES; i++)
+        if (strcmp(category, CATEGORIES[i]) == 0) return (int)i;
+    return -1;
+}
+
+/* The message is passed as the format with every '%' doubled: hosts that
+ * format it (C) and hosts that cannot read variadic arguments (ctypes) both
+ * show the text (as fmu_src/c/fmi2_wrapper.c does). */
+static void escape_percent(const char *text, char *escaped, size_t size) {
+    size_t j = 0;
+    for (size_t i = 0; text[i] != '\0' && j + 2 < size; i++) {
+        if (text[i] == '%') escaped[j++] = '%';
+        escaped[j++] = text[i];
+    }
+    escaped[j] = '\0';
+}
+
+static void emit_to(const fmi2CallbackFunctions *callbacks, const char *name, fmi2Status status,
+                    const char *category, const char *message) {
+    char escaped[8192];
+    if (callbacks == NULL || callbacks->logger == NULL) return;
+    escape_percent(message, escaped, sizeof escaped);
+    callbacks->logger(callbacks->componentEnvironment, name ? name : "", status, category, escaped);
+}
+
+static void emit(Shim *shim, fmi2Status status, const char *category, const char *message) {
+    int index = category_index(category);
+    if (status < fmi2Error && !(shim->logging_on && (index < 0 || shim->category_on[index]))) return;
+    emit_to(&shim->callbacks, shim->name, status, category, message);
+}
+
+static fmi2Status reject(Shim *shim, const char *format, ...) {
+    char message[1024];
+    va_list args;
+    va_start(args, format);
+    vsnprintf(message, sizeof message, format, args);
+    va_end(args);
+    emit(shim, fmi2Error, "logStatusError", message);
+    return fmi2Error;
+}
+
+/* pythonfmu's logger: forward, remember the worst status.  A fatal message
+ * is an exception in the slave: reported as an error (see the header). */
+static void inner_logger(fmi2ComponentEnvironment environment, fmi2String instance_name, fmi2Status status,
+                         fmi2String category, fmi2String message, ...) {
+    Shim *shim = (Shim *)environment;
+    /* pythonfmu passes finished text (it is not a format: no arguments follow) */
+    const char *text = message ? message : "";
+    (void)instance_name;
+    if (shim == NULL) return;
+    if (status == fmi2Fatal) {
+        status = fmi2Error;
+        category = "logStatusError";
+    }
+    if (status > shim->worst_logged && status <= fmi2Error) shim->worst_logged = status;
+    emit(shim, status, category && category[0] ? category : "logAll", text);
+}
+
+/* Entry check of every instance function. */
+static int allowed(Shim *shim, const char *function, unsigned states) {
+    if (shim == NULL) return 0;
+    if (!(shim->state & states)) {
+        reject(shim, "%s: not allowed in state %s", function, state_name(shim->state));
+        return 0;
+    }
+    return 1;
+}
+
+#define ENTER(function, states)                                                \
+    Shim *shim = (Shim *)c;                                                    \
+    if (!allowed(shim, function, (states))) return fmi2Error
+
+#define REQUIRE_POINTER(function, pointer)                                     \
+    if ((pointer) == NULL) return reject(shim, "%s: argument %s is NULL", function, #pointer)
+
+/* Status of a call into pythonfmu: the worse of what it returned and what
+ * the slave logged; fmi2Fatal (an exception) and a logged error put the
+ * instance in the error state when `failure_enters_error` is set. */
+static fmi2Status finish(Shim *shim, const char *function, fmi2Status returned, int failure_enters_error) {
+    fmi2Status status = returned;
+    if (status == fmi2Fatal || status == fmi2Pending) {
+        if (shim->worst_logged < fmi2Error)
+            reject(shim, "%s: the Python slave failed (pythonfmu status %d)", function, (int)returned);
+        status = fmi2Error;
+    }
+    if (shim->worst_logged > status) status = shim->worst_logged;
+    if (status == fmi2Error && failure_enters_error) shim->state = STATE_ERROR;
+    return status;
+}
+
+#define INNER_CALL(function, failure_enters_error, call)                       \
+    (shim->worst_logged = fmi2OK, finish(shim, function, (call), failure_enters_error))
+
+/* ---------------------------------------------------------------------------
+ * inquiry, instantiation
+ * ------------------------------------------------------------------------ */
+const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
+const char *fmi2GetVersion(void) { return fmi2Version; }
+
+static void host_log(const fmi2CallbackFunctions *functions, fmi2String name, const char *format, ...) {
+    char message[4096];
+    va_list args;
+    va_start(args, format);
+    vsnprintf(message, sizeof message, format, args);
+    va_end(args);
+    emit_to(functions, name, fmi2Error, "logStatusError", message);
+}
+
+static void free_shim(Shim *shim) {
+    for (size_t i = 0; i < shim->n_snapshots; i++) {
+        if (shim->inner != NULL) INNER.FreeFMUstate(shim->inner, &shim->snapshots[i]->inner);
+        shim->snapshots[i]->magic = 0;
+        free(shim->snapshots[i]);
+    }
+    free(shim->snapshots);
+    if (shim->inner != NULL) INNER.FreeInstance(shim->inner);
+    free(shim->name);
+    free(shim);
+}
+
+fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
+                              fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
+                              fmi2Boolean visible, fmi2Boolean loggingOn) {
+    Shim *shim;
+    if (functions == NULL || functions->logger == NULL) return NULL;
+    if (instanceName == NULL || instanceName[0] == '\0') {
+        host_log(functions, instanceName, "fmi2Instantiate: instanceName is empty");
+        return NULL;
+    }
+    if (fmuType != fmi2CoSimulation) {
+        host_log(functions, instanceName, "fmi2Instantiate: this FMU supports Co-Simulation only (fmuType = %d)",
+                 (int)fmuType);
+        return NULL;
+    }
+    if (fmuGUID == NULL || strcmp(fmuGUID, SHIM_GUID) != 0) {
+        host_log(functions, instanceName, "fmi2Instantiate: GUID %s does not match this FMU's %s",
+                 fmuGUID ? fmuGUID : "(null)", SHIM_GUID);
+        return NULL;
+    }
+    if (fmuResourceLocation == NULL) {
+        host_log(functions, instanceName, "fmi2Instantiate: fmuResourceLocation is NULL");
+        return NULL;
+    }
+    pthread_once(&INNER_ONCE, load_inner);
+    if (INNER.Instantiate == NULL) {
+        host_log(functions, instanceName, "fmi2Instantiate: %s", INNER_ERROR);
+        return NULL;
+    }
+    shim = calloc(1, sizeof *shim);
+    if (shim == NULL) return NULL;
+    shim->name = strdup(instanceName);
+    shim->callbacks = *functions;
+    shim->inner_callbacks = *functions;
+    shim->inner_callbacks.logger = inner_logger;
+    shim->inner_callbacks.componentEnvironment = shim;
+    shim->logging_on = loggingOn ? 1 : 0;
+    for (size_t i = 0; i < N_CATEGORIES; i++) shim->category_on[i] = 1;
+    shim->state = STATE_INSTANTIATED;
+    shim->worst_logged = fmi2OK;
+    /* pythonfmu always logs; this layer filters */
+    shim->inner = INNER.Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation, &shim->inner_callbacks,
+                                    visible, fmi2True);
+    if (shim->inner == NULL || shim->worst_logged >= fmi2Error) {
+        host_log(functions, instanceName, "fmi2Instantiate: the Python slave could not be created (see above)");
+        free_shim(shim);
+        return NULL;
+    }
+    return shim;
+}
+
+void fmi2FreeInstance(fmi2Component c) {
+    if (c != NULL) free_shim((Shim *)c);
+}
+
+fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
+                               const fmi2String categories[]) {
+    ENTER("fmi2SetDebugLogging", STATES_ANY);
+    if (nCategories > 0 && categories == NULL) return reject(shim, "fmi2SetDebugLogging: categories is NULL");
+    for (size_t i = 0; i < nCategories; i++)
+        if (category_index(categories[i]) < 0)
+            return reject(shim, "fmi2SetDebugLogging: unknown log category %s", categories[i] ? categories[i] : "(null)");
+    shim->logging_on = loggingOn ? 1 : 0;
+    for (size_t i = 0; i < N_CATEGORIES; i++) shim->category_on[i] = nCategories == 0;
+    for (size_t i = 0; i < nCategories; i++) shim->category_on[category_index(categories[i])] = 1;
+    return fmi2OK;
+}
+
+/* ---------------------------------------------------------------------------
+ * initialisation, termination, reset
+ * ------------------------------------------------------------------------ */
+fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance, fmi2Real startTime,
+                               fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
+    const char *function = "fmi2SetupExperiment";
+    fmi2Status status;
+    ENTER(function, STATE_INSTANTIATED);
+    if (!isfinite(startTime)) return reject(shim, "%s: startTime = %g is not finite", function, startTime);
+    if (stopTimeDefined && !(stopTime >= startTime))
+        return reject(shim, "%s: stopTime = %g is before startTime = %g", function, stopTime, startTime);
+    status = INNER_CALL(function, 0,
+                        INNER.SetupExperiment(shim->inner, toleranceDefined, tolerance, startTime, stopTimeDefined,
+                                              stopTime));
+    if (status <= fmi2Warning) shim->start_time = shim->time = startTime;
+    return status;
+}
+
+fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
+    const char *function = "fmi2EnterInitializationMode";
+    fmi2Status status;
+    ENTER(function, STATE_INSTANTIATED);
+    status = INNER_CALL(function, 0, INNER.EnterInitializationMode(shim->inner));
+    if (status <= fmi2Warning) shim->state = STATE_INITIALIZATION;
+    return status;
+}
+
+fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
+    const char *function = "fmi2ExitInitializationMode";
+    fmi2Status status;
+    ENTER(function, STATE_INITIALIZATION);
+    /* the slave validates the parameters here and logs an error naming the bad one */
+    status = INNER_CALL(function, 1, INNER.ExitInitializationMode(shim->inner));
+    if (status <= fmi2Warning) {
+        shim->state = STATE_STEP_COMPLETE;
+        shim->time = shim->start_time;
+    }
+    return status;
+}
+
+fmi2Status fmi2Terminate(fmi2Component c) {
+    const char *function = "fmi2Terminate";
+    fmi2Status status;
+    ENTER(function, STATE_STEP_COMPLETE);
+    status = INNER_CALL(function, 1, INNER.Terminate(shim->inner));
+    if (status <= fmi2Warning) shim->state = STATE_TERMINATED;
+    return status;
+}
+
+fmi2Status fmi2Reset(fmi2Component c) {
+    const char *function = "fmi2Reset";
+    fmi2Status status;
+    ENTER(function, STATES_ANY);
+    status = INNER_CALL(function, 1, INNER.Reset(shim->inner));
+    if (status <= fmi2Warning) {
+        shim->state = STATE_INSTANTIATED;
+        shim->time = shim->start_time = 0.0;
+    }
+    return status;
+}
+
+/* ---------------------------------------------------------------------------
+ * values
+ * ------------------------------------------------------------------------ */
+static const char *type_name(VariableType type) { return type == TYPE_REAL ? "Real" : "Integer"; }
+
+static fmi2Status check_references(Shim *shim, const char *function, const fmi2ValueReference vr[], size_t nvr,
+                                   VariableType type, int setting) {
+    for (size_t i = 0; i < nvr; i++) {
+        const Variable *var;
+        if (vr[i] >= N_VARIABLES) return reject(shim, "%s: unknown value reference %u", function, (unsigned)vr[i]);
+        var = &VARIABLES[vr[i]];
+        if (var->type != type)
+            return reject(shim, "%s: %s (value reference %u) is a %s variable", function, var->name,
+                          (unsigned)vr[i], type_name(var->type));
+        if (!setting) continue;
+        if (var->causality == CAUSALITY_OUTPUT)
+            return reject(shim, "%s: %s (value reference %u) is an output and cannot be set", function, var->name,
+                          (unsigned)vr[i]);
+        if (var->causality == CAUSALITY_PARAMETER && !(shim->state & STATES_BEFORE_RUNNING))
+            return reject(shim, "%s: %s is a fixed parameter; it cannot be set in %s", function, var->name,
+                          state_name(shim->state));
+    }
+    return fmi2OK;
+}
+
+/* No Boolean or String variables: any value reference is unknown. */
+static fmi2Status no_variables_of_type(fmi2Component c, const char *function, unsigned states, size_t nvr,
+                                       const fmi2ValueReference vr[]) {
+    ENTER(function, states);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vr);
+    return reject(shim, "%s: unknown value reference %u (this FMU has no variable of that type)", function,
+                  (unsigned)vr[0]);
+}
+
+fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
+    const char *function = "fmi2GetReal";
+    ENTER(function, STATES_READABLE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vr);
+    REQUIRE_POINTER(function, value);
+    if (check_references(shim, function, vr, nvr, TYPE_REAL, 0) != fmi2OK) return fmi2Error;
+    return INNER_CALL(function, 0, INNER.GetReal(shim->inner, vr, nvr, value));
+}
+
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
+    const char *function = "fmi2GetInteger";
+    ENTER(function, STATES_READABLE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vr);
+    REQUIRE_POINTER(function, value);
+    if (check_references(shim, function, vr, nvr, TYPE_INTEGER, 0) != fmi2OK) return fmi2Error;
+    return INNER_CALL(function, 0, INNER.GetInteger(shim->inner, vr, nvr, value));
+}
+
+fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
+    const char *function = "fmi2SetReal";
+    ENTER(function, STATES_SETTABLE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vr);
+    REQUIRE_POINTER(function, value);
+    if (check_references(shim, function, vr, nvr, TYPE_REAL, 1) != fmi2OK) return fmi2Error;
+    /* a non-finite input (a lost measurement) is reported by doStep; a parameter must be a number */
+    for (size_t i = 0; i < nvr; i++)
+        if (VARIABLES[vr[i]].causality == CAUSALITY_PARAMETER && !isfinite(value[i]))
+            return reject(shim, "%s: %s = %g is not finite", function, VARIABLES[vr[i]].name, value[i]);
+    return INNER_CALL(function, 0, INNER.SetReal(shim->inner, vr, nvr, value));
+}
+
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
+    const char *function = "fmi2SetInteger";
+    ENTER(function, STATES_SETTABLE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER(function, vr);
+    REQUIRE_POINTER(function, value);
+    if (check_references(shim, function, vr, nvr, TYPE_INTEGER, 1) != fmi2OK) return fmi2Error;
+    return INNER_CALL(function, 0, INNER.SetInteger(shim->inner, vr, nvr, value));
+}
+
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2GetBoolean", STATES_READABLE, nvr, vr);
+}
+fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2GetString", STATES_READABLE, nvr, vr);
+}
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2SetBoolean", STATES_SETTABLE, nvr, vr);
+}
+fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
+    (void)value;
+    return no_variables_of_type(c, "fmi2SetString", STATES_SETTABLE, nvr, vr);
+}
+
+/* ---------------------------------------------------------------------------
+ * FMU states
+ * ------------------------------------------------------------------------ */
+static ptrdiff_t snapshot_index(const Shim *shim, const void *pointer) {
+    for (size_t i = 0; i < shim->n_snapshots; i++)
+        if ((const void *)shim->snapshots[i] == pointer) return (ptrdiff_t)i;
+    return -1;
+}
+
+static Snapshot *registered(Shim *shim, const char *function, fmi2FMUstate state) {
+    if (state == NULL) {
+        reject(shim, "%s: FMUstate is NULL", function);
+        return NULL;
+    }
+    if (snapshot_index(shim, state) < 0) {
+        reject(shim, "%s: not an FMU state of this instance (foreign, garbage or already freed)", function);
+        return NULL;
+    }
+    return (Snapshot *)state;
+}
+
+static Snapshot *new_snapshot(Shim *shim) {
+    Snapshot *snapshot;
+    if (shim->n_snapshots == shim->snapshot_capacity) {
+        size_t capacity = shim->snapshot_capacity ? 2 * shim->snapshot_capacity : 8;
+        Snapshot **grown = realloc(shim->snapshots, capacity * sizeof *grown);
+        if (grown == NULL) return NULL;
+        shim->snapshots = grown;
+        shim->snapshot_capacity = capacity;
+    }
+    snapshot = calloc(1, sizeof *snapshot);
+    if (snapshot == NULL) return NULL;
+    snapshot->magic = SNAPSHOT_MAGIC;
+    shim->snapshots[shim->n_snapshots++] = snapshot;
+    return snapshot;
+}
+
+static void drop_snapshot(Shim *shim, Snapshot *snapshot) {
+    ptrdiff_t index = snapshot_index(shim, snapshot);
+    if (index < 0) return;
+    shim->snapshots[index] = shim->snapshots[--shim->n_snapshots];
+    if (snapshot->inner != NULL) INNER.FreeFMUstate(shim->inner, &snapshot->inner);
+    snapshot->magic = 0;
+    free(snapshot);
+}
+
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    const char *function = "fmi2GetFMUstate";
+    Snapshot *snapshot;
+    fmi2FMUstate inner = NULL;
+    fmi2Status status;
+    ENTER(function, STATES_ANY & ~STATE_ERROR);
+    REQUIRE_POINTER(function, FMUstate);
+    if (*FMUstate != NULL && registered(shim, function, *FMUstate) == NULL) return fmi2Error;
+    status = INNER_CALL(function, 0, INNER.GetFMUstate(shim->inner, &inner));
+    if (status > fmi2Warning || inner == NULL) {
+        if (inner != NULL) INNER.FreeFMUstate(shim->inner, &inner);
+        return status > fmi2Warning ? status : reject(shim, "%s: the slave returned no state", function);
+    }
+    snapshot = (Snapshot *)*FMUstate;
+    if (snapshot == NULL) {
+        snapshot = new_snapshot(shim);
+        if (snapshot == NULL) {
+            INNER.FreeFMUstate(shim->inner, &inner);
+            return reject(shim, "%s: out of memory", function);
+        }
+    } else if (snapshot->inner != NULL) { /* overwrite a state obtained earlier */
+        INNER.FreeFMUstate(shim->inner, &snapshot->inner);
+    }
+    snapshot->inner = inner;
+    snapshot->state = shim->state;
+    snapshot->time = shim->time;
+    snapshot->start_time = shim->start_time;
+    *FMUstate = snapshot;
+    return status;
+}
+
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
+    const char *function = "fmi2SetFMUstate";
+    Snapshot *snapshot;
+    fmi2Status status;
+    ENTER(function, STATES_ANY);
+    if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
+    status = INNER_CALL(function, 0, INNER.SetFMUstate(shim->inner, snapshot->inner));
+    if (status > fmi2Warning) return status;
+    shim->state = snapshot->state;
+    shim->time = snapshot->time;
+    shim->start_time = snapshot->start_time;
+    return status;
+}
+
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    const char *function = "fmi2FreeFMUstate";
+    Snapshot *snapshot;
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, FMUstate);
+    if (*FMUstate == NULL) return fmi2OK; /* nothing to free, e.g. a second free */
+    if ((snapshot = registered(shim, function, *FMUstate)) == NULL) return fmi2Error;
+    drop_snapshot(shim, snapshot);
+    *FMUstate = NULL;
+    return fmi2OK;
+}
+
+/* Serialised layout (host byte order): magic, GUID length and bytes, this
+ * layer's fields, length and FNV-1a checksum of pythonfmu's bytes, the bytes. */
+static const char SERIAL_MAGIC[8] = {'R', 'C', 'S', 'H', 'I', 'M', 'S', '1'};
+
+static size_t header_bytes(void) {
+    return sizeof SERIAL_MAGIC + sizeof(uint32_t) + strlen(SHIM_GUID) + sizeof(uint32_t) + 2 * sizeof(double) +
+           2 * sizeof(uint64_t);
+}
+
+static uint64_t fnv1a(const unsigned char *data, size_t n) {
+    uint64_t hash = 0xcbf29ce484222325ull;
+    for (size_t i = 0; i < n; i++) {
+        hash ^= data[i];
+        hash *= 0x100000001b3ull;
+    }
+    return hash;
+}
+
+typedef struct {
+    unsigned char *data;
+    size_t size, position;
+    int overflow;
+} Cursor;
+
+static void put(Cursor *cursor, const void *source, size_t n) {
+    if (cursor->position + n > cursor->size) {
+        cursor->overflow = 1;
+        return;
+    }
+    memcpy(cursor->data + cursor->position, source, n);
+    cursor->position += n;
+}
+
+static void take(Cursor *cursor, void *target, size_t n) {
+    if (cursor->position + n > cursor->size) {
+        cursor->overflow = 1;
+        memset(target, 0, n);
+        return;
+    }
+    memcpy(target, cursor->data + cursor->position, n);
+    cursor->position += n;
+}
+
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
+    const char *function = "fmi2SerializedFMUstateSize";
+    Snapshot *snapshot;
+    size_t inner_size = 0;
+    fmi2Status status;
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, size);
+    if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
+    status = INNER_CALL(function, 0, INNER.SerializedFMUstateSize(shim->inner, snapshot->inner, &inner_size));
+    if (status > fmi2Warning) return status;
+    *size = header_bytes() + inner_size;
+    return status;
+}
+
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
+    const char *function = "fmi2SerializeFMUstate";
+    Snapshot *snapshot;
+    size_t inner_size = 0;
+    uint32_t guid_length = (uint32_t)strlen(SHIM_GUID);
+    uint64_t length, checksum;
+    Cursor cursor = {(unsigned char *)serializedState, size, 0, 0};
+    fmi2Status status;
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, serializedState);
+    if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
+    status = INNER_CALL(function, 0, INNER.SerializedFMUstateSize(shim->inner, snapshot->inner, &inner_size));
+    if (status > fmi2Warning) return status;
+    if (size < header_bytes() + inner_size)
+        return reject(shim, "%s: buffer of %zu bytes, %zu needed", function, size, header_bytes() + inner_size);
+    status = INNER_CALL(function, 0,
+                        INNER.SerializeFMUstate(shim->inner, snapshot->inner,
+                                                serializedState + header_bytes(), inner_size));
+    if (status > fmi2Warning) return status;
+    length = inner_size;
+    checksum = fnv1a((const unsigned char *)serializedState + header_bytes(), inner_size);
+    put(&cursor, SERIAL_MAGIC, sizeof SERIAL_MAGIC);
+    put(&cursor, &guid_length, sizeof guid_length);
+    put(&cursor, SHIM_GUID, guid_length);
+    put(&cursor, &snapshot->state, sizeof snapshot->state);
+    put(&cursor, &snapshot->time, sizeof snapshot->time);
+    put(&cursor, &snapshot->start_time, sizeof snapshot->start_time);
+    put(&cursor, &length, sizeof length);
+    put(&cursor, &checksum, sizeof checksum);
+    if (cursor.overflow || cursor.position != header_bytes())
+        return reject(shim, "%s: internal error, header size mismatch", function);
+    return status;
+}
+
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
+                                   fmi2FMUstate *FMUstate) {
+    const char *function = "fmi2DeSerializeFMUstate";
+    char magic[sizeof SERIAL_MAGIC];
+    char guid[256];
+    uint32_t guid_length = 0, state = 0;
+    double time = 0.0, start_time = 0.0;
+    uint64_t length = 0, checksum = 0;
+    Cursor cursor = {(unsigned char *)serializedState, size, 0, 0};
+    fmi2FMUstate inner = NULL;
+    Snapshot *snapshot;
+    fmi2Status status;
+    ENTER(function, STATES_ANY);
+    REQUIRE_POINTER(function, serializedState);
+    REQUIRE_POINTER(function, FMUstate);
+    if (*FMUstate != NULL && registered(shim, function, *FMUstate) == NULL) return fmi2Error;
+    take(&cursor, magic, sizeof magic);
+    if (cursor.overflow || memcmp(magic, SERIAL_MAGIC, sizeof magic) != 0)
+        return reject(shim, "%s: not a serialised state of this FMU (%zu bytes)", function, size);
+    take(&cursor, &guid_length, sizeof guid_length);
+    if (cursor.overflow || guid_length >= sizeof guid) return reject(shim, "%s: corrupt serialised state", function);
+    take(&cursor, guid, guid_length);
+    guid[guid_length] = '\0';
+    if (cursor.overflow || strcmp(guid, SHIM_GUID) != 0)
+        return reject(shim, "%s: serialised state of another FMU build (GUID %s, this FMU %s)", function,
+                      cursor.overflow ? "?" : guid, SHIM_GUID);
+    take(&cursor, &state, sizeof state);
+    take(&cursor, &time, sizeof time);
+    take(&cursor, &start_time, sizeof start_time);
+    take(&cursor, &length, sizeof length);
+    take(&cursor, &checksum, sizeof checksum);
+    if (cursor.overflow || length != size - cursor.position)
+        return reject(shim, "%s: truncated or padded serialised state (%zu bytes)", function, size);
+    if (!is_valid_state(state) || !isfinite(time) || !isfinite(start_time) ||
+        fnv1a(cursor.data + cursor.position, (size_t)length) != checksum)
+        return reject(shim, "%s: corrupt serialised state (checksum or fields)", function);
+    status = INNER_CALL(function, 0,
+                        INNER.DeSerializeFMUstate(shim->inner, serializedState + cursor.position, (size_t)length,
+                                                  &inner));
+    if (status > fmi2Warning || inner == NULL) {
+        if (inner != NULL) INNER.FreeFMUstate(shim->inner, &inner);
+        return status > fmi2Warning ? status : reject(shim, "%s: the slave returned no state", function);
+    }
+    snapshot = (Snapshot *)*FMUstate;
+    if (snapshot == NULL) {
+        snapshot = new_snapshot(shim);
+        if (snapshot == NULL) {
+            INNER.FreeFMUstate(shim->inner, &inner);
+            return reject(shim, "%s: out of memory", function);
+        }
+    } else if (snapshot->inner != NULL) {
+        INNER.FreeFMUstate(shim->inner, &snapshot->inner);
+    }
+    snapshot->inner = inner;
+    snapshot->state = state;
+    snapshot->time = time;
+    snapshot->start_time = start_time;
+    *FMUstate = snapshot;
+    return status;
+}
+
+/* ---------------------------------------------------------------------------
+ * stepping
+ * ------------------------------------------------------------------------ */
+fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
+                      fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
+    const char *function = "fmi2DoStep";
+    const double t = currentCommunicationPoint, h = communicationStepSize;
+    fmi2Status status;
+    ENTER(function, STATE_STEP_COMPLETE);
+    if (!isfinite(h) || !(h > 0.0)) return reject(shim, "%s: communicationStepSize = %g must be > 0", function, h);
+    /* the importer's clock and ours agree up to rounding of t + h sums */
+    if (!isfinite(t) || fabs(t - shim->time) > 1e-9 * fmax(1.0, fabs(shim->time)))
+        return reject(shim, "%s: currentCommunicationPoint = %.17g but the FMU is at t = %.17g", function, t,
+                      shim->time);
+    if (!isfinite(t + h)) return reject(shim, "%s: t + h = %g is not finite", function, t + h);
+    /* the slave logs an error (step rejected, u held) or a discard (non-finite input) and returns false */
+    status = INNER_CALL(function, 0, INNER.DoStep(shim->inner, t, h, noSetFMUStatePriorToCurrentPoint));
+    if (status <= fmi2Warning) shim->time = t + h;
+    return status;
+}
+
+fmi2Status fmi2CancelStep(fmi2Component c) {
+    ENTER("fmi2CancelStep", STATES_ANY);
+    return reject(shim, "fmi2CancelStep: fmi2DoStep never runs asynchronously");
+}
+
+fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
+    ENTER("fmi2GetStatus", STATES_READABLE);
+    (void)s;
+    (void)value;
+    return reject(shim, "fmi2GetStatus: fmi2DoStep never runs asynchronously (no pending status)");
+}
+
+fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
+    ENTER("fmi2GetRealStatus", STATES_READABLE);
+    REQUIRE_POINTER("fmi2GetRealStatus", value);
+    if (s != fmi2LastSuccessfulTime) return reject(shim, "fmi2GetRealStatus: only fmi2LastSuccessfulTime");
+    *value = shim->time;
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
+    ENTER("fmi2GetIntegerStatus", STATES_READABLE);
+    (void)s;
+    (void)value;
+    return reject(shim, "fmi2GetIntegerStatus: no integer status");
+}
+
+fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
+    ENTER("fmi2GetBooleanStatus", STATES_READABLE);
+    REQUIRE_POINTER("fmi2GetBooleanStatus", value);
+    if (s != fmi2Terminated) return reject(shim, "fmi2GetBooleanStatus: only fmi2Terminated");
+    *value = fmi2False; /* the controller never asks to end the simulation */
+    return fmi2OK;
+}
+
+fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
+    ENTER("fmi2GetStringStatus", STATES_READABLE);
+    (void)s;
+    (void)value;
+    return reject(shim, "fmi2GetStringStatus: fmi2DoStep never runs asynchronously");
+}
+
+/* ---------------------------------------------------------------------------
+ * not supported (capability flags false in modelDescription.xml)
+ * ------------------------------------------------------------------------ */
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
+                                        const fmi2ValueReference vKnown_ref[], size_t nKnown,
+                                        const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
+    ENTER("fmi2GetDirectionalDerivative", STATES_ANY);
+    (void)vUnknown_ref, (void)nUnknown, (void)vKnown_ref, (void)nKnown, (void)dvKnown, (void)dvUnknown;
+    return reject(shim, "fmi2GetDirectionalDerivative: not provided (providesDirectionalDerivative = false)");
+}
+
+fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                       const fmi2Integer order[], const fmi2Real value[]) {
+    ENTER("fmi2SetRealInputDerivatives", STATES_ANY);
+    (void)vr, (void)nvr, (void)order, (void)value;
+    return reject(shim, "fmi2SetRealInputDerivatives: inputs are sampled, not interpolated (canInterpolateInputs = false)");
+}
+
+fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                        const fmi2Integer order[], fmi2Real value[]) {
+    ENTER("fmi2GetRealOutputDerivatives", STATES_ANY);
+    (void)vr, (void)nvr, (void)order, (void)value;
+    return reject(shim, "fmi2GetRealOutputDerivatives: not provided (maxOutputDerivativeOrder = 0)");
+}
