@@ -42,7 +42,10 @@ class ControllerFmu:
         self.slave = FMU2Slave(guid=self.description.guid, unzipDirectory=self.unzip_dir,
                                modelIdentifier=self.description.coSimulation.modelIdentifier,
                                instanceName=instance_name)
-        self.slave.instantiate(callbacks=self._callbacks, loggingOn=True)
+        try:
+            self.slave.instantiate(callbacks=self._callbacks, loggingOn=True)
+        except Exception as exc:  # fmpy says only "Failed to instantiate model"
+            raise RuntimeError(f"{exc}: {self.log_text()}") from None
         self._output_refs = [self.variables[n].valueReference for n in OUTPUT_NAMES]
         self._input_refs = [self.variables[n].valueReference for n in STATE_INPUTS]
 

@@ -32,6 +32,7 @@ import logging
 import math
 import os
 import sys
+import threading
 import warnings
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
@@ -86,12 +87,22 @@ def _balance_pythonfmu_exception_cleanup(method):
     @functools.wraps(method)
     def guarded(self, *args, **kwargs):
         try:
-            return method(self, *args, **kwargs)
+            with _LIBRARY_LOCK:
+                return method(self, *args, **kwargs)
         except BaseException:
             for obj in (self, type(self), self.log_queue):
                 ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
             raise
     return guarded
+
+
+# One lock for every call into the slaves of this process: CasADi's symbolic
+# core is not thread-safe and its Python binding releases the GIL, so two
+# instances initialising in two threads crashed the host (measured: segfault
+# in casadi cse/call in 2 of 3 runs of the two-thread conformance case).
+# FMI lets an importer drive instances from different threads; they take
+# turns here.  Kept in the module dict, which survives pythonfmu's re-runs.
+_LIBRARY_LOCK = globals().setdefault("_LIBRARY_LOCK", threading.RLock())
 
 
 def _undo_pythonfmu_import_side_effects(resources: Path):

@@ -32,7 +32,7 @@
  *    preloads libpython) it initialises Python itself, so pythonfmu never
  *    finalises it; the interpreter lives until the process ends and no
  *    CasADi destructor runs during exit.
- * Logging: errors always reach the host's logger; other messages when
+ * Logging: discards and errors always reach the host's logger; other messages when
  * loggingOn (fmi2Instantiate) or fmi2SetDebugLogging enables their category.
  */
 #define _GNU_SOURCE
@@ -239,7 +239,8 @@ static void emit_to(const fmi2CallbackFunctions *callbacks, const char *name, fm
 
 static void emit(Shim *shim, fmi2Status status, const char *category, const char *message) {
     int index = category_index(category);
-    if (status < fmi2Error && !(shim->logging_on && (index < 0 || shim->category_on[index]))) return;
+    /* why a call failed (discard, error) always reaches the host */
+    if (status < fmi2Discard && !(shim->logging_on && (index < 0 || shim->category_on[index]))) return;
     emit_to(&shim->callbacks, shim->name, status, category, message);
 }
 

@@ -1,0 +1,186 @@
+"""One FMI 2.0 conformance suite for every FMU of the project (issues 10 and 12).
+
+The same abuse cases (tests/conformance/fmi_cases.py: the full call-sequence
+table, non-finite and huge inputs, bad parameters, bad steps, bad FMU states
+and state pointers, value references at every boundary for every get/set
+type, wrong types, wrong GUID / interface, a lifecycle leak check, two
+instances in two threads) run against each FMU in FMUS.  All cases of one
+FMU run in one worker process, one fresh instance each; a case that kills
+the process is re-run alone to name it, and the rest go on in a new
+process, so a crash is a failed test, not a dead suite.  A crash when the
+worker exits (after its last case) fails test_worker_process_exits_cleanly.
+
+Adding an FMU is one line in FMUS (a profile in fmi_cases.PROFILES says what
+its inputs, bad parameters and error recipe are).
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import pytest
+from fmpy import extract
+
+from tests.conformance.fmi_cases import PROFILES, case_ids
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+BATCH_TIMEOUT_S = 400
+
+
+class NotAvailable(Exception):
+    """The FMU cannot be built here (its builder is missing): its cases are skipped with the reason."""
+
+
+def _plant(out: Path) -> Path:
+    from fmu_src.plant_fmu import build_plant_fmu
+    return Path(build_plant_fmu(out, k=5))
+
+
+def _pythonfmu_controller(out: Path) -> Path:
+    from controller.fmu.build import build_controller_fmu
+    return Path(build_controller_fmu(out, k=5))
+
+
+def _native_controller(out: Path) -> Path:
+    # branch native-fmu (issue 9) brings the builder; until it is merged the cases skip
+    try:
+        module = importlib.import_module("controller.native_fmu")
+    except ImportError as exc:
+        raise NotAvailable(f"the native controller FMU's builder (controller.native_fmu) does not exist "
+                           f"on this branch yet ({exc})") from None
+    build = getattr(module, "build_native_controller_fmu", None)
+    if build is None:
+        raise NotAvailable("controller.native_fmu has no build_native_controller_fmu(out_dir, k)")
+    return Path(build(out, k=5))
+
+
+@dataclass(frozen=True)
+class FmuUnderTest:
+    profile: str                      # key of fmi_cases.PROFILES (interface, inputs, bad values)
+    build: Callable[[Path], Path]     # builds the FMU into a folder, returns its path
+
+
+FMUS = [
+    FmuUnderTest("plant-cs", _plant),
+    FmuUnderTest("plant-me", _plant),
+    FmuUnderTest("pythonfmu-controller", _pythonfmu_controller),
+    FmuUnderTest("native-controller", _native_controller),
+]
+
+# (profile, case) -> reason: known failures, strict (a fix makes them fail as XPASS).
+KNOWN_FAILURES = {
+    ("pythonfmu-controller", "lifecycle-leak"):
+        "pythonfmu 0.7's binary compiles the slave script anew at every fmi2Instantiate and keeps "
+        "what it creates (about 200 kB per cycle, README 'limits of the pythonfmu controller FMU')",
+}
+
+
+def _params():
+    for fmu in FMUS:
+        for case in case_ids(PROFILES[fmu.profile]):
+            marks = []
+            if (fmu.profile, case) in KNOWN_FAILURES:
+                marks.append(pytest.mark.xfail(strict=True, reason=KNOWN_FAILURES[(fmu.profile, case)]))
+            yield pytest.param(fmu.profile, case, id=f"{fmu.profile}-{case}", marks=marks)
+
+
+# ---------------------------------------------------------------------------
+# building, running the worker
+# ---------------------------------------------------------------------------
+_BUILT: dict = {}
+_RESULTS: dict = {}
+
+
+def _unzipped(fmu: FmuUnderTest, tmp_path_factory) -> str:
+    if fmu.build not in _BUILT:
+        try:
+            path = fmu.build(tmp_path_factory.mktemp(f"conformance_{fmu.profile}"))
+            _BUILT[fmu.build] = extract(str(path), str(tmp_path_factory.mktemp(f"unzipped_{fmu.profile}")))
+        except NotAvailable as exc:
+            _BUILT[fmu.build] = exc
+    built = _BUILT[fmu.build]
+    if isinstance(built, NotAvailable):
+        pytest.skip(str(built))
+    return built
+
+
+def _run_worker(profile: str, unzip_dir: str, cases: list[str]):
+    """(results by case, return code, finished, stderr tail) of one worker process."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+    try:
+        proc = subprocess.run([sys.executable, "-m", "tests.conformance.fmi_cases", profile, unzip_dir, *cases],
+                              cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=BATCH_TIMEOUT_S)
+        stdout, stderr, code = proc.stdout, proc.stderr, proc.returncode
+    except subprocess.TimeoutExpired as exc:
+        stdout = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
+        stderr, code = f"timed out after {BATCH_TIMEOUT_S} s", None
+    results = {}
+    for line in stdout.splitlines():
+        if line.startswith("RESULT "):
+            result = json.loads(line[len("RESULT "):])
+            results[result["case"]] = result
+    finished = "ALL DONE" in stdout.splitlines()
+    return results, code, finished, "\n".join((stderr or "").splitlines()[-15:])
+
+
+def _results_for(profile: str, unzip_dir: str) -> dict:
+    if profile in _RESULTS:
+        return _RESULTS[profile]
+    pending = case_ids(PROFILES[profile])
+    results, exit_problems = {}, []
+    while pending:
+        got, code, finished, stderr = _run_worker(profile, unzip_dir, pending)
+        results.update(got)
+        remaining = [case for case in pending if case not in got]
+        if finished and code != 0:
+            exit_problems.append(f"worker exited with {code} after its last case:\n{stderr}")
+        if not remaining:
+            break
+        culprit = remaining[0]  # the case running when the process died
+        alone, alone_code, alone_finished, alone_stderr = _run_worker(profile, unzip_dir, [culprit])
+        if culprit in alone and alone_finished and alone_code == 0:
+            results[culprit] = {"case": culprit, "ok": False, "detail": (
+                f"the worker process died (exit {code}) during this case after others; alone it "
+                f"gives: {alone[culprit]}\n{stderr}")}
+        else:
+            results[culprit] = {"case": culprit, "ok": False, "detail": (
+                f"crashes the process (exit {alone_code if culprit not in alone else code}):\n{alone_stderr}")}
+        pending = remaining[1:]
+    _RESULTS[profile] = {"cases": results, "exit": exit_problems}
+    return _RESULTS[profile]
+
+
+def _fmu(profile: str) -> FmuUnderTest:
+    return next(fmu for fmu in FMUS if fmu.profile == profile)
+
+
+@pytest.mark.parametrize("profile, case", list(_params()))
+def test_fmi_conformance(profile, case, tmp_path_factory):
+    unzip_dir = _unzipped(_fmu(profile), tmp_path_factory)
+    result = _results_for(profile, unzip_dir)["cases"][case]
+    assert result["ok"], result["detail"]
+
+
+@pytest.mark.parametrize("profile", [fmu.profile for fmu in FMUS])
+def test_worker_process_exits_cleanly(profile, tmp_path_factory):
+    """No crash at process exit with the FMU loaded (the pythonfmu FMU used to crash here)."""
+    unzip_dir = _unzipped(_fmu(profile), tmp_path_factory)
+    problems = _results_for(profile, unzip_dir)["exit"]
+    assert not problems, "\n".join(problems)
+
+
+def test_every_profile_has_cases():
+    """The table-driven part really is the full table, and each category is present."""
+    for fmu in FMUS:
+        ids = case_ids(PROFILES[fmu.profile])
+        kinds = {case.partition(":")[0] for case in ids}
+        assert {"sequence", "bad-input", "bad-parameter", "bad-serialized-state", "state-pointer",
+                "value-reference", "instantiate", "lifecycle-leak", "two-threads"} <= kinds, fmu.profile
+        assert sum(case.startswith("sequence:") for case in ids) >= 60, fmu.profile
