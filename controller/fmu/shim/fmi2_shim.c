@@ -31,7 +31,8 @@
  *  - the interpreter: in a host without Python running (a C host that
  *    preloads libpython) it initialises Python itself, so pythonfmu never
  *    finalises it; the interpreter lives until the process ends and no
- *    CasADi destructor runs during exit.
+ *    CasADi destructor runs during exit; pythonfmu's own state is released
+ *    before its static destructors run (release_pythonfmu_state_at_exit).
  * Logging: discards and errors always reach the host's logger; other messages when
  * loggingOn (fmi2Instantiate) or fmi2SetDebugLogging enables their category.
  */
@@ -94,6 +95,20 @@ static void start_python_if_needed(void) {
     (void)save_thread();
 }
 
+/* pythonfmu keeps its interpreter state in a static std::shared_ptr that a
+ * library destructor resets after the C++ static destructors already freed
+ * it: heap corruption at exit ("free(): corrupted unsorted chunks" measured
+ * in the C host test).  Its finalizePythonInterpreter() resets it early;
+ * registered after pythonfmu's binary is loaded, this runs before those
+ * destructors (atexit order is reverse registration).  The interpreter was
+ * not started by pythonfmu (see start_python_if_needed), so nothing is
+ * finalised and no CasADi destructor runs. */
+static void (*INNER_FINALIZE)(void);
+
+static void release_pythonfmu_state_at_exit(void) {
+    if (INNER_FINALIZE != NULL) INNER_FINALIZE();
+}
+
 static void load_inner(void) {
     Dl_info info;
     char path[4096];
@@ -132,6 +147,8 @@ static void load_inner(void) {
     BIND(SerializeFMUstate) BIND(DeSerializeFMUstate) BIND(DoStep)
     BIND(Instantiate) /* last: non-NULL means every symbol is bound */
 #undef BIND
+    *(void **)&INNER_FINALIZE = dlsym(handle, "finalizePythonInterpreter");
+    if (INNER_FINALIZE != NULL) atexit(release_pythonfmu_state_at_exit);
 }
 
 /* ---------------------------------------------------------------------------
