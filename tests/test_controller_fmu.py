@@ -359,3 +359,49 @@ def test_overhead_benchmark_reports_microseconds(fmu_path):
     result = measure_fmu_overhead(fmu_path, mode=0, n_steps=20, warmup_steps=5)
     assert result["do_step_us"] > result["solve_us"] > 0
     assert 0 < result["overhead_us"] < result["do_step_us"]
+
+
+# -- issue 10: Initialization Mode outputs, fallbacks ----------------------------------
+
+def test_outputs_in_initialization_mode_follow_the_parameters_set_so_far(fmu_path, model):
+    """Importers (libcosim, Ecos) read s_h and psi0_ref in Initialization Mode
+    and pass s_h on to the plant: they must be the schedule's values for the
+    parameters set so far, at the start time; u is 0 until the first doStep."""
+    with ControllerFmu(fmu_path, instance_name="init_outputs") as fmu:
+        fmu.slave.setupExperiment(startTime=2.0)
+        fmu.slave.enterInitializationMode()
+        settings = ControllerSettings().resolved(ModelFunctions.from_model(model).s_h_range_values)
+        expected_s_h = settings.s_h_start + (settings.s_h_end - settings.s_h_start) * 2.0 / settings.t_end
+        first = fmu.outputs()
+        assert first["u"] == 0.0
+        assert first["s_h"] == pytest.approx(expected_s_h, rel=1e-12)
+        assert first["psi0_ref"] == pytest.approx(model.psi0_ref(expected_s_h), rel=1e-9)
+        fmu.set_parameters({"s_h_start": 0.4, "s_h_end": 0.6, "t_end": 4.0})
+        second = fmu.outputs()
+        assert second["s_h"] == pytest.approx(0.5, rel=1e-12)
+        assert second["psi0_ref"] == pytest.approx(model.psi0_ref(0.5), rel=1e-9)
+        fmu.slave.exitInitializationMode()
+        assert fmu.outputs()["s_h"] == pytest.approx(0.5, rel=1e-12)
+
+
+def test_fallbacks_output_counts_what_the_library_counts_and_the_log_says_so(fmu_path, model):
+    """A disturbed sample under the NMPC (dtheta = 1e3 once) costs a rejection; the
+    Integer output fallbacks equals the library's count, each is logged
+    (category logFallback, through the FMI logger) and no output is non-finite."""
+    x0 = np.array([0.0, model.psi0_ref(0.35), 0.0, 0.0])
+    reference = RollingController.from_model(model, NMPC_SETTINGS)
+    with initialised(fmu_path, NMPC_SETTINGS, x0, name="fallbacks") as fmu:
+        fallbacks_ref = fmu.variables["fallbacks"].valueReference
+        x = x0.copy()
+        for k in range(60):
+            x_k = x.copy()
+            if k == 30:
+                x_k[2] = 1e3
+            out = fmu.step(k * DT, DT, x_k)
+            u_ref, _ = reference.step(k * DT, x_k)
+            assert out["u"] == pytest.approx(u_ref, rel=1e-9, abs=1e-12)
+            assert all(math.isfinite(v) for v in out.values())
+        count = fmu.slave.getInteger([fallbacks_ref])[0]
+        assert count == reference.fallback_count >= 1
+        logged = [text for _, text in fmu.messages if "NMPC solution not used" in text]
+        assert len(logged) == count

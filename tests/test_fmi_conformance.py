@@ -74,11 +74,7 @@ FMUS = [
 ]
 
 # (profile, case) -> reason: known failures, strict (a fix makes them fail as XPASS).
-KNOWN_FAILURES = {
-    ("pythonfmu-controller", "lifecycle-leak"):
-        "pythonfmu 0.7's binary compiles the slave script anew at every fmi2Instantiate and keeps "
-        "what it creates (about 200 kB per cycle, README 'limits of the pythonfmu controller FMU')",
-}
+KNOWN_FAILURES: dict = {}
 
 
 def _params():

@@ -3,7 +3,8 @@
 The FMU's ``resources/`` folder is self-contained apart from numpy, scipy and
 casadi in the host interpreter:
 
-* the slave script ``snake_rolling_controller_slave.py``;
+* the slave script ``snake_rolling_controller_slave.py`` and the slave
+  itself, ``snake_rolling_controller_fmu_slave_impl.py``;
 * a copy of the controller package under ``VENDORED_PACKAGE`` (its imports are
   relative, so it works under another name, and the host's own ``controller``
   package, if any, is never touched);
@@ -40,6 +41,7 @@ HERE = Path(__file__).resolve().parent
 REPO_ROOT = HERE.parents[1]
 DEFAULT_CONTROLLER_PACKAGE = HERE.parent
 SLAVE_SCRIPT = HERE / "snake_rolling_controller_slave.py"
+SLAVE_IMPLEMENTATION = HERE / "snake_rolling_controller_fmu_slave_impl.py"
 SHIM_SOURCE = HERE / "shim" / "fmi2_shim.c"
 FMU_FILE_NAME = "RollingController.fmu"
 VENDORED_PACKAGE = "snake_rolling_controller_fmu_lib"
@@ -220,9 +222,11 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
         script = staging / SLAVE_SCRIPT.name
         shutil.copy2(SLAVE_SCRIPT, script)
+        shutil.copy2(SLAVE_IMPLEMENTATION, staging / SLAVE_IMPLEMENTATION.name)
         FmuBuilder.build_FMU(
             script, dest=fmu_path,
-            project_files=[staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME],
+            project_files=[staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME,
+                           staging / SLAVE_IMPLEMENTATION.name],
             needsExecutionTool=False,              # --no-external-tool
             canGetAndSetFMUstate=True,             # the slave saves the whole controller
             canSerializeFMUstate=True,

@@ -819,8 +819,12 @@ def _resident_mb():
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
 
 
-LEAK_CYCLES, LEAK_WARMUP = 100, 20
-LEAK_LIMIT_MB = 0.5  # 5 kB per cycle: 1000 cycles stay below 5 MB
+# Warm-up: the first ~50 cycles of the pythonfmu controller grow the allocator's
+# arenas and CasADi's caches (76 kB/cycle over cycles 20-120, then 1 kB/cycle).
+# FMI_CONFORMANCE_LEAK_CYCLES=1000 gives the figure (slow).
+LEAK_CYCLES = int(os.environ.get("FMI_CONFORMANCE_LEAK_CYCLES", "100"))
+LEAK_WARMUP = 60
+LEAK_LIMIT_MB = 5.0 * LEAK_CYCLES / 1000  # 5 kB per cycle: 1000 cycles stay below 5 MB
 
 
 def case_lifecycle_leak(fmu: Fmu):
