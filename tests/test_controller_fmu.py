@@ -405,3 +405,26 @@ def test_fallbacks_output_counts_what_the_library_counts_and_the_log_says_so(fmu
         assert count == reference.fallback_count >= 1
         logged = [text for _, text in fmu.messages if "NMPC solution not used" in text]
         assert len(logged) == count
+
+
+def test_nmpc_update_is_built_in_the_cache_directory_the_importer_sets(fmu_path, tmp_path, monkeypatch):
+    """A structure the bundle does not ship (small ones, quick to compile) is compiled at
+    fmi2ExitInitializationMode into $SNAKE_ROLLING_CACHE; an unusable cache
+    directory gives fmi2Error naming the variable, not a crash or fmi2Fatal."""
+    cache = tmp_path / "importer_cache"
+    monkeypatch.setenv("SNAKE_ROLLING_CACHE", str(cache))
+    with ControllerFmu(fmu_path, instance_name="cache") as fmu:
+        fmu.initialize(0.0, [0.0, 0.0, 0.0, 0.0], {"mode": 1, "n_horizon": 2, "kmax": 1})
+        assert any(p.suffix == ".so" for p in cache.rglob("*")), list(cache.rglob("*"))
+        assert math.isfinite(fmu.step(0.0, DT, [0.0, 0.0, 0.0, 0.0])["u"])
+    blocker = tmp_path / "not_a_directory"
+    blocker.write_text("")
+    monkeypatch.setenv("SNAKE_ROLLING_CACHE", str(blocker / "cache"))
+    with ControllerFmu(fmu_path, instance_name="bad_cache") as fmu:
+        fmu.slave.setupExperiment(startTime=0.0)
+        fmu.slave.enterInitializationMode()
+        fmu.set_parameters({"mode": 1, "n_horizon": 3, "kmax": 1})
+        with pytest.raises(FMICallException) as failure:
+            fmu.slave.exitInitializationMode()
+        assert failure.value.status == FMI_ERROR
+        assert "SNAKE_ROLLING_CACHE" in fmu.log_text(), fmu.log_text()

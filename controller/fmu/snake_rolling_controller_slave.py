@@ -12,7 +12,7 @@ class, a new import of the FMU's copy of pythonfmu and their code behind:
 about 200 KiB per cycle.  So the slave lives in
 ``snake_rolling_controller_fmu_slave_impl.py`` (beside this file), imported
 once per process; a run of this script defines only an empty subclass (what
-pythonfmu's scan looks for, about 2 kB kept per cycle) and gives back the
+pythonfmu's scan looks for; the first one is handed back to it) and gives back the
 dict reference.  The first build loaded in a process provides the class;
 everything build-specific (manifest, bundle, vendored library) is read per
 instance from its own resources folder.
@@ -43,3 +43,7 @@ class SnakeRollingControllerSlave(Fmi2Slave):
 
 
 del Fmi2Slave  # one class for pythonfmu's scan to find
+if locals() is not globals():
+    # pythonfmu's re-run: its scan gets the class of the first run (which it
+    # keeps anyway), so the one just defined is garbage instead of kept
+    SnakeRollingControllerSlave = globals()["SnakeRollingControllerSlave"]
