@@ -3,8 +3,11 @@
 The FMU's ``resources/`` folder is self-contained apart from numpy, scipy and
 casadi in the host interpreter:
 
-* the slave script ``snake_rolling_controller_slave.py`` and the slave
-  itself, ``snake_rolling_controller_fmu_slave_impl.py``;
+* the slave script ``snake_rolling_controller_slave_<digest>.py`` and the
+  slave itself, ``snake_rolling_controller_slave_<digest>_impl.py`` (from
+  this folder's ``snake_rolling_controller_slave.py`` and
+  ``snake_rolling_controller_fmu_slave_impl.py``; the digest keeps builds
+  apart in one host process);
 * a copy of the controller package under ``VENDORED_PACKAGE`` (its imports are
   relative, so it works under another name, and the host's own ``controller``
   package, if any, is never touched);
@@ -124,6 +127,11 @@ def _tree_digest(*folders: Path) -> str:
     return digest.hexdigest()[:16]
 
 
+def _slave_module_name(build_id: str) -> str:
+    digest = hashlib.sha256(SLAVE_SCRIPT.read_bytes() + SLAVE_IMPLEMENTATION.read_bytes() + build_id.encode())
+    return f"{SLAVE_SCRIPT.stem}_{digest.hexdigest()[:12]}"
+
+
 def _this_platform() -> str:
     this_platform = PYTHONFMU_PLATFORMS.get(platform.system())
     if this_platform is None:
@@ -220,13 +228,17 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
             "platform": f"{platform.system()}-{platform.machine()}",
         }
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
-        script = staging / SLAVE_SCRIPT.name
+        # Module names per build: pythonfmu runs every FMU's script in the
+        # module of that name already in the host's sys.modules, so two
+        # builds (e.g. an older one) in one process must not share a name.
+        stem = _slave_module_name(manifest["build_id"])
+        script = staging / f"{stem}.py"
         shutil.copy2(SLAVE_SCRIPT, script)
-        shutil.copy2(SLAVE_IMPLEMENTATION, staging / SLAVE_IMPLEMENTATION.name)
+        shutil.copy2(SLAVE_IMPLEMENTATION, staging / f"{stem}_impl.py")  # the script loads <its name>_impl
         FmuBuilder.build_FMU(
             script, dest=fmu_path,
             project_files=[staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME,
-                           staging / SLAVE_IMPLEMENTATION.name],
+                           staging / f"{stem}_impl.py"],
             needsExecutionTool=False,              # --no-external-tool
             canGetAndSetFMUstate=True,             # the slave saves the whole controller
             canSerializeFMUstate=True,

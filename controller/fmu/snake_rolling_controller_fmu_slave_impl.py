@@ -37,6 +37,7 @@ import warnings
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
 
+import casadi
 from pythonfmu import (DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability,
                        Integer, Real)
 from pythonfmu.enums import Fmi2Status
@@ -101,8 +102,9 @@ def _balance_pythonfmu_exception_cleanup(method):
 # instances initialising in two threads crashed the host (measured: segfault
 # in casadi cse/call in 2 of 3 runs of the two-thread conformance case).
 # FMI lets an importer drive instances from different threads; they take
-# turns here.  Kept in the module dict, which survives pythonfmu's re-runs.
-_LIBRARY_LOCK = globals().setdefault("_LIBRARY_LOCK", threading.RLock())
+# turns here.  Kept on the casadi module, so that every build of this FMU
+# loaded in the process shares it.
+_LIBRARY_LOCK = casadi.__dict__.setdefault("_snake_rolling_controller_fmu_lock", threading.RLock())
 
 
 def _undo_pythonfmu_import_side_effects(resources: Path):

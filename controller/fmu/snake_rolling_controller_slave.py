@@ -10,7 +10,7 @@ takes the class of that name from the module, and
 With the whole slave defined here, every instantiate/free cycle left a new
 class, a new import of the FMU's copy of pythonfmu and their code behind:
 about 200 KiB per cycle.  So the slave lives in
-``snake_rolling_controller_fmu_slave_impl.py`` (beside this file), imported
+``<this module>_impl.py`` (beside this file in the FMU), imported
 once per process; a run of this script defines only an empty subclass (what
 pythonfmu's scan looks for; the first one is handed back to it) and gives back the
 dict reference.  The first build loaded in a process provides the class;
@@ -18,19 +18,23 @@ everything build-specific (manifest, bundle, vendored library) is read per
 instance from its own resources folder.
 """
 import ctypes
+import importlib.machinery
 import importlib.util
-import os
 import sys
 
 if locals() is not globals():
     # pythonfmu's run of this source (see above): it will release the module dict once
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(globals()))
 
-_IMPLEMENTATION = "snake_rolling_controller_fmu_slave_impl"
+# The build names this script <stem>_<digest>.py and the implementation
+# <stem>_<digest>_impl.py beside it (controller/fmu/build.py).
+_IMPLEMENTATION = __name__ + "_impl"
 _implementation = sys.modules.get(_IMPLEMENTATION)
 if _implementation is None:
-    _spec = importlib.util.spec_from_file_location(
-        _IMPLEMENTATION, os.path.join(os.path.dirname(os.path.abspath(__file__)), _IMPLEMENTATION + ".py"))
+    # pythonfmu put this FMU's resources folder first on sys.path
+    _spec = importlib.machinery.PathFinder.find_spec(_IMPLEMENTATION)
+    if _spec is None:
+        raise ImportError(f"{_IMPLEMENTATION}.py not found on sys.path (the FMU's resources folder)")
     _implementation = importlib.util.module_from_spec(_spec)
     sys.modules[_IMPLEMENTATION] = _implementation
     _spec.loader.exec_module(_implementation)
