@@ -107,7 +107,7 @@ def _unzipped(fmu: FmuUnderTest, tmp_path_factory) -> str:
 
 
 def _run_worker(profile: str, unzip_dir: str, cases: list[str]):
-    """(results by case, return code, finished, stderr tail) of one worker process."""
+    """(results by case, return code, finished, stderr) of one worker process."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
     try:
@@ -123,16 +123,20 @@ def _run_worker(profile: str, unzip_dir: str, cases: list[str]):
             result = json.loads(line[len("RESULT "):])
             results[result["case"]] = result
     finished = "ALL DONE" in stdout.splitlines()
-    return results, code, finished, "\n".join((stderr or "").splitlines()[-15:])
+    return results, code, finished, stderr or ""
 
 
 def _results_for(profile: str, unzip_dir: str) -> dict:
     if profile in _RESULTS:
         return _RESULTS[profile]
     pending = case_ids(PROFILES[profile])
-    results, exit_problems = {}, []
+    results, exit_problems, stray_output = {}, [], []
     while pending:
-        got, code, finished, stderr = _run_worker(profile, unzip_dir, pending)
+        got, code, finished, full_stderr = _run_worker(profile, unzip_dir, pending)
+        stderr = "\n".join(full_stderr.splitlines()[-15:])
+        # the cases print their measurements as MEASURE lines; anything else came from the FMU
+        stray_output += [line for line in full_stderr.splitlines()
+                         if line.strip() and not line.startswith("MEASURE ") and code == 0]
         results.update(got)
         remaining = [case for case in pending if case not in got]
         if finished and code != 0:
@@ -147,9 +151,10 @@ def _results_for(profile: str, unzip_dir: str) -> dict:
                 f"gives: {alone[culprit]}\n{stderr}")}
         else:
             results[culprit] = {"case": culprit, "ok": False, "detail": (
-                f"crashes the process (exit {alone_code if culprit not in alone else code}):\n{alone_stderr}")}
+                f"crashes the process (exit {alone_code if culprit not in alone else code}):\n"
+                f"{chr(10).join(alone_stderr.splitlines()[-15:])}")}
         pending = remaining[1:]
-    _RESULTS[profile] = {"cases": results, "exit": exit_problems}
+    _RESULTS[profile] = {"cases": results, "exit": exit_problems, "stderr": stray_output}
     return _RESULTS[profile]
 
 
@@ -170,6 +175,15 @@ def test_worker_process_exits_cleanly(profile, tmp_path_factory):
     unzip_dir = _unzipped(_fmu(profile), tmp_path_factory)
     problems = _results_for(profile, unzip_dir)["exit"]
     assert not problems, "\n".join(problems)
+
+
+@pytest.mark.parametrize("profile", [fmu.profile for fmu in FMUS])
+def test_fmu_writes_nothing_to_stderr(profile, tmp_path_factory):
+    """Everything an FMU has to say goes through the FMI logger (issue 10: a
+    step backwards printed a Python RuntimeWarning on the host's stderr)."""
+    unzip_dir = _unzipped(_fmu(profile), tmp_path_factory)
+    stray = _results_for(profile, unzip_dir)["stderr"]
+    assert not stray, "\n".join(stray[:20])
 
 
 def test_every_profile_has_cases():
