@@ -49,6 +49,7 @@ class Profile:
     maxima: tuple = ()             # (name, maximum): value maximum + 1 rejected naming the maximum
     other_interface_exists: bool = False  # an ME+CS FMU: instantiating the other type is legal
     volatile_outputs: tuple = ()   # outputs that differ between identical runs (CPU time)
+    init_output_equals: tuple = () # (output, parameter): equal in Initialization Mode at t = 0
 
 
 _ROBOT_BAD = (("r0", -0.05), ("m0", 0.0), ("l0", -0.07), ("h_c", -0.3), ("n_links", 0.0))
@@ -68,7 +69,7 @@ PROFILES = {
     "pythonfmu-controller": Profile(
         "pythonfmu-controller", CS, {"theta": 0.0, "psi0": 0.0, "dtheta": 0.0, "dpsi0": 0.0}, 0.01,
         CONTROLLER_BAD, ("q_theta", -1.0), maxima=(("n_horizon", 40), ("kmax", 20)),
-        volatile_outputs=("solve_time",)),
+        volatile_outputs=("solve_time",), init_output_equals=(("s_h", "s_h_start"),)),
 }
 # The native controller FMU has the same variables (controller/fmu/variables.py).
 PROFILES["native-controller"] = Profile(
@@ -790,6 +791,26 @@ def case_instantiate_identity(fmu: Fmu, kind: str):
         raise CaseFailure(f"fmi2Instantiate with a wrong {kind} returned NULL without a message")
 
 
+def case_outputs_in_initialization_mode(fmu: Fmu):
+    """Every Real output is readable and finite in Initialization Mode (with
+    the start values set): libcosim and Ecos read them there and pass them on
+    through the connections before anything is stepped."""
+    inst = fmu.instance()
+    try:
+        inst.enter_init()
+        status, outputs = inst.real_outputs()
+        expect(status, OK, "fmi2GetReal of the outputs in Initialization Mode", inst)
+        if not _all_finite(outputs.values()):
+            raise CaseFailure(f"outputs in Initialization Mode: {outputs}")
+        for output, parameter in fmu.profile.init_output_equals:
+            start = float(fmu.variables[parameter].start)
+            if not math.isclose(outputs[output], start, rel_tol=1e-12):
+                raise CaseFailure(f"{output} = {outputs[output]} in Initialization Mode, expected {parameter} "
+                                  f"= {start} (the schedule at t = 0)")
+    finally:
+        inst.free()
+
+
 def case_non_finite_never_ok(fmu: Fmu):
     """A run through bad samples: whenever a step returns fmi2OK, every Real output is finite."""
     if fmu.profile.interface != CS:
@@ -931,7 +952,7 @@ def case_ids(profile: Profile) -> list[str]:
     ids += [f"bad-serialized-state:{kind}" for kind in BAD_BLOBS]
     ids += [f"state-pointer:{kind}" for kind in ("free-twice", "free-stale-copy", "not-a-state", "round-trip")]
     ids += [f"value-reference:{type_}-{direction}" for type_ in TYPES for direction in ("get", "set")]
-    ids += ["set-output-and-fixed-parameter"]
+    ids += ["set-output-and-fixed-parameter", "outputs-in-initialization-mode"]
     ids += [f"instantiate:{kind}" for kind in ("guid", "type", "name")]
     ids += ["lifecycle-leak", "two-threads"]
     return ids
@@ -966,6 +987,8 @@ def run_case(fmu: Fmu, case_id: str):
         return case_value_references(fmu, type_, direction)
     if kind == "set-output-and-fixed-parameter":
         return case_set_outputs_and_fixed(fmu)
+    if kind == "outputs-in-initialization-mode":
+        return case_outputs_in_initialization_mode(fmu)
     if kind == "instantiate":
         return case_instantiate_identity(fmu, arg)
     if kind == "lifecycle-leak":
