@@ -18,7 +18,7 @@ from fmpy.validation import validate_fmu
 from controller import ControllerSettings, ModelFunctions, RollingController, StepInfo
 from controller.closed_loop import plant_interval_function, simulate
 from controller.fmu.bench import measure_fmu_overhead
-from controller.fmu.build import (FMU_FILE_NAME, REPO_ROOT, SETTINGS_NAMES, VENDORED_PACKAGE,
+from controller.fmu.build import (FMU_FILE_NAME, PYTHONFMU_BINARY, REPO_ROOT, SETTINGS_NAMES, VENDORED_PACKAGE,
                                   build_controller_fmu)
 from controller.fmu.runner import ControllerFmu
 from fmu_src.model import PARAMETERS, SnakeModel
@@ -33,6 +33,7 @@ INTERFACE = {
     "dtheta": ("input", "rad/s"), "dpsi0": ("input", "rad/s"),
     "u": ("output", "rad/s2"), "s_h": ("output", "m"), "psi0_ref": ("output", "rad"),
     "solve_time": ("output", "s"), "residual": ("output", None),
+    "fallbacks": ("output", None),  # beyond INTERFACES.md: count of NMPC fallbacks (Integer)
     "t_start": ("parameter", "s"), "t_end": ("parameter", "s"),
     "s_h_start": ("parameter", "m"), "s_h_end": ("parameter", "m"),
     "horizon": ("parameter", "s"), "alpha": ("parameter", "1/s"), "zeta": ("parameter", "1/s"),
@@ -104,7 +105,7 @@ def test_variables_units_and_capabilities_follow_interfaces(fmu_path):
         assert (variables[name].causality, variables[name].unit) == (causality, unit), name
     for name in SETTINGS_NAMES:
         assert variables[name].causality == "parameter" and variables[name].variability == "fixed"
-    for name in ("mode", "n_horizon", "kmax"):
+    for name in ("mode", "n_horizon", "kmax", "fallbacks"):
         assert variables[name].type == "Integer"
     for name, par in robot.items():  # same names, defaults and units as the plant's
         var = variables[name]
@@ -131,7 +132,9 @@ def test_resources_are_self_contained(fmu_path):
     assert any(n.startswith("resources/controller_bundle/native/cg_update_") and n.endswith(".so")
                for n in names)
     assert "resources/controller_bundle/model/dynamics.casadi" in names
-    assert [n for n in names if n.startswith("binaries/")] == ["binaries/linux64/RollingController.so"]
+    # the FMU's binary (controller/fmu/shim) and pythonfmu's beside it
+    assert sorted(n for n in names if n.startswith("binaries/")) == [
+        "binaries/linux64/RollingController.so", f"binaries/linux64/{PYTHONFMU_BINARY}"]
     assert manifest["k"] == 5
 
 
@@ -259,11 +262,14 @@ def test_bad_parameter_fails_exit_initialization_naming_it(fmu_path, name, value
     with ControllerFmu(fmu_path, instance_name=f"bad_{name}") as fmu:
         fmu.slave.setupExperiment(startTime=0.0)
         fmu.slave.enterInitializationMode()
-        fmu.set_parameters({name: value})
-        with pytest.raises(FMICallException) as failure:
-            fmu.slave.exitInitializationMode()
-        # pythonfmu 0.7 reports every Python exception as fmi2Fatal (4)
-        assert failure.value.status >= FMI_ERROR
+        try:
+            fmu.set_parameters({name: value})
+        except FMICallException as rejected:  # NaN is rejected by fmi2SetReal already
+            assert rejected.status == FMI_ERROR
+        else:
+            with pytest.raises(FMICallException) as failure:
+                fmu.slave.exitInitializationMode()
+            assert failure.value.status == FMI_ERROR  # not fmi2Fatal: the instance is still usable
         assert name in fmu.log_text(), fmu.log_text()
 
 
@@ -271,12 +277,13 @@ def test_parameters_are_fixed_after_initialisation(fmu_path, model):
     x0 = perturbed_start(model)
     with initialised(fmu_path, NSLQC_SETTINGS, x0, name="changed") as changed, \
             initialised(fmu_path, NSLQC_SETTINGS, x0, name="unchanged") as unchanged:
-        changed.set_parameters({"q_theta": 1.0, "mode": 1})
+        for name, value in (("q_theta", 1.0), ("mode", 1)):
+            with pytest.raises(FMICallException) as failure:
+                changed.set_parameters({name: value})
+            assert failure.value.status == FMI_ERROR
+            assert f"{name} is a fixed parameter" in changed.log_text()
         for k in range(5):
             assert changed.step(k * DT, DT, x0)["u"] == unchanged.step(k * DT, DT, x0)["u"]
-        # (pythonfmu passes on messages logged in fmi2SetReal with the next doStep)
-        assert "q_theta is fixed after initialisation" in changed.log_text()
-        assert "mode is fixed after initialisation" in changed.log_text()
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
@@ -287,7 +294,7 @@ def test_non_finite_input_discards_the_step_and_keeps_u(fmu_path, model, bad):
         with pytest.raises(FMICallException) as failure:
             fmu.step(DT, DT, [0.0, bad, 0.0, 0.0])
         assert failure.value.status == FMI_DISCARD
-        assert "psi0" in fmu.messages[-1][1] and fmu.messages[-1][0] == "ERROR"
+        assert "psi0" in fmu.messages[-1][1] and fmu.messages[-1][0] == "DISCARD"
         after = fmu.outputs()
         assert math.isfinite(after["u"]) and after["u"] == before["u"]
         # the discarded step left the controller untouched: it goes on normally
@@ -352,3 +359,72 @@ def test_overhead_benchmark_reports_microseconds(fmu_path):
     result = measure_fmu_overhead(fmu_path, mode=0, n_steps=20, warmup_steps=5)
     assert result["do_step_us"] > result["solve_us"] > 0
     assert 0 < result["overhead_us"] < result["do_step_us"]
+
+
+# -- issue 10: Initialization Mode outputs, fallbacks ----------------------------------
+
+def test_outputs_in_initialization_mode_follow_the_parameters_set_so_far(fmu_path, model):
+    """Importers (libcosim, Ecos) read s_h and psi0_ref in Initialization Mode
+    and pass s_h on to the plant: they must be the schedule's values for the
+    parameters set so far, at the start time; u is 0 until the first doStep."""
+    with ControllerFmu(fmu_path, instance_name="init_outputs") as fmu:
+        fmu.slave.setupExperiment(startTime=2.0)
+        fmu.slave.enterInitializationMode()
+        settings = ControllerSettings().resolved(ModelFunctions.from_model(model).s_h_range_values)
+        expected_s_h = settings.s_h_start + (settings.s_h_end - settings.s_h_start) * 2.0 / settings.t_end
+        first = fmu.outputs()
+        assert first["u"] == 0.0
+        assert first["s_h"] == pytest.approx(expected_s_h, rel=1e-12)
+        assert first["psi0_ref"] == pytest.approx(model.psi0_ref(expected_s_h), rel=1e-9)
+        fmu.set_parameters({"s_h_start": 0.4, "s_h_end": 0.6, "t_end": 4.0})
+        second = fmu.outputs()
+        assert second["s_h"] == pytest.approx(0.5, rel=1e-12)
+        assert second["psi0_ref"] == pytest.approx(model.psi0_ref(0.5), rel=1e-9)
+        fmu.slave.exitInitializationMode()
+        assert fmu.outputs()["s_h"] == pytest.approx(0.5, rel=1e-12)
+
+
+def test_fallbacks_output_counts_what_the_library_counts_and_the_log_says_so(fmu_path, model):
+    """A disturbed sample under the NMPC (dtheta = 1e3 once) costs a rejection; the
+    Integer output fallbacks equals the library's count, each is logged
+    (category logFallback, through the FMI logger) and no output is non-finite."""
+    x0 = np.array([0.0, model.psi0_ref(0.35), 0.0, 0.0])
+    reference = RollingController.from_model(model, NMPC_SETTINGS)
+    with initialised(fmu_path, NMPC_SETTINGS, x0, name="fallbacks") as fmu:
+        fallbacks_ref = fmu.variables["fallbacks"].valueReference
+        x = x0.copy()
+        for k in range(60):
+            x_k = x.copy()
+            if k == 30:
+                x_k[2] = 1e3
+            out = fmu.step(k * DT, DT, x_k)
+            u_ref, _ = reference.step(k * DT, x_k)
+            assert out["u"] == pytest.approx(u_ref, rel=1e-9, abs=1e-12)
+            assert all(math.isfinite(v) for v in out.values())
+        count = fmu.slave.getInteger([fallbacks_ref])[0]
+        assert count == reference.fallback_count >= 1
+        logged = [text for _, text in fmu.messages if "NMPC solution not used" in text]
+        assert len(logged) == count
+
+
+def test_nmpc_update_is_built_in_the_cache_directory_the_importer_sets(fmu_path, tmp_path, monkeypatch):
+    """A structure the bundle does not ship (small ones, quick to compile) is compiled at
+    fmi2ExitInitializationMode into $SNAKE_ROLLING_CACHE; an unusable cache
+    directory gives fmi2Error naming the variable, not a crash or fmi2Fatal."""
+    cache = tmp_path / "importer_cache"
+    monkeypatch.setenv("SNAKE_ROLLING_CACHE", str(cache))
+    with ControllerFmu(fmu_path, instance_name="cache") as fmu:
+        fmu.initialize(0.0, [0.0, 0.0, 0.0, 0.0], {"mode": 1, "n_horizon": 2, "kmax": 1})
+        assert any(p.suffix == ".so" for p in cache.rglob("*")), list(cache.rglob("*"))
+        assert math.isfinite(fmu.step(0.0, DT, [0.0, 0.0, 0.0, 0.0])["u"])
+    blocker = tmp_path / "not_a_directory"
+    blocker.write_text("")
+    monkeypatch.setenv("SNAKE_ROLLING_CACHE", str(blocker / "cache"))
+    with ControllerFmu(fmu_path, instance_name="bad_cache") as fmu:
+        fmu.slave.setupExperiment(startTime=0.0)
+        fmu.slave.enterInitializationMode()
+        fmu.set_parameters({"mode": 1, "n_horizon": 3, "kmax": 1})
+        with pytest.raises(FMICallException) as failure:
+            fmu.slave.exitInitializationMode()
+        assert failure.value.status == FMI_ERROR
+        assert "SNAKE_ROLLING_CACHE" in fmu.log_text(), fmu.log_text()
