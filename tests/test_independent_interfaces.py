@@ -77,9 +77,7 @@ FMUS = [("plant", "plant", _project("plant")),
 
 # Real gaps of the current tree, reported to the lead and kept visible as xfail
 # (the rest of that FMU's description is still checked): fmu id -> problem text.
-KNOWN_GAPS = {
-    "pythonfmu-controller": {"fallbacks: missing (spec: output (Integer))"},
-}
+KNOWN_GAPS: dict[str, set[str]] = {}
 
 
 # --- the spec tables ------------------------------------------------------------------------
