@@ -151,7 +151,7 @@ class CGMRESBuilder:
     setting (weights, horizon, zeta, schedule, u_max) stays a run-time input."""
 
     def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int,
-                 bounded: bool = False, derivative: str = "exact"):
+                 bounded: bool = False, derivative: str = "exact", runtime_p: bool = False):
         if derivative not in ("exact", "difference"):
             raise ValueError(f"derivative must be 'exact' or 'difference', got {derivative!r}")
         self.model = model
@@ -162,7 +162,13 @@ class CGMRESBuilder:
         self.nw = 3 if self.bounded else 1
         self.nU = self.nw * self.N
         self.NG = model.n_geometry
-        self._p = ca.DM(model.p)
+        # runtime_p: the robot parameter vector is the update's last input "p"
+        # (the native controller FMU, robot parameters without a compiler);
+        # otherwise model.p is folded in as a constant (fewer operations).
+        self.runtime_p = bool(runtime_p)
+        self.NP = int(np.asarray(model.p).size)
+        self._p = ca.SX.sym("p", self.NP) if self.runtime_p else ca.DM(model.p)
+        self._p_mx = ca.MX.sym("p", self.NP) if self.runtime_p else None
         self._build_stage_functions()
 
     # ------------------------------------------------------------------------
@@ -194,6 +200,9 @@ class CGMRESBuilder:
                                ("q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "u_max", "dummy_weight")]
 
         def fn(name, ins, outs):
+            if self.runtime_p:  # p as the last input, bound to the update's "p" symbol
+                return _BoundP(ca.Function(name, [*ins, self._p], ca.cse([ca.SX(o) for o in outs])),
+                               self._p_mx)
             return ca.Function(name, ins, ca.cse([ca.SX(o) for o in outs]))
 
         # geometry and its time tangent dG = dG/ds_h * ds_h/dt along the stage time
@@ -336,6 +345,12 @@ class CGMRESBuilder:
                 ca.MX.sym("t"), ca.MX.sym("elapsed"), ca.MX.sym("params", NPAR),
                 ca.MX.sym("terminal", NTERMINAL))
 
+    def _function(self, name, inputs, outputs, input_names, output_names):
+        """The public function; with runtime_p, "p" is appended as last input."""
+        if self.runtime_p:
+            inputs, input_names = [*inputs, self._p_mx], [*input_names, "p"]
+        return ca.Function(name, inputs, outputs, list(input_names), list(output_names))
+
     def _outputs(self, U, Udot, residual_norm, gres, s, G, par):
         u = U[0]
         if self.bounded:
@@ -358,9 +373,9 @@ class CGMRESBuilder:
         G = self.geometry_plain.map(self.N)(s)
         P, _ = self._terminal_matrices(par, terminal)
         psi_T = self.terminal_reference(s_N, 0)[0]
-        return ca.Function("cg_residual", [U, x, t, par, terminal],
-                           [self._residual(U, x, G, dtau, self._weights(par), P, psi_T)],
-                           ["U", "x", "t", "params", "terminal"], ["F"])
+        return self._function("cg_residual", [U, x, t, par, terminal],
+                              [self._residual(U, x, G, dtau, self._weights(par), P, psi_T)],
+                              ["U", "x", "t", "params", "terminal"], ["F"])
 
     def cost_function(self) -> ca.Function:
         """Discretised cost sum_i dtau L_i (with the adjoined bound for the
@@ -375,8 +390,8 @@ class CGMRESBuilder:
         P, _ = self._terminal_matrices(par, terminal)
         e_N = X_next[:, N - 1] - self._reference_state(self.terminal_reference(s_N, 0)[0])
         J = dtau * ca.sum2(costs) + 0.5 * ca.dot(e_N, P @ e_N)
-        return ca.Function("cg_cost", [U, x, t, par, terminal], [J],
-                           ["U", "x", "t", "params", "terminal"], ["J"])
+        return self._function("cg_cost", [U, x, t, par, terminal], [J],
+                              ["U", "x", "t", "params", "terminal"], ["J"])
 
     def update_function(self) -> ca.Function:
         """One C/GMRES update: advance U by the elapsed time, solve for U-dot.
@@ -414,8 +429,8 @@ class CGMRESBuilder:
         F, dF, D = F_rev[:, rev], dF_rev[:, rev], D_rev[:, rev]
         Udot, gres = self.gmres_linear(D, F, dF, Udot_prev, dtau, par[_PAR["zeta"]], P)
         outs = self._outputs(U, Udot, ca.norm_2(ca.vec(F)), gres, s, G, par)
-        return ca.Function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
-                           list(UPDATE_INPUTS), list(UPDATE_OUTPUTS))
+        return self._function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
+                              UPDATE_INPUTS, UPDATE_OUTPUTS)
 
     def _update_difference(self) -> ca.Function:
         N = self.N
@@ -445,5 +460,24 @@ class CGMRESBuilder:
 
         Udot, gres = gmres_fixed(matvec, b, Udot_prev, self.kmax, CASADI_OPS, r0=r0)
         outs = self._outputs(U, Udot, ca.norm_2(F0), gres, s0, G0, par)
-        return ca.Function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
-                           list(UPDATE_INPUTS), list(UPDATE_OUTPUTS))
+        return self._function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
+                              UPDATE_INPUTS, UPDATE_OUTPUTS)
+
+
+class _BoundP:
+    """A stage function whose last input p is bound to the update's p symbol:
+    called, mapped and map-accumulated like the function without p."""
+
+    def __init__(self, function: ca.Function, p: ca.MX):
+        self.function, self.p = function, p
+
+    def __call__(self, *args):
+        return self.function(*args, self.p)
+
+    def map(self, *args):
+        mapped = self.function.map(*args)
+        return lambda *inputs: mapped(*inputs, self.p)
+
+    def mapaccum(self, *args):
+        accumulated = self.function.mapaccum(*args)
+        return lambda *inputs: accumulated(*inputs, self.p)

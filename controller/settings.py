@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["ControllerSettings", "NSLQC", "NMPC", "RECOMMENDED_SAMPLING_PERIOD",
-           "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE"]
+           "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE", "SETTING_RULES"]
 
 NSLQC, NMPC = 0, 1
 _MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC}
@@ -49,6 +49,38 @@ RUNTIME_PARAMETER_NAMES = (
     "t_start", "t_end", "s_h_start", "s_h_end",
     "u_max", "dummy_weight", "fd_step", "terminal_weight",
     "horizon_start",  # time at which T = 0: t_start, or a later (re)start of C/GMRES
+)
+
+# The numeric settings' rules, in checking order: ONE table read by
+# ControllerSettings.validate and written into the C core's generated
+# rc_generated.c (controller/native_codegen.py), so both give the same
+# verdict and name the same setting.  (name, kind, bound, expectation):
+#   ">=" / ">"  value compared with the number bound
+#   "finite"    any finite number
+#   ">setting"  value > the setting named by bound ("{bound}" in the text)
+#   "int>="     an integer >= bound
+# Besides the table: mode (0/1 or a name), derivative (Python only), and the
+# schedule ends inside the model's valid s_h interval (S_H_TOLERANCE).
+SETTING_RULES = (
+    ("q_theta", ">=", 0.0, ">= 0"),
+    ("q_psi0", ">=", 0.0, ">= 0"),
+    ("q_dtheta", ">=", 0.0, ">= 0"),
+    ("q_dpsi0", ">=", 0.0, ">= 0"),
+    ("r", ">", 0.0, "> 0"),
+    ("t_start", "finite", None, "finite"),
+    ("t_end", ">setting", "t_start", "> t_start = {bound}"),
+    ("horizon", ">", 0.0, "> 0 (T_f)"),
+    ("alpha", ">", 0.0, "> 0"),
+    ("zeta", ">", 0.0, "> 0"),
+    ("n_horizon", "int>=", 1, ">= 1"),
+    ("kmax", "int>=", 1, ">= 1"),
+    ("u_max", ">=", 0.0, ">= 0 (0 = unbounded)"),
+    ("dummy_weight", ">", 0.0, "> 0"),
+    ("fd_step", ">", 0.0, "> 0"),
+    ("fallback_residual", ">", 0.0, "> 0"),
+    ("fallback_input", ">", 0.0, "> 0"),
+    ("fallback_hold", ">=", 0.0, ">= 0"),
+    ("terminal_weight", ">=", 0.0, ">= 0 (0 = no terminal cost)"),
 )
 
 
@@ -204,23 +236,21 @@ class ControllerSettings:
     def validate(self, s_h_range=None) -> None:
         """Raise ValueError naming the first bad parameter."""
         _mode_id(self.mode)
-        for name in ("q_theta", "q_psi0", "q_dtheta", "q_dpsi0"):
-            _require(name, getattr(self, name), lambda v: v >= 0, ">= 0")
-        _require("r", self.r, lambda v: v > 0, "> 0")
-        _require("t_start", self.t_start, lambda v: True, "finite")
-        _require("t_end", self.t_end, lambda v: v > self.t_start, f"> t_start = {self.t_start}")
-        _require("horizon", self.horizon, lambda v: v > 0, "> 0 (T_f)")
-        _require("alpha", self.alpha, lambda v: v > 0, "> 0")
-        _require("zeta", self.zeta, lambda v: v > 0, "> 0")
-        _require("n_horizon", _as_int(self.n_horizon, "n_horizon"), lambda v: v >= 1, ">= 1")
-        _require("kmax", _as_int(self.kmax, "kmax"), lambda v: v >= 1, ">= 1")
-        _require("u_max", self.u_max, lambda v: v >= 0, ">= 0 (0 = unbounded)")
-        _require("dummy_weight", self.dummy_weight, lambda v: v > 0, "> 0")
-        _require("fd_step", self.fd_step, lambda v: v > 0, "> 0")
-        _require("fallback_residual", self.fallback_residual, lambda v: v > 0, "> 0")
-        _require("fallback_input", self.fallback_input, lambda v: v > 0, "> 0")
-        _require("fallback_hold", self.fallback_hold, lambda v: v >= 0, ">= 0")
-        _require("terminal_weight", self.terminal_weight, lambda v: v >= 0, ">= 0 (0 = no terminal cost)")
+        for name, kind, bound, expectation in SETTING_RULES:
+            value = getattr(self, name)
+            if kind == "int>=":
+                _require(name, _as_int(value, name), lambda v: v >= bound, expectation)
+            elif kind == ">=":
+                _require(name, value, lambda v: v >= bound, expectation)
+            elif kind == ">":
+                _require(name, value, lambda v: v > bound, expectation)
+            elif kind == "finite":
+                _require(name, value, lambda v: True, expectation)
+            elif kind == ">setting":
+                other = getattr(self, bound)
+                _require(name, value, lambda v: v > other, expectation.format(bound=other))
+            else:  # pragma: no cover - a typo in the table
+                raise AssertionError(f"unknown rule kind {kind!r}")
         if self.derivative not in ("exact", "difference"):
             raise ValueError(f"derivative must be 'exact' or 'difference', got {self.derivative!r}")
         if s_h_range is not None:

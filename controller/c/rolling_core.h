@@ -176,6 +176,10 @@ int rc_step(RcSolver *solver, RcState *state, double t, const double x[RC_NX], R
  * size match this build (then it can be memcpy'd over the live state). */
 int rc_state_check(const RcState *state);
 
+/* sizeof(RcSettings), sizeof(RcState): lets a foreign-function caller (ctypes) check its layout. */
+size_t rc_sizeof_settings(void);
+size_t rc_sizeof_state(void);
+
 /* "non-finite-state", ... (NULL for RC_REASON_NONE or unknown). */
 const char *rc_reason_name(int reason);
 

@@ -1,0 +1,812 @@
+/* rolling_core.c -- see rolling_core.h.
+ *
+ * Hand-written here: the step bookkeeping of controller/rolling.py (held equal
+ * to it by tests/test_rolling_core.py), the Riccati grid loop and its cubic
+ * Hermite interpolation (scipy's CubicHermiteSpline formulas), the faded
+ * terminal matrix (RollingController._terminal), the bounded zero-horizon
+ * Newton (cgmres.zero_horizon_solution), and a small CARE solver (no LAPACK in
+ * a dependency-free FMU).  Everything model-dependent is generated C
+ * (rc_casadi.c) from the CasADi graphs the Python controller uses.
+ */
+#if !defined(_POSIX_C_SOURCE) && !defined(_WIN32)
+#define _POSIX_C_SOURCE 199309L /* clock_gettime(CLOCK_THREAD_CPUTIME_ID) */
+#endif
+
+#include "rolling_core.h"
+
+#include <float.h>
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+#include <time.h>
+
+/* rc_generated.c */
+void rc_runtime_vector(const RcSettings *s, double horizon_start, double *par);
+
+#define NX RC_NX
+#define NXX (RC_NX * RC_NX)
+
+typedef int (*RcGenerated)(const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w, int mem);
+
+struct RcSolver {
+    RcSettings s;             /* validated, schedule ends clamped */
+    RcAllocate allocate;
+    RcFree release;
+    double par[RC_NPAR];      /* the update's run-time settings vector */
+    /* Riccati solution on an ascending time grid knot[0..n] (knot[n] = t_end) */
+    int n_intervals;
+    double *knot;             /* n + 1 */
+    double *S;                /* 16 (n + 1), column-major vec per knot */
+    double *dS;               /* 16 (n + 1), dS/dt per knot */
+    double S_f[NXX], S_start[NXX];
+    double setup_time;
+    size_t heap_bytes;
+    double terminal[RC_NTERMINAL];
+    /* scratch of the generated functions */
+    const casadi_real *arg[RC_SZ_ARG_MAX];
+    casadi_real *res[RC_SZ_RES_MAX];
+    casadi_int iw[RC_SZ_IW_MAX];
+    casadi_real w[RC_SZ_W_MAX];
+};
+
+/* -- small helpers ---------------------------------------------------------- */
+
+static double thread_cpu_time(void) {
+#if defined(CLOCK_THREAD_CPUTIME_ID)
+    struct timespec ts;
+    if (clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts) == 0) return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#endif
+    return (double)clock() / (double)CLOCKS_PER_SEC;
+}
+
+static void set_error(RcError *err, const char *name, const char *fmt, double a, double b) {
+    if (err == NULL) return;
+    snprintf(err->name, sizeof err->name, "%s", name);
+    snprintf(err->message, sizeof err->message, fmt, a, b);
+}
+
+static int all_finite(const double *v, int n) {
+    int i;
+    for (i = 0; i < n; ++i)
+        if (!isfinite(v[i])) return 0;
+    return 1;
+}
+
+static double clamp(double v, double lo, double hi) { return v < lo ? lo : (v > hi ? hi : v); }
+
+/* Generated-function call with caller scratch: 0 on success. */
+static int call(RcGenerated f, const casadi_real **arg, casadi_real **res, casadi_int *iw, casadi_real *w) {
+    return f(arg, res, iw, w, 0);
+}
+
+/* s_h(t) and its right derivative (controller/schedule.py GaitSchedule). */
+static double schedule_s_h(const RcSettings *s, double t) {
+    double frac = clamp((t - s->t_start) / (s->t_end - s->t_start), 0.0, 1.0);
+    return s->s_h_start + (s->s_h_end - s->s_h_start) * frac;
+}
+
+static double schedule_rate(const RcSettings *s, double t) {
+    return (s->t_start <= t && t < s->t_end) ? (s->s_h_end - s->s_h_start) / (s->t_end - s->t_start) : 0.0;
+}
+
+static int s_h_range(const double *p, double range[2]) {
+    const casadi_real *arg[RC_S_H_RANGE_SZ_ARG];
+    casadi_real *res[RC_S_H_RANGE_SZ_RES];
+    casadi_int iw[RC_S_H_RANGE_SZ_IW];
+    casadi_real w[RC_S_H_RANGE_SZ_W];
+    arg[0] = p;
+    res[0] = range;
+    return call(rc_s_h_range, arg, res, iw, w);
+}
+
+static double psi0_ref_of(double s_h, const double *p) {
+    const casadi_real *arg[RC_PSI0_REF_SZ_ARG];
+    casadi_real *res[RC_PSI0_REF_SZ_RES];
+    casadi_int iw[RC_PSI0_REF_SZ_IW];
+    casadi_real w[RC_PSI0_REF_SZ_W];
+    double psi = NAN;
+    arg[0] = &s_h;
+    arg[1] = p;
+    res[0] = &psi;
+    if (call(rc_psi0_ref, arg, res, iw, w)) return NAN;
+    return psi;
+}
+
+/* -- settings --------------------------------------------------------------- */
+
+size_t rc_sizeof_settings(void) { return sizeof(RcSettings); }
+size_t rc_sizeof_state(void) { return sizeof(RcState); }
+
+const char *rc_reason_name(int reason) {
+    return (reason > 0 && reason < RC_NREASONS) ? rc_reason_names[reason] : NULL;
+}
+
+int rc_log_fallback(int64_t count) { return count <= 10 || count % 1000 == 0; }
+
+int rc_check_structure(const RcSettings *s, RcError *err) {
+    if (s->n_horizon != RC_N_HORIZON) {
+        set_error(err, "n_horizon", "n_horizon = %.0f is not the built value %.0f (structural: rebuild the "
+                  "controller for another N)", (double)s->n_horizon, (double)RC_N_HORIZON);
+        return RC_ERROR;
+    }
+    if (s->kmax != RC_KMAX) {
+        set_error(err, "kmax", "kmax = %.0f is not the built value %.0f (structural: rebuild the controller "
+                  "for another kmax)", (double)s->kmax, (double)RC_KMAX);
+        return RC_ERROR;
+    }
+    if ((s->u_max > 0) != (RC_BOUNDED != 0)) {
+        set_error(err, "u_max", RC_BOUNDED ? "u_max = %g: this controller was built bounded (u_max > 0 "
+                  "required%.0s)" : "u_max = %g: this controller was built unbounded (u_max = 0 required%.0s)",
+                  s->u_max, 0.0);
+        return RC_ERROR;
+    }
+    return RC_OK;
+}
+
+int rc_validate(const RcSettings *s, RcError *err) {
+    int i;
+    double c[RC_NCONSTRAINTS], range[2];
+    if (s->mode != RC_NSLQC && s->mode != RC_NMPC) {
+        set_error(err, "mode", "mode must be 0/'nslqc' or 1/'nmpc', got %.0f%.0s", (double)s->mode, 0.0);
+        return RC_ERROR;
+    }
+    for (i = 0; i < RC_NSETTINGS_RULES; ++i) {
+        const RcSettingRule *rule = &rc_setting_rules[i];
+        const char *field = (const char *)s + rule->offset;
+        double v = rule->is_int ? (double)*(const int *)(const void *)field : *(const double *)(const void *)field;
+        double other = 0.0;
+        int ok;
+        char expectation[96];
+        switch (rule->kind) {
+        case RC_RULE_GE: case RC_RULE_INT_GE: ok = v >= rule->bound; break;
+        case RC_RULE_GT: ok = v > rule->bound; break;
+        case RC_RULE_GT_SETTING:
+            other = *(const double *)(const void *)((const char *)s + rule->bound_offset);
+            ok = v > other;
+            break;
+        default: ok = 1; break; /* RC_RULE_FINITE */
+        }
+        if (!isfinite(v) || !ok) {
+            snprintf(expectation, sizeof expectation, rule->expectation, other);
+            if (err != NULL) {
+                snprintf(err->name, sizeof err->name, "%s", rule->name);
+                snprintf(err->message, sizeof err->message, "%s must be %s, got %.16g", rule->name, expectation, v);
+            }
+            return RC_ERROR;
+        }
+    }
+    {
+        const casadi_real *arg[RC_CONSTRAINTS_SZ_ARG];
+        casadi_real *res[RC_CONSTRAINTS_SZ_RES];
+        casadi_int iw[RC_CONSTRAINTS_SZ_IW];
+        casadi_real w[RC_CONSTRAINTS_SZ_W];
+        arg[0] = s->p;
+        res[0] = c;
+        if (call(rc_constraints, arg, res, iw, w)) {
+            set_error(err, "", "model constraints could not be evaluated%.0s%.0s", 0.0, 0.0);
+            return RC_ERROR;
+        }
+        for (i = 0; i < RC_NCONSTRAINTS; ++i) {
+            if (!(c[i] > 0)) {
+                if (err != NULL) {
+                    snprintf(err->name, sizeof err->name, "%s", rc_constraint_names[i]);
+                    snprintf(err->message, sizeof err->message, "invalid robot parameters: %s",
+                             rc_constraint_messages[i]);
+                }
+                return RC_ERROR;
+            }
+        }
+    }
+    if (s_h_range(s->p, range)) return RC_ERROR;
+    for (i = 0; i < 2; ++i) {
+        const char *name = i == 0 ? "s_h_start" : "s_h_end";
+        double v = i == 0 ? s->s_h_start : s->s_h_end;
+        if (!(isfinite(v) && range[0] - RC_S_H_TOLERANCE <= v && v <= range[1] + RC_S_H_TOLERANCE)) {
+            if (err != NULL) {
+                snprintf(err->name, sizeof err->name, "%s", name);
+                snprintf(err->message, sizeof err->message, "%s must be inside the valid interval [k*l0, 2*pi*r_c]"
+                         " = [%.6g, %.6g] m, got %.16g", name, range[0], range[1], v);
+            }
+            return RC_ERROR;
+        }
+    }
+    return rc_check_structure(s, err);
+}
+
+/* Schedule ends clamped onto the valid interval (ControllerSettings.resolved). */
+static void clamp_schedule(RcSettings *s) {
+    double range[2];
+    if (s_h_range(s->p, range) == 0 && isfinite(range[0]) && isfinite(range[1])) {
+        s->s_h_start = clamp(s->s_h_start, range[0], range[1]);
+        s->s_h_end = clamp(s->s_h_end, range[0], range[1]);
+    }
+}
+
+int rc_reference(const RcSettings *settings, double t, double *s_h, double *psi0_ref, double *s_h_rate) {
+    RcSettings s = *settings;
+    double sh;
+    if (!(isfinite(t) && isfinite(s.t_start) && isfinite(s.t_end) && s.t_end > s.t_start &&
+          isfinite(s.s_h_start) && isfinite(s.s_h_end)))
+        return RC_ERROR;
+    clamp_schedule(&s);
+    sh = schedule_s_h(&s, t);
+    if (s_h) *s_h = sh;
+    if (psi0_ref) *psi0_ref = psi0_ref_of(sh, s.p);
+    if (s_h_rate) *s_h_rate = schedule_rate(&s, t);
+    return (psi0_ref && !isfinite(*psi0_ref)) ? RC_ERROR : RC_OK;
+}
+
+/* -- dense linear algebra (n <= 16), column-major --------------------------------- */
+
+/* LU with partial pivoting in place; 0 on success, -1 if singular. */
+static int lu_factor(double *a, int n, int *piv) {
+    int i, j, k;
+    for (k = 0; k < n; ++k) {
+        int p = k;
+        double best = fabs(a[k + k * n]);
+        for (i = k + 1; i < n; ++i)
+            if (fabs(a[i + k * n]) > best) { best = fabs(a[i + k * n]); p = i; }
+        if (!(best > 0)) return -1;
+        piv[k] = p;
+        if (p != k)
+            for (j = 0; j < n; ++j) { double tmp = a[k + j * n]; a[k + j * n] = a[p + j * n]; a[p + j * n] = tmp; }
+        for (i = k + 1; i < n; ++i) {
+            a[i + k * n] /= a[k + k * n];
+            for (j = k + 1; j < n; ++j) a[i + j * n] -= a[i + k * n] * a[k + j * n];
+        }
+    }
+    return 0;
+}
+
+/* Solve with the factors for m right-hand sides b (n x m, overwritten). */
+static void lu_solve(const double *lu, int n, const int *piv, double *b, int m) {
+    int i, j, c;
+    for (c = 0; c < m; ++c) {
+        double *x = b + c * n;
+        for (i = 0; i < n; ++i)
+            if (piv[i] != i) { double tmp = x[i]; x[i] = x[piv[i]]; x[piv[i]] = tmp; }
+        for (i = 0; i < n; ++i)
+            for (j = 0; j < i; ++j) x[i] -= lu[i + j * n] * x[j];
+        for (i = n - 1; i >= 0; --i) {
+            for (j = i + 1; j < n; ++j) x[i] -= lu[i + j * n] * x[j];
+            x[i] /= lu[i + i * n];
+        }
+    }
+}
+
+static double norm1(const double *a, int n) {
+    double best = 0;
+    int i, j;
+    for (j = 0; j < n; ++j) {
+        double sum = 0;
+        for (i = 0; i < n; ++i) sum += fabs(a[i + j * n]);
+        if (sum > best) best = sum;
+    }
+    return best;
+}
+
+/* Relative residual of A'S + S A - S B B' S / r + Q. */
+static double care_residual(const double *A, const double *B, const double *Q, double r, const double *S) {
+    double R[NXX], SB[NX], scale = norm1(Q, NX) + 1e-300;
+    int i, j, k;
+    for (i = 0; i < NX; ++i) {
+        SB[i] = 0;
+        for (k = 0; k < NX; ++k) SB[i] += S[i + k * NX] * B[k];
+    }
+    for (i = 0; i < NX; ++i)
+        for (j = 0; j < NX; ++j) {
+            double v = Q[i + j * NX] - SB[i] * SB[j] / r;
+            for (k = 0; k < NX; ++k) v += A[k + i * NX] * S[k + j * NX] + S[i + k * NX] * A[k + j * NX];
+            R[i + j * NX] = v;
+        }
+    return norm1(R, NX) / scale;
+}
+
+int rc_care(const double A[NXX], const double B[NX], const double Q[NXX], double r, double S[NXX]) {
+    /* 1. Matrix sign function of the Hamiltonian H = [A, -B B'/r; -Q, -A'] by the
+     *    scaled Newton iteration Z <- (c Z + (c Z)^-1) / 2, c = |det Z|^(-1/n);
+     *    S from the stable invariant subspace: [W12; W22 + I] S = -[W11 + I; W21]
+     *    (least squares by the normal equations, refined below). */
+    enum { N2 = 2 * NX };
+    double Z[N2 * N2], Zinv[N2 * N2], M[NX * NX], rhs[NX * NX];
+    double L[NXX * NXX], vecS[NXX], Ac[NXX], K[NX];
+    int piv[NXX], i, j, k, it, iterations = 0;
+    for (j = 0; j < NX; ++j)
+        for (i = 0; i < NX; ++i) {
+            Z[i + j * N2] = A[i + j * NX];
+            Z[i + (j + NX) * N2] = -B[i] * B[j] / r;
+            Z[(i + NX) + j * N2] = -Q[i + j * NX];
+            Z[(i + NX) + (j + NX) * N2] = -A[j + i * NX];
+        }
+    for (it = 0; it < 100; ++it) {
+        double det = 1, c, change = 0, size;
+        memcpy(Zinv, Z, sizeof Z);
+        if (lu_factor(Zinv, N2, piv)) return -1;
+        for (i = 0; i < N2; ++i) det *= fabs(Zinv[i + i * N2]);
+        /* |det|^(-1/n) via logs (the product can overflow) */
+        {
+            double logdet = 0;
+            for (i = 0; i < N2; ++i) logdet += log(fabs(Zinv[i + i * N2]));
+            c = exp(-logdet / N2);
+        }
+        (void)det;
+        {
+            double inv[N2 * N2];
+            memset(inv, 0, sizeof inv);
+            for (i = 0; i < N2; ++i) inv[i + i * N2] = 1;
+            lu_solve(Zinv, N2, piv, inv, N2);
+            size = 0;
+            for (i = 0; i < N2 * N2; ++i) {
+                double next = 0.5 * (c * Z[i] + inv[i] / c);
+                change += fabs(next - Z[i]);
+                size += fabs(next);
+                Z[i] = next;
+            }
+        }
+        ++iterations;
+        if (change <= 1e-13 * size) break;
+    }
+    /* normal equations (W12' W12 + (W22+I)'(W22+I)) S = -(W12'(W11+I) + (W22+I)' W21) */
+    for (i = 0; i < NX; ++i)
+        for (j = 0; j < NX; ++j) {
+            double m = 0, b = 0;
+            for (k = 0; k < NX; ++k) {
+                double w12_ki = Z[k + (i + NX) * N2], w22_ki = Z[(k + NX) + (i + NX) * N2] + (k == i);
+                double w12_kj = Z[k + (j + NX) * N2], w22_kj = Z[(k + NX) + (j + NX) * N2] + (k == j);
+                double w11_kj = Z[k + j * N2] + (k == j), w21_kj = Z[(k + NX) + j * N2];
+                m += w12_ki * w12_kj + w22_ki * w22_kj;
+                b += w12_ki * w11_kj + w22_ki * w21_kj;
+            }
+            M[i + j * NX] = m;
+            rhs[i + j * NX] = -b;
+        }
+    if (lu_factor(M, NX, piv)) return -1;
+    lu_solve(M, NX, piv, rhs, NX);
+    for (i = 0; i < NX; ++i)
+        for (j = 0; j < NX; ++j) S[i + j * NX] = 0.5 * (rhs[i + j * NX] + rhs[j + i * NX]);
+    /* 2. Newton-Kleinman refinement to machine precision: K = B'S/r, Ac = A - B K,
+     *    Ac' S + S Ac = -(Q + r K'K) as a 16 x 16 system (vec, column-major). */
+    for (it = 0; it < 20; ++it) {
+        double change = 0, size = 0;
+        for (j = 0; j < NX; ++j) {
+            K[j] = 0;
+            for (k = 0; k < NX; ++k) K[j] += B[k] * S[k + j * NX];
+            K[j] /= r;
+        }
+        for (i = 0; i < NX; ++i)
+            for (j = 0; j < NX; ++j) Ac[i + j * NX] = A[i + j * NX] - B[i] * K[j];
+        memset(L, 0, sizeof L);
+        /* row (i, j) -> i + 4 j; column (k, l) -> k + 4 l:
+         * (Ac' S)_{ij} = sum_k Ac_{ki} S_{kj};  (S Ac)_{ij} = sum_l S_{il} Ac_{lj} */
+        for (i = 0; i < NX; ++i)
+            for (j = 0; j < NX; ++j) {
+                for (k = 0; k < NX; ++k) {
+                    L[(i + NX * j) + NXX * (k + NX * j)] += Ac[k + i * NX];
+                    L[(i + NX * j) + NXX * (i + NX * k)] += Ac[k + j * NX];
+                }
+                vecS[i + NX * j] = -(Q[i + j * NX] + r * K[i] * K[j]);
+            }
+        if (lu_factor(L, NXX, piv)) return -1;
+        lu_solve(L, NXX, piv, vecS, 1);
+        for (i = 0; i < NX; ++i)
+            for (j = 0; j < NX; ++j) {
+                double next = 0.5 * (vecS[i + NX * j] + vecS[j + NX * i]);
+                change += fabs(next - S[i + j * NX]);
+                size += fabs(next);
+                S[i + j * NX] = next;
+            }
+        ++iterations;
+        if (change <= 4 * DBL_EPSILON * size) break;
+    }
+    if (!all_finite(S, NXX) || !(care_residual(A, B, Q, r, S) < 1e-8)) return -1;
+    return iterations;
+}
+
+/* -- Riccati solution ----------------------------------------------------------- */
+
+static int lq_terms(RcSolver *sv, double s_h, double A[NXX], double B[NX], double *psi) {
+    sv->arg[0] = &s_h;
+    sv->arg[1] = sv->s.p;
+    sv->res[0] = A;
+    sv->res[1] = B;
+    sv->res[2] = psi;
+    return call(rc_lq_terms, sv->arg, sv->res, sv->iw, sv->w);
+}
+
+static int solve_riccati(RcSolver *sv, RcError *err) {
+    const RcSettings *s = &sv->s;
+    double A[NXX], B[NX], Q[NXX], psi, sched[4], q[NX], duration = s->t_end - s->t_start, step, cur[NXX], rate[NXX];
+    int n, i, j;
+    size_t bytes;
+    memset(Q, 0, sizeof Q);
+    q[0] = s->q_theta; q[1] = s->q_psi0; q[2] = s->q_dtheta; q[3] = s->q_dpsi0;
+    for (i = 0; i < NX; ++i) Q[i + i * NX] = q[i];
+    sched[0] = s->t_start; sched[1] = s->t_end; sched[2] = s->s_h_start; sched[3] = s->s_h_end;
+    if (lq_terms(sv, schedule_s_h(s, s->t_end), A, B, &psi) || rc_care(A, B, Q, s->r, sv->S_f) < 0) {
+        set_error(err, "", "the algebraic Riccati equation at t_end has no stabilising solution for these "
+                  "weights and robot parameters%.0s%.0s", 0.0, 0.0);
+        return RC_ERROR;
+    }
+    {
+        double cells = ceil(duration / RC_RICCATI_GRID_STEP);
+        n = cells < 1 ? 1 : (cells > RC_RICCATI_MAX_INTERVALS ? RC_RICCATI_MAX_INTERVALS : (int)cells);
+    }
+    bytes = (size_t)(n + 1) * (1 + 2 * NXX) * sizeof(double);
+    sv->knot = (double *)sv->allocate((size_t)(n + 1) * (1 + 2 * NXX), sizeof(double));
+    if (sv->knot == NULL) {
+        set_error(err, "", "out of memory for the Riccati grid (%.0f bytes)%.0s", (double)bytes, 0.0);
+        return RC_ERROR;
+    }
+    sv->heap_bytes += bytes;
+    sv->S = sv->knot + (n + 1);
+    sv->dS = sv->S + (size_t)(n + 1) * NXX;
+    sv->n_intervals = n;
+    /* reversed time tau_i = i * (duration / n) (numpy.linspace), knot n - i = t_end - tau_i */
+    step = duration / n;
+    memcpy(cur, sv->S_f, sizeof cur);
+    sv->arg[0] = &sv->s.t_end; sv->arg[1] = cur; sv->arg[2] = sched; sv->arg[3] = q; sv->arg[4] = &sv->s.r;
+    sv->arg[5] = s->p;
+    sv->res[0] = rate;
+    if (call(rc_riccati_rate, sv->arg, sv->res, sv->iw, sv->w)) return RC_ERROR;
+    sv->knot[n] = s->t_end;
+    memcpy(sv->S + (size_t)n * NXX, cur, sizeof cur);
+    memcpy(sv->dS + (size_t)n * NXX, rate, sizeof rate);
+    for (i = 0; i < n; ++i) {
+        double tau_next = i + 1 == n ? duration : (double)(i + 1) * step;
+        double t0 = s->t_end - (double)i * step, t1 = s->t_end - tau_next, h = t0 - t1;
+        double *S_next = sv->S + (size_t)(n - i - 1) * NXX, *dS_next = sv->dS + (size_t)(n - i - 1) * NXX;
+        sv->arg[0] = sv->S + (size_t)(n - i) * NXX; sv->arg[1] = &t0; sv->arg[2] = &h; sv->arg[3] = sched;
+        sv->arg[4] = q; sv->arg[5] = &sv->s.r; sv->arg[6] = s->p;
+        sv->res[0] = S_next; sv->res[1] = dS_next;
+        if (call(rc_riccati_interval, sv->arg, sv->res, sv->iw, sv->w) || !all_finite(S_next, NXX)) {
+            set_error(err, "", "the Riccati sweep diverged at t = %.6g s%.0s", t1, 0.0);
+            return RC_ERROR;
+        }
+        sv->knot[n - i - 1] = t1;
+    }
+    for (i = 0; i < NX; ++i)
+        for (j = 0; j < NX; ++j) sv->S_start[i + j * NX] = 0.5 * (sv->S[i + j * NX] + sv->S[j + i * NX]);
+    return RC_OK;
+}
+
+/* Interval j (knot[j] <= t < knot[j+1]) and h = t - knot[j]; -1 / -2 for the
+ * held values after t_end / before t_start (RiccatiSolution.piece). */
+static int riccati_piece(const RcSolver *sv, double t, double *h) {
+    int lo = 0, hi = sv->n_intervals; /* bisect_right(knots, t) - 1, clamped to [0, n - 1] */
+    if (t >= sv->s.t_end) return -1;
+    if (t < sv->s.t_start) return -2;
+    while (lo < hi) {
+        int mid = (lo + hi) / 2;
+        if (t < sv->knot[mid]) hi = mid; else lo = mid + 1;
+    }
+    lo -= 1;
+    if (lo < 0) lo = 0;
+    if (lo > sv->n_intervals - 1) lo = sv->n_intervals - 1;
+    *h = t - sv->knot[lo];
+    return lo;
+}
+
+/* Power-basis cubic of entry e on interval j (scipy CubicHermiteSpline): c[0] h^3 + ... + c[3]. */
+static void hermite_coefficients(const RcSolver *sv, int j, int e, double c[4]) {
+    double dx = sv->knot[j + 1] - sv->knot[j];
+    double y0 = sv->S[(size_t)j * NXX + e], y1 = sv->S[(size_t)(j + 1) * NXX + e];
+    double d0 = sv->dS[(size_t)j * NXX + e], d1 = sv->dS[(size_t)(j + 1) * NXX + e];
+    double slope = (y1 - y0) / dx, t = (d0 + d1 - 2 * slope) / dx;
+    c[0] = t / dx;
+    c[1] = (slope - d0) / dx - t;
+    c[2] = d0;
+    c[3] = y0;
+}
+
+/* vec S(t) and its rate by weights (w0 on the cubic, w1 on its slope): out0 = sum_k w0[k] c[k]. */
+static void riccati_weighted(const RcSolver *sv, double t, const double w0[4], const double w1[4],
+                             double out0[NXX], double out1[NXX], int held_by_weight) {
+    double h = 0;
+    int j = riccati_piece(sv, t, &h), e, k;
+    (void)held_by_weight;
+    for (e = 0; e < NXX; ++e) {
+        double c[4] = {0, 0, 0, 0};
+        if (j == -1) c[3] = sv->S_f[e];
+        else if (j == -2) c[3] = sv->S_start[e];
+        else hermite_coefficients(sv, j, e, c);
+        out0[e] = 0;
+        if (out1) out1[e] = 0;
+        for (k = 0; k < 4; ++k) {
+            out0[e] += w0[k] * c[k];
+            if (out1) out1[e] += w1[k] * c[k];
+        }
+    }
+}
+
+void rc_riccati(const RcSolver *sv, double t, double S[NXX], double dS[NXX]) {
+    double h = 0, w0[4], w1[4];
+    int j = riccati_piece(sv, t, &h);
+    if (t <= sv->s.t_start && j != -1) j = -2; /* RiccatiSolution.S: t <= t_start -> S_start */
+    if (j < 0) {
+        memcpy(S, j == -1 ? sv->S_f : sv->S_start, sizeof(double) * NXX);
+        if (dS) memset(dS, 0, sizeof(double) * NXX);
+        return;
+    }
+    w0[0] = h * h * h; w0[1] = h * h; w0[2] = h; w0[3] = 1;
+    w1[0] = 3 * h * h; w1[1] = 2 * h; w1[2] = 1; w1[3] = 0;
+    riccati_weighted(sv, t, w0, w1, S, dS, 0);
+}
+
+double rc_nslqc_law(RcSolver *sv, double t, const double x[NX]) {
+    double A[NXX], B[NX], psi, S[NXX], xbar[NX], u = 0;
+    int i, j;
+    if (lq_terms(sv, schedule_s_h(&sv->s, t), A, B, &psi)) return NAN;
+    rc_riccati(sv, t, S, NULL);
+    for (i = 0; i < NX; ++i) xbar[i] = x[i];
+    xbar[1] -= psi;
+    for (j = 0; j < NX; ++j) {
+        double K = 0;
+        for (i = 0; i < NX; ++i) K += B[i] * S[i + j * NX];
+        u -= (K / sv->s.r) * xbar[j];
+    }
+    return u;
+}
+
+/* -- solver ----------------------------------------------------------------------- */
+
+RcSolver *rc_solver_create(const RcSettings *settings, RcAllocate allocate, RcFree release, RcError *err) {
+    RcSolver *sv;
+    double started = thread_cpu_time();
+    if (err) { err->name[0] = 0; err->message[0] = 0; }
+    if (allocate == NULL || release == NULL) {
+        set_error(err, "", "rc_solver_create needs allocate and free callbacks%.0s%.0s", 0.0, 0.0);
+        return NULL;
+    }
+    if (rc_validate(settings, err) != RC_OK) return NULL;
+    sv = (RcSolver *)allocate(1, sizeof(RcSolver));
+    if (sv == NULL) {
+        set_error(err, "", "out of memory (%.0f bytes)%.0s", (double)sizeof(RcSolver), 0.0);
+        return NULL;
+    }
+    memset(sv, 0, sizeof *sv);
+    sv->allocate = allocate;
+    sv->release = release;
+    sv->s = *settings;
+    clamp_schedule(&sv->s);
+    sv->heap_bytes = sizeof(RcSolver);
+    rc_runtime_vector(&sv->s, sv->s.t_start, sv->par);
+    if (solve_riccati(sv, err) != RC_OK) {
+        if (err && err->message[0] == 0) set_error(err, "", "the Riccati solution failed%.0s%.0s", 0.0, 0.0);
+        rc_solver_free(sv);
+        return NULL;
+    }
+    sv->setup_time = thread_cpu_time() - started;
+    return sv;
+}
+
+void rc_solver_free(RcSolver *sv) {
+    RcFree release;
+    if (sv == NULL) return;
+    release = sv->release;
+    if (sv->knot) release(sv->knot);
+    release(sv);
+}
+
+const RcSettings *rc_solver_settings(const RcSolver *sv) { return &sv->s; }
+double rc_solver_setup_time(const RcSolver *sv) { return sv->setup_time; }
+size_t rc_solver_heap_bytes(const RcSolver *sv) { return sv->heap_bytes; }
+int rc_solver_grid_intervals(const RcSolver *sv) { return sv->n_intervals; }
+
+/* -- C/GMRES pieces ------------------------------------------------------------------ */
+
+/* Zero-horizon solution (cgmres.initial_guess / zero_horizon_solution) into U. */
+static void zero_horizon(const RcSolver *sv, double g, double *U) {
+    const RcSettings *s = &sv->s;
+    int i;
+    if (!RC_BOUNDED) {
+        for (i = 0; i < RC_NU; ++i) U[i] = -g / (2.0 * s->r);
+        return;
+    } else {
+        double u_max = s->u_max, rv = s->dummy_weight, r = s->r, lo = -u_max, hi = u_max, u, v;
+        u = clamp(-g / (2.0 * r + rv / u_max), 0.999 * lo, 0.999 * hi);
+        for (i = 0; i < 200; ++i) {
+            double value = u * (2.0 * r + rv / sqrt(u_max * u_max - u * u)) + g, v2, slope, next;
+            if (value > 0) hi = u; else lo = u;
+            v2 = u_max * u_max - u * u;
+            slope = 2.0 * r + rv / sqrt(v2) + rv * u * u / pow(v2, 1.5);
+            next = u - value / slope;
+            if (!(lo < next && next < hi)) next = 0.5 * (lo + hi);
+            if (fabs(next - u) <= 1e-15 * u_max) { u = next; break; }
+            u = next;
+        }
+        v = sqrt(u_max * u_max - u * u);
+        for (i = 0; i < RC_N_HORIZON; ++i) {
+            U[RC_NW * i] = u;
+            U[RC_NW * i + 1] = v;
+            U[RC_NW * i + 2] = rv / (2.0 * v);
+        }
+    }
+}
+
+static void initial_guess(const RcSolver *sv, double *U) {
+    int i;
+    for (i = 0; i < RC_N_HORIZON; ++i) {
+        U[RC_NW * i] = 0.0;
+#if RC_BOUNDED
+        U[RC_NW * i + 1] = sv->s.u_max;
+        U[RC_NW * i + 2] = sv->s.dummy_weight / (2.0 * sv->s.u_max);
+#else
+        (void)sv;
+#endif
+    }
+}
+
+/* RollingController._restart: T = 0 at horizon_start; U exact at (t, x). x may be NULL. */
+static void restart(RcSolver *sv, RcState *st, double horizon_start, const double *x, double t) {
+    st->horizon_start = horizon_start;
+    if (x == NULL || sv->s.terminal_weight == 0 || !all_finite(x, NX)) {
+        initial_guess(sv, st->U);
+    } else {
+        double S[NXX], s_h = schedule_s_h(&sv->s, t), g = NAN;
+        rc_riccati(sv, t, S, NULL);
+        sv->arg[0] = x; sv->arg[1] = &s_h; sv->arg[2] = S; sv->arg[3] = &sv->s.terminal_weight; sv->arg[4] = sv->s.p;
+        sv->res[0] = &g;
+        if (call(rc_costate_input, sv->arg, sv->res, sv->iw, sv->w) || !isfinite(g)) initial_guess(sv, st->U);
+        else zero_horizon(sv, g, st->U);
+    }
+    memset(st->Udot, 0, sizeof st->Udot);
+}
+
+/* RollingController._terminal: the faded (1 - T/T_f) S(t + T) and its rate into sv->terminal. */
+static void terminal_input(RcSolver *sv, const RcState *st, double t) {
+    const RcSettings *s = &sv->s;
+    double T, T_rate, fade, a, b, h = 0, h2, w0[4], w1[4];
+    if (s->terminal_weight == 0) {
+        memset(sv->terminal, 0, sizeof sv->terminal);
+        return;
+    }
+    T = s->horizon * -expm1(-s->alpha * (t - st->horizon_start > 0 ? t - st->horizon_start : 0.0));
+    T_rate = t >= st->horizon_start ? s->horizon * s->alpha * exp(-s->alpha * (t - st->horizon_start)) : 0.0;
+    fade = 1.0 - T / s->horizon;
+    if (fade < 0) fade = 0;
+    if (riccati_piece(sv, t + T, &h) < 0) h = 0;
+    h2 = h * h;
+    a = fade * (1.0 + T_rate);
+    b = T_rate / s->horizon;
+    w0[0] = fade * h2 * h; w0[1] = fade * h2; w0[2] = fade * h; w0[3] = fade;
+    w1[0] = 3.0 * a * h2 - b * h2 * h; w1[1] = 2.0 * a * h - b * h2; w1[2] = a - b * h; w1[3] = -b;
+    riccati_weighted(sv, t + T, w0, w1, sv->terminal, sv->terminal + NXX, 1);
+}
+
+static double fallback_command(RcSolver *sv, double t, const double *x) {
+    const RcSettings *s = &sv->s;
+    double limit = (RC_BOUNDED && s->u_max < s->fallback_input) ? s->u_max : s->fallback_input;
+    return clamp(rc_nslqc_law(sv, t, x), -limit, limit);
+}
+
+/* -- state and step --------------------------------------------------------------------- */
+
+void rc_reset(const RcSolver *sv, RcState *st) {
+    memset(st, 0, sizeof *st);
+    st->magic = RC_STATE_MAGIC;
+    st->size = (uint32_t)sizeof(RcState);
+    st->horizon_start = sv->s.t_start;
+    st->hold_until = -HUGE_VAL;
+    initial_guess(sv, st->U);
+}
+
+int rc_state_check(const RcState *st) {
+    return (st != NULL && st->magic == RC_STATE_MAGIC && st->size == (uint32_t)sizeof(RcState)) ? RC_OK : RC_ERROR;
+}
+
+int rc_start(RcSolver *sv, RcState *st, double t0, const double x0[NX], RcError *err) {
+    if (!(isfinite(t0) && all_finite(x0, NX))) {
+        set_error(err, "", "start needs a finite time and state, got t0 = %g, theta = %g", t0, x0[0]);
+        return RC_ERROR;
+    }
+    if (sv->s.mode == RC_NMPC) restart(sv, st, t0 > sv->s.t_start ? t0 : sv->s.t_start, x0, t0);
+    st->holding = 0;
+    st->hold_until = -HUGE_VAL;
+    st->t_last = t0;
+    st->started = 1;
+    return RC_OK;
+}
+
+static void fill_reference(RcSolver *sv, double t, RcStepOutput *out) {
+    out->s_h = schedule_s_h(&sv->s, t);
+    out->psi0_ref = psi0_ref_of(out->s_h, sv->s.p);
+}
+
+int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutput *out) {
+    const RcSettings *s = &sv->s;
+    double started = thread_cpu_time(), elapsed = 0.0, U[RC_NU], Udot[RC_NU], u = 0, residual = 0, gres = 0;
+    double s_h = 0, psi = 0;
+    int reason = RC_REASON_NONE, i;
+    memset(out, 0, sizeof *out);
+    out->u = st->u_last;
+    if (!isfinite(t)) {
+        out->solve_time = thread_cpu_time() - started;
+        return RC_ERROR;
+    }
+    out->s_h_rate = schedule_rate(s, t);
+    if (!all_finite(x, NX)) { /* discarded sample: state untouched, command held */
+        fill_reference(sv, t, out);
+        out->fallback = 1;
+        out->reason = RC_REASON_NON_FINITE_STATE;
+        out->solve_time = thread_cpu_time() - started;
+        return RC_DISCARD;
+    }
+    if (s->mode == RC_NSLQC) {
+        u = rc_nslqc_law(sv, t, x);
+        fill_reference(sv, t, out);
+        st->t_last = t;
+        st->started = 1;
+        st->steps += 1;
+        st->u_last = u;
+        out->u = u;
+        out->solve_time = thread_cpu_time() - started;
+        return RC_OK;
+    }
+    if (!st->started) {
+        rc_start(sv, st, t, x, NULL); /* zero horizon from max(t, t_start), exact at (t, x) */
+    } else {
+        elapsed = t - st->t_last;
+        if (elapsed < 0) {
+            out->warnings |= RC_WARN_BACKWARDS;
+            elapsed = 0.0;
+        }
+    }
+    if (st->holding) {
+        if (t < st->hold_until) { /* NSLQC in charge after a rejection; C/GMRES idle */
+            st->fallback_steps += 1;
+            st->t_last = t;
+            st->steps += 1;
+            u = fallback_command(sv, t, x);
+            st->u_last = u;
+            fill_reference(sv, t, out);
+            out->u = u;
+            out->fallback = 1;
+            out->reason = RC_REASON_HOLD;
+            out->solve_time = thread_cpu_time() - started;
+            return RC_OK;
+        }
+        st->holding = 0; /* end of the hold: zero-horizon start at the current state */
+        st->hold_until = -HUGE_VAL;
+        restart(sv, st, t > s->t_start ? t : s->t_start, x, t);
+    }
+    sv->par[RC_PAR_HORIZON_START] = st->horizon_start;
+    terminal_input(sv, st, t);
+    sv->arg[0] = st->U; sv->arg[1] = st->Udot; sv->arg[2] = x; sv->arg[3] = &t; sv->arg[4] = &elapsed;
+    sv->arg[5] = sv->par; sv->arg[6] = sv->terminal; sv->arg[7] = s->p;
+    sv->res[0] = U; sv->res[1] = Udot; sv->res[2] = &u; sv->res[3] = &residual; sv->res[4] = &gres;
+    sv->res[5] = &s_h; sv->res[6] = &psi;
+    if (call(rc_update, sv->arg, sv->res, sv->iw, sv->w)) u = NAN;
+    /* RollingController._rejection */
+    if (!(isfinite(u) && isfinite(residual) && all_finite(U, RC_NU) && all_finite(Udot, RC_NU)))
+        reason = RC_REASON_NON_FINITE;
+    else if (residual > s->fallback_residual)
+        reason = RC_REASON_RESIDUAL;
+    else if (fabs(u) > s->fallback_input)
+        reason = RC_REASON_INPUT;
+    if (reason == RC_REASON_NONE) {
+        for (i = 0; i < RC_NU; ++i) { st->U[i] = U[i]; st->Udot[i] = Udot[i]; }
+    } else {
+        st->fallbacks += 1;
+        if (s->fallback_hold > 0) {
+            st->holding = 1;
+            st->hold_until = t + s->fallback_hold; /* restart when it ends */
+        } else {
+            restart(sv, st, t > s->t_start ? t : s->t_start, x, t);
+        }
+        st->fallback_steps += 1;
+        u = fallback_command(sv, t, x);
+    }
+    st->t_last = t;
+    st->started = 1;
+    st->steps += 1;
+    st->u_last = u;
+    out->u = u;
+    out->s_h = s_h;
+    out->psi0_ref = psi;
+    out->residual = residual;
+    out->gmres_residual = gres;
+    out->fallback = reason != RC_REASON_NONE;
+    out->reason = reason;
+    out->solve_time = thread_cpu_time() - started;
+    return RC_OK;
+}

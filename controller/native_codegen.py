@@ -1,0 +1,237 @@
+"""All generated C of the native controller core (controller/c/rolling_core.c).
+
+    write_controller_sources(directory, k, n_horizon, kmax, bounded) -> [C files]
+
+writes into ``directory``:
+
+* ``rc_casadi.c`` / ``rc_casadi.h``: the CasADi functions, every one with the
+  robot parameter vector p as a RUN-TIME input (the FMU accepts other robot
+  parameters without a compiler):
+  - ``rc_update``: the C/GMRES update of controller/cgmres.py
+    (CGMRESBuilder(..., runtime_p=True), derivative "exact");
+  - ``rc_riccati_interval``, ``rc_riccati_rate``: the fixed-step backward
+    Riccati sweep of controller/nslqc.py (riccati_functions), the same
+    function the Python NSLQC evaluates;
+  - ``rc_lq_terms(s_h, p) -> (A, B, psi0_d)``: the NSLQC law's linearisation;
+  - ``rc_costate_input(x, s_h, S, w_T, p) -> g``: the zero-horizon start's
+    g = (2 w_T S (x - x_d))' f_u(x, G(s_h)) (RollingController._zero_horizon_costate_input);
+  - ``rc_constraints(p)``, ``rc_s_h_range(p)``: the model's validity checks;
+* ``rc_generated.h``: structural macros (RC_N_HORIZON, RC_KMAX, RC_BOUNDED, ...),
+  work sizes of the functions above, table types;
+* ``rc_generated.c``: the settings' rules (controller/settings.py SETTING_RULES),
+  the model's constraint messages, the Python defaults;
+* ``rolling_core.c`` / ``rolling_core.h`` copied from controller/c/.
+
+Compile all ``*.c`` together (``-std=c99 -lm``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
+from .model_functions import ModelFunctions
+from .nslqc import RICCATI_GRID_STEP, RICCATI_MAX_INTERVALS, RICCATI_SUBSTEPS, riccati_functions
+from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings
+from .rolling import FALLBACK_REASONS
+
+__all__ = ["write_controller_sources", "core_functions", "C_SETTING_FIELDS", "CORE_DIR"]
+
+CORE_DIR = Path(__file__).resolve().parent / "c"
+NX = 4
+# RcSettings fields (rolling_core.h) in ControllerSettings terms; int fields.
+C_SETTING_FIELDS = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end",
+                    "s_h_start", "s_h_end", "horizon", "alpha", "zeta", "u_max", "terminal_weight",
+                    "n_horizon", "kmax", "dummy_weight", "fallback_residual", "fallback_input",
+                    "fallback_hold")
+_INT_FIELDS = ("mode", "n_horizon", "kmax")
+_RULE_KINDS = {">=": "RC_RULE_GE", ">": "RC_RULE_GT", "finite": "RC_RULE_FINITE",
+               ">setting": "RC_RULE_GT_SETTING", "int>=": "RC_RULE_INT_GE"}
+
+
+def _default_model(k: int) -> ModelFunctions:
+    from fmu_src.model import SnakeModel  # build time only (the run-time core never imports it)
+    return ModelFunctions.from_model(SnakeModel(k))
+
+
+def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool) -> list[ca.Function]:
+    """The CasADi functions of the C core (named as in rc_casadi.h)."""
+    NP = int(np.asarray(model.p).size)
+    update = CGMRESBuilder(model, n_horizon, kmax, bounded, "exact", runtime_p=True).update_function()
+    ins = update.mx_in()
+    update = ca.Function("rc_update", ins, update(*ins), update.name_in(), update.name_out())
+    interval, rate = riccati_functions(model)
+
+    s, w_T = ca.SX.sym("s_h"), ca.SX.sym("w_T")
+    p, x, S = ca.SX.sym("p", NP), ca.SX.sym("x", NX), ca.SX.sym("S", NX, NX)
+    A, B = model.linearize(s, p)
+    G = model.geometry(s, p)
+    psi = G[model.g_psi0_ref]
+    lq = ca.Function("rc_lq_terms", [s, p], ca.cse([ca.densify(A), ca.densify(B), psi]),
+                     ["s_h", "p"], ["A", "B", "psi0_ref"])
+    psi_only = ca.Function("rc_psi0_ref", [s, p], ca.cse([psi]), ["s_h", "p"], ["psi0_ref"])
+    f_u = model.dynamics(x, 1.0, G, p) - model.dynamics(x, 0.0, G, p)  # dynamics are affine in u
+    error = x - ca.vertcat(0, psi, 0, 0)
+    g = ca.dot(2.0 * w_T * (S @ error), f_u)
+    costate = ca.Function("rc_costate_input", [x, s, ca.vec(S), w_T, p], ca.cse([g]),
+                          ["x", "s_h", "S", "w_T", "p"], ["g"])
+    if model.constraints is None:
+        raise ValueError("the model has no constraints(p) function (fmu_src/CONTRACT.md)")
+    pc = ca.SX.sym("p", NP)
+    constraints = ca.Function("rc_constraints", [pc], [ca.densify(ca.SX(model.constraints(pc)))],
+                              ["p"], ["ok"])
+    s_h_range = ca.Function("rc_s_h_range", [pc], [ca.densify(ca.SX(model.s_h_range(pc)))], ["p"], ["range"])
+    return [update, interval, rate, lq, costate, constraints, s_h_range, psi_only]
+
+
+def _c_string(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _c_double(value: float) -> str:
+    return repr(float(value)) if np.isfinite(value) else ("(1.0/0.0)" if value > 0 else "(-1.0/0.0)")
+
+
+def _constraint_name(message: str, names) -> str:
+    """The parameter a model constraint's message is about (its first known name)."""
+    import re
+    for token in re.findall(r"[A-Za-z_][A-Za-z_0-9]*", message):
+        if token in names:
+            return token
+    return ""
+
+
+def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: int = 5,
+                             bounded: bool = False, model: ModelFunctions | None = None) -> list[Path]:
+    """Write every C file of the controller core for this structure into
+    ``directory``; returns the .c files to compile (all headers next to them).
+    model: default fmu_src.model.SnakeModel(k) (its defaults become the C defaults)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    n_horizon, kmax, k = int(n_horizon), int(kmax), int(k)
+    if n_horizon < 1 or kmax < 1:
+        raise ValueError(f"n_horizon and kmax must be >= 1, got {n_horizon}, {kmax}")
+    model = _default_model(k) if model is None else ModelFunctions.from_model(model)
+    functions = core_functions(model, n_horizon, kmax, bool(bounded))
+    generator = ca.CodeGenerator("rc_casadi.c", {"with_header": True, "with_export": False,
+                                                "casadi_real": "double", "casadi_int": "long long int"})
+    for function in functions:
+        generator.add(function)
+    generator.generate(str(directory) + "/")
+    # CasADi's generated functions all take (arg, res, iw, w, mem) and many do
+    # not use every one: silence only that warning, only in the generated file,
+    # so the whole core still builds with -Wall -Wextra -Wpedantic -Werror.
+    source = directory / "rc_casadi.c"
+    source.write_text('#if defined(__GNUC__)\n#pragma GCC diagnostic ignored "-Wunused-parameter"\n#endif\n'
+                      + source.read_text())
+
+    NP = int(np.asarray(model.p).size)
+    nw = 3 if bounded else 1
+    n_constraints = int(functions[5].numel_out(0))
+    messages = list(model.constraint_messages)
+    if len(messages) != n_constraints:
+        raise ValueError(f"{n_constraints} model constraints but {len(messages)} messages")
+    defaults = ControllerSettings()
+    rules = [r for r in SETTING_RULES if r[0] in C_SETTING_FIELDS]
+
+    h = [f"/* Generated by controller/native_codegen.py for k = {k}, n_horizon = {n_horizon}, "
+         f"kmax = {kmax}, bounded = {int(bool(bounded))}. Do not edit. */",
+         "#ifndef RC_GENERATED_H", "#define RC_GENERATED_H", "", "#include <stddef.h>",
+         '#include "rc_casadi.h"', "",
+         f"#define RC_NX {NX}", f"#define RC_NP {NP}", f"#define RC_K {k}",
+         f"#define RC_N_HORIZON {n_horizon}", f"#define RC_KMAX {kmax}",
+         f"#define RC_BOUNDED {int(bool(bounded))}", f"#define RC_NW {nw}",
+         f"#define RC_NU {nw * n_horizon}", f"#define RC_NPAR {NPAR}", f"#define RC_NTERMINAL {NTERMINAL}",
+         f"#define RC_NG {model.n_geometry}",
+         f"#define RC_RICCATI_SUBSTEPS {RICCATI_SUBSTEPS}",
+         f"#define RC_RICCATI_GRID_STEP {RICCATI_GRID_STEP!r}",
+         f"#define RC_RICCATI_MAX_INTERVALS {RICCATI_MAX_INTERVALS}",
+         f"#define RC_S_H_TOLERANCE {S_H_TOLERANCE!r}",
+         f"#define RC_NCONSTRAINTS {n_constraints}", f"#define RC_NSETTINGS_RULES {len(rules)}",
+         f"#define RC_NREASONS {len(FALLBACK_REASONS) + 1}", ""]
+    h.append("/* work sizes (arg, res, iw, w) of the generated functions */")
+    for f in functions:
+        tag = f.name().upper()
+        h += [f"#define {tag}_SZ_ARG {max(f.sz_arg(), f.n_in())}", f"#define {tag}_SZ_RES {max(f.sz_res(), f.n_out())}",
+              f"#define {tag}_SZ_IW {max(f.sz_iw(), 1)}", f"#define {tag}_SZ_W {max(f.sz_w(), 1)}"]
+    for kind, index in (("ARG", "sz_arg"), ("RES", "sz_res"), ("IW", "sz_iw"), ("W", "sz_w")):
+        biggest = max(max(getattr(f, index)(), f.n_in() if kind == "ARG" else f.n_out() if kind == "RES" else 1)
+                      for f in functions)
+        h.append(f"#define RC_SZ_{kind}_MAX {biggest}")
+    h.append("/* indices into the update's params vector (controller/settings.py RUNTIME_PARAMETER_NAMES) */")
+    h += [f"#define RC_PAR_{name.upper()} {i}" for i, name in enumerate(RUNTIME_PARAMETER_NAMES)]
+    h += ["", "enum { RC_RULE_GE, RC_RULE_GT, RC_RULE_FINITE, RC_RULE_GT_SETTING, RC_RULE_INT_GE };",
+          "typedef struct {",
+          "    const char *name;          /* the setting (RcSettings field) */",
+          "    int kind;                  /* RC_RULE_* */",
+          "    int is_int;                /* the field is an int */",
+          "    size_t offset;             /* offsetof(RcSettings, name) */",
+          "    double bound;              /* RC_RULE_GE / GT / INT_GE */",
+          "    size_t bound_offset;       /* RC_RULE_GT_SETTING: offsetof the other (double) setting */",
+          "    const char *expectation;   /* \"> 0\"; for GT_SETTING a printf format with %.16g */",
+          "} RcSettingRule;", "",
+          "/* defined in rc_generated.c (needs RcSettings: include rolling_core.h first) */",
+          "extern const RcSettingRule rc_setting_rules[RC_NSETTINGS_RULES];",
+          "extern const char *const rc_constraint_messages[RC_NCONSTRAINTS];",
+          "extern const char *const rc_constraint_names[RC_NCONSTRAINTS];",
+          "extern const char *const rc_reason_names[RC_NREASONS];",
+          "extern const char *const rc_parameter_names[RC_NP];",
+          "extern const double rc_default_p[RC_NP];", "",
+          "#endif", ""]
+    (directory / "rc_generated.h").write_text("\n".join(h))
+
+    c = [h[0], "#include <stddef.h>", '#include "rolling_core.h"', "",
+         "const RcSettingRule rc_setting_rules[RC_NSETTINGS_RULES] = {"]
+    for name, kind, bound, expectation in rules:
+        is_int = int(name in _INT_FIELDS)
+        if kind == ">setting":
+            c.append(f"    {{{_c_string(name)}, {_RULE_KINDS[kind]}, {is_int}, offsetof(RcSettings, {name}), 0.0, "
+                     f"offsetof(RcSettings, {bound}), {_c_string(expectation.replace('{bound}', '%.16g'))}}},")
+        else:
+            c.append(f"    {{{_c_string(name)}, {_RULE_KINDS[kind]}, {is_int}, offsetof(RcSettings, {name}), "
+                     f"{_c_double(bound or 0.0)}, 0, {_c_string(expectation)}}},")
+    c.append("};")
+    c.append("const char *const rc_constraint_messages[RC_NCONSTRAINTS] = {")
+    c += [f"    {_c_string(m)}," for m in messages] + ["};"]
+    names = tuple(model.parameter_names)
+    c.append("const char *const rc_constraint_names[RC_NCONSTRAINTS] = {")
+    c += [f"    {_c_string(_constraint_name(m, names))}," for m in messages] + ["};"]
+    c.append("const char *const rc_reason_names[RC_NREASONS] = {NULL, "
+             + ", ".join(_c_string(r) for r in FALLBACK_REASONS) + "};")
+    c.append("const char *const rc_parameter_names[RC_NP] = {"
+             + ", ".join(_c_string(n) for n in (names or [f"p{i}" for i in range(NP)])) + "};")
+    c.append("const double rc_default_p[RC_NP] = {" + ", ".join(_c_double(v) for v in model.p) + "};")
+    c += ["", "void rc_settings_default(RcSettings *s) {", "    int i;"]
+    values = dataclasses.asdict(defaults)
+    values["mode"] = defaults.mode_id
+    values["n_horizon"], values["kmax"] = n_horizon, kmax  # the built structure
+    for name in C_SETTING_FIELDS:
+        value = values[name]
+        if name in _INT_FIELDS:
+            c.append(f"    s->{name} = {int(value)};")
+        elif name in ("s_h_start", "s_h_end") and value is None:
+            lo, hi = model.s_h_range_values
+            c.append(f"    s->{name} = {_c_double(lo if name == 's_h_start' else hi)};")
+        else:
+            c.append(f"    s->{name} = {_c_double(value)};")
+    c += ["    for (i = 0; i < RC_NP; ++i) s->p[i] = rc_default_p[i];", "}", ""]
+    # the update's params vector from the settings (fd_step: the Python default;
+    # the C core's update uses exact derivatives)
+    c += ["void rc_runtime_vector(const RcSettings *s, double horizon_start, double *par) {"]
+    for i, name in enumerate(RUNTIME_PARAMETER_NAMES):
+        if name == "horizon_start":
+            c.append(f"    par[{i}] = horizon_start;")
+        elif name == "fd_step":
+            c.append(f"    par[{i}] = {_c_double(defaults.fd_step)};")
+        else:
+            c.append(f"    par[{i}] = s->{name};")
+    c += ["}", ""]
+    (directory / "rc_generated.c").write_text("\n".join(c))
+
+    for name in ("rolling_core.c", "rolling_core.h"):
+        shutil.copyfile(CORE_DIR / name, directory / name)
+    return [directory / "rc_casadi.c", directory / "rc_generated.c", directory / "rolling_core.c"]

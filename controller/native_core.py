@@ -1,0 +1,279 @@
+"""ctypes facade of the C core (controller/c/rolling_core.{c,h}).
+
+    lib = CoreLibrary.build(k=5, n_horizon=15, kmax=5, bounded=False)   # gcc, cached
+    core = CoreController(lib, ControllerSettings(), p=model.p)
+    u, info = core.step(t, x)          # info: StepInfo of controller/rolling.py
+    blob = core.get_state()            # bytes of RcState (memcpy); core.set_state(blob)
+
+Used by the tests (tests/test_rolling_core.py) to hold the C core equal to
+RollingController, and by whoever wants the native step from Python.  The
+library is built from write_controller_sources with the flags of the FMU's
+strict build (-Wall -Wextra -Wpedantic -Werror, no FMA contraction so it
+reproduces CasADi's own arithmetic) and cached under native.default_cache_dir()
+by the hash of every source and the flags (the generated update is ~1 MB of C:
+~20 s of gcc, once).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from . import native
+from .native_codegen import C_SETTING_FIELDS, write_controller_sources
+from .rolling import FALLBACK_REASONS, StepInfo
+from .settings import ControllerSettings
+
+__all__ = ["CoreLibrary", "CoreController", "CoreError", "STRICT_FLAGS"]
+
+STRICT_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fPIC", "-shared",
+                "-Wall", "-Wextra", "-Wpedantic", "-Werror")
+RC_OK, RC_DISCARD, RC_ERROR = 0, 1, -1
+_INT_FIELDS = ("mode", "n_horizon", "kmax")
+
+
+class CoreError(ValueError):
+    """A setting the C core refused: .name is the setting, str() the message."""
+
+    def __init__(self, name: str, message: str):
+        super().__init__(message)
+        self.name = name
+
+
+class RcError(ctypes.Structure):
+    _fields_ = [("name", ctypes.c_char * 32), ("message", ctypes.c_char * 256)]
+
+
+class RcStepOutput(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_double) for n in ("u", "s_h", "psi0_ref", "s_h_rate", "residual",
+                                                "gmres_residual", "solve_time")] + \
+               [(n, ctypes.c_int) for n in ("fallback", "reason", "warnings")]
+
+
+def _state_type(n_u: int):
+    """RcState of rolling_core.h (layout checked against the C sizeof at load)."""
+    fields = [("magic", ctypes.c_uint32), ("size", ctypes.c_uint32), ("started", ctypes.c_int32),
+              ("holding", ctypes.c_int32), ("U", ctypes.c_double * n_u), ("Udot", ctypes.c_double * n_u)]
+    fields += [(n, ctypes.c_double) for n in ("t_last", "horizon_start", "hold_until", "u_last")]
+    fields += [(n, ctypes.c_int64) for n in ("steps", "fallbacks", "fallback_steps")]
+    return type("RcState", (ctypes.Structure,), {"_fields_": fields})
+
+
+def _settings_type(n_p: int):
+    fields = [(n, ctypes.c_int if n in _INT_FIELDS else ctypes.c_double) for n in C_SETTING_FIELDS]
+    return type("RcSettings", (ctypes.Structure,), {"_fields_": fields + [("p", ctypes.c_double * n_p)]})
+
+
+class CoreLibrary:
+    """The compiled core for one structure, with its ctypes signatures (declared once here)."""
+
+    def __init__(self, path, n_p: int, n_u: int, n_horizon: int, kmax: int, bounded: bool):
+        self.path = Path(path)
+        self.n_p, self.n_u, self.n_horizon, self.kmax, self.bounded = n_p, n_u, n_horizon, kmax, bounded
+        self.Settings = _settings_type(n_p)
+        lib = self.lib = ctypes.CDLL(str(self.path))
+        S, E, O = ctypes.POINTER(self.Settings), ctypes.POINTER(RcError), ctypes.POINTER(RcStepOutput)
+        D = ctypes.POINTER(ctypes.c_double)
+        vp = ctypes.c_void_p
+        self.allocate = ctypes.CFUNCTYPE(vp, ctypes.c_size_t, ctypes.c_size_t)(("calloc", ctypes.CDLL(None)))
+        self.release = ctypes.CFUNCTYPE(None, vp)(("free", ctypes.CDLL(None)))
+        signatures = {
+            "rc_settings_default": (None, [S]),
+            "rc_validate": (ctypes.c_int, [S, E]),
+            "rc_check_structure": (ctypes.c_int, [S, E]),
+            "rc_reference": (ctypes.c_int, [S, ctypes.c_double, D, D, D]),
+            "rc_solver_create": (vp, [S, vp, vp, E]),
+            "rc_solver_free": (None, [vp]),
+            "rc_solver_setup_time": (ctypes.c_double, [vp]),
+            "rc_solver_heap_bytes": (ctypes.c_size_t, [vp]),
+            "rc_solver_grid_intervals": (ctypes.c_int, [vp]),
+            "rc_reset": (None, [vp, ctypes.c_void_p]),
+            "rc_start": (ctypes.c_int, [vp, vp, ctypes.c_double, D, E]),
+            "rc_step": (ctypes.c_int, [vp, vp, ctypes.c_double, D, O]),
+            "rc_state_check": (ctypes.c_int, [vp]),
+            "rc_sizeof_settings": (ctypes.c_size_t, []),
+            "rc_sizeof_state": (ctypes.c_size_t, []),
+            "rc_reason_name": (ctypes.c_char_p, [ctypes.c_int]),
+            "rc_log_fallback": (ctypes.c_int, [ctypes.c_int64]),
+            "rc_riccati": (None, [vp, ctypes.c_double, D, D]),
+            "rc_nslqc_law": (ctypes.c_double, [vp, ctypes.c_double, D]),
+            "rc_care": (ctypes.c_int, [D, D, D, ctypes.c_double, D]),
+        }
+        for name, (restype, argtypes) in signatures.items():
+            fn = getattr(lib, name)
+            fn.restype, fn.argtypes = restype, argtypes
+        if lib.rc_sizeof_settings() != ctypes.sizeof(self.Settings):
+            raise RuntimeError(f"RcSettings layout mismatch: C {lib.rc_sizeof_settings()} bytes, "
+                               f"ctypes {ctypes.sizeof(self.Settings)}")
+        self.State = _state_type(n_u)
+        self.state_size = int(lib.rc_sizeof_state())
+        if self.state_size != ctypes.sizeof(self.State):
+            raise RuntimeError(f"RcState layout mismatch: C {self.state_size} bytes, ctypes {ctypes.sizeof(self.State)}")
+
+    @classmethod
+    def build(cls, k: int = 5, n_horizon: int = 15, kmax: int = 5, bounded: bool = False,
+              model=None, cache_dir=None, compiler: str | None = None) -> "CoreLibrary":
+        """Generate the sources, compile them (strict flags) unless cached, load."""
+        compiler = compiler or native.find_compiler()
+        if compiler is None:
+            raise native.CompileError("no C compiler found (set CC or install gcc)")
+        cache = Path(cache_dir) if cache_dir is not None else native.default_cache_dir()
+        cache.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=str(cache)) as tmp:
+            files = write_controller_sources(tmp, k, n_horizon, kmax, bounded, model=model)
+            digest = hashlib.sha256(" ".join((compiler, *STRICT_FLAGS)).encode())
+            for path in sorted(Path(tmp).iterdir()):
+                digest.update(path.name.encode() + path.read_bytes())
+            library = cache / f"rolling_core_{digest.hexdigest()[:20]}.so"
+            if not library.exists():
+                fd, out = tempfile.mkstemp(suffix=".so", dir=str(cache))
+                os.close(fd)
+                cmd = [compiler, *STRICT_FLAGS, *map(str, files), "-o", out, "-lm"]
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                if proc.returncode != 0:
+                    os.unlink(out)
+                    raise native.CompileError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
+                os.replace(out, library)
+            n_p = int(next(line.split()[2] for line in (Path(tmp) / "rc_generated.h").read_text().splitlines()
+                           if line.startswith("#define RC_NP ")))
+        return cls(library, n_p, (3 if bounded else 1) * int(n_horizon), int(n_horizon), int(kmax), bool(bounded))
+
+    # -- settings -------------------------------------------------------------------------
+    def settings(self, settings: ControllerSettings | None = None, p=None):
+        """RcSettings from ControllerSettings (the defaults of rc_settings_default
+        for None), p default the C defaults (the model's)."""
+        out = self.Settings()
+        self.lib.rc_settings_default(ctypes.byref(out))
+        if settings is not None:
+            for name in C_SETTING_FIELDS:
+                value = getattr(settings, name)
+                if name == "mode":
+                    value = settings.mode_id
+                if value is None:
+                    raise ValueError(f"{name} must be set for the C core (None = model interval is Python only)")
+                setattr(out, name, int(value) if name in _INT_FIELDS else float(value))
+        if p is not None:
+            p = np.asarray(p, dtype=float).reshape(-1)
+            if p.size != self.n_p:
+                raise ValueError(f"p must have {self.n_p} entries, got {p.size}")
+            out.p[:] = p.tolist()
+        return out
+
+    def validate(self, c_settings) -> tuple[str, str] | None:
+        """None if valid, else (setting name, message)."""
+        err = RcError()
+        if self.lib.rc_validate(ctypes.byref(c_settings), ctypes.byref(err)) == RC_OK:
+            return None
+        return err.name.decode(), err.message.decode()
+
+    def reference(self, c_settings, t: float):
+        out = [ctypes.c_double() for _ in range(3)]
+        status = self.lib.rc_reference(ctypes.byref(c_settings), t, *[ctypes.byref(v) for v in out])
+        if status != RC_OK:
+            raise ValueError("reference needs finite schedule settings and time")
+        return tuple(v.value for v in out)
+
+    def care(self, A, B, Q, r):
+        """(S, iterations) of the C CARE solver."""
+        def buf(a):
+            return (ctypes.c_double * a.size)(*np.asarray(a, dtype=float).reshape(-1, order="F"))
+        S = (ctypes.c_double * 16)()
+        iterations = self.lib.rc_care(buf(np.asarray(A)), buf(np.asarray(B)), buf(np.asarray(Q)), float(r), S)
+        return np.array(S[:]).reshape(4, 4, order="F"), int(iterations)
+
+
+class CoreController:
+    """RollingController's step, computed by the C core (same call shape)."""
+
+    def __init__(self, library: CoreLibrary, settings: ControllerSettings | None = None, p=None):
+        self.library = lib = library
+        self.c_settings = lib.settings(settings, p)
+        err = RcError()
+        handle = lib.lib.rc_solver_create(ctypes.byref(self.c_settings), ctypes.cast(lib.allocate, ctypes.c_void_p),
+                                          ctypes.cast(lib.release, ctypes.c_void_p), ctypes.byref(err))
+        if not handle:
+            raise CoreError(err.name.decode(), err.message.decode())
+        self._solver = ctypes.c_void_p(handle)
+        self._state = lib.State()
+        self._x = (ctypes.c_double * 4)()
+        self._out = RcStepOutput()
+        self.reset()
+
+    def __del__(self):
+        solver = getattr(self, "_solver", None)
+        if solver:
+            self.library.lib.rc_solver_free(solver)
+            self._solver = None
+
+    @property
+    def setup_time(self) -> float:
+        return float(self.library.lib.rc_solver_setup_time(self._solver))
+
+    @property
+    def heap_bytes(self) -> int:
+        return int(self.library.lib.rc_solver_heap_bytes(self._solver))
+
+    @property
+    def grid_intervals(self) -> int:
+        return int(self.library.lib.rc_solver_grid_intervals(self._solver))
+
+    def reset(self) -> None:
+        self.library.lib.rc_reset(self._solver, ctypes.byref(self._state))
+
+    def start(self, t0: float, x0) -> None:
+        self._x[:] = [float(v) for v in x0]
+        err = RcError()
+        if self.library.lib.rc_start(self._solver, ctypes.byref(self._state), float(t0), self._x,
+                                     ctypes.byref(err)) != RC_OK:
+            raise ValueError(err.message.decode())
+
+    def step(self, t: float, x):
+        """(u, StepInfo); the status (RC_OK / RC_DISCARD / RC_ERROR) is info-side: .status."""
+        self._x[:] = [float(v) for v in x]
+        self.status = self.library.lib.rc_step(self._solver, ctypes.byref(self._state), float(t), self._x,
+                                                ctypes.byref(self._out))
+        o = self._out
+        if self.status == RC_ERROR:
+            raise ValueError(f"controller step failed at t = {t} (time must be finite)")
+        reason = FALLBACK_REASONS[o.reason - 1] if o.reason else None
+        return o.u, StepInfo(o.solve_time, o.residual, bool(o.fallback), o.s_h, o.psi0_ref, o.gmres_residual,
+                             reason)
+
+    def last_output(self) -> RcStepOutput:
+        return self._out
+
+    # -- state: the raw RcState bytes ---------------------------------------------------------
+    def get_state(self) -> bytes:
+        return ctypes.string_at(ctypes.addressof(self._state), ctypes.sizeof(self._state))
+
+    def set_state(self, blob: bytes) -> None:
+        if len(blob) != self.library.state_size:
+            raise ValueError(f"state has {len(blob)} bytes, this build's RcState {self.library.state_size}")
+        candidate = ctypes.create_string_buffer(bytes(blob), len(blob))
+        if self.library.lib.rc_state_check(candidate) != RC_OK:
+            raise ValueError("state was not made by this build (magic/size)")
+        ctypes.memmove(ctypes.addressof(self._state), candidate, len(blob))
+
+    @property
+    def state(self):
+        """The live RcState (ctypes structure: .U, .steps, .fallbacks, ...)."""
+        return self._state
+
+    @property
+    def fallback_count(self) -> int:
+        return int(self._state.fallbacks)
+
+    def riccati(self, t: float):
+        S, dS = (ctypes.c_double * 16)(), (ctypes.c_double * 16)()
+        self.library.lib.rc_riccati(self._solver, float(t), S, dS)
+        return np.array(S[:]).reshape(4, 4, order="F"), np.array(dS[:]).reshape(4, 4, order="F")
+
+    def nslqc_law(self, t: float, x) -> float:
+        self._x[:] = [float(v) for v in x]
+        return float(self.library.lib.rc_nslqc_law(self._solver, float(t), self._x))
+
