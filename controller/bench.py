@@ -1,6 +1,12 @@
 """Benchmark of the controllers on the paper's scenarios (not a timed test).
 
-    python -m controller.bench [--json] [--no-difference]
+    python -m controller.bench [--json] [--no-difference] [--core]
+
+--core: the C core (controller/c/rolling_core.c, built and cached on first
+use, ~20 s of gcc) against RollingController on every scenario of
+native_core.CORE_SCENARIOS, 10 s at 1 ms, each in its own closed loop
+(native_core.lockstep): max|u_C - u_Python|, the C and Python step times,
+and the C setup (Riccati) cost.
 
 For the paper's NMPC scenario (Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s,
 alpha = 1, 10 s schedule, start at equilibrium) it runs the reference closed
@@ -120,15 +126,49 @@ def _line(label, r):
             f"fallback steps = {r['fallbacks']}")
 
 
+def core_comparison(model, t_end: float = 10.0) -> dict:
+    """Figures of the C core against RollingController (see --core)."""
+    import logging
+    from .native_core import CORE_SCENARIOS, CoreLibrary, core_scenarios, lockstep
+    functions = ModelFunctions.from_model(model)
+    libraries = {}
+    figures = {}
+    logging.getLogger("controller.rolling").setLevel(logging.ERROR)  # the fallen runs log thousands
+    for name, (settings, x0, events) in core_scenarios(functions).items():
+        bounded = settings.u_max > 0
+        if bounded not in libraries:
+            libraries[bounded] = CoreLibrary.build(model.k, settings.n_horizon, settings.kmax, bounded)
+        run = lockstep(model, settings, libraries[bounded], t_end, 1e-3, x0=x0, events=events)
+        figures[name] = {"max_du": run["max_du"], "max_u": run["max_u"], "until": run["until"],
+                         "fallback_steps": run["fallback_steps"], "mismatches": len(run["mismatch"]),
+                         "c_step_us_median": 1e6 * statistics.median(run["c_cpu"]),
+                         "python_step_us_median": 1e6 * statistics.median(run["py_cpu"]),
+                         "c_setup_s": run["core"].setup_time, "c_heap_bytes": run["core"].heap_bytes}
+    assert set(figures) == set(CORE_SCENARIOS)
+    return figures
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="also print one JSON line of the figures")
     parser.add_argument("--no-difference", action="store_true",
                         help="skip the forward-difference comparison run")
+    parser.add_argument("--core", action="store_true",
+                        help="only the C core against RollingController, every scenario, 10 s at 1 ms")
     args = parser.parse_args(argv)
     from fmu_src.model import SnakeModel  # the tool, not the run-time core, uses the project model
 
     model = SnakeModel()
+    if args.core:
+        figures = core_comparison(model)
+        for name, f in figures.items():
+            print(f"{name:<18s} max|u_C - u_Python| = {f['max_du']:.3g} (max|u| {f['max_u']:.3g}) "
+                  f"compared to t = {f['until']:.3f} s, flag mismatches {f['mismatches']}; step C "
+                  f"{f['c_step_us_median']:.1f} us, Python {f['python_step_us_median']:.1f} us (median); "
+                  f"C setup {f['c_setup_s'] * 1e3:.1f} ms, {f['c_heap_bytes'] / 1e6:.2f} MB")
+        if args.json:
+            print(json.dumps(figures))
+        return
     defaults = ControllerSettings()
     print("Paper NMPC scenario: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1, 10 s, "
           "start at equilibrium (compiled updates cached; first run compiles)")
@@ -149,7 +189,7 @@ def main(argv=None):
         diff = run_nmpc(model, defaults.replace(derivative="difference"), RECOMMENDED_SAMPLING_PERIOD)
         print(_line("defaults, forward differences", diff))
     t7, t8 = riccati_time(model, 1e7), riccati_time(model, 1e8)
-    print(f"NSLQC Riccati solve (S_f by CARE + backward CVODES to rtol 1e-12 + spline): "
+    print(f"NSLQC Riccati solve (S_f by CARE + fixed-step RK4 sweep, 4 steps per 2 ms + spline): "
           f"{t7:.4f} s for Q = diag(1e7,1,1,1), {t8:.4f} s for diag(1e8,1,1,1)")
     print("Defaults: N = 15 is the smallest horizon within 1.2x of the reference's max|theta| "
           "(N = 10 gives 1.28x); kmax = 5 (3 is the minimum that converges at N = 15); 10 ms "

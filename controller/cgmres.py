@@ -53,9 +53,12 @@ Two ways to get the directional derivatives (settings.derivative):
 
 In both, everything that depends on time only (geometry and reference per
 stage) is computed once per update (twice, at t and t + h, for the
-difference variant), and the model parameter vector p is a compile-time
-constant, so CasADi folds every p-only subexpression (about half of the
-geometry's operations) into numbers.
+difference variant).  The model parameter vector p is either a
+compile-time constant (CasADi then folds every p-only subexpression, about
+half of the geometry's operations, into numbers) or, with ``runtime_p``
+(what RollingController and the C core controller/c/rolling_core.c use, so
+both run the same generated arithmetic and p changes need no compiler), the
+update's last input "p".
 """
 from __future__ import annotations
 

@@ -92,6 +92,17 @@ class ModelFunctions:
     def psi0_ref(self, s_h: float) -> float:
         return float(np.asarray(self.geometry(s_h, self.p)).reshape(-1)[self.g_psi0_ref])
 
+    def graph_key(self) -> str:
+        """Hash of the functions alone (not p): for code whose p is an input."""
+        cached = self.__dict__.get("_graph_key")
+        if cached is None:
+            digest = hashlib.sha256()
+            for name in _FUNCTION_NAMES:
+                digest.update(getattr(self, name).serialize().encode())
+            digest.update(f"{self.k}:{self.g_psi0_ref}".encode())
+            cached = self.__dict__["_graph_key"] = digest.hexdigest()  # frozen dataclass: memo only
+        return cached
+
     def key(self) -> str:
         """Hash of the functions and the parameter vector (for compile caches)."""
         cached = self.__dict__.get("_key")

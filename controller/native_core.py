@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import subprocess
 import tempfile
@@ -29,7 +30,8 @@ from .native_codegen import C_SETTING_FIELDS, write_controller_sources
 from .rolling import FALLBACK_REASONS, StepInfo
 from .settings import ControllerSettings
 
-__all__ = ["CoreLibrary", "CoreController", "CoreError", "STRICT_FLAGS"]
+__all__ = ["CoreLibrary", "CoreController", "CoreError", "STRICT_FLAGS", "lockstep", "core_scenarios",
+           "CORE_SCENARIOS"]
 
 STRICT_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fPIC", "-shared",
                 "-Wall", "-Wextra", "-Wpedantic", "-Werror")
@@ -277,3 +279,96 @@ class CoreController:
         self._x[:] = [float(v) for v in x]
         return float(self.library.lib.rc_nslqc_law(self._solver, float(t), self._x))
 
+
+
+def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: float, dt: float = 1e-3,
+             x0=None, events=None, stop_theta: float = 0.5 * np.pi) -> dict:
+    """The C core and RollingController, each closing its own loop on the
+    reference plant integration of controller.closed_loop, in lockstep.
+
+    events: {step index: x -> measured x}; a finite result also resets that
+    loop's plant state (a disturbance), a non-finite one is only measured.
+    Stops early once the Python loop's |theta| > stop_theta (fallen over: from
+    there the spinning robot's loop is chaotic and two loops at round-off
+    distance separate).  Returns max_du, max_u, the time compared up to, the
+    fallback steps and reasons of both, and per-step CPU times (s)."""
+    from .closed_loop import _plant, equilibrium_state
+    from .model_functions import ModelFunctions
+    from .rolling import RollingController
+
+    functions = ModelFunctions.from_model(model)
+    events = events or {}
+    py = RollingController(functions, settings)
+    core = CoreController(library, settings, p=functions.p)
+    plant = _plant(functions, py.schedule, dt, 2.5e-4, "continuous", {})
+    n = int(round(t_end / dt))
+    x_py = (equilibrium_state(functions, py.schedule.s_h(0.0)) if x0 is None
+            else np.array(x0, dtype=float).reshape(4))
+    x_c = x_py.copy()
+    out = {"max_du": 0.0, "max_u": 0.0, "until": t_end, "mismatch": [], "reasons": set(),
+           "fallback_steps": 0, "c_cpu": [], "py_cpu": [], "core": core, "python": py}
+    for k in range(n + 1):
+        t = k * dt
+        seen_py, seen_c = x_py, x_c
+        if k in events:
+            seen_py, seen_c = events[k](x_py), events[k](x_c)
+            if np.all(np.isfinite(seen_py)):
+                x_py, x_c = seen_py, seen_c
+        u_py, info_py = py.step(t, seen_py)
+        u_c, info_c = core.step(t, seen_c)
+        out["max_du"] = max(out["max_du"], abs(u_c - u_py))
+        out["max_u"] = max(out["max_u"], abs(u_py))
+        out["c_cpu"].append(info_c.solve_time)
+        out["py_cpu"].append(info_py.solve_time)
+        if (info_c.fallback, info_c.fallback_reason) != (info_py.fallback, info_py.fallback_reason) \
+                or abs(info_c.s_h - info_py.s_h) > 1e-12 or abs(info_c.psi0_ref - info_py.psi0_ref) > 1e-9:
+            out["mismatch"].append((t, info_py, info_c))
+        out["fallback_steps"] += info_py.fallback
+        if info_py.fallback_reason:
+            out["reasons"].add(info_py.fallback_reason)
+        if abs(x_py[0]) > stop_theta:
+            out["until"] = t
+            break
+        if k < n:
+            x_py = plant(x_py, u_py, t)[0].copy()
+            x_c = plant(x_c, u_c, t)[0].copy()
+    out["fallbacks"] = (py.fallback_count, core.fallback_count)
+    return out
+
+
+CORE_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "perturbed_start", "disturbance", "disturbance_fall",
+                  "nan_measurement", "terminal_weight_1", "hold", "bounded", "bounded_terminal")
+
+
+def core_scenarios(functions) -> dict:
+    """{name: (settings, x0, events)} of the C-core-versus-Python comparisons
+    (tests/test_rolling_core.py, python -m controller.bench): events maps a
+    step index (1 ms) to a callable x -> measured x (see lockstep)."""
+    psi0 = functions.psi0_ref(ControllerSettings().s_h_start)
+    nan_step = 3000
+    disturbance_step = 5000
+    perturbed = np.array([0.02, psi0 - 0.05, 0.0, 0.0])
+    table = {
+        "nslqc_fig12": (ControllerSettings.paper_nslqc(1e7), None, {}),
+        "nmpc_fig13": (ControllerSettings(), None, {}),
+        "perturbed_start": (ControllerSettings(terminal_weight=1.0), perturbed, {}),
+        # theta set to 0.2 rad at 5 s: recovered (one rejection and restart, then
+        # a second one); 0.5 rad (the issue's size) is beyond what the NMPC
+        # recovers from at 5 s (controller/README.md: -0.4 .. +0.3): the robot
+        # falls, and the loops are compared until then (lockstep's stop_theta)
+        "disturbance": (ControllerSettings(terminal_weight=1.0), None,
+                        {disturbance_step: lambda x: np.array([0.2, *x[1:]])}),
+        "disturbance_fall": (ControllerSettings(terminal_weight=1.0), None,
+                             {disturbance_step: lambda x: np.array([0.5, *x[1:]])}),
+        "nan_measurement": (ControllerSettings(), None,
+                            {nan_step: lambda x: np.array([x[0], math.nan, x[2], x[3]])}),
+        "terminal_weight_1": (ControllerSettings(terminal_weight=1.0), None, {}),
+        # rejections by a tight input limit, with an NSLQC hold after each
+        "hold": (ControllerSettings(terminal_weight=1.0, fallback_input=3.0, fallback_hold=0.05), perturbed, {}),
+        # the bounded variant (dummy input), its own build: the paper's run with
+        # u_max = 3, and the perturbed start with the terminal cost (README)
+        "bounded": (ControllerSettings(u_max=3.0), None, {}),
+        "bounded_terminal": (ControllerSettings(terminal_weight=1.0, u_max=10.0, dummy_weight=100.0),
+                             perturbed, {}),
+    }
+    return table

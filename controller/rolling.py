@@ -51,7 +51,12 @@ _LOGGED_FALLBACKS = 10
 
 
 # Why a step's output is the NSLQC law instead of NMPC (StepInfo.fallback_reason):
-#   "non-finite-state"  the measured state has a NaN or inf
+#   "non-finite-state"  the measured state has a NaN or inf: the sample is
+#                       DISCARDED (the one rule of both front ends and the C
+#                       core, controller/c/rolling_core.h): state untouched (no
+#                       counter, no restart, U not advanced), the previous
+#                       command held (0 before any); the next finite sample
+#                       continues from the last good one
 #   "non-finite"        the NMPC solution (U, U-dot, u or |F|) is not finite
 #   "residual"          |F(U, x, t)| > fallback_residual
 #   "input"             |u| > fallback_input
@@ -74,9 +79,10 @@ class StepInfo(NamedTuple):
 
 
 def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
-    """Hash identifying the compiled update: model functions and parameters,
-    structural settings, and the text of the code that builds the graph."""
-    digest = hashlib.sha256(model.key().encode())
+    """Hash identifying the compiled update: model functions (not the robot
+    parameters p: a run-time input of the update), structural settings, and
+    the text of the code that builds the graph."""
+    digest = hashlib.sha256(model.graph_key().encode())
     digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
                   f"derivative={settings.derivative}".encode())
     here = Path(__file__).resolve().parent
@@ -95,6 +101,9 @@ class RollingController:
         self.settings = settings.resolved(model.s_h_range_values)
         self.schedule = GaitSchedule.from_settings(self.settings)
         self._params = self.settings.runtime_vector()
+        # the robot parameters: a run-time input of the update (as in the C core,
+        # controller/c/rolling_core.c), so both run the same generated arithmetic
+        self._p = np.asarray(model.p, dtype=float).copy()
         # NSLQC is the law in mode 0 and the fallback of NMPC.
         self.nslqc = NSLQC(model, self.settings)
         self._terminal_buffer = terminal_vector(np.zeros((4, 4)))
@@ -106,7 +115,8 @@ class RollingController:
             self._key = update_key(model, self.settings)
             s = self.settings
             self._update = native.load_or_compile(
-                lambda: CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative).update_function(),
+                lambda: CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative,
+                                      runtime_p=True).update_function(),
                 _UPDATE_NAME, self._key, cache_dir=cache_dir, backend=backend, search_dirs=search_dirs)
         self.reset()
 
@@ -164,7 +174,7 @@ class RollingController:
             native_dir.mkdir(parents=True, exist_ok=True)
             s = self.settings
             function = self._update.function or CGMRESBuilder(
-                self.model, s.n_horizon, s.kmax, s.bounded, s.derivative).update_function()
+                self.model, s.n_horizon, s.kmax, s.bounded, s.derivative, runtime_p=True).update_function()
             meta["c_source"] = native.generate_c(function, native_dir, _UPDATE_NAME).name
             if self._update.path is not None:
                 shipped = native.library_name(_UPDATE_NAME, self._key, None)
@@ -215,6 +225,7 @@ class RollingController:
         self._fallbacks = 0
         self._fallback_steps = 0
         self._hold_until = -math.inf
+        self._u_last = 0.0
 
     def start(self, t0: float, x0) -> None:
         """Zero-horizon start of C/GMRES at (t0, x0), now.
@@ -245,6 +256,7 @@ class RollingController:
                 "horizon_start": self._horizon_start,
                 "hold_until": None if self._hold_until == -math.inf else self._hold_until,
                 "steps": self._steps, "fallbacks": self._fallbacks, "fallback_steps": self._fallback_steps,
+                "u_last": self._u_last,
                 "mode": self.mode, "n_horizon": self.settings.n_horizon,
                 "stage_inputs": self.settings.stage_inputs}
 
@@ -262,6 +274,7 @@ class RollingController:
         self._steps = int(state["steps"])
         self._fallbacks = int(state["fallbacks"])
         self._fallback_steps = int(state["fallback_steps"])
+        self._u_last = float(state.get("u_last", 0.0))
 
     # -- stepping ------------------------------------------------------------------------
     def step(self, t: float, x) -> tuple[float, StepInfo]:
@@ -278,26 +291,33 @@ class RollingController:
         it (the terminal cost); with fallback_hold > 0 the NSLQC law stays in
         charge that long, C/GMRES idle, and the restart happens when it ends.
         info.fallback_reason says why (None, or one of FALLBACK_REASONS).
+        A non-finite x is a discarded sample: the previous command is returned
+        (0 before any) with fallback_reason "non-finite-state" and the
+        controller's state is left as it was (see FALLBACK_REASONS).
         """
         started = time.thread_time()
         t = float(t)
         x = np.asarray(x, dtype=float).reshape(-1)
         if x.size != 4:
             raise ValueError(f"state must have 4 entries (theta, psi0, dtheta, dpsi0), got {x.size}")
+        if not math.isfinite(t):
+            raise ValueError(f"controller step needs a finite time, got t = {t}")
+        if not np.all(np.isfinite(x)):
+            s_h, psi_ref = self.nslqc.reference(t)
+            return self._u_last, StepInfo(time.thread_time() - started, 0.0, True, s_h, psi_ref, 0.0,
+                                          "non-finite-state")
         if self._update is None:
             u, s_h, psi_ref = self.nslqc.law(t, x)
             self._t_last = t
             self._steps += 1
+            self._u_last = u
             return u, StepInfo(time.thread_time() - started, 0.0, False, s_h, psi_ref, 0.0)
         return self._step_nmpc(t, x, started)
 
     def _step_nmpc(self, t, x, started):
         if self._t_last is None:
             elapsed = 0.0
-            if np.all(np.isfinite(x)):
-                self.start(t, x)  # zero horizon from max(t, t_start), exact at (t, x)
-            else:
-                self._restart(max(t, self.settings.t_start), None)
+            self.start(t, x)  # zero horizon from max(t, t_start), exact at (t, x)
         else:
             elapsed = t - self._t_last
             if elapsed < 0:
@@ -310,16 +330,17 @@ class RollingController:
                 self._t_last = t
                 self._steps += 1
                 s_h, psi_ref = self.nslqc.reference(t)
-                return self._fallback_input(t, x), StepInfo(time.thread_time() - started, 0.0, True,
-                                                            s_h, psi_ref, 0.0, "hold")
+                self._u_last = self._fallback_input(t, x)
+                return self._u_last, StepInfo(time.thread_time() - started, 0.0, True,
+                                              s_h, psi_ref, 0.0, "hold")
             # end of the hold: zero-horizon start at the current state
             self._hold_until = -math.inf
-            self._restart(max(t, self.settings.t_start), x if np.all(np.isfinite(x)) else None, t)
+            self._restart(max(t, self.settings.t_start), x, t)
         self._params[_HORIZON_START] = self._horizon_start
         U, Udot, u, residual, gres, s_h, psi_ref = self._update(
-            self._U, self._Udot, x, t, elapsed, self._params, self._terminal(t))
+            self._U, self._Udot, x, t, elapsed, self._params, self._terminal(t), self._p)
         u, residual, gres = float(u[0]), float(residual[0]), float(gres[0])
-        reason, detail = self._rejection(U, Udot, u, residual, x)
+        reason, detail = self._rejection(U, Udot, u, residual)
         if reason is None:
             self._U[:] = U
             self._Udot[:] = Udot
@@ -331,14 +352,13 @@ class RollingController:
             if self.settings.fallback_hold > 0:
                 self._hold_until = t + self.settings.fallback_hold  # restart when it ends
             else:  # (horizon from t_start at the earliest, as in start())
-                self._restart(max(t, self.settings.t_start), x if np.all(np.isfinite(x)) else None, t)
+                self._restart(max(t, self.settings.t_start), x, t)
         if reason is not None:
             self._fallback_steps += 1
             u = self._fallback_input(t, x)
-        # after a non-finite measurement the next finite one starts afresh
-        # (start(t, x): zero horizon, exact at that state)
-        self._t_last = None if reason == "non-finite-state" else t
+        self._t_last = t
         self._steps += 1
+        self._u_last = u
         return u, StepInfo(time.thread_time() - started, residual, reason is not None,
                            float(s_h[0]), float(psi_ref[0]), gres, reason)
 
@@ -347,17 +367,14 @@ class RollingController:
         and +-u_max if bounded): far from the reference the linear law's
         command grows without bound (|u| ~ 1e8 on a fallen robot), which no
         actuator follows and which only drives the model's states to overflow."""
-        if not np.all(np.isfinite(x)):
-            return 0.0  # no sensible feedback from a non-finite measurement
         s = self.settings
         limit = min(s.fallback_input, s.u_max) if s.bounded else s.fallback_input
         return min(max(self.nslqc.law(t, x)[0], -limit), limit)
 
-    def _rejection(self, U, Udot, u, residual, x):
+    def _rejection(self, U, Udot, u, residual):
         """(reason, message) why this NMPC solution must not reach the plant
-        ((None, None) if it may); reason is one of FALLBACK_REASONS."""
-        if not np.all(np.isfinite(x)):
-            return "non-finite-state", "non-finite measured state"
+        ((None, None) if it may); reason is one of FALLBACK_REASONS (a
+        non-finite measurement never gets here: step() discards it)."""
         if not (math.isfinite(u) and math.isfinite(residual) and np.all(np.isfinite(U))
                 and np.all(np.isfinite(Udot))):
             return "non-finite", "non-finite NMPC solution"

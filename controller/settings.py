@@ -248,7 +248,7 @@ class ControllerSettings:
                 _require(name, value, lambda v: True, expectation)
             elif kind == ">setting":
                 other = getattr(self, bound)
-                _require(name, value, lambda v: v > other, expectation.format(bound=other))
+                _require(name, value, lambda v: v > other, expectation.format(bound=f"{float(other):.16g}"))
             else:  # pragma: no cover - a typo in the table
                 raise AssertionError(f"unknown rule kind {kind!r}")
         if self.derivative not in ("exact", "difference"):

@@ -174,8 +174,30 @@ def test_residual_and_input_limits_trigger_fallback(model):
     us, info = _drive(ctrl, n=5)
     assert ctrl.fallback_count == 5 and info.fallback_reason == "input"
     assert np.max(np.abs(us)) <= 1e-9 and np.max(np.abs(us)) > 0
+    # a non-finite measurement is a discarded sample: the last command held, state untouched
+    before = ctrl.get_state()
     u, info = ctrl.step(1.0, [np.nan, 0, 0, 0])
-    assert u == 0.0 and info.fallback and info.fallback_reason == "non-finite-state"
+    assert u == us[-1] and info.fallback and info.fallback_reason == "non-finite-state"
+    assert ctrl.get_state() == before
+
+
+@pytest.mark.parametrize("mode", ["nslqc", "nmpc"])
+def test_non_finite_measurement_is_discarded_and_the_next_sample_continues(model, mode):
+    settings = ControllerSettings(mode=mode, terminal_weight=1.0)
+    ref = RollingController.from_model(model, settings)
+    ctrl = RollingController.from_model(model, settings)
+    x = [0.01, ctrl.reference(0.0)[1] + 0.02, 0.0, 0.0]
+    u0, _ = ctrl.step(0.0, x)
+    ref.step(0.0, x)
+    before = ctrl.get_state()
+    for bad in (np.nan, np.inf):
+        u, info = ctrl.step(0.001, [x[0], bad, x[2], x[3]])
+        assert u == u0 and info.fallback and info.fallback_reason == "non-finite-state"
+        assert ctrl.get_state() == before and ctrl.fallback_count == 0
+    # the next finite sample continues from the last good one, as if the bad one never came
+    assert ctrl.step(0.002, x)[0] == ref.step(0.002, x)[0]
+    with pytest.raises(ValueError, match="finite time"):
+        ctrl.step(np.nan, x)
 
 
 def test_first_step_after_t_start_is_a_zero_horizon_start(model, nmpc):

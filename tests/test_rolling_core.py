@@ -1,0 +1,278 @@
+"""The C core (controller/c/rolling_core.c) against the Python RollingController.
+
+The core is generated (controller/native_codegen.py), built with gcc -Wall
+-Wextra -Wpedantic -Werror into a shared library (cached by content) and
+called through ctypes (controller/native_core.py, signatures declared once).
+The Python controller is the oracle: it closes the loop on the reference
+plant integration of controller.closed_loop; the C core sees the same
+measurements, and both must give the same u to 1e-9.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_continuous_are
+
+from controller import ControllerSettings, RollingController
+from controller.model_functions import ModelFunctions
+from controller.native import find_compiler
+from controller.native_core import CORE_SCENARIOS, core_scenarios
+from controller.nslqc import solve_riccati
+from fmu_src.model import SnakeModel
+
+pytestmark = pytest.mark.skipif(find_compiler() is None, reason="needs a C compiler (gcc)")
+
+DT = 1e-3
+U_TOLERANCE = 1e-9
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SnakeModel()
+
+
+@pytest.fixture(scope="module")
+def functions(model):
+    return ModelFunctions.from_model(model)
+
+
+@pytest.fixture(scope="module")
+def lib(model):
+    from controller.native_core import CoreLibrary
+    return CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False)
+
+
+def _core(lib, settings, model):
+    from controller.native_core import CoreController
+    return CoreController(lib, settings, p=model.p)
+
+
+# -- closed loops: each controller on its own plant, same plant integration -------------------
+#
+# Each controller closes its own loop (as the native FMU does with the plant
+# FMU), both on the plant interval map of controller.closed_loop, in lockstep.
+# (Replaying the Python loop's measurements into the C core instead is not a
+# test of the core: with the NMPC's prediction started from its own first
+# input, C/GMRES at 1 ms is not contractive on measurements it does not
+# drive, and a 1e-16 difference grows by e^(90 t) from ~0.8 s on in the
+# terminal-cost runs; in closed loop both stay at round-off distance.)
+
+def _scenario(name, functions):
+    return core_scenarios(functions)[name]
+
+
+SCENARIOS = tuple(s for s in CORE_SCENARIOS if not s.startswith("bounded"))
+# |theta| beyond which the robot has fallen over: the loop then spins the robot
+# around the passive joint with the input at +-fallback_input, a chaotic
+# motion along which two loops at round-off distance separate (by ~1e-8 at
+# 6 s, O(1) at 8 s); u is compared up to that moment and its time reported.
+FALLEN = 0.5 * math.pi
+
+
+def _compare(name, model, functions, lib, t_end):
+    """(max|u_C - u_Python|, max(1, max|u_Python|), fallback steps, reasons seen, time compared
+    up to: t_end, or when the robot had fallen over)."""
+    from controller.native_core import lockstep
+    settings, x0, events = _scenario(name, functions)
+    run = lockstep(model, settings, lib, t_end, DT, x0=x0, events=events, stop_theta=FALLEN)
+    assert not run["mismatch"], f"{name}: first mismatch of flags/reference at {run['mismatch'][0]}"
+    if run["until"] == t_end:
+        assert run["fallbacks"][0] == run["fallbacks"][1]
+    return run["max_du"], max(1.0, run["max_u"]), run["fallback_steps"], run["reasons"], run["until"]
+
+
+# default suite: 2 s, or just past the event (5.5 s for the disturbances, 3.5 s for the NaN)
+SHORT_RUNS = {"disturbance": 5.5, "disturbance_fall": 5.5, "nan_measurement": 3.5}
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_core_gives_the_python_controllers_u_short(name, model, functions, lib):
+    worst, scale, fallbacks, reasons, until = _compare(name, model, functions, lib, SHORT_RUNS.get(name, 2.0))
+    assert worst <= U_TOLERANCE * scale, f"{name}: max|u_C - u_Python| = {worst:.3g} (max|u| {scale:.3g})"
+    if name == "nan_measurement":
+        assert reasons == {"non-finite-state"} and fallbacks == 1
+    if name == "disturbance":
+        assert fallbacks >= 1 and until == 5.5  # the jump costs rejections and restarts, then recovers
+    if name == "hold":
+        assert {"input", "hold"} <= reasons
+    if name == "disturbance_fall":
+        assert 5.0 < until < 5.5 and fallbacks > 10  # fallen over, both alike up to there
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_core_gives_the_python_controllers_u_10s(name, model, functions, lib):
+    worst, scale, _, _, until = _compare(name, model, functions, lib, 10.0)
+    assert worst <= U_TOLERANCE * scale, f"{name}: max|u_C - u_Python| = {worst:.3g} (max|u| {scale:.3g})"
+    assert until == 10.0 or name == "disturbance_fall"
+
+
+@pytest.mark.slow
+def test_bounded_core_gives_the_python_controllers_u(model, functions):
+    from controller.native_core import CoreLibrary
+    bounded = CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=True)
+    worst, scale, _, _, until = _compare("bounded", model, functions, bounded, 10.0)
+    assert until == 10.0 and worst <= U_TOLERANCE * scale, (worst, scale)  # measured: 0 (same arithmetic)
+    # With the terminal cost the bounded continuation is far more sensitive: the
+    # round-off differences of the terminal pieces (scipy's CARE and numpy's
+    # dot in Python, their C versions here; ~1e-15 relative) grow to ~2e-5 in u
+    # after t ~ 4 s (measured 2.0e-5, max|u| 9.8), where the residual |F| sits
+    # at ~1e2.  A limit that documents this, not the 1e-9 of the others.
+    worst, scale, _, _, until = _compare("bounded_terminal", model, functions, bounded, 10.0)
+    assert until == 10.0 and worst <= 1e-4 * scale, (worst, scale)
+
+
+# -- NSLQC setup ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("settings", [ControllerSettings.paper_nslqc(1e7), ControllerSettings()],
+                         ids=["nslqc_fig12", "nmpc_weights"])
+def test_riccati_gains_match_cvodes(settings, model, functions, lib):
+    core = _core(lib, settings, model)
+    resolved = settings.resolved(functions.s_h_range_values)
+    py = RollingController(functions, settings)
+    reference = solve_riccati(functions, py.schedule, resolved.Q, resolved.r, method="cvodes", use_cache=False)
+    worst_cvodes = worst_python = 0.0
+    for t in np.linspace(-0.5, 10.5, 1101):
+        B = np.asarray(functions.linearize(py.schedule.s_h(t), functions.p)[1]).reshape(-1)
+        S_c, _ = core.riccati(t)
+        K_c, K_ref, K_py = B @ S_c, B @ reference.S(t), B @ py.nslqc.riccati.S(t)
+        worst_cvodes = max(worst_cvodes, np.max(np.abs(K_c - K_ref)) / np.max(np.abs(K_ref)))
+        worst_python = max(worst_python, np.max(np.abs(K_c - K_py)) / np.max(np.abs(K_py)))
+    assert worst_cvodes < 1e-8, worst_cvodes
+    assert worst_python < 1e-11, worst_python  # the same sweep in Python (only S_f differs: scipy's CARE)
+    # cost of the setup, bounded memory
+    assert core.grid_intervals == 5000 and core.heap_bytes < 2_000_000
+    assert 0 < core.setup_time < 5.0
+
+
+def test_long_schedule_gets_a_bounded_grid(model, lib):
+    core = _core(lib, ControllerSettings(mode="nslqc", t_end=1000.0), model)
+    assert core.grid_intervals == 20000 and core.heap_bytes < 6_000_000
+
+
+@pytest.mark.parametrize("q_theta, s_h", [(1e7, 0.8459), (1e5, 0.5), (1e8, 0.36), (1.0, 0.7)])
+def test_care_matches_scipy(q_theta, s_h, functions, lib):
+    A, B = (np.asarray(v) for v in functions.linearize(s_h, functions.p))
+    for Q, r in ((np.diag([q_theta, 1.0, 1.0, 1.0]), 1.0), (np.diag([1e5, 2e5, 5e3, 1.0]), 0.1)):
+        S, iterations = lib.care(A, B, Q, r)
+        ref = solve_continuous_are(A, B, Q, np.array([[r]]))
+        assert iterations > 0
+        assert np.max(np.abs(S - ref)) / np.max(np.abs(ref)) < 1e-10
+        residual = A.T @ S + S @ A - S @ B @ B.T @ S / r + Q
+        assert np.max(np.abs(residual)) / np.max(np.abs(Q)) < 1e-9
+
+
+def test_care_reports_an_unstabilisable_pair(lib):
+    # an unstable mode the input cannot reach: no stabilising solution
+    A, B = np.diag([1.0, -1.0, -2.0, -3.0]), np.array([[0.0], [1.0], [1.0], [1.0]])
+    assert lib.care(A, B, np.eye(4), 1.0)[1] == -1
+
+
+# -- settings ----------------------------------------------------------------------------------
+
+BAD_SETTINGS = [("q_theta", -1.0), ("q_dpsi0", math.nan), ("r", 0.0), ("t_start", math.inf), ("t_end", -1.0),
+                ("horizon", 0.0), ("alpha", -1.0), ("zeta", math.inf), ("u_max", -1.0),
+                ("terminal_weight", -0.5), ("dummy_weight", 0.0), ("fallback_residual", 0.0),
+                ("fallback_input", -1.0), ("fallback_hold", -1.0), ("s_h_end", 2.0), ("s_h_start", 0.1),
+                ("mode", 2)]
+
+
+@pytest.mark.parametrize("name, value", BAD_SETTINGS)
+def test_validation_names_the_same_setting_as_python(name, value, functions, lib):
+    settings = ControllerSettings().replace(**{name: value})
+    with pytest.raises(ValueError) as python_error:
+        settings.resolved(functions.s_h_range_values)
+    c_settings = lib.settings(ControllerSettings())
+    setattr(c_settings, name, int(value) if name == "mode" else value)
+    failure = lib.validate(c_settings)
+    assert failure is not None and failure[0] == name
+    # the same text up to the number formatting of the value
+    assert failure[1].split(", got")[0] == str(python_error.value).split(", got")[0]
+
+
+@pytest.mark.parametrize("parameter, value", [("l0", -0.07), ("n_links", 3.0), ("g", math.inf),
+                                              ("h_c", 0.01)])
+def test_validation_of_robot_parameters_uses_the_models_constraints(parameter, value, model, functions, lib):
+    index = functions.parameter_names.index(parameter)
+    p = np.array(model.p, dtype=float)
+    p[index] = value
+    with pytest.raises(ValueError) as python_error:
+        functions.with_parameters(p)
+    failure = lib.validate(lib.settings(ControllerSettings(), p=p))
+    assert failure is not None and failure[1].removeprefix("invalid robot parameters: ") in str(python_error.value)
+    assert failure[0] in (parameter, "l0")  # k*l0 < 2*pi*r_c is reported as l0's
+
+
+def test_structure_check_names_the_built_value(model, lib):
+    from controller.native_core import CoreError
+    for name, value, built in (("n_horizon", 20, "15"), ("kmax", 3, "5")):
+        with pytest.raises(CoreError) as failure:
+            _core(lib, ControllerSettings().replace(**{name: value}), model)
+        assert failure.value.name == name and f"built value {built}" in str(failure.value)
+    with pytest.raises(CoreError, match="built unbounded") as failure:
+        _core(lib, ControllerSettings(u_max=3.0), model)
+    assert failure.value.name == "u_max"
+
+
+def test_reference_is_valid_from_the_settings_alone(model, functions, lib):
+    settings = ControllerSettings(t_start=1.0, t_end=6.0, s_h_end=0.8459 + 5e-4)  # within the tolerance: clamped
+    py = RollingController(functions, settings)
+    c_settings = lib.settings(settings, p=model.p)
+    for t in (0.0, 1.0, 2.5, 6.0, 7.0):
+        s_h, psi0_ref, rate = lib.reference(c_settings, t)
+        assert s_h == pytest.approx(py.reference(t)[0], abs=1e-15)
+        assert psi0_ref == pytest.approx(py.reference(t)[1], abs=1e-12)
+        assert rate == pytest.approx(py.schedule.s_h_rate(t), abs=1e-15)
+
+
+# -- state -------------------------------------------------------------------------------------
+
+def test_state_copy_round_trip_continues_identically(model, functions, lib):
+    settings = ControllerSettings(terminal_weight=1.0)
+    a = _core(lib, settings, model)
+    b = _core(lib, settings, model)
+    psi0 = functions.psi0_ref(0.35)
+
+    def x_at(t):
+        return [0.02 * math.sin(3 * t), psi0 + 0.01 * math.cos(2 * t), 0.06 * math.cos(3 * t), 0.0]
+
+    for k in range(300):
+        a.step(k * DT, x_at(k * DT))
+    blob = a.get_state()
+    first = [a.step(k * DT, x_at(k * DT))[0] for k in range(300, 500)]
+    a.set_state(blob)
+    again = [a.step(k * DT, x_at(k * DT))[0] for k in range(300, 500)]
+    b.set_state(blob)  # another instance continues from the copy
+    other = [b.step(k * DT, x_at(k * DT))[0] for k in range(300, 500)]
+    assert first == again == other
+    assert a.state.steps == b.state.steps == 500
+    with pytest.raises(ValueError, match="magic"):
+        a.set_state(b"\0" * len(blob))
+
+
+def test_two_instances_are_independent(model, functions, lib):
+    settings = ControllerSettings()
+    alone = _core(lib, settings, model)
+    a, b = _core(lib, settings, model), _core(lib, ControllerSettings.paper_nslqc(1e7), model)
+    psi0 = functions.psi0_ref(0.35)
+    x = [0.01, psi0, 0.0, 0.0]
+    interleaved = []
+    for k in range(50):
+        interleaved.append(a.step(k * DT, x)[0])
+        b.step(k * DT, [0.3, psi0, 1.0, 0.0])
+    assert interleaved == [alone.step(k * DT, x)[0] for k in range(50)]
+
+
+def test_non_finite_measurement_and_time(model, functions, lib):
+    core = _core(lib, ControllerSettings(), model)
+    x = [0.01, functions.psi0_ref(0.35), 0.0, 0.0]
+    u0, _ = core.step(0.0, x)
+    before = core.get_state()
+    u, info = core.step(DT, [math.nan, 0, 0, 0])
+    assert core.status == 1 and u == u0 and info.fallback_reason == "non-finite-state"
+    assert core.get_state() == before
+    with pytest.raises(ValueError, match="finite"):
+        core.step(math.inf, x)
+    assert core.get_state() == before
