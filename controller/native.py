@@ -141,7 +141,10 @@ class VirtualMachineFunction:
         self.path = None
 
     def __call__(self, *args):
-        return [np.asarray(v, dtype=float).reshape(-1) for v in self.function(*args)]
+        outputs = self.function(*args)
+        if self.function.n_out() == 1:  # CasADi returns a single output bare
+            outputs = [outputs]
+        return [np.asarray(v, dtype=float).reshape(-1) for v in outputs]
 
 
 def _compiler_id(compiler: str) -> str:

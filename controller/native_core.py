@@ -363,8 +363,9 @@ def core_scenarios(functions) -> dict:
         "nan_measurement": (ControllerSettings(), None,
                             {nan_step: lambda x: np.array([x[0], math.nan, x[2], x[3]])}),
         "terminal_weight_1": (ControllerSettings(terminal_weight=1.0), None, {}),
-        # rejections by a tight input limit, with an NSLQC hold after each
-        "hold": (ControllerSettings(terminal_weight=1.0, fallback_input=3.0, fallback_hold=0.05), perturbed, {}),
+        # rejections by a tight residual limit, each followed by 20 ms of the NSLQC law
+        # (4 rejections, 80 fallback steps in 10 s; recovered)
+        "hold": (ControllerSettings(terminal_weight=1.0, fallback_residual=50.0, fallback_hold=0.02), None, {}),
         # the bounded variant (dummy input), its own build: the paper's run with
         # u_max = 3, and the perturbed start with the terminal cost (README)
         "bounded": (ControllerSettings(u_max=3.0), None, {}),

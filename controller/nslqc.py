@@ -110,16 +110,25 @@ def riccati_functions(model: ModelFunctions, substeps: int = RICCATI_SUBSTEPS):
     return interval, rate
 
 
-def _sweep_functions(model: ModelFunctions):
-    """The compiled sweep functions (cached per model graph; VM without a compiler)."""
+SWEEP_NAMES = ("rc_riccati_interval", "rc_riccati_rate")
+
+
+def sweep_key(model: ModelFunctions) -> str:
+    """Cache key of the compiled sweep functions (model graph, not p)."""
+    return hashlib.sha256(model.linearize.serialize().encode() + f"|{model.k}|{RICCATI_SUBSTEPS}".encode()
+                          + Path(__file__).read_bytes()).hexdigest()
+
+
+def sweep_functions(model: ModelFunctions, search_dirs=()):
+    """(interval, rate) compiled (cached on disk and per process; looked up in
+    search_dirs first, e.g. a bundle's native/; the VM without a compiler)."""
     from . import native
-    key = hashlib.sha256(model.linearize.serialize().encode()
-                         + f"|{model.k}|{RICCATI_SUBSTEPS}".encode()
-                         + Path(__file__).read_bytes()).hexdigest()
+    key = sweep_key(model)
     if key not in _SWEEP_CACHE:
         functions = riccati_functions(model)
         _SWEEP_CACHE[key] = tuple(
-            native.load_or_compile(lambda f=f: f, f.name(), f"{key}|{f.name()}") for f in functions)
+            native.load_or_compile(lambda f=f: f, f.name(), f"{key}|{f.name()}", search_dirs=search_dirs)
+            for f in functions)
     return _SWEEP_CACHE[key]
 
 
@@ -192,7 +201,7 @@ def _riccati_rate(model, schedule, Q, r):
 
 def solve_riccati(model: ModelFunctions, schedule: GaitSchedule, Q, r: float,
                   rtol: float = 1e-12, grid_step: float = RICCATI_GRID_STEP, method: str = "fixed",
-                  use_cache: bool = True) -> RiccatiSolution:
+                  use_cache: bool = True, search_dirs=()) -> RiccatiSolution:
     """Backward Riccati solution for the schedule and weights (cached).
     method: "fixed" (default, the C core's sweep), "cvodes" or "radau"
     (references; rtol applies to these)."""
@@ -213,7 +222,7 @@ def solve_riccati(model: ModelFunctions, schedule: GaitSchedule, Q, r: float,
     tau_grid = riccati_grid(duration, grid_step)
     n_grid = tau_grid.size
     if method == "fixed":
-        values, rates = _fixed_sweep(model, schedule, Q, r, S_f, tau_grid)
+        values, rates = _fixed_sweep(model, schedule, Q, r, S_f, tau_grid, search_dirs)
         return _solution(schedule, S_f, values, rates, tau_grid, started, method, key, use_cache)
     rate, t_sym, S_sym, dS_sym = _riccati_rate(model, schedule, Q, r)
     if method == "cvodes":
@@ -236,10 +245,10 @@ def solve_riccati(model: ModelFunctions, schedule: GaitSchedule, Q, r: float,
     return _solution(schedule, S_f, values, rates, tau_grid, started, method, key, use_cache)
 
 
-def _fixed_sweep(model, schedule, Q, r, S_f, tau_grid):
+def _fixed_sweep(model, schedule, Q, r, S_f, tau_grid, search_dirs=()):
     """Grid values and rates (16 x n_grid, column-major vec) by the compiled
     fixed-step interval function (the C core's loop, rolling_core.c)."""
-    interval, rate = _sweep_functions(model)
+    interval, rate = sweep_functions(model, search_dirs)
     sched = [schedule.t_start, schedule.t_end, schedule.s_h_start, schedule.s_h_end]
     q, p = np.diag(Q).copy(), np.asarray(model.p, dtype=float)
     n_grid = tau_grid.size

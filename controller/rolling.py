@@ -32,7 +32,7 @@ import numpy as np
 from . import native
 from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
 from .model_functions import ModelFunctions
-from .nslqc import NSLQC
+from .nslqc import NSLQC, sweep_functions, sweep_key
 from .schedule import GaitSchedule, horizon_length, horizon_rate
 from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
 
@@ -105,7 +105,7 @@ class RollingController:
         # controller/c/rolling_core.c), so both run the same generated arithmetic
         self._p = np.asarray(model.p, dtype=float).copy()
         # NSLQC is the law in mode 0 and the fallback of NMPC.
-        self.nslqc = NSLQC(model, self.settings)
+        self.nslqc = NSLQC(model, self.settings, search_dirs=search_dirs)
         self._terminal_buffer = terminal_vector(np.zeros((4, 4)))
         self._terminal_rows = self._terminal_buffer.reshape(2, 16)  # a view: (S_T row, rate row)
         self._update = None
@@ -168,9 +168,17 @@ class RollingController:
         directory = Path(directory)
         self.model.save(directory / "model")
         meta = {"format": BUNDLE_FORMAT, "settings": self.settings.to_dict(),
-                "update_key": self._key, "library": None, "c_source": None}
+                "update_key": self._key, "library": None, "c_source": None, "riccati_libraries": []}
+        native_dir = directory / "native"
+        # the compiled Riccati sweep (both modes), so a bundle needs no compiler for it either
+        sweep = sweep_key(self.model)
+        for function in sweep_functions(self.model):
+            if function.path is not None:
+                native_dir.mkdir(parents=True, exist_ok=True)
+                shipped = native.library_name(function.name, f"{sweep}|{function.name}", None)
+                shutil.copyfile(function.path, native_dir / shipped)
+                meta["riccati_libraries"].append(shipped)
         if self._update is not None:
-            native_dir = directory / "native"
             native_dir.mkdir(parents=True, exist_ok=True)
             s = self.settings
             function = self._update.function or CGMRESBuilder(

@@ -73,6 +73,9 @@ def test_bundle_reproduces_the_controller(model, nmpc, tmp_path):
     nmpc.export_bundle(tmp_path / "bundle")
     meta = json.loads((tmp_path / "bundle" / "bundle.json").read_text())
     assert meta["library"] and (tmp_path / "bundle" / "native" / meta["c_source"]).exists()
+    # the compiled Riccati sweep travels too (interval and rate functions)
+    assert len(meta["riccati_libraries"]) == 2
+    assert all((tmp_path / "bundle" / "native" / name).exists() for name in meta["riccati_libraries"])
     loaded = RollingController.from_bundle(tmp_path / "bundle")
     assert loaded.settings == nmpc.settings
     assert Path(loaded._update.path).parent == tmp_path / "bundle" / "native"  # shipped library used

@@ -96,7 +96,7 @@ def test_core_gives_the_python_controllers_u_short(name, model, functions, lib):
     if name == "disturbance":
         assert fallbacks >= 1 and until == 5.5  # the jump costs rejections and restarts, then recovers
     if name == "hold":
-        assert {"input", "hold"} <= reasons
+        assert {"residual", "hold"} <= reasons
     if name == "disturbance_fall":
         assert 5.0 < until < 5.5 and fallbacks > 10  # fallen over, both alike up to there
 

@@ -4,10 +4,14 @@
  * zero-horizon start, C/GMRES update, rejection of non-finite or diverging NMPC
  * solutions, NSLQC fallback limited to fallback_input, restart, hold, counters.
  * The numerics come from the CasADi graphs the Python controller uses, generated
- * to C by controller/native_codegen.py (write_controller_sources), which also
- * writes "rc_generated.h" (structural macros, sizes) and "rc_generated.c"
- * (the generated functions, the settings' validation table, the defaults).
- * Compile rolling_core.c together with rc_generated.c; link with -lm.
+ * to C by controller/native_codegen.py (write_controller_sources(dir, k,
+ * n_horizon, kmax, bounded)), which writes into dir: "rc_casadi.c/.h" (the
+ * generated CasADi functions, robot parameters p a run-time input),
+ * "rc_generated.h" (structural macros, work sizes), "rc_generated.c" (the
+ * settings' validation table, the model's constraint messages, the defaults)
+ * and a copy of rolling_core.c/.h.  Compile rc_casadi.c, rc_generated.c and
+ * rolling_core.c together (C99; the whole passes -Wall -Wextra -Wpedantic
+ * -Werror; generated code only has "unused parameter" silenced); link -lm.
  *
  * Properties:
  * - no globals with state, no malloc: the only heap memory (the Riccati grid,
@@ -127,7 +131,10 @@ typedef struct RcSolver RcSolver;
 typedef void *(*RcAllocate)(size_t nobj, size_t size);
 typedef void (*RcFree)(void *obj);
 
-/* The Python defaults (ControllerSettings(), model default parameters). */
+/* The defaults given at generation (ControllerSettings() unless the builder
+ * passed others; n_horizon, kmax the built ones; p the model's defaults).  A
+ * bounded build needs u_max > 0: with the plain defaults (u_max = 0) it fails
+ * rc_validate until u_max is set. */
 void rc_settings_default(RcSettings *s);
 
 /* Same rules as ControllerSettings.validate (one generated table) and the
