@@ -159,7 +159,7 @@ def test_care_matches_scipy(q_theta, s_h, functions, lib):
         S, iterations = lib.care(A, B, Q, r)
         ref = solve_continuous_are(A, B, Q, np.array([[r]]))
         assert iterations > 0
-        assert np.max(np.abs(S - ref)) / np.max(np.abs(ref)) < 1e-10
+        assert np.max(np.abs(S - ref)) / np.max(np.abs(ref)) < 1e-12  # measured <= 1e-14
         residual = A.T @ S + S @ A - S @ B @ B.T @ S / r + Q
         assert np.max(np.abs(residual)) / np.max(np.abs(Q)) < 1e-9
 
