@@ -276,3 +276,59 @@ def test_non_finite_measurement_and_time(model, functions, lib):
     with pytest.raises(ValueError, match="finite"):
         core.step(math.inf, x)
     assert core.get_state() == before
+
+
+# -- memory: AddressSanitizer / UBSan over create/step/copy/free cycles -------------------------
+
+ASAN_DRIVER = r"""
+#include "rolling_core.h"
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+int main(void) {
+    RcSettings s; RcError err; RcState st, copy; RcStepOutput out; int cycle, k;
+    double x[4];
+    memset(&out, 0, sizeof out);
+    for (cycle = 0; cycle < 20; ++cycle) {
+        RcSolver *sv;
+        rc_settings_default(&s);
+        s.terminal_weight = cycle % 2;
+        s.mode = cycle % 3 == 0 ? RC_NSLQC : RC_NMPC;
+        sv = rc_solver_create(&s, calloc, free, &err);
+        if (!sv) { printf("create failed: %s: %s\n", err.name, err.message); return 1; }
+        rc_reset(sv, &st);
+        x[0] = 0.02; x[1] = 0.0; x[2] = 0; x[3] = 0;
+        for (k = 0; k < 300; ++k) {
+            x[1] = k == 100 ? NAN : (k == 101 ? 0.0 : x[1]);
+            rc_step(sv, &st, k * 1e-3, x, &out);
+            x[0] += 1e-3 * x[2]; x[2] += 1e-3 * 0.2 * x[0]; x[1] += 1e-3 * x[3]; x[3] += 1e-3 * out.u;
+        }
+        memcpy(&copy, &st, sizeof st);
+        if (rc_state_check(&copy) != RC_OK) return 2;
+        rc_solver_free(sv);
+    }
+    rc_settings_default(&s); s.r = -1;
+    if (rc_solver_create(&s, calloc, free, &err) != NULL || strcmp(err.name, "r") != 0) return 3;
+    rc_settings_default(&s); s.p[3] = NAN;
+    if (rc_validate(&s, &err) == RC_OK || strcmp(err.name, "l0") != 0) return 4;
+    printf("ok %lld steps\n", (long long)st.steps);
+    return 0;
+}
+"""
+
+
+@pytest.mark.slow
+def test_core_is_clean_under_address_sanitizer(tmp_path):
+    """~90 s of gcc: the generated update compiled with -fsanitize."""
+    import subprocess
+    from controller.native_codegen import write_controller_sources
+    files = write_controller_sources(tmp_path, 5, 15, 5, False)
+    (tmp_path / "driver.c").write_text(ASAN_DRIVER)
+    exe = tmp_path / "driver"
+    cmd = ["gcc", "-std=c99", "-O1", "-g", "-fsanitize=address,undefined", "-fno-omit-frame-pointer",
+           "-fno-sanitize-recover=all", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-I", str(tmp_path),
+           *map(str, files), str(tmp_path / "driver.c"), "-o", str(exe), "-lm"]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    run = subprocess.run([str(exe)], capture_output=True, text=True, env={"ASAN_OPTIONS": "detect_leaks=1"})
+    assert run.returncode == 0 and "ok 299 steps" in run.stdout, run.stdout + run.stderr
