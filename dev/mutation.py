@@ -135,8 +135,8 @@ MUTANTS = (
     Mutant("cgmres-continuation-sign", "controller/cgmres.py", "b = -zeta * ca.vec(F) - ca.vec(dF)",
            "b = zeta * ca.vec(F) - ca.vec(dF)", ("tests/test_controller_cgmres.py",),
            "C/GMRES drives the residual up instead of down"),
-    Mutant("slave-solve-time-not-reported", "controller/fmu/snake_rolling_controller_slave.py",
-           "self.solve_time = info.solve_time", "self.solve_time = 0.0 * info.solve_time",
+    Mutant("slave-solve-time-not-reported", "controller/fmu/snake_rolling_controller_fmu_slave_impl.py",
+           "self.solve_time = float(info.solve_time)", "self.solve_time = 0.0 * float(info.solve_time)",
            (f"{PATHS}::test_cpu_total_is_the_sum_of_the_step_solve_times",),
            "the controller FMU reports no solve time"),
     # ---- the harness
