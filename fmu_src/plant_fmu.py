@@ -1,71 +1,32 @@
 """Build SnakePassiveJoint.fmu: FMI 2.0 Model Exchange + Co-Simulation in one C binary.
 
-Steps of :func:`build_plant_fmu`:
-
-1. generate C from the CasADi model (:mod:`fmu_src.codegen`);
-2. write the variable table twice from one Python list: as
-   ``snake_model_config.h`` for the C side and as ``modelDescription.xml``;
-3. compile the generic FMI 2.0 wrapper (``fmu_src/c/fmi2_wrapper.c``), the
-   model glue (``fmu_src/c/snake_model.c``) and the generated code with gcc
-   into ``binaries/linux64/SnakePassiveJoint.so``;
-4. zip it with a complete ``sources/`` folder (FMI headers included) so the
-   binary can be rebuilt elsewhere, e.g. by ``fmpy.build.build_platform_binary``;
-5. write the FMI Cross-Check files next to the FMU: ``SnakePassiveJoint_in.csv``
-   (prescribed inputs), ``_ref.csv`` (the Python model's solution) and ``_ref.opt``.
+The plant is one spec (:func:`plant_spec`) of the generic native build
+:mod:`fmu_src.native_fmu`: the variables (one list, written into both
+``model_config.h`` and ``modelDescription.xml``), the model glue
+``fmu_src/c/SnakePassiveJoint/model.c``, the C generated from the CasADi model
+(:mod:`fmu_src.codegen`) and the model structure from its Jacobian sparsity.
+:func:`build_plant_fmu` builds it (strict gcc, zip with ``sources/``,
+``validate_fmu``) and writes the FMI Cross-Check files next to the FMU:
+``SnakePassiveJoint_in.csv`` (prescribed inputs), ``_ref.csv`` (the Python
+model's solution) and ``_ref.opt``.
 """
 from __future__ import annotations
 
-import hashlib
-import shutil
-import subprocess
-import sys
-import tempfile
-import uuid
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from fmu_src import codegen, model
-from fmu_src.units import UNIT_EXPONENTS
+from fmu_src import codegen, model, native_fmu
+from fmu_src.native_fmu import Unknown, Variable
 
 MODEL_IDENTIFIER = "SnakePassiveJoint"
-C_SOURCE_DIR = Path(__file__).parent / "c"
-WRAPPER_FILES = ("fmi2_wrapper.c", "fmi2_wrapper.h", "snake_model.c")
-FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
-CONFIG_HEADER = "snake_model_config.h"
-# in the order of LOG_CATEGORY_NAMES in fmi2_wrapper.c
-LOG_CATEGORIES = (
-    ("logEvents", "mode changes, initialization, reset"),
-    ("logStatusError", "errors (always reported)"),
-    ("logCalls", "every FMI function call"),
-)
+MODEL_DIR = native_fmu.WRAPPER_DIR / MODEL_IDENTIFIER
 DEFAULT_CS_MAX_STEP = 1e-3  # s
+# Bounded work per fmi2DoStep: 1e5 RK4 substeps (100 s at the default
+# cs_max_step, well under a second of CPU); a longer step gets fmi2Error.
+MAX_SUBSTEPS = 100_000
 STOP_TIME = 10.0
-
-
-# kind -> (causality, variability, initial); kinds as in fmi2_wrapper.h
-_FMI_ATTRIBUTES = {
-    "state": ("output", "continuous", "exact"),
-    "derivative": ("local", "continuous", "calculated"),
-    "input": ("input", "continuous", None),
-    "output": ("output", "continuous", "calculated"),
-    "parameter": ("parameter", "fixed", "exact"),
-}
-_C_KINDS = {"state": "VAR_STATE", "derivative": "VAR_DERIVATIVE", "input": "VAR_INPUT",
-            "output": "VAR_OUTPUT", "parameter": "VAR_PARAMETER"}
-
-
-@dataclass(frozen=True)
-class Variable:
-    name: str
-    kind: str
-    unit: str
-    description: str
-    start: float | None = None      # states, inputs, parameters
-    derivative_of: int | None = None  # value reference of the state (derivatives)
 
 
 @dataclass(frozen=True)
@@ -122,225 +83,82 @@ def variable_layout(k: int = model.DEFAULT_K) -> VariableLayout:
         variables.append(Variable(par.name, "parameter", par.unit, par.description, float(par.default)))
     cs_max_step = len(variables)
     variables.append(Variable("cs_max_step", "parameter", "s",
-                              "Co-Simulation: largest internal RK4 step of fmi2DoStep", DEFAULT_CS_MAX_STEP))
-    for v in variables:
-        if v.unit and v.unit not in UNIT_EXPONENTS:
-            raise ValueError(f"unit {v.unit!r} of {v.name} has no unit definition")
+                              "Co-Simulation: largest internal RK4 step of fmi2DoStep "
+                              f"(at most {MAX_SUBSTEPS} substeps per fmi2DoStep)", DEFAULT_CS_MAX_STEP))
     return VariableLayout(tuple(variables), 0, first_derivative, u, s_h, first_output,
                           first_parameter, cs_max_step)
 
 
-# ---------------------------------------------------------------------------
-# C configuration header
-# ---------------------------------------------------------------------------
-
-def _c_string(text: str) -> str:
-    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def _c_double(value: float) -> str:
-    text = repr(float(value))  # shortest representation that round-trips
-    return text if any(ch in text for ch in ".eE") else text + ".0"
-
-
-def config_header(layout: VariableLayout, generated: codegen.GeneratedModel, guid: str) -> str:
-    rows = []
-    for vr, v in enumerate(layout.variables):
-        start = _c_double(v.start) if v.start is not None else "0.0"
-        rows.append(f"    {{{_c_string(v.name)}, {_C_KINDS[v.kind]}, {start}}}, /* {vr} */")
-    messages = ",\n".join("    " + _c_string(m) for m in generated.constraint_messages)
-    return f"""/* Generated by fmu_src/plant_fmu.py together with modelDescription.xml; do not edit. */
-#ifndef SNAKE_MODEL_CONFIG_H
-#define SNAKE_MODEL_CONFIG_H
-
-#define SNAKE_GUID {_c_string(guid)}
-#define SNAKE_PASSIVE_JOINT_K {generated.k}
-#define SNAKE_N_VARIABLES {len(layout.variables)}
+def _config_defines(layout: VariableLayout, k: int, constraint_messages: tuple[str, ...]) -> str:
+    messages = ",\n".join("    " + native_fmu.c_string(m) for m in constraint_messages)
+    return f"""#define SNAKE_PASSIVE_JOINT_K {k}
 #define SNAKE_N_STATES {model.NX}
-#define SNAKE_N_CONSTRAINTS {len(generated.constraint_messages)}
-#define SNAKE_S_H_TOLERANCE {_c_double(model.S_H_TOLERANCE)}
+#define SNAKE_N_CONSTRAINTS {len(constraint_messages)}
+#define SNAKE_S_H_TOLERANCE {native_fmu.c_double(model.S_H_TOLERANCE)}
+#define SNAKE_MAX_SUBSTEPS {MAX_SUBSTEPS}
 
 #define VR_FIRST_STATE {layout.first_state}
 #define VR_FIRST_DERIVATIVE {layout.first_derivative}
-#define VR_U {layout.u}
-#define VR_S_H {layout.s_h}
 #define VR_FIRST_OUTPUT {layout.first_output}
 #define VR_FIRST_PARAMETER {layout.first_parameter}
-#define VR_CS_MAX_STEP {layout.cs_max_step}
-
-static const RealVariable SNAKE_VARIABLES[SNAKE_N_VARIABLES] = {{
-{chr(10).join(rows)}
-}};
 
 static const char *const SNAKE_CONSTRAINT_MESSAGES[SNAKE_N_CONSTRAINTS] = {{
 {messages}
-}};
-
-#endif /* SNAKE_MODEL_CONFIG_H */
-"""
+}};"""
 
 
-# ---------------------------------------------------------------------------
-# modelDescription.xml
-# ---------------------------------------------------------------------------
-
-def _dependency_indices(dependencies: frozenset, layout: VariableLayout, with_parameters: bool) -> list[int]:
-    """1-based ModelVariables indices of the knowns an expression depends on."""
+def _dependencies(dependencies: frozenset, layout: VariableLayout, with_parameters: bool) -> tuple[int, ...]:
+    """Value references of the knowns an expression depends on."""
     first_vr = {"x": layout.first_state, "u": layout.u, "s_h": layout.s_h, "p": layout.first_parameter}
-    indices = []
-    for block, offset in dependencies:
-        if block == "p" and not with_parameters:
-            continue
-        indices.append(first_vr[block] + offset + 1)
-    return sorted(indices)
+    return tuple(sorted(first_vr[block] + offset for block, offset in dependencies
+                        if with_parameters or block != "p"))
 
 
-def _unknown(index: int, dependencies: list[int] | None) -> str:
-    deps = "" if dependencies is None else f' dependencies="{" ".join(map(str, dependencies))}"'
-    return f'      <Unknown index="{index}"{deps}/>'
-
-
-def model_description(layout: VariableLayout, generated: codegen.GeneratedModel, guid: str,
-                      source_files: list[str]) -> str:
-    files = "\n".join(f'      <File name="{name}"/>' for name in source_files)
-    capabilities = ('canGetAndSetFMUstate="true" canSerializeFMUstate="true" '
-                    'providesDirectionalDerivative="true" canNotUseMemoryManagementFunctions="false" '
-                    'canBeInstantiatedOnlyOncePerProcess="false" needsExecutionTool="false"')
-    lines = [
-        '<?xml version="1.0" encoding="UTF-8"?>',
-        "<fmiModelDescription",
-        '  fmiVersion="2.0"',
-        f'  modelName="{MODEL_IDENTIFIER}"',
-        f'  guid="{guid}"',
-        "  description=" + quoteattr(
-            f"Simplified dynamics of a snake robot with a passive joint (k = {generated.k}) "
-            "controlled by rolling (Ariizumi et al.), generated from CasADi"),
-        '  generationTool="snake-rolling-fmu fmu_src/plant_fmu.py"',
-        '  variableNamingConvention="structured"',
-        '  numberOfEventIndicators="0">',
-        "",
-        f'  <ModelExchange modelIdentifier="{MODEL_IDENTIFIER}" completedIntegratorStepNotNeeded="true" {capabilities}>',
-        f"    <SourceFiles>\n{files}\n    </SourceFiles>",
-        "  </ModelExchange>",
-        f'  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" canHandleVariableCommunicationStepSize="true" '
-        f'canInterpolateInputs="false" maxOutputDerivativeOrder="0" canRunAsynchronuously="false" {capabilities}>',
-        f"    <SourceFiles>\n{files}\n    </SourceFiles>",
-        "  </CoSimulation>",
-        "",
-        "  <UnitDefinitions>",
-    ]
-    used_units = {v.unit for v in layout.variables if v.unit}
-    for unit, exponents in UNIT_EXPONENTS.items():
-        if unit not in used_units:
-            continue
-        base = " ".join(f'{name}="{exp}"' for name, exp in exponents.items())
-        lines.append(f'    <Unit name="{unit}"><BaseUnit {base}/></Unit>')
-    lines += ["  </UnitDefinitions>", "", "  <LogCategories>"]
-    lines += [f'    <Category name="{name}" description="{desc}"/>' for name, desc in LOG_CATEGORIES]
-    lines += ["  </LogCategories>", "",
-              f'  <DefaultExperiment startTime="0" stopTime="{STOP_TIME:g}" stepSize="0.01"/>', "",
-              "  <ModelVariables>"]
-    for vr, v in enumerate(layout.variables):
-        causality, variability, initial = _FMI_ATTRIBUTES[v.kind]
-        attributes = f'name="{v.name}" valueReference="{vr}" causality="{causality}" variability="{variability}"'
-        if initial:
-            attributes += f' initial="{initial}"'
-        attributes += " description=" + quoteattr(v.description)
-        real = []
-        if v.unit:
-            real.append(f'unit="{v.unit}"')
-        if v.start is not None:
-            real.append(f'start="{float(v.start)!r}"')
-        if v.derivative_of is not None:
-            real.append(f'derivative="{v.derivative_of + 1}"')
-        lines.append(f"    <!-- index {vr + 1} -->")
-        lines.append(f"    <ScalarVariable {attributes}>")
-        lines.append(f"      <Real {' '.join(real)}/>" if real else "      <Real/>")
-        lines.append("    </ScalarVariable>")
-    lines += ["  </ModelVariables>", "", "  <ModelStructure>", "    <Outputs>"]
-    ode_deps = generated.ode_dependencies
-    out_deps = generated.output_dependencies
-    for vr, v in enumerate(layout.variables):
-        if v.kind == "state":
-            lines.append(_unknown(vr + 1, []))  # a state output depends on no other known
-        elif v.kind == "output":
-            lines.append(_unknown(vr + 1, _dependency_indices(out_deps[vr - layout.first_output], layout, False)))
-    lines += ["    </Outputs>", "    <Derivatives>"]
-    for i in range(model.NX):
-        lines.append(_unknown(layout.first_derivative + i + 1, _dependency_indices(ode_deps[i], layout, False)))
-    lines += ["    </Derivatives>", "    <InitialUnknowns>"]
-    # initial unknowns (increasing index): derivatives and calculated outputs;
-    # at initialization the parameters are knowns as well
-    for i in range(model.NX):
-        lines.append(_unknown(layout.first_derivative + i + 1, _dependency_indices(ode_deps[i], layout, True)))
-    for j in range(len(out_deps)):
-        lines.append(_unknown(layout.first_output + j + 1, _dependency_indices(out_deps[j], layout, True)))
-    lines += ["    </InitialUnknowns>", "  </ModelStructure>", "", "</fmiModelDescription>", ""]
-    return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------
-# build
-# ---------------------------------------------------------------------------
-
-def fmi_header_dir() -> Path:
-    """The FMI 2.0 headers shipped with fmpy (not copied into this repository)."""
-    import fmpy
-    return Path(fmpy.__file__).parent / "c-code"
-
-
-def write_sources(sources_dir: Path, k: int = model.DEFAULT_K):
-    """Write the complete C sources of the FMU; returns (C files, GUID, layout, generated)."""
-    sources_dir.mkdir(parents=True, exist_ok=True)
-    generated = codegen.generate_c(sources_dir, k)
+def plant_spec(k: int = model.DEFAULT_K) -> native_fmu.FmuSpec:
+    """The plant as a spec of the generic native build."""
     layout = variable_layout(k)
-    for name in WRAPPER_FILES:
-        shutil.copy2(C_SOURCE_DIR / name, sources_dir / name)
-    for name in FMI_HEADERS:
-        shutil.copy2(fmi_header_dir() / name, sources_dir / name)
-    # The GUID identifies this exact model: variables, generated code and wrapper.
-    digest = hashlib.sha256()
-    digest.update(config_header(layout, generated, "").encode())
-    for name in sorted(p.name for p in sources_dir.iterdir()):
-        digest.update(name.encode() + (sources_dir / name).read_bytes())
-    guid = "{" + str(uuid.UUID(bytes=digest.digest()[:16], version=4)) + "}"
-    (sources_dir / CONFIG_HEADER).write_text(config_header(layout, generated, guid))
-    c_files = ["fmi2_wrapper.c", "snake_model.c", generated.c_file.name]
-    return c_files, guid, layout, generated
+    sym, functions, ode_deps, out_deps = codegen.build_functions(k)
+    messages = tuple(sym.CONSTRAINT_MESSAGES)
+    if len(messages) != functions[4].numel_out(0):
+        raise RuntimeError(f"{functions[4].numel_out(0)} constraints but {len(messages)} messages")
+    defines = _config_defines(layout, sym.k, messages)
+    states = [vr for vr, v in enumerate(layout.variables) if v.kind == "state"]
+    outputs = [vr for vr, v in enumerate(layout.variables) if v.kind == "output"]
+    derivatives = [layout.first_derivative + i for i in range(model.NX)]
+    return native_fmu.FmuSpec(
+        identifier=MODEL_IDENTIFIER,
+        description=(f"Simplified dynamics of a snake robot with a passive joint (k = {sym.k}) "
+                     "controlled by rolling (Ariizumi et al.), generated from CasADi"),
+        variables=layout.variables,
+        model_dir=MODEL_DIR,
+        write_generated=lambda sources: [codegen.generate_c(sources, k).c_file.name],
+        config_defines=defines,
+        # a state output depends on no other known
+        outputs=tuple([Unknown(vr, ()) if vr in states else
+                       Unknown(vr, _dependencies(out_deps[vr - layout.first_output], layout, False))
+                       for vr in sorted(states + outputs)]),
+        derivatives=tuple(Unknown(vr, _dependencies(ode_deps[i], layout, False))
+                          for i, vr in enumerate(derivatives)),
+        # initial unknowns (increasing index): derivatives and calculated outputs;
+        # at initialization the parameters are knowns as well
+        initial_unknowns=tuple([Unknown(vr, _dependencies(ode_deps[i], layout, True))
+                                for i, vr in enumerate(derivatives)] +
+                               [Unknown(layout.first_output + j, _dependencies(out_deps[j], layout, True))
+                                for j in range(len(out_deps))]),
+        provides_directional_derivative=True,
+        default_experiment=(0.0, STOP_TIME, 0.01),
+        generation_tool="snake-rolling-fmu fmu_src/plant_fmu.py",
+    )
 
 
-def compile_binary(sources_dir: Path, c_files: list[str], output: Path, extra_flags: list[str] = ()) -> None:
-    """gcc build of the shared library (Linux)."""
-    output.parent.mkdir(parents=True, exist_ok=True)
-    command = ["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-Wall",
-               # export only the fmi2 API (FMI2_Export marks it visible)
-               "-fvisibility=hidden", *extra_flags,
-               "-I", str(sources_dir), *[str(sources_dir / f) for f in c_files], "-o", str(output), "-lm"]
-    completed = subprocess.run(command, capture_output=True, text=True)
-    if completed.returncode != 0:
-        raise RuntimeError(f"compiling the plant FMU failed:\n{' '.join(command)}\n{completed.stderr}")
+def compile_binary(sources_dir: Path, c_files, output: Path, extra_flags=(), generated=()) -> None:
+    """gcc build of the plant's shared library (see :func:`fmu_src.native_fmu.compile_binary`)."""
+    native_fmu.compile_binary(sources_dir, c_files, output, extra_flags, what="the plant FMU", generated=generated)
 
 
 def build_plant_fmu(out_dir: str | Path = "build", k: int = model.DEFAULT_K) -> Path:
     """Build ``<out_dir>/SnakePassiveJoint.fmu`` plus the cross-check files; returns the FMU path."""
-    if not sys.platform.startswith("linux"):
-        raise NotImplementedError("the gcc build targets linux64; elsewhere rebuild from the FMU's sources/ "
-                                  "with fmpy.build.build_platform_binary")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    fmu_path = out_dir / f"{MODEL_IDENTIFIER}.fmu"
-    with tempfile.TemporaryDirectory(prefix="snake_fmu_") as staging_name:
-        staging = Path(staging_name)
-        sources = staging / "sources"
-        c_files, guid, layout, generated = write_sources(sources, k)
-        (staging / "modelDescription.xml").write_text(model_description(layout, generated, guid, c_files))
-        compile_binary(sources, c_files, staging / "binaries" / "linux64" / f"{MODEL_IDENTIFIER}.so")
-        tmp_fmu = out_dir / f".{MODEL_IDENTIFIER}.fmu.tmp"
-        with zipfile.ZipFile(tmp_fmu, "w", zipfile.ZIP_DEFLATED) as archive:
-            for path in sorted(staging.rglob("*")):
-                if path.is_file():
-                    archive.write(path, path.relative_to(staging).as_posix())
-        tmp_fmu.replace(fmu_path)  # never leave a half-written FMU behind
+    fmu_path = native_fmu.build_fmu(plant_spec(k), out_dir)
     write_cross_check_files(out_dir, k)
     return fmu_path
 

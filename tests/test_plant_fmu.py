@@ -74,7 +74,7 @@ def reference(scenario):
 class Instance:
     """fmpy low-level FMU instance whose log messages are collected in ``messages``."""
 
-    def __init__(self, unzipdir, md, kind="CoSimulation", name="instance", logging_on=False):
+    def __init__(self, unzipdir, md, kind="CoSimulation", name="instance", logging_on=False, proxy=True):
         from fmpy import calloc, free
         from fmpy.logging import addLoggerProxy
 
@@ -87,7 +87,8 @@ class Instance:
         self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
         self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        addLoggerProxy(ctypes.byref(self.callbacks))
+        if proxy:  # fmpy's C proxy formats the message, into a buffer of fixed size
+            addLoggerProxy(ctypes.byref(self.callbacks))
         self.fmu.instantiate(callbacks=self.callbacks, loggingOn=logging_on)
 
     def _log(self, env, name, status, category, message):
@@ -115,8 +116,8 @@ def instance(unzipdir, md):
     """Factory of instances that are all freed after the test."""
     created = []
 
-    def make(kind="CoSimulation", name="instance", logging_on=False):
-        created.append(Instance(unzipdir, md, kind, name, logging_on))
+    def make(kind="CoSimulation", name="instance", logging_on=False, proxy=True):
+        created.append(Instance(unzipdir, md, kind, name, logging_on, proxy))
         return created[-1]
 
     yield make
@@ -218,7 +219,7 @@ def test_fmu_contains_complete_sources(unzipdir, md):
     sources = {p.name for p in (unzipdir / "sources").iterdir()}
     listed = md.buildConfigurations[0].sourceFileSets[0].sourceFiles
     assert set(listed) <= sources
-    assert {"fmi2Functions.h", "fmi2_wrapper.h", "snake_generated.h", "snake_model_config.h"} <= sources
+    assert {"fmi2Functions.h", "fmi2_wrapper.h", "snake_generated.h", "model_config.h", "model.c", "all.c"} <= sources
     assert (unzipdir / "binaries" / "linux64" / "SnakePassiveJoint.so").is_file()
 
 
@@ -233,9 +234,24 @@ def test_only_the_fmi_api_is_exported(unzipdir):
 def test_wrapper_and_model_compile_without_warnings(unzipdir):
     sources = unzipdir / "sources"
     completed = subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-fsyntax-only",
-                                "-I", str(sources), str(sources / "fmi2_wrapper.c"), str(sources / "snake_model.c")],
+                                "-I", str(sources), str(sources / "fmi2_wrapper.c"), str(sources / "model.c")],
                                capture_output=True, text=True)
     assert completed.returncode == 0, completed.stderr
+
+
+def test_unity_source_with_prefix_exports_only_prefixed_names(unzipdir, tmp_path):
+    """sources/all.c with FMI2_FUNCTION_PREFIX: every global symbol is the
+    prefixed FMI API or a generated function named after the model, so two
+    FMUs' sources link into one importer."""
+    sources = unzipdir / "sources"
+    obj = tmp_path / "all.o"
+    subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wno-unused-parameter",
+                    "-c", "-DFMI2_FUNCTION_PREFIX=SnakePassiveJoint_", "-I", str(sources), str(sources / "all.c"),
+                    "-o", str(obj)], check=True, capture_output=True, text=True)
+    symbols = subprocess.run(["nm", "--defined-only", "-g", str(obj)], capture_output=True, text=True,
+                             check=True).stdout.split()[2::3]
+    assert "SnakePassiveJoint_fmi2Instantiate" in symbols
+    assert all(s.startswith(("SnakePassiveJoint_fmi2", "snake_")) for s in symbols), symbols
 
 
 def test_build_for_another_passive_joint(tmp_path):
@@ -452,7 +468,8 @@ def test_serialisation_round_trip(instance, scenario):
     expect_error(target, target.fmu.deSerializeFMUstate, bytes(corrupt), match="not a serialised state")
     expect_error(target, target.fmu.deSerializeFMUstate, data[:-1], match="bytes given")
     nan_values = bytearray(data)
-    nan_values[-8:] = np.array([np.nan]).tobytes()
+    # the last value (cs_max_step), before the size of the (empty) model state
+    nan_values[-16:-8] = np.array([np.nan]).tobytes()
     expect_error(target, target.fmu.deSerializeFMUstate, bytes(nan_values), match="corrupt")
     model_exchange = instance("ModelExchange", name="me")
     expect_error(model_exchange, model_exchange.fmu.deSerializeFMUstate, data, match="Co-Simulation")
@@ -723,9 +740,12 @@ def test_unknown_value_references_are_rejected(instance):
     inst = instance()
     inst.initialize()
     for call, args in ((inst.fmu.getReal, ([9999],)), (inst.fmu.setReal, ([9999], [1.0])),
-                       (inst.fmu.getInteger, ([0],)), (inst.fmu.setBoolean, ([0], [True])),
+                       (inst.fmu.getInteger, ([9999],)), (inst.fmu.setBoolean, ([0], [True])),
                        (inst.fmu.getString, ([0],))):
         expect_error(inst, call, *args, match="unknown value reference")
+    # every variable has one type: Integer access to a Real is refused
+    expect_error(inst, inst.fmu.getInteger, [0], match="theta (value reference 0) is a variable of type Real")
+    expect_error(inst, inst.fmu.setInteger, [inst.vr["u"]], [1], match="of type Real, not Integer")
     expect_error(inst, inst.fmu.getDirectionalDerivative, [inst.vr["der(dtheta)"]], [777], [1.0],
                  match="unknown value reference 777")
     # known/unknown roles are checked too
@@ -827,7 +847,37 @@ def test_c_driver_with_address_sanitizer(unzipdir, tmp_path):
     library = tmp_path / "SnakePassiveJoint_asan.so"
     c_files = read_model_description(unzipdir).buildConfigurations[0].sourceFileSets[0].sourceFiles
     # -O0 keeps the build of the large generated file short
-    plant_fmu.compile_binary(unzipdir / "sources", c_files, library, [*sanitize, "-g", "-O0"])
+    plant_fmu.compile_binary(unzipdir / "sources", c_files, library, [*sanitize, "-g", "-O0"],
+                             generated=["snake_generated.c"])
     driver = tmp_path / "fmu_driver_asan"
     _compile_driver(unzipdir, driver, sanitize)
     _run_driver([str(driver), str(library)])
+
+
+# ---------------------------------------------------------------------------
+# shared wrapper: bounded work per call, messages of any length
+# ---------------------------------------------------------------------------
+
+def test_a_step_needing_too_many_substeps_is_refused_naming_the_limit(instance):
+    """h = 1e6 s at cs_max_step = 1 ms would be 1e9 RK4 substeps in one
+    uncancellable call; the wrapper refuses it at once and stays usable."""
+    import time
+    inst = instance()
+    inst.initialize()
+    started = time.perf_counter()
+    expect_error(inst, inst.fmu.doStep, 0.0, 1e6, match=f"more than the limit of {plant_fmu.MAX_SUBSTEPS} per call")
+    assert time.perf_counter() - started < 0.5
+    # the largest allowed step runs, one more substep does not
+    limit_step = plant_fmu.MAX_SUBSTEPS * plant_fmu.DEFAULT_CS_MAX_STEP
+    expect_error(inst, inst.fmu.doStep, 0.0, limit_step * 1.001, match="RK4 substeps")
+    inst.set(u=0.0)
+    inst.fmu.doStep(0.0, 1.0)
+    assert inst.fmu.getRealStatus(fmi2LastSuccessfulTime) == pytest.approx(1.0)
+
+
+def test_long_messages_are_not_cut(instance):
+    """The wrapper sizes its messages (no 1024-byte cut) and escapes '%', so a
+    logger that does not format (here: no fmpy proxy) gets the full text."""
+    inst = instance(proxy=False)
+    name = "x" * 5000 + "%_end"
+    expect_error(inst, inst.fmu.setDebugLogging, True, [name], match=name.replace("%", "%%") + '"')

@@ -3,17 +3,21 @@
  *
  * Error policy
  *  - A call that is out of sequence or has bad arguments (unknown value
- *    reference, NaN/inf value, value the model rejects, bad step) is
- *    *rejected*: fmi2Error plus a logged message, and the instance is left
- *    exactly as it was.
+ *    reference, wrong variable type, NaN/inf value, value the model rejects,
+ *    bad step) is *rejected*: fmi2Error plus a logged message, and the
+ *    instance is left exactly as it was.
  *  - A failure while computing (invalid parameters found at
- *    fmi2ExitInitializationMode, non-finite derivatives, a diverging step)
- *    puts the instance into the error state, where only fmi2Get*,
- *    fmi2SetFMUstate, the serialisation functions, fmi2Reset and
+ *    fmi2ExitInitializationMode, non-finite derivatives or outputs, a
+ *    diverging step) puts the instance into the error state, where only
+ *    fmi2Get*, fmi2SetFMUstate, the serialisation functions, fmi2Reset and
  *    fmi2FreeInstance are accepted (FMI 2.0, section 2.1.3).
  * Errors are always passed to the logger; other categories when enabled
  * (loggingOn of fmi2Instantiate sets all, fmi2SetDebugLogging all or the
  * listed ones).
+ *
+ * Bounded work: one fmi2DoStep of a model with states runs at most
+ * MODEL_INFO.max_substeps RK4 substeps (FMU_DEFAULT_MAX_SUBSTEPS if 0); a
+ * longer step is rejected with the limit in the message.
  *
  * No mutable globals: everything lives in the heap-allocated Instance.
  */
@@ -27,47 +31,88 @@
 #include "fmi2_wrapper.h"
 
 /* ---------------------------------------------------------------------------
- * states of the FMI 2.0 call sequence (bit flags, so a set is an OR)
+ * states of the FMI 2.0 call sequence (bit flags, so a set is an OR) and the
+ * states in which each function may be called (FMI 2.0 tables 2.2 and 4.2)
  * ------------------------------------------------------------------------ */
 typedef enum {
-    STATE_INSTANTIATED = 1u << 0,
-    STATE_INITIALIZATION = 1u << 1,
-    STATE_EVENT = 1u << 2,           /* ME */
-    STATE_CONTINUOUS_TIME = 1u << 3, /* ME */
-    STATE_STEP_COMPLETE = 1u << 4,   /* CS */
-    STATE_TERMINATED = 1u << 5,
-    STATE_ERROR = 1u << 6
+    Instantiated = 1u << 0,
+    InitializationMode = 1u << 1,
+    EventMode = 1u << 2,          /* ME */
+    ContinuousTimeMode = 1u << 3, /* ME */
+    StepComplete = 1u << 4,       /* CS */
+    Terminated = 1u << 5,
+    ErrorState = 1u << 6
 } ModelState;
 
-#define STATES_ANY 0x7Fu
-#define STATES_RUNNING (STATE_EVENT | STATE_CONTINUOUS_TIME | STATE_STEP_COMPLETE)
-#define STATES_SETTABLE (STATE_INSTANTIATED | STATE_INITIALIZATION | STATES_RUNNING)
-#define STATES_READABLE (STATE_INITIALIZATION | STATES_RUNNING | STATE_TERMINATED | STATE_ERROR)
-#define STATES_BEFORE_RUNNING (STATE_INSTANTIATED | STATE_INITIALIZATION)
+#define ANY_STATE 0x7Fu
+#define RUNNING (EventMode | ContinuousTimeMode | StepComplete)
+#define BEFORE_RUNNING (Instantiated | InitializationMode)
+#define READABLE (InitializationMode | RUNNING | Terminated | ErrorState)
+#define SETTABLE (Instantiated | InitializationMode | RUNNING)
+
+#define MASK_fmi2SetDebugLogging ANY_STATE
+#define MASK_fmi2FreeInstance ANY_STATE
+#define MASK_fmi2SetupExperiment Instantiated
+#define MASK_fmi2EnterInitializationMode Instantiated
+#define MASK_fmi2ExitInitializationMode InitializationMode
+#define MASK_fmi2Terminate RUNNING
+#define MASK_fmi2Reset ANY_STATE
+#define MASK_fmi2GetReal READABLE
+#define MASK_fmi2GetInteger READABLE
+#define MASK_fmi2GetBoolean READABLE
+#define MASK_fmi2GetString READABLE
+#define MASK_fmi2SetReal SETTABLE
+#define MASK_fmi2SetInteger SETTABLE
+#define MASK_fmi2SetBoolean SETTABLE
+#define MASK_fmi2SetString SETTABLE
+#define MASK_fmi2GetFMUstate (ANY_STATE & ~ErrorState)
+#define MASK_fmi2SetFMUstate ANY_STATE
+#define MASK_fmi2FreeFMUstate ANY_STATE
+#define MASK_fmi2SerializedFMUstateSize ANY_STATE
+#define MASK_fmi2SerializeFMUstate ANY_STATE
+#define MASK_fmi2DeSerializeFMUstate ANY_STATE
+#define MASK_fmi2GetDirectionalDerivative (READABLE & ~ErrorState)
+/* Model Exchange */
+#define MASK_fmi2EnterEventMode ContinuousTimeMode
+#define MASK_fmi2NewDiscreteStates EventMode
+#define MASK_fmi2EnterContinuousTimeMode EventMode
+#define MASK_fmi2CompletedIntegratorStep ContinuousTimeMode
+#define MASK_fmi2SetTime (EventMode | ContinuousTimeMode)
+#define MASK_fmi2SetContinuousStates ContinuousTimeMode
+#define MASK_fmi2GetDerivatives READABLE
+#define MASK_fmi2GetEventIndicators READABLE
+#define MASK_fmi2GetContinuousStates READABLE
+#define MASK_fmi2GetNominalsOfContinuousStates ANY_STATE
+/* Co-Simulation */
+#define MASK_fmi2SetRealInputDerivatives ANY_STATE /* always refused: canInterpolateInputs = false */
+#define MASK_fmi2GetRealOutputDerivatives ANY_STATE
+#define MASK_fmi2DoStep StepComplete
+#define MASK_fmi2CancelStep ANY_STATE
+#define MASK_fmi2GetStatus ANY_STATE
+#define MASK_fmi2GetRealStatus ANY_STATE
+#define MASK_fmi2GetIntegerStatus ANY_STATE
+#define MASK_fmi2GetBooleanStatus ANY_STATE
+#define MASK_fmi2GetStringStatus ANY_STATE
 
 static const char *state_name(ModelState state) {
     switch (state) {
-    case STATE_INSTANTIATED: return "Instantiated";
-    case STATE_INITIALIZATION: return "Initialization Mode";
-    case STATE_EVENT: return "Event Mode";
-    case STATE_CONTINUOUS_TIME: return "Continuous-Time Mode";
-    case STATE_STEP_COMPLETE: return "Step Complete";
-    case STATE_TERMINATED: return "Terminated";
-    case STATE_ERROR: return "Error";
+    case Instantiated: return "Instantiated";
+    case InitializationMode: return "Initialization Mode";
+    case EventMode: return "Event Mode";
+    case ContinuousTimeMode: return "Continuous-Time Mode";
+    case StepComplete: return "Step Complete";
+    case Terminated: return "Terminated";
+    case ErrorState: return "Error";
     }
     return "?";
 }
 
 static int is_valid_state(uint32_t state) {
-    return state != 0 && (state & (state - 1)) == 0 && (state & STATES_ANY) == state;
+    return state != 0 && (state & (state - 1)) == 0 && (state & ANY_STATE) == state;
 }
 
-/* ---------------------------------------------------------------------------
- * log categories (listed in modelDescription.xml in this order)
- * ------------------------------------------------------------------------ */
-typedef enum { LOG_EVENTS, LOG_STATUS_ERROR, LOG_CALLS, N_LOG_CATEGORIES } LogCategory;
-
-static const char *const LOG_CATEGORY_NAMES[N_LOG_CATEGORIES] = {"logEvents", "logStatusError", "logCalls"};
+static const char *const LOG_CATEGORY_NAMES[N_LOG_CATEGORIES] = {"logEvents", "logStatusWarning",
+                                                                 "logStatusError", "logCalls"};
 
 struct Instance {
     fmi2CallbackFunctions callbacks;
@@ -81,9 +126,11 @@ struct Instance {
     double stop_time;
     double *values; /* indexed by value reference */
     int derivatives_stale;
-    int outputs_stale;
+    int outputs_stale;          /* VAR_OUTPUT */
+    int initial_outputs_stale;  /* VAR_DISCRETE_OUTPUT before initialization */
 
-    void *model_work;
+    void *model_state; /* MODEL_INFO.state_bytes, part of FMU states */
+    void *model_work;  /* MODEL_INFO.workspace_bytes, scratch and derived data */
     /* scratch of fmi2DoStep and fmi2GetDirectionalDerivative */
     double *stage_values;
     double *seed;
@@ -95,32 +142,55 @@ struct Instance {
 /* ---------------------------------------------------------------------------
  * logging
  * ------------------------------------------------------------------------ */
-/* The logger is printf-like: escape '%' so messages that contain it (e.g. a
- * value reference list) are printed verbatim. */
-static void escape_percent(const char *text, char *out, size_t out_size) {
-    size_t j = 0;
-    for (size_t i = 0; text[i] != '\0' && j + 2 < out_size; i++) {
-        if (text[i] == '%') out[j++] = '%';
-        out[j++] = text[i];
-    }
-    out[j] = '\0';
-}
-
+/* The logger is printf-like and some importers hand the message on without
+ * formatting it: so the text goes in as the format with every '%' doubled,
+ * and prints verbatim either way. The text is sized by a first vsnprintf
+ * pass, so long messages are not cut (a stack buffer serves the common case). */
 static void log_va(const fmi2CallbackFunctions *callbacks, const char *instance_name, fmi2Status status,
                    LogCategory category, const char *format, va_list args) {
-    char text[1024];
-    char escaped[2 * sizeof text];
+    char buffer[1024];
+    char escaped_buffer[2 * sizeof buffer];
+    char *text = buffer, *escaped = escaped_buffer;
+    size_t j = 0;
+    int length;
+    va_list copy;
     if (callbacks == NULL || callbacks->logger == NULL) return;
-    vsnprintf(text, sizeof text, format, args);
-    escape_percent(text, escaped, sizeof escaped);
+    va_copy(copy, args);
+    length = vsnprintf(buffer, sizeof buffer, format, copy);
+    va_end(copy);
+    if (length < 0) return;
+    if ((size_t)length >= sizeof buffer && callbacks->allocateMemory != NULL && callbacks->freeMemory != NULL) {
+        text = callbacks->allocateMemory((size_t)length + 1, 1);
+        escaped = callbacks->allocateMemory(2 * (size_t)length + 1, 1);
+        if (text == NULL || escaped == NULL) { /* out of memory: the message is cut */
+            if (text != NULL) callbacks->freeMemory(text);
+            if (escaped != NULL) callbacks->freeMemory(escaped);
+            text = buffer;
+            escaped = escaped_buffer;
+        } else {
+            vsnprintf(text, (size_t)length + 1, format, args);
+        }
+    }
+    for (size_t i = 0; text[i] != '\0'; i++) {
+        if (text[i] == '%') escaped[j++] = '%';
+        escaped[j++] = text[i];
+    }
+    escaped[j] = '\0';
     callbacks->logger(callbacks->componentEnvironment, instance_name ? instance_name : "?", status,
                       LOG_CATEGORY_NAMES[category], escaped);
+    if (text != buffer) callbacks->freeMemory(text);
+    if (escaped != escaped_buffer) callbacks->freeMemory(escaped);
 }
 
 static int category_active(const Instance *inst, LogCategory category) {
     return inst->category_enabled[category];
 }
 
+static void log_event(Instance *inst, const char *format, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 2, 3)))
+#endif
+    ;
 static void log_event(Instance *inst, const char *format, ...) {
     va_list args;
     if (!category_active(inst, LOG_EVENTS)) return;
@@ -129,12 +199,32 @@ static void log_event(Instance *inst, const char *format, ...) {
     va_end(args);
 }
 
-void fmu_log_error(Instance *inst, const char *format, ...) {
+FMU_LINKAGE void fmu_log(Instance *inst, fmi2Status status, LogCategory category, const char *format, ...) {
+    va_list args;
+    if (inst == NULL || (unsigned)category >= N_LOG_CATEGORIES) return;
+    if (status < fmi2Error && !category_active(inst, category)) return;
+    va_start(args, format);
+    log_va(&inst->callbacks, inst->name, status, category, format, args);
+    va_end(args);
+}
+
+FMU_LINKAGE void fmu_log_error(Instance *inst, const char *format, ...) {
     va_list args;
     va_start(args, format);
     log_va(&inst->callbacks, inst->name, fmi2Error, LOG_STATUS_ERROR, format, args);
     va_end(args);
 }
+
+static fmi2Status reject(Instance *inst, const char *format, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 2, 3)))
+#endif
+    ;
+static fmi2Status fail(Instance *inst, const char *format, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 2, 3)))
+#endif
+    ;
 
 /* Rejected call: log, leave the instance untouched. */
 static fmi2Status reject(Instance *inst, const char *format, ...) {
@@ -151,7 +241,7 @@ static fmi2Status fail(Instance *inst, const char *format, ...) {
     va_start(args, format);
     log_va(&inst->callbacks, inst->name, fmi2Error, LOG_STATUS_ERROR, format, args);
     va_end(args);
-    inst->state = STATE_ERROR;
+    inst->state = ErrorState;
     return fmi2Error;
 }
 
@@ -182,11 +272,10 @@ static int call_allowed(Instance *inst, const char *function, int required_type,
     return 1;
 }
 
-#define ENTER_FOR(function, required_type, allowed_states)                     \
+/* BEGIN(fmi2X, type): `inst` from `c`, checked against MASK_fmi2X. */
+#define BEGIN(F, required_type)                                                \
     Instance *inst = (Instance *)c;                                            \
-    if (!call_allowed(inst, function, (required_type), (allowed_states))) return fmi2Error
-
-#define ENTER(function, allowed_states) ENTER_FOR(function, ANY_TYPE, allowed_states)
+    if (!call_allowed(inst, #F, (required_type), MASK_##F)) return fmi2Error
 
 #define REQUIRE_POINTER(function, pointer)                                     \
     if ((pointer) == NULL) return reject(inst, "%s: argument %s is NULL", function, #pointer)
@@ -202,10 +291,19 @@ static void release(const fmi2CallbackFunctions *callbacks, void *pointer) {
     if (pointer != NULL) callbacks->freeMemory(pointer);
 }
 
+FMU_LINKAGE void *fmu_allocate(Instance *inst, size_t count, size_t size) {
+    return allocate(&inst->callbacks, count ? count : 1, size ? size : 1);
+}
+
+FMU_LINKAGE void fmu_release(Instance *inst, void *pointer) { release(&inst->callbacks, pointer); }
+
 static void free_instance(Instance *inst) {
     const fmi2CallbackFunctions callbacks = inst->callbacks;
+    if (MODEL_INFO.free_model != NULL && inst->model_state != NULL && inst->model_work != NULL)
+        MODEL_INFO.free_model(inst, inst->model_state, inst->model_work);
     release(&callbacks, inst->name);
     release(&callbacks, inst->values);
+    release(&callbacks, inst->model_state);
     release(&callbacks, inst->model_work);
     release(&callbacks, inst->stage_values);
     release(&callbacks, inst->seed);
@@ -224,14 +322,28 @@ static const char *variable_name(fmi2ValueReference vr) {
 
 static VariableKind variable_kind(fmi2ValueReference vr) { return MODEL_INFO.variables[vr].kind; }
 
-static void set_start_values(Instance *inst) {
+static VariableType variable_type(fmi2ValueReference vr) { return MODEL_INFO.variables[vr].type; }
+
+static void mark_stale(Instance *inst) {
+    inst->derivatives_stale = 1;
+    inst->outputs_stale = 1;
+    if (inst->state & BEFORE_RUNNING) inst->initial_outputs_stale = 1;
+}
+
+/* Start values and the model's initial state (fmi2Instantiate, fmi2Reset). */
+static int set_start_values(Instance *inst) {
     for (size_t vr = 0; vr < MODEL_INFO.n_variables; vr++) inst->values[vr] = MODEL_INFO.variables[vr].start;
     inst->derivatives_stale = 1;
     inst->outputs_stale = 1;
+    inst->initial_outputs_stale = 1;
+    memset(inst->model_state, 0, MODEL_INFO.state_bytes ? MODEL_INFO.state_bytes : 1);
+    if (MODEL_INFO.reset != NULL)
+        return MODEL_INFO.reset(inst, inst->time, inst->values, inst->model_state, inst->model_work);
+    return 0;
 }
 
 static fmi2Status refresh_derivatives(Instance *inst, const char *function) {
-    if (!inst->derivatives_stale) return fmi2OK;
+    if (!inst->derivatives_stale || MODEL_INFO.n_states == 0) return fmi2OK;
     if (MODEL_INFO.compute_derivatives(inst, inst->values, inst->model_work) != 0)
         return fail(inst, "%s: the model failed to compute the derivatives", function);
     for (size_t i = 0; i < MODEL_INFO.n_states; i++) {
@@ -244,32 +356,59 @@ static fmi2Status refresh_derivatives(Instance *inst, const char *function) {
     return fmi2OK;
 }
 
-static fmi2Status refresh_outputs(Instance *inst, const char *function) {
-    if (!inst->outputs_stale) return fmi2OK;
-    if (MODEL_INFO.compute_outputs(inst, inst->values, inst->model_work) != 0)
-        return fail(inst, "%s: the model failed to compute the outputs", function);
+/* Every value of `kind` finite, else fail naming the first that is not. */
+static fmi2Status check_finite(Instance *inst, const char *function, VariableKind kind) {
     for (fmi2ValueReference vr = 0; vr < MODEL_INFO.n_variables; vr++) {
-        if (variable_kind(vr) == VAR_OUTPUT && !isfinite(inst->values[vr]))
+        if (variable_kind(vr) == kind && !isfinite(inst->values[vr]))
             return fail(inst, "%s: output %s = %g at t = %.17g", function, variable_name(vr), inst->values[vr],
                         inst->time);
     }
+    return fmi2OK;
+}
+
+static fmi2Status refresh_outputs(Instance *inst, const char *function) {
+    if (!inst->outputs_stale || MODEL_INFO.compute_outputs == NULL) return fmi2OK;
+    if (MODEL_INFO.compute_outputs(inst, inst->values, inst->model_work) != 0)
+        return fail(inst, "%s: the model failed to compute the outputs", function);
+    if (check_finite(inst, function, VAR_OUTPUT) != fmi2OK) return fmi2Error;
     inst->outputs_stale = 0;
     return fmi2OK;
+}
+
+/* Discrete outputs read before initialization is complete: from the values set so far. */
+static fmi2Status refresh_initial_outputs(Instance *inst, const char *function) {
+    if (!(inst->state & BEFORE_RUNNING) || !inst->initial_outputs_stale || MODEL_INFO.initial_outputs == NULL)
+        return fmi2OK;
+    if (MODEL_INFO.initial_outputs(inst, inst->time, inst->values, inst->model_state, inst->model_work) != 0)
+        return fail(inst, "%s: the model failed to compute its outputs from the values set so far", function);
+    if (check_finite(inst, function, VAR_DISCRETE_OUTPUT) != fmi2OK) return fmi2Error;
+    inst->initial_outputs_stale = 0;
+    return fmi2OK;
+}
+
+static fmi2Status refresh_for_reading(Instance *inst, const char *function, fmi2ValueReference vr) {
+    switch (variable_kind(vr)) {
+    case VAR_DERIVATIVE: return refresh_derivatives(inst, function);
+    case VAR_OUTPUT: return refresh_outputs(inst, function);
+    case VAR_DISCRETE_OUTPUT: return refresh_initial_outputs(inst, function);
+    default: return fmi2OK;
+    }
 }
 
 /* Why a variable of this kind cannot be set now (NULL if it can). */
 static const char *not_settable_reason(const Instance *inst, VariableKind kind) {
     switch (kind) {
     case VAR_PARAMETER:
-        return (inst->state & STATES_BEFORE_RUNNING) ? NULL : "parameters are fixed after initialization";
+        return (inst->state & BEFORE_RUNNING) ? NULL : "parameters are fixed after initialization";
     case VAR_STATE:
-        if (inst->state & STATES_BEFORE_RUNNING) return NULL;
+        if (inst->state & BEFORE_RUNNING) return NULL;
         return inst->type == fmi2ModelExchange ? "states are set with fmi2SetContinuousStates in Continuous-Time Mode"
                                                : "states are outputs of the Co-Simulation FMU";
     case VAR_INPUT:
-        return (inst->state & STATES_SETTABLE) ? NULL : "inputs cannot be set in this state";
+        return (inst->state & SETTABLE) ? NULL : "inputs cannot be set in this state";
     case VAR_DERIVATIVE:
     case VAR_OUTPUT:
+    case VAR_DISCRETE_OUTPUT:
         return "computed variables cannot be set";
     }
     return "unknown variable kind";
@@ -285,7 +424,7 @@ const char *fmi2GetVersion(void) { return fmi2Version; }
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[]) {
     int enabled[N_LOG_CATEGORIES];
-    ENTER("fmi2SetDebugLogging", STATES_ANY);
+    BEGIN(fmi2SetDebugLogging, ANY_TYPE);
     memcpy(enabled, inst->category_enabled, sizeof enabled);
     if (nCategories == 0) {
         for (int i = 0; i < N_LOG_CATEGORIES; i++) enabled[i] = loggingOn ? 1 : 0;
@@ -314,11 +453,20 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
 /* ---------------------------------------------------------------------------
  * creation and destruction
  * ------------------------------------------------------------------------ */
+static void log_without_instance(const fmi2CallbackFunctions *callbacks, const char *name, const char *format, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 3, 4)))
+#endif
+    ;
 static void log_without_instance(const fmi2CallbackFunctions *callbacks, const char *name, const char *format, ...) {
     va_list args;
     va_start(args, format);
     log_va(callbacks, name, fmi2Error, LOG_STATUS_ERROR, format, args);
     va_end(args);
+}
+
+static const char *interface_name(fmi2Type type) {
+    return type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation";
 }
 
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
@@ -327,7 +475,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     Instance *inst;
     const size_t n = MODEL_INFO.n_variables;
     const size_t nx = MODEL_INFO.n_states;
-    (void)fmuResourceLocation; /* no resources */
+    (void)fmuResourceLocation; /* no model uses resources */
     (void)visible;             /* no user interface */
     if (functions == NULL) return NULL;
     if (functions->allocateMemory == NULL || functions->freeMemory == NULL) {
@@ -340,6 +488,12 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     }
     if (fmuType != fmi2ModelExchange && fmuType != fmi2CoSimulation) {
         log_without_instance(functions, instanceName, "fmi2Instantiate: unknown fmuType %d", (int)fmuType);
+        return NULL;
+    }
+    if (!(MODEL_INFO.interfaces &
+          (fmuType == fmi2ModelExchange ? INTERFACE_MODEL_EXCHANGE : INTERFACE_CO_SIMULATION))) {
+        log_without_instance(functions, instanceName, "fmi2Instantiate: this FMU does not implement %s (fmuType %d)",
+                             interface_name(fmuType), (int)fmuType);
         return NULL;
     }
     if (fmuGUID == NULL || strcmp(fmuGUID, MODEL_INFO.guid) != 0) {
@@ -356,32 +510,37 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     }
     inst->callbacks = *functions;
     inst->name = allocate(functions, strlen(instanceName) + 1, 1);
-    inst->values = allocate(functions, n, sizeof(double));
+    inst->values = allocate(functions, n ? n : 1, sizeof(double));
+    inst->model_state = allocate(functions, MODEL_INFO.state_bytes ? MODEL_INFO.state_bytes : 1, 1);
     inst->model_work = allocate(functions, MODEL_INFO.workspace_bytes ? MODEL_INFO.workspace_bytes : 1, 1);
-    inst->stage_values = allocate(functions, n, sizeof(double));
-    inst->seed = allocate(functions, n, sizeof(double));
-    inst->sensitivity = allocate(functions, n, sizeof(double));
-    inst->rk_start = allocate(functions, nx, sizeof(double));
-    inst->rk_sum = allocate(functions, nx, sizeof(double));
-    if (!inst->name || !inst->values || !inst->model_work || !inst->stage_values || !inst->seed ||
-        !inst->sensitivity || !inst->rk_start || !inst->rk_sum) {
+    inst->stage_values = allocate(functions, n ? n : 1, sizeof(double));
+    inst->seed = allocate(functions, n ? n : 1, sizeof(double));
+    inst->sensitivity = allocate(functions, n ? n : 1, sizeof(double));
+    inst->rk_start = allocate(functions, nx ? nx : 1, sizeof(double));
+    inst->rk_sum = allocate(functions, nx ? nx : 1, sizeof(double));
+    if (!inst->name || !inst->values || !inst->model_state || !inst->model_work || !inst->stage_values ||
+        !inst->seed || !inst->sensitivity || !inst->rk_start || !inst->rk_sum) {
         log_without_instance(functions, instanceName, "fmi2Instantiate: out of memory");
         free_instance(inst);
         return NULL;
     }
     memcpy(inst->name, instanceName, strlen(instanceName) + 1);
     inst->type = fmuType;
-    inst->state = STATE_INSTANTIATED;
+    inst->state = Instantiated;
     for (int i = 0; i < N_LOG_CATEGORIES; i++) inst->category_enabled[i] = loggingOn ? 1 : 0;
-    set_start_values(inst);
-    log_event(inst, "instantiated as %s", fmuType == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation");
+    if (set_start_values(inst) != 0) {
+        log_without_instance(functions, instanceName, "fmi2Instantiate: the model could not be initialised");
+        free_instance(inst);
+        return NULL;
+    }
+    log_event(inst, "instantiated as %s", interface_name(fmuType));
     return inst;
 }
 
 void fmi2FreeInstance(fmi2Component c) {
     Instance *inst = (Instance *)c;
     if (inst == NULL) return;
-    (void)call_allowed(inst, "fmi2FreeInstance", ANY_TYPE, STATES_ANY);
+    (void)call_allowed(inst, "fmi2FreeInstance", ANY_TYPE, MASK_fmi2FreeInstance);
     free_instance(inst);
 }
 
@@ -390,7 +549,7 @@ void fmi2FreeInstance(fmi2Component c) {
  * ------------------------------------------------------------------------ */
 fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
                                fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
-    ENTER("fmi2SetupExperiment", STATE_INSTANTIATED);
+    BEGIN(fmi2SetupExperiment, ANY_TYPE);
     (void)toleranceDefined; /* no internal error control */
     (void)tolerance;
     if (!isfinite(startTime)) return reject(inst, "fmi2SetupExperiment: startTime = %g is not finite", startTime);
@@ -399,48 +558,55 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
     inst->time = startTime;
     inst->stop_time_defined = stopTimeDefined ? fmi2True : fmi2False;
     inst->stop_time = stopTimeDefined ? stopTime : 0.0;
+    inst->initial_outputs_stale = 1; /* they may depend on the time */
     return fmi2OK;
 }
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
-    ENTER("fmi2EnterInitializationMode", STATE_INSTANTIATED);
-    inst->state = STATE_INITIALIZATION;
+    BEGIN(fmi2EnterInitializationMode, ANY_TYPE);
+    inst->state = InitializationMode;
     log_event(inst, "entered Initialization Mode at t = %g", inst->time);
     return fmi2OK;
 }
 
 fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
     const char *function = "fmi2ExitInitializationMode";
-    double max_step;
     fmi2Status status;
-    ENTER(function, STATE_INITIALIZATION);
-    max_step = inst->values[MODEL_INFO.cs_max_step];
-    if (!(max_step > 0.0))
-        return fail(inst, "%s: %s = %g must be > 0", function, variable_name(MODEL_INFO.cs_max_step), max_step);
+    BEGIN(fmi2ExitInitializationMode, ANY_TYPE);
+    if (MODEL_INFO.n_states > 0) {
+        const double max_step = inst->values[MODEL_INFO.cs_max_step];
+        if (!(max_step > 0.0))
+            return fail(inst, "%s: %s = %g must be > 0", function, variable_name(MODEL_INFO.cs_max_step), max_step);
+    }
     if (MODEL_INFO.check_initialization && MODEL_INFO.check_initialization(inst, inst->values, inst->model_work) != 0)
         return fail(inst, "%s: invalid start values or parameters (see the messages above)", function);
-    status = refresh_derivatives(inst, function);
+    if (MODEL_INFO.exit_initialization &&
+        MODEL_INFO.exit_initialization(inst, inst->time, inst->values, inst->model_state, inst->model_work) != 0)
+        return fail(inst, "%s: the model could not be initialised (see the messages above)", function);
+    inst->initial_outputs_stale = 0;
+    status = check_finite(inst, function, VAR_DISCRETE_OUTPUT);
+    if (status == fmi2OK) status = refresh_derivatives(inst, function);
     if (status == fmi2OK) status = refresh_outputs(inst, function);
     if (status != fmi2OK) return status;
-    inst->state = inst->type == fmi2ModelExchange ? STATE_EVENT : STATE_STEP_COMPLETE;
+    inst->state = inst->type == fmi2ModelExchange ? EventMode : StepComplete;
     log_event(inst, "initialization done, now in %s", state_name(inst->state));
     return fmi2OK;
 }
 
 fmi2Status fmi2Terminate(fmi2Component c) {
-    ENTER("fmi2Terminate", STATES_RUNNING);
-    inst->state = STATE_TERMINATED;
+    BEGIN(fmi2Terminate, ANY_TYPE);
+    inst->state = Terminated;
     log_event(inst, "terminated at t = %g", inst->time);
     return fmi2OK;
 }
 
 fmi2Status fmi2Reset(fmi2Component c) {
-    ENTER("fmi2Reset", STATES_ANY);
-    set_start_values(inst);
+    BEGIN(fmi2Reset, ANY_TYPE);
     inst->time = 0.0;
     inst->stop_time_defined = fmi2False;
     inst->stop_time = 0.0;
-    inst->state = STATE_INSTANTIATED;
+    inst->state = Instantiated;
+    if (set_start_values(inst) != 0) return fail(inst, "fmi2Reset: the model could not be reset");
     log_event(inst, "reset to the start values");
     return fmi2OK;
 }
@@ -457,94 +623,128 @@ static fmi2Status check_value_references(Instance *inst, const char *function, c
     return fmi2OK;
 }
 
-fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
-    const char *function = "fmi2GetReal";
-    ENTER(function, STATES_READABLE);
-    if (nvr == 0) return fmi2OK;
-    REQUIRE_POINTER(function, vr);
-    REQUIRE_POINTER(function, value);
+static const char *type_name(VariableType type) { return type == TYPE_INTEGER ? "Integer" : "Real"; }
+
+static fmi2Status check_types(Instance *inst, const char *function, const fmi2ValueReference vr[], size_t nvr,
+                              VariableType type) {
     if (check_value_references(inst, function, vr, nvr) != fmi2OK) return fmi2Error;
     for (size_t i = 0; i < nvr; i++) {
-        const VariableKind kind = variable_kind(vr[i]);
-        if (kind == VAR_DERIVATIVE && refresh_derivatives(inst, function) != fmi2OK) return fmi2Error;
-        if (kind == VAR_OUTPUT && refresh_outputs(inst, function) != fmi2OK) return fmi2Error;
-        value[i] = inst->values[vr[i]];
+        if (variable_type(vr[i]) != type)
+            return reject(inst, "%s: %s (value reference %u) is a variable of type %s, not %s", function,
+                          variable_name(vr[i]), (unsigned)vr[i], type_name(variable_type(vr[i])), type_name(type));
     }
     return fmi2OK;
 }
 
-fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
-    const char *function = "fmi2SetReal";
-    int parameters_fixed;
-    ENTER(function, STATES_SETTABLE);
-    parameters_fixed = !(inst->state & STATES_BEFORE_RUNNING);
-    if (nvr == 0) return fmi2OK;
-    REQUIRE_POINTER(function, vr);
-    REQUIRE_POINTER(function, value);
-    if (check_value_references(inst, function, vr, nvr) != fmi2OK) return fmi2Error;
-    /* all or nothing: validate every value before storing any */
+/* Values of vr[] into value[] (as doubles), refreshing computed ones first. */
+static fmi2Status get_values(Instance *inst, const char *function, const fmi2ValueReference vr[], size_t nvr,
+                             VariableType type, double *real_value, fmi2Integer *integer_value) {
+    if (check_types(inst, function, vr, nvr, type) != fmi2OK) return fmi2Error;
     for (size_t i = 0; i < nvr; i++) {
-        const char *reason = not_settable_reason(inst, variable_kind(vr[i]));
+        if (refresh_for_reading(inst, function, vr[i]) != fmi2OK) return fmi2Error;
+        if (real_value != NULL) real_value[i] = inst->values[vr[i]];
+        else integer_value[i] = (fmi2Integer)inst->values[vr[i]];
+    }
+    return fmi2OK;
+}
+
+/* All or nothing: every value is validated before any is stored. */
+static fmi2Status set_values(Instance *inst, const char *function, const fmi2ValueReference vr[], size_t nvr,
+                             VariableType type, const double *real_value, const fmi2Integer *integer_value) {
+    const int parameters_fixed = !(inst->state & BEFORE_RUNNING);
+    if (check_types(inst, function, vr, nvr, type) != fmi2OK) return fmi2Error;
+    for (size_t i = 0; i < nvr; i++) {
+        const VariableKind kind = variable_kind(vr[i]);
+        const double value = real_value != NULL ? real_value[i] : (double)integer_value[i];
+        const char *reason = not_settable_reason(inst, kind);
         if (reason != NULL)
             return reject(inst, "%s: %s (value reference %u) cannot be set in %s: %s", function,
                           variable_name(vr[i]), (unsigned)vr[i], state_name(inst->state), reason);
-        if (!isfinite(value[i]))
+        if (!isfinite(value) && !(kind == VAR_INPUT && MODEL_INFO.non_finite_inputs_allowed))
             return reject(inst, "%s: %s = %g rejected (values must be finite)", function, variable_name(vr[i]),
-                          value[i]);
+                          value);
         if (MODEL_INFO.check_value &&
-            MODEL_INFO.check_value(inst, inst->values, vr[i], value[i], parameters_fixed, inst->model_work) != 0)
-            return reject(inst, "%s: %s = %.17g rejected", function, variable_name(vr[i]), value[i]);
+            MODEL_INFO.check_value(inst, inst->values, vr[i], value, parameters_fixed, inst->model_work) != 0)
+            return reject(inst, "%s: %s = %.17g rejected", function, variable_name(vr[i]), value);
     }
-    for (size_t i = 0; i < nvr; i++) inst->values[vr[i]] = value[i];
-    inst->derivatives_stale = 1;
-    inst->outputs_stale = 1;
+    for (size_t i = 0; i < nvr; i++)
+        inst->values[vr[i]] = real_value != NULL ? real_value[i] : (double)integer_value[i];
+    mark_stale(inst);
     return fmi2OK;
 }
 
-/* The model has only Real variables: any other value reference is unknown. */
-static fmi2Status no_variables_of_type(fmi2Component c, const char *function, unsigned allowed_states, size_t nvr,
+fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
+    BEGIN(fmi2GetReal, ANY_TYPE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER("fmi2GetReal", vr);
+    REQUIRE_POINTER("fmi2GetReal", value);
+    return get_values(inst, "fmi2GetReal", vr, nvr, TYPE_REAL, value, NULL);
+}
+
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
+    BEGIN(fmi2GetInteger, ANY_TYPE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER("fmi2GetInteger", vr);
+    REQUIRE_POINTER("fmi2GetInteger", value);
+    return get_values(inst, "fmi2GetInteger", vr, nvr, TYPE_INTEGER, NULL, value);
+}
+
+fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
+    BEGIN(fmi2SetReal, ANY_TYPE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER("fmi2SetReal", vr);
+    REQUIRE_POINTER("fmi2SetReal", value);
+    return set_values(inst, "fmi2SetReal", vr, nvr, TYPE_REAL, value, NULL);
+}
+
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
+    BEGIN(fmi2SetInteger, ANY_TYPE);
+    if (nvr == 0) return fmi2OK;
+    REQUIRE_POINTER("fmi2SetInteger", vr);
+    REQUIRE_POINTER("fmi2SetInteger", value);
+    return set_values(inst, "fmi2SetInteger", vr, nvr, TYPE_INTEGER, NULL, value);
+}
+
+/* No model has Boolean or String variables: any value reference is unknown. */
+static fmi2Status no_variables_of_type(Instance *inst, const char *function, size_t nvr,
                                        const fmi2ValueReference vr[]) {
-    ENTER(function, allowed_states);
     if (nvr == 0) return fmi2OK;
     REQUIRE_POINTER(function, vr);
     return reject(inst, "%s: unknown value reference %u (the model has no variables of this type)", function,
                   (unsigned)vr[0]);
 }
 
-fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
-    (void)value;
-    return no_variables_of_type(c, "fmi2GetInteger", STATES_READABLE, nvr, vr);
-}
-
 fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
+    BEGIN(fmi2GetBoolean, ANY_TYPE);
     (void)value;
-    return no_variables_of_type(c, "fmi2GetBoolean", STATES_READABLE, nvr, vr);
+    return no_variables_of_type(inst, "fmi2GetBoolean", nvr, vr);
 }
 
 fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
+    BEGIN(fmi2GetString, ANY_TYPE);
     (void)value;
-    return no_variables_of_type(c, "fmi2GetString", STATES_READABLE, nvr, vr);
-}
-
-fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
-    (void)value;
-    return no_variables_of_type(c, "fmi2SetInteger", STATES_SETTABLE, nvr, vr);
+    return no_variables_of_type(inst, "fmi2GetString", nvr, vr);
 }
 
 fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
+    BEGIN(fmi2SetBoolean, ANY_TYPE);
     (void)value;
-    return no_variables_of_type(c, "fmi2SetBoolean", STATES_SETTABLE, nvr, vr);
+    return no_variables_of_type(inst, "fmi2SetBoolean", nvr, vr);
 }
 
 fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
+    BEGIN(fmi2SetString, ANY_TYPE);
     (void)value;
-    return no_variables_of_type(c, "fmi2SetString", STATES_SETTABLE, nvr, vr);
+    return no_variables_of_type(inst, "fmi2SetString", nvr, vr);
 }
 
 /* ---------------------------------------------------------------------------
  * FMU state: snapshots and their serialisation
  * ------------------------------------------------------------------------ */
-#define SNAPSHOT_MAGIC 0x46574d5553544131ull /* "FWMUSTA1" */
+#define SNAPSHOT_MAGIC 0x46574d5553544132ull /* "FWMUSTA2" */
+/* Version of the wrapper's part of the serialised layout (the model's part is
+ * versioned by its serial_magic). */
+#define SERIAL_FORMAT_VERSION 2u
 
 typedef struct {
     uint64_t magic;
@@ -555,10 +755,17 @@ typedef struct {
     double stop_time;
     uint32_t derivatives_stale;
     uint32_t outputs_stale;
-    double values[]; /* n_variables */
+    uint32_t initial_outputs_stale;
+    double values[]; /* n_variables doubles, then state_bytes bytes of model state */
 } Snapshot;
 
-static size_t snapshot_bytes(void) { return sizeof(Snapshot) + MODEL_INFO.n_variables * sizeof(double); }
+static size_t snapshot_bytes(void) {
+    return sizeof(Snapshot) + MODEL_INFO.n_variables * sizeof(double) + MODEL_INFO.state_bytes;
+}
+
+static unsigned char *snapshot_model_state(const Snapshot *snapshot) {
+    return (unsigned char *)(snapshot->values + MODEL_INFO.n_variables);
+}
 
 static void take_snapshot(const Instance *inst, Snapshot *snapshot) {
     snapshot->magic = SNAPSHOT_MAGIC;
@@ -569,7 +776,9 @@ static void take_snapshot(const Instance *inst, Snapshot *snapshot) {
     snapshot->stop_time = inst->stop_time;
     snapshot->derivatives_stale = (uint32_t)inst->derivatives_stale;
     snapshot->outputs_stale = (uint32_t)inst->outputs_stale;
+    snapshot->initial_outputs_stale = (uint32_t)inst->initial_outputs_stale;
     memcpy(snapshot->values, inst->values, MODEL_INFO.n_variables * sizeof(double));
+    memcpy(snapshot_model_state(snapshot), inst->model_state, MODEL_INFO.state_bytes);
 }
 
 static fmi2Status check_snapshot(Instance *inst, const char *function, const Snapshot *snapshot) {
@@ -577,8 +786,7 @@ static fmi2Status check_snapshot(Instance *inst, const char *function, const Sna
         return reject(inst, "%s: not an FMU state of this model (or already freed)", function);
     if (snapshot->type != (uint32_t)inst->type)
         return reject(inst, "%s: FMU state of a %s instance cannot be set in a %s instance", function,
-                      snapshot->type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation",
-                      inst->type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation");
+                      interface_name((fmi2Type)snapshot->type), interface_name(inst->type));
     if (!is_valid_state(snapshot->state)) return reject(inst, "%s: corrupt FMU state", function);
     return fmi2OK;
 }
@@ -586,7 +794,7 @@ static fmi2Status check_snapshot(Instance *inst, const char *function, const Sna
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     const char *function = "fmi2GetFMUstate";
     Snapshot *snapshot;
-    ENTER(function, STATES_ANY & ~STATE_ERROR);
+    BEGIN(fmi2GetFMUstate, ANY_TYPE);
     REQUIRE_POINTER(function, FMUstate);
     snapshot = (Snapshot *)*FMUstate;
     if (snapshot != NULL) { /* overwrite a state obtained earlier */
@@ -604,7 +812,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     const char *function = "fmi2SetFMUstate";
     const Snapshot *snapshot = (const Snapshot *)FMUstate;
-    ENTER(function, STATES_ANY);
+    BEGIN(fmi2SetFMUstate, ANY_TYPE);
     REQUIRE_POINTER(function, FMUstate);
     if (check_snapshot(inst, function, snapshot) != fmi2OK) return fmi2Error;
     inst->state = (ModelState)snapshot->state;
@@ -613,7 +821,13 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     inst->stop_time = snapshot->stop_time;
     inst->derivatives_stale = (int)snapshot->derivatives_stale;
     inst->outputs_stale = (int)snapshot->outputs_stale;
+    inst->initial_outputs_stale = (int)snapshot->initial_outputs_stale;
     memcpy(inst->values, snapshot->values, MODEL_INFO.n_variables * sizeof(double));
+    memcpy(inst->model_state, snapshot_model_state(snapshot), MODEL_INFO.state_bytes);
+    if (MODEL_INFO.state_restored &&
+        MODEL_INFO.state_restored(inst, inst->time, inst->values, inst->model_state, inst->model_work,
+                                  !(inst->state & BEFORE_RUNNING)) != 0)
+        return fail(inst, "%s: the model could not restore its derived data", function);
     log_event(inst, "FMU state restored (t = %g, %s)", inst->time, state_name(inst->state));
     return fmi2OK;
 }
@@ -621,7 +835,7 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     const char *function = "fmi2FreeFMUstate";
     Snapshot *snapshot;
-    ENTER(function, STATES_ANY);
+    BEGIN(fmi2FreeFMUstate, ANY_TYPE);
     REQUIRE_POINTER(function, FMUstate);
     snapshot = (Snapshot *)*FMUstate;
     if (snapshot == NULL) return fmi2OK;
@@ -632,15 +846,15 @@ fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     return fmi2OK;
 }
 
-/* Serialised layout (host byte order): magic, GUID length and bytes, then the
- * snapshot's fields in declaration order and the values. The GUID binds the
- * bytes to one build of the model. */
-static const char SERIAL_MAGIC[8] = {'S', 'N', 'K', 'F', 'M', 'U', 'S', '1'};
-
+/* Serialised layout (host byte order): the model's serial magic, the wrapper's
+ * format version, GUID length and bytes, the snapshot's fields in declaration
+ * order, the values, the size of the model state and its bytes. The GUID
+ * binds the bytes to one build of the model. */
 static size_t serialized_bytes(void) {
     const size_t guid_length = strlen(MODEL_INFO.guid);
-    return sizeof SERIAL_MAGIC + sizeof(uint32_t) + guid_length + 4 * sizeof(uint32_t) + sizeof(uint64_t) +
-           2 * sizeof(double) + sizeof(uint32_t) + MODEL_INFO.n_variables * sizeof(double);
+    return sizeof MODEL_INFO.serial_magic + 2 * sizeof(uint32_t) + guid_length + 5 * sizeof(uint32_t) +
+           sizeof(uint64_t) + 2 * sizeof(double) + sizeof(uint32_t) + MODEL_INFO.n_variables * sizeof(double) +
+           sizeof(uint64_t) + MODEL_INFO.state_bytes;
 }
 
 typedef struct {
@@ -655,7 +869,7 @@ static void put_bytes(ByteCursor *cursor, const void *source, size_t n) {
         cursor->overflow = 1;
         return;
     }
-    memcpy(cursor->data + cursor->position, source, n);
+    if (n > 0) memcpy(cursor->data + cursor->position, source, n);
     cursor->position += n;
 }
 
@@ -665,13 +879,13 @@ static void get_bytes(ByteCursor *cursor, void *target, size_t n) {
         memset(target, 0, n);
         return;
     }
-    memcpy(target, cursor->data + cursor->position, n);
+    if (n > 0) memcpy(target, cursor->data + cursor->position, n);
     cursor->position += n;
 }
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
     const char *function = "fmi2SerializedFMUstateSize";
-    ENTER(function, STATES_ANY);
+    BEGIN(fmi2SerializedFMUstateSize, ANY_TYPE);
     REQUIRE_POINTER(function, FMUstate);
     REQUIRE_POINTER(function, size);
     if (check_snapshot(inst, function, (const Snapshot *)FMUstate) != fmi2OK) return fmi2Error;
@@ -682,10 +896,11 @@ fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, si
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
     const char *function = "fmi2SerializeFMUstate";
     const Snapshot *snapshot = (const Snapshot *)FMUstate;
+    const uint32_t version = SERIAL_FORMAT_VERSION;
     ByteCursor cursor;
     uint32_t guid_length;
-    uint64_t n_variables = MODEL_INFO.n_variables;
-    ENTER(function, STATES_ANY);
+    uint64_t n_variables = MODEL_INFO.n_variables, state_bytes = MODEL_INFO.state_bytes;
+    BEGIN(fmi2SerializeFMUstate, ANY_TYPE);
     REQUIRE_POINTER(function, FMUstate);
     REQUIRE_POINTER(function, serializedState);
     if (check_snapshot(inst, function, snapshot) != fmi2OK) return fmi2Error;
@@ -696,18 +911,22 @@ fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byt
     cursor.position = 0;
     cursor.overflow = 0;
     guid_length = (uint32_t)strlen(MODEL_INFO.guid);
-    put_bytes(&cursor, SERIAL_MAGIC, sizeof SERIAL_MAGIC);
+    put_bytes(&cursor, MODEL_INFO.serial_magic, sizeof MODEL_INFO.serial_magic);
+    put_bytes(&cursor, &version, sizeof version);
     put_bytes(&cursor, &guid_length, sizeof guid_length);
     put_bytes(&cursor, MODEL_INFO.guid, guid_length);
     put_bytes(&cursor, &snapshot->type, sizeof snapshot->type);
     put_bytes(&cursor, &snapshot->state, sizeof snapshot->state);
     put_bytes(&cursor, &snapshot->derivatives_stale, sizeof snapshot->derivatives_stale);
     put_bytes(&cursor, &snapshot->outputs_stale, sizeof snapshot->outputs_stale);
+    put_bytes(&cursor, &snapshot->initial_outputs_stale, sizeof snapshot->initial_outputs_stale);
     put_bytes(&cursor, &n_variables, sizeof n_variables);
     put_bytes(&cursor, &snapshot->time, sizeof snapshot->time);
     put_bytes(&cursor, &snapshot->stop_time, sizeof snapshot->stop_time);
     put_bytes(&cursor, &snapshot->stop_time_defined, sizeof snapshot->stop_time_defined);
     put_bytes(&cursor, snapshot->values, MODEL_INFO.n_variables * sizeof(double));
+    put_bytes(&cursor, &state_bytes, sizeof state_bytes);
+    put_bytes(&cursor, snapshot_model_state(snapshot), MODEL_INFO.state_bytes);
     if (cursor.overflow) return reject(inst, "%s: internal error, serialised size mismatch", function);
     return fmi2OK;
 }
@@ -716,12 +935,12 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
                                    fmi2FMUstate *FMUstate) {
     const char *function = "fmi2DeSerializeFMUstate";
     ByteCursor cursor;
-    char magic[sizeof SERIAL_MAGIC];
-    uint32_t guid_length = 0;
-    uint64_t n_variables = 0;
+    char magic[sizeof MODEL_INFO.serial_magic];
+    uint32_t version = 0, guid_length = 0;
+    uint64_t n_variables = 0, state_bytes = 0;
     Snapshot *snapshot, *previous;
     int finite;
-    ENTER(function, STATES_ANY);
+    BEGIN(fmi2DeSerializeFMUstate, ANY_TYPE);
     REQUIRE_POINTER(function, serializedState);
     REQUIRE_POINTER(function, FMUstate);
     previous = (Snapshot *)*FMUstate; /* a state obtained earlier is overwritten, as in fmi2GetFMUstate */
@@ -735,9 +954,10 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     cursor.position = 0;
     cursor.overflow = 0;
     get_bytes(&cursor, magic, sizeof magic);
+    get_bytes(&cursor, &version, sizeof version);
     get_bytes(&cursor, &guid_length, sizeof guid_length);
-    if (memcmp(magic, SERIAL_MAGIC, sizeof magic) != 0 || guid_length != strlen(MODEL_INFO.guid) ||
-        cursor.position + guid_length > size ||
+    if (memcmp(magic, MODEL_INFO.serial_magic, sizeof magic) != 0 || version != SERIAL_FORMAT_VERSION ||
+        guid_length != strlen(MODEL_INFO.guid) || cursor.position + guid_length > size ||
         memcmp(cursor.data + cursor.position, MODEL_INFO.guid, guid_length) != 0)
         return reject(inst, "%s: the bytes are not a serialised state of this model build", function);
     cursor.position += guid_length;
@@ -749,15 +969,24 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     get_bytes(&cursor, &snapshot->state, sizeof snapshot->state);
     get_bytes(&cursor, &snapshot->derivatives_stale, sizeof snapshot->derivatives_stale);
     get_bytes(&cursor, &snapshot->outputs_stale, sizeof snapshot->outputs_stale);
+    get_bytes(&cursor, &snapshot->initial_outputs_stale, sizeof snapshot->initial_outputs_stale);
     get_bytes(&cursor, &n_variables, sizeof n_variables);
     get_bytes(&cursor, &snapshot->time, sizeof snapshot->time);
     get_bytes(&cursor, &snapshot->stop_time, sizeof snapshot->stop_time);
     get_bytes(&cursor, &snapshot->stop_time_defined, sizeof snapshot->stop_time_defined);
     get_bytes(&cursor, snapshot->values, MODEL_INFO.n_variables * sizeof(double));
+    get_bytes(&cursor, &state_bytes, sizeof state_bytes);
+    get_bytes(&cursor, snapshot_model_state(snapshot), MODEL_INFO.state_bytes);
     finite = isfinite(snapshot->time) && isfinite(snapshot->stop_time);
-    for (size_t i = 0; i < MODEL_INFO.n_variables; i++) finite = finite && isfinite(snapshot->values[i]);
-    if (cursor.overflow || n_variables != MODEL_INFO.n_variables || !finite ||
-        check_snapshot(inst, function, snapshot) != fmi2OK) {
+    for (size_t i = 0; i < MODEL_INFO.n_variables; i++) {
+        /* inputs the model accepts non-finite may be stored that way */
+        const int may_be_non_finite = variable_kind((fmi2ValueReference)i) == VAR_INPUT &&
+                                      MODEL_INFO.non_finite_inputs_allowed;
+        finite = finite && (may_be_non_finite || isfinite(snapshot->values[i]));
+    }
+    if (cursor.overflow || n_variables != MODEL_INFO.n_variables || state_bytes != MODEL_INFO.state_bytes ||
+        !finite || check_snapshot(inst, function, snapshot) != fmi2OK ||
+        (MODEL_INFO.check_state != NULL && MODEL_INFO.check_state(inst, snapshot_model_state(snapshot)) != 0)) {
         snapshot->magic = 0;
         release(&inst->callbacks, snapshot);
         return reject(inst, "%s: corrupt serialised state", function);
@@ -779,7 +1008,9 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
                                         const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
     const char *function = "fmi2GetDirectionalDerivative";
     const size_t n = MODEL_INFO.n_variables;
-    ENTER(function, STATES_READABLE & ~STATE_ERROR);
+    BEGIN(fmi2GetDirectionalDerivative, ANY_TYPE);
+    if (MODEL_INFO.compute_sensitivities == NULL)
+        return reject(inst, "%s: not supported (providesDirectionalDerivative = false)", function);
     if (nUnknown == 0) return fmi2OK;
     REQUIRE_POINTER(function, vUnknown_ref);
     REQUIRE_POINTER(function, dvUnknown);
@@ -787,8 +1018,8 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
         REQUIRE_POINTER(function, vKnown_ref);
         REQUIRE_POINTER(function, dvKnown);
     }
-    if (check_value_references(inst, function, vUnknown_ref, nUnknown) != fmi2OK ||
-        check_value_references(inst, function, vKnown_ref, nKnown) != fmi2OK)
+    if (check_types(inst, function, vUnknown_ref, nUnknown, TYPE_REAL) != fmi2OK ||
+        check_types(inst, function, vKnown_ref, nKnown, TYPE_REAL) != fmi2OK)
         return fmi2Error;
     memset(inst->seed, 0, n * sizeof(double));
     for (size_t j = 0; j < nKnown; j++) {
@@ -819,19 +1050,18 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
     }
     return fmi2OK;
 }
-
 /* ---------------------------------------------------------------------------
  * Model Exchange
  * ------------------------------------------------------------------------ */
 fmi2Status fmi2EnterEventMode(fmi2Component c) {
-    ENTER_FOR("fmi2EnterEventMode", fmi2ModelExchange, STATE_CONTINUOUS_TIME);
-    inst->state = STATE_EVENT;
+    BEGIN(fmi2EnterEventMode, fmi2ModelExchange);
+    inst->state = EventMode;
     log_event(inst, "entered Event Mode at t = %g", inst->time);
     return fmi2OK;
 }
 
 fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *eventInfo) {
-    ENTER_FOR("fmi2NewDiscreteStates", fmi2ModelExchange, STATE_EVENT);
+    BEGIN(fmi2NewDiscreteStates, fmi2ModelExchange);
     REQUIRE_POINTER("fmi2NewDiscreteStates", eventInfo);
     /* no discrete states, no time events */
     eventInfo->newDiscreteStatesNeeded = fmi2False;
@@ -844,14 +1074,14 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *eventInfo) {
 }
 
 fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) {
-    ENTER_FOR("fmi2EnterContinuousTimeMode", fmi2ModelExchange, STATE_EVENT);
-    inst->state = STATE_CONTINUOUS_TIME;
+    BEGIN(fmi2EnterContinuousTimeMode, fmi2ModelExchange);
+    inst->state = ContinuousTimeMode;
     return fmi2OK;
 }
 
 fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStatePriorToCurrentPoint,
                                        fmi2Boolean *enterEventMode, fmi2Boolean *terminateSimulation) {
-    ENTER_FOR("fmi2CompletedIntegratorStep", fmi2ModelExchange, STATE_CONTINUOUS_TIME);
+    BEGIN(fmi2CompletedIntegratorStep, fmi2ModelExchange);
     REQUIRE_POINTER("fmi2CompletedIntegratorStep", enterEventMode);
     REQUIRE_POINTER("fmi2CompletedIntegratorStep", terminateSimulation);
     (void)noSetFMUStatePriorToCurrentPoint;
@@ -861,9 +1091,9 @@ fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStat
 }
 
 fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
-    ENTER_FOR("fmi2SetTime", fmi2ModelExchange, STATE_EVENT | STATE_CONTINUOUS_TIME);
+    BEGIN(fmi2SetTime, fmi2ModelExchange);
     if (!isfinite(time)) return reject(inst, "fmi2SetTime: time = %g is not finite", time);
-    inst->time = time; /* autonomous model: no recomputation needed */
+    inst->time = time; /* ME models are autonomous apart from their inputs: no recomputation needed */
     return fmi2OK;
 }
 
@@ -875,7 +1105,7 @@ static fmi2Status check_state_count(Instance *inst, const char *function, size_t
 
 fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx) {
     const char *function = "fmi2SetContinuousStates";
-    ENTER_FOR(function, fmi2ModelExchange, STATE_CONTINUOUS_TIME);
+    BEGIN(fmi2SetContinuousStates, fmi2ModelExchange);
     if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
     REQUIRE_POINTER(function, x);
     for (size_t i = 0; i < nx; i++) {
@@ -891,7 +1121,7 @@ fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t n
 
 fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
     const char *function = "fmi2GetDerivatives";
-    ENTER_FOR(function, fmi2ModelExchange, STATES_READABLE);
+    BEGIN(fmi2GetDerivatives, fmi2ModelExchange);
     if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
     REQUIRE_POINTER(function, derivatives);
     if (refresh_derivatives(inst, function) != fmi2OK) return fmi2Error;
@@ -900,7 +1130,7 @@ fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx
 }
 
 fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], size_t ni) {
-    ENTER_FOR("fmi2GetEventIndicators", fmi2ModelExchange, STATES_READABLE);
+    BEGIN(fmi2GetEventIndicators, fmi2ModelExchange);
     (void)eventIndicators;
     if (ni != 0) return reject(inst, "fmi2GetEventIndicators: ni = %zu, the model has no event indicators", ni);
     return fmi2OK;
@@ -908,7 +1138,7 @@ fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], s
 
 fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
     const char *function = "fmi2GetContinuousStates";
-    ENTER_FOR(function, fmi2ModelExchange, STATES_READABLE);
+    BEGIN(fmi2GetContinuousStates, fmi2ModelExchange);
     if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
     REQUIRE_POINTER(function, x);
     memcpy(x, inst->values + MODEL_INFO.first_state, nx * sizeof(double));
@@ -917,10 +1147,10 @@ fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
 
 fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
     const char *function = "fmi2GetNominalsOfContinuousStates";
-    ENTER_FOR(function, fmi2ModelExchange, STATES_ANY);
+    BEGIN(fmi2GetNominalsOfContinuousStates, fmi2ModelExchange);
     if (check_state_count(inst, function, nx) != fmi2OK) return fmi2Error;
     REQUIRE_POINTER(function, x_nominal);
-    for (size_t i = 0; i < nx; i++) x_nominal[i] = 1.0; /* angles and rates of order one */
+    for (size_t i = 0; i < nx; i++) x_nominal[i] = MODEL_INFO.state_nominals ? MODEL_INFO.state_nominals[i] : 1.0;
     return fmi2OK;
 }
 
@@ -929,14 +1159,14 @@ fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal
  * ------------------------------------------------------------------------ */
 fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                        const fmi2Integer order[], const fmi2Real value[]) {
-    ENTER("fmi2SetRealInputDerivatives", STATES_ANY);
+    BEGIN(fmi2SetRealInputDerivatives, ANY_TYPE);
     (void)vr; (void)nvr; (void)order; (void)value;
     return reject(inst, "fmi2SetRealInputDerivatives: not supported (canInterpolateInputs = false)");
 }
 
 fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                         const fmi2Integer order[], fmi2Real value[]) {
-    ENTER("fmi2GetRealOutputDerivatives", STATES_ANY);
+    BEGIN(fmi2GetRealOutputDerivatives, ANY_TYPE);
     (void)vr; (void)nvr; (void)order; (void)value;
     return reject(inst, "fmi2GetRealOutputDerivatives: not supported (maxOutputDerivativeOrder = 0)");
 }
@@ -964,30 +1194,23 @@ static int rk4_step(Instance *inst, double dt) {
     return 0;
 }
 
-fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
-                      fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
-    const char *function = "fmi2DoStep";
-    const double t = currentCommunicationPoint;
-    const double h = communicationStepSize;
-    double max_step, substeps_real, dt;
-    size_t substeps;
-    ENTER_FOR(function, fmi2CoSimulation, STATE_STEP_COMPLETE);
-    (void)noSetFMUStatePriorToCurrentPoint;
-    if (!isfinite(h) || !(h > 0.0))
-        return reject(inst, "%s: communicationStepSize = %g must be > 0", function, h);
-    /* the importer's clock and ours agree up to rounding of t + h sums */
-    if (!isfinite(t) || fabs(t - inst->time) > 1e-9 * fmax(1.0, fabs(inst->time)))
-        return reject(inst, "%s: currentCommunicationPoint = %.17g but the FMU is at t = %.17g", function, t,
-                      inst->time);
-    if (inst->stop_time_defined && t + h > inst->stop_time + 1e-9 * fmax(1.0, fabs(inst->stop_time)))
-        return reject(inst, "%s: step to t = %.17g goes past stopTime = %.17g", function, t + h, inst->stop_time);
-    max_step = inst->values[MODEL_INFO.cs_max_step];
+/* The RK4 part of fmi2DoStep (models without a do_step callback): at most
+ * max_substeps equal substeps no longer than cs_max_step, so one call does
+ * bounded work. */
+static fmi2Status integrate_states(Instance *inst, const char *function, double t, double h) {
+    const double max_step = inst->values[MODEL_INFO.cs_max_step];
+    const size_t limit = MODEL_INFO.max_substeps ? MODEL_INFO.max_substeps : FMU_DEFAULT_MAX_SUBSTEPS;
     /* fewest equal substeps no longer than max_step; the small slack keeps
      * h = N * max_step at N steps despite rounding */
-    substeps_real = ceil(h / max_step * (1.0 - 1e-12));
-    if (substeps_real > 1e9)
-        return reject(inst, "%s: communicationStepSize = %g would need %.3g RK4 steps of %s = %g", function, h,
-                      substeps_real, variable_name(MODEL_INFO.cs_max_step), max_step);
+    const double substeps_real = ceil(h / max_step * (1.0 - 1e-12));
+    size_t substeps;
+    double dt;
+    if (!(substeps_real <= (double)limit))
+        return reject(inst,
+                      "%s: communicationStepSize = %g would need %.3g RK4 substeps of %s = %g s, more than the "
+                      "limit of %zu per call (make smaller communication steps or raise %s)",
+                      function, h, substeps_real, variable_name(MODEL_INFO.cs_max_step), max_step, limit,
+                      variable_name(MODEL_INFO.cs_max_step));
     substeps = substeps_real < 1.0 ? 1 : (size_t)substeps_real;
     dt = h / (double)substeps;
     memcpy(inst->stage_values, inst->values, MODEL_INFO.n_variables * sizeof(double));
@@ -998,26 +1221,56 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     }
     memcpy(inst->values + MODEL_INFO.first_state, inst->stage_values + MODEL_INFO.first_state,
            MODEL_INFO.n_states * sizeof(double));
-    inst->derivatives_stale = 1;
-    inst->outputs_stale = 1;
-    inst->time = t + h;
     return fmi2OK;
 }
 
+fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
+                      fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
+    const char *function = "fmi2DoStep";
+    const double t = currentCommunicationPoint;
+    const double h = communicationStepSize;
+    fmi2Status status = fmi2OK;
+    BEGIN(fmi2DoStep, fmi2CoSimulation);
+    (void)noSetFMUStatePriorToCurrentPoint;
+    if (!isfinite(h) || !(h > 0.0))
+        return reject(inst, "%s: communicationStepSize = %g must be > 0", function, h);
+    /* the importer's clock and ours agree up to rounding of t + h sums */
+    if (!isfinite(t) || fabs(t - inst->time) > 1e-9 * fmax(1.0, fabs(inst->time)))
+        return reject(inst, "%s: currentCommunicationPoint = %.17g but the FMU is at t = %.17g", function, t,
+                      inst->time);
+    if (inst->stop_time_defined && t + h > inst->stop_time + 1e-9 * fmax(1.0, fabs(inst->stop_time)))
+        return reject(inst, "%s: step to t = %.17g goes past stopTime = %.17g", function, t + h, inst->stop_time);
+    if (MODEL_INFO.do_step != NULL) {
+        status = MODEL_INFO.do_step(inst, t, h, inst->values, inst->model_state, inst->model_work);
+        if (status == fmi2Error || status == fmi2Fatal || status == fmi2Pending)
+            return fail(inst, "%s: the model failed in the step from t = %.17g (see the messages above)", function,
+                        t);
+        /* a non-finite result never reaches an output with fmi2OK */
+        if (check_finite(inst, function, VAR_DISCRETE_OUTPUT) != fmi2OK) return fmi2Error;
+    } else {
+        status = integrate_states(inst, function, t, h);
+        if (status != fmi2OK) return status;
+    }
+    inst->derivatives_stale = 1;
+    inst->outputs_stale = 1;
+    inst->time = t + h; /* also after fmi2Discard: the model held its outputs over the step */
+    return status;
+}
+
 fmi2Status fmi2CancelStep(fmi2Component c) {
-    ENTER("fmi2CancelStep", STATES_ANY);
+    BEGIN(fmi2CancelStep, ANY_TYPE);
     return reject(inst, "fmi2CancelStep: fmi2DoStep never runs asynchronously");
 }
 
 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
-    ENTER_FOR("fmi2GetStatus", fmi2CoSimulation, STATES_ANY);
+    BEGIN(fmi2GetStatus, fmi2CoSimulation);
     (void)s;
     (void)value;
     return fmi2Discard; /* fmi2DoStep never returns fmi2Pending */
 }
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    ENTER_FOR("fmi2GetRealStatus", fmi2CoSimulation, STATES_ANY);
+    BEGIN(fmi2GetRealStatus, fmi2CoSimulation);
     REQUIRE_POINTER("fmi2GetRealStatus", value);
     if (s != fmi2LastSuccessfulTime) return fmi2Discard;
     *value = inst->time;
@@ -1025,14 +1278,14 @@ fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *
 }
 
 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
-    ENTER_FOR("fmi2GetIntegerStatus", fmi2CoSimulation, STATES_ANY);
+    BEGIN(fmi2GetIntegerStatus, fmi2CoSimulation);
     (void)s;
     (void)value;
     return fmi2Discard;
 }
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    ENTER_FOR("fmi2GetBooleanStatus", fmi2CoSimulation, STATES_ANY);
+    BEGIN(fmi2GetBooleanStatus, fmi2CoSimulation);
     REQUIRE_POINTER("fmi2GetBooleanStatus", value);
     if (s != fmi2Terminated) return fmi2Discard;
     *value = fmi2False; /* the FMU never asks to stop */
@@ -1040,7 +1293,7 @@ fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boo
 }
 
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
-    ENTER_FOR("fmi2GetStringStatus", fmi2CoSimulation, STATES_ANY);
+    BEGIN(fmi2GetStringStatus, fmi2CoSimulation);
     (void)s;
     (void)value;
     return fmi2Discard;

@@ -1,20 +1,25 @@
 /*
- * Generic, strict FMI 2.0 layer (Model Exchange and Co-Simulation in one
- * binary) and the interface a model implements to plug into it.
+ * Generic, strict FMI 2.0 layer shared by every native FMU of this project,
+ * and the interface a model implements to plug into it (the pattern of the
+ * Modelica Reference-FMUs: one generic layer, a small model file per FMU).
  *
  * The wrapper (fmi2_wrapper.c) owns everything FMI: the call-sequence state
- * machine, logging, value access by value reference, FMU state snapshots and
- * their serialisation, directional derivatives, and the fixed-step RK4
- * integrator of fmi2DoStep. A model (e.g. snake_model.c) only describes its
- * variables and computes derivatives, outputs and their sensitivities; it
- * provides exactly one `const ModelInfo MODEL_INFO`.
+ * machine, logging, value access by value reference and type, FMU state
+ * snapshots and their serialisation, directional derivatives, and the
+ * fixed-step RK4 integrator of fmi2DoStep for models with continuous states.
+ * A model (e.g. SnakePassiveJoint/model.c, RollingController/model.c) only
+ * describes its variables and computes; it provides exactly one
+ * `MODEL_INFO` (see FMU_LINKAGE below) and its build writes `model_config.h`.
  *
  * Conventions the wrapper relies on:
- *  - every variable is an fmi2Real and value references are 0 .. n_variables-1,
- *    so instance data is one array indexed by value reference;
+ *  - value references are 0 .. n_variables-1 and every value, Real or
+ *    Integer, is stored as a double in one array indexed by value reference
+ *    (Integers are exact in a double up to 2^53);
  *  - state i has value reference first_state + i, its derivative
- *    first_derivative + i;
- *  - the model is autonomous apart from its inputs (time is not an argument).
+ *    first_derivative + i (only if n_states > 0);
+ *  - the model's memory between calls is `state` (state_bytes, plain data:
+ *    copied whole into FMU state snapshots and their serialised bytes);
+ *    `work` (workspace_bytes) is per-instance scratch and derived data.
  */
 #ifndef FMI2_WRAPPER_H
 #define FMI2_WRAPPER_H
@@ -23,62 +28,147 @@
 
 #include "fmi2Functions.h"
 
+/* fmpy's copy of fmi2Functions.h ignores FMI2_FUNCTION_PREFIX; honour it
+ * here so a source build can prefix the API (the macros of fmi2Functions.h
+ * expand fmi2FullName where the functions are defined, below this line). */
+#ifdef FMI2_FUNCTION_PREFIX
+#undef fmi2FullName
+#define fmi2_paste_(a, b) a##b
+#define fmi2_paste(a, b) fmi2_paste_(a, b)
+#define fmi2FullName(name) fmi2_paste(FMI2_FUNCTION_PREFIX, name)
+#endif
+
+/* A unity build (all.c: the wrapper, the model and its generated code in one
+ * translation unit, FMU_UNITY_BUILD defined, FMI2_FUNCTION_PREFIX set) keeps
+ * MODEL_INFO and the log helpers static, so the sources/ of several FMUs
+ * link into one importer without clashing names. */
+#if defined(FMU_UNITY_BUILD) && defined(__GNUC__)
+#define FMU_LINKAGE static __attribute__((unused)) /* a model need not use every helper */
+#elif defined(FMU_UNITY_BUILD)
+#define FMU_LINKAGE static
+#else
+#define FMU_LINKAGE
+#endif
+
 typedef enum {
-    VAR_STATE,      /* continuous state, output, start value settable (initial = exact) */
-    VAR_DERIVATIVE, /* der(state), computed */
-    VAR_INPUT,      /* continuous input */
-    VAR_OUTPUT,     /* computed output (initial = calculated) */
-    VAR_PARAMETER   /* fixed parameter, settable before fmi2ExitInitializationMode */
+    VAR_STATE,           /* continuous state, output, start value settable (initial = exact) */
+    VAR_DERIVATIVE,      /* der(state), computed */
+    VAR_INPUT,           /* input */
+    VAR_OUTPUT,          /* continuous output, a function of the current values (initial = calculated) */
+    VAR_DISCRETE_OUTPUT, /* discrete output: set only by do_step and exit_initialization; before that
+                            by initial_outputs from the values set so far (initial = calculated) */
+    VAR_PARAMETER        /* fixed parameter, settable before fmi2ExitInitializationMode */
 } VariableKind;
+
+typedef enum { TYPE_REAL, TYPE_INTEGER } VariableType;
 
 typedef struct {
     const char *name;
     VariableKind kind;
+    VariableType type; /* fmi2Get/SetReal and fmi2Get/SetInteger accept only their own type */
     double start;
-} RealVariable;
+} ModelVariable;
 
-/* The instance is opaque to the model; it is passed only so the model can log. */
+/* interface bits */
+#define INTERFACE_MODEL_EXCHANGE 1u
+#define INTERFACE_CO_SIMULATION 2u
+
+/* Log categories, listed in modelDescription.xml in this order (fmu_src/native_fmu.py). */
+typedef enum { LOG_EVENTS, LOG_STATUS_WARNING, LOG_STATUS_ERROR, LOG_CALLS, N_LOG_CATEGORIES } LogCategory;
+
+/* Default bound on the RK4 substeps of one fmi2DoStep (ModelInfo.max_substeps = 0). */
+#define FMU_DEFAULT_MAX_SUBSTEPS 1000000u
+
+/* The instance is opaque to the model; it is passed so the model can log and allocate. */
 typedef struct Instance Instance;
 
-/* Report an error found by the model through the importer's logger
- * (category logStatusError). printf-style. */
-void fmu_log_error(Instance *instance, const char *format, ...)
+/* Message through the importer's logger, printf-style, any length. Errors
+ * (status >= fmi2Error) are always passed on; other categories when enabled. */
+FMU_LINKAGE void fmu_log(Instance *instance, fmi2Status status, LogCategory category, const char *format, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 4, 5)))
+#endif
+    ;
+
+/* fmu_log(instance, fmi2Error, LOG_STATUS_ERROR, ...) */
+FMU_LINKAGE void fmu_log_error(Instance *instance, const char *format, ...)
 #if defined(__GNUC__)
     __attribute__((format(printf, 2, 3)))
 #endif
     ;
 
-/* All model callbacks return 0 on success; on failure they log why (with
- * fmu_log_error) and return non-zero. `work` is the model's own scratch
- * memory of workspace_bytes bytes, one per instance. */
+/* Memory from the importer's allocator (zero-initialised); for model data
+ * whose size is known only at initialisation. */
+FMU_LINKAGE void *fmu_allocate(Instance *instance, size_t count, size_t size);
+FMU_LINKAGE void fmu_release(Instance *instance, void *pointer);
+
+/* All int-returning model callbacks return 0 on success; on failure they log
+ * why (fmu_log_error) and return non-zero. NULL marks an optional one absent. */
 typedef struct {
+    /* identity */
     const char *guid;
+    char serial_magic[8];   /* first bytes of a serialised FMU state (model name and format version) */
+    unsigned interfaces;    /* INTERFACE_* bits; fmi2Instantiate refuses the others */
+
+    /* variables */
     size_t n_variables;
-    const RealVariable *variables;       /* indexed by value reference */
+    const ModelVariable *variables; /* indexed by value reference */
+    int non_finite_inputs_allowed;  /* non-zero: fmi2SetReal stores NaN/inf inputs, do_step handles them */
+
+    /* continuous part (n_states = 0: none; then the five below are unused) */
     size_t n_states;
     fmi2ValueReference first_state;
     fmi2ValueReference first_derivative;
-    fmi2ValueReference cs_max_step;      /* parameter: largest internal RK4 step of fmi2DoStep */
-    size_t workspace_bytes;
+    fmi2ValueReference cs_max_step; /* parameter: largest internal RK4 step of fmi2DoStep */
+    size_t max_substeps;            /* RK4 substeps allowed per fmi2DoStep (0: FMU_DEFAULT_MAX_SUBSTEPS) */
+    const double *state_nominals;   /* n_states values, NULL: all 1 */
 
-    /* derivatives of `values` from its states, inputs and parameters */
+    /* memory */
+    size_t workspace_bytes;
+    size_t state_bytes;
+
+    /* derivatives of `values` from its states, inputs and parameters (required with states) */
     int (*compute_derivatives)(Instance *instance, double *values, void *work);
-    /* computed outputs of `values` */
+    /* VAR_OUTPUT values from the other values (NULL if there are none) */
     int (*compute_outputs)(Instance *instance, double *values, void *work);
     /* Forward sensitivities: given a seed on states, inputs and parameters
      * (zeros elsewhere), write the directional derivatives of all derivatives
-     * and computed outputs into `sensitivity` (same indexing as values). */
+     * and outputs into `sensitivity` (same indexing as values). NULL: the FMU
+     * provides no directional derivatives. */
     int (*compute_sensitivities)(Instance *instance, const double *values, const double *seed,
                                  double *sensitivity, void *work);
-    /* Model-specific check of a finite new value before it is stored;
-     * parameters_fixed is non-zero after initialization. May be NULL. */
-    int (*check_value)(Instance *instance, const double *values, fmi2ValueReference vr,
-                       double value, int parameters_fixed, void *work);
-    /* Checks of the complete initial values at fmi2ExitInitializationMode
-     * (e.g. that the parameters describe a valid system). May be NULL. */
+    /* Model-specific check of a new value (finite unless an allowed input)
+     * before it is stored; parameters_fixed is non-zero after initialization. */
+    int (*check_value)(Instance *instance, const double *values, fmi2ValueReference vr, double value,
+                       int parameters_fixed, void *work);
+    /* Checks of the complete initial values at fmi2ExitInitializationMode. */
     int (*check_initialization)(Instance *instance, const double *values, void *work);
+    /* VAR_DISCRETE_OUTPUT values in Instantiated and Initialization Mode, from the values set so far. */
+    int (*initial_outputs)(Instance *instance, double time, double *values, void *state, void *work);
+    /* At fmi2ExitInitializationMode after the checks: derived data (e.g. a Riccati solution),
+     * the model state and the discrete outputs at the start time. */
+    int (*exit_initialization)(Instance *instance, double time, double *values, void *state, void *work);
+    /* Put `state` into its initial form (fmi2Instantiate, fmi2Reset); NULL: zero bytes. */
+    int (*reset)(Instance *instance, double time, double *values, void *state, void *work);
+    /* After fmi2SetFMUstate: bring derived data in `work` in line with the restored values and
+     * state (`initialized` is zero if the restored state is before initialization). */
+    int (*state_restored)(Instance *instance, double time, double *values, void *state, void *work,
+                          int initialized);
+    /* Check deserialised state bytes before they are accepted. */
+    int (*check_state)(Instance *instance, const void *state);
+    /* fmi2DoStep from t over h: updates `values` (discrete outputs) and `state`. Returns fmi2OK,
+     * fmi2Warning, fmi2Discard (step taken with the outputs held, time advances; message
+     * logged) or fmi2Error (failure: the instance enters the error state). NULL: RK4 on the
+     * continuous states. */
+    fmi2Status (*do_step)(Instance *instance, double t, double h, double *values, void *state, void *work);
+    /* Release what the model allocated with fmu_allocate (fmi2FreeInstance). */
+    void (*free_model)(Instance *instance, void *state, void *work);
 } ModelInfo;
 
+#ifdef FMU_UNITY_BUILD
+static const ModelInfo MODEL_INFO;
+#else
 extern const ModelInfo MODEL_INFO;
+#endif
 
 #endif /* FMI2_WRAPPER_H */

@@ -20,7 +20,7 @@
 #include <string.h>
 
 #include "fmi2_wrapper.h"
-#include "snake_model_config.h"
+#include "model_config.h"
 
 typedef struct {
     void *library;
@@ -155,7 +155,7 @@ static void set_inputs(const Api *api, fmi2Component c, int i) {
 }
 
 static fmi2Component instantiate_initialized(const Api *api, fmi2Type type, const char *name) {
-    fmi2Component c = api->instantiate(name, type, SNAKE_GUID, "file:///tmp", &CALLBACKS, fmi2False, fmi2False);
+    fmi2Component c = api->instantiate(name, type, MODEL_GUID, "file:///tmp", &CALLBACKS, fmi2False, fmi2False);
     CHECK(c != NULL, "instantiate %s", name);
     if (c == NULL) exit(1);
     CHECK(api->setup_experiment(c, fmi2False, 0.0, 0.0, fmi2False, 0.0) == fmi2OK, "setup");
@@ -299,7 +299,7 @@ static void run_co_simulation(const Api *api, const double me_state[SNAKE_N_STAT
 
 /* invalid robot: error at fmi2ExitInitializationMode, usable again after reset */
 static void run_invalid_parameters(const Api *api) {
-    fmi2Component c = api->instantiate("bad", fmi2CoSimulation, SNAKE_GUID, "", &CALLBACKS, fmi2False, fmi2False);
+    fmi2Component c = api->instantiate("bad", fmi2CoSimulation, MODEL_GUID, "", &CALLBACKS, fmi2False, fmi2False);
     const fmi2ValueReference l0[1] = {VR_FIRST_PARAMETER + 3}; /* PARAMETERS order: l0 is fourth */
     const double negative[1] = {-0.07};
     CHECK(c != NULL, "instantiate");
@@ -325,7 +325,7 @@ int main(int argc, char **argv) {
         fprintf(stderr, "usage: %s <path to SnakePassiveJoint.so>\n", argv[0]);
         return 2;
     }
-    (void)SNAKE_VARIABLES;
+    (void)MODEL_VARIABLES;
     (void)SNAKE_CONSTRAINT_MESSAGES;
     api = load(argv[1]);
     run_model_exchange(&api, me_state);
