@@ -1,14 +1,24 @@
-"""Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5] [--only plant|controller]``.
+"""Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5] [--only WHICH] [structure options]``.
 
-The plant, SnakePassiveJoint.fmu (with its FMI cross-check files), and the
-controller, RollingController.fmu (pythonfmu); both unless --only names one.
+Three FMUs, all unless --only names one:
+- plant: SnakePassiveJoint.fmu (native C, ME + CS) with its FMI cross-check files;
+- controller: RollingController.fmu (pythonfmu: needs Python with numpy, scipy, casadi in the host);
+- native-controller: RollingControllerNative.fmu (native C, CS only, no Python at run time).
+
+The native controller's structure is fixed at build time (--n-horizon, --kmax,
+--u-max; default: the controller's defaults); a parameter set to another value
+gets fmi2Error naming the built one.
 """
 import argparse
+import sys
 from pathlib import Path
 
 from controller.fmu.build import build_controller_fmu
+from controller.native_fmu import build_native_controller_fmu
 from fmu_src.model import DEFAULT_K
 from fmu_src.plant_fmu import build_plant_fmu
+
+FMUS = ("plant", "controller", "native-controller")
 
 
 def main(argv=None):
@@ -16,13 +26,24 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=Path("build"), help="output folder (default: build/)")
     parser.add_argument("--k", type=int, default=DEFAULT_K,
                         help=f"index of the passive joint, counted from the head (default: {DEFAULT_K})")
-    parser.add_argument("--only", choices=("plant", "controller"), help="build just this FMU")
+    parser.add_argument("--only", choices=FMUS, help="build just this FMU")
+    native = parser.add_argument_group("structure of the native controller (fixed in the binary)")
+    native.add_argument("--n-horizon", type=int, help="NMPC horizon steps N (default: the controller's, 15)")
+    native.add_argument("--kmax", type=int, help="GMRES iterations per update (default: the controller's, 5)")
+    native.add_argument("--u-max", type=float,
+                        help="0: unbounded input (default); > 0: bounded build, this the default bound (rad/s2)")
     args = parser.parse_args(argv)
+    if args.n_horizon is not None and args.n_horizon < 1 or args.kmax is not None and args.kmax < 1 \
+            or args.u_max is not None and not args.u_max >= 0:
+        parser.exit(2, "build_fmu.py: error: --n-horizon and --kmax must be >= 1, --u-max >= 0\n")
     if args.only in (None, "plant"):
         print(build_plant_fmu(args.out, k=args.k))
     if args.only in (None, "controller"):
         print(build_controller_fmu(args.out, k=args.k))
+    if args.only in (None, "native-controller"):
+        print(build_native_controller_fmu(args.out, k=args.k, n_horizon=args.n_horizon, kmax=args.kmax,
+                                          u_max=args.u_max))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -325,6 +325,10 @@ def compile_binary(sources_dir: Path, c_files: Sequence[str], output: Path, extr
     (``generated`` C files: with GENERATED_C_FLAGS)."""
     output.parent.mkdir(parents=True, exist_ok=True)
     common = ["gcc", "-fPIC", "-O2", *STRICT_FLAGS,
+              # no fused multiply-add: the same arithmetic as CasADi's own
+              # evaluation and as controller/native_core.py (gcc contracts by
+              # default on targets with FMA)
+              "-ffp-contract=off",
               # export only the fmi2 API (FMI2_Export marks it visible)
               "-fvisibility=hidden", *extra_flags, "-I", str(sources_dir)]
     with tempfile.TemporaryDirectory(prefix="fmu_objects_") as objects_name:

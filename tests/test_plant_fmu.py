@@ -37,7 +37,7 @@ STATES = model.STATE_NAMES
 @pytest.fixture(scope="session")
 def build_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("plant_build")
-    build_fmu.main(["--out", str(out)])
+    build_fmu.main(["--out", str(out), "--only", "plant"])
     return out
 
 

@@ -202,7 +202,7 @@ static void log_event(Instance *inst, const char *format, ...) {
 FMU_LINKAGE void fmu_log(Instance *inst, fmi2Status status, LogCategory category, const char *format, ...) {
     va_list args;
     if (inst == NULL || (unsigned)category >= N_LOG_CATEGORIES) return;
-    if (status < fmi2Error && !category_active(inst, category)) return;
+    if (status < fmi2Discard && !category_active(inst, category)) return;
     va_start(args, format);
     log_va(&inst->callbacks, inst->name, status, category, format, args);
     va_end(args);
@@ -296,6 +296,8 @@ FMU_LINKAGE void *fmu_allocate(Instance *inst, size_t count, size_t size) {
 }
 
 FMU_LINKAGE void fmu_release(Instance *inst, void *pointer) { release(&inst->callbacks, pointer); }
+
+FMU_LINKAGE const fmi2CallbackFunctions *fmu_callbacks(const Instance *inst) { return &inst->callbacks; }
 
 static void free_instance(Instance *inst) {
     const fmi2CallbackFunctions callbacks = inst->callbacks;

@@ -83,7 +83,8 @@ typedef enum { LOG_EVENTS, LOG_STATUS_WARNING, LOG_STATUS_ERROR, LOG_CALLS, N_LO
 typedef struct Instance Instance;
 
 /* Message through the importer's logger, printf-style, any length. Errors
- * (status >= fmi2Error) are always passed on; other categories when enabled. */
+ * and discards (status >= fmi2Discard) are always passed on; the others when
+ * their category is enabled. */
 FMU_LINKAGE void fmu_log(Instance *instance, fmi2Status status, LogCategory category, const char *format, ...)
 #if defined(__GNUC__)
     __attribute__((format(printf, 4, 5)))
@@ -101,6 +102,8 @@ FMU_LINKAGE void fmu_log_error(Instance *instance, const char *format, ...)
  * whose size is known only at initialisation. */
 FMU_LINKAGE void *fmu_allocate(Instance *instance, size_t count, size_t size);
 FMU_LINKAGE void fmu_release(Instance *instance, void *pointer);
+/* The importer's callbacks (e.g. to hand its allocator to a library). */
+FMU_LINKAGE const fmi2CallbackFunctions *fmu_callbacks(const Instance *instance);
 
 /* All int-returning model callbacks return 0 on success; on failure they log
  * why (fmu_log_error) and return non-zero. NULL marks an optional one absent. */

@@ -1,15 +1,21 @@
 /*
- * C test driver for SnakePassiveJoint: loads the FMU's shared library with
- * dlopen and uses it only through the FMI 2.0 API, as a non-Python importer
- * would. Runs Model Exchange (own fixed-step RK4 over fmi2GetDerivatives) and
- * Co-Simulation (fmi2DoStep) on the same held inputs and compares them, then
- * exercises FMU state, serialisation, directional derivatives, reset and
- * rejected calls. Meant to run under valgrind memcheck or AddressSanitizer.
+ * C test driver for the project's native FMUs: loads an FMU's shared library
+ * with dlopen and uses it only through the FMI 2.0 API, as a non-Python
+ * importer would. Meant to run under valgrind memcheck or AddressSanitizer.
+ * Compiled against the FMU's generated model_config.h, it runs the checks of
+ * that model:
+ *  - SnakePassiveJoint (SNAKE_N_STATES defined): Model Exchange (own
+ *    fixed-step RK4 over fmi2GetDerivatives) and Co-Simulation (fmi2DoStep) on
+ *    the same held inputs, compared; FMU state, serialisation, directional
+ *    derivatives, reset, rejected calls;
+ *  - RollingControllerNative (RCFMU_FIRST_ROBOT_PARAMETER defined): a
+ *    measurement sequence through fmi2DoStep, FMU state, serialisation, reset,
+ *    Integer access, a discarded NaN sample, rejected calls and interfaces.
  *
  * Build (the FMU's sources/ provide the headers and value references):
  *   gcc -I <fmu>/sources fmu_driver.c -o fmu_driver -ldl -lm
  * Run:
- *   fmu_driver <fmu>/binaries/linux64/SnakePassiveJoint.so
+ *   fmu_driver <fmu>/binaries/linux64/<modelIdentifier>.so
  * Exit status 0 iff every check passed.
  */
 #include <dlfcn.h>
@@ -33,6 +39,8 @@ typedef struct {
     fmi2ResetTYPE *reset;
     fmi2GetRealTYPE *get_real;
     fmi2SetRealTYPE *set_real;
+    fmi2GetIntegerTYPE *get_integer;
+    fmi2SetIntegerTYPE *set_integer;
     fmi2GetFMUstateTYPE *get_fmu_state;
     fmi2SetFMUstateTYPE *set_fmu_state;
     fmi2FreeFMUstateTYPE *free_fmu_state;
@@ -116,6 +124,8 @@ static Api load(const char *path) {
     LOAD(reset, "fmi2Reset");
     LOAD(get_real, "fmi2GetReal");
     LOAD(set_real, "fmi2SetReal");
+    LOAD(get_integer, "fmi2GetInteger");
+    LOAD(set_integer, "fmi2SetInteger");
     LOAD(get_fmu_state, "fmi2GetFMUstate");
     LOAD(set_fmu_state, "fmi2SetFMUstate");
     LOAD(free_fmu_state, "fmi2FreeFMUstate");
@@ -134,6 +144,11 @@ static Api load(const char *path) {
 #undef LOAD
     return api;
 }
+
+#ifdef SNAKE_N_STATES
+/* ===========================================================================
+ * the plant, SnakePassiveJoint
+ * ======================================================================== */
 
 /* Held inputs of communication interval i (of N over [0, T]). */
 #define T_END 2.0
@@ -318,21 +333,171 @@ static void run_invalid_parameters(const Api *api) {
           "wrong GUID refused");
 }
 
+static void run_model(const Api *api) {
+    double me_state[SNAKE_N_STATES];
+    (void)SNAKE_CONSTRAINT_MESSAGES;
+    run_model_exchange(api, me_state);
+    run_co_simulation(api, me_state);
+    run_invalid_parameters(api);
+    printf("fmu_driver: final ME state theta = %.12g psi0 = %.12g\n", me_state[0], me_state[1]);
+}
+#endif /* SNAKE_N_STATES */
+
+#ifdef RCFMU_FIRST_ROBOT_PARAMETER
+/* ===========================================================================
+ * the controller, RollingControllerNative (Co-Simulation only)
+ * ======================================================================== */
+#define C_STEPS 100 /* steps of C_H; a short schedule (C_T_END) keeps the Riccati sweep small */
+#define C_T_END 0.5
+#define C_H 1e-3
+
+static void measurement(int i, double x[4]) {
+    const double t = i * C_H;
+    x[0] = 0.02 * sin(3.0 * t);
+    x[1] = 0.1 * t;
+    x[2] = 0.06 * cos(3.0 * t);
+    x[3] = 0.1;
+}
+
+static fmi2Component controller_initialized(const Api *api, const char *name) {
+    fmi2Component c = api->instantiate(name, fmi2CoSimulation, MODEL_GUID, "", &CALLBACKS, fmi2False, fmi2False);
+    const fmi2ValueReference vr[3] = {VR_U, VR_S_H, VR_PSI0_REF}, t_end[1] = {VR_T_END};
+    const double t_end_value[1] = {C_T_END};
+    double outputs[3];
+    CHECK(c != NULL, "instantiate %s", name);
+    if (c == NULL) exit(1);
+    CHECK(api->setup_experiment(c, fmi2False, 0.0, 0.0, fmi2False, 0.0) == fmi2OK, "setup");
+    CHECK(api->enter_initialization_mode(c) == fmi2OK, "enter init");
+    CHECK(api->set_real(c, t_end, 1, t_end_value) == fmi2OK, "set t_end");
+    /* outputs valid in Initialization Mode */
+    CHECK(api->get_real(c, vr, 3, outputs) == fmi2OK && outputs[0] == 0.0 && outputs[1] > 0.0 &&
+              isfinite(outputs[2]),
+          "outputs in Initialization Mode: u = %g, s_h = %g, psi0_ref = %g", outputs[0], outputs[1], outputs[2]);
+    CHECK(api->exit_initialization_mode(c) == fmi2OK, "exit init");
+    return c;
+}
+
+/* steps first..last-1; u of each into u[] (may be NULL) */
+static void control(const Api *api, fmi2Component c, int first, int last, double *u) {
+    const fmi2ValueReference inputs[4] = {VR_THETA, VR_PSI0, VR_DTHETA, VR_DPSI0}, u_vr[1] = {VR_U};
+    for (int i = first; i < last; i++) {
+        double x[4], value[1];
+        measurement(i, x);
+        CHECK(api->set_real(c, inputs, 4, x) == fmi2OK, "set measurement %d", i);
+        CHECK(api->do_step(c, i * C_H, C_H, fmi2True) == fmi2OK, "do step %d", i);
+        CHECK(api->get_real(c, u_vr, 1, value) == fmi2OK && isfinite(value[0]), "u at step %d", i);
+        if (u != NULL) u[i - first] = value[0];
+    }
+}
+
+static void run_model(const Api *api) {
+    fmi2Component c = controller_initialized(api, "controller");
+    double u[C_STEPS / 2], u_again[C_STEPS / 2];
+    fmi2FMUstate saved = NULL, restored = NULL;
+    size_t size = 0;
+    fmi2Byte *bytes;
+
+    control(api, c, 0, C_STEPS / 2, NULL);
+    CHECK(api->get_fmu_state(c, &saved) == fmi2OK && saved != NULL, "get FMU state");
+    control(api, c, C_STEPS / 2, C_STEPS, u);
+    CHECK(api->set_fmu_state(c, saved) == fmi2OK, "set FMU state");
+    control(api, c, C_STEPS / 2, C_STEPS, u_again);
+    CHECK(memcmp(u, u_again, sizeof u) == 0, "FMU state round trip not identical");
+
+    CHECK(api->serialized_size(c, saved, &size) == fmi2OK && size > 0, "serialized size");
+    bytes = malloc(size);
+    CHECK(api->serialize(c, saved, bytes, size) == fmi2OK, "serialize");
+    CHECK(api->deserialize(c, bytes, size, &restored) == fmi2OK && restored != NULL, "deserialize");
+    CHECK(api->deserialize(c, bytes, size - 1, &restored) == fmi2Error, "truncated bytes rejected");
+    {   /* into a second instance */
+        fmi2Component other = controller_initialized(api, "other");
+        fmi2FMUstate in_other = NULL;
+        CHECK(api->deserialize(other, bytes, size, &in_other) == fmi2OK, "deserialize in another instance");
+        CHECK(api->set_fmu_state(other, in_other) == fmi2OK, "set deserialized state in another instance");
+        control(api, other, C_STEPS / 2, C_STEPS, u_again);
+        CHECK(memcmp(u, u_again, sizeof u) == 0, "serialisation round trip not identical");
+        CHECK(api->free_fmu_state(other, &in_other) == fmi2OK, "free state of the other instance");
+        api->free_instance(other);
+    }
+    free(bytes);
+    CHECK(api->free_fmu_state(c, &saved) == fmi2OK && saved == NULL, "free state");
+    CHECK(api->free_fmu_state(c, &restored) == fmi2OK, "free restored state");
+
+    {   /* Integer variables, type checks, a discarded NaN sample, rejected calls */
+        const fmi2ValueReference fallbacks[1] = {VR_FALLBACKS}, mode[1] = {VR_MODE}, u_vr[1] = {VR_U};
+        const fmi2ValueReference theta[1] = {VR_THETA}, unknown_vr[1] = {9999};
+        const double nan_value[1] = {NAN}, one[1] = {1.0};
+        fmi2Integer count[1] = {-1}, one_int[1] = {1};
+        double value[1], held[1];
+        CHECK(api->get_integer(c, fallbacks, 1, count) == fmi2OK && count[0] >= 0, "fallbacks = %d", count[0]);
+        EXPECT_REJECTED(api->get_real(c, fallbacks, 1, value), "Integer read as Real");
+        EXPECT_REJECTED(api->set_integer(c, mode, 1, one_int), "parameter after initialization");
+        EXPECT_REJECTED(api->set_real(c, u_vr, 1, one), "set an output");
+        EXPECT_REJECTED(api->get_real(c, unknown_vr, 1, value), "unknown value reference");
+        EXPECT_REJECTED(api->do_step(c, C_STEPS * C_H, 0.0, fmi2True), "zero step");
+        EXPECT_REJECTED(api->do_step(c, C_STEPS * C_H, NAN, fmi2True), "NaN step");
+        EXPECT_REJECTED(api->do_step(c, C_STEPS * C_H + 1.0, C_H, fmi2True), "step not at current time");
+        EXPECT_REJECTED(api->enter_initialization_mode(c), "out of order call");
+        api->get_real(c, u_vr, 1, held);
+        CHECK(api->set_real(c, theta, 1, nan_value) == fmi2OK, "NaN measurement stored");
+        CHECK(api->do_step(c, C_STEPS * C_H, C_H, fmi2True) == fmi2Discard, "NaN sample discarded");
+        CHECK(api->get_real(c, u_vr, 1, value) == fmi2OK && value[0] == held[0], "u held");
+        control(api, c, C_STEPS + 1, C_STEPS + 2, NULL); /* recovers */
+    }
+
+    /* reset and run again from the start: the same second half */
+    CHECK(api->reset(c) == fmi2OK, "reset");
+    CHECK(api->setup_experiment(c, fmi2False, 0.0, 0.0, fmi2False, 0.0) == fmi2OK, "setup after reset");
+    {
+        const fmi2ValueReference t_end[1] = {VR_T_END};
+        const double t_end_value[1] = {C_T_END};
+        CHECK(api->enter_initialization_mode(c) == fmi2OK && api->set_real(c, t_end, 1, t_end_value) == fmi2OK &&
+                  api->exit_initialization_mode(c) == fmi2OK,
+              "init after reset");
+    }
+    control(api, c, 0, C_STEPS / 2, NULL);
+    control(api, c, C_STEPS / 2, C_STEPS, u_again);
+    CHECK(memcmp(u, u_again, sizeof u) == 0, "run after reset differs");
+    CHECK(api->terminate(c) == fmi2OK, "terminate");
+    api->free_instance(c);
+
+    {   /* bad parameters and structure, interfaces, GUID */
+        const fmi2ValueReference r[1] = {VR_R}, n_horizon[1] = {VR_N_HORIZON};
+        const double zero[1] = {0.0};
+        const fmi2Integer other_n[1] = {RCFMU_N_HORIZON + 1};
+        c = api->instantiate("bad", fmi2CoSimulation, MODEL_GUID, "", &CALLBACKS, fmi2False, fmi2False);
+        CHECK(c != NULL, "instantiate");
+        if (c == NULL) return;
+        CHECK(api->enter_initialization_mode(c) == fmi2OK, "enter init");
+        EXPECT_REJECTED(api->set_integer(c, n_horizon, 1, other_n), "n_horizon other than built");
+        CHECK(api->set_real(c, r, 1, zero) == fmi2OK, "set r = 0 (checked later)");
+        EXPECT_REJECTED(api->exit_initialization_mode(c), "r = 0 detected");
+        EXPECT_REJECTED(api->do_step(c, 0.0, C_H, fmi2True), "error state: no stepping");
+        CHECK(api->reset(c) == fmi2OK, "reset from error");
+        CHECK(api->enter_initialization_mode(c) == fmi2OK && api->exit_initialization_mode(c) == fmi2OK,
+              "defaults valid after reset");
+        control(api, c, 0, 2, NULL);
+        api->free_instance(c);
+        CHECK(api->instantiate("me", fmi2ModelExchange, MODEL_GUID, "", &CALLBACKS, fmi2False, fmi2False) == NULL,
+              "Model Exchange refused");
+        CHECK(api->instantiate("wrong guid", fmi2CoSimulation, "{not-the-guid}", "", &CALLBACKS, fmi2False,
+                               fmi2False) == NULL,
+              "wrong GUID refused");
+    }
+    printf("fmu_driver: controller u at t = %g: %.12g\n", (C_STEPS - 1) * C_H, u[C_STEPS / 2 - 1]);
+}
+#endif /* RCFMU_FIRST_ROBOT_PARAMETER */
+
 int main(int argc, char **argv) {
     Api api;
-    double me_state[SNAKE_N_STATES];
     if (argc != 2) {
-        fprintf(stderr, "usage: %s <path to SnakePassiveJoint.so>\n", argv[0]);
+        fprintf(stderr, "usage: %s <path to %s.so>\n", argv[0], MODEL_IDENTIFIER_STRING);
         return 2;
     }
     (void)MODEL_VARIABLES;
-    (void)SNAKE_CONSTRAINT_MESSAGES;
     api = load(argv[1]);
-    run_model_exchange(&api, me_state);
-    run_co_simulation(&api, me_state);
-    run_invalid_parameters(&api);
+    run_model(&api);
     dlclose(api.library);
-    printf("fmu_driver: %d checks, %d failed; final ME state theta = %.12g psi0 = %.12g\n", checks, failures,
-           me_state[0], me_state[1]);
+    printf("fmu_driver %s: %d checks, %d failed\n", MODEL_IDENTIFIER_STRING, checks, failures);
     return failures == 0 ? 0 : 1;
 }
