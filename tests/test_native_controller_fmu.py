@@ -556,3 +556,26 @@ def test_c_driver_with_address_sanitizer(unzipdir, md, tmp_path):
     driver = tmp_path / "fmu_driver_asan"
     _compile_driver(unzipdir, driver, sanitize)
     _run_driver([str(driver), str(library)])
+
+
+def test_both_native_fmus_sources_link_into_one_binary(unzipdir, tmp_path):
+    """STYLE.md section 6 item 10: each FMU's sources/all.c, compiled with
+    FMI2_FUNCTION_PREFIX=<modelIdentifier>_, keeps its internals static, so an
+    importer links the plant and the controller into one binary."""
+    from fmu_src import native_fmu, plant_fmu
+    plant_sources = native_fmu.write_sources(plant_fmu.plant_spec(), tmp_path / "plant_sources").directory
+    objects = []
+    for identifier, sources in (("SnakePassiveJoint", plant_sources), (MODEL_IDENTIFIER, unzipdir / "sources")):
+        obj = tmp_path / f"{identifier}.o"
+        subprocess.run(["gcc", "-O0", "-fPIC", *native_fmu.STRICT_FLAGS, *native_fmu.GENERATED_C_FLAGS,
+                        f"-DFMI2_FUNCTION_PREFIX={identifier}_", "-I", str(sources), "-c", str(sources / "all.c"),
+                        "-o", str(obj)], check=True, capture_output=True, text=True)
+        objects.append(str(obj))
+    library = tmp_path / "both.so"
+    linked = subprocess.run(["gcc", "-shared", *objects, "-o", str(library), "-lm"], capture_output=True, text=True)
+    assert linked.returncode == 0, linked.stderr  # no duplicate symbols
+    both = ctypes.CDLL(str(library))
+    for identifier in ("SnakePassiveJoint", MODEL_IDENTIFIER):
+        get_version = getattr(both, f"{identifier}_fmi2GetVersion")
+        get_version.restype = ctypes.c_char_p
+        assert get_version() == b"2.0"
