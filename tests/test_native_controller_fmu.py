@@ -147,7 +147,9 @@ def fmu_parameters(settings: ControllerSettings) -> dict:
 def closed_loop(inst, functions, settings, t_end, x0=None, disturbance=None, nan_at=None):
     """The Python controller closes the loop on the reference plant (RK4,
     controller/closed_loop.py); the native FMU gets the same measurement at
-    every sample. Returns (t, u_python, u_native, statuses, x)."""
+    every sample (a replay: for comparing the FMU with the C core, which must
+    agree bit for bit on the same inputs). Returns (t, u_python, u_native,
+    statuses, x, python)."""
     python = RollingController(functions, settings)
     settings = python.settings  # resolved (schedule ends filled in)
     inst.initialize(start_time=settings.t_start, **fmu_parameters(settings))
@@ -173,11 +175,97 @@ def closed_loop(inst, functions, settings, t_end, x0=None, disturbance=None, nan
     return np.array(t_out), np.array(u_py), np.array(u_native), np.array(statuses), np.array(xs), python
 
 
-# disturbance and NaN sample at fractions of the run (5 s and 3 s of the 10 s runs)
+# The scenarios of issue 9 as the C core's tests define them
+# (controller.native_core.core_scenarios): settings, start, events by step.
+FMU_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "perturbed_start", "disturbance", "disturbance_fall",
+                 "nan_measurement", "terminal_weight_1")
+FALLEN = 0.5 * math.pi  # |theta| beyond which the robot has fallen over (compared up to there)
+U_TOLERANCE = 1e-9      # relative to max(1, max|u|)
+
+
+def lockstep(inst, functions, settings, t_end, x0=None, events=None):
+    """The Python RollingController and the native FMU, each closing its own
+    loop on the reference plant integration (controller/closed_loop.py), in
+    lockstep. (Replaying one loop's measurements into the other controller
+    is no test: C/GMRES at 1 ms is not contractive on measurements it does not
+    drive, tests/test_rolling_core.py.) events: {step: x -> measured x}; a
+    finite result also sets the plant state (a disturbance)."""
+    events = events or {}
+    python = RollingController(functions, settings)
+    inst.initialize(start_time=0.0, **fmu_parameters(python.settings))
+    plant = _plant(functions, python.schedule, DT, 2.5e-4, "continuous", {})
+    x_py = equilibrium_state(functions, python.schedule.s_h(0.0)) if x0 is None else np.array(x0, float)
+    x_fmu = x_py.copy()
+    run = {"max_du": 0.0, "max_u": 0.0, "until": t_end, "statuses": [], "u": [], "python": python}
+    for k in range(int(round(t_end / DT)) + 1):
+        t = k * DT
+        seen_py, seen_fmu = x_py, x_fmu
+        if k in events:
+            seen_py, seen_fmu = events[k](x_py), events[k](x_fmu)
+            if np.all(np.isfinite(seen_py)):
+                x_py, x_fmu = seen_py, seen_fmu
+        u_py, _ = python.step(t, seen_py)
+        run["statuses"].append(inst.step(t, seen_fmu))
+        u_fmu = inst.get("u")[0]
+        run["u"].append(u_fmu)
+        run["max_du"] = max(run["max_du"], abs(u_fmu - u_py))
+        run["max_u"] = max(run["max_u"], abs(u_py))
+        if abs(x_py[0]) > FALLEN:
+            run["until"] = t
+            break
+        x_py = np.asarray(plant(x_py, u_py, t)[0]).reshape(4).copy()
+        x_fmu = np.asarray(plant(x_fmu, u_fmu, t)[0]).reshape(4).copy()
+    return run
+
+
+def _check_same_u_as_python(instance, functions, name, t_end):
+    from controller.native_core import core_scenarios
+    settings, x0, events = core_scenarios(functions)[name]
+    inst = instance()
+    run = lockstep(inst, functions, settings, t_end, x0, events)
+    scale = max(1.0, run["max_u"])
+    assert run["max_du"] <= U_TOLERANCE * scale, \
+        f"{name}: max|u_native - u_python| = {run['max_du']:.3g} (max|u| {scale:.3g}, compared to {run['until']} s)"
+    assert np.all(np.isfinite(run["u"]))
+    if name == "disturbance_fall":
+        assert run["until"] < t_end  # fallen over: compared up to there
+    else:
+        assert run["until"] == t_end
+        assert inst.get("fallbacks")[0] == run["python"].fallback_count
+    statuses = np.array(run["statuses"])
+    if name == "nan_measurement":
+        k = next(iter(events))
+        assert statuses[k] == fmi2Discard and not np.any(np.delete(statuses, k))
+        assert run["u"][k] == run["u"][k - 1]  # held
+        assert any("not finite" in text and "discarded" in text for _, _, text in inst.messages)
+    else:
+        assert not np.any(statuses)
+    if name == "disturbance":
+        # the jump throws the NMPC off: fallbacks logged as warnings and counted
+        warnings = [text for status, cat, text in inst.messages if cat == "logStatusWarning"]
+        assert inst.get("fallbacks")[0] > 0 and any("rejected" in w for w in warnings), warnings[:3]
+
+
+# default suite: 2 s, or just past the event (at 5 s, 3 s) as tests/test_rolling_core.py
+SHORT_RUNS = {"disturbance": 5.5, "nan_measurement": 3.5}
+
+
+@pytest.mark.parametrize("name", [n for n in FMU_SCENARIOS if n != "disturbance_fall"])
+def test_same_u_as_the_python_controller_short(instance, functions, name):
+    """Default suite (the 10 s runs are slow-marked)."""
+    _check_same_u_as_python(instance, functions, name, SHORT_RUNS.get(name, 2.0))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", FMU_SCENARIOS)
+def test_same_u_as_the_python_controller_10_s(instance, functions, name):
+    """Issue 9's comparison: 10 s at 1 ms (.ci/run runs the slow tests of this module)."""
+    _check_same_u_as_python(instance, functions, name, 10.0)
+
+
+# disturbance and NaN sample at fractions of a replayed run (bit-for-bit test)
 SCENARIOS = {
     "nslqc_fig12": dict(settings=ControllerSettings.paper_nslqc(1e7)),
-    "nmpc_fig13": dict(settings=ControllerSettings()),
-    "perturbed_start": dict(settings=ControllerSettings(), perturbed=True),
     "theta_0.5_mid_run": dict(settings=ControllerSettings(), disturbance=(0.5, 0.5)),
     "nan_measurement": dict(settings=ControllerSettings(), nan_at=0.3),
     "terminal_weight_1": dict(settings=ControllerSettings(terminal_weight=1.0), perturbed=True),
@@ -198,56 +286,13 @@ def _scenario_loop(instance, functions, name, t_end):
     return (inst, nan_at) + closed_loop(inst, functions, spec["settings"], t_end, x0, disturbance, nan_at)
 
 
-def _check_same_u_as_python(instance, functions, name, t_end):
-    inst, nan_at, t, u_py, u_native, statuses, xs, python = _scenario_loop(instance, functions, name, t_end)
-    assert np.all(np.isfinite(u_native))
-    error = np.abs(u_native - u_py)
-    worst = int(np.argmax(error))
-    assert error[worst] <= 1e-9, f"{name}: |u_native - u_python| = {error[worst]:.3g} at t = {t[worst]}"
-    assert inst.get("fallbacks")[0] == python.fallback_count
-    if nan_at is not None:
-        k = int(round(nan_at / DT))
-        assert statuses[k] == fmi2Discard and not np.any(np.delete(statuses, k))
-        assert u_native[k] == u_native[k - 1]  # held
-        assert any("not finite" in text and "discarded" in text for _, _, text in inst.messages)
-    else:
-        assert not np.any(statuses)
-
-
-# Known, not this module's to fix: the C core and the Python RollingController
-# (branch native-core) still differ by round-off in the NMPC update, which the
-# closed loop amplifies (1e-14 at 1.3 s, 1e-3 at 2.9 s in nmpc_fig13) until a
-# fallback decision differs. The FMU itself adds nothing: it equals the C core
-# bit for bit (test_the_fmu_is_the_c_core_bit_for_bit). strict: an XPASS
-# fails, so the marks go once the core matches.
-_CORE_DIVERGES = pytest.mark.xfail(strict=True, reason="C core != Python RollingController in NMPC "
-                                   "(round-off amplified by the loop; native-core's to close)")
-
-
-def _scenarios(diverging):
-    return [pytest.param(name, marks=_CORE_DIVERGES) if name in diverging else name for name in SCENARIOS]
-
-
-@pytest.mark.parametrize("name", _scenarios({"perturbed_start", "theta_0.5_mid_run", "nan_measurement",
-                                             "terminal_weight_1"}))
-def test_same_u_as_the_python_controller_2_s(instance, functions, name):
-    _check_same_u_as_python(instance, functions, name, 2.0)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", _scenarios(set(SCENARIOS) - {"nslqc_fig12"}))
-def test_same_u_as_the_python_controller_10_s(instance, functions, name):
-    """Issue 9's comparison: 10 s at 1 ms (run in CI by .ci/run's slow step)."""
-    _check_same_u_as_python(instance, functions, name, 10.0)
-
-
 @pytest.fixture(scope="session")
 def core_library():
     from controller.native_core import CoreLibrary
     return CoreLibrary.build(k=5, n_horizon=15, kmax=5, bounded=False)
 
 
-@pytest.mark.parametrize("name", ["nslqc_fig12", "theta_0.5_mid_run", "nan_measurement"])
+@pytest.mark.parametrize("name", ["nslqc_fig12", "theta_0.5_mid_run", "nan_measurement", "terminal_weight_1"])
 def test_the_fmu_is_the_c_core_bit_for_bit(instance, functions, core_library, name):
     """The FMU glue adds nothing to the numbers: over a closed loop with
     fallbacks (the disturbance) and a discarded sample, every u equals the C
