@@ -9,7 +9,8 @@ percentile in microseconds.
 
 :func:`native_closed_loop_wall_time`: the 10 s closed loop at 1 ms of both
 native FMUs (CS plant) through fmpy's FMU2Slave calls, controller first at
-each communication point, as the fmpy harness steps them: wall time.
+each communication point, as the fmpy harness steps them: wall time (and
+the process's CPU time, less sensitive to other load on the machine).
 
 Both take the built FMUs (``python build_fmu.py``); timings on a shared
 machine are noisy, so compare figures of one run.
@@ -103,7 +104,7 @@ def native_closed_loop_wall_time(plant_fmu: str | Path, controller_fmu: str | Pa
     plant, pvr, plant_dir = _slave(Path(plant_fmu), "plant")
     controller, cvr, controller_dir = _slave(Path(controller_fmu), "controller")
     try:
-        started = time.perf_counter()
+        started, started_cpu = time.perf_counter(), time.process_time()
         for fmu in (plant, controller):
             fmu.setupExperiment(startTime=0.0)
             fmu.enterInitializationMode()
@@ -129,9 +130,10 @@ def native_closed_loop_wall_time(plant_fmu: str | Path, controller_fmu: str | Pa
                 plant.doStep(t, dt)
         else:
             theta_max = _ctypes_loop(plant, controller, x_vr, c_in, c_out, p_in, n, dt)
-        wall = time.perf_counter() - started
+        wall, cpu = time.perf_counter() - started, time.process_time() - started_cpu
         fallbacks = controller.getInteger([cvr["fallbacks"]])[0]
         return {"mode": mode, "calls": calls, "t_end": t_end, "dt": dt, "steps": n, "wall_time_s": wall,
+                "cpu_time_s": cpu,  # this process's CPU time: less sensitive to a loaded machine
                 "max_abs_theta": theta_max, "fallbacks": int(fallbacks)}
     finally:
         for fmu in (plant, controller):
