@@ -79,7 +79,7 @@ static int check_value(Instance *inst, const double *values, fmi2ValueReference 
     if (vr == VR_U_MAX) s.u_max = value;
     memset(&err, 0, sizeof err);
     if (rc_check_structure(&s, &err) != RC_OK && strcmp(err.name, name) == 0) {
-        fmu_log_error(inst, "%s (this FMU was built with n_horizon = %d, kmax = %d, %s; %s)", err.message,
+        fmu_log_error(inst, "%s [built: n_horizon = %d, kmax = %d, %s; %s]", err.message,
                       RC_N_HORIZON, RC_KMAX, RC_BOUNDED ? "bounded input" : "unbounded input",
                       RCFMU_REBUILD_HINT);
         return 1;
