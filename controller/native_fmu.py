@@ -36,7 +36,7 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
     """
     from controller.fmu.variables import controller_variables
     from controller.native_codegen import write_controller_sources
-    from controller.settings import RECOMMENDED_SAMPLING_PERIOD
+    from controller.settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings
 
     variables = list(controller_variables(k))
     defaults = {v.name: v.start for v in variables}
@@ -71,7 +71,10 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
     parameters = [vr for vr, v in enumerate(fmu_variables) if v.kind == "parameter"]
 
     def write_generated(sources: Path):
-        files = write_controller_sources(sources, k=k, n_horizon=n_horizon, kmax=kmax, bounded=bounded)
+        # the C defaults (rc_settings_default; the FMU overwrites every parameter) of this structure
+        defaults_of_build = ControllerSettings(n_horizon=n_horizon, kmax=kmax, u_max=u_max)
+        files = write_controller_sources(sources, k=k, n_horizon=n_horizon, kmax=kmax, bounded=bounded,
+                                         defaults=defaults_of_build)
         return [Path(f).name for f in files]
 
     structure = f"n_horizon = {n_horizon}, kmax = {kmax}, {'bounded (u_max > 0)' if bounded else 'unbounded'}"

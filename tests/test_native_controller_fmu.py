@@ -624,3 +624,26 @@ def test_both_native_fmus_sources_link_into_one_binary(unzipdir, tmp_path):
         get_version = getattr(both, f"{identifier}_fmi2GetVersion")
         get_version.restype = ctypes.c_char_p
         assert get_version() == b"2.0"
+
+
+@pytest.mark.slow
+def test_a_bounded_build_of_another_structure(tmp_path, functions):
+    """build_fmu.py --n-horizon 10 --u-max 3: the bounded NMPC (dummy input),
+    its structure in the start values, the same u as the Python controller."""
+    import build_fmu
+    build_fmu.main(["--out", str(tmp_path), "--only", "native-controller", "--n-horizon", "10", "--u-max", "3"])
+    unzipped = Path(extract(tmp_path / f"{MODEL_IDENTIFIER}.fmu", tmp_path / "unzipped"))
+    bounded_md = read_model_description(unzipped)
+    starts = {v.name: v.start for v in bounded_md.modelVariables}
+    assert (int(starts["n_horizon"]), int(starts["kmax"]), float(starts["u_max"])) == (10, 5, 3.0)
+    inst = Instance(unzipped, bounded_md)
+    try:
+        run = lockstep(inst, functions, ControllerSettings(u_max=3.0, n_horizon=10), 10.0)
+        assert run["until"] == 10.0 and run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
+        assert run["max_u"] <= 3.0 + 1e-6  # the bound holds
+        inst.fmu.reset()
+        inst.fmu.enterInitializationMode()
+        expect_error(inst, inst.set, u_max=0.0, match="bounded")
+        expect_error(inst, inst.set, n_horizon=15, match="n_horizon = 10")
+    finally:
+        inst.fmu.freeInstance()
