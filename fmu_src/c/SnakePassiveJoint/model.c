@@ -2,8 +2,9 @@
  * Model-specific part of SnakePassiveJoint: connects the CasADi-generated
  * functions (snake_generated.c) to the generic FMI 2.0 layer (fmi2_wrapper.c).
  *
- * snake_model_config.h (written by fmu_src/plant_fmu.py together with
- * modelDescription.xml) holds the variable table and value references. The
+ * model_config.h (written by fmu_src/native_fmu.py for the spec in
+ * fmu_src/plant_fmu.py, together with modelDescription.xml) holds the
+ * variable table and value references. The
  * value references are laid out in contiguous blocks in the order of the
  * generated functions' arguments, so arguments and results point straight
  * into the instance's value array:
@@ -13,7 +14,7 @@
 
 #include "fmi2_wrapper.h"
 #include "snake_generated.h"
-#include "snake_model_config.h"
+#include "model_config.h"
 
 #define MAX2(a, b) ((a) > (b) ? (a) : (b))
 #define MAX_OVER_FUNCTIONS(SZ)                                                                                  \
@@ -117,18 +118,25 @@ static int check_initialization(Instance *inst, const double *values, void *work
     return check_s_h(inst, values, values[VR_S_H], ws);
 }
 
-const ModelInfo MODEL_INFO = {
-    SNAKE_GUID,
-    SNAKE_N_VARIABLES,
-    SNAKE_VARIABLES,
-    SNAKE_N_STATES,
-    VR_FIRST_STATE,
-    VR_FIRST_DERIVATIVE,
-    VR_CS_MAX_STEP,
-    sizeof(Workspace),
-    compute_derivatives,
-    compute_outputs,
-    compute_sensitivities,
-    check_value,
-    check_initialization,
+/* angles and rates of order one */
+static const double STATE_NOMINALS[SNAKE_N_STATES] = {1.0, 1.0, 1.0, 1.0};
+
+FMU_LINKAGE const ModelInfo MODEL_INFO = {
+    .guid = MODEL_GUID,
+    .serial_magic = {'S', 'N', 'K', 'P', 'L', 'N', 'T', '2'},
+    .interfaces = MODEL_INTERFACES,
+    .n_variables = MODEL_N_VARIABLES,
+    .variables = MODEL_VARIABLES,
+    .n_states = SNAKE_N_STATES,
+    .first_state = VR_FIRST_STATE,
+    .first_derivative = VR_FIRST_DERIVATIVE,
+    .cs_max_step = VR_CS_MAX_STEP,
+    .max_substeps = SNAKE_MAX_SUBSTEPS,
+    .state_nominals = STATE_NOMINALS,
+    .workspace_bytes = sizeof(Workspace),
+    .compute_derivatives = compute_derivatives,
+    .compute_outputs = compute_outputs,
+    .compute_sensitivities = compute_sensitivities,
+    .check_value = check_value,
+    .check_initialization = check_initialization,
 };
