@@ -88,7 +88,7 @@ MUTANTS = (
            'derivative_units = ("rad/s", "rad/s", "rad/s2", "rad/s2")',
            'derivative_units = ("rad/s", "rad/s", "rad/s", "rad/s2")', (INTERFACES,),
            "a unit of a derivative changed in modelDescription.xml"),
-    Mutant("plant-xml-parameter-variability", "fmu_src/plant_fmu.py",
+    Mutant("plant-xml-parameter-variability", "fmu_src/native_fmu.py",
            '"parameter": ("parameter", "fixed", "exact"),', '"parameter": ("parameter", "tunable", "exact"),',
            (INTERFACES,), "the variability of the parameters changed in modelDescription.xml"),
     # ---- the C wrapper (fmu_src/c/fmi2_wrapper.c)
@@ -105,7 +105,7 @@ MUTANTS = (
                          "probing (last valid, one past it, the largest) is the shared FMI conformance module "
                          "of branch pyfmu-conformance (issue 12, assigned there), not merged here yet"),
     Mutant("c-setreal-accepts-nan", "fmu_src/c/fmi2_wrapper.c",
-           "if (!isfinite(value[i]))", "if (0 && !isfinite(value[i]))",
+           "if (!isfinite(value) && !(kind == VAR_INPUT", "if (0 && !isfinite(value) && !(kind == VAR_INPUT",
            (f"{PLANT}::test_non_finite_inputs_are_rejected",), "fmi2SetReal stores NaN with fmi2OK"),
     Mutant("c-dostep-zero-step", "fmu_src/c/fmi2_wrapper.c", "if (!isfinite(h) || !(h > 0.0))",
            "if (!isfinite(h) || !(h >= 0.0))", (f"{PLANT}::test_non_positive_communication_steps_are_rejected",),
