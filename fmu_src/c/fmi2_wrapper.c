@@ -122,6 +122,10 @@ struct Instance {
     int category_enabled[N_LOG_CATEGORIES]; /* set by loggingOn and fmi2SetDebugLogging */
 
     double time;
+    /* after fmi2Discard of the step [time, discarded_end] the importer may retry it from time or go on
+     * from discarded_end (a fixed-step master that ignores the status does that) */
+    int discard_pending;
+    double discarded_end;
     fmi2Boolean stop_time_defined;
     double stop_time;
     double *values; /* indexed by value reference */
@@ -558,6 +562,7 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
     if (stopTimeDefined && !(stopTime >= startTime))
         return reject(inst, "fmi2SetupExperiment: stopTime = %g is before startTime = %g", stopTime, startTime);
     inst->time = startTime;
+    inst->discard_pending = 0;
     inst->stop_time_defined = stopTimeDefined ? fmi2True : fmi2False;
     inst->stop_time = stopTimeDefined ? stopTime : 0.0;
     inst->initial_outputs_stale = 1; /* they may depend on the time */
@@ -605,6 +610,7 @@ fmi2Status fmi2Terminate(fmi2Component c) {
 fmi2Status fmi2Reset(fmi2Component c) {
     BEGIN(fmi2Reset, ANY_TYPE);
     inst->time = 0.0;
+    inst->discard_pending = 0;
     inst->stop_time_defined = fmi2False;
     inst->stop_time = 0.0;
     inst->state = Instantiated;
@@ -819,6 +825,7 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     if (check_snapshot(inst, function, snapshot) != fmi2OK) return fmi2Error;
     inst->state = (ModelState)snapshot->state;
     inst->time = snapshot->time;
+    inst->discard_pending = 0;
     inst->stop_time_defined = snapshot->stop_time_defined ? fmi2True : fmi2False;
     inst->stop_time = snapshot->stop_time;
     inst->derivatives_stale = (int)snapshot->derivatives_stale;
@@ -1226,6 +1233,8 @@ static fmi2Status integrate_states(Instance *inst, const char *function, double 
     return fmi2OK;
 }
 
+static int same_time(double a, double b) { return fabs(a - b) <= 1e-9 * fmax(1.0, fabs(b)); }
+
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     const char *function = "fmi2DoStep";
@@ -1237,7 +1246,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     if (!isfinite(h) || !(h > 0.0))
         return reject(inst, "%s: communicationStepSize = %g must be > 0", function, h);
     /* the importer's clock and ours agree up to rounding of t + h sums */
-    if (!isfinite(t) || fabs(t - inst->time) > 1e-9 * fmax(1.0, fabs(inst->time)))
+    if (!isfinite(t) || !(same_time(t, inst->time) || (inst->discard_pending && same_time(t, inst->discarded_end))))
         return reject(inst, "%s: currentCommunicationPoint = %.17g but the FMU is at t = %.17g", function, t,
                       inst->time);
     if (inst->stop_time_defined && t + h > inst->stop_time + 1e-9 * fmax(1.0, fabs(inst->stop_time)))
@@ -1255,7 +1264,10 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     }
     inst->derivatives_stale = 1;
     inst->outputs_stale = 1;
-    inst->time = t + h; /* also after fmi2Discard: the model held its outputs over the step */
+    /* fmi2Discard: the model held its outputs and kept its state; the last successful time stays t */
+    inst->discard_pending = status == fmi2Discard;
+    inst->discarded_end = t + h;
+    inst->time = status == fmi2Discard ? t : t + h;
     return status;
 }
 

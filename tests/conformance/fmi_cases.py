@@ -74,7 +74,7 @@ PROFILES = {
 # The native controller FMU has the same variables (controller/fmu/variables.py).
 PROFILES["native-controller"] = Profile(
     "native-controller", CS, dict(PROFILES["pythonfmu-controller"].nominal_inputs), 0.01, CONTROLLER_BAD,
-    ("q_theta", -1.0))
+    ("q_theta", -1.0), volatile_outputs=("solve_time",), init_output_equals=(("s_h", "s_h_start"),))
 
 # ---------------------------------------------------------------------------
 # raw FMI binding
@@ -871,6 +871,35 @@ LEAK_WARMUP = 60
 LEAK_LIMIT_MB = 5.0 * LEAK_CYCLES / 1000 + 1.0
 
 
+def case_discard_then_go_on(fmu: Fmu):
+    """After fmi2Discard of [t, t + h] (a non-finite measurement) the last
+    successful time is t, and a fixed-step master that ignores the status and
+    goes on from t + h gets fmi2OK with finite outputs (a retry from t is
+    case bad-input)."""
+    name = next(iter(fmu.profile.nominal_inputs))
+    inst = fmu.instance()
+    try:
+        inst.initialize()
+        expect(inst.advance(), OK, "first step", inst)
+        t = inst.time
+        expect(inst.set_value(name, float("nan")), OK, f"fmi2SetReal {name} = nan", inst)
+        status = inst.advance()
+        if status != DISCARD:
+            raise CaseFailure(f"doStep with {name} = nan returned {status}, expected fmi2Discard")
+        last = c_double()
+        expect(inst.call("fmi2GetRealStatus", 2, byref(last)), OK, "fmi2GetRealStatus(fmi2LastSuccessfulTime)", inst)
+        if last.value != t:
+            raise CaseFailure(f"last successful time after the discarded step from {t} is {last.value}")
+        expect(inst.set_value(name, fmu.profile.nominal_inputs[name]), OK, "restoring the input", inst)
+        inst.time = t + fmu.profile.step
+        expect(inst.advance(), OK, "doStep from t + h after the discarded step", inst)
+        _, outs = inst.real_outputs()
+        if not _all_finite(outs.values()):
+            raise CaseFailure(f"outputs after going on are not finite: {outs}")
+    finally:
+        inst.free()
+
+
 def case_lifecycle_leak(fmu: Fmu):
     """instantiate / initialise / 5 steps / FMU state get-free / terminate /
     free, repeated: resident memory must not grow (after a warm-up)."""
@@ -951,6 +980,8 @@ def case_ids(profile: Profile) -> list[str]:
     if profile.interface == CS:
         ids += [f"bad-step:{kind}" for kind in BAD_STEPS]
         ids += ["non-finite-never-ok"]
+        if profile.name.endswith("controller"):
+            ids += ["discard-then-go-on"]
     ids += [f"bad-serialized-state:{kind}" for kind in BAD_BLOBS]
     ids += [f"state-pointer:{kind}" for kind in ("free-twice", "free-stale-copy", "not-a-state", "round-trip")]
     ids += [f"value-reference:{type_}-{direction}" for type_ in TYPES for direction in ("get", "set")]
@@ -980,6 +1011,8 @@ def run_case(fmu: Fmu, case_id: str):
         return case_bad_step(fmu, arg)
     if kind == "non-finite-never-ok":
         return case_non_finite_never_ok(fmu)
+    if kind == "discard-then-go-on":
+        return case_discard_then_go_on(fmu)
     if kind == "bad-serialized-state":
         return case_bad_serialized_state(fmu, arg)
     if kind == "state-pointer":

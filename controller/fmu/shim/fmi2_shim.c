@@ -207,6 +207,10 @@ typedef struct {
     char *name;
     unsigned state;
     double time;       /* communication point the next doStep must start at */
+    /* after fmi2Discard of [time, discarded_end] the importer may retry from time or go on from
+     * discarded_end (a fixed-step master that ignores the status does that) */
+    int discard_pending;
+    double discarded_end;
     double start_time; /* from fmi2SetupExperiment */
     int logging_on;
     int category_on[N_CATEGORIES];
@@ -431,7 +435,7 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
     status = INNER_CALL(function, 0,
                         INNER.SetupExperiment(shim->inner, toleranceDefined, tolerance, startTime, stopTimeDefined,
                                               stopTime));
-    if (status <= fmi2Warning) shim->start_time = shim->time = startTime;
+    if (status <= fmi2Warning) shim->start_time = shim->time = startTime, shim->discard_pending = 0;
     return status;
 }
 
@@ -453,6 +457,7 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
     if (status <= fmi2Warning) {
         shim->state = STATE_STEP_COMPLETE;
         shim->time = shim->start_time;
+        shim->discard_pending = 0;
     }
     return status;
 }
@@ -474,6 +479,7 @@ fmi2Status fmi2Reset(fmi2Component c) {
     if (status <= fmi2Warning) {
         shim->state = STATE_INSTANTIATED;
         shim->time = shim->start_time = 0.0;
+        shim->discard_pending = 0;
     }
     return status;
 }
@@ -661,6 +667,7 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
     if (status > fmi2Warning) return status;
     shim->state = snapshot->state;
     shim->time = snapshot->time;
+    shim->discard_pending = 0;
     shim->start_time = snapshot->start_time;
     return status;
 }
@@ -832,6 +839,8 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
 /* ---------------------------------------------------------------------------
  * stepping
  * ------------------------------------------------------------------------ */
+static int same_time(double a, double b) { return fabs(a - b) <= 1e-9 * fmax(1.0, fabs(b)); }
+
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     const char *function = "fmi2DoStep";
@@ -840,13 +849,16 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2R
     ENTER(function, STATE_STEP_COMPLETE);
     if (!isfinite(h) || !(h > 0.0)) return reject(shim, "%s: communicationStepSize = %g must be > 0", function, h);
     /* the importer's clock and ours agree up to rounding of t + h sums */
-    if (!isfinite(t) || fabs(t - shim->time) > 1e-9 * fmax(1.0, fabs(shim->time)))
+    if (!isfinite(t) || !(same_time(t, shim->time) || (shim->discard_pending && same_time(t, shim->discarded_end))))
         return reject(shim, "%s: currentCommunicationPoint = %.17g but the FMU is at t = %.17g", function, t,
                       shim->time);
     if (!isfinite(t + h)) return reject(shim, "%s: t + h = %g is not finite", function, t + h);
     /* the slave logs an error (step rejected, u held) or a discard (non-finite input) and returns false */
     status = INNER_CALL(function, 0, INNER.DoStep(shim->inner, t, h, noSetFMUStatePriorToCurrentPoint));
     if (status <= fmi2Warning) shim->time = t + h;
+    /* fmi2Discard: the slave held u and kept its state; the last successful time stays t */
+    shim->discard_pending = status == fmi2Discard;
+    shim->discarded_end = t + h;
     return status;
 }
 
