@@ -141,7 +141,8 @@ class VirtualMachineFunction:
         self.path = None
 
     def __call__(self, *args):
-        return [np.asarray(v, dtype=float).reshape(-1) for v in self.function(*args)]
+        # call() always returns a list (a plain call returns a bare DM for one output)
+        return [np.asarray(v, dtype=float).reshape(-1) for v in self.function.call(list(args))]
 
 
 def _compiler_id(compiler: str) -> str:

@@ -31,6 +31,7 @@ import numpy as np
 
 from . import native
 from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
+from .cgmres_lean import LeanCGMRESBuilder
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC
 from .schedule import GaitSchedule, horizon_length, horizon_rate
@@ -45,7 +46,7 @@ _BUNDLE_FILE = "bundle.json"
 _UPDATE_NAME = "cg_update"
 # Sources whose text defines the generated update: part of the cache key, so
 # editing them never reuses a stale library.
-_GRAPH_SOURCES = ("cgmres.py", "gmres.py", "schedule.py", "settings.py")
+_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "schedule.py", "settings.py")
 # Fallback events logged individually before switching to every 1000th.
 _LOGGED_FALLBACKS = 10
 
@@ -71,6 +72,15 @@ class StepInfo(NamedTuple):
     def get(self, name, default=None):
         """Mapping-style access (info.get("fallback"))."""
         return getattr(self, name, default)
+
+
+def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRESBuilder:
+    """The builder of the compiled update for settings.derivative."""
+    s = settings
+    if s.derivative in ("lean", "lean-gn"):
+        return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded,
+                                 second_order_tangent=s.derivative == "lean")
+    return CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative)
 
 
 def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
@@ -106,7 +116,7 @@ class RollingController:
             self._key = update_key(model, self.settings)
             s = self.settings
             self._update = native.load_or_compile(
-                lambda: CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative).update_function(),
+                lambda: update_builder(model, s).update_function(),
                 _UPDATE_NAME, self._key, cache_dir=cache_dir, backend=backend, search_dirs=search_dirs)
         self.reset()
 
@@ -163,8 +173,7 @@ class RollingController:
             native_dir = directory / "native"
             native_dir.mkdir(parents=True, exist_ok=True)
             s = self.settings
-            function = self._update.function or CGMRESBuilder(
-                self.model, s.n_horizon, s.kmax, s.bounded, s.derivative).update_function()
+            function = self._update.function or update_builder(self.model, s).update_function()
             meta["c_source"] = native.generate_c(function, native_dir, _UPDATE_NAME).name
             if self._update.path is not None:
                 shipped = native.library_name(_UPDATE_NAME, self._key, None)

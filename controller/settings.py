@@ -40,6 +40,9 @@ S_H_TOLERANCE = 1e-3
 DEFAULT_S_H_START = 5 * 0.07
 DEFAULT_S_H_END = 2 * math.pi * 0.5 * math.sqrt(0.25 ** 2 + (0.2 / 2) ** 2)
 
+# Ways to get the C/GMRES update's directional derivatives (settings.derivative).
+DERIVATIVES = ("exact", "difference", "lean", "lean-gn")
+
 # Numeric settings passed to the compiled update at run time, in this order.
 # Changing any of them needs no recompilation (structural ones are n_horizon,
 # kmax, u_max > 0 or not, and the derivative method).
@@ -103,7 +106,11 @@ class ControllerSettings:
     dummy_weight: weight r_v of the dummy input's linear penalty -r_v v
         (keeps the dummy away from 0 where the bound's Jacobian is singular).
     derivative: "exact" (directional derivatives by CasADi AD, per-stage
-        linearisation) or "difference" (Ohtsuka's forward differences, step fd_step).
+        linearisation), "difference" (Ohtsuka's forward differences, step
+        fd_step), "lean" (cgmres_lean.py: tabulated geometry, exact F,
+        Gauss-Newton F_U v, exact time tangent; 3.3x cheaper, closed loop
+        equal to 4 digits) or "lean-gn" (also the time tangent Gauss-Newton;
+        5x cheaper, closed loop within ~1 %).
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
     fallback_hold: after such a step C/GMRES restarts from a zero horizon at
@@ -251,8 +258,8 @@ class ControllerSettings:
                 _require(name, value, lambda v: v > other, expectation.format(bound=other))
             else:  # pragma: no cover - a typo in the table
                 raise AssertionError(f"unknown rule kind {kind!r}")
-        if self.derivative not in ("exact", "difference"):
-            raise ValueError(f"derivative must be 'exact' or 'difference', got {self.derivative!r}")
+        if self.derivative not in DERIVATIVES:
+            raise ValueError(f"derivative must be one of {DERIVATIVES}, got {self.derivative!r}")
         if s_h_range is not None:
             lo, hi = (float(v) for v in s_h_range)
             for name in ("s_h_start", "s_h_end"):

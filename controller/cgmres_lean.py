@@ -1,0 +1,318 @@
+"""Lean C/GMRES update: the same continuation, about five times fewer flops.
+
+Still the paper's method (Ohtsuka 2004): U follows F(U, x, t) = 0 through
+F_U Udot = -zeta F - F_x xdot - F_t, solved by kmax GMRES iterations
+warm-started from the previous U-dot.  What changes against the exact
+update of cgmres.py (derivative "exact"), where the per-stage second
+derivatives (f_z and H_zz = L_zz + lam' f_zz by AD) and the geometry with
+its time tangent were ~90 % of the flops:
+
+* geometry tabulated in s_h: G(s_h) and dG/ds_h of the exact geometry on a
+  grid over the model's valid interval [k l0, 2 pi r_c], uniform between
+  the points where G has a kink (geometry_breakpoints), linearly
+  interpolated by a CasADi interpolant (generated into the C as a constant
+  table).  G depends on s_h
+  and p only, and p is a compile-time constant here.  Both tables are
+  interpolated, so dG/ds_h is the tabulated derivative, not the slope of
+  the interpolated G (which would be piecewise constant).  Accuracy:
+  geometry_table_error().
+* one reverse sweep per stage: the dynamics are f = [dtheta, dpsi0, a, u]
+  with a single nonlinear row a(x, u, G), so the Jacobian f_z is the
+  gradient a_z (5 numbers) and the tangent along (x, G) of the forward
+  sweep is a_z dz + a_G dG, from the same gradient.
+* F exact (for the tabulated geometry): lam_i = lam_{i+1} + dtau H_x,
+  F_i = H_w with f_z' lam built from a_z, so the continuation's
+  stabilisation drives the true optimality condition to zero.
+* F_U v by Gauss-Newton: the stage Hessian H_zz is replaced by L_zz (the
+  cost's and the input bound's own Hessian, exact and cheap); the term
+  lam' f_zz is dropped.  That makes F_U v a linear recursion with a_z only.
+* F_x xdot + F_t exact to first order in time along the one direction
+  (dx_i, dG_i) of each stage: the forward-over-reverse tangent of a_z
+  along that direction (one directional second derivative instead of the
+  5 x 5 Hessian), so the right-hand side of the continuation does not carry
+  the Gauss-Newton error (set second_order_tangent=False to drop it too).
+
+Everything else (schedule, horizon, terminal cost, dummy-input bound,
+zero-horizon start, signature of the update) is inherited from
+CGMRESBuilder, so RollingController uses the lean update through the
+setting derivative = "lean" and nothing else changes.
+"""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .cgmres import NX, UPDATE_INPUTS, UPDATE_OUTPUTS, CGMRESBuilder, _PAR
+from .gmres import CASADI_OPS, gmres_fixed
+from .model_functions import ModelFunctions
+
+__all__ = ["LeanCGMRESBuilder", "GEOMETRY_GRID_POINTS", "geometry_table", "geometry_table_error", "count_flops"]
+
+# Nodes of the geometry table over [k l0, 2 pi r_c] (0.5 m for the default
+# robot: 0.25 mm spacing).  Linear interpolation error ~ h^2/8 |G''|;
+# measured by geometry_table_error (controller/README.md).
+GEOMETRY_GRID_POINTS = 2001
+_ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
+
+
+def _geometry_samples(model: ModelFunctions, grid) -> np.ndarray:
+    """Exact [G; dG/ds_h] at the grid points (2 NG x n), by CasADi AD."""
+    s = ca.SX.sym("s")
+    G = model.geometry(s, ca.DM(model.p))
+    both = ca.Function("geometry_and_slope", [s], [ca.vertcat(G, ca.jacobian(G, s))])
+    return np.asarray(both.map(len(grid))(ca.DM(grid).T), dtype=float)
+
+
+def geometry_breakpoints(model: ModelFunctions) -> list[float]:
+    """Interior s_h where G may have a kink: a link end of the head part
+    (s_h - j l0, j = 0..k) at a joint of the backbone (s = 0, pi r_c, 2 pi r_c),
+    where the link frame L(s) is only continuous.  From the valid interval
+    [k l0, 2 pi r_c] alone (l0 = lo / k, pi r_c = hi / 2)."""
+    lo, hi = model.s_h_range_values
+    k = max(int(model.k), 1)
+    l0 = lo / k
+    points = {j * l0 + b for j in range(k + 1) for b in (0.0, 0.5 * hi, hi)}
+    margin = 1e-9 * (hi - lo)
+    return sorted(v for v in points if lo + margin < v < hi - margin)
+
+
+def geometry_grid(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS) -> np.ndarray:
+    """About n_points nodes over [k l0, 2 pi r_c], uniform between the
+    breakpoints, each breakpoint b doubled as b -+ eps so that no cell
+    straddles a kink (dG/ds_h jumps there by up to ~7, measured)."""
+    lo, hi = model.s_h_range_values
+    cuts = [lo, *geometry_breakpoints(model), hi]
+    spacing = (hi - lo) / (int(n_points) - 1)
+    eps = 1e-9 * (hi - lo)
+    nodes = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        n = max(int(np.ceil((b - a) / spacing)), 1)
+        # also inside at lo and hi: the exact dG/ds_h there is one-sided (at
+        # s_h = k l0 the joint sits where the backbone's line meets the arc)
+        nodes.extend(np.linspace(a + eps, b - eps, n + 1))
+    return np.array(nodes)
+
+
+def geometry_table(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS):
+    """(interpolant s_h -> [G; dG/ds_h], grid): piecewise linear on
+    geometry_grid, lookup by binary search (~11 comparisons for 2000 nodes)."""
+    grid = geometry_grid(model, n_points)
+    values = _geometry_samples(model, grid)
+    table = ca.interpolant("lean_geometry", "linear", [grid], values.ravel(order="F"),
+                           {"lookup_mode": ["binary"]})
+    return table, grid
+
+
+def geometry_table_error(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS,
+                         n_check: int = 20000) -> dict:
+    """Largest |table - exact| of G and of dG/ds_h over n_check points (the
+    interval's interior, offset from the nodes), absolute and relative to
+    max|G| resp. max|dG/ds_h| per entry."""
+    table, grid = geometry_table(model, n_points)
+    lo, hi = model.s_h_range_values
+    s = lo + (hi - lo) * (np.arange(n_check) + 0.37) / n_check
+    exact = _geometry_samples(model, s)
+    approx = np.asarray(table.map(n_check)(ca.DM(s).T), dtype=float)
+    ng = model.n_geometry
+    err = np.abs(approx - exact)
+    scale = np.maximum(np.max(np.abs(exact), axis=1), 1e-12)
+    rel = np.max(err, axis=1) / scale
+    return {"n_points": int(n_points), "spacing": float(grid[1] - grid[0]),
+            "G_abs": float(np.max(err[:ng])), "dG_abs": float(np.max(err[ng:])),
+            "G_rel": float(np.max(rel[:ng])), "dG_rel": float(np.max(rel[ng:])),
+            "psi0_ref_abs": float(np.max(err[model.g_psi0_ref]))}
+
+
+def count_flops(function: ca.Function) -> int:
+    """Floating-point operations of one call, counted on the expanded SX graph
+    (every instruction that is not an input, output, constant or table lookup;
+    a call to the geometry table counts as its interpolation: 3 per value)."""
+    counted = 0
+    try:
+        sx = function.expand() if function.is_a("MXFunction") else function
+    except RuntimeError:
+        sx = None
+    if sx is not None and sx.is_a("SXFunction"):
+        for k in range(sx.n_instructions()):
+            op = sx.instruction_id(k)
+            if op in (ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_PARAMETER):
+                continue
+            if op == ca.OP_CALL:
+                continue  # counted below
+            counted += 1
+    return counted
+
+
+class LeanCGMRESBuilder(CGMRESBuilder):
+    """C/GMRES update with tabulated geometry, exact F, Gauss-Newton F_U v."""
+
+    def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool = False,
+                 grid_points: int = GEOMETRY_GRID_POINTS, second_order_tangent: bool = True):
+        # The parent's plain functions (residual, cost) keep the exact geometry:
+        # the optimality checks measure against the untabulated problem.
+        super().__init__(model, n_horizon, kmax, bounded, derivative="difference")
+        self.derivative = "lean"
+        self.second_order_tangent = bool(second_order_tangent)
+        self.table, self.grid = geometry_table(model, grid_points)
+        self._build_lean_stage_functions()
+
+    # ------------------------------------------------------------------------
+    def _augmented_cost(self, x, w, G, weights):
+        """Stage cost L (+ the dummy input's penalty and adjoined bound)."""
+        q, r, u_max, r_dummy = weights[0:4], weights[4], weights[5], weights[6]
+        err = x - self._reference_state(G[self.model.g_psi0_ref])
+        L = ca.dot(q, err * err) + r * w[0] * w[0]
+        if self.bounded:
+            L = L - r_dummy * w[1] + w[2] * (w[0] ** 2 + w[1] ** 2 - u_max ** 2)
+        return L
+
+    @staticmethod
+    def _fz_transpose_times(a_z, lam, nw):
+        """f_z' lam for f = [x2, x3, a, u]: size 4 + nw."""
+        out = [lam[_ROW_A] * a_z[0], lam[_ROW_A] * a_z[1], lam[0] + lam[_ROW_A] * a_z[2],
+               lam[1] + lam[_ROW_A] * a_z[3], lam[3] + lam[_ROW_A] * a_z[4]]
+        return ca.vertcat(*out, *([0] * (nw - 1)))
+
+    @staticmethod
+    def _fz_times(a_z, dx, du):
+        """f_z [dx; du]."""
+        return ca.vertcat(dx[2], dx[3], ca.dot(a_z[:NX], dx) + a_z[NX] * du, du)
+
+    def _build_lean_stage_functions(self):
+        nw, NG = self.nw, self.NG
+        x, dx = ca.SX.sym("x", NX), ca.SX.sym("dx", NX)
+        lam, dlam = ca.SX.sym("lam", NX), ca.SX.sym("dlam", NX)
+        w = ca.SX.sym("w", nw)
+        G, dG = ca.SX.sym("G", NG), ca.SX.sym("dG", NG)
+        dtau, ddtau = ca.SX.sym("dtau"), ca.SX.sym("ddtau")
+        weights = ca.SX.sym("weights", 7)
+        u = w[0]
+        f = self.model.dynamics(x, u, G, self._p)
+        a = f[_ROW_A]
+        z = ca.vertcat(x, u)
+        a_zG = ca.gradient(a, ca.vertcat(z, G))  # one reverse sweep: a_z and a_G
+        a_z, a_G = a_zG[:NX + 1], a_zG[NX + 1:]
+        # forward sweep stage with the time tangent (U fixed: du = 0)
+        df = self._fz_times(a_z, dx, 0) + ca.vertcat(0, 0, ca.dot(a_G, dG), 0)
+        stage_data = [a_z]
+        if self.second_order_tangent:
+            # d/dt a_z along (dx, dG): forward mode over the reverse sweep
+            stage_data.append(ca.jtimes(a_z, ca.vertcat(x, G), ca.vertcat(dx, dG)))
+        D = ca.vertcat(*stage_data)
+        self.n_lean_data = int(D.numel())
+        outs = [x + dtau * f, dx + ddtau * f + dtau * df, x, dx, D]
+        self.lean_forward = ca.Function("lean_forward", [x, dx, w, G, dG, dtau, ddtau],
+                                        ca.cse([ca.SX(o) for o in outs]))
+        # first stage: its rate f(x_0, u_0, G_0) is the plant's xdot, the
+        # tangent's initial value (saves one dynamics evaluation)
+        first = [ca.substitute(o, dx, f) for o in outs] + [f]
+        self.lean_forward_first = ca.Function("lean_forward_first", [x, w, G, dG, dtau, ddtau],
+                                              ca.cse([ca.SX(o) for o in first]))
+
+        # backward sweep stage: exact costate and F from a_z, tangents
+        Dsym = ca.SX.sym("D", self.n_lean_data)
+        a_z_in = Dsym[:NX + 1]
+        L = self._augmented_cost(x, w, G, weights)
+        zw = ca.vertcat(x, w)
+        Lz = ca.gradient(L, zw)
+        Hz = Lz + self._fz_transpose_times(a_z_in, lam, nw)
+        dLz = ca.jtimes(Lz, ca.vertcat(x, G), ca.vertcat(dx, dG))  # L is quadratic: cheap
+        dHz = dLz + self._fz_transpose_times(a_z_in, dlam, nw)
+        if self.second_order_tangent:
+            da_z = Dsym[NX + 1:]
+            dHz = dHz + ca.vertcat(lam[_ROW_A] * da_z, *([0] * (nw - 1)))
+        outs = [lam + dtau * Hz[:NX], dlam + ddtau * Hz[:NX] + dtau * dHz[:NX], Hz[NX:], dHz[NX:]]
+        self.lean_backward = ca.Function("lean_backward",
+                                         [lam, dlam, x, dx, w, G, dG, Dsym, dtau, ddtau, weights],
+                                         ca.cse([ca.SX(o) for o in outs]))
+        # L_ww of the stage (x-block is diag(2 q), x-w block is zero)
+        self._Lww = ca.Function("lean_Lww", [w, weights], [ca.hessian(L, w)[0]])
+        self.gmres_lean = self._lean_gmres_function()
+
+    def _lean_gmres_function(self):
+        """GMRES on M Udot = b, M v the Gauss-Newton F_U v:
+        dx_0 = 0, dx_{i+1} = dx_i + dtau f_z,i [dx_i; v_i]; dlam_N = P dx_N,
+        g_i = L_zz,i [dx_i; v_i] + f_z,i' dlam_{i+1}, (M v)_i = g_i[w],
+        dlam_i = dlam_{i+1} + dtau g_i[x]."""
+        N, nw = self.N, self.nw
+        A = ca.SX.sym("a_z", NX + 1, N)
+        W = ca.SX.sym("W", nw, N)
+        F = ca.SX.sym("F", nw, N)
+        dF = ca.SX.sym("dF_time", nw, N)
+        guess = ca.SX.sym("Udot_guess", self.nU)
+        dtau, zeta = ca.SX.sym("dtau"), ca.SX.sym("zeta")
+        weights = ca.SX.sym("weights", 7)
+        P = ca.SX.sym("P", NX, NX)
+        two_q = 2 * weights[0:4]
+        Lww = [self._Lww(W[:, i], weights) for i in range(N)]
+
+        def matvec(v):
+            dx = ca.SX.zeros(NX)
+            xs = []
+            for i in range(N):
+                xs.append(dx)
+                dx = dx + dtau * self._fz_times(A[:, i], dx, v[i * nw])
+            dlam = P @ dx
+            out = [None] * N
+            for i in reversed(range(N)):
+                vi = v[i * nw:(i + 1) * nw]
+                g = self._fz_transpose_times(A[:, i], dlam, nw)
+                out[i] = g[NX:] + Lww[i] @ vi
+                dlam = dlam + dtau * (g[:NX] + two_q * xs[i])
+            return ca.vertcat(*out)
+
+        b = -zeta * ca.vec(F) - ca.vec(dF)
+        Udot, est = gmres_fixed(matvec, b, guess, self.kmax, CASADI_OPS)
+        return ca.Function("lean_gmres", [A, W, F, dF, guess, dtau, zeta, weights, P],
+                           ca.cse([Udot, est]))
+
+    # ------------------------------------------------------------------------
+    def _sweeps(self, U, x, t, par, terminal):
+        """Forward and backward sweeps at (U, x, t): F and its time tangent
+        F_x xdot + F_t (nw x N each), the stage data, and what the outputs need."""
+        N, NG = self.N, self.NG
+        weights = self._weights(par)
+        s, ds, dtau, ddtau, s_N, ds_N = self._stage_schedule(t, par, terminal=True)
+        GT = self.table.map(N + 1)(ca.horzcat(s, s_N))          # [G; dG/ds] at the stages and at t + T
+        G = GT[:NG, :N]
+        dG = GT[NG:, :N] * ca.repmat(ds, NG, 1)
+        psi_T = GT[self.model.g_psi0_ref, N]
+        dpsi_T = GT[NG + self.model.g_psi0_ref, N] * ds_N
+        W = ca.reshape(U, self.nw, N)
+        x1, dx1, _, xdot, D0, _ = self.lean_forward_first(x, W[:, 0], G[:, 0], dG[:, 0], dtau, ddtau)
+        if N > 1:
+            X_next, dX_next, X_rest, dX_rest, D_rest = self.lean_forward.mapaccum(
+                "lean_forward_sweep", N - 1, 2, {})(x1, dx1, W[:, 1:], G[:, 1:], dG[:, 1:], dtau, ddtau)
+            x_N, dx_N = X_next[:, N - 2], dX_next[:, N - 2]
+            X, dX, D = ca.horzcat(x, X_rest), ca.horzcat(xdot, dX_rest), ca.horzcat(D0, D_rest)
+        else:
+            x_N, dx_N, X, dX, D = x1, dx1, x, xdot, D0
+        P, dP = self._terminal_matrices(par, terminal)
+        e_N = x_N - self._reference_state(psi_T)
+        de_N = dx_N - self._reference_state(dpsi_T)
+        rev = list(range(N - 1, -1, -1))
+        _, _, F_rev, dF_rev = self.lean_backward.mapaccum("lean_backward_sweep", N, 2, {})(
+            P @ e_N, dP @ e_N + P @ de_N, X[:, rev], dX[:, rev], W[:, rev], G[:, rev], dG[:, rev],
+            D[:, rev], dtau, ddtau, weights)
+        return {"F": F_rev[:, rev], "dF": dF_rev[:, rev], "D": D, "W": W, "G": G, "s": s, "dtau": dtau,
+                "P": P, "weights": weights, "xdot": xdot}
+
+    def lean_residual_function(self) -> ca.Function:
+        """(U, x, t, params, terminal) -> (F, F_x xdot + F_t, xdot) of the lean
+        sweeps (tabulated geometry; xdot the plant rate with input U[0])."""
+        U, x, t, par, terminal = self._plain_symbols()
+        sw = self._sweeps(U, x, t, par, terminal)
+        return self._function("lean_residual", [U, x, t, par, terminal],
+                              [ca.vec(sw["F"]), ca.vec(sw["dF"]), sw["xdot"]],
+                              ["U", "x", "t", "params", "terminal"], ["F", "dF_time", "xdot"])
+
+    def update_function(self) -> ca.Function:
+        """Same signature and outputs as CGMRESBuilder.update_function()."""
+        U_prev, Udot_prev, x, t, elapsed, par, terminal = self._symbols()
+        U = U_prev + elapsed * Udot_prev
+        sw = self._sweeps(U, x, t, par, terminal)
+        Udot, gres = self.gmres_lean(sw["D"][:NX + 1, :], sw["W"], sw["F"], sw["dF"], Udot_prev,
+                                     sw["dtau"], par[_PAR["zeta"]], sw["weights"], sw["P"])
+        outs = self._outputs(U, Udot, ca.norm_2(ca.vec(sw["F"])), gres, sw["s"], sw["G"], par)
+        return self._function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
+                              UPDATE_INPUTS, UPDATE_OUTPUTS)

@@ -1,0 +1,108 @@
+"""Lean C/GMRES update (controller/cgmres_lean.py) against the exact one.
+
+Everything here runs in CasADi's virtual machine (no compilation), so the
+file stays within a few seconds; `python -m controller.bench` measures the
+compiled updates, the IPOPT optimality and the recovery."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.cgmres import CGMRESBuilder, terminal_vector
+from controller.cgmres_lean import (LeanCGMRESBuilder, count_flops, geometry_breakpoints,
+                                    geometry_table_error)
+from controller.closed_loop import simulate
+from controller.model_functions import ModelFunctions
+from controller.settings import ControllerSettings
+from fmu_src.model import SnakeModel
+
+N = 8
+
+
+@pytest.fixture(scope="module")
+def functions():
+    return ModelFunctions.from_model(SnakeModel())
+
+
+@pytest.fixture(scope="module")
+def builders(functions):
+    return {"exact": CGMRESBuilder(functions, N, 5),
+            "lean": LeanCGMRESBuilder(functions, N, 5),
+            "lean-gn": LeanCGMRESBuilder(functions, N, 5, second_order_tangent=False)}
+
+
+def _point(functions, terminal_weight=0.0):
+    """A plan and state away from the optimum (costates well away from 0)."""
+    settings = ControllerSettings(terminal_weight=terminal_weight).resolved(functions.s_h_range_values)
+    params = settings.runtime_vector()
+    rng = np.random.default_rng(3)
+    U = 0.5 * rng.standard_normal(N)
+    x = np.array([0.03, functions.psi0_ref(0.5) - 0.02, 0.1, -0.05])
+    A = rng.standard_normal((4, 4))
+    terminal = terminal_vector(A @ A.T + np.eye(4), 0.1 * (A + A.T))
+    return U, x, 2.3, params, terminal
+
+
+def test_geometry_table_accuracy(functions):
+    err = geometry_table_error(functions, n_check=5000)
+    # measured: G 1.4e-6, dG/ds_h 1.3e-5 relative, psi0_d 4e-6 rad (2001 nodes)
+    assert err["G_rel"] < 1e-5 and err["dG_rel"] < 1e-4 and err["psi0_ref_abs"] < 1e-5, err
+    # the only interior kink of the default robot is among the breakpoints
+    assert min(abs(b - 0.7729498549) for b in geometry_breakpoints(functions)) < 1e-9
+
+
+@pytest.mark.parametrize("terminal_weight", [0.0, 1.0])
+def test_lean_residual_equals_exact_residual(functions, builders, terminal_weight):
+    """F of the lean sweeps is the exact F up to the geometry table's error."""
+    U, x, t, params, terminal = _point(functions, terminal_weight)
+    exact = np.asarray(builders["exact"].residual_function()(U, x, t, params, terminal)).ravel()
+    lean = np.asarray(builders["lean"].lean_residual_function()(U, x, t, params, terminal)[0]).ravel()
+    assert np.max(np.abs(exact)) > 1.0
+    assert np.max(np.abs(lean - exact)) < 1e-4 * np.max(np.abs(exact))
+
+
+def test_lean_time_tangent_is_the_derivative_of_f(functions, builders):
+    """F_x xdot + F_t of the lean update (second-order tangent) equals the
+    central difference of the exact F(U, x + h xdot, t + h) at fixed U (the
+    exact geometry is smooth, the table's G is piecewise linear); the full
+    Gauss-Newton variant misses the lam' f_zz part (so the check can fail)."""
+    U, x, t, params, terminal = _point(functions, 1.0)
+    _, dF, xdot = (np.asarray(v).ravel() for v in builders["lean"].lean_residual_function()(
+        U, x, t, params, terminal))
+    exact = builders["exact"].residual_function()
+    h = 1e-5
+    S, dS = terminal[:16], terminal[16:]   # the terminal input's S(t + T) moves at rate dS
+
+    def F(sign):
+        moved = np.concatenate([S + sign * h * dS, dS])
+        return np.asarray(exact(U, x + sign * h * xdot, t + sign * h, params, moved)).ravel()
+
+    central = (F(1) - F(-1)) / (2 * h)
+    scale = np.max(np.abs(central))
+    assert scale > 1.0
+    assert np.max(np.abs(dF - central)) < 1e-4 * scale
+    _, dF_gn, _ = (np.asarray(v).ravel() for v in builders["lean-gn"].lean_residual_function()(
+        U, x, t, params, terminal))
+    assert np.max(np.abs(dF_gn - central)) > 1e-2 * scale
+
+
+def test_lean_update_is_cheaper(functions, builders):
+    flops = {name: count_flops(b.update_function()) for name, b in builders.items()}
+    assert flops["lean"] < flops["exact"] / 2.5, flops
+    assert flops["lean-gn"] < flops["exact"] / 5, flops
+
+
+@pytest.mark.parametrize("derivative, tolerance", [("lean", 2e-3), ("lean-gn", 5e-2)])
+def test_lean_closed_loop_matches_exact(derivative, tolerance):
+    """Paper scenario, N = 10, 10 ms, first 3 s (the short-horizon phase
+    where max|theta| is reached), in the virtual machine."""
+    model = SnakeModel()
+    runs = {}
+    for name in ("exact", derivative):
+        settings = ControllerSettings(n_horizon=10, derivative=name)
+        runs[name] = simulate(model, settings, dt=1e-2, t_end=3.0, backend="vm")
+    exact, lean = runs["exact"], runs[derivative]
+    assert not lean.fallback.any()
+    assert abs(lean.max_abs_theta() / exact.max_abs_theta() - 1) < tolerance
+    assert abs(lean.max_abs_psi0_error() / exact.max_abs_psi0_error() - 1) < tolerance
+    assert np.max(np.abs(lean.u - exact.u)) < 10 * tolerance * np.max(np.abs(exact.u))
