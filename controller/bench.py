@@ -61,19 +61,28 @@ PAPER_CPU_S = 0.53      # the paper's figure for the 10 s run
 
 class _TimedUpdate:
     """Wraps the native update to time the call alone (thread CPU time, like
-    step()'s solve_time, so other processes on the machine do not count)."""
+    step()'s solve_time, so other processes on the machine do not count), and
+    keeps the inputs and the plan U of the first update at or after each of
+    ``instants`` (for the optimality check)."""
 
-    def __init__(self, update):
+    def __init__(self, update, instants=()):
         self.update = update
         self.durations = []
         self.backend = update.backend
         self.path = update.path
         self.function = update.function
+        self.pending = sorted(instants)
+        self.records = []
 
     def __call__(self, *args):
         started = time.thread_time()
         out = self.update(*args)
         self.durations.append(time.thread_time() - started)
+        if self.pending and args[3] >= self.pending[0] - 1e-12:
+            self.pending.pop(0)
+            _, _, x, t, _, params, terminal = args
+            self.records.append({"t": float(t), "x": np.array(x, float), "params": np.array(params, float),
+                                 "terminal": np.array(terminal, float), "U": np.array(out[0], float)})
         return out
 
 
@@ -81,11 +90,16 @@ class _TimedUpdate:
 PERTURBED_START = (0.02, -0.05)  # theta(0), psi0(0) - psi0_d(s_h(0))
 
 
-def run_nmpc(model, settings: ControllerSettings, dt: float, x0=None) -> dict:
+def run_nmpc(model, settings: ControllerSettings, dt: float, x0=None, instants=(),
+             disturbance=None) -> dict:
+    """One closed loop; disturbance = (t_d, theta_d): theta set to theta_d at t_d."""
     ctrl = RollingController.from_model(model, settings)
-    timed = _TimedUpdate(ctrl._update)
+    timed = _TimedUpdate(ctrl._update, instants)
     ctrl._update = timed
-    result = simulate(model, controller=ctrl, dt=dt, x0=x0)
+    if disturbance is None:
+        result = simulate(model, controller=ctrl, dt=dt, x0=x0)
+    else:
+        result = _disturbed_loop(model, ctrl, dt, x0, *disturbance)
     step_us = result.solve_time * 1e6
     native_us = np.array(timed.durations) * 1e6
     return {
@@ -94,10 +108,117 @@ def run_nmpc(model, settings: ControllerSettings, dt: float, x0=None) -> dict:
         "updates": int(result.t.size),
         "step_us_median": float(np.median(step_us)), "step_us_max": float(np.max(step_us)),
         "native_us_median": float(np.median(native_us)), "native_us_max": float(np.max(native_us)),
+        "native_us_p99": float(np.percentile(native_us, 99)), "native_total_s": float(np.sum(native_us) * 1e-6),
         "total_cpu_s": result.controller_cpu(),
         "max_abs_theta": result.max_abs_theta(), "max_abs_psi0_error": result.max_abs_psi0_error(),
         "max_abs_u": result.max_abs_u(), "fallbacks": int(np.sum(result.fallback)),
+        "records": timed.records, "result": result,
     }
+
+
+def _disturbed_loop(model, ctrl, dt, x0, t_disturb, theta_disturb, t_end=None):
+    """Closed loop to t_disturb, theta set to theta_disturb there, then on
+    (same controller: its next step sees the jump; t_end default settings')."""
+    first = simulate(model, controller=ctrl, dt=dt, x0=x0, t_end=t_disturb)
+    x = first.x[-1].copy()
+    x[0] = theta_disturb
+    second = simulate(model, controller=ctrl, dt=dt, x0=x, t0=t_disturb, t_end=t_end)
+    fields = ("t", "x", "u", "s_h", "psi0_ref", "solve_time", "residual", "fallback")
+    joined = {f: np.concatenate([getattr(first, f)[:-1], getattr(second, f)]) for f in fields}
+    return type(first)(*[joined[f] for f in fields], second.settings, dt, second.backend,
+                       first.wall_time + second.wall_time)
+
+
+def head_kept_up(model, result) -> bool:
+    """head_z(x(t)) above head_z with theta at +-pi/2 (same psi0, s_h) all along."""
+    p = model.p
+    for x, s in zip(result.x, result.s_h):
+        fallen = np.array(x, float)
+        fallen[0] = np.copysign(np.pi / 2, x[0])
+        if float(model.sym.head_z(x, s, p)) <= float(model.sym.head_z(fallen, s, p)):
+            return False
+    return True
+
+
+RECOVERY_THETA = 0.05     # rad: theta back below this ...
+RECOVERY_TIME = 2.0       # s:   ... within this time after the disturbance, and stays there
+DISTURBANCE_TIME = 5.0    # s
+DISTURBANCE_GRID = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+
+
+def recovered(model, result, t_disturb=DISTURBANCE_TIME) -> bool:
+    late = result.t >= t_disturb + RECOVERY_TIME
+    after = result.t >= t_disturb
+    return (bool(np.all(np.abs(result.x[late, 0]) < RECOVERY_THETA))
+            and np.all(np.isfinite(result.x)) and head_kept_up(model, _subset(result, after)))
+
+
+def _subset(result, mask):
+    fields = ("t", "x", "u", "s_h", "psi0_ref", "solve_time", "residual", "fallback")
+    return type(result)(*[getattr(result, f)[mask] for f in fields], result.settings, result.dt,
+                        result.backend, result.wall_time)
+
+
+def largest_recovered_disturbance(model, settings, dt=REFERENCE_DT, grid=DISTURBANCE_GRID,
+                                  t_end=DISTURBANCE_TIME + RECOVERY_TIME + 1.0) -> dict:
+    """Largest theta := value at t = 5 s (ascending grid, stops at the first
+    failure) from which theta is below 0.05 rad from 2 s after on, with the
+    head kept up.  The loop runs to t_end (the criterion's window + 1 s)."""
+    best, first_failure, runs = 0.0, None, []
+    for theta_d in grid:
+        ctrl = RollingController.from_model(model, settings)
+        result = _disturbed_loop(model, ctrl, dt, None, DISTURBANCE_TIME, theta_d, t_end=t_end)
+        ok = recovered(model, result)
+        runs.append({"theta": theta_d, "recovered": ok, "max_abs_theta_after": float(
+            np.max(np.abs(result.x[result.t >= DISTURBANCE_TIME, 0]))), "fallback_steps": int(np.sum(result.fallback))})
+        if not ok:
+            first_failure = theta_d
+            break
+        best = theta_d
+    return {"largest": best, "first_failure": first_failure, "runs": runs}
+
+
+def optimality_check(model, settings: ControllerSettings, records) -> list[dict]:
+    """The discretised OCP of the update (exact geometry, same N, horizon,
+    terminal cost) solved to convergence by IPOPT (tol 1e-10) from the same
+    (t, x) at each record, warm-started at the C/GMRES plan; per record the
+    relative cost excess (J(U) - J*)/J* of the plan and |u - u*| of its
+    first input.  Unbounded problems only (u_max = 0)."""
+    import casadi as ca
+    from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
+
+    functions = ModelFunctions.from_model(model)
+    s = settings.resolved(functions.s_h_range_values)
+    if s.bounded:
+        raise ValueError("optimality_check handles the unbounded problem only (u_max = 0)")
+    cost = CGMRESBuilder(functions, s.n_horizon, s.kmax, derivative="difference").cost_function()
+    U = ca.MX.sym("U", s.n_horizon)
+    data = ca.MX.sym("data", 4 + 1 + NPAR + NTERMINAL)
+    x, t, params, terminal = data[:4], data[4], data[5:5 + NPAR], data[5 + NPAR:]
+    solver = ca.nlpsol("ocp", "ipopt", {"x": U, "p": data, "f": cost(U, x, t, params, terminal)},
+                       {"ipopt.tol": 1e-10, "ipopt.print_level": 0, "print_time": False,
+                        "ipopt.sb": "yes", "ipopt.max_iter": 500})
+    out = []
+    for rec in records:
+        values = np.concatenate([rec["x"], [rec["t"]], rec["params"], rec["terminal"]])
+        solution = solver(x0=rec["U"], p=values)
+        J_opt = float(solution["f"])
+        J_plan = float(cost(rec["U"], rec["x"], rec["t"], rec["params"], rec["terminal"]))
+        U_opt = np.asarray(solution["x"]).reshape(-1)
+        out.append({"t": rec["t"], "J_plan": J_plan, "J_opt": J_opt,
+                    "cost_excess": (J_plan - J_opt) / abs(J_opt),
+                    "u_error": float(abs(rec["U"][0] - U_opt[0])),
+                    "status": solver.stats()["return_status"]})
+    return out
+
+
+def update_flops(model, settings: ControllerSettings) -> int:
+    """Flops of one compiled update, counted on its expanded CasADi graph."""
+    from .cgmres_lean import count_flops
+    from .rolling import update_builder
+    functions = ModelFunctions.from_model(model)
+    return count_flops(update_builder(functions, settings.resolved(functions.s_h_range_values))
+                       .update_function())
 
 
 def riccati_time(model, q_theta: float, repeats: int = 3) -> float:
@@ -120,11 +241,114 @@ def _line(label, r):
             f"fallback steps = {r['fallbacks']}")
 
 
+# Ten instants of the closed loop for the IPOPT optimality check (s).
+OPTIMALITY_INSTANTS = tuple(0.5 + k for k in range(10))
+LEAN = "lean"            # the lean update the targets are about (settings.derivative)
+LEAN_VARIANTS = ("lean", "lean-gn")
+SPEEDUP_TARGET = 5.0
+
+
+def _timing_line(label, r, flops):
+    return (f"  {label:<8s} {flops:>7d} flops/update; native update {r['native_us_median']:.2f} us median, "
+            f"{r['native_us_p99']:.2f} p99, {r['native_us_max']:.2f} max; total CPU step() "
+            f"{r['total_cpu_s']:.4f} s, native calls {r['native_total_s']:.4f} s; max|theta| "
+            f"{r['max_abs_theta']:.6f}, max|psi0 - psi0_d| {r['max_abs_psi0_error']:.6f}, "
+            f"fallback steps {r['fallbacks']}")
+
+
+def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=True) -> dict:
+    """Exact versus lean updates side by side (same run of this command):
+    timing, flops, closed loop, IPOPT optimality, disturbance recovery.
+    Returns the JSON figures."""
+    from .cgmres_lean import geometry_table_error
+    figures = {}
+    table = geometry_table_error(ModelFunctions.from_model(model))
+    print(f"\nLean C/GMRES (controller/cgmres_lean.py). Geometry table: {table['n_points']} nodes "
+          f"(spacing {table['spacing'] * 1e3:.3f} mm, breakpoints at the kinks): max|G error| "
+          f"{table['G_abs']:.2e} (relative {table['G_rel']:.2e}), max|dG/ds_h error| {table['dG_abs']:.2e} "
+          f"(relative {table['dG_rel']:.2e}), psi0_d {table['psi0_ref_abs']:.2e} rad")
+    figures["geometry_table"] = table
+    scenarios = (("Fig. 13 (N=20, kmax=5, 1 ms)", defaults.replace(**REFERENCE), REFERENCE_DT,
+                  exact_reference, "fig13"),
+                 ("defaults (N=15, kmax=5, 10 ms)", defaults, RECOMMENDED_SAMPLING_PERIOD,
+                  exact_defaults, "defaults"))
+    for label, settings, dt, exact, tag in scenarios:
+        instants = OPTIMALITY_INSTANTS if tag == "fig13" else ()
+        runs = {"exact": exact}
+        for variant in LEAN_VARIANTS:
+            runs[variant] = run_nmpc(model, settings.replace(derivative=variant), dt, instants=instants)
+        flops = {name: update_flops(model, settings.replace(derivative=name)) for name in runs}
+        print(f"{label}:")
+        for name, r in runs.items():
+            print(_timing_line(name, r, flops[name]))
+        for variant in LEAN_VARIANTS:
+            r = runs[variant]
+            speedup = exact["native_us_median"] / r["native_us_median"]
+            d_theta = r["max_abs_theta"] / exact["max_abs_theta"] - 1
+            d_psi = r["max_abs_psi0_error"] / exact["max_abs_psi0_error"] - 1
+            print(f"  {variant}: median update {speedup:.2f}x cheaper than exact (target >= {SPEEDUP_TARGET:g}), "
+                  f"{flops['exact'] / flops[variant]:.2f}x "
+                  f"fewer flops; max|theta| {d_theta:+.2%}, max|psi0 - psi0_d| {d_psi:+.2%} against exact "
+                  f"(target within 1 %)")
+            figures[f"{tag}_{variant}_speedup"] = speedup
+            figures[f"{tag}_{variant}_theta_change"] = d_theta
+            figures[f"{tag}_{variant}_psi0_error_change"] = d_psi
+        for name, r in runs.items():
+            figures[f"{tag}_{name}_flops"] = flops[name]
+            figures[f"{tag}_{name}_update_us_median"] = r["native_us_median"]
+            figures[f"{tag}_{name}_update_us_p99"] = r["native_us_p99"]
+            figures[f"{tag}_{name}_update_us_max"] = r["native_us_max"]
+            figures[f"{tag}_{name}_total_s"] = r["total_cpu_s"]
+            figures[f"{tag}_{name}_max_abs_theta"] = r["max_abs_theta"]
+            figures[f"{tag}_{name}_max_abs_psi0_error"] = r["max_abs_psi0_error"]
+        if tag == "fig13":
+            fig13 = runs
+            figures["nmpc_update_us_median"] = runs[LEAN]["native_us_median"]
+            figures["nmpc_update_us_exact_median"] = exact["native_us_median"]
+            figures["nmpc_speedup"] = exact["native_us_median"] / runs[LEAN]["native_us_median"]
+            figures["nmpc_total_s"] = runs[LEAN]["total_cpu_s"]
+            figures["nmpc_native_total_s"] = runs[LEAN]["native_total_s"]
+    # optimality at ten instants of the Fig. 13 loop
+    print("Optimality (IPOPT, tol 1e-10, same discretised OCP with the exact geometry, from the same (t, x)):")
+    excess = {}
+    for name, r in fig13.items():
+        checks = optimality_check(model, defaults.replace(**REFERENCE, derivative=name), r["records"])
+        excess[name] = [c["cost_excess"] for c in checks]
+        figures[f"optimality_{name}"] = checks
+        print(f"  {name:<8s} t = " + " ".join(f"{c['t']:.1f}" for c in checks))
+        print(f"  {'':<8s} cost excess " + " ".join(f"{c['cost_excess']:.2e}" for c in checks))
+        print(f"  {'':<8s} |u - u*|    " + " ".join(f"{c['u_error']:.2e}" for c in checks))
+        bad = [c["status"] for c in checks if c["status"] != "Solve_Succeeded"]
+        if bad:
+            print(f"  {'':<8s} IPOPT status not Solve_Succeeded at {len(bad)} instants: {sorted(set(bad))}")
+    for variant in LEAN_VARIANTS:
+        ratio = max(le / max(ex, 1e-300) for le, ex in zip(excess[variant], excess["exact"]))
+        print(f"  {variant}: largest ratio of cost excess lean/exact over the ten instants {ratio:.2f} (target <= 2)")
+        figures[f"{variant}_max_excess_ratio"] = ratio
+    figures["nmpc_max_cost_excess"] = max(excess[LEAN])
+    figures["nmpc_exact_max_cost_excess"] = max(excess["exact"])
+    if recovery:
+        print(f"Disturbance recovery (Fig. 13 loop at 1 ms, theta := value at t = {DISTURBANCE_TIME:g} s; "
+              f"recovered = |theta| < {RECOVERY_THETA} rad from {RECOVERY_TIME:g} s after on, head kept up):")
+        for weight in (0.0, 1.0):
+            for name in ("exact", LEAN):
+                settings = defaults.replace(**REFERENCE, derivative=name, terminal_weight=weight)
+                found = largest_recovered_disturbance(model, settings)
+                print(f"  terminal_weight={weight:g} {name:<6s}: largest recovered {found['largest']:g} rad, "
+                      f"first failure {found['first_failure']} (" + ", ".join(
+                          f"{run['theta']:g}: max|theta| {run['max_abs_theta_after']:.3g}, "
+                          f"fallback steps {run['fallback_steps']}" for run in found["runs"]) + ")")
+                figures[f"recovery_w{weight:g}_{name}"] = found["largest"]
+    return figures
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="also print one JSON line of the figures")
     parser.add_argument("--no-difference", action="store_true",
                         help="skip the forward-difference comparison run")
+    parser.add_argument("--no-recovery", action="store_true",
+                        help="skip the disturbance-recovery search (about 30 closed loops)")
     args = parser.parse_args(argv)
     from fmu_src.model import SnakeModel  # the tool, not the run-time core, uses the project model
 
@@ -133,7 +357,7 @@ def main(argv=None):
     print("Paper NMPC scenario: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1, 10 s, "
           "start at equilibrium (compiled updates cached; first run compiles)")
     ours = run_nmpc(model, defaults, RECOMMENDED_SAMPLING_PERIOD)
-    ref = run_nmpc(model, defaults.replace(**REFERENCE), REFERENCE_DT)
+    ref = run_nmpc(model, defaults.replace(**REFERENCE), REFERENCE_DT, instants=OPTIMALITY_INSTANTS)
     print(_line("defaults", ours))
     print(_line("reference (N=20, kmax=5, 1 ms)", ref))
     theta0, psi_error0 = PERTURBED_START
@@ -148,6 +372,7 @@ def main(argv=None):
     if not args.no_difference:
         diff = run_nmpc(model, defaults.replace(derivative="difference"), RECOMMENDED_SAMPLING_PERIOD)
         print(_line("defaults, forward differences", diff))
+    lean = lean_comparison(model, defaults, ours, ref, recovery=not args.no_recovery)
     t7, t8 = riccati_time(model, 1e7), riccati_time(model, 1e8)
     print(f"NSLQC Riccati solve (S_f by CARE + backward CVODES to rtol 1e-12 + spline): "
           f"{t7:.4f} s for Q = diag(1e7,1,1,1), {t8:.4f} s for diag(1e8,1,1,1)")
@@ -164,6 +389,7 @@ def main(argv=None):
                    "perturbed_max_abs_theta": perturbed["max_abs_theta"],
                    "perturbed_fallbacks": perturbed["fallbacks"],
                    "defaults": {"n_horizon": ours["n_horizon"], "kmax": ours["kmax"], "dt": ours["dt"]}}
+        figures.update(lean)
         if diff is not None:
             figures["difference_total_s"] = diff["total_cpu_s"]
             figures["difference_update_us_median"] = diff["step_us_median"]
