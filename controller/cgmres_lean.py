@@ -30,7 +30,8 @@ its time tangent were ~90 % of the flops:
   (dx_i, dG_i) of each stage: the forward-over-reverse tangent of a_z
   along that direction (one directional second derivative instead of the
   5 x 5 Hessian), so the right-hand side of the continuation does not carry
-  the Gauss-Newton error (set second_order_tangent=False to drop it too).
+  the Gauss-Newton error (tangent="difference": the same by a forward
+  difference of a_z; tangent="gauss-newton": dropped too).
 
 Everything else (schedule, horizon, terminal cost, dummy-input bound,
 zero-horizon start, signature of the update) is inherited from
@@ -49,9 +50,22 @@ from .model_functions import ModelFunctions
 __all__ = ["LeanCGMRESBuilder", "GEOMETRY_GRID_POINTS", "geometry_table", "geometry_table_error", "count_flops"]
 
 # Nodes of the geometry table over [k l0, 2 pi r_c] (0.5 m for the default
-# robot: 0.25 mm spacing).  Linear interpolation error ~ h^2/8 |G''|;
-# measured by geometry_table_error (controller/README.md).
-GEOMETRY_GRID_POINTS = 2001
+# robot: 0.062 mm spacing).  Linear interpolation error ~ h^2/8 |G''|;
+# measured by geometry_table_error (controller/README.md).  Why so many: the
+# tabulated G must keep psi0_d an equilibrium of the tabulated dynamics to
+# ~1e-7, or the plan optimises a visibly different problem mid-run, where the
+# optimal cost is tiny (J ~ 0.005): with 2001 nodes (G error 1.4e-6
+# relative) the IPOPT check of the bench found a cost excess of 4.7e-2 at
+# t = 5.5 s against 1.3e-3 for the exact update; 8001 nodes: 2.3e-3;
+# 20001: 1.5e-3, but a minute of compilation for its 5 MB table.
+GEOMETRY_GRID_POINTS = 8001
+# psi0_d(s_h) and its slope get a finer table of their own (two values per
+# node): psi0_d is the reference, weighed by q_psi0 = 2e5.  Error 4e-8 rad.
+PSI0_GRID_POINTS = 20001
+# Time tangent F_x xdot + F_t: "exact" (forward over reverse along the stage's
+# time direction), "difference" (the same by a forward difference of a_z) or
+# "gauss-newton" (lam' f_zz dropped, as in F_U v).
+TANGENTS = ("exact", "difference", "gauss-newton")
 _ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
 
 
@@ -93,22 +107,33 @@ def geometry_grid(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS) -
     return np.array(nodes)
 
 
-def geometry_table(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS):
-    """(interpolant s_h -> [G; dG/ds_h], grid): piecewise linear on
-    geometry_grid, lookup by binary search (~11 comparisons for 2000 nodes)."""
+def geometry_table(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS,
+                   psi0_points: int = PSI0_GRID_POINTS):
+    """(function s_h -> [G; dG/ds_h], grid of the main table): piecewise
+    linear interpolation on geometry_grid (lookup by binary search, ~11
+    comparisons for 2000 nodes), psi0_d and its slope from a finer table of
+    their own (psi0_points nodes)."""
+    ng, k = model.n_geometry, model.g_psi0_ref
     grid = geometry_grid(model, n_points)
     values = _geometry_samples(model, grid)
-    table = ca.interpolant("lean_geometry", "linear", [grid], values.ravel(order="F"),
-                           {"lookup_mode": ["binary"]})
-    return table, grid
+    main = ca.interpolant("lean_geometry", "linear", [grid], values.ravel(order="F"),
+                          {"lookup_mode": ["binary"]})
+    fine_grid = geometry_grid(model, psi0_points)
+    fine = _geometry_samples(model, fine_grid)[[k, ng + k]]
+    psi = ca.interpolant("lean_psi0_ref", "linear", [fine_grid], fine.ravel(order="F"),
+                         {"lookup_mode": ["binary"]})
+    s = ca.MX.sym("s_h")
+    both, p = main(s), psi(s)
+    out = ca.vertcat(both[:k], p[0], both[k + 1:ng + k], p[1], both[ng + k + 1:])
+    return ca.Function("lean_geometry_tables", [s], [out]), grid
 
 
 def geometry_table_error(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS,
-                         n_check: int = 20000) -> dict:
+                         n_check: int = 20000, psi0_points: int = PSI0_GRID_POINTS) -> dict:
     """Largest |table - exact| of G and of dG/ds_h over n_check points (the
     interval's interior, offset from the nodes), absolute and relative to
     max|G| resp. max|dG/ds_h| per entry."""
-    table, grid = geometry_table(model, n_points)
+    table, grid = geometry_table(model, n_points, psi0_points)
     lo, hi = model.s_h_range_values
     s = lo + (hi - lo) * (np.arange(n_check) + 0.37) / n_check
     exact = _geometry_samples(model, s)
@@ -117,10 +142,11 @@ def geometry_table_error(model: ModelFunctions, n_points: int = GEOMETRY_GRID_PO
     err = np.abs(approx - exact)
     scale = np.maximum(np.max(np.abs(exact), axis=1), 1e-12)
     rel = np.max(err, axis=1) / scale
-    return {"n_points": int(n_points), "spacing": float(grid[1] - grid[0]),
+    return {"n_points": int(n_points), "psi0_points": int(psi0_points), "spacing": float(grid[1] - grid[0]),
             "G_abs": float(np.max(err[:ng])), "dG_abs": float(np.max(err[ng:])),
             "G_rel": float(np.max(rel[:ng])), "dG_rel": float(np.max(rel[ng:])),
-            "psi0_ref_abs": float(np.max(err[model.g_psi0_ref]))}
+            "psi0_ref_abs": float(np.max(err[model.g_psi0_ref])),
+            "psi0_ref_slope_abs": float(np.max(err[ng + model.g_psi0_ref]))}
 
 
 def count_flops(function: ca.Function) -> int:
@@ -147,13 +173,16 @@ class LeanCGMRESBuilder(CGMRESBuilder):
     """C/GMRES update with tabulated geometry, exact F, Gauss-Newton F_U v."""
 
     def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool = False,
-                 grid_points: int = GEOMETRY_GRID_POINTS, second_order_tangent: bool = True):
+                 grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact",
+                 psi0_points: int = PSI0_GRID_POINTS):
         # The parent's plain functions (residual, cost) keep the exact geometry:
         # the optimality checks measure against the untabulated problem.
         super().__init__(model, n_horizon, kmax, bounded, derivative="difference")
         self.derivative = "lean"
-        self.second_order_tangent = bool(second_order_tangent)
-        self.table, self.grid = geometry_table(model, grid_points)
+        if tangent not in TANGENTS:
+            raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
+        self.tangent = tangent
+        self.table, self.grid = geometry_table(model, grid_points, psi0_points)
         self._build_lean_stage_functions()
 
     # ------------------------------------------------------------------------
@@ -195,9 +224,15 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         # forward sweep stage with the time tangent (U fixed: du = 0)
         df = self._fz_times(a_z, dx, 0) + ca.vertcat(0, 0, ca.dot(a_G, dG), 0)
         stage_data = [a_z]
-        if self.second_order_tangent:
+        if self.tangent == "exact":
             # d/dt a_z along (dx, dG): forward mode over the reverse sweep
             stage_data.append(ca.jtimes(a_z, ca.vertcat(x, G), ca.vertcat(dx, dG)))
+        elif self.tangent == "difference":
+            # the same by a forward difference: a second reverse sweep (a_z only)
+            # at (x + h dx, G + h dG), h = 1e-7 / max(1, |(dx, dG)|_inf)
+            h = 1e-7 / ca.fmax(ca.norm_inf(ca.vertcat(dx, dG)), 1)
+            a_z_only = ca.Function("a_z", [x, u, G], [ca.gradient(a, z)])
+            stage_data.append((a_z_only(x + h * dx, u, G + h * dG) - a_z) / h)
         D = ca.vertcat(*stage_data)
         self.n_lean_data = int(D.numel())
         outs = [x + dtau * f, dx + ddtau * f + dtau * df, x, dx, D]
@@ -218,7 +253,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         Hz = Lz + self._fz_transpose_times(a_z_in, lam, nw)
         dLz = ca.jtimes(Lz, ca.vertcat(x, G), ca.vertcat(dx, dG))  # L is quadratic: cheap
         dHz = dLz + self._fz_transpose_times(a_z_in, dlam, nw)
-        if self.second_order_tangent:
+        if self.tangent != "gauss-newton":
             da_z = Dsym[NX + 1:]
             dHz = dHz + ca.vertcat(lam[_ROW_A] * da_z, *([0] * (nw - 1)))
         outs = [lam + dtau * Hz[:NX], dlam + ddtau * Hz[:NX] + dtau * dHz[:NX], Hz[NX:], dHz[NX:]]

@@ -32,6 +32,9 @@ import numpy as np
 from . import native
 from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
 from .cgmres_lean import LeanCGMRESBuilder
+
+# settings.derivative of the lean updates -> their time tangent
+LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton"}
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC
 from .schedule import GaitSchedule, horizon_length, horizon_rate
@@ -77,9 +80,8 @@ class StepInfo(NamedTuple):
 def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRESBuilder:
     """The builder of the compiled update for settings.derivative."""
     s = settings
-    if s.derivative in ("lean", "lean-gn"):
-        return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded,
-                                 second_order_tangent=s.derivative == "lean")
+    if s.derivative in LEAN_TANGENTS:
+        return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, tangent=LEAN_TANGENTS[s.derivative])
     return CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative)
 
 

@@ -28,7 +28,8 @@ def functions():
 def builders(functions):
     return {"exact": CGMRESBuilder(functions, N, 5),
             "lean": LeanCGMRESBuilder(functions, N, 5),
-            "lean-gn": LeanCGMRESBuilder(functions, N, 5, second_order_tangent=False)}
+            "lean-fd": LeanCGMRESBuilder(functions, N, 5, tangent="difference"),
+            "lean-gn": LeanCGMRESBuilder(functions, N, 5, tangent="gauss-newton")}
 
 
 def _point(functions, terminal_weight=0.0):
@@ -45,8 +46,8 @@ def _point(functions, terminal_weight=0.0):
 
 def test_geometry_table_accuracy(functions):
     err = geometry_table_error(functions, n_check=5000)
-    # measured: G 1.4e-6, dG/ds_h 1.3e-5 relative, psi0_d 4e-6 rad (2001 nodes)
-    assert err["G_rel"] < 1e-5 and err["dG_rel"] < 1e-4 and err["psi0_ref_abs"] < 1e-5, err
+    # measured: G 4.8e-8, dG/ds_h 2.4e-7 relative, psi0_d 4e-8 rad (8001 and 20001 nodes)
+    assert err["G_rel"] < 2e-7 and err["dG_rel"] < 1e-6 and err["psi0_ref_abs"] < 1e-7, err
     # the only interior kink of the default robot is among the breakpoints
     assert min(abs(b - 0.7729498549) for b in geometry_breakpoints(functions)) < 1e-9
 
@@ -81,6 +82,9 @@ def test_lean_time_tangent_is_the_derivative_of_f(functions, builders):
     scale = np.max(np.abs(central))
     assert scale > 1.0
     assert np.max(np.abs(dF - central)) < 1e-4 * scale
+    _, dF_fd, _ = (np.asarray(v).ravel() for v in builders["lean-fd"].lean_residual_function()(
+        U, x, t, params, terminal))
+    assert np.max(np.abs(dF_fd - central)) < 1e-4 * scale
     _, dF_gn, _ = (np.asarray(v).ravel() for v in builders["lean-gn"].lean_residual_function()(
         U, x, t, params, terminal))
     assert np.max(np.abs(dF_gn - central)) > 1e-2 * scale
@@ -89,6 +93,7 @@ def test_lean_time_tangent_is_the_derivative_of_f(functions, builders):
 def test_lean_update_is_cheaper(functions, builders):
     flops = {name: count_flops(b.update_function()) for name, b in builders.items()}
     assert flops["lean"] < flops["exact"] / 2.5, flops
+    assert flops["lean-fd"] < flops["exact"] / 3.5, flops
     assert flops["lean-gn"] < flops["exact"] / 5, flops
 
 
