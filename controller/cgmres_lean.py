@@ -9,12 +9,10 @@ its time tangent were ~90 % of the flops:
 
 * geometry tabulated in s_h: G(s_h) and dG/ds_h of the exact geometry on a
   grid over the model's valid interval [k l0, 2 pi r_c], uniform between
-  the points where G has a kink (geometry_breakpoints), linearly
-  interpolated by a CasADi interpolant (generated into the C as a constant
-  table).  G depends on s_h
-  and p only, and p is a compile-time constant here.  Both tables are
-  interpolated, so dG/ds_h is the tabulated derivative, not the slope of
-  the interpolated G (which would be piecewise constant).  Accuracy:
+  the points where G has a kink (geometry_breakpoints), cubic Hermite
+  interpolation (coefficients in a CasADi interpolant, generated into the C
+  as a constant table).  G depends on s_h and p only, and p is a
+  compile-time constant here.  Accuracy:
   geometry_table_error().
 * one reverse sweep per stage: the dynamics are f = [dtheta, dpsi0, a, u]
   with a single nonlinear row a(x, u, G), so the Jacobian f_z is the
@@ -50,18 +48,16 @@ from .model_functions import ModelFunctions
 __all__ = ["LeanCGMRESBuilder", "GEOMETRY_GRID_POINTS", "geometry_table", "geometry_table_error", "count_flops"]
 
 # Nodes of the geometry table over [k l0, 2 pi r_c] (0.5 m for the default
-# robot: 0.062 mm spacing).  Linear interpolation error ~ h^2/8 |G''|;
-# measured by geometry_table_error (controller/README.md).  Why so many: the
-# tabulated G must keep psi0_d an equilibrium of the tabulated dynamics to
-# ~1e-7, or the plan optimises a visibly different problem mid-run, where the
-# optimal cost is tiny (J ~ 0.005): with 2001 nodes (G error 1.4e-6
-# relative) the IPOPT check of the bench found a cost excess of 4.7e-2 at
-# t = 5.5 s against 1.3e-3 for the exact update; 8001 nodes: 2.3e-3;
-# 20001: 1.5e-3, but a minute of compilation for its 5 MB table.
-GEOMETRY_GRID_POINTS = 8001
-# psi0_d(s_h) and its slope get a finer table of their own (two values per
-# node): psi0_d is the reference, weighed by q_psi0 = 2e5.  Error 4e-8 rad.
-PSI0_GRID_POINTS = 20001
+# robot: ~1 mm spacing), cubic Hermite: error ~ h^4; measured by
+# geometry_table_error (G 2.7e-9 relative, psi0_d 8e-9 rad; README).  Why
+# that accurate: the tabulated G must keep psi0_d an equilibrium of the
+# tabulated dynamics to ~1e-7, or the plan optimises a visibly different
+# problem mid-run, where the optimal cost is tiny (J ~ 0.005).  With a
+# linear table of 2001 nodes (G error 1.4e-6 relative) the IPOPT check of
+# the bench found a cost excess of 4.7e-2 at t = 5.5 s against 1.3e-3 for
+# the exact update; linear with 8001 nodes: 2.3e-3, but its 2 MB table
+# cost ~3 us per update in cache misses.
+GEOMETRY_GRID_POINTS = 501
 # Time tangent F_x xdot + F_t: "exact" (forward over reverse along the stage's
 # time direction), "difference" (the same by a forward difference of a_z) or
 # "gauss-newton" (lam' f_zz dropped, as in F_U v).
@@ -90,50 +86,63 @@ def geometry_breakpoints(model: ModelFunctions) -> list[float]:
     return sorted(v for v in points if lo + margin < v < hi - margin)
 
 
-def geometry_grid(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS) -> np.ndarray:
+def geometry_grid(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS) -> list[np.ndarray]:
     """About n_points nodes over [k l0, 2 pi r_c], uniform between the
-    breakpoints, each breakpoint b doubled as b -+ eps so that no cell
-    straddles a kink (dG/ds_h jumps there by up to ~7, measured)."""
+    breakpoints, one array per piece: no cell straddles a kink (dG/ds_h
+    jumps there by up to ~7, measured).  Each piece runs from a + eps to
+    b - eps, also at lo and hi: the exact dG/ds_h there is one-sided (at s_h
+    = k l0 the joint sits where the backbone's line meets the arc)."""
     lo, hi = model.s_h_range_values
     cuts = [lo, *geometry_breakpoints(model), hi]
     spacing = (hi - lo) / (int(n_points) - 1)
     eps = 1e-9 * (hi - lo)
-    nodes = []
-    for a, b in zip(cuts[:-1], cuts[1:]):
-        n = max(int(np.ceil((b - a) / spacing)), 1)
-        # also inside at lo and hi: the exact dG/ds_h there is one-sided (at
-        # s_h = k l0 the joint sits where the backbone's line meets the arc)
-        nodes.extend(np.linspace(a + eps, b - eps, n + 1))
-    return np.array(nodes)
+    return [np.linspace(a + eps, b - eps, max(int(np.ceil((b - a) / spacing)), 1) + 1)
+            for a, b in zip(cuts[:-1], cuts[1:])]
 
 
-def geometry_table(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS,
-                   psi0_points: int = PSI0_GRID_POINTS):
-    """(function s_h -> [G; dG/ds_h], grid of the main table): piecewise
-    linear interpolation on geometry_grid (lookup by binary search, ~11
-    comparisons for 2000 nodes), psi0_d and its slope from a finer table of
-    their own (psi0_points nodes)."""
-    ng, k = model.n_geometry, model.g_psi0_ref
-    grid = geometry_grid(model, n_points)
-    values = _geometry_samples(model, grid)
-    main = ca.interpolant("lean_geometry", "linear", [grid], values.ravel(order="F"),
-                          {"lookup_mode": ["binary"]})
-    fine_grid = geometry_grid(model, psi0_points)
-    fine = _geometry_samples(model, fine_grid)[[k, ng + k]]
-    psi = ca.interpolant("lean_psi0_ref", "linear", [fine_grid], fine.ravel(order="F"),
-                         {"lookup_mode": ["binary"]})
+def geometry_table(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS):
+    """(function s_h -> [G; dG/ds_h], nodes): cubic Hermite interpolation of
+    the exact G and dG/ds_h at the nodes of geometry_grid.
+
+    CasADi's interpolants are linear or B-splines, so the per-cell Hermite
+    coefficients are stored in a linear interpolant on a grid with two nodes
+    per cell (at its ends, moved inside by 1e-7 of the cell): the
+    coefficients are then constant inside a cell and t = (s - s_c)/h_c is
+    linear, exactly; the polynomial is evaluated in the graph (Horner).
+    Values per table node: t, 1/h, and c0..c3 of G = c0 + t (c1 + t (c2 + t c3))."""
+    ng = model.n_geometry
+    pieces = geometry_grid(model, n_points)
+    nodes, rows = [], []
+    for piece in pieces:
+        samples = _geometry_samples(model, piece)
+        G, dG = samples[:ng], samples[ng:]
+        for j in range(piece.size - 1):
+            h = piece[j + 1] - piece[j]
+            g0, g1, m0, m1 = G[:, j], G[:, j + 1], h * dG[:, j], h * dG[:, j + 1]
+            c2 = 3 * (g1 - g0) - 2 * m0 - m1
+            c3 = 2 * (g0 - g1) + m0 + m1
+            delta = 1e-7
+            for t in (delta, 1 - delta):
+                nodes.append(piece[j] + t * h)
+                rows.append(np.concatenate([[t, 1 / h], g0, m0, c2, c3]))
+    values = np.array(rows).T
+    table = ca.interpolant("lean_geometry", "linear", [np.array(nodes)], values.ravel(order="F"),
+                           {"lookup_mode": ["binary"]})
     s = ca.MX.sym("s_h")
-    both, p = main(s), psi(s)
-    out = ca.vertcat(both[:k], p[0], both[k + 1:ng + k], p[1], both[ng + k + 1:])
-    return ca.Function("lean_geometry_tables", [s], [out]), grid
+    v = table(s)
+    t, inv_h = v[0], v[1]
+    c0, c1, c2, c3 = (v[2 + i * ng:2 + (i + 1) * ng] for i in range(4))
+    G = c0 + t * (c1 + t * (c2 + t * c3))
+    dG = inv_h * (c1 + t * (2 * c2 + 3 * t * c3))
+    return ca.Function("lean_geometry_tables", [s], [ca.vertcat(G, dG)]), np.concatenate(pieces)
 
 
 def geometry_table_error(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS,
-                         n_check: int = 20000, psi0_points: int = PSI0_GRID_POINTS) -> dict:
+                         n_check: int = 20000) -> dict:
     """Largest |table - exact| of G and of dG/ds_h over n_check points (the
     interval's interior, offset from the nodes), absolute and relative to
     max|G| resp. max|dG/ds_h| per entry."""
-    table, grid = geometry_table(model, n_points, psi0_points)
+    table, grid = geometry_table(model, n_points)
     lo, hi = model.s_h_range_values
     s = lo + (hi - lo) * (np.arange(n_check) + 0.37) / n_check
     exact = _geometry_samples(model, s)
@@ -142,7 +151,7 @@ def geometry_table_error(model: ModelFunctions, n_points: int = GEOMETRY_GRID_PO
     err = np.abs(approx - exact)
     scale = np.maximum(np.max(np.abs(exact), axis=1), 1e-12)
     rel = np.max(err, axis=1) / scale
-    return {"n_points": int(n_points), "psi0_points": int(psi0_points), "spacing": float(grid[1] - grid[0]),
+    return {"n_points": int(grid.size), "spacing": float(grid[1] - grid[0]),
             "G_abs": float(np.max(err[:ng])), "dG_abs": float(np.max(err[ng:])),
             "G_rel": float(np.max(rel[:ng])), "dG_rel": float(np.max(rel[ng:])),
             "psi0_ref_abs": float(np.max(err[model.g_psi0_ref])),
@@ -173,8 +182,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
     """C/GMRES update with tabulated geometry, exact F, Gauss-Newton F_U v."""
 
     def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool = False,
-                 grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact",
-                 psi0_points: int = PSI0_GRID_POINTS):
+                 grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact"):
         # The parent's plain functions (residual, cost) keep the exact geometry:
         # the optimality checks measure against the untabulated problem.
         super().__init__(model, n_horizon, kmax, bounded, derivative="difference")
@@ -182,7 +190,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         if tangent not in TANGENTS:
             raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
         self.tangent = tangent
-        self.table, self.grid = geometry_table(model, grid_points, psi0_points)
+        self.table, self.grid = geometry_table(model, grid_points)
         self._build_lean_stage_functions()
 
     # ------------------------------------------------------------------------

@@ -46,8 +46,8 @@ def _point(functions, terminal_weight=0.0):
 
 def test_geometry_table_accuracy(functions):
     err = geometry_table_error(functions, n_check=5000)
-    # measured: G 4.8e-8, dG/ds_h 2.4e-7 relative, psi0_d 4e-8 rad (8001 and 20001 nodes)
-    assert err["G_rel"] < 2e-7 and err["dG_rel"] < 1e-6 and err["psi0_ref_abs"] < 1e-7, err
+    # measured (cubic Hermite, 501 nodes): G 2.7e-9, dG/ds_h 8.8e-7 relative, psi0_d 8e-9 rad
+    assert err["G_rel"] < 2e-8 and err["dG_rel"] < 5e-6 and err["psi0_ref_abs"] < 5e-8, err
     # the only interior kink of the default robot is among the breakpoints
     assert min(abs(b - 0.7729498549) for b in geometry_breakpoints(functions)) < 1e-9
 
