@@ -182,10 +182,17 @@ class LeanCGMRESBuilder(CGMRESBuilder):
     """C/GMRES update with tabulated geometry, exact F, Gauss-Newton F_U v."""
 
     def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool = False,
-                 grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact"):
+                 grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact",
+                 runtime_p: bool = False):
         # The parent's plain functions (residual, cost) keep the exact geometry:
         # the optimality checks measure against the untabulated problem.
+        # p is always compiled in (the table is the geometry of model.p);
+        # runtime_p only gives the public functions the same signature as
+        # CGMRESBuilder(runtime_p=True): a last input "p", unused.
         super().__init__(model, n_horizon, kmax, bounded, derivative="difference")
+        if runtime_p:
+            self.runtime_p = True
+            self._p_mx = ca.MX.sym("p", self.NP)
         self.derivative = "lean"
         if tangent not in TANGENTS:
             raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
