@@ -1,6 +1,6 @@
 """Benchmark of the controllers on the paper's scenarios (not a timed test).
 
-    python -m controller.bench [--json] [--no-difference] [--core]
+    python -m controller.bench [--json] [--no-difference] [--no-recovery] [--core]
 
 --core: the C core (controller/c/rolling_core.c, built and cached on first
 use, ~20 s of gcc) against RollingController on every scenario of
@@ -19,6 +19,17 @@ of the exact ones, the defaults with the faded terminal cost
 (terminal_weight = 1) from the perturbed start theta(0) = 0.02 rad,
 psi0(0) = psi0_d - 0.05 rad, and the NSLQC Riccati solve time (paper Q =
 diag(1e7, 1, 1, 1)).
+
+Then the lean updates (controller/cgmres_lean.py, derivative "lean" and
+"lean-gn") side by side with the exact one, at N = 20, kmax = 5, 1 ms (the
+paper's Fig. 13) and at the defaults: flops per update, native update
+median / p99 / max, total CPU, closed-loop figures; the IPOPT optimality
+check at ten instants of the Fig. 13 loop (exact, lean, lean-gn); and the
+disturbance-recovery search (theta := value at t = 5 s, terminal_weight 0
+and 1, exact and lean).  JSON: nmpc_update_us_median, nmpc_total_s,
+nmpc_speedup and nmpc_max_cost_excess are the "lean" update's at the Fig.
+13 setting (nmpc_update_us_exact_median the exact one's, same run); the
+defaults' exact figures are reference_* / defaults_exact_*.
 
 Why the defaults (N = 15, kmax = 5, 10 ms; measured with this command and a
 sweep of N in {5, 8, 10, 15, 20, 30}, kmax in {1, 2, 3, 5}, zeta in
