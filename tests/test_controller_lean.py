@@ -32,12 +32,15 @@ def builders(functions):
             "lean-gn": LeanCGMRESBuilder(functions, N, 5, tangent="gauss-newton")}
 
 
-def _point(functions, terminal_weight=0.0):
+def _point(functions, terminal_weight=0.0, u_max=0.0):
     """A plan and state away from the optimum (costates well away from 0)."""
-    settings = ControllerSettings(terminal_weight=terminal_weight).resolved(functions.s_h_range_values)
+    settings = ControllerSettings(terminal_weight=terminal_weight, u_max=u_max).resolved(
+        functions.s_h_range_values)
     params = settings.runtime_vector()
     rng = np.random.default_rng(3)
     U = 0.5 * rng.standard_normal(N)
+    if u_max > 0:  # (u, v, mu) per stage, v and mu near the zero-horizon values
+        U = np.column_stack([0.5 * U, u_max + 0.1 * U, 1.0 + 0.1 * U]).reshape(-1)
     x = np.array([0.03, functions.psi0_ref(0.5) - 0.02, 0.1, -0.05])
     A = rng.standard_normal((4, 4))
     terminal = terminal_vector(A @ A.T + np.eye(4), 0.1 * (A + A.T))
@@ -59,7 +62,7 @@ def test_lean_residual_equals_exact_residual(functions, builders, terminal_weigh
     exact = np.asarray(builders["exact"].residual_function()(U, x, t, params, terminal)).ravel()
     lean = np.asarray(builders["lean"].lean_residual_function()(U, x, t, params, terminal)[0]).ravel()
     assert np.max(np.abs(exact)) > 1.0
-    assert np.max(np.abs(lean - exact)) < 1e-4 * np.max(np.abs(exact))
+    assert np.max(np.abs(lean - exact)) < 1e-6 * np.max(np.abs(exact))
 
 
 def test_lean_time_tangent_is_the_derivative_of_f(functions, builders):
@@ -88,6 +91,25 @@ def test_lean_time_tangent_is_the_derivative_of_f(functions, builders):
     _, dF_gn, _ = (np.asarray(v).ravel() for v in builders["lean-gn"].lean_residual_function()(
         U, x, t, params, terminal))
     assert np.max(np.abs(dF_gn - central)) > 1e-2 * scale
+
+
+def test_bounded_lean_matches_exact(functions):
+    """Dummy-input bound: F and its time tangent of the lean sweeps against
+    the exact update's residual and a central difference of it."""
+    exact = CGMRESBuilder(functions, N, 5, bounded=True).residual_function()
+    lean = LeanCGMRESBuilder(functions, N, 5, bounded=True).lean_residual_function()
+    U, x, t, params, terminal = _point(functions, 1.0, u_max=3.0)
+    F, dF, xdot = (np.asarray(v).ravel() for v in lean(U, x, t, params, terminal))
+    F_exact = np.asarray(exact(U, x, t, params, terminal)).ravel()
+    assert np.max(np.abs(F - F_exact)) < 1e-6 * np.max(np.abs(F_exact))
+    h, S, dS = 1e-5, terminal[:16], terminal[16:]
+
+    def moved(sign):
+        return np.asarray(exact(U, x + sign * h * xdot, t + sign * h, params,
+                                np.concatenate([S + sign * h * dS, dS]))).ravel()
+
+    central = (moved(1) - moved(-1)) / (2 * h)
+    assert np.max(np.abs(dF - central)) < 1e-4 * np.max(np.abs(central))
 
 
 def test_lean_update_is_cheaper(functions, builders):
