@@ -101,7 +101,9 @@ def test_bounded_lean_matches_exact(functions):
     U, x, t, params, terminal = _point(functions, 1.0, u_max=3.0)
     F, dF, xdot = (np.asarray(v).ravel() for v in lean(U, x, t, params, terminal))
     F_exact = np.asarray(exact(U, x, t, params, terminal)).ravel()
-    assert np.max(np.abs(F - F_exact)) < 1e-6 * np.max(np.abs(F_exact))
+    # per stage (dH/du, dH/dv, C): each entry on its own scale (dH/du is ~1e6 here)
+    error = np.abs(F - F_exact).reshape(N, 3)
+    assert np.all(error < 1e-6 * np.maximum(np.abs(F_exact).reshape(N, 3), 1e-3))
     h, S, dS = 1e-5, terminal[:16], terminal[16:]
 
     def moved(sign):
