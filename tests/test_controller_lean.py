@@ -121,14 +121,16 @@ def test_lean_update_is_cheaper(functions, builders):
     assert flops["lean-gn"] < flops["exact"] / 5, flops
 
 
-@pytest.mark.parametrize("derivative, tolerance", [("lean", 2e-3), ("lean-gn", 5e-2)])
-def test_lean_closed_loop_matches_exact(derivative, tolerance):
+@pytest.mark.parametrize("derivative, tolerance, u_max", [("lean", 2e-3, 0.0), ("lean-gn", 5e-2, 0.0),
+                                                          ("lean", 2e-3, 3.0)])
+def test_lean_closed_loop_matches_exact(derivative, tolerance, u_max):
     """Paper scenario, N = 10, 10 ms, first 3 s (the short-horizon phase
-    where max|theta| is reached), in the virtual machine."""
+    where max|theta| is reached), in the virtual machine; unbounded and
+    with the input bound u_max = 3 (dummy input)."""
     model = SnakeModel()
     runs = {}
     for name in ("exact", derivative):
-        settings = ControllerSettings(n_horizon=10, derivative=name)
+        settings = ControllerSettings(n_horizon=10, derivative=name, u_max=u_max)
         runs[name] = simulate(model, settings, dt=1e-2, t_end=3.0, backend="vm")
     exact, lean = runs["exact"], runs[derivative]
     assert not lean.fallback.any()
