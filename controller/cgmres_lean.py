@@ -1,4 +1,4 @@
-"""Lean C/GMRES update: the same continuation, about five times fewer flops.
+"""Lean C/GMRES update: the same continuation, 3x to 7x fewer flops.
 
 Still the paper's method (Ohtsuka 2004): U follows F(U, x, t) = 0 through
 F_U Udot = -zeta F - F_x xdot - F_t, solved by kmax GMRES iterations
@@ -232,6 +232,11 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         weights = ca.SX.sym("weights", 7)
         u = w[0]
         f = self.model.dynamics(x, u, G, self._p)
+        # the recursions below hard-code f = [dtheta, dpsi0, a(x, u, G), u]
+        for row, expected in ((0, x[2]), (1, x[3]), (3, u)):
+            if not ca.is_equal(ca.simplify(f[row] - expected), ca.SX(0)):
+                raise ValueError("the lean update needs dynamics of the form "
+                                 "[dtheta, dpsi0, a(x, u, G), u]; use derivative='exact'")
         a = f[_ROW_A]
         z = ca.vertcat(x, u)
         a_zG = ca.gradient(a, ca.vertcat(z, G))  # one reverse sweep: a_z and a_G
