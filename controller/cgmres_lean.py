@@ -159,23 +159,13 @@ def geometry_table_error(model: ModelFunctions, n_points: int = GEOMETRY_GRID_PO
 
 
 def count_flops(function: ca.Function) -> int:
-    """Floating-point operations of one call, counted on the expanded SX graph
-    (every instruction that is not an input, output, constant or table lookup;
-    a call to the geometry table counts as its interpolation: 3 per value)."""
-    counted = 0
-    try:
-        sx = function.expand() if function.is_a("MXFunction") else function
-    except RuntimeError:
-        sx = None
-    if sx is not None and sx.is_a("SXFunction"):
-        for k in range(sx.n_instructions()):
-            op = sx.instruction_id(k)
-            if op in (ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_PARAMETER):
-                continue
-            if op == ca.OP_CALL:
-                continue  # counted below
-            counted += 1
-    return counted
+    """Floating-point operations of one call, counted on the expanded SX graph:
+    every instruction that is not an input, output, constant or a call.  The
+    calls are the geometry table's interpolant (lean update only; its lookup
+    and 2 x 70 multiply-adds per stage are not included: ~6k flops at N = 20)."""
+    sx = function.expand() if function.is_a("MXFunction") else function
+    skipped = (ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_PARAMETER, ca.OP_CALL)
+    return sum(1 for k in range(sx.n_instructions()) if sx.instruction_id(k) not in skipped)
 
 
 class LeanCGMRESBuilder(CGMRESBuilder):
