@@ -31,10 +31,14 @@ import numpy as np
 
 from . import native
 from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
+from .cgmres_lean import LeanCGMRESBuilder
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC, sweep_functions, sweep_key
 from .schedule import GaitSchedule, horizon_length, horizon_rate
 from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
+
+# settings.derivative of the lean updates -> their time tangent
+LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton"}
 
 __all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "update_key"]
 
@@ -45,7 +49,7 @@ _BUNDLE_FILE = "bundle.json"
 _UPDATE_NAME = "cg_update"
 # Sources whose text defines the generated update: part of the cache key, so
 # editing them never reuses a stale library.
-_GRAPH_SOURCES = ("cgmres.py", "gmres.py", "schedule.py", "settings.py")
+_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "schedule.py", "settings.py")
 # Fallback events logged individually before switching to every 1000th.
 _LOGGED_FALLBACKS = 10
 
@@ -78,11 +82,23 @@ class StepInfo(NamedTuple):
         return getattr(self, name, default)
 
 
+def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRESBuilder:
+    """The builder of the compiled update for settings.derivative (every
+    update takes p as its last input; the lean one has p compiled into its
+    geometry table and ignores that input, see update_key)."""
+    s = settings
+    if s.derivative in LEAN_TANGENTS:
+        return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, tangent=LEAN_TANGENTS[s.derivative],
+                                 runtime_p=True)
+    return CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative, runtime_p=True)
+
+
 def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
     """Hash identifying the compiled update: model functions (not the robot
     parameters p: a run-time input of the update), structural settings, and
     the text of the code that builds the graph."""
-    digest = hashlib.sha256(model.graph_key().encode())
+    # the lean update tabulates the geometry of model.p at build: p is part of its key
+    digest = hashlib.sha256((model.key() if settings.derivative in LEAN_TANGENTS else model.graph_key()).encode())
     digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
                   f"derivative={settings.derivative}".encode())
     here = Path(__file__).resolve().parent
@@ -115,8 +131,7 @@ class RollingController:
             self._key = update_key(model, self.settings)
             s = self.settings
             self._update = native.load_or_compile(
-                lambda: CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative,
-                                      runtime_p=True).update_function(),
+                lambda: update_builder(model, s).update_function(),
                 _UPDATE_NAME, self._key, cache_dir=cache_dir, backend=backend, search_dirs=search_dirs)
         self.reset()
 
@@ -181,8 +196,7 @@ class RollingController:
         if self._update is not None:
             native_dir.mkdir(parents=True, exist_ok=True)
             s = self.settings
-            function = self._update.function or CGMRESBuilder(
-                self.model, s.n_horizon, s.kmax, s.bounded, s.derivative, runtime_p=True).update_function()
+            function = self._update.function or update_builder(self.model, s).update_function()
             meta["c_source"] = native.generate_c(function, native_dir, _UPDATE_NAME).name
             if self._update.path is not None:
                 shipped = native.library_name(_UPDATE_NAME, self._key, None)
