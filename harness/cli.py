@@ -148,6 +148,21 @@ def _cmd_bench(args) -> None:
         print(json.dumps(summary, separators=(",", ":")))
 
 
+def _cmd_validate(args) -> None:
+    from harness.validate import run_validate
+
+    if not (args.dt > 0):
+        raise UserError(f"--dt must be a positive number of seconds, got {args.dt:g}")
+    if not (args.t_end > 0):
+        raise UserError(f"--t-end must be positive, got {args.t_end:g}")
+    for path in (args.multibody, args.plant, args.controller):
+        if not Path(path).is_file():
+            raise UserError(f"{path}: no such FMU (build it first, see README)")
+    run_validate(Path(args.out), args.multibody, args.plant, args.controller, dt=args.dt, t_end=args.t_end,
+                 log=lambda line: print(line, flush=True))
+    print(f"report: {Path(args.out) / 'report.md'}")
+
+
 def _add_fmu_and_time_options(p, t_end_help: str = "stop time in s (default 10, the paper's)") -> None:
     """--plant, --controller, --dt, --t-end: common to every closed-loop command."""
     from harness.interface import DEFAULT_CONTROLLER_FMU, DEFAULT_PLANT_FMU
@@ -222,6 +237,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fmu_and_time_options(p, t_end_help="length of the co-simulation runs in s (default 10, the paper's; "
                                             "the controllers' own figures always cover 10 s)")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("validate", help="the controllers on the multibody (MuJoCo) plant vs the simplified one")
+    p.add_argument("--out", required=True, help="output folder: report.md, figures, runs/")
+    _add_fmu_and_time_options(p)
+    p.add_argument("--multibody", type=Path, default=Path("build") / "SnakeMultibodyPlant.fmu",
+                   help="multibody plant FMU (default build/SnakeMultibodyPlant.fmu; "
+                        "python -m fmu_src.multibody.build --out build/)")
+    p.set_defaults(func=_cmd_validate)
     return parser
 
 

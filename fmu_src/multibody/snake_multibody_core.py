@@ -412,9 +412,10 @@ def model_xml(gait: Gait) -> str:
     lock = f'<position name="lock" joint="j{k}" kp="{LOCK_KP}" kv="{LOCK_KV}"/>'
     return f"""<mujoco model="snake_multibody">
   <option timestep="{p.timestep}" gravity="0 0 {-p.g}" integrator="implicitfast"/>
-  <default><geom contype="1" conaffinity="0" friction="{p.floor_friction} 0.005 0.0001" condim="3"/></default>
+  <visual><headlight ambient="0.45 0.45 0.45" diffuse="0.6 0.6 0.6"/></visual>
+  <default><geom contype="1" conaffinity="0" rgba="0.85 0.55 0.2 1" friction="{p.floor_friction} 0.005 0.0001" condim="3"/></default>
   <worldbody>
-    <geom name="floor" type="plane" size="0 0 1" pos="0 0 {-r0}" contype="0" conaffinity="1"/>
+    <geom name="floor" type="plane" size="0 0 1" pos="0 0 {-r0}" contype="0" conaffinity="1" rgba="0.5 0.6 0.7 1"/>
     <body name="link{k + 1}"><freejoint name="root"/>
       <inertial pos="{-l0 / 2} 0 0" mass="{m0}" diaginertia="{Ia} {It} {It}"/>
       <geom type="capsule" fromto="0 0 0 {-l0} 0 0" size="{r0}"/>
@@ -455,7 +456,8 @@ class MultibodySnake:
         params.check(k)
         self.p, self.k = params, k
         self.gait = Gait(params, k)
-        self.model = mujoco.MjModel.from_xml_string(model_xml(self.gait))
+        self._xml = model_xml(self.gait)
+        self.model = mujoco.MjModel.from_xml_string(self._xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.n = self.gait.n
@@ -527,7 +529,7 @@ class MultibodySnake:
         mj.mj_forward(self.model, d)
         for _ in range(int(round(self.p.settle_time / self.model.opt.timestep))):
             mj.mj_step(self.model, d)
-        self._check("settling")
+        self._check("settling", t0)
         self._set_lock(self.p.passive_locked == 1.0, theta)
         d.qvel[self.dadr[self.k]] = dtheta
         d.time = t0
@@ -536,13 +538,13 @@ class MultibodySnake:
         self.tail_start = self._tail_centre()
         self.psi0_start = psi0
 
-    def _check(self, when):
+    def _check(self, when, t):
         d = self.data
         bad = [w for w in (self._mj.mjtWarning.mjWARN_BADQACC, self._mj.mjtWarning.mjWARN_BADQPOS,
                            self._mj.mjtWarning.mjWARN_BADQVEL) if d.warning[w].number > 0]
         if bad or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
-            raise MultibodyError(f"MuJoCo simulation diverged during {when} at t = {d.time:.6g} s "
-                                 f"(non-finite state or instability warning)")
+            raise MultibodyError(f"MuJoCo simulation diverged during {when} from t = {t:.6g} s "
+                                 f"(non-finite state or instability warning; roll rate {self.dpsi0:.3g} rad/s)")
 
     # -- time stepping ---------------------------------------------------------
     def step(self, u, s_h, h):
@@ -570,7 +572,7 @@ class MultibodySnake:
                                                               self.p.stribeck_velocity)
             mj.mj_step(m, d)
             psi, dpsi = psi + dpsi * dt + 0.5 * u * dt * dt, dpsi + u * dt
-        self._check("a step")
+        self._check("a step", self.time)
         self.psi0, self.dpsi0, self.s_h = psi, dpsi, s_h
         self.time += h
 

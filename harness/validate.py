@@ -1,0 +1,387 @@
+"""``python -m harness validate``: the controllers on the multibody robot vs the simplified plant.
+
+What it measures (issue 14), written to ``--out``:
+
+1. ``roll_step.csv/.png``: the roll-step response of theta at five s_h, multibody
+   vs simplified model.  Each plant starts at its own equilibrium roll with the
+   passive joint just released; a roll step of ``ROLL_STEP`` rad (bang-bang u
+   over ``ROLL_STEP_TIME``) is applied, and the response is theta with the step
+   minus theta without it (the unstable equilibrium's own drift cancels to
+   first order).
+2. ``open_loop``: the NSLQC command recorded on the simplified plant applied to
+   the multibody FMU unchanged, passive joint locked vs free.
+3. Closed loops with the controller FMU on both plant FMUs: NSLQC (Fig. 12,
+   Q = diag(1e8,1,1,1)) and NMPC (Fig. 13 weights): max|theta|, RMS theta,
+   max|u|, whether the head stays up, tail slip (the multibody runs are
+   replayed through the same deterministic core, which gives the tail's
+   motion and checks that the replay reproduces the FMU's theta).
+4. ``validate_theta.png`` (theta of both plants under each controller), PNG
+   frames of the multibody runs rendered offscreen (skipped with a message
+   without a GL context), and ``report.md`` with the numbers.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from harness.cosim import CosimError, RunConfig, _CSInstance, run_cosimulation
+from harness.interface import read_fmu
+from harness.paper import CASES
+from harness.results import metrics, write_csv
+
+K = 5
+ROLL_STEP = 0.1          # rad
+ROLL_STEP_TIME = 0.1     # s, bang-bang: +a for half of it, -a for the other half
+ROLL_STEP_WINDOW = 0.3   # s of response
+ROLL_STEP_S_H = (0.36, 0.45, 0.55, 0.7, 0.83)
+# The head counts as lost once |theta| exceeds this (rad): the cantilever has folded.
+HEAD_LOST_THETA = 1.0
+# Closed loops run here (names of harness.paper.CASES).
+CLOSED_LOOP_CASES = ("nslqc_q1e8", "nmpc_fig13")
+# Multibody settings of the validation runs: half the FMU's default internal step, which
+# keeps MuJoCo stable up to roll rates of ~100 rad/s (the default diverges near 40 rad/s,
+# which a controller losing the head reaches).
+MULTIBODY_PARAMS = {"timestep": 2.5e-4}
+FRAME_TIMES = (0.0, 0.5, 1.0, 2.0, 4.0, 6.0, 8.0, 10.0)
+
+
+def _bang(t: float) -> float:
+    a = 4 * ROLL_STEP / ROLL_STEP_TIME ** 2
+    return a if t < ROLL_STEP_TIME / 2 else (-a if t < ROLL_STEP_TIME else 0.0)
+
+
+def roll_step_response(dt: float = 1e-3, s_values=ROLL_STEP_S_H, params: dict | None = None) -> dict:
+    """theta response to a roll step on both plants, at each s_h (see module docstring)."""
+    from fmu_src.model import SnakeModel
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, Params
+
+    params = dict(params or {})
+    snake = MultibodySnake(Params(**params), K)
+    model = SnakeModel(k=K)
+    n = int(round(ROLL_STEP_WINDOW / dt))
+    times = dt * np.arange(n + 1)
+    rows = {}
+    for s_h in s_values:
+        # multibody: settle at its equilibrium, then with and without the step from the same state
+        snake.reset(s_h, psi0=snake.psi0_ref(s_h))
+        start = snake.snapshot()
+        mb = {}
+        for label, law in (("step", _bang), ("none", lambda t: 0.0)):
+            snake.restore(start)
+            theta = [snake.theta]
+            for i in range(n):
+                snake.step(law(i * dt), s_h, dt)
+                theta.append(snake.theta)
+            mb[label] = np.array(theta)
+        # simplified: RK4 on the model's right-hand side (u piecewise constant per step)
+        sm = {}
+        for label, law in (("step", _bang), ("none", lambda t: 0.0)):
+            x = np.array([0.0, float(model.psi0_ref(s_h)), 0.0, 0.0])
+            theta = [x[0]]
+            for i in range(n):
+                u = law(i * dt)
+                f = lambda z: np.asarray(model.rhs(z, u=u, s_h=s_h), float).reshape(-1)
+                k1 = f(x); k2 = f(x + dt / 2 * k1); k3 = f(x + dt / 2 * k2); k4 = f(x + dt * k3)
+                x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                theta.append(x[0])
+            sm[label] = np.array(theta)
+        rows[s_h] = {"multibody": mb["step"] - mb["none"], "simplified": sm["step"] - sm["none"],
+                     "psi0_ref_multibody": snake.psi0_ref(s_h), "psi0_ref_simplified": float(model.psi0_ref(s_h))}
+    return {"times": times, "rows": rows}
+
+
+def _roll_step_summary(resp: dict) -> list[dict]:
+    out = []
+    for s_h, row in resp["rows"].items():
+        mb, sm = row["multibody"], row["simplified"]
+        i = len(mb) - 1
+        out.append({"s_h": s_h, "dtheta_multibody_rad": float(mb[i]), "dtheta_simplified_rad": float(sm[i]),
+                    "same_sign": bool(np.sign(mb[i]) == np.sign(sm[i])),
+                    "ratio": float(mb[i] / sm[i]) if sm[i] != 0 else None,
+                    "psi0_ref_multibody": row["psi0_ref_multibody"],
+                    "psi0_ref_simplified": row["psi0_ref_simplified"]})
+    return out
+
+
+def _plot_roll_step(path: Path, resp: dict) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = resp["rows"]
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3), sharey=True)
+    for ax, (s_h, row) in zip(np.atleast_1d(axes), rows.items()):
+        ax.plot(resp["times"], row["simplified"], "--", label="simplified")
+        ax.plot(resp["times"], row["multibody"], "-", label="multibody")
+        ax.set_title(f"s_h = {s_h:g} m")
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].set_ylabel(f"theta response to a {ROLL_STEP:g} rad roll step [rad]")
+    np.atleast_1d(axes)[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def open_loop(mb_fmu, schedule: np.ndarray, params: dict) -> dict:
+    """Apply a recorded u(t), s_h(t) to the multibody FMU, passive joint locked and free."""
+    plant = read_fmu(mb_fmu, "plant")
+    out = {}
+    for label, locked in (("locked", 1.0), ("free", 0.0)):
+        inst = _CSInstance(plant, "plant")
+        names = ["theta", "psi0", "head_z", "tail_slip"]
+        vrs = [plant.vr(n) for n in names]
+        rows = []
+        failed = None
+        try:
+            t0 = float(schedule["time"][0])
+            inst.initialize(t0, float(schedule["time"][-1]), dict(params, passive_locked=locked),
+                            {"s_h": float(schedule["s_h"][0])})
+            for i in range(len(schedule) - 1):
+                t, t1 = float(schedule["time"][i]), float(schedule["time"][i + 1])
+                rows.append([t, *inst.fmu.getReal(vrs)])
+                inst.fmu.setReal([plant.vr("u"), plant.vr("s_h")], [float(schedule["u"][i]), float(schedule["s_h"][i])])
+                inst.advance(t, t1)
+            rows.append([float(schedule["time"][-1]), *inst.fmu.getReal(vrs)])
+        except CosimError as exc:
+            failed = str(exc)
+        finally:
+            inst.close()
+        data = np.array(rows)
+        out[label] = {"max_abs_theta_rad": float(np.max(np.abs(data[:, 1]))) if len(data) else None,
+                      "min_head_z_m": float(np.min(data[:, 3])) if len(data) else None,
+                      "max_abs_tail_slip_m": float(np.max(np.abs(data[:, 4]))) if len(data) else None,
+                      "t_reached_s": float(data[-1, 0]) if len(data) else None,
+                      "failed": failed, "data": data}
+    return out
+
+
+def _head_lost_time(data) -> float | None:
+    lost = np.nonzero(np.abs(data["theta"]) > HEAD_LOST_THETA)[0]
+    return float(data["time"][lost[0]]) if len(lost) else None
+
+
+def replay_multibody(data, params: dict, frames_dir: Path | None = None) -> dict:
+    """Run the multibody core with a run's recorded inputs (as the FMU got them): the tail's
+    motion, servo error, and a check that theta matches the FMU run."""
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
+    snake = MultibodySnake(Params(**params), K)
+    # the FMU's start values: theta, dtheta at their defaults (0; row 0 holds them after settling),
+    # psi0, dpsi0 the commanded ones
+    snake.reset(float(data["s_h"][0]), theta=0.0, psi0=float(data["psi0"][0]), dtheta=0.0,
+                dpsi0=float(data["dpsi0"][0]), t0=float(data["time"][0]))
+    slip, drift, servo, diff = [0.0], [0.0], [snake.servo_error()], 0.0
+    states = {}
+    for i in range(len(data) - 1):
+        t = float(data["time"][i])
+        if any(abs(t - ft) < 1e-9 for ft in FRAME_TIMES):
+            states[t] = (snake.data.qpos.copy(), snake.data.qvel.copy())
+        try:
+            snake.step(float(data["u"][i]), float(data["s_h"][i]), float(data["time"][i + 1] - t))
+        except MultibodyError:
+            break
+        diff = max(diff, abs(snake.theta - float(data["theta"][i + 1])))
+        slip.append(snake.tail_slip())
+        drift.append(snake.tail_shift()[1])
+        servo.append(snake.servo_error())
+    t_end = float(data["time"][-1])
+    if any(abs(t_end - ft) < 1e-9 for ft in FRAME_TIMES):
+        states[t_end] = (snake.data.qpos.copy(), snake.data.qvel.copy())
+    result = {"max_abs_tail_slip_m": float(np.max(np.abs(slip))), "final_tail_drift_m": float(drift[-1]),
+              "max_servo_error_rad": float(np.max(servo)), "replay_max_theta_diff_rad": float(diff)}
+    if frames_dir is not None:
+        result["frames"] = render_frames(snake, states, frames_dir)
+    return result
+
+
+def render_frames(snake, states: dict, folder: Path) -> str:
+    """PNG frames of the saved states, rendered offscreen in a subprocess (MuJoCo picks its GL
+    backend at import: EGL, then OSMesa).  Returns what happened, in one line."""
+    folder.mkdir(parents=True, exist_ok=True)
+    blob = folder / "states.npz"
+    np.savez(blob, times=np.array(sorted(states)), qpos=np.array([states[t][0] for t in sorted(states)]),
+             xml=np.array(snake._xml))
+    errors = []
+    for backend in ("egl", "osmesa"):
+        env = dict(os.environ, MUJOCO_GL=backend)
+        proc = subprocess.run([sys.executable, "-c", "import sys; from harness.validate import _render_main; "
+                               "_render_main(sys.argv[1])", str(blob)], env=env, capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parents[1])
+        if proc.returncode == 0:
+            blob.unlink()
+            return f"{len(states)} frames rendered with MUJOCO_GL={backend} into {folder}"
+        errors.append(f"{backend}: {(proc.stderr.strip().splitlines() or ['failed'])[-1]}")
+    blob.unlink()
+    return "rendering skipped, no GL context (" + "; ".join(errors) + ")"
+
+
+def _render_main(blob_path: str) -> None:
+    import mujoco
+    from PIL import Image  # matplotlib's dependency
+    blob = np.load(blob_path)
+    model = mujoco.MjModel.from_xml_string(str(blob["xml"]))
+    data = mujoco.MjData(model)
+    renderer = mujoco.Renderer(model, 480, 640)
+    camera = mujoco.MjvCamera()
+    camera.distance, camera.elevation, camera.azimuth = 1.6, -25.0, 120.0
+    for t, qpos in zip(blob["times"], blob["qpos"]):
+        data.qpos[:] = qpos
+        mujoco.mj_forward(model, data)
+        camera.lookat[:] = data.qpos[0:3]
+        renderer.update_scene(data, camera)
+        Image.fromarray(renderer.render()).save(Path(blob_path).parent / f"frame_t{t:05.2f}.png")
+
+
+def _closed_loop_row(name, plant_label, data, extra=None, failed=None) -> dict:
+    m = metrics(data) if data is not None else {}
+    row = {"case": name, "plant": plant_label, "failed": failed}
+    if data is not None:
+        lost = _head_lost_time(data)
+        row.update({"max_abs_theta_rad": m["max_abs_theta_rad"], "rms_theta_rad": m["rms_theta_rad"],
+                    "max_abs_u_rad_s2": m["max_abs_u_rad_s2"], "min_head_z_m": float(np.min(data["head_z"])),
+                    "head_up": lost is None and failed is None, "head_lost_at_s": lost})
+    row.update(extra or {})
+    return row
+
+
+def _plot_theta(path: Path, runs: dict) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(len(CLOSED_LOOP_CASES), 1, figsize=(8, 3 * len(CLOSED_LOOP_CASES)), sharex=True)
+    for ax, case in zip(np.atleast_1d(axes), CLOSED_LOOP_CASES):
+        for plant_label, style in (("simplified", "--"), ("multibody", "-")):
+            data = runs.get((case, plant_label))
+            if data is not None:
+                ax.plot(data["time"], data["theta"], style, label=f"{plant_label} plant")
+        ax.set_title(case)
+        ax.set_ylabel("theta [rad]")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    np.atleast_1d(axes)[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 1e-3, t_end: float = 10.0,
+                 log=print) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = {"dt_s": dt, "t_end_s": t_end, "multibody_params": MULTIBODY_PARAMS}
+
+    log("roll-step response at five s_h ...")
+    resp = roll_step_response(dt=dt, params=MULTIBODY_PARAMS)
+    _plot_roll_step(out_dir / "roll_step.png", resp)
+    with open(out_dir / "roll_step.csv", "w") as fh:
+        fh.write("s_h,time,theta_multibody,theta_simplified\n")
+        for s_h, row in resp["rows"].items():
+            for t, a, b in zip(resp["times"], row["multibody"], row["simplified"]):
+                fh.write(f"{s_h:.17g},{t:.17g},{a:.17g},{b:.17g}\n")
+    summary["roll_step"] = _roll_step_summary(resp)
+
+    simple = read_fmu(simple_fmu, "plant")
+    multibody = read_fmu(mb_fmu, "plant")
+    controller = read_fmu(controller_fmu, "controller")
+    runs, rows = {}, []
+    for case in CLOSED_LOOP_CASES:
+        for plant_label, plant, extra_params in (("simplified", simple, {}),
+                                                 ("multibody", multibody, MULTIBODY_PARAMS)):
+            log(f"closed loop {case} on the {plant_label} plant ...")
+            config = RunConfig(dt=dt, t_end=t_end, params=dict(CASES[case], **extra_params),
+                               label=f"{case} {plant_label}")
+            failed = None
+            try:
+                result = run_cosimulation(plant, controller, config)
+            except CosimError as exc:
+                # keep the run up to the failure: the same loop again, stopped a little before it
+                failed = str(exc)
+                at = re.search(r"at t = ([0-9.eE+-]+) s", failed)
+                t_stop = (math.floor(float(at.group(1)) / dt) - 10) * dt if at else 0.0
+                if t_stop < 2 * dt:
+                    rows.append(_closed_loop_row(case, plant_label, None, failed=failed))
+                    continue
+                log(f"  failed ({failed.split(':')[-1].strip()[:80]}); rerun up to t = {t_stop:.3f} s")
+                config = replace(config, t_end=t_stop)
+                result = run_cosimulation(plant, controller, config)
+            data = result.data
+            runs[(case, plant_label)] = data
+            run_dir = out_dir / "runs" / f"{case}_{plant_label}"
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_csv(run_dir / "result.csv", data)
+            extra = {"wall_s": result.wall_s,
+                     "plant_step_us_median": float(np.median(result.plant_step_wall_s) * 1e6)}
+            if plant_label == "multibody":
+                extra.update(replay_multibody(data, MULTIBODY_PARAMS, run_dir / "frames"))
+            rows.append(_closed_loop_row(case, plant_label, data, extra, failed=failed))
+    summary["closed_loop"] = rows
+    _plot_theta(out_dir / "validate_theta.png", runs)
+
+    reference = runs.get(("nslqc_q1e8", "simplified"))
+    if reference is not None:
+        log("open loop: the NSLQC command of the simplified plant on the multibody, locked vs free ...")
+        ol = open_loop(mb_fmu, reference, MULTIBODY_PARAMS)
+        summary["open_loop"] = {k: {kk: vv for kk, vv in v.items() if kk != "data"} for k, v in ol.items()}
+    write_report(out_dir / "report.md", summary)
+    with open(out_dir / "validate_summary.json", "w") as fh:
+        json.dump(summary, fh, indent=2, default=float)
+    return summary
+
+
+def _f(x, digits=3):
+    if x is None:
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    return f"{x:.{digits}g}"
+
+
+def write_report(path: Path, s: dict) -> None:
+    lines = ["# Controller-in-the-loop validation on the multibody robot (MuJoCo)", "",
+             f"Communication step {s['dt_s']:g} s, {s['t_end_s']:g} s runs; multibody parameters "
+             f"{s['multibody_params']} (others at their defaults).", "",
+             "## Roll-step response of theta",
+             f"A {ROLL_STEP:g} rad roll step (bang-bang u over {ROLL_STEP_TIME:g} s) from each plant's own "
+             f"equilibrium; theta with the step minus theta without, at t = {ROLL_STEP_WINDOW:g} s.", "",
+             "| s_h [m] | multibody [rad] | simplified [rad] | same sign | ratio | psi0_d multibody | psi0_d simplified |",
+             "|---|---|---|---|---|---|---|"]
+    for r in s["roll_step"]:
+        lines.append(f"| {r['s_h']:g} | {_f(r['dtheta_multibody_rad'])} | {_f(r['dtheta_simplified_rad'])} | "
+                     f"{_f(r['same_sign'])} | {_f(r['ratio'])} | {_f(r['psi0_ref_multibody'])} | "
+                     f"{_f(r['psi0_ref_simplified'])} |")
+    lines += ["", "## Closed loop (controller FMU on both plants)", "",
+              "| case | plant | max abs theta [rad] | RMS theta [rad] | max abs u [rad/s2] | min head_z [m] | "
+              "head up | head lost at [s] | max abs tail slip [m] | tail drift [m] | wall [s] |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in s["closed_loop"]:
+        if r.get("failed") and r.get("max_abs_theta_rad") is None:
+            lines.append(f"| {r['case']} | {r['plant']} | failed: {r['failed']} |||||||||")
+            continue
+        lines.append(f"| {r['case']} | {r['plant']} | {_f(r['max_abs_theta_rad'])} | {_f(r['rms_theta_rad'])} | "
+                     f"{_f(r['max_abs_u_rad_s2'])} | {_f(r['min_head_z_m'])} | {_f(r['head_up'])} | "
+                     f"{_f(r['head_lost_at_s'])} | {_f(r.get('max_abs_tail_slip_m'))} | "
+                     f"{_f(r.get('final_tail_drift_m'))} | {_f(r.get('wall_s'))} |")
+    for r in s["closed_loop"]:
+        if r.get("failed") and r.get("max_abs_theta_rad") is not None:
+            lines.append(f"\n{r['case']} on the {r['plant']} plant stopped: {r['failed']} (figures up to "
+                         f"the last step before).")
+    for r in s["closed_loop"]:
+        if r.get("frames"):
+            lines.append(f"\nFrames ({r['case']}): {r['frames']}; replay through the core reproduces the FMU's "
+                         f"theta to {_f(r['replay_max_theta_diff_rad'])} rad.")
+    if "open_loop" in s:
+        lines += ["", "## Open loop: the simplified plant's NSLQC command on the multibody", "",
+                  "| passive joint | max abs theta [rad] | min head_z [m] | max abs tail slip [m] | reached [s] | failure |",
+                  "|---|---|---|---|---|---|"]
+        for label, r in s["open_loop"].items():
+            lines.append(f"| {label} | {_f(r['max_abs_theta_rad'])} | {_f(r['min_head_z_m'])} | "
+                         f"{_f(r['max_abs_tail_slip_m'])} | {_f(r['t_reached_s'])} | {r['failed'] or ''} |")
+    lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")

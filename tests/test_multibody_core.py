@@ -1,0 +1,159 @@
+"""The MuJoCo multibody snake (fmu_src/multibody/snake_multibody_core.py): geometry, gait, stepping."""
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from fmu_src.model import SnakeModel  # noqa: E402
+from fmu_src.multibody.snake_multibody_core import (  # noqa: E402
+    Gait, GaitTable, MultibodyError, MultibodySnake, Params, stick_slip_torque)
+
+K = 5
+
+
+@pytest.fixture(scope="module")
+def gait():
+    return Gait(Params(), K)
+
+
+@pytest.fixture(scope="module")
+def settled():
+    """A robot settled at s_h = k*l0 at its own equilibrium roll (built once: ~2 s)."""
+    snake = MultibodySnake(Params(), K)
+    snake.reset(0.35, psi0=snake.psi0_ref(0.35))
+    return snake
+
+
+def test_curve_matches_model_md_on_the_lifted_part(gait):
+    r_c = 0.5 * math.hypot(0.25, 0.1)
+    assert gait.point(0.0) == pytest.approx([0, -0.1, 0])
+    assert gait.point(math.pi * r_c) == pytest.approx([0, 0, 0.25])
+    assert gait.point(2 * math.pi * r_c) == pytest.approx([0, 0.1, 0], abs=1e-12)
+    # the head's centre of mass on the reference chords is the simplified model's head_z
+    model = SnakeModel()
+    for s_h in (0.35, 0.5, 0.7, 0.84):
+        chords = gait.points(s_h - K * 0.07 + 0.07 * np.arange(K + 1))
+        com_z = (0.5 * (chords[1:] + chords[:-1])).mean(axis=0)[2]
+        assert com_z == pytest.approx(float(model.head_z([0, 0, 0, 0], s_h)), abs=1e-9)
+
+
+def test_extension_behind_the_hump_stands_on_two_lines(gait):
+    line = 2 * gait.r_c + 0.2
+    assert gait.point(-0.3) == pytest.approx([-0.3, -0.1, 0])           # grounded line y = -w_c/2
+    back = -line - gait.hump
+    assert gait.point(back - 0.5) == pytest.approx([-line - 0.5, 0.1, 0])  # second line y = +w_c/2
+    # continuous through the joins
+    for s in (0.0, -line, back):
+        assert np.linalg.norm(gait.point(s + 1e-7) - gait.point(s - 1e-7)) < 1e-6
+
+
+def test_passive_joint_reference_is_straight_and_axis_turns_with_roll(gait):
+    for psi0 in (0.0, 1.0, 2.5):
+        q = gait.joint_angles(0.5, psi0)
+        assert q[K] == 0.0
+        J0, R, C = gait.root_frames(np.array([0.5]), np.array([psi0]))
+        # p1: the passive axis is the chord frame's z turned by psi0 about the chord
+        expected = math.cos(psi0) * C[0, :, 2] - math.sin(psi0) * C[0, :, 1]
+        assert R[0, :, 2] == pytest.approx(expected)
+
+
+def test_head_follows_reference_within_documented_error(gait):
+    """The yaw/pitch chain cannot bend about arbitrary axes: the head's joint points stay within
+    4 cm of MODEL.md's chords and its centre of mass within 2.5 cm for every roll."""
+    s = np.repeat(np.linspace(0.35, 0.8459, 6), 24)
+    psi = np.tile(np.linspace(0, 2 * math.pi, 24, endpoint=False), 6)
+    pts = gait.head_points(s, psi)
+    ref = gait.points((s - K * 0.07)[:, None] + 0.07 * np.arange(K + 1)[None, :])
+    assert np.max(np.linalg.norm(pts - ref, axis=2)) < 0.04
+    com = (0.5 * (pts[:, 1:] + pts[:, :-1])).mean(axis=1)
+    com_ref = (0.5 * (ref[:, 1:] + ref[:, :-1])).mean(axis=1)
+    assert np.max(np.linalg.norm(com - com_ref, axis=1)) < 0.025
+    # 2*pi periodic in the roll
+    q0 = gait.joint_angles_batch(s[:5], psi[:5])
+    q1 = gait.joint_angles_batch(s[:5], psi[:5] + 2 * math.pi)
+    assert np.max(np.abs(q0 - q1)) < 1e-9
+
+
+def test_table_interpolates_the_exact_targets(gait):
+    table = GaitTable(gait, n_s=41, n_psi=121)
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        s_h, psi0 = rng.uniform(0.35, 0.8459), rng.uniform(-4, 4)
+        assert np.max(np.abs(table(s_h, psi0) - gait.joint_angles(s_h, psi0))) < 0.01
+
+
+def test_stick_slip_torque():
+    assert stick_slip_torque(0.3, 0.1, 0.05, 0.05) == 0.0     # static below Coulomb: none
+    assert stick_slip_torque(0.01, 0.1, 0.3, 0.05) < 0         # opposes the rate
+    assert stick_slip_torque(-0.01, 0.1, 0.3, 0.05) > 0
+    assert abs(stick_slip_torque(1.0, 0.1, 0.3, 0.05)) < 1e-6  # faded at high rates
+    assert stick_slip_torque(0.05, 0.1, 0.3, 0.05) == pytest.approx(-0.2 * math.exp(-1), rel=1e-6)
+
+
+def test_settled_stance(settled):
+    assert settled.servo_error() < 1e-3
+    assert abs(settled.theta) < 1e-3
+    assert settled.head_z() == pytest.approx(0.1008, abs=0.03)
+
+
+def test_equilibrium_close_to_the_simplified_models(settled):
+    model = SnakeModel()
+    assert abs(settled.psi0_ref(0.35) - 0.0) < 0.15
+    for s_h in (0.6, 0.7, 0.84):
+        assert abs(settled.psi0_ref(s_h) - float(model.psi0_ref(s_h))) < 0.15
+
+
+def test_bad_input_rejected_and_state_untouched(settled):
+    before = settled.snapshot()
+    with pytest.raises(MultibodyError, match="s_h"):
+        settled.step(0.0, 0.2, 1e-3)
+    with pytest.raises(MultibodyError, match="u ="):
+        settled.step(float("nan"), 0.35, 1e-3)
+    with pytest.raises(MultibodyError, match="step"):
+        settled.step(0.0, 0.35, -1e-3)
+    assert np.array_equal(settled.data.qpos, before.qpos)
+    with pytest.raises(MultibodyError, match="n_links"):
+        MultibodySnake(Params(n_links=6.0), K)
+    with pytest.raises(MultibodyError, match="floor_friction"):
+        MultibodySnake(Params(floor_friction=-1.0), K)
+
+
+def _run(snake, u_of_t, t_end, s_h=0.35):
+    thetas = []
+    for i in range(int(round(t_end / 1e-3))):
+        snake.step(u_of_t(i * 1e-3), s_h, 1e-3)
+        thetas.append(snake.theta)
+    return np.array(thetas)
+
+
+def test_deterministic_and_roll_moves_the_tail_sideways(settled):
+    """Same inputs from the same state: bit-identical; a commanded roll of 0.2 rad moves the
+    tail sideways close to rolling without slip, -r0 * 0.2 = -5.6 mm."""
+    start = settled.snapshot()
+    bang = lambda t: 80.0 if t < 0.05 else (-80.0 if t < 0.1 else 0.0)   # +0.2 rad of roll
+    first = _run(settled, bang, 0.2)
+    slip_first = settled.tail_slip()
+    shift = settled.tail_shift()[0]
+    settled.restore(start)
+    second = _run(settled, bang, 0.2)
+    assert np.array_equal(first, second)
+    assert settled.psi0 == pytest.approx(start.psi0 + 0.2, abs=1e-9)
+    assert shift == pytest.approx(-0.028 * 0.2, rel=0.5)
+    assert abs(slip_first) < 0.5 * 0.028 * 0.2
+    settled.restore(start)
+
+
+def test_locked_passive_joint_holds_and_free_one_moves(settled):
+    start = settled.snapshot()
+    free = _run(settled, lambda t: 0.0, 0.3)
+    settled.restore(start)
+    settled._set_lock(True, 0.0)
+    try:
+        locked = _run(settled, lambda t: 0.0, 0.3)
+    finally:
+        settled._set_lock(False)
+        settled.restore(start)
+    assert np.max(np.abs(locked)) < 5e-3
+    assert np.max(np.abs(free)) > 2 * np.max(np.abs(locked))

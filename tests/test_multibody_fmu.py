@@ -1,0 +1,124 @@
+"""SnakeMultibodyPlant.fmu (pythonfmu + MuJoCo) in fmpy and in the harness, and `harness validate`."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from harness.cosim import CosimError, _CSInstance  # noqa: E402
+from harness.interface import read_fmu  # noqa: E402
+from test_harness_support import project_fmus  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def multibody_fmu(tmp_path_factory):
+    from fmu_src.multibody.build import build_multibody_fmu
+    return build_multibody_fmu(tmp_path_factory.getbasetemp() / "multibody_fmu")
+
+
+@pytest.fixture(scope="session")
+def fmus(tmp_path_factory):
+    return project_fmus(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
+
+
+def test_interface_of_the_plant(multibody_fmu):
+    from fmpy.validation import validate_fmu
+    assert validate_fmu(str(multibody_fmu)) == []
+    plant = read_fmu(multibody_fmu, "plant")
+    causality = {v.name: v.causality for v in plant.description.modelVariables}
+    for name in ("u", "s_h"):
+        assert causality[name] == "input"
+    for name in ("theta", "psi0", "dtheta", "dpsi0", "psi0_ref", "head_z", "tail_slip"):
+        assert causality[name] == "output"
+    for name in ("n_links", "r0", "m0", "l0", "h_c", "w_c", "d_c", "g", "damping", "friction",
+                 "floor_friction", "servo_kp", "static_friction"):
+        assert causality[name] == "parameter"
+    assert plant.description.coSimulation.modelIdentifier == "SnakeMultibodyPlant"
+
+
+def _instance(fmu, params=None, s_h=0.35):
+    plant = read_fmu(fmu, "plant")
+    inst = _CSInstance(plant, "plant")
+    inst.instantiate(0.0, 1.0)
+    inst.set_values(params or {})
+    inst.call("enterInitializationMode", inst.fmu.enterInitializationMode)
+    inst.set_values({"s_h": s_h})
+    return plant, inst
+
+
+def test_initialisation_outputs_and_bad_input(multibody_fmu):
+    plant, inst = _instance(multibody_fmu, s_h=0.6)
+    try:
+        # calculated outputs are readable in Initialization Mode (INTERFACES.md)
+        psi0_ref, head_z = inst.fmu.getReal([plant.vr("psi0_ref"), plant.vr("head_z")])
+        assert 2.0 < psi0_ref < 2.7 and 0.1 < head_z < 0.3
+        inst.call("exitInitializationMode", inst.fmu.exitInitializationMode)
+        inst.fmu.setReal([plant.vr("psi0")], [psi0_ref])   # ignored after initialisation (warning)
+        vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta")]
+        inst.advance(0.0, 0.001)
+        before = inst.fmu.getReal(vr)
+        inst.fmu.setReal([plant.vr("s_h")], [0.2])          # outside [k*l0, 2*pi*r_c]
+        with pytest.raises(CosimError, match=r"s_h = 0.2 m outside the valid range"):
+            inst.advance(0.001, 0.002)
+        inst.fmu.setReal([plant.vr("s_h"), plant.vr("u")], [0.6, float("nan")])
+        with pytest.raises(CosimError, match="u = nan is not finite"):
+            inst.advance(0.001, 0.002)
+        assert inst.fmu.getReal(vr) == before                 # rejected steps leave the robot as it was
+        inst.fmu.setReal([plant.vr("u")], [0.0])
+        inst.advance(0.001, 0.002)                            # and it goes on
+        assert np.all(np.isfinite(inst.fmu.getReal(vr)))
+    finally:
+        inst.close()
+
+
+def test_bad_parameter_fails_initialisation_with_its_name(multibody_fmu):
+    plant, inst = _instance(multibody_fmu, params={"floor_friction": -0.5})
+    try:
+        with pytest.raises(CosimError, match="floor_friction"):
+            inst.call("exitInitializationMode", inst.fmu.exitInitializationMode)
+    finally:
+        inst.close()
+
+
+def _harness(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "harness", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_plant_option_swaps_in_the_multibody(multibody_fmu, fmus, tmp_path):
+    """A short NSLQC loop on the multibody plant: the head stays up over 0.3 s from the start."""
+    plant, controller = fmus
+    proc = _harness("run", "--mode", "nslqc", "--plant", str(multibody_fmu), "--controller", str(controller),
+                    "--t-end", "0.3", "--out", str(tmp_path), "--param", "floor_friction=0.8")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp_path / "metrics.json").read_text())
+    assert summary["param_targets"]["floor_friction"] == ["plant"]
+    assert summary["plant_interface"] == "cs"
+    assert summary["max_abs_theta_rad"] < 0.5
+
+
+def test_validate_command_short(multibody_fmu, fmus, tmp_path):
+    plant, controller = fmus
+    proc = _harness("validate", "--out", str(tmp_path), "--multibody", str(multibody_fmu), "--plant", str(plant),
+                    "--controller", str(controller), "--t-end", "0.2")
+    assert proc.returncode == 0, proc.stderr
+    report = (tmp_path / "report.md").read_text()
+    for heading in ("Roll-step response", "Closed loop", "Open loop"):
+        assert heading in report
+    summary = json.loads((tmp_path / "validate_summary.json").read_text())
+    assert len(summary["roll_step"]) == 5
+    cases = {(r["case"], r["plant"]) for r in summary["closed_loop"]}
+    assert cases == {(c, p) for c in ("nslqc_q1e8", "nmpc_fig13") for p in ("simplified", "multibody")}
+    for row in summary["closed_loop"]:
+        if row["plant"] == "multibody":
+            assert row["replay_max_theta_diff_rad"] == 0.0      # the FMU is the deterministic core
+    assert (tmp_path / "validate_theta.png").is_file() and (tmp_path / "roll_step.png").is_file()
+
+
+def test_validate_missing_fmu_is_one_line(tmp_path):
+    proc = _harness("validate", "--out", str(tmp_path), "--multibody", str(tmp_path / "none.fmu"))
+    assert proc.returncode == 2
+    assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
