@@ -159,7 +159,7 @@ def _cmd_validate(args) -> None:
         if not Path(path).is_file():
             raise UserError(f"{path}: no such FMU (build it first, see README)")
     run_validate(Path(args.out), args.multibody, args.plant, args.controller, dt=args.dt, t_end=args.t_end,
-                 log=lambda line: print(line, flush=True))
+                 log=lambda line: print(line, flush=True), sweep=not args.no_sweep)
     print(f"report: {Path(args.out) / 'report.md'}")
 
 
@@ -244,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--multibody", type=Path, default=Path("build") / "SnakeMultibodyPlant.fmu",
                    help="multibody plant FMU (default build/SnakeMultibodyPlant.fmu; "
                         "python -m fmu_src.multibody.build --out build/)")
+    p.add_argument("--no-sweep", action="store_true", help="leave out the ground friction / servo stiffness sweep")
     p.set_defaults(func=_cmd_validate)
     return parser
 

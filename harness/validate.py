@@ -45,7 +45,7 @@ ROLL_STEP_S_H = (0.36, 0.45, 0.55, 0.7, 0.83)
 # The head counts as lost once |theta| exceeds this (rad): the cantilever has folded.
 HEAD_LOST_THETA = 1.0
 # Closed loops run here (names of harness.paper.CASES).
-CLOSED_LOOP_CASES = ("nslqc_q1e8", "nmpc_fig13")
+CLOSED_LOOP_CASES = ("nslqc_q1e7", "nslqc_q1e8", "nmpc_fig13")
 # Multibody settings of the validation runs: half the FMU's default internal step, which
 # keeps MuJoCo stable up to roll rates of ~100 rad/s (the default diverges near 40 rad/s,
 # which a controller losing the head reaches).
@@ -96,6 +96,117 @@ def roll_step_response(dt: float = 1e-3, s_values=ROLL_STEP_S_H, params: dict | 
         rows[s_h] = {"multibody": mb["step"] - mb["none"], "simplified": sm["step"] - sm["none"],
                      "psi0_ref_multibody": snake.psi0_ref(s_h), "psi0_ref_simplified": float(model.psi0_ref(s_h))}
     return {"times": times, "rows": rows}
+
+
+SWEEP_FRICTION = (0.3, 1.0, 2.0)
+SWEEP_SERVO_KP = (5e3, 2e4, 8e4)
+SWEEP_S_H = (0.36, 0.7)
+SWEEP_ROLL = 1.0          # rad of commanded roll for the slip figure
+SWEEP_ROLL_TIME = 0.5     # s
+
+
+def friction_servo_sweep(frictions=SWEEP_FRICTION, servo_kps=SWEEP_SERVO_KP, dt: float = 1e-3) -> list[dict]:
+    """Where the simplified model's assumptions stop holding: for each ground friction and servo
+    gain, the roll-step response ratio multibody/simplified at SWEEP_S_H (the input gain), the tail
+    slip of a SWEEP_ROLL rad roll as a fraction of rolling without slip (r0 * roll), and the
+    largest servo error during it."""
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
+    rows = []
+    for mu in frictions:
+        for kp in servo_kps:
+            params = dict(MULTIBODY_PARAMS, floor_friction=mu, servo_kp=kp)
+            row = {"floor_friction": mu, "servo_kp": kp}
+            try:
+                resp = roll_step_response(dt=dt, s_values=SWEEP_S_H, params=params)
+                for r in _roll_step_summary(resp):
+                    row[f"ratio_s{r['s_h']:g}"] = r["ratio"]
+                snake = MultibodySnake(Params(**params), K)
+                s_h = 0.36
+                snake.reset(s_h, psi0=snake.psi0_ref(s_h))
+                snake._set_lock(True, 0.0)   # the tail's rolling alone, head held
+                a = 4 * SWEEP_ROLL / SWEEP_ROLL_TIME ** 2
+                servo = 0.0
+                for i in range(int(round(SWEEP_ROLL_TIME / dt))):
+                    snake.step(a if i * dt < SWEEP_ROLL_TIME / 2 else -a, s_h, dt)
+                    servo = max(servo, snake.servo_error())
+                row["slip_fraction"] = snake.tail_slip() / (snake.p.r0 * SWEEP_ROLL)
+                row["drift_m"] = snake.tail_shift()[1]
+                row["max_servo_error_rad"] = servo
+            except MultibodyError as exc:
+                row["failed"] = str(exc)
+            rows.append(row)
+    return rows
+
+
+GOAL_VARIANTS = ("as designed", "equilibrium re-fitted", "re-fitted, rates low-passed", "measured equilibrium")
+# s_h grid of the measured (settled) equilibrium of the last variant
+MEASURED_EQ_POINTS = 21
+# Time constant of the first-order low-pass on the measured rates in the last variant (s): the
+# multibody's dtheta carries ~0.4 rad/s of millisecond jitter (contacts, servos), which the
+# NSLQC gain turns into +-1000 rad/s2 of chattering u.
+RATE_FILTER_TAU = 0.01
+
+
+def goal_runs(cases=("nslqc_q1e8", "nmpc_fig13"), dt: float = 1e-3, t_end: float = 10.0,
+              variants=GOAL_VARIANTS) -> list[dict]:
+    """Towards the goal (head up for 10 s on the multibody): the controller library itself in a
+    plain loop with the multibody core (the same sampling as the harness: x(t_n) in, u held over
+    the step), as designed and with the equilibrium re-fitted to the multibody: the controller
+    is given psi0 - psi0_d_multibody(s_h) + psi0_d_simplified(s_h), so it regulates the roll to
+    this robot's own equilibrium (the re-fit is in the measurement: the controller's model,
+    gains and input gain are unchanged)."""
+    from controller import ControllerSettings, RollingController
+    from fmu_src.model import SnakeModel
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
+    model = SnakeModel(k=K)
+    rows = []
+    for case in cases:
+        settings = ControllerSettings(**CASES[case])
+        for variant in variants:
+            snake = MultibodySnake(Params(**MULTIBODY_PARAMS), K)
+            ctrl = RollingController.from_model(model, settings)
+            refit = variant != "as designed"
+            lo, hi = ctrl.model.s_h_range_values
+            simplified_eq = lambda s_h: float(model.psi0_ref(min(max(s_h, lo), hi)))
+            own_eq = snake.psi0_ref
+            if variant == "measured equilibrium":
+                grid = np.linspace(lo, hi - 1e-9, MEASURED_EQ_POINTS)
+                measured, residual = snake.measured_equilibrium(grid)
+                own_eq = lambda s_h, g=grid, m=measured: float(np.interp(s_h, g, m))
+            shift = (lambda s_h: simplified_eq(s_h) - own_eq(s_h)) if refit else (lambda s_h: 0.0)
+            s_h0 = ctrl.s_h(0.0)
+            psi_start = own_eq(s_h0) if refit else 0.0
+            snake.reset(s_h0, psi0=psi_start)
+            n = int(round(t_end / dt))
+            theta, u_abs, head = [snake.theta], [0.0], [snake.head_z()]
+            failed = None
+            x = [snake.theta, snake.psi0 + shift(s_h0), snake.dtheta, snake.dpsi0]
+            ctrl.start(0.0, x)
+            filtered = "low-passed" in variant
+            rate = snake.dtheta
+            a = dt / (RATE_FILTER_TAU + dt)
+            for i in range(n):
+                t = i * dt
+                s_h = ctrl.s_h(t)
+                rate = rate + a * (snake.dtheta - rate) if filtered else snake.dtheta
+                x = [snake.theta, snake.psi0 + shift(s_h), rate, snake.dpsi0]
+                u, _ = ctrl.step(t, x)
+                try:
+                    snake.step(u, s_h, dt)
+                except MultibodyError as exc:
+                    failed = f"t = {t:.3f} s: {exc}"
+                    break
+                theta.append(snake.theta)
+                u_abs.append(abs(u))
+                head.append(snake.head_z())
+            theta = np.array(theta)
+            lost = np.nonzero(np.abs(theta) > HEAD_LOST_THETA)[0]
+            rows.append({"case": case, "variant": variant, "max_abs_theta_rad": float(np.max(np.abs(theta))),
+                         "rms_theta_rad": float(np.sqrt(np.mean(theta ** 2))), "max_abs_u_rad_s2": float(max(u_abs)),
+                         "min_head_z_m": float(min(head)), "head_lost_at_s": float(lost[0] * dt) if len(lost) else None,
+                         "reached_s": float((len(theta) - 1) * dt), "failed": failed,
+                         "head_up": not len(lost) and failed is None})
+    return rows
 
 
 def _roll_step_summary(resp: dict) -> list[dict]:
@@ -272,7 +383,7 @@ def _plot_theta(path: Path, runs: dict) -> None:
 
 
 def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 1e-3, t_end: float = 10.0,
-                 log=print) -> dict:
+                 log=print, sweep: bool = True) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = {"dt_s": dt, "t_end_s": t_end, "multibody_params": MULTIBODY_PARAMS}
@@ -286,6 +397,10 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
             for t, a, b in zip(resp["times"], row["multibody"], row["simplified"]):
                 fh.write(f"{s_h:.17g},{t:.17g},{a:.17g},{b:.17g}\n")
     summary["roll_step"] = _roll_step_summary(resp)
+
+    if sweep:
+        log("friction / servo stiffness sweep ...")
+        summary["sweep"] = friction_servo_sweep(dt=dt)
 
     simple = read_fmu(simple_fmu, "plant")
     multibody = read_fmu(mb_fmu, "plant")
@@ -383,5 +498,21 @@ def write_report(path: Path, s: dict) -> None:
         for label, r in s["open_loop"].items():
             lines.append(f"| {label} | {_f(r['max_abs_theta_rad'])} | {_f(r['min_head_z_m'])} | "
                          f"{_f(r['max_abs_tail_slip_m'])} | {_f(r['t_reached_s'])} | {r['failed'] or ''} |")
+    if s.get("sweep"):
+        ratio_keys = [k for k in s["sweep"][0] if k.startswith("ratio_s")]
+        lines += ["", "## Ground friction and servo stiffness sweep", "",
+                  "Roll-step response ratio multibody/simplified (1 = the simplified model's input gain), "
+                  f"tail slip of a {SWEEP_ROLL:g} rad roll (head held) as a fraction of rolling without slip, "
+                  "fore-aft drift, largest servo error.", "",
+                  "| floor friction | servo kp [N.m/rad] | " + " | ".join(f"ratio at s_h = {k[7:]}" for k in ratio_keys)
+                  + " | slip fraction | drift [m] | max servo error [rad] |",
+                  "|---|---|" + "---|" * len(ratio_keys) + "---|---|---|"]
+        for r in s["sweep"]:
+            if r.get("failed"):
+                lines.append(f"| {r['floor_friction']:g} | {r['servo_kp']:g} | failed: {r['failed']} |")
+                continue
+            lines.append(f"| {r['floor_friction']:g} | {r['servo_kp']:g} | "
+                         + " | ".join(_f(r[k]) for k in ratio_keys)
+                         + f" | {_f(r['slip_fraction'])} | {_f(r['drift_m'])} | {_f(r['max_servo_error_rad'])} |")
     lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -157,3 +157,12 @@ def test_locked_passive_joint_holds_and_free_one_moves(settled):
         settled.restore(start)
     assert np.max(np.abs(locked)) < 5e-3
     assert np.max(np.abs(free)) > 2 * np.max(np.abs(locked))
+
+
+def test_sweep_row_has_the_figures():
+    from harness.validate import friction_servo_sweep
+    (row,) = friction_servo_sweep(frictions=(1.0,), servo_kps=(2e4,))
+    assert "failed" not in row
+    assert row["ratio_s0.36"] == pytest.approx(1.0, abs=0.3)   # the input gain near s_h = k*l0
+    assert abs(row["slip_fraction"]) < 0.5
+    assert row["max_servo_error_rad"] < 0.05

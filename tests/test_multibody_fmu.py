@@ -103,7 +103,7 @@ def test_plant_option_swaps_in_the_multibody(multibody_fmu, fmus, tmp_path):
 def test_validate_command_short(multibody_fmu, fmus, tmp_path):
     plant, controller = fmus
     proc = _harness("validate", "--out", str(tmp_path), "--multibody", str(multibody_fmu), "--plant", str(plant),
-                    "--controller", str(controller), "--t-end", "0.2")
+                    "--controller", str(controller), "--t-end", "0.2", "--no-sweep")
     assert proc.returncode == 0, proc.stderr
     report = (tmp_path / "report.md").read_text()
     for heading in ("Roll-step response", "Closed loop", "Open loop"):
@@ -111,7 +111,7 @@ def test_validate_command_short(multibody_fmu, fmus, tmp_path):
     summary = json.loads((tmp_path / "validate_summary.json").read_text())
     assert len(summary["roll_step"]) == 5
     cases = {(r["case"], r["plant"]) for r in summary["closed_loop"]}
-    assert cases == {(c, p) for c in ("nslqc_q1e8", "nmpc_fig13") for p in ("simplified", "multibody")}
+    assert cases == {(c, p) for c in ("nslqc_q1e7", "nslqc_q1e8", "nmpc_fig13") for p in ("simplified", "multibody")}
     for row in summary["closed_loop"]:
         if row["plant"] == "multibody":
             assert row["replay_max_theta_diff_rad"] == 0.0      # the FMU is the deterministic core

@@ -4,7 +4,7 @@
 
 The FMU's resources hold the slave script, a copy of ``snake_multibody_core.py``
 and a manifest (k, parameter table, units).  It runs in Python hosts (fmpy)
-whose interpreter has numpy, scipy and mujoco.  The pythonfmu step runs in a
+whose interpreter has numpy and mujoco.  The pythonfmu step runs in a
 fresh interpreter so the builder's imports do not linger in the caller's.
 """
 from __future__ import annotations

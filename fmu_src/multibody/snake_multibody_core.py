@@ -81,6 +81,9 @@ GAIT_UPDATE = 1e-3
 # Gain of the temporary servo holding the passive joint (settling, or passive_locked).
 LOCK_KP, LOCK_KV = 2e3, 5.0
 
+_TABLES: dict = {}   # gait tables by geometry (see MultibodySnake._table)
+
+
 class MultibodyError(ValueError):
     """Bad parameter or input, or a failed simulation step (message says which)."""
 
@@ -489,7 +492,13 @@ class MultibodySnake:
 
     def _table(self):
         if self.table is None:
-            self.table = GaitTable(self.gait)
+            # depends on the geometry only; shared by every instance in the process (pure data)
+            p = self.p
+            key = (self.k, p.n_links, p.l0, p.h_c, p.w_c, p.d_c)
+            if key not in _TABLES:
+                _TABLES.clear()   # one geometry at a time is the common case; bound the memory
+                _TABLES[key] = GaitTable(self.gait)
+            self.table = _TABLES[key]
         return self.table
 
     # -- servo targets ---------------------------------------------------------
@@ -530,6 +539,8 @@ class MultibodySnake:
         for _ in range(int(round(self.p.settle_time / self.model.opt.timestep))):
             mj.mj_step(self.model, d)
         self._check("settling", t0)
+        # what holding the passive joint took: the gravity (and posture) torque about it
+        self.settle_lock_torque = float(d.actuator_force[self.lock_id])
         self._set_lock(self.p.passive_locked == 1.0, theta)
         d.qvel[self.dadr[self.k]] = dtheta
         d.time = t0
@@ -537,6 +548,30 @@ class MultibodySnake:
         mj.mj_forward(self.model, d)
         self.tail_start = self._tail_centre()
         self.psi0_start = psi0
+
+    def measured_equilibrium(self, s_values, iterations=6, step=0.05, tol=1e-3):
+        """(psi0, residual torque) where the settled robot needs no torque to hold theta = 0, at
+        each s_h: secant iterations from the kinematic psi0_ref, one settling per evaluation.
+        It differs from psi0_ref because the robot does not settle exactly into the kinematic
+        shape (at s_h near k*l0 link k+1, laid along the head's rising first chord, presses into
+        the ground and lifts the body ~2 cm).  Slow: calibration only, not used by the FMU."""
+        psis, residuals = [], []
+        for s_h in s_values:
+            a = self.psi0_ref(s_h)
+            self.reset(s_h, psi0=a)
+            fa = self.settle_lock_torque
+            b = a + step
+            self.reset(s_h, psi0=b)
+            fb = self.settle_lock_torque
+            for _ in range(iterations):
+                if abs(fb) < tol or fb == fa:
+                    break
+                a, b, fa = b, b - fb * (b - a) / (fb - fa), fb
+                self.reset(s_h, psi0=b)
+                fb = self.settle_lock_torque
+            psis.append(b)
+            residuals.append(fb)
+        return np.array(psis), np.array(residuals)
 
     def _check(self, when, t):
         d = self.data

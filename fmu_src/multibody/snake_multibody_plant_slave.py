@@ -2,7 +2,7 @@
 
 The FMU's ``resources/`` hold this script, a copy of ``snake_multibody_core.py``
 (numpy + mujoco only) and a manifest (k, parameter table).  The host's Python
-needs numpy, scipy and mujoco.  pythonfmu 0.7 executes this script again at
+needs numpy and mujoco.  pythonfmu 0.7 executes this script again at
 every fmi2Instantiate inside the module object of the first instance, so
 nothing here reads files at module level and everything lives on ``self``;
 the long module and class names keep apart from other pythonfmu FMUs in the
@@ -122,7 +122,7 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
         self.description = (
             f"Multibody snake robot (MuJoCo) with passive joint k = {self._k}: the plant of the "
             "simplified passive-joint model's interface on a full robot (servoed yaw/pitch joints, "
-            "ground contact with friction). Co-Simulation only; needs numpy, scipy and mujoco in "
+            "ground contact with friction). Co-Simulation only; needs numpy and mujoco in "
             "the host's Python.")
         self.default_experiment = DefaultExperiment(start_time=0.0, stop_time=10.0, step_size=1e-3)
         self._core = None
