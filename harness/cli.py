@@ -159,7 +159,8 @@ def _cmd_validate(args) -> None:
         if not Path(path).is_file():
             raise UserError(f"{path}: no such FMU (build it first, see README)")
     run_validate(Path(args.out), args.multibody, args.plant, args.controller, dt=args.dt, t_end=args.t_end,
-                 log=lambda line: print(line, flush=True), sweep=not args.no_sweep)
+                 log=lambda line: print(line, flush=True), sweep=not args.no_sweep,
+                 goal=not args.no_goal)
     print(f"report: {Path(args.out) / 'report.md'}")
 
 
@@ -245,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="multibody plant FMU (default build/SnakeMultibodyPlant.fmu; "
                         "python -m fmu_src.multibody.build --out build/)")
     p.add_argument("--no-sweep", action="store_true", help="leave out the ground friction / servo stiffness sweep")
+    p.add_argument("--no-goal", action="store_true",
+                   help="leave out the goal experiments (controller library on the multibody, re-fitted variants)")
     p.set_defaults(func=_cmd_validate)
     return parser
 

@@ -147,7 +147,13 @@ MEASURED_EQ_POINTS = 21
 RATE_FILTER_TAU = 0.01
 
 
-def goal_runs(cases=("nslqc_q1e8", "nmpc_fig13"), dt: float = 1e-3, t_end: float = 10.0,
+# Controller settings of the goal experiments: the paper's, and NMPC with the faded LQ terminal
+# cost (controller/README.md: recommended when the loop may start away from the equilibrium).
+GOAL_CASES = {"nslqc_q1e8": CASES["nslqc_q1e8"], "nmpc_fig13": CASES["nmpc_fig13"],
+              "nmpc_fig13_terminal": dict(CASES["nmpc_fig13"], terminal_weight=1.0)}
+
+
+def goal_runs(cases=tuple(GOAL_CASES), dt: float = 1e-3, t_end: float = 10.0,
               variants=GOAL_VARIANTS) -> list[dict]:
     """Towards the goal (head up for 10 s on the multibody): the controller library itself in a
     plain loop with the multibody core (the same sampling as the harness: x(t_n) in, u held over
@@ -161,7 +167,7 @@ def goal_runs(cases=("nslqc_q1e8", "nmpc_fig13"), dt: float = 1e-3, t_end: float
     model = SnakeModel(k=K)
     rows = []
     for case in cases:
-        settings = ControllerSettings(**CASES[case])
+        settings = ControllerSettings(**GOAL_CASES[case])
         for variant in variants:
             snake = MultibodySnake(Params(**MULTIBODY_PARAMS), K)
             ctrl = RollingController.from_model(model, settings)
@@ -383,7 +389,7 @@ def _plot_theta(path: Path, runs: dict) -> None:
 
 
 def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 1e-3, t_end: float = 10.0,
-                 log=print, sweep: bool = True) -> dict:
+                 log=print, sweep: bool = True, goal: bool = True) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = {"dt_s": dt, "t_end_s": t_end, "multibody_params": MULTIBODY_PARAMS}
@@ -444,6 +450,9 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
         log("open loop: the NSLQC command of the simplified plant on the multibody, locked vs free ...")
         ol = open_loop(mb_fmu, reference, MULTIBODY_PARAMS)
         summary["open_loop"] = {k: {kk: vv for kk, vv in v.items() if kk != "data"} for k, v in ol.items()}
+    if goal:
+        log("goal experiments: controller library + multibody core, as designed and re-fitted ...")
+        summary["goal"] = goal_runs(dt=dt, t_end=t_end)
     write_report(out_dir / "report.md", summary)
     with open(out_dir / "validate_summary.json", "w") as fh:
         json.dump(summary, fh, indent=2, default=float)
@@ -514,5 +523,21 @@ def write_report(path: Path, s: dict) -> None:
             lines.append(f"| {r['floor_friction']:g} | {r['servo_kp']:g} | "
                          + " | ".join(_f(r[k]) for k in ratio_keys)
                          + f" | {_f(r['slip_fraction'])} | {_f(r['drift_m'])} | {_f(r['max_servo_error_rad'])} |")
+    if s.get("goal"):
+        lines += ["", "## Goal: head up for the whole run under the controllers on the multibody", "",
+                  "The controller library in a plain loop with the multibody core (same sampling as the "
+                  "harness). *As designed*: the paper's controller. *Equilibrium re-fitted*: the controller "
+                  "is given psi0 - psi0_d_multibody + psi0_d_simplified, i.e. it regulates the roll to this "
+                  "robot's kinematic equilibrium; *rates low-passed*: also dtheta through a first-order "
+                  f"filter of {RATE_FILTER_TAU:g} s; *measured equilibrium*: re-fitted to the equilibrium "
+                  "of the settled robot (zero holding torque, secant iterations, "
+                  f"{MEASURED_EQ_POINTS} points).", "",
+                  "| case | variant | max abs theta [rad] | RMS theta [rad] | max abs u [rad/s2] | min head_z [m] | "
+                  "head up | head lost at [s] | reached [s] | failure |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in s["goal"]:
+            lines.append(f"| {r['case']} | {r['variant']} | {_f(r['max_abs_theta_rad'])} | {_f(r['rms_theta_rad'])} | "
+                         f"{_f(r['max_abs_u_rad_s2'])} | {_f(r['min_head_z_m'])} | {_f(r['head_up'])} | "
+                         f"{_f(r['head_lost_at_s'])} | {_f(r['reached_s'])} | {r['failed'] or ''} |")
     lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

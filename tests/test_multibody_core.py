@@ -166,3 +166,22 @@ def test_sweep_row_has_the_figures():
     assert row["ratio_s0.36"] == pytest.approx(1.0, abs=0.3)   # the input gain near s_h = k*l0
     assert abs(row["slip_fraction"]) < 0.5
     assert row["max_servo_error_rad"] < 0.05
+
+
+def test_measured_equilibrium_needs_no_holding_torque(settled):
+    psi, residual = settled.measured_equilibrium([0.35])
+    assert abs(residual[0]) < 1e-3
+    # the settled robot's equilibrium differs from the kinematic one (posture on the ground)
+    assert abs(psi[0] - settled.psi0_ref(0.35)) < 0.2
+    settled.reset(0.35, psi0=psi[0])
+    for _ in range(200):
+        settled.step(0.0, 0.35, 1e-3)
+    assert abs(settled.theta) < 0.01   # released there, the head stays for 0.2 s
+
+
+def test_goal_runs_rows():
+    from harness.validate import goal_runs
+    rows = goal_runs(cases=("nslqc_q1e8",), t_end=0.05, variants=("as designed", "equilibrium re-fitted"))
+    assert [r["variant"] for r in rows] == ["as designed", "equilibrium re-fitted"]
+    for r in rows:
+        assert r["reached_s"] == pytest.approx(0.05) and r["head_up"] and r["failed"] is None

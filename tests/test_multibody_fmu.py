@@ -103,7 +103,7 @@ def test_plant_option_swaps_in_the_multibody(multibody_fmu, fmus, tmp_path):
 def test_validate_command_short(multibody_fmu, fmus, tmp_path):
     plant, controller = fmus
     proc = _harness("validate", "--out", str(tmp_path), "--multibody", str(multibody_fmu), "--plant", str(plant),
-                    "--controller", str(controller), "--t-end", "0.2", "--no-sweep")
+                    "--controller", str(controller), "--t-end", "0.2", "--no-sweep", "--no-goal")
     assert proc.returncode == 0, proc.stderr
     report = (tmp_path / "report.md").read_text()
     for heading in ("Roll-step response", "Closed loop", "Open loop"):
