@@ -42,6 +42,7 @@ ROLL_STEP = 0.1          # rad
 ROLL_STEP_TIME = 0.1     # s, bang-bang: +a for half of it, -a for the other half
 ROLL_STEP_WINDOW = 0.3   # s of response
 ROLL_STEP_S_H = (0.36, 0.45, 0.55, 0.7, 0.83)
+GROWTH_THETA0 = 0.01     # rad: perturbation whose growth gives the unstable mode's rate
 # The head counts as lost once |theta| exceeds this (rad): the cantilever has folded.
 HEAD_LOST_THETA = 1.0
 # Closed loops run here (names of harness.paper.CASES).
@@ -81,6 +82,17 @@ def roll_step_response(dt: float = 1e-3, s_values=ROLL_STEP_S_H, params: dict | 
                 snake.step(law(i * dt), s_h, dt)
                 theta.append(snake.theta)
             mb[label] = np.array(theta)
+        # growth of a small passive-joint perturbation (the unstable mode), from the same settling
+        snake.reset(s_h, theta=GROWTH_THETA0, psi0=snake.psi0_ref(s_h))
+        theta = [snake.theta]
+        for i in range(n):
+            snake.step(0.0, s_h, dt)
+            theta.append(snake.theta)
+        diff = np.abs(np.array(theta) - mb["none"])
+        half = n // 3
+        growth_mb = float(np.polyfit(times[half:], np.log(np.maximum(diff[half:], 1e-12)), 1)[0])
+        A, _ = model.linearize(s_h)
+        growth_sm = float(np.max(np.real(np.linalg.eigvals(np.asarray(A, float)))))
         # simplified: RK4 on the model's right-hand side (u piecewise constant per step)
         sm = {}
         for label, law in (("step", _bang), ("none", lambda t: 0.0)):
@@ -94,6 +106,8 @@ def roll_step_response(dt: float = 1e-3, s_values=ROLL_STEP_S_H, params: dict | 
                 theta.append(x[0])
             sm[label] = np.array(theta)
         rows[s_h] = {"multibody": mb["step"] - mb["none"], "simplified": sm["step"] - sm["none"],
+                     "growth_multibody": growth_mb, "growth_simplified": growth_sm,
+                     "drift_multibody": float(mb["none"][-1]),
                      "psi0_ref_multibody": snake.psi0_ref(s_h), "psi0_ref_simplified": float(model.psi0_ref(s_h))}
     return {"times": times, "rows": rows}
 
@@ -224,7 +238,9 @@ def _roll_step_summary(resp: dict) -> list[dict]:
                     "same_sign": bool(np.sign(mb[i]) == np.sign(sm[i])),
                     "ratio": float(mb[i] / sm[i]) if sm[i] != 0 else None,
                     "psi0_ref_multibody": row["psi0_ref_multibody"],
-                    "psi0_ref_simplified": row["psi0_ref_simplified"]})
+                    "psi0_ref_simplified": row["psi0_ref_simplified"],
+                    "growth_multibody_1_s": row["growth_multibody"], "growth_simplified_1_s": row["growth_simplified"],
+                    "drift_from_equilibrium_rad": row["drift_multibody"]})
     return out
 
 
@@ -474,12 +490,17 @@ def write_report(path: Path, s: dict) -> None:
              "## Roll-step response of theta",
              f"A {ROLL_STEP:g} rad roll step (bang-bang u over {ROLL_STEP_TIME:g} s) from each plant's own "
              f"equilibrium; theta with the step minus theta without, at t = {ROLL_STEP_WINDOW:g} s.", "",
-             "| s_h [m] | multibody [rad] | simplified [rad] | same sign | ratio | psi0_d multibody | psi0_d simplified |",
-             "|---|---|---|---|---|---|---|"]
+             "Also: the growth rate of a 0.01 rad passive-joint perturbation (multibody, fitted over the "
+             "last two thirds of the window) against the simplified model's unstable eigenvalue, and how far "
+             "theta drifts in the window when released at the multibody's kinematic equilibrium.", "",
+             "| s_h [m] | multibody [rad] | simplified [rad] | same sign | ratio | psi0_d multibody | psi0_d simplified "
+             "| growth multibody [1/s] | growth simplified [1/s] | drift from equilibrium [rad] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in s["roll_step"]:
         lines.append(f"| {r['s_h']:g} | {_f(r['dtheta_multibody_rad'])} | {_f(r['dtheta_simplified_rad'])} | "
                      f"{_f(r['same_sign'])} | {_f(r['ratio'])} | {_f(r['psi0_ref_multibody'])} | "
-                     f"{_f(r['psi0_ref_simplified'])} |")
+                     f"{_f(r['psi0_ref_simplified'])} | {_f(r['growth_multibody_1_s'])} | "
+                     f"{_f(r['growth_simplified_1_s'])} | {_f(r['drift_from_equilibrium_rad'])} |")
     lines += ["", "## Closed loop (controller FMU on both plants)", "",
               "| case | plant | max abs theta [rad] | RMS theta [rad] | max abs u [rad/s2] | min head_z [m] | "
               "head up | head lost at [s] | max abs tail slip [m] | tail drift [m] | wall [s] |",

@@ -76,8 +76,9 @@ DEFAULTS = {  # name: (default, unit, description)
 }
 # Regularisation of the stick-slip term's sign (rad/s): well below the rates of interest.
 STICK_SLIP_EPS = 1e-3
-# Servo targets are recomputed at least this often within a communication step (s).
-GAIT_UPDATE = 1e-3
+# Servo targets are recomputed at every MuJoCo step, for the middle of that step (a 1 ms
+# staircase kicks the servos: kp times the target step, ~20 N.m at 1 rad/s of roll; it
+# doubled the passive joint's rate jitter, 0.11 against 0.067 rad/s rms, measured).
 # Gain of the temporary servo holding the passive joint (settling, or passive_locked).
 LOCK_KP, LOCK_KV = 2e3, 5.0
 
@@ -594,14 +595,12 @@ class MultibodySnake:
         n_sub = max(1, math.ceil(h / self.p.timestep - 1e-9))
         dt = h / n_sub
         m.opt.timestep = dt
-        per_update = max(1, int(round(GAIT_UPDATE / dt)))
         psi, dpsi = self.psi0, self.dpsi0
         kp = self.k
-        for i in range(n_sub):
-            if i % per_update == 0:
-                # targets at the middle of the coming update interval (roll integrated exactly)
-                tau = min(per_update, n_sub - i) * dt / 2
-                self._set_targets(s_h, psi + dpsi * tau + 0.5 * u * tau * tau)
+        half = dt / 2
+        for _ in range(n_sub):
+            # targets for the middle of this MuJoCo step (the roll integrated exactly)
+            self._set_targets(s_h, psi + dpsi * half + 0.5 * u * half * half)
             rate = d.qvel[self.dadr[kp]]
             d.qfrc_applied[self.dadr[kp]] = stick_slip_torque(rate, self.p.friction, self.p.static_friction,
                                                               self.p.stribeck_velocity)
