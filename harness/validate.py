@@ -22,6 +22,7 @@ What it measures (issue 14), written to ``--out``:
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import re
@@ -175,57 +176,72 @@ def goal_runs(cases=tuple(GOAL_CASES), dt: float = 1e-3, t_end: float = 10.0,
     is given psi0 - psi0_d_multibody(s_h) + psi0_d_simplified(s_h), so it regulates the roll to
     this robot's own equilibrium (the re-fit is in the measurement: the controller's model,
     gains and input gain are unchanged)."""
-    from controller import ControllerSettings, RollingController
     from fmu_src.model import SnakeModel
-    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
     model = SnakeModel(k=K)
     rows = []
-    for case in cases:
-        settings = ControllerSettings(**GOAL_CASES[case])
-        for variant in variants:
-            snake = MultibodySnake(Params(**MULTIBODY_PARAMS), K)
-            ctrl = RollingController.from_model(model, settings)
-            refit = variant != "as designed"
-            lo, hi = ctrl.model.s_h_range_values
-            simplified_eq = lambda s_h: float(model.psi0_ref(min(max(s_h, lo), hi)))
-            own_eq = snake.psi0_ref
-            if variant == "measured equilibrium":
-                grid = np.linspace(lo, hi - 1e-9, MEASURED_EQ_POINTS)
-                measured, residual = snake.measured_equilibrium(grid)
-                own_eq = lambda s_h, g=grid, m=measured: float(np.interp(s_h, g, m))
-            shift = (lambda s_h: simplified_eq(s_h) - own_eq(s_h)) if refit else (lambda s_h: 0.0)
-            s_h0 = ctrl.s_h(0.0)
-            psi_start = own_eq(s_h0) if refit else 0.0
-            snake.reset(s_h0, psi0=psi_start)
-            n = int(round(t_end / dt))
-            theta, u_abs, head = [snake.theta], [0.0], [snake.head_z()]
-            failed = None
-            x = [snake.theta, snake.psi0 + shift(s_h0), snake.dtheta, snake.dpsi0]
-            ctrl.start(0.0, x)
-            filtered = "low-passed" in variant
-            rate = snake.dtheta
-            a = dt / (RATE_FILTER_TAU + dt)
-            for i in range(n):
-                t = i * dt
-                s_h = ctrl.s_h(t)
-                rate = rate + a * (snake.dtheta - rate) if filtered else snake.dtheta
-                x = [snake.theta, snake.psi0 + shift(s_h), rate, snake.dpsi0]
-                u, _ = ctrl.step(t, x)
-                try:
-                    snake.step(u, s_h, dt)
-                except MultibodyError as exc:
-                    failed = f"t = {t:.3f} s: {exc}"
-                    break
-                theta.append(snake.theta)
-                u_abs.append(abs(u))
-                head.append(snake.head_z())
-            theta = np.array(theta)
-            lost = np.nonzero(np.abs(theta) > HEAD_LOST_THETA)[0]
-            rows.append({"case": case, "variant": variant, "max_abs_theta_rad": float(np.max(np.abs(theta))),
-                         "rms_theta_rad": float(np.sqrt(np.mean(theta ** 2))), "max_abs_u_rad_s2": float(max(u_abs)),
-                         "min_head_z_m": float(min(head)), "head_lost_at_s": float(lost[0] * dt) if len(lost) else None,
-                         "reached_s": float((len(theta) - 1) * dt), "failed": failed,
-                         "head_up": not len(lost) and failed is None})
+    # the library logs every NMPC fallback; they are counted in the rows instead
+    library_log = logging.getLogger("controller")
+    level = library_log.level
+    library_log.setLevel(logging.ERROR)
+    try:
+        for case in cases:
+            rows += _goal_case(case, variants, model, dt, t_end)
+    finally:
+        library_log.setLevel(level)
+    return rows
+
+
+def _goal_case(case, variants, model, dt, t_end) -> list[dict]:
+    from controller import ControllerSettings, RollingController
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
+    """One controller setting of goal_runs, every variant."""
+    rows = []
+    settings = ControllerSettings(**GOAL_CASES[case])
+    for variant in variants:
+        snake = MultibodySnake(Params(**MULTIBODY_PARAMS), K)
+        ctrl = RollingController.from_model(model, settings)
+        refit = variant != "as designed"
+        lo, hi = ctrl.model.s_h_range_values
+        simplified_eq = lambda s_h: float(model.psi0_ref(min(max(s_h, lo), hi)))
+        own_eq = snake.psi0_ref
+        if variant == "measured equilibrium":
+            grid = np.linspace(lo, hi - 1e-9, MEASURED_EQ_POINTS)
+            measured, residual = snake.measured_equilibrium(grid)
+            own_eq = lambda s_h, g=grid, m=measured: float(np.interp(s_h, g, m))
+        shift = (lambda s_h: simplified_eq(s_h) - own_eq(s_h)) if refit else (lambda s_h: 0.0)
+        s_h0 = ctrl.s_h(0.0)
+        psi_start = own_eq(s_h0) if refit else 0.0
+        snake.reset(s_h0, psi0=psi_start)
+        n = int(round(t_end / dt))
+        theta, u_abs, head = [snake.theta], [0.0], [snake.head_z()]
+        failed = None
+        x = [snake.theta, snake.psi0 + shift(s_h0), snake.dtheta, snake.dpsi0]
+        ctrl.start(0.0, x)
+        filtered = "low-passed" in variant
+        rate = snake.dtheta
+        a = dt / (RATE_FILTER_TAU + dt)
+        for i in range(n):
+            t = i * dt
+            s_h = ctrl.s_h(t)
+            rate = rate + a * (snake.dtheta - rate) if filtered else snake.dtheta
+            x = [snake.theta, snake.psi0 + shift(s_h), rate, snake.dpsi0]
+            u, _ = ctrl.step(t, x)
+            try:
+                snake.step(u, s_h, dt)
+            except MultibodyError as exc:
+                failed = f"t = {t:.3f} s: {exc}"
+                break
+            theta.append(snake.theta)
+            u_abs.append(abs(u))
+            head.append(snake.head_z())
+        theta = np.array(theta)
+        lost = np.nonzero(np.abs(theta) > HEAD_LOST_THETA)[0]
+        rows.append({"case": case, "variant": variant, "max_abs_theta_rad": float(np.max(np.abs(theta))),
+                     "rms_theta_rad": float(np.sqrt(np.mean(theta ** 2))), "max_abs_u_rad_s2": float(max(u_abs)),
+                     "min_head_z_m": float(min(head)), "head_lost_at_s": float(lost[0] * dt) if len(lost) else None,
+                     "reached_s": float((len(theta) - 1) * dt), "failed": failed,
+                     "nmpc_fallbacks": int(ctrl.fallback_count),
+                     "head_up": not len(lost) and failed is None})
     return rows
 
 
@@ -554,11 +570,12 @@ def write_report(path: Path, s: dict) -> None:
                   "of the settled robot (zero holding torque, secant iterations, "
                   f"{MEASURED_EQ_POINTS} points).", "",
                   "| case | variant | max abs theta [rad] | RMS theta [rad] | max abs u [rad/s2] | min head_z [m] | "
-                  "head up | head lost at [s] | reached [s] | failure |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "head up | head lost at [s] | reached [s] | NMPC fallbacks | failure |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in s["goal"]:
             lines.append(f"| {r['case']} | {r['variant']} | {_f(r['max_abs_theta_rad'])} | {_f(r['rms_theta_rad'])} | "
                          f"{_f(r['max_abs_u_rad_s2'])} | {_f(r['min_head_z_m'])} | {_f(r['head_up'])} | "
-                         f"{_f(r['head_lost_at_s'])} | {_f(r['reached_s'])} | {r['failed'] or ''} |")
+                         f"{_f(r['head_lost_at_s'])} | {_f(r['reached_s'])} | {r.get('nmpc_fallbacks', '')} | "
+                         f"{r['failed'] or ''} |")
     lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
