@@ -122,3 +122,26 @@ def test_validate_missing_fmu_is_one_line(tmp_path):
     proc = _harness("validate", "--out", str(tmp_path), "--multibody", str(tmp_path / "none.fmu"))
     assert proc.returncode == 2
     assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_fmu_state_get_and_set_replays_exactly(multibody_fmu):
+    plant, inst = _instance(multibody_fmu)
+    try:
+        inst.call("exitInitializationMode", inst.fmu.exitInitializationMode)
+        vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta", "head_z")]
+        inst.fmu.setReal([plant.vr("u")], [20.0])
+        for i in range(5):
+            inst.advance(i * 1e-3, (i + 1) * 1e-3)
+        saved = inst.fmu.getFMUstate()
+        runs = []
+        for _ in range(2):
+            inst.fmu.setFMUstate(saved)
+            inst.fmu.setReal([plant.vr("u")], [-30.0])
+            for i in range(5, 25):
+                inst.advance(i * 1e-3, (i + 1) * 1e-3)
+            runs.append(inst.fmu.getReal(vr))
+        inst.fmu.freeFMUstate(saved)
+        assert runs[0] == runs[1]
+        assert runs[0][1] != 0.0
+    finally:
+        inst.close()
