@@ -164,7 +164,8 @@ RATE_FILTER_TAU = 0.01
 
 # Controller settings of the goal experiments: the paper's, and NMPC with the faded LQ terminal
 # cost (controller/README.md: recommended when the loop may start away from the equilibrium).
-GOAL_CASES = {"nslqc_q1e8": CASES["nslqc_q1e8"], "nmpc_fig13": CASES["nmpc_fig13"],
+GOAL_CASES = {"nslqc_q1e8": CASES["nslqc_q1e8"], "nslqc_fig13": CASES["nslqc_fig13"],
+              "nmpc_fig13": CASES["nmpc_fig13"],
               "nmpc_fig13_terminal": dict(CASES["nmpc_fig13"], terminal_weight=1.0)}
 
 

@@ -67,6 +67,7 @@ DEFAULTS = {  # name: (default, unit, description)
                                     "<= friction means none"),
     "stribeck_velocity": (0.05, "rad/s", "passive joint rate over which static friction fades to Coulomb"),
     "floor_friction": (1.0, "", "ground Coulomb friction coefficient"),
+    "contact_timeconst": (0.02, "s", "ground contact stiffness as MuJoCo's solref time constant (its default)"),
     "servo_kp": (2e4, "N.m/rad", "joint servo position gain"),
     "servo_kv": (20.0, "N.m.s/rad", "joint servo velocity gain"),
     "armature": (5e-3, "kg.m2", "servoed joint rotor inertia"),
@@ -104,6 +105,7 @@ class Params:
     static_friction: float = DEFAULTS["static_friction"][0]
     stribeck_velocity: float = DEFAULTS["stribeck_velocity"][0]
     floor_friction: float = DEFAULTS["floor_friction"][0]
+    contact_timeconst: float = DEFAULTS["contact_timeconst"][0]
     servo_kp: float = DEFAULTS["servo_kp"][0]
     servo_kv: float = DEFAULTS["servo_kv"][0]
     armature: float = DEFAULTS["armature"][0]
@@ -116,7 +118,8 @@ class Params:
             v = getattr(self, f.name)
             if not math.isfinite(v):
                 raise MultibodyError(f"parameter {f.name} = {v} is not finite")
-        positive = ("r0", "m0", "l0", "h_c", "w_c", "g", "servo_kp", "timestep", "stribeck_velocity")
+        positive = ("r0", "m0", "l0", "h_c", "w_c", "g", "servo_kp", "timestep", "stribeck_velocity",
+                    "contact_timeconst")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise MultibodyError(f"parameter {name} = {getattr(self, name)} must be positive")
@@ -417,7 +420,7 @@ def model_xml(gait: Gait) -> str:
     return f"""<mujoco model="snake_multibody">
   <option timestep="{p.timestep}" gravity="0 0 {-p.g}" integrator="implicitfast"/>
   <visual><headlight ambient="0.45 0.45 0.45" diffuse="0.6 0.6 0.6"/></visual>
-  <default><geom contype="1" conaffinity="0" rgba="0.85 0.55 0.2 1" friction="{p.floor_friction} 0.005 0.0001" condim="3"/></default>
+  <default><geom contype="1" conaffinity="0" rgba="0.85 0.55 0.2 1" friction="{p.floor_friction} 0.005 0.0001" condim="3" solref="{p.contact_timeconst} 1"/></default>
   <worldbody>
     <geom name="floor" type="plane" size="0 0 1" pos="0 0 {-r0}" contype="0" conaffinity="1" rgba="0.5 0.6 0.7 1"/>
     <body name="link{k + 1}"><freejoint name="root"/>
