@@ -149,19 +149,8 @@ def _cmd_bench(args) -> None:
 
 
 def _cmd_validate(args) -> None:
-    from harness.validate import run_validate
-
-    if not (args.dt > 0):
-        raise UserError(f"--dt must be a positive number of seconds, got {args.dt:g}")
-    if not (args.t_end > 0):
-        raise UserError(f"--t-end must be positive, got {args.t_end:g}")
-    for path in (args.multibody, args.plant, args.controller):
-        if not Path(path).is_file():
-            raise UserError(f"{path}: no such FMU (build it first, see README)")
-    run_validate(Path(args.out), args.multibody, args.plant, args.controller, dt=args.dt, t_end=args.t_end,
-                 log=lambda line: print(line, flush=True), sweep=not args.no_sweep,
-                 goal=not args.no_goal)
-    print(f"report: {Path(args.out) / 'report.md'}")
+    from harness.validate import command
+    command(args)
 
 
 def _add_fmu_and_time_options(p, t_end_help: str = "stop time in s (default 10, the paper's)") -> None:

@@ -492,6 +492,20 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
     return summary
 
 
+def command(args) -> None:
+    """``python -m harness validate``; a ValueError is the CLI's one-line error."""
+    if not (args.dt > 0):
+        raise ValueError(f"--dt must be a positive number of seconds, got {args.dt:g}")
+    if not (args.t_end > 0):
+        raise ValueError(f"--t-end must be positive, got {args.t_end:g}")
+    for path in (args.multibody, args.plant, args.controller):
+        if not Path(path).is_file():
+            raise ValueError(f"{path}: no such FMU (build it first, see README)")
+    run_validate(Path(args.out), args.multibody, args.plant, args.controller, dt=args.dt, t_end=args.t_end,
+                 log=lambda line: print(line, flush=True), sweep=not args.no_sweep, goal=not args.no_goal)
+    print(f"report: {Path(args.out) / 'report.md'}")
+
+
 def _f(x, digits=3):
     if x is None:
         return "–"
