@@ -145,3 +145,23 @@ def test_fmu_state_get_and_set_replays_exactly(multibody_fmu):
         assert runs[0][1] != 0.0
     finally:
         inst.close()
+
+
+def test_two_instances_in_one_process_are_independent(multibody_fmu):
+    """pythonfmu re-runs the slave script per instance in one module: nothing may be shared."""
+    (plant, a), (_, b) = _instance(multibody_fmu), _instance(multibody_fmu)
+    try:
+        for inst in (a, b):
+            inst.call("exitInitializationMode", inst.fmu.exitInitializationMode)
+        vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta")]
+        a.fmu.setReal([plant.vr("u")], [25.0])
+        for i in range(10):
+            a.advance(i * 1e-3, (i + 1) * 1e-3)
+        assert b.fmu.getReal(vr)[1] == 0.0           # b untouched by a's steps
+        b.fmu.setReal([plant.vr("u")], [25.0])
+        for i in range(10):
+            b.advance(i * 1e-3, (i + 1) * 1e-3)
+        assert a.fmu.getReal(vr) == b.fmu.getReal(vr)
+    finally:
+        a.close()
+        b.close()
