@@ -488,6 +488,7 @@ class MultibodySnake:
         self.tail_start = np.zeros(3)
         self.psi0_start = 0.0
         self.table = None   # GaitTable, built at the first step
+        self.last_warning = ""
 
     # -- equilibrium (the plant's psi0_ref) -----------------------------------
     def psi0_ref(self, s_h):
@@ -540,8 +541,10 @@ class MultibodySnake:
         self._set_targets(s_h, psi0, exact=True)
         self._set_lock(True, theta)
         mj.mj_forward(self.model, d)
-        for _ in range(int(round(self.p.settle_time / self.model.opt.timestep))):
-            mj.mj_step(self.model, d)
+        self.last_warning = ""
+        with self._quiet_warnings():
+            for _ in range(int(round(self.p.settle_time / self.model.opt.timestep))):
+                mj.mj_step(self.model, d)
         self._check("settling", t0)
         # what holding the passive joint took: the gravity (and posture) torque about it
         self.settle_lock_torque = float(d.actuator_force[self.lock_id])
@@ -577,13 +580,32 @@ class MultibodySnake:
             residuals.append(fb)
         return np.array(psis), np.array(residuals)
 
+    def _quiet_warnings(self):
+        """MuJoCo's own warnings (its instability warning before it resets the data) go to
+        stderr and MUJOCO_LOG.TXT in the working directory by default; while this robot steps
+        they are kept for the error message instead, and the host's handler is put back."""
+        robot = self
+
+        class _Quiet:
+            def __enter__(self):
+                self.previous = robot._mj.get_mju_user_warning()
+                robot._mj.set_mju_user_warning(robot._on_warning)
+
+            def __exit__(self, *exc):
+                robot._mj.set_mju_user_warning(self.previous)
+                return False
+        return _Quiet()
+
+    def _on_warning(self, message):
+        self.last_warning = str(message).strip()
+
     def _check(self, when, t):
         d = self.data
         bad = [w for w in (self._mj.mjtWarning.mjWARN_BADQACC, self._mj.mjtWarning.mjWARN_BADQPOS,
                            self._mj.mjtWarning.mjWARN_BADQVEL) if d.warning[w].number > 0]
         if bad or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
             raise MultibodyError(f"MuJoCo simulation diverged during {when} from t = {t:.6g} s "
-                                 f"(non-finite state or instability warning; roll rate {self.dpsi0:.3g} rad/s)")
+                                 f"({self.last_warning or 'non-finite state'}; roll rate {self.dpsi0:.3g} rad/s)")
 
     # -- time stepping ---------------------------------------------------------
     def step(self, u, s_h, h):
@@ -601,14 +623,16 @@ class MultibodySnake:
         psi, dpsi = self.psi0, self.dpsi0
         kp = self.k
         half = dt / 2
-        for _ in range(n_sub):
-            # targets for the middle of this MuJoCo step (the roll integrated exactly)
-            self._set_targets(s_h, psi + dpsi * half + 0.5 * u * half * half)
-            rate = d.qvel[self.dadr[kp]]
-            d.qfrc_applied[self.dadr[kp]] = stick_slip_torque(rate, self.p.friction, self.p.static_friction,
-                                                              self.p.stribeck_velocity)
-            mj.mj_step(m, d)
-            psi, dpsi = psi + dpsi * dt + 0.5 * u * dt * dt, dpsi + u * dt
+        self.last_warning = ""
+        with self._quiet_warnings():
+            for _ in range(n_sub):
+                # targets for the middle of this MuJoCo step (the roll integrated exactly)
+                self._set_targets(s_h, psi + dpsi * half + 0.5 * u * half * half)
+                rate = d.qvel[self.dadr[kp]]
+                d.qfrc_applied[self.dadr[kp]] = stick_slip_torque(rate, self.p.friction, self.p.static_friction,
+                                                                  self.p.stribeck_velocity)
+                mj.mj_step(m, d)
+                psi, dpsi = psi + dpsi * dt + 0.5 * u * dt * dt, dpsi + u * dt
         self._check("a step", self.time)
         self.psi0, self.dpsi0, self.s_h = psi, dpsi, s_h
         self.time += h
