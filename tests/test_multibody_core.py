@@ -185,3 +185,15 @@ def test_goal_runs_rows():
     assert [r["variant"] for r in rows] == ["as designed", "equilibrium re-fitted"]
     for r in rows:
         assert r["reached_s"] == pytest.approx(0.05) and r["head_up"] and r["failed"] is None
+
+
+def test_divergence_is_an_error_with_mujocos_reason_and_no_log_file(tmp_path, monkeypatch):
+    import mujoco
+    monkeypatch.chdir(tmp_path)
+    snake = MultibodySnake(Params(settle_time=0.05), K)
+    snake.reset(0.35)
+    with pytest.raises(MultibodyError, match="diverged.*QACC"):
+        for i in range(2000):   # a roll command far beyond what the servos follow
+            snake.step(1500.0 * math.sin(2 * math.pi * 3 * i * 1e-3), 0.35, 1e-3)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is None   # the host's (default) handler is back
