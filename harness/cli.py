@@ -148,6 +148,11 @@ def _cmd_bench(args) -> None:
         print(json.dumps(summary, separators=(",", ":")))
 
 
+def _cmd_validate(args) -> None:
+    from harness.validate import command
+    command(args)
+
+
 def _add_fmu_and_time_options(p, t_end_help: str = "stop time in s (default 10, the paper's)") -> None:
     """--plant, --controller, --dt, --t-end: common to every closed-loop command."""
     from harness.interface import DEFAULT_CONTROLLER_FMU, DEFAULT_PLANT_FMU
@@ -222,6 +227,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fmu_and_time_options(p, t_end_help="length of the co-simulation runs in s (default 10, the paper's; "
                                             "the controllers' own figures always cover 10 s)")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("validate", help="the controllers on the multibody (MuJoCo) plant vs the simplified one")
+    p.add_argument("--out", required=True, help="output folder: report.md, figures, runs/")
+    _add_fmu_and_time_options(p)
+    p.add_argument("--multibody", type=Path, default=Path("build") / "SnakeMultibodyPlant.fmu",
+                   help="multibody plant FMU (default build/SnakeMultibodyPlant.fmu; "
+                        "python -m fmu_src.multibody.build --out build/)")
+    p.add_argument("--no-sweep", action="store_true", help="leave out the ground friction / servo stiffness sweep")
+    p.add_argument("--no-goal", action="store_true",
+                   help="leave out the goal experiments (controller library on the multibody, re-fitted variants)")
+    p.set_defaults(func=_cmd_validate)
     return parser
 
 
