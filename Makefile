@@ -1,5 +1,6 @@
 # Two entry points for a fresh machine (see README quick start):
-#   make demo   - set up .venv, build both FMUs, run the paper's scenarios into out/
+#   make demo   - set up .venv, build the FMUs, run the paper's scenarios into out/ and the
+#                 multibody validation into out/validate/
 #   make test   - set up .venv and run the test suite
 #   make mutation - seed single errors into a copy of the tree and report which the tests catch (not CI)
 PYTHON ?= python3
@@ -18,6 +19,7 @@ venv: $(PY)
 demo: venv
 	$(PY) build_fmu.py --out build/
 	$(PY) -m harness paper --out out/
+	$(PY) -m harness validate --out out/validate
 
 test: venv
 	$(PY) -m pytest -q

@@ -3,7 +3,8 @@
 Three FMUs, all unless --only names one:
 - plant: SnakePassiveJoint.fmu (native C, ME + CS) with its FMI cross-check files;
 - controller: RollingController.fmu (pythonfmu: needs Python with numpy, scipy, casadi in the host);
-- native-controller: RollingControllerNative.fmu (native C, CS only, no Python at run time).
+- native-controller: RollingControllerNative.fmu (native C, CS only, no Python at run time);
+- multibody: SnakeMultibodyPlant.fmu (pythonfmu + MuJoCo, CS: the whole robot, for validation).
 
 The native controller's structure is fixed at build time (--n-horizon, --kmax,
 --u-max; default: the controller's defaults); a parameter set to another value
@@ -18,7 +19,7 @@ from controller.native_fmu import build_native_controller_fmu
 from fmu_src.model import DEFAULT_K
 from fmu_src.plant_fmu import build_plant_fmu
 
-FMUS = ("plant", "controller", "native-controller")
+FMUS = ("plant", "controller", "native-controller", "multibody")
 
 
 def main(argv=None):
@@ -43,6 +44,9 @@ def main(argv=None):
     if args.only in (None, "native-controller"):
         print(build_native_controller_fmu(args.out, k=args.k, n_horizon=args.n_horizon, kmax=args.kmax,
                                           u_max=args.u_max))
+    if args.only in (None, "multibody"):
+        from fmu_src.multibody.build import build_multibody_fmu  # needs mujoco at build time only here
+        print(build_multibody_fmu(args.out, k=args.k))
 
 
 if __name__ == "__main__":
