@@ -150,11 +150,13 @@ def _cmd_bench(args) -> None:
 
 def _add_fmu_and_time_options(p, t_end_help: str = "stop time in s (default 10, the paper's)") -> None:
     """--plant, --controller, --dt, --t-end: common to every closed-loop command."""
-    from harness.interface import DEFAULT_CONTROLLER_FMU, DEFAULT_PLANT_FMU
+    from harness.interface import (DEFAULT_PLANT_FMU, NATIVE_CONTROLLER_FMU, PYTHONFMU_CONTROLLER_FMU,
+                                   default_controller_fmu)
     p.add_argument("--plant", type=Path, default=DEFAULT_PLANT_FMU,
                    help=f"plant FMU (default {DEFAULT_PLANT_FMU})")
-    p.add_argument("--controller", type=Path, default=DEFAULT_CONTROLLER_FMU,
-                   help=f"controller FMU (default {DEFAULT_CONTROLLER_FMU})")
+    p.add_argument("--controller", type=Path, default=default_controller_fmu(),
+                   help=f"controller FMU (default {NATIVE_CONTROLLER_FMU}, the native one; "
+                        f"{PYTHONFMU_CONTROLLER_FMU} when only that one is built)")
     p.add_argument("--dt", type=float, default=1e-3, help="communication step in s (default 0.001)")
     p.add_argument("--t-end", type=float, default=10.0, help=t_end_help)
 

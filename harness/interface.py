@@ -25,7 +25,19 @@ PLANT_OPTIONAL_OUTPUTS = ("psi0_ref", "head_z")
 CONTROLLER_OPTIONAL_OUTPUTS = ("psi0_ref", "solve_time", "residual", "s_h_rate")
 
 DEFAULT_PLANT_FMU = Path("build") / "SnakePassiveJoint.fmu"
-DEFAULT_CONTROLLER_FMU = Path("build") / "RollingController.fmu"
+# Two controller FMUs with the same variables: the native C one runs in any
+# importer; the pythonfmu one needs numpy, scipy and casadi in the host's Python.
+NATIVE_CONTROLLER_FMU = Path("build") / "RollingControllerNative.fmu"
+PYTHONFMU_CONTROLLER_FMU = Path("build") / "RollingController.fmu"
+DEFAULT_CONTROLLER_FMU = NATIVE_CONTROLLER_FMU
+
+
+def default_controller_fmu(build_dir: Path | None = None) -> Path:
+    """The native controller FMU, or the pythonfmu one when only that was built."""
+    native, python = NATIVE_CONTROLLER_FMU, PYTHONFMU_CONTROLLER_FMU
+    if build_dir is not None:
+        native, python = Path(build_dir) / native.name, Path(build_dir) / python.name
+    return python if (not native.is_file() and python.is_file()) else native
 
 
 class InterfaceError(Exception):
@@ -94,7 +106,7 @@ def read_fmu(path, role: str, mapping: dict[str, str] | None = None) -> FmuInter
     path = Path(path)
     if not path.is_file():
         hint = " (build it with `python build_fmu.py`)" if path.name in (
-            DEFAULT_PLANT_FMU.name, DEFAULT_CONTROLLER_FMU.name) else ""
+            DEFAULT_PLANT_FMU.name, NATIVE_CONTROLLER_FMU.name, PYTHONFMU_CONTROLLER_FMU.name) else ""
         raise InterfaceError(f"{role} FMU not found: {path}{hint}")
     if not zipfile.is_zipfile(path):
         raise InterfaceError(f"{role} FMU {path} is not an FMU (not a zip archive)")

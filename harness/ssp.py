@@ -2,8 +2,12 @@
 
 The SSP holds both FMUs under ``resources/``, a ``SystemStructure.ssd`` with one
 component per FMU, the connections of INTERFACES.md, the scenario's
-parameter values inline (``controller.mode``, ``plant.l0``, ...) and a
-DefaultExperiment.
+parameter values inline, bound to each component as a parameter set named
+``scenario`` (``mode``, ``q_theta`` on the controller, ``l0`` on the plant,
+...), and a DefaultExperiment.  Ecos takes that set by name
+(``ecos simulate --parameterSet scenario``, ``EcosSimulation.init(parameter_set=
+"scenario")``; it reads parameter sets only from components), fmpy through
+:func:`scenario_parameters`.
 
 Running it with ``fmpy.ssp.simulation.simulate_ssp`` (fixed step, Co-Simulation
 only) needs two things the SSD cannot express to fmpy 0.3.32:
@@ -50,14 +54,28 @@ def _connectors(fmu: FmuInterface, names: list[str]) -> str:
     return "\n".join(lines)
 
 
-def _parameter_set(params: dict[str, tuple[str, float]]) -> str:
+SCENARIO_SET = "scenario"   # name of the parameter set the SSD carries (``ecos --parameterSet scenario``)
+
+
+def _parameter_bindings(params: dict[str, tuple[str, float]], indent: str) -> str:
+    """A component's ParameterBindings: one inline ParameterSet named SCENARIO_SET.
+
+    Bound per component (names relative to it), not on the system: that is
+    where Ecos's SSP import looks for named parameter sets (it ignores
+    system-level bindings), and fmpy and libcosim read them there as well.
+    """
+    if not params:
+        return ""
     lines = []
     for name, (var_type, value) in params.items():
         tag = "Integer" if var_type in ("Integer", "Enumeration") else "Real"
         text = str(int(value)) if tag == "Integer" else repr(float(value))
-        lines.append(f'              <ssv:Parameter name={quoteattr(name)}><ssv:{tag} value="{text}"/>'
-                     f'</ssv:Parameter>')
-    return "\n".join(lines)
+        lines.append(f'{indent}      <ssv:Parameter name={quoteattr(name)}><ssv:{tag} value="{text}"/></ssv:Parameter>')
+    body = "\n".join(lines)
+    return (f'{indent}<ssd:ParameterBindings>\n{indent}  <ssd:ParameterBinding>\n{indent}   <ssd:ParameterValues>\n'
+            f'{indent}    <ssv:ParameterSet version="1.0" name="{SCENARIO_SET}">\n{indent}     <ssv:Parameters>\n'
+            f'{body}\n{indent}     </ssv:Parameters>\n{indent}    </ssv:ParameterSet>\n{indent}   </ssd:ParameterValues>\n'
+            f'{indent}  </ssd:ParameterBinding>\n{indent}</ssd:ParameterBindings>\n')
 
 
 def system_structure(plant: FmuInterface, controller: FmuInterface, parameters: dict,
@@ -69,20 +87,11 @@ def system_structure(plant: FmuInterface, controller: FmuInterface, parameters: 
         f'      <ssd:Connection startElement="{a}" startConnector={quoteattr(_fmu_name(plant, controller, a, x))} '
         f'endElement="{b}" endConnector={quoteattr(_fmu_name(plant, controller, b, y))}/>'
         for a, x, b, y in CONNECTIONS)
-    bindings = ""
-    if parameters:
-        bindings = f"""    <ssd:ParameterBindings>
-      <ssd:ParameterBinding>
-        <ssd:ParameterValues>
-          <ssv:ParameterSet version="1.0" name="scenario">
-            <ssv:Parameters>
-{_parameter_set(parameters)}
-            </ssv:Parameters>
-          </ssv:ParameterSet>
-        </ssd:ParameterValues>
-      </ssd:ParameterBinding>
-    </ssd:ParameterBindings>
-"""
+    per_component = {"controller": {}, "plant": {}}
+    for key, typed_value in parameters.items():
+        component, _, name = key.partition(".")
+        per_component[component][name] = typed_value
+    bindings = {c: _parameter_bindings(p, " " * 8) for c, p in per_component.items()}
     # Components in this order: fmpy steps them in document order.
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <ssd:SystemStructureDescription version="1.0" name="{SSP_NAME}"
@@ -90,17 +99,17 @@ def system_structure(plant: FmuInterface, controller: FmuInterface, parameters: 
     xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription"
     xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues">
   <ssd:System name="{SSP_NAME}" description="passive-joint snake robot controlled by rolling, sampled every {dt:g} s">
-{bindings}    <ssd:Elements>
+    <ssd:Elements>
       <ssd:Component name="controller" type="application/x-fmu-sharedlibrary" source="resources/{controller.path.name}">
         <ssd:Connectors>
 {_connectors(controller, controller_names)}
         </ssd:Connectors>
-      </ssd:Component>
+{bindings["controller"]}      </ssd:Component>
       <ssd:Component name="plant" type="application/x-fmu-sharedlibrary" source="resources/{plant.path.name}">
         <ssd:Connectors>
 {_connectors(plant, plant_names)}
         </ssd:Connectors>
-      </ssd:Component>
+{bindings["plant"]}      </ssd:Component>
     </ssd:Elements>
     <ssd:Connections>
 {connections}
@@ -142,13 +151,19 @@ def write_ssp(out_dir: Path, plant: FmuInterface, controller: FmuInterface,
 
 
 def scenario_parameters(ssp_path: Path):
-    """The SSD's inline parameter set, as the ParameterSet simulate_ssp takes."""
-    from fmpy.ssp.ssd import ParameterSet, read_ssd
+    """The components' inline parameter sets, as the one ParameterSet simulate_ssp takes
+    (names prefixed with the component, which is how fmpy matches them)."""
+    from fmpy.ssp.ssd import Component, Parameter, ParameterSet, read_ssd
     ssd = read_ssd(str(ssp_path))
-    merged = ParameterSet(name="scenario")
-    for binding in ssd.system.parameterBindings:
-        for parameter_set in binding.parameterValues:
-            merged.parameters += parameter_set.parameters
+    merged = ParameterSet(name=SCENARIO_SET)
+    for element in ssd.system.elements:
+        if not isinstance(element, Component):
+            continue
+        for binding in element.parameterBindings:
+            for parameter_set in binding.parameterValues:
+                for p in parameter_set.parameters:
+                    merged.parameters.append(Parameter(name=f"{element.name}.{p.name}", type=p.type,
+                                                       value=p.value))
     return merged
 
 
