@@ -26,9 +26,18 @@ last row (t_end) has no step after it: its controller columns repeat the
 command held up to t_end and its ``solve_time`` is 0.
 
 ``coupling="jacobi"`` instead steps both FMUs from the values exchanged at t_n,
-as fmpy's SSP master does: the plant then applies on [t_n, t_n+1] the command
-computed at t_n-1 (the controller's initial outputs on the first interval);
-the controller columns of row n are still the controller's outputs at t_n.
+as fmpy's SSP master, libcosim and Ecos do: the plant then applies on
+[t_n, t_n+1] the command computed at t_n-1 (the controller's outputs after
+initialisation on the first interval); the controller columns of row n are
+still the controller's outputs at t_n.  ``harness.interop`` checks that those
+masters give the same run.
+
+Initialisation is the masters' too: the controller enters Initialization Mode
+with the plant's start state, its outputs are read there (FMI 2.0 lets an
+importer read outputs with initial="calculated" in that mode, and libcosim and
+Ecos pass them through the connections before anyone exits it), and the
+plant is initialised with that s_h.  A controller whose outputs are only
+right after fmi2ExitInitializationMode fails here as it would there.
 """
 from __future__ import annotations
 
@@ -376,10 +385,17 @@ class _CSInstance(_Instance):
         super().__init__(fmu, FMU2Slave, fmu.description.coSimulation.modelIdentifier, instance_name)
 
     def initialize(self, start_time, stop_time, params, inputs):
+        self.enter_initialization(start_time, stop_time, params, inputs)
+        self.exit_initialization()
+
+    def enter_initialization(self, start_time, stop_time, params, inputs):
+        """Instantiate, set parameters, enter Initialization Mode and set the inputs."""
         self.instantiate(start_time, stop_time)
         self.set_values(params)
         self.call("enterInitializationMode", self.fmu.enterInitializationMode)
         self.set_values(inputs)
+
+    def exit_initialization(self):
         self.call("exitInitializationMode", self.fmu.exitInitializationMode)
 
     def advance(self, t: float, t_next: float) -> None:
@@ -497,16 +513,30 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     plant_read_names = to_controller + [n for n in plant_extra if n not in to_controller]
     plant_read_vr = [plant.vr(n) for n in plant_read_names]
     try:
-        # The controller is initialised first with the plant's start state, so the
-        # plant can start with the controller's s_h(t_start) (a valid gait position
-        # even when --param moves the valid interval).
+        # The controller is initialised first with the plant's start state, and
+        # the plant starts with the controller's s_h(t_start) (a valid gait
+        # position even when --param moves the valid interval) as read in the
+        # controller's Initialization Mode: that is the value libcosim, Ecos and
+        # SSP runners pass through the connection before anyone exits it.
         x0 = {controller.fmu_name(n): _start_value(plant, n, plant_params) for n in STATE_NAMES}
         tic = wallclock.perf_counter()
-        ctrl_inst.initialize(config.t_start, config.t_end, controller_params, x0)
+        ctrl_inst.enter_initialization(config.t_start, config.t_end, controller_params, x0)
+        in_init = dict(zip(ctrl_out_names, ctrl_inst.call("getReal in Initialization Mode", ctrl_inst.fmu.getReal,
+                                                          ctrl_read_vr)))
+        ctrl_inst.exit_initialization()
         ctrl_init_wall = wallclock.perf_counter() - tic
         held = dict(zip(ctrl_out_names, ctrl_inst.fmu.getReal(ctrl_read_vr)))
-        plant_inputs = {plant.fmu_name(n): held[n] for n in to_plant}
-        plant_inst.initialize(config.t_start, config.t_end, plant_params, plant_inputs)
+        plant_inputs = {plant.fmu_name(n): in_init[n] for n in to_plant}
+        try:
+            plant_inst.initialize(config.t_start, config.t_end, plant_params, plant_inputs)
+        except CosimError as exc:
+            changed = [f"{n} = {in_init[n]:.6g} in Initialization Mode, {held[n]:.6g} after it"
+                       for n in to_plant if in_init[n] != held[n]]
+            if not changed:
+                raise
+            raise CosimError(f"{exc}; the controller FMU {controller.path.name} gives {', '.join(changed)}: "
+                             f"its outputs are not valid in Initialization Mode, where every "
+                             f"co-simulation master reads them") from None
         applied = [held[k] for k in to_plant]  # what the plant holds (jacobi: one step late)
         rate_of = (_s_h_rate_source(controller, ctrl_inst)
                    if config.s_h_hold == "auto" and config.coupling == "gauss-seidel" else None)

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from harness.results import read_csv
-from test_harness_support import PD_ON_SNAKE, pd_controller_fmu, pd_on_snake_model, project_fmus
+from test_harness_support import (PD_ON_SNAKE, pd_controller_fmu, pd_on_snake_model, project_fmus,
+                                  stale_init_pd_controller_fmu)
 
 PAPER_NSLQC = dict(mode=0, q_theta=1e7, q_psi0=1.0, q_dtheta=1.0, q_dpsi0=1.0, r=1.0)
 PAPER_NMPC = dict(mode=1, q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0, r=1.0)
@@ -184,6 +185,20 @@ def test_plant_rejecting_s_h_is_a_one_line_error_with_its_reason(fmus, pd_fmu, t
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
     assert lines[0].startswith("error: plant FMU SnakePassiveJoint.fmu") and "outside the valid range" in lines[0]
+
+
+def test_plant_starts_from_the_controller_outputs_in_initialization_mode(fmus, tmp_path_factory, tmp_path):
+    """The harness seeds the plant's s_h with the controller's s_h read in Initialization Mode,
+    as libcosim and Ecos do: a controller that computes it only when leaving that mode hands
+    the plant s_h = 0, and the error says so."""
+    stale = stale_init_pd_controller_fmu(tmp_path_factory.getbasetemp() / "harness_fmus")
+    result = _harness("run", "--plant", fmus[0], "--controller", stale, *_params(PD_ON_SNAKE), "--t-end", 0.1,
+                      "--out", tmp_path)
+    assert result.returncode == 2
+    line = result.stderr.strip()
+    assert "\n" not in line and "Traceback" not in line, line
+    assert "s_h = 0 m is outside the valid range" in line
+    assert "s_h = 0 in Initialization Mode, 0.6 after it" in line and "not valid in Initialization Mode" in line
 
 
 def test_unknown_param_names_the_known_ones(fmus, tmp_path):

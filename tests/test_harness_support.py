@@ -109,10 +109,18 @@ PD_CONTROLLER_SOURCE = textwrap.dedent('''
             for name in ("theta", "psi0", "dtheta", "dpsi0", "psi0_ref"):
                 self.register_variable(Real(name, causality=Fmi2Causality.input,
                                             variability=Fmi2Variability.continuous))
-            for name in ("u", "s_h"):
-                self.register_variable(Real(name, causality=Fmi2Causality.output,
-                                            variability=Fmi2Variability.continuous,
-                                            initial=Fmi2Initial.calculated))
+            # In Initialization Mode the outputs follow from the parameters and
+            # inputs set so far (masters read them there); afterwards they hold
+            # what exit_initialization_mode / do_step computed.
+            self._initializing = True
+            self.register_variable(Real("u", causality=Fmi2Causality.output,
+                                        variability=Fmi2Variability.continuous,
+                                        initial=Fmi2Initial.calculated,
+                                        getter=lambda: self._law() if self._initializing else self.u))
+            self.register_variable(Real("s_h", causality=Fmi2Causality.output,
+                                        variability=Fmi2Variability.continuous,
+                                        initial=Fmi2Initial.calculated,
+                                        getter=lambda: self._schedule(0.0) if self._initializing else self.s_h))
             for name in ("k_theta", "k_dtheta", "k_psi0", "k_dpsi0", "s_h_start", "s_h_end", "t_ramp"):
                 self.register_variable(Real(name, causality=Fmi2Causality.parameter,
                                             variability=Fmi2Variability.tunable))
@@ -126,6 +134,7 @@ PD_CONTROLLER_SOURCE = textwrap.dedent('''
                      + self.k_psi0 * (self.psi0 - self.psi0_ref) + self.k_dpsi0 * self.dpsi0)
 
         def exit_initialization_mode(self):
+            self._initializing = False
             self.s_h = self._schedule(0.0)
             self.u = self._law()
 
@@ -159,6 +168,22 @@ def pd_controller_fmu(base_dir: Path) -> Path:
     if key not in _BUILT:
         _BUILT[key] = _build_pythonfmu(PD_CONTROLLER_SOURCE, "harness_test_pd_controller",
                                        base_dir / "pd_controller")
+    return _BUILT[key]
+
+
+def stale_init_pd_controller_fmu(base_dir: Path) -> Path:
+    """The PD controller as a naive pythonfmu slave writes it: u and s_h read 0 in
+    Initialization Mode and get their values only in exit_initialization_mode
+    (what our pythonfmu controller did before issue 10)."""
+    key = ("stale_init_pd_controller",)
+    if key not in _BUILT:
+        source = PD_CONTROLLER_SOURCE.replace("self.s_h = 0.35", "self.s_h = 0.0")
+        source = source.replace("getter=lambda: self._law() if self._initializing else self.u", "")
+        source = source.replace("getter=lambda: self._schedule(0.0) if self._initializing else self.s_h", "")
+        source = source.replace("class HarnessPdController", "class HarnessStaleInitPdController")
+        assert "getter" not in source
+        _BUILT[key] = _build_pythonfmu(source, "harness_test_stale_init_pd_controller",
+                                       base_dir / "stale_init_pd_controller")
     return _BUILT[key]
 
 

@@ -1,0 +1,91 @@
+"""Our FMUs in co-simulation masters nobody here wrote: libcosim and Ecos.
+
+Each closed loop (plant + controller, the paper's NSLQC Fig. 12 and NMPC
+Fig. 13 scenarios, 1 ms, 10 s) runs in libcosim (libcosimpy), in Ecos through
+its Python API, through its SSP import with the scenario as the parameter set
+named in init, and in the ``ecos`` command-line program (a C++ host, which
+must exit 0).  Each run is compared with the fmpy harness run with the same
+coupling: both masters step every FMU from the values exchanged at t
+(Jacobi), which the harness does with ``coupling="jacobi"`` and a
+Co-Simulation plant.
+
+Every master run is its own process (``python -m harness.interop``): libcosim
+ends the whole process on an FMU error, so an in-process run could take the
+suite down with it.  The master still hosts the FMUs in a Python process, so
+the pythonfmu controller uses that interpreter, as in any Python host.
+"""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from harness.interface import read_fmu
+from harness.interop import compare_with_harness, harness_jacobi
+from harness.paper import CASES
+from harness.results import read_csv
+from test_harness_support import project_fmus
+
+pytest.importorskip("libcosimpy", reason="libcosimpy (pip, Python >= 3.11) is in the test extra")
+pytest.importorskip("ecospy", reason="ecospy (pip) is in the test extra; it needs Debian's libtbb12")
+
+SCENARIOS = {"nslqc_fig12": CASES["nslqc_q1e7"], "nmpc_fig13": CASES["nmpc_fig13"]}
+DT, T_END = 1e-3, 10.0
+STEPS = int(round(T_END / DT))
+# Same FMI calls with the same values as the harness: the masters agree with it
+# to rounding (1e-12 rad measured), except the ecos program's CSV, which has six
+# decimals (rounding error up to 5e-7 rad).  The issue's bound:
+THETA_TOLERANCE = 1e-6
+
+
+@pytest.fixture(scope="session")
+def fmus(tmp_path_factory):
+    plant, pythonfmu_controller = project_fmus(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
+    return {"plant": plant, "pythonfmu": pythonfmu_controller}
+
+
+@pytest.fixture(scope="session")
+def harness_reference(fmus):
+    """The fmpy harness with the masters' coupling, once per (controller, scenario)."""
+    cache = {}
+
+    def reference(controller: str, scenario: str):
+        if (controller, scenario) not in cache:
+            plant, ctrl = read_fmu(fmus["plant"], "plant"), read_fmu(fmus[controller], "controller")
+            cache[controller, scenario] = harness_jacobi(plant, ctrl, SCENARIOS[scenario], DT, T_END).data
+        return cache[controller, scenario]
+    return reference
+
+
+def _interop(tool, plant, controller, params, out, timeout=300):
+    return subprocess.run([sys.executable, "-m", "harness.interop", tool, "--plant", str(plant),
+                           "--controller", str(controller), "--dt", repr(DT), "--t-end", repr(T_END),
+                           "--param", *(f"{k}={v!r}" for k, v in params.items()), "--out", str(out)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+@pytest.mark.parametrize("tool, controller", [
+    ("libcosim", "pythonfmu"),
+    ("ecos", "pythonfmu"),
+    ("ecos-ssp", "pythonfmu"),
+    ("ecos-cli", "pythonfmu"),  # a C++ host: libpython preloaded for the pythonfmu binary
+])
+def test_closed_loop_in_a_third_party_master_matches_the_harness(fmus, harness_reference, tmp_path,
+                                                                  tool, controller, scenario):
+    result = _interop(tool, fmus["plant"], fmus[controller], SCENARIOS[scenario], tmp_path)
+    assert result.returncode == 0, result.stderr.strip()
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    data = read_csv(tmp_path / "interop.csv")
+    assert len(data) == STEPS and summary["steps"] == STEPS
+    np.testing.assert_allclose(data["time"], DT * np.arange(1, STEPS + 1), rtol=0, atol=1e-12)
+    diff = compare_with_harness(data, harness_reference(controller, scenario))
+    print(f"{tool} + {controller} controller, {scenario}: max |theta - harness jacobi| "
+          f"{diff['max_abs_diff_theta']:.3g} rad, u {diff['max_abs_diff_u']:.3g} rad/s2, "
+          f"max |theta| {diff['max_abs_theta_rad']:.4g} rad, wall {summary['wall_s']:.2f} s")
+    assert diff["max_abs_diff_theta"] <= THETA_TOLERANCE
+    assert diff["max_abs_diff_psi0"] <= THETA_TOLERANCE
+    assert diff["max_abs_diff_s_h"] <= THETA_TOLERANCE
+    # a closed loop that really ran the gait: s_h from k*l0 to 2*pi*r_c, theta stirred and held
+    assert data["s_h"][-1] > 0.84 and 1e-3 < diff["max_abs_theta_rad"] < 0.1
