@@ -198,6 +198,14 @@ class _Instance:
             raise CosimError(f"{self.role} FMU {self.fmu_if.path.name}: {what} failed{at} ({exc})"
                              f"{self.explain(max(0, since))}") from None
 
+    def fail(self, what: str, function: str, status: int, t: float | None, logged_before: int):
+        """The CosimError of a raw FMI call that returned ``status`` (as call() words it)."""
+        exc = FMICallException(function=function, status=status)
+        at = f" at t = {t:.6g} s" if t is not None else ""
+        since = len(self.messages) - (self.logged - logged_before)
+        raise CosimError(f"{self.role} FMU {self.fmu_if.path.name}: {what} failed{at} ({exc})"
+                         f"{self.explain(max(0, since))}")
+
     def instantiate(self, start_time: float, stop_time: float, tolerance: float | None = None):
         # pythonfmu FMUs log nothing unless logging is on, and report a Python
         # exception under no category, so they get everything; other FMUs get
@@ -399,7 +407,40 @@ class _CSInstance(_Instance):
         self.call("exitInitializationMode", self.fmu.exitInitializationMode)
 
     def advance(self, t: float, t_next: float) -> None:
-        self.call("doStep", self.fmu.doStep, t, t_next - t, t=t)
+        # fmpy's doStep without its Python wrapper layers (one call per step)
+        before = self.logged
+        status = self.fmu._functions["fmi2DoStep"](self.fmu.component, t, t_next - t, 1)
+        if status > 1:  # discard, error, fatal: what fmpy raises for
+            self.fail("doStep", "fmi2DoStep", status, t, before)
+
+
+class _RealPort:
+    """Real variables read or written at every communication point, by the FMU's own
+    fmi2GetReal / fmi2SetReal with buffers allocated once (fmpy's getReal and
+    setReal build new ctypes arrays and lists on every call, which is most of
+    a co-simulation step's cost with native FMUs)."""
+
+    def __init__(self, inst: _Instance, vrs: list[int]):
+        self.inst = inst
+        self.n = len(vrs)
+        self.vr = (ctypes.c_uint * self.n)(*vrs)
+        self.buffer = (c_double * self.n)()
+        self.values = np.ctypeslib.as_array(self.buffer)  # a view, no copy
+        self._get = inst.fmu._functions["fmi2GetReal"]
+        self._set = inst.fmu._functions["fmi2SetReal"]
+
+    def get(self, t: float) -> None:
+        before = self.inst.logged
+        status = self._get(self.inst.fmu.component, self.vr, self.n, self.buffer)
+        if status > 1:
+            self.inst.fail("getReal", "fmi2GetReal", status, t, before)
+
+    def set(self, source, t: float) -> None:
+        """Set the variables from the first n values of a ctypes double array."""
+        before = self.inst.logged
+        status = self._set(self.inst.fmu.component, self.vr, self.n, source)
+        if status > 1:
+            self.inst.fail("setReal", "fmi2SetReal", status, t, before)
 
 
 class _CSPlant(_CSInstance):
@@ -500,8 +541,6 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     n_steps = max(1, int(math.ceil((config.t_end - config.t_start) / config.dt - 1e-9)))
     times = config.t_start + config.dt * np.arange(n_steps + 1)
     times[-1] = config.t_end
-    data = np.zeros(n_steps + 1, dtype=[(c, np.float64) for c in columns])
-    data["time"] = times
     ctrl_wall = np.zeros(n_steps)
     plant_wall = np.zeros(n_steps)
 
@@ -537,47 +576,63 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
             raise CosimError(f"{exc}; the controller FMU {controller.path.name} gives {', '.join(changed)}: "
                              f"its outputs are not valid in Initialization Mode, where every "
                              f"co-simulation master reads them") from None
-        applied = [held[k] for k in to_plant]  # what the plant holds (jacobi: one step late)
         rate_of = (_s_h_rate_source(controller, ctrl_inst)
                    if config.s_h_hold == "auto" and config.coupling == "gauss-seidel" else None)
         s_h_vr = plant.vr("s_h")
         ramp = None
+        s_h_rate = np.zeros(n_steps + 1)
+
+        # plant_read_names starts with to_controller and ctrl_out_names with
+        # to_plant, so each buffer's head is the other FMU's input vector
+        plant_out = _RealPort(plant_inst, plant_read_vr)
+        ctrl_in = _RealPort(ctrl_inst, controller_in_vr)
+        ctrl_out = _RealPort(ctrl_inst, ctrl_read_vr)
+        plant_in = _RealPort(plant_inst, plant_in_vr)
+        # what the plant holds: the controller's outputs after initialisation
+        # first, then (jacobi) the command of the step before
+        applied = (c_double * len(to_plant))(*[held[k] for k in to_plant])
+        plant_rows = np.empty((n_steps + 1, plant_out.n))
+        ctrl_rows = np.empty((n_steps + 1, ctrl_out.n))
+        gauss_seidel = config.coupling == "gauss-seidel"
+        u_s_h = ctrl_out.values[:2]  # to_plant begins with u, s_h
 
         bar = _progress_bar(n_steps, config)
         chunk = max(1, n_steps // 200)
         try:
             for n in range(n_steps):
                 t, t_next = times[n], times[n + 1]
-                plant_values = plant_inst.call("getReal", plant_inst.fmu.getReal, plant_read_vr, t=t)
-                plant_row = dict(zip(plant_read_names, plant_values))
+                plant_out.get(t)
+                plant_rows[n] = plant_out.values
                 tic = wallclock.perf_counter()
-                ctrl_inst.call("setReal", ctrl_inst.fmu.setReal, controller_in_vr,
-                               plant_values[:len(to_controller)], t=t)
+                ctrl_in.set(plant_out.buffer, t)
                 ctrl_inst.advance(t, t_next)
                 ctrl_wall[n] = wallclock.perf_counter() - tic
-                ctrl_values = ctrl_inst.call("getReal", ctrl_inst.fmu.getReal, ctrl_read_vr, t=t)
-                held = dict(zip(ctrl_out_names, ctrl_values))
-                _check_finite(held, controller, t)
-                _fill_row(data[n], plant_row, held, psi0_ref_source)
-                if config.coupling == "gauss-seidel":
-                    applied = [held[k] for k in to_plant]
+                ctrl_out.get(t)
+                ctrl_rows[n] = ctrl_out.values
+                if not np.isfinite(u_s_h).all():
+                    _check_finite(dict(zip(ctrl_out_names, ctrl_out.values)), controller, t)
+                if gauss_seidel:
+                    ctypes.memmove(applied, ctrl_out.buffer, ctypes.sizeof(applied))
                 if rate_of is not None:
+                    held = dict(zip(ctrl_out_names, ctrl_out.values))
                     rate = rate_of(t, held)
-                    data["s_h_rate"][n] = rate
+                    s_h_rate[n] = rate
                     ramp = SHRamp(s_h_vr, t, held["s_h"], rate)
                 tic = wallclock.perf_counter()
-                plant_inst.call("setReal", plant_inst.fmu.setReal, plant_in_vr, applied, t=t)
+                plant_in.set(applied, t)
                 plant_inst.advance(t, t_next, ramp)
                 plant_wall[n] = wallclock.perf_counter() - tic
-                if config.coupling == "jacobi":
-                    applied = [held[k] for k in to_plant]
+                if not gauss_seidel:
+                    ctypes.memmove(applied, ctrl_out.buffer, ctypes.sizeof(applied))
                 if (n + 1) % chunk == 0:
                     bar.update(chunk)
         finally:
             bar.close()
-        plant_values = plant_inst.call("getReal", plant_inst.fmu.getReal, plant_read_vr, t=config.t_end)
-        held = dict(held, solve_time=0.0)
-        _fill_row(data[n_steps], dict(zip(plant_read_names, plant_values)), held, psi0_ref_source)
+        plant_out.get(config.t_end)
+        plant_rows[n_steps] = plant_out.values
+        ctrl_rows[n_steps] = ctrl_rows[n_steps - 1]  # the command held up to t_end
+        data = _table(columns, times, plant_read_names, plant_rows, ctrl_out_names, ctrl_rows, s_h_rate,
+                      psi0_ref_source)
     finally:
         ctrl_inst.close()
         plant_inst.close()
@@ -598,18 +653,26 @@ def _check_finite(values: dict[str, float], controller: FmuInterface, t: float) 
                              f"at t = {t:.6g} s")
 
 
-def _fill_row(row, plant_row: dict, held: dict, psi0_ref_source: str | None) -> None:
+def _table(columns, times, plant_names, plant_rows, ctrl_names, ctrl_rows, s_h_rate, psi0_ref_source):
+    """The result array from the rows read at each communication point."""
+    plant_col = {name: j for j, name in reversed(list(enumerate(plant_names)))}
+    ctrl_col = {name: j for j, name in reversed(list(enumerate(ctrl_names)))}
+    data = np.zeros(len(times), dtype=[(c, np.float64) for c in columns])
+    data["time"] = times
     for name in STATE_NAMES:
-        row[name] = plant_row[name]
-    row["u"] = held["u"]
-    row["s_h"] = held["s_h"]
+        data[name] = plant_rows[:, plant_col[name]]
+    data["u"] = ctrl_rows[:, ctrl_col["u"]]
+    data["s_h"] = ctrl_rows[:, ctrl_col["s_h"]]
+    data["s_h_rate"] = s_h_rate
     if psi0_ref_source == "controller":
-        row["psi0_ref"] = held["psi0_ref"]
+        data["psi0_ref"] = ctrl_rows[:, ctrl_col["psi0_ref"]]
     elif psi0_ref_source == "plant":
-        row["psi0_ref"] = plant_row["psi0_ref"]
-    names = row.dtype.names
+        data["psi0_ref"] = plant_rows[:, plant_col["psi0_ref"]]
     for name in ("solve_time", "residual"):
-        if name in names:
-            row[name] = held[name]
-    if "head_z" in names:
-        row["head_z"] = plant_row["head_z"]
+        if name in columns:
+            data[name] = ctrl_rows[:, ctrl_col[name]]
+    if "solve_time" in columns:
+        data["solve_time"][-1] = 0.0  # no step after t_end
+    if "head_z" in columns:
+        data["head_z"] = plant_rows[:, plant_col["head_z"]]
+    return data
