@@ -5,9 +5,13 @@
   at the library's default N, kmax and sampling period, and at N = 20,
   kmax = 5, 1 ms; the NSLQC's Riccati solve time (median of 3);
 * the co-simulation wall time of the 10 s NMPC run with both FMUs (plant as
-  ME with CVode, and as CS), at the harness's 1 ms step;
+  ME with CVode, and as CS), at the harness's 1 ms step, for the main
+  controller FMU (the native one by default), and with the CS plant for the
+  other build (the pythonfmu one) when it is there;
 * the FMU overheads: per controller doStep, the wall time beyond the
-  controller's own solve_time, and per plant step the time to advance it.
+  controller's own solve_time (as the harness calls it, through fmpy's ctypes
+  functions), per plant step the time to advance it, and for the native
+  controller its doStep cost beyond the update timed in C.
 
 With ``--json`` the last line of the output is one JSON object.
 """
@@ -47,30 +51,57 @@ def _library_figures() -> dict:
     return figures
 
 
-def _cosim_figures(plant_path, controller_path, dt: float, t_end: float) -> dict:
+def controller_kind(fmu) -> str:
+    """"pythonfmu" or "native" (our two controller builds; anything not made by PythonFMU is native)."""
+    return "pythonfmu" if (fmu.description.generationTool or "").startswith("PythonFMU") else "native"
+
+
+def _cosim_run(plant, controller, dt: float, t_end: float, interface: str) -> dict:
+    config = RunConfig(dt=dt, t_end=t_end, params=dict(NMPC_PAPER), plant_interface=interface,
+                       label=f"bench nmpc {controller_kind(controller)} {interface}")
+    result = run_cosimulation(plant, controller, config)
+    solve = result.data["solve_time"][:-1]
+    overhead_us = (result.controller_step_wall_s - solve) * 1e6
+    return {
+        "wall_s": result.wall_s,
+        "controller_cpu_s": float(np.sum(solve)),
+        "controller_init_s": result.controller_init_wall_s,
+        "controller_fmu_overhead_us_median": float(np.median(overhead_us)),
+        "controller_fmu_overhead_us_mean": float(np.mean(overhead_us)),
+        "controller_do_step_us_median": float(np.median(result.controller_step_wall_s * 1e6)),
+        "plant_step_us_median": float(np.median(result.plant_step_wall_s * 1e6)),
+        "max_abs_theta_rad": float(np.max(np.abs(result.data["theta"]))),
+    }
+
+
+def _cosim_figures(plant_path, controller_paths, dt: float, t_end: float) -> dict:
+    """The 10 s NMPC run per controller FMU: the first with the plant as ME and as CS,
+    the others with the CS plant.  kind -> interface -> figures."""
     plant = read_fmu(plant_path, "plant")
-    controller = read_fmu(controller_path, "controller")
     out = {}
-    for interface in ("me", "cs"):
-        config = RunConfig(dt=dt, t_end=t_end, params=dict(NMPC_PAPER), plant_interface=interface,
-                           label=f"bench nmpc {interface}")
-        result = run_cosimulation(plant, controller, config)
-        solve = result.data["solve_time"][:-1]
-        overhead_us = (result.controller_step_wall_s - solve) * 1e6
-        out[interface] = {
-            "wall_s": result.wall_s,
-            "controller_cpu_s": float(np.sum(solve)),
-            "controller_init_s": result.controller_init_wall_s,
-            "controller_fmu_overhead_us_median": float(np.median(overhead_us)),
-            "controller_fmu_overhead_us_mean": float(np.mean(overhead_us)),
-            "controller_do_step_us_median": float(np.median(result.controller_step_wall_s * 1e6)),
-            "plant_step_us_median": float(np.median(result.plant_step_wall_s * 1e6)),
-            "max_abs_theta_rad": float(np.max(np.abs(result.data["theta"]))),
-        }
+    for i, path in enumerate(controller_paths):
+        controller = read_fmu(path, "controller")
+        kind = controller_kind(controller)
+        out[kind] = {"fmu": str(path)}
+        for interface in (("me", "cs") if i == 0 else ("cs",)):
+            out[kind][interface] = _cosim_run(plant, controller, dt, t_end, interface)
     return out
 
 
-def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0, log=print) -> dict:
+def _native_step_figures(controller_path) -> dict | None:
+    """The native controller FMU's own doStep cost beyond its update, timed in C
+    (controller.native_fmu.measure_do_step_overhead of the native-FMU build), or None."""
+    try:
+        from controller.native_fmu import measure_do_step_overhead
+    except ImportError:
+        return None
+    return measure_do_step_overhead(controller_path)
+
+
+def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0, log=print,
+              other_controllers=()) -> dict:
+    """All figures; ``controller_path`` is the main controller FMU, ``other_controllers``
+    more builds to compare (CS plant only)."""
     started = time.perf_counter()
     log("controllers (library) ...")
     lib = _library_figures()
@@ -82,13 +113,25 @@ def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0
                 f"total {fig['total_cpu_s']:.3f} s for 10 s; max |theta| {fig['max_abs_theta_rad']:.4g} rad")
     log(f"  NSLQC Riccati solve: {lib['nslqc_riccati_s'] * 1e3:.1f} ms   [{lib['source']}]")
 
-    log(f"co-simulation, NMPC paper scenario, both FMUs, dt = {dt:g} s, {t_end:g} s ...")
-    cosim = _cosim_figures(plant_path, controller_path, dt, t_end)
-    for interface, fig in cosim.items():
-        log(f"  plant {interface.upper()}: wall {fig['wall_s']:.2f} s (controller CPU {fig['controller_cpu_s']:.3f} s, "
-            f"init {fig['controller_init_s']:.2f} s); controller doStep {fig['controller_do_step_us_median']:.1f} us "
-            f"= FMU overhead {fig['controller_fmu_overhead_us_median']:.1f} us + controller; plant step "
-            f"{fig['plant_step_us_median']:.1f} us  [medians]")
+    log(f"co-simulation, NMPC paper scenario, dt = {dt:g} s, {t_end:g} s ...")
+    paths = [controller_path, *[p for p in other_controllers if str(p) != str(controller_path)]]
+    cosim = _cosim_figures(plant_path, paths, dt, t_end)
+    for kind, runs in cosim.items():
+        for interface in ("me", "cs"):
+            if interface not in runs:
+                continue
+            fig = runs[interface]
+            log(f"  {kind} controller, plant {interface.upper()}: wall {fig['wall_s']:.2f} s "
+                f"(controller CPU {fig['controller_cpu_s']:.3f} s, init {fig['controller_init_s']:.2f} s); "
+                f"controller doStep {fig['controller_do_step_us_median']:.1f} us = FMU overhead "
+                f"{fig['controller_fmu_overhead_us_median']:.1f} us + controller; plant step "
+                f"{fig['plant_step_us_median']:.1f} us  [medians, through fmpy's ctypes functions]")
+    main_kind = next(iter(cosim))
+    main = cosim[main_kind]
+    native_step = _native_step_figures(cosim["native"]["fmu"]) if "native" in cosim else None
+    if native_step:
+        log(f"  native controller doStep beyond its update, timed in C: "
+            f"{native_step['overhead_us_median']:.3f} us median (target <= 1 us)")
 
     summary = {
         "nmpc_total_s": default.get("total_cpu_s"),
@@ -97,15 +140,21 @@ def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0
         "nmpc_n20_k5_1ms_total_s": fine.get("total_cpu_s"),
         "nmpc_n20_k5_1ms_update_us_median": fine.get("update_us_median"),
         "nslqc_riccati_s": lib["nslqc_riccati_s"],
-        "cosim_wall_s": cosim["me"]["wall_s"],
-        "cosim_wall_cs_plant_s": cosim["cs"]["wall_s"],
-        "cosim_controller_cpu_s": cosim["me"]["controller_cpu_s"],
-        "controller_fmu_overhead_us": cosim["me"]["controller_fmu_overhead_us_median"],
-        "plant_me_step_us": cosim["me"]["plant_step_us_median"],
-        "plant_cs_step_us": cosim["cs"]["plant_step_us_median"],
+        "controller_fmu_kind": main_kind,
+        "cosim_wall_s": main["me"]["wall_s"],
+        "cosim_wall_cs_plant_s": main["cs"]["wall_s"],
+        "cosim_controller_cpu_s": main["me"]["controller_cpu_s"],
+        "controller_fmu_overhead_us": main["me"]["controller_fmu_overhead_us_median"],
+        "plant_me_step_us": main["me"]["plant_step_us_median"],
+        "plant_cs_step_us": main["cs"]["plant_step_us_median"],
         "cosim_dt_s": dt,
-        "bench_wall_s": time.perf_counter() - started,
-        "library": lib,
-        "cosim": cosim,
     }
+    for kind, runs in cosim.items():
+        # the same figure for each build, measured the same way in this run
+        summary[f"{kind}_controller_fmu_overhead_us"] = runs["cs"]["controller_fmu_overhead_us_median"]
+        summary[f"{kind}_cosim_wall_cs_plant_s"] = runs["cs"]["wall_s"]
+    if native_step:
+        summary["native_do_step_overhead_us"] = native_step["overhead_us_median"]
+        summary["native_do_step"] = native_step
+    summary.update({"bench_wall_s": time.perf_counter() - started, "library": lib, "cosim": cosim})
     return summary

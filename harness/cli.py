@@ -142,10 +142,21 @@ def _cmd_bench(args) -> None:
         raise UserError(f"--dt must be a positive number of seconds, got {args.dt:g}")
     if not (args.t_end > 0):
         raise UserError(f"--t-end must be positive, got {args.t_end:g}")
+    others = [] if args.no_compare else [p for p in (args.compare_controller or [_other_build(args.controller)])
+                                         if p is not None]
     summary = run_bench(args.plant, args.controller, dt=args.dt, t_end=args.t_end,
-                        log=lambda line: print(line, flush=True))
+                        log=lambda line: print(line, flush=True), other_controllers=others)
     if args.json:
         print(json.dumps(summary, separators=(",", ":")))
+
+
+def _other_build(controller: Path) -> Path | None:
+    """The other controller build (native <-> pythonfmu) beside ``controller``, if it is there."""
+    from harness.interface import NATIVE_CONTROLLER_FMU, PYTHONFMU_CONTROLLER_FMU
+    names = {NATIVE_CONTROLLER_FMU.name: PYTHONFMU_CONTROLLER_FMU.name,
+             PYTHONFMU_CONTROLLER_FMU.name: NATIVE_CONTROLLER_FMU.name}
+    other = Path(controller).with_name(names[Path(controller).name]) if Path(controller).name in names else None
+    return other if other is not None and other.is_file() else None
 
 
 def _add_fmu_and_time_options(p, t_end_help: str = "stop time in s (default 10, the paper's)") -> None:
@@ -223,6 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="end with one line holding all figures as JSON")
     _add_fmu_and_time_options(p, t_end_help="length of the co-simulation runs in s (default 10, the paper's; "
                                             "the controllers' own figures always cover 10 s)")
+    p.add_argument("--compare-controller", type=Path, action="append", metavar="FMU",
+                   help="another controller FMU to measure the same way, CS plant (default: the other build "
+                        "beside --controller, native or pythonfmu, when it is there)")
+    p.add_argument("--no-compare", action="store_true", help="measure --controller only")
     p.set_defaults(func=_cmd_bench)
     return parser
 
