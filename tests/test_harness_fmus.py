@@ -253,5 +253,7 @@ def test_bench_json_last_line(fmus):
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout.strip().splitlines()[-1])
     for key in ("nmpc_total_s", "nmpc_update_us_median", "nslqc_riccati_s", "cosim_wall_s",
-                "controller_fmu_overhead_us"):
+                "controller_fmu_overhead_us", "pythonfmu_controller_fmu_overhead_us",
+                "pythonfmu_cosim_wall_cs_plant_s"):
         assert isinstance(figures[key], float) and figures[key] > 0, key
+    assert figures["controller_fmu_kind"] == "pythonfmu"

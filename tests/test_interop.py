@@ -89,3 +89,18 @@ def test_closed_loop_in_a_third_party_master_matches_the_harness(fmus, harness_r
     assert diff["max_abs_diff_s_h"] <= THETA_TOLERANCE
     # a closed loop that really ran the gait: s_h from k*l0 to 2*pi*r_c, theta stirred and held
     assert data["s_h"][-1] > 0.84 and 1e-3 < diff["max_abs_theta_rad"] < 0.1
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--t-end", "0.0105"], "whole number of steps"),
+    (["--param", "no_such=1"], "unknown --param no_such"),
+    (["--controller", "{plant}"], "lacks the controller interface"),
+])
+def test_interop_bad_input_is_one_line(fmus, tmp_path, args, message):
+    args = [a.format(plant=fmus["plant"]) for a in args]
+    result = subprocess.run([sys.executable, "-m", "harness.interop", "ecos", "--plant", str(fmus["plant"]),
+                             "--controller", str(fmus["pythonfmu"]), "--t-end", "0.01", *args, "--out", str(tmp_path)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], result.stderr
