@@ -11,7 +11,8 @@
 * the FMU overheads: per controller doStep, the wall time beyond the
   controller's own solve_time (as the harness calls it, through fmpy's ctypes
   functions), per plant step the time to advance it, and for the native
-  controller its doStep cost beyond the update timed in C.
+  controller its fmi2DoStep cost beyond the update with the Python call cost
+  taken out (``fmu_src.native_bench``).
 
 With ``--json`` the last line of the output is one JSON object.
 """
@@ -89,13 +90,15 @@ def _cosim_figures(plant_path, controller_paths, dt: float, t_end: float) -> dic
 
 
 def _native_step_figures(controller_path) -> dict | None:
-    """The native controller FMU's own doStep cost beyond its update, timed in C
-    (controller.native_fmu.measure_do_step_overhead of the native-FMU build), or None."""
+    """The native controller FMU's doStep cost beyond its update: each fmi2DoStep
+    call's wall time minus the update's own time (solve_time) minus the cost of a
+    trivial call into the library (fmu_src.native_bench, the native build's
+    measurement), or None without that module."""
     try:
-        from controller.native_fmu import measure_do_step_overhead
+        from fmu_src.native_bench import native_dostep_overhead
     except ImportError:
         return None
-    return measure_do_step_overhead(controller_path)
+    return native_dostep_overhead(controller_path)
 
 
 def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0, log=print,
@@ -130,8 +133,10 @@ def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0
     main = cosim[main_kind]
     native_step = _native_step_figures(cosim["native"]["fmu"]) if "native" in cosim else None
     if native_step:
-        log(f"  native controller doStep beyond its update, timed in C: "
-            f"{native_step['overhead_us_median']:.3f} us median (target <= 1 us)")
+        log(f"  native controller fmi2DoStep beyond its update: {native_step['overhead_median_us']:.3f} us median, "
+            f"{native_step['overhead_p90_us']:.3f} us 90th percentile (target <= 1 us median; doStep "
+            f"{native_step['dostep_median_us']:.2f} us, update {native_step['update_median_us']:.2f} us, "
+            f"empty ctypes call {native_step['ctypes_call_median_us']:.2f} us subtracted)")
 
     summary = {
         "nmpc_total_s": default.get("total_cpu_s"),
@@ -154,7 +159,7 @@ def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0
         summary[f"{kind}_controller_fmu_overhead_us"] = runs["cs"]["controller_fmu_overhead_us_median"]
         summary[f"{kind}_cosim_wall_cs_plant_s"] = runs["cs"]["wall_s"]
     if native_step:
-        summary["native_do_step_overhead_us"] = native_step["overhead_us_median"]
+        summary["native_do_step_overhead_us"] = native_step["overhead_median_us"]
         summary["native_do_step"] = native_step
     summary.update({"bench_wall_s": time.perf_counter() - started, "library": lib, "cosim": cosim})
     return summary

@@ -270,6 +270,19 @@ def project_fmus(base_dir: Path, k: int = 5) -> tuple[Path, Path]:
     return _BUILT[key]
 
 
+def native_controller_fmu(base_dir: Path, k: int = 5) -> Path | None:
+    """The native C controller FMU for passive joint k, built once per session (None while
+    the project has no builder for it)."""
+    key = ("native_controller", k)
+    if key not in _BUILT:
+        try:
+            from controller.native_fmu import build_native_controller_fmu
+        except ImportError:
+            return None
+        _BUILT[key] = Path(build_native_controller_fmu(base_dir / f"project_k{k}", k=k))
+    return _BUILT[key]
+
+
 def renamed_toy_plant_fmu(base_dir: Path) -> Path:
     """The toy plant with its passive joint angle called ``passive_angle`` instead of ``theta``."""
     import re

@@ -1,6 +1,7 @@
 """Our FMUs in co-simulation masters nobody here wrote: libcosim and Ecos.
 
-Each closed loop (plant + controller, the paper's NSLQC Fig. 12 and NMPC
+Each closed loop (plant + the native C controller, and plant + the pythonfmu
+controller; the paper's NSLQC Fig. 12 and NMPC
 Fig. 13 scenarios, 1 ms, 10 s) runs in libcosim (libcosimpy), in Ecos through
 its Python API, through its SSP import with the scenario as the parameter set
 named in init, and in the ``ecos`` command-line program (a C++ host, which
@@ -25,7 +26,7 @@ from harness.interface import read_fmu
 from harness.interop import compare_with_harness, harness_jacobi
 from harness.paper import CASES
 from harness.results import read_csv
-from test_harness_support import project_fmus
+from test_harness_support import native_controller_fmu, project_fmus
 
 pytest.importorskip("libcosimpy", reason="libcosimpy (pip, Python >= 3.11) is in the test extra")
 pytest.importorskip("ecospy", reason="ecospy (pip) is in the test extra; it needs Debian's libtbb12")
@@ -41,8 +42,9 @@ THETA_TOLERANCE = 1e-6
 
 @pytest.fixture(scope="session")
 def fmus(tmp_path_factory):
-    plant, pythonfmu_controller = project_fmus(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
-    return {"plant": plant, "pythonfmu": pythonfmu_controller}
+    base = tmp_path_factory.getbasetemp() / "harness_fmus"
+    plant, pythonfmu_controller = project_fmus(base, k=5)
+    return {"plant": plant, "pythonfmu": pythonfmu_controller, "native": native_controller_fmu(base, k=5)}
 
 
 @pytest.fixture(scope="session")
@@ -67,6 +69,10 @@ def _interop(tool, plant, controller, params, out, timeout=300):
 
 @pytest.mark.parametrize("scenario", sorted(SCENARIOS))
 @pytest.mark.parametrize("tool, controller", [
+    ("libcosim", "native"),
+    ("ecos", "native"),
+    ("ecos-ssp", "native"),
+    ("ecos-cli", "native"),     # a C++ host, no Python needed
     ("libcosim", "pythonfmu"),
     ("ecos", "pythonfmu"),
     ("ecos-ssp", "pythonfmu"),
@@ -74,6 +80,8 @@ def _interop(tool, plant, controller, params, out, timeout=300):
 ])
 def test_closed_loop_in_a_third_party_master_matches_the_harness(fmus, harness_reference, tmp_path,
                                                                   tool, controller, scenario):
+    if fmus[controller] is None:
+        pytest.skip("no native controller FMU builder (controller.native_fmu) in this tree")
     result = _interop(tool, fmus["plant"], fmus[controller], SCENARIOS[scenario], tmp_path)
     assert result.returncode == 0, result.stderr.strip()
     summary = json.loads(result.stdout.strip().splitlines()[-1])
