@@ -583,7 +583,7 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         s_h_rate = np.zeros(n_steps + 1)
 
         # plant_read_names starts with to_controller and ctrl_out_names with
-        # to_plant, so each buffer's head is the other FMU's input vector
+        # to_plant (u, s_h first), so each buffer's head is the other FMU's input vector
         plant_out = _RealPort(plant_inst, plant_read_vr)
         ctrl_in = _RealPort(ctrl_inst, controller_in_vr)
         ctrl_out = _RealPort(ctrl_inst, ctrl_read_vr)
@@ -594,7 +594,6 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         plant_rows = np.empty((n_steps + 1, plant_out.n))
         ctrl_rows = np.empty((n_steps + 1, ctrl_out.n))
         gauss_seidel = config.coupling == "gauss-seidel"
-        u_s_h = ctrl_out.values[:2]  # to_plant begins with u, s_h
 
         bar = _progress_bar(n_steps, config)
         chunk = max(1, n_steps // 200)
@@ -609,7 +608,7 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
                 ctrl_wall[n] = wallclock.perf_counter() - tic
                 ctrl_out.get(t)
                 ctrl_rows[n] = ctrl_out.values
-                if not np.isfinite(u_s_h).all():
+                if not (math.isfinite(ctrl_out.buffer[0]) and math.isfinite(ctrl_out.buffer[1])):
                     _check_finite(dict(zip(ctrl_out_names, ctrl_out.values)), controller, t)
                 if gauss_seidel:
                     ctypes.memmove(applied, ctrl_out.buffer, ctypes.sizeof(applied))
