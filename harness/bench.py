@@ -60,11 +60,16 @@ def controller_kind(fmu) -> str:
 def _cosim_run(plant, controller, dt: float, t_end: float, interface: str) -> dict:
     config = RunConfig(dt=dt, t_end=t_end, params=dict(NMPC_PAPER), plant_interface=interface,
                        label=f"bench nmpc {controller_kind(controller)} {interface}")
+    cpu_start = time.process_time()
     result = run_cosimulation(plant, controller, config)
+    # process CPU beside the wall time: on a loaded machine the wall time also
+    # counts the time spent waiting for a core
+    cpu = time.process_time() - cpu_start
     solve = result.data["solve_time"][:-1]
     overhead_us = (result.controller_step_wall_s - solve) * 1e6
     return {
         "wall_s": result.wall_s,
+        "process_cpu_s": cpu,
         "controller_cpu_s": float(np.sum(solve)),
         "controller_init_s": result.controller_init_wall_s,
         "controller_fmu_overhead_us_median": float(np.median(overhead_us)),
@@ -124,8 +129,9 @@ def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0
             if interface not in runs:
                 continue
             fig = runs[interface]
-            log(f"  {kind} controller, plant {interface.upper()}: wall {fig['wall_s']:.2f} s "
-                f"(controller CPU {fig['controller_cpu_s']:.3f} s, init {fig['controller_init_s']:.2f} s); "
+            log(f"  {kind} controller, plant {interface.upper()}: wall {fig['wall_s']:.2f} s, process CPU "
+                f"{fig['process_cpu_s']:.2f} s (controller CPU {fig['controller_cpu_s']:.3f} s, "
+                f"init {fig['controller_init_s']:.2f} s); "
                 f"controller doStep {fig['controller_do_step_us_median']:.1f} us = FMU overhead "
                 f"{fig['controller_fmu_overhead_us_median']:.1f} us + controller; plant step "
                 f"{fig['plant_step_us_median']:.1f} us  [medians, through fmpy's ctypes functions]")
@@ -158,6 +164,8 @@ def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0
         # the same figure for each build, measured the same way in this run
         summary[f"{kind}_controller_fmu_overhead_us"] = runs["cs"]["controller_fmu_overhead_us_median"]
         summary[f"{kind}_cosim_wall_cs_plant_s"] = runs["cs"]["wall_s"]
+        summary[f"{kind}_cosim_cpu_cs_plant_s"] = runs["cs"]["process_cpu_s"]
+        summary[f"{kind}_cosim_controller_cpu_cs_plant_s"] = runs["cs"]["controller_cpu_s"]
     if native_step:
         summary["native_do_step_overhead_us"] = native_step["overhead_median_us"]
         summary["native_do_step"] = native_step

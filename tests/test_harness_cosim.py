@@ -185,3 +185,13 @@ def test_progress_bar_on_a_terminal_for_runs_longer_than_a_second(toy_fmus, tmp_
         os.close(master)
     shown = b"".join(chunks).decode("utf-8", "replace")
     assert "step" in shown and "%" in shown, shown
+
+
+def test_default_controller_is_the_native_build_when_it_is_there(tmp_path):
+    from harness.interface import default_controller_fmu
+    native, python = tmp_path / "RollingControllerNative.fmu", tmp_path / "RollingController.fmu"
+    assert default_controller_fmu(tmp_path) == native  # nothing built: the native one is named
+    python.write_bytes(b"")
+    assert default_controller_fmu(tmp_path) == python  # only the pythonfmu build there
+    native.write_bytes(b"")
+    assert default_controller_fmu(tmp_path) == native

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from harness.results import read_csv
-from test_harness_support import (PD_ON_SNAKE, pd_controller_fmu, pd_on_snake_model, project_fmus,
-                                  stale_init_pd_controller_fmu)
+from test_harness_support import (PD_ON_SNAKE, native_controller_fmu, pd_controller_fmu, pd_on_snake_model,
+                                  project_fmus, stale_init_pd_controller_fmu)
 
 PAPER_NSLQC = dict(mode=0, q_theta=1e7, q_psi0=1.0, q_dtheta=1.0, q_dpsi0=1.0, r=1.0)
 PAPER_NMPC = dict(mode=1, q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0, r=1.0)
@@ -23,6 +23,14 @@ PAPER_NMPC = dict(mode=1, q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0, r=
 @pytest.fixture(scope="session")
 def fmus(tmp_path_factory):
     return project_fmus(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
+
+
+@pytest.fixture(scope="session")
+def native_controller(tmp_path_factory):
+    fmu = native_controller_fmu(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
+    if fmu is None:
+        pytest.skip("no native controller FMU builder (controller.native_fmu) in this tree")
+    return fmu
 
 
 @pytest.fixture(scope="session")
@@ -57,12 +65,15 @@ def _reference(settings_overrides: dict, t_end: float, dt: float = 1e-3, k: int 
                     s_h_input=s_h_input)
 
 
+@pytest.mark.parametrize("controller", ["pythonfmu", "native"])
 @pytest.mark.parametrize("mode, params", [("nslqc", PAPER_NSLQC), ("nmpc", PAPER_NMPC)])
-def test_cosimulation_matches_the_reference_closed_loop(fmus, tmp_path, mode, params):
-    """Done-when: both FMUs (ME plant, CVode rtol 1e-12) vs the Python closed loop, 10 s at 1 ms."""
+def test_cosimulation_matches_the_reference_closed_loop(fmus, request, tmp_path, mode, params, controller):
+    """Done-when: plant and either controller FMU (ME plant, CVode rtol 1e-12) vs the Python
+    closed loop, 10 s at 1 ms."""
+    controller_fmu = fmus[1] if controller == "pythonfmu" else request.getfixturevalue("native_controller")
     out = tmp_path / mode
     controller_params = {k: v for k, v in params.items() if k != "mode"}
-    result = _harness("run", "--mode", mode, "--plant", fmus[0], "--controller", fmus[1],
+    result = _harness("run", "--mode", mode, "--plant", fmus[0], "--controller", controller_fmu,
                       *_params(controller_params), "--out", out)
     assert result.returncode == 0, result.stderr
     data = read_csv(out / "result.csv")
