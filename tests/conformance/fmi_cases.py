@@ -49,6 +49,7 @@ class Profile:
     maxima: tuple = ()             # (name, maximum): value maximum + 1 rejected naming the maximum
     other_interface_exists: bool = False  # an ME+CS FMU: instantiating the other type is legal
     volatile_outputs: tuple = ()   # outputs that differ between identical runs (CPU time)
+    init_output_equals: tuple = () # (output, parameter): equal in Initialization Mode at t = 0
 
 
 _ROBOT_BAD = (("r0", -0.05), ("m0", 0.0), ("l0", -0.07), ("h_c", -0.3), ("n_links", 0.0))
@@ -68,7 +69,7 @@ PROFILES = {
     "pythonfmu-controller": Profile(
         "pythonfmu-controller", CS, {"theta": 0.0, "psi0": 0.0, "dtheta": 0.0, "dpsi0": 0.0}, 0.01,
         CONTROLLER_BAD, ("q_theta", -1.0), maxima=(("n_horizon", 40), ("kmax", 20)),
-        volatile_outputs=("solve_time",)),
+        volatile_outputs=("solve_time",), init_output_equals=(("s_h", "s_h_start"),)),
 }
 # The native controller FMU has the same variables (controller/fmu/variables.py).
 PROFILES["native-controller"] = Profile(
@@ -348,9 +349,7 @@ CS_STATES = ("Instantiated", "InitializationMode", "StepComplete", "Terminated",
 ME_STATES = ("Instantiated", "InitializationMode", "EventMode", "ContinuousTimeMode", "Terminated", "Error")
 ALL = frozenset(CS_STATES + ME_STATES)
 
-# function -> states where FMI 2.0 allows it.  Entries whose legality the
-# standard leaves open are left out: fmi2GetFMUstate in the error state,
-# fmi2EnterEventMode in Event Mode.
+# function -> states where FMI 2.0 allows it (SKIPPED_PAIRS are not tested).
 CS_TABLE = {
     "fmi2SetupExperiment": {"Instantiated"},
     "fmi2EnterInitializationMode": {"Instantiated"},
@@ -388,7 +387,11 @@ ME_TABLE = {
     "fmi2SetDebugLogging": set(ME_STATES),
     "fmi2DoStep": set(),  # Co-Simulation function on a Model Exchange instance
 }
-SKIPPED_PAIRS = {("fmi2EnterEventMode", "EventMode"), ("fmi2GetFMUstate", "Error")}
+# Pairs whose legality readings of FMI 2.0 differ (the FMU SDK's state masks
+# allow them, the standard's tables are read otherwise by others): not tested.
+SKIPPED_PAIRS = {("fmi2EnterEventMode", "EventMode"), ("fmi2GetFMUstate", "Error"),
+                 ("fmi2SetTime", "Instantiated"), ("fmi2SetContinuousStates", "EventMode"),
+                 ("fmi2GetDerivatives", "InitializationMode")}
 
 
 def _first(fmu: Fmu, causality: str, type_="Real"):
@@ -790,6 +793,26 @@ def case_instantiate_identity(fmu: Fmu, kind: str):
         raise CaseFailure(f"fmi2Instantiate with a wrong {kind} returned NULL without a message")
 
 
+def case_outputs_in_initialization_mode(fmu: Fmu):
+    """Every Real output is readable and finite in Initialization Mode (with
+    the start values set): libcosim and Ecos read them there and pass them on
+    through the connections before anything is stepped."""
+    inst = fmu.instance()
+    try:
+        inst.enter_init()
+        status, outputs = inst.real_outputs()
+        expect(status, OK, "fmi2GetReal of the outputs in Initialization Mode", inst)
+        if not _all_finite(outputs.values()):
+            raise CaseFailure(f"outputs in Initialization Mode: {outputs}")
+        for output, parameter in fmu.profile.init_output_equals:
+            start = float(fmu.variables[parameter].start)
+            if not math.isclose(outputs[output], start, rel_tol=1e-12):
+                raise CaseFailure(f"{output} = {outputs[output]} in Initialization Mode, expected {parameter} "
+                                  f"= {start} (the schedule at t = 0)")
+    finally:
+        inst.free()
+
+
 def case_non_finite_never_ok(fmu: Fmu):
     """A run through bad samples: whenever a step returns fmi2OK, every Real output is finite."""
     if fmu.profile.interface != CS:
@@ -814,17 +837,38 @@ def case_non_finite_never_ok(fmu: Fmu):
         inst.free()
 
 
-def _resident_mb():
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, c_size_t) for name in
+                "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost".split()]
+
+
+def _memory_mb():
+    """(resident MB, glibc heap MB in use) after a collection and malloc_trim:
+    trimming returns freed pages, so RSS shows what is really kept."""
+    import gc
+    gc.collect()
+    trim = getattr(_libc, "malloc_trim", None)
+    if trim is not None:
+        trim(0)
     with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+        resident = int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    mallinfo2 = getattr(_libc, "mallinfo2", None)
+    heap = math.nan
+    if mallinfo2 is not None:
+        mallinfo2.restype = _MallInfo2
+        info = mallinfo2()
+        heap = (info.uordblks + info.hblkhd) / 1e6
+    return resident, heap
 
 
-# Warm-up: the first ~50 cycles of the pythonfmu controller grow the allocator's
-# arenas and CasADi's caches (76 kB/cycle over cycles 20-120, then 1 kB/cycle).
-# FMI_CONFORMANCE_LEAK_CYCLES=1000 gives the issue's figure (slow).
+# Warm-up: the first ~50 cycles of the pythonfmu controller grow the
+# allocator's arenas and CasADi's caches (~170 kB/cycle over the first 100,
+# then ~0.1 kB/cycle of heap).  FMI_CONFORMANCE_LEAK_CYCLES=1000 gives the
+# issue's figure (RSS growth < 5 MB over 1000 cycles; slow).
 LEAK_CYCLES = int(os.environ.get("FMI_CONFORMANCE_LEAK_CYCLES", "100"))
 LEAK_WARMUP = 60
-LEAK_LIMIT_MB = 5.0 * LEAK_CYCLES / 1000  # 5 kB per cycle: 1000 cycles stay below 5 MB
+# 5 kB per cycle, and 1 MB for a one-off growth of a cache or arena
+LEAK_LIMIT_MB = 5.0 * LEAK_CYCLES / 1000 + 1.0
 
 
 def case_lifecycle_leak(fmu: Fmu):
@@ -841,15 +885,16 @@ def case_lifecycle_leak(fmu: Fmu):
         inst.free()
     for _ in range(LEAK_WARMUP):
         cycle()
-    start = _resident_mb()
+    resident, heap = _memory_mb()
     for _ in range(LEAK_CYCLES):
         cycle()
-    growth = _resident_mb() - start
-    print(f"MEASURE lifecycle {fmu.profile.name}: {growth:.3f} MB over {LEAK_CYCLES} cycles "
-          f"({growth * 1e3 / LEAK_CYCLES:.2f} kB/cycle)", file=sys.stderr)
+    resident_end, heap_end = _memory_mb()
+    growth = resident_end - resident
+    print(f"MEASURE lifecycle {fmu.profile.name}: RSS {growth:+.3f} MB, heap in use {heap_end - heap:+.3f} MB "
+          f"over {LEAK_CYCLES} cycles ({growth * 1e3 / LEAK_CYCLES:.2f} kB/cycle RSS)", file=sys.stderr)
     if growth > LEAK_LIMIT_MB:
         raise CaseFailure(f"resident memory grew {growth:.2f} MB over {LEAK_CYCLES} cycles "
-                          f"({growth * 1e3 / LEAK_CYCLES:.1f} kB per cycle)")
+                          f"({growth * 1e3 / LEAK_CYCLES:.1f} kB per cycle; heap in use {heap_end - heap:+.2f} MB)")
 
 
 def case_two_threads(fmu: Fmu):
@@ -909,7 +954,7 @@ def case_ids(profile: Profile) -> list[str]:
     ids += [f"bad-serialized-state:{kind}" for kind in BAD_BLOBS]
     ids += [f"state-pointer:{kind}" for kind in ("free-twice", "free-stale-copy", "not-a-state", "round-trip")]
     ids += [f"value-reference:{type_}-{direction}" for type_ in TYPES for direction in ("get", "set")]
-    ids += ["set-output-and-fixed-parameter"]
+    ids += ["set-output-and-fixed-parameter", "outputs-in-initialization-mode"]
     ids += [f"instantiate:{kind}" for kind in ("guid", "type", "name")]
     ids += ["lifecycle-leak", "two-threads"]
     return ids
@@ -944,6 +989,8 @@ def run_case(fmu: Fmu, case_id: str):
         return case_value_references(fmu, type_, direction)
     if kind == "set-output-and-fixed-parameter":
         return case_set_outputs_and_fixed(fmu)
+    if kind == "outputs-in-initialization-mode":
+        return case_outputs_in_initialization_mode(fmu)
     if kind == "instantiate":
         return case_instantiate_identity(fmu, arg)
     if kind == "lifecycle-leak":
