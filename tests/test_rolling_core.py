@@ -96,7 +96,7 @@ def test_core_gives_the_python_controllers_u_short(name, model, functions, lib):
     if name == "disturbance":
         assert fallbacks >= 1 and until == 5.5  # the jump costs rejections and restarts, then recovers
     if name == "hold":
-        assert {"input", "hold"} <= reasons
+        assert {"residual", "hold"} <= reasons
     if name == "disturbance_fall":
         assert 5.0 < until < 5.5 and fallbacks > 10  # fallen over, both alike up to there
 
@@ -159,7 +159,7 @@ def test_care_matches_scipy(q_theta, s_h, functions, lib):
         S, iterations = lib.care(A, B, Q, r)
         ref = solve_continuous_are(A, B, Q, np.array([[r]]))
         assert iterations > 0
-        assert np.max(np.abs(S - ref)) / np.max(np.abs(ref)) < 1e-10
+        assert np.max(np.abs(S - ref)) / np.max(np.abs(ref)) < 1e-12  # measured <= 1e-14
         residual = A.T @ S + S @ A - S @ B @ B.T @ S / r + Q
         assert np.max(np.abs(residual)) / np.max(np.abs(Q)) < 1e-9
 
