@@ -165,10 +165,10 @@ def test_progress_bar_on_a_terminal_for_runs_longer_than_a_second(toy_fmus, tmp_
 
     master, slave = pty.openpty()
     try:
-        # 40 000 steps of the toy loop: a few seconds, so the bar (delayed by 1 s) shows
+        # 200 000 steps of the toy loop: a few seconds, so the bar (delayed by 1 s) shows
         process = subprocess.Popen(
             [sys.executable, "-m", "harness", "run", "--plant", str(toy_fmus[0]), "--controller", str(toy_fmus[1]),
-             "--dt", "1e-4", "--t-end", "4", "--out", str(tmp_path)],
+             "--dt", "2e-5", "--t-end", "4", "--out", str(tmp_path)],
             stdout=subprocess.DEVNULL, stderr=slave)
         os.close(slave)
         chunks = []
@@ -185,3 +185,13 @@ def test_progress_bar_on_a_terminal_for_runs_longer_than_a_second(toy_fmus, tmp_
         os.close(master)
     shown = b"".join(chunks).decode("utf-8", "replace")
     assert "step" in shown and "%" in shown, shown
+
+
+def test_default_controller_is_the_native_build_when_it_is_there(tmp_path):
+    from harness.interface import default_controller_fmu
+    native, python = tmp_path / "RollingControllerNative.fmu", tmp_path / "RollingController.fmu"
+    assert default_controller_fmu(tmp_path) == native  # nothing built: the native one is named
+    python.write_bytes(b"")
+    assert default_controller_fmu(tmp_path) == python  # only the pythonfmu build there
+    native.write_bytes(b"")
+    assert default_controller_fmu(tmp_path) == native

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from harness.results import read_csv
-from test_harness_support import PD_ON_SNAKE, pd_controller_fmu, pd_on_snake_model, project_fmus
+from test_harness_support import (PD_ON_SNAKE, native_controller_fmu, pd_controller_fmu, pd_on_snake_model,
+                                  project_fmus, stale_init_pd_controller_fmu)
 
 PAPER_NSLQC = dict(mode=0, q_theta=1e7, q_psi0=1.0, q_dtheta=1.0, q_dpsi0=1.0, r=1.0)
 PAPER_NMPC = dict(mode=1, q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0, r=1.0)
@@ -22,6 +23,14 @@ PAPER_NMPC = dict(mode=1, q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0, r=
 @pytest.fixture(scope="session")
 def fmus(tmp_path_factory):
     return project_fmus(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
+
+
+@pytest.fixture(scope="session")
+def native_controller(tmp_path_factory):
+    fmu = native_controller_fmu(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
+    if fmu is None:
+        pytest.skip("no native controller FMU builder (controller.native_fmu) in this tree")
+    return fmu
 
 
 @pytest.fixture(scope="session")
@@ -56,12 +65,15 @@ def _reference(settings_overrides: dict, t_end: float, dt: float = 1e-3, k: int 
                     s_h_input=s_h_input)
 
 
+@pytest.mark.parametrize("controller", ["pythonfmu", "native"])
 @pytest.mark.parametrize("mode, params", [("nslqc", PAPER_NSLQC), ("nmpc", PAPER_NMPC)])
-def test_cosimulation_matches_the_reference_closed_loop(fmus, tmp_path, mode, params):
-    """Done-when: both FMUs (ME plant, CVode rtol 1e-12) vs the Python closed loop, 10 s at 1 ms."""
+def test_cosimulation_matches_the_reference_closed_loop(fmus, request, tmp_path, mode, params, controller):
+    """Done-when: plant and either controller FMU (ME plant, CVode rtol 1e-12) vs the Python
+    closed loop, 10 s at 1 ms."""
+    controller_fmu = fmus[1] if controller == "pythonfmu" else request.getfixturevalue("native_controller")
     out = tmp_path / mode
     controller_params = {k: v for k, v in params.items() if k != "mode"}
-    result = _harness("run", "--mode", mode, "--plant", fmus[0], "--controller", fmus[1],
+    result = _harness("run", "--mode", mode, "--plant", fmus[0], "--controller", controller_fmu,
                       *_params(controller_params), "--out", out)
     assert result.returncode == 0, result.stderr
     data = read_csv(out / "result.csv")
@@ -186,6 +198,20 @@ def test_plant_rejecting_s_h_is_a_one_line_error_with_its_reason(fmus, pd_fmu, t
     assert lines[0].startswith("error: plant FMU SnakePassiveJoint.fmu") and "outside the valid range" in lines[0]
 
 
+def test_plant_starts_from_the_controller_outputs_in_initialization_mode(fmus, tmp_path_factory, tmp_path):
+    """The harness seeds the plant's s_h with the controller's s_h read in Initialization Mode,
+    as libcosim and Ecos do: a controller that computes it only when leaving that mode hands
+    the plant s_h = 0, and the error says so."""
+    stale = stale_init_pd_controller_fmu(tmp_path_factory.getbasetemp() / "harness_fmus")
+    result = _harness("run", "--plant", fmus[0], "--controller", stale, *_params(PD_ON_SNAKE), "--t-end", 0.1,
+                      "--out", tmp_path)
+    assert result.returncode == 2
+    line = result.stderr.strip()
+    assert "\n" not in line and "Traceback" not in line, line
+    assert "s_h = 0 m is outside the valid range" in line
+    assert "s_h = 0 in Initialization Mode, 0.6 after it" in line and "not valid in Initialization Mode" in line
+
+
 def test_unknown_param_names_the_known_ones(fmus, tmp_path):
     result = _harness("run", "--plant", fmus[0], "--controller", fmus[1], "--param", "q_tehta=1",
                       "--out", tmp_path)
@@ -246,8 +272,10 @@ def test_bench_json_last_line(fmus):
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout.strip().splitlines()[-1])
     for key in ("nmpc_total_s", "nmpc_update_us_median", "nslqc_riccati_s", "cosim_wall_s",
-                "controller_fmu_overhead_us"):
+                "controller_fmu_overhead_us", "pythonfmu_controller_fmu_overhead_us",
+                "pythonfmu_cosim_wall_cs_plant_s"):
         assert isinstance(figures[key], float) and figures[key] > 0, key
+    assert figures["controller_fmu_kind"] == "pythonfmu"
     # relations between the figures that hold exactly whatever the machine's load
     for label in ("nmpc_default", "nmpc_n20_k5_1ms"):
         run = figures["library"][label]
@@ -255,7 +283,7 @@ def test_bench_json_last_line(fmus):
         # a total of per-update times: at least half of them are >= the median, none > the max
         assert 0.5 * steps * run["update_us_median"] * 1e-6 <= run["total_cpu_s"] <= steps * run["update_us_max"] * 1e-6
         assert run["native_update_us_median"] <= run["update_us_median"] <= run["update_us_max"]  # call inside step
-    me = figures["cosim"]["me"]
+    me = figures["cosim"][figures["controller_fmu_kind"]]["me"]
     assert figures["cosim_controller_cpu_s"] == me["controller_cpu_s"]
     assert figures["controller_fmu_overhead_us"] == me["controller_fmu_overhead_us_median"]
     assert me["controller_fmu_overhead_us_mean"] == pytest.approx(
