@@ -222,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fmu_and_time_options(p, t_end_help="length of the co-simulation runs in s (default 10, the paper's; "
                                             "the controllers' own figures always cover 10 s)")
     p.set_defaults(func=_cmd_bench)
+
+    from harness.sweep_cli import add_sweep_parser  # robustness campaigns on Dask (harness/sweep.py)
+    add_sweep_parser(sub)
     return parser
 
 

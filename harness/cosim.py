@@ -44,6 +44,7 @@ import sys
 import time as wallclock
 from ctypes import c_double, c_int, c_void_p
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 from fmpy import extract
@@ -72,6 +73,18 @@ class RunConfig:
     label: str = "co-simulation"
     coupling: str = "gauss-seidel"       # or "jacobi" (one-step input delay, as fmpy.ssp)
     s_h_hold: str = "zoh"                # "zoh": held like u; "auto": ramp when the rate is known
+    # Hooks for campaigns (harness/sweep.py).  plant_params / controller_params
+    # go to that FMU only (model mismatch: the controller believes m0 = 0.16,
+    # the plant has 0.18), after the routed ``params``.
+    plant_params: dict[str, float] = field(default_factory=dict)
+    controller_params: dict[str, float] = field(default_factory=dict)
+    # measure(n, t, values) -> what the controller reads at step n instead of
+    # the plant's outputs ``values`` (theta, psi0, dtheta, dpsi0 first): noise,
+    # delay.  It may raise to abort the run (a campaign's timeout).
+    measure: Callable[[int, float, list], list] | None = None
+    # FMU path -> a folder it is already extracted in: used as is and left in
+    # place, so many runs in one process share one extraction and one loaded binary.
+    extracted: dict[str, str] = field(default_factory=dict)
 
     def validate(self) -> None:
         if not (math.isfinite(self.dt) and self.dt > 0):
@@ -99,6 +112,7 @@ class RunResult:
     controller_init_wall_s: float = 0.0  # instantiate to exitInitializationMode (NSLQC: the Riccati solve)
     s_h_ramp: bool = False               # whether the plant got s_h as a ramp
     param_targets: dict = field(default_factory=dict)  # --param name -> the FMUs it was given to
+    fallbacks: int | None = None         # the controller's ``fallbacks`` output at t_end, when it has one
 
 
 def route_parameters(params: dict[str, float], plant: FmuInterface, controller: FmuInterface):
@@ -145,10 +159,12 @@ def _guard_pythonfmu_exit(binary: str) -> None:
 class _Instance:
     """An fmpy FMI 2.0 instance with its own extraction folder and log buffer."""
 
-    def __init__(self, fmu: FmuInterface, fmu_class, model_identifier: str, instance_name: str):
+    def __init__(self, fmu: FmuInterface, fmu_class, model_identifier: str, instance_name: str,
+                 unzipdir: str | None = None):
         self.fmu_if = fmu
         self.role = fmu.role
-        self.unzipdir = extract(str(fmu.path))
+        self.owns_unzipdir = unzipdir is None
+        self.unzipdir = unzipdir or extract(str(fmu.path))
         self.messages = collections.deque(maxlen=20)
         self.logged = 0  # messages received in all (the deque keeps the last 20)
         self.callbacks = fmi2CallbackFunctions()
@@ -227,7 +243,8 @@ class _Instance:
             except Exception:
                 pass
             self.instantiated = False
-        shutil.rmtree(self.unzipdir, ignore_errors=True)
+        if self.owns_unzipdir:
+            shutil.rmtree(self.unzipdir, ignore_errors=True)
 
 
 @functools.lru_cache(maxsize=None)
@@ -302,8 +319,8 @@ class _MEPlant(_Instance):
 
     interface = "me"
 
-    def __init__(self, fmu: FmuInterface, rtol: float):
-        super().__init__(fmu, FMU2Model, fmu.description.modelExchange.modelIdentifier, "plant")
+    def __init__(self, fmu: FmuInterface, rtol: float, unzipdir: str | None = None):
+        super().__init__(fmu, FMU2Model, fmu.description.modelExchange.modelIdentifier, "plant", unzipdir)
         self.rtol = rtol
         self.nx = fmu.description.numberOfContinuousStates
         self.solver = None
@@ -372,8 +389,8 @@ class _MEPlant(_Instance):
 class _CSInstance(_Instance):
     """A Co-Simulation instance (the controller, or the plant by option)."""
 
-    def __init__(self, fmu: FmuInterface, instance_name: str):
-        super().__init__(fmu, FMU2Slave, fmu.description.coSimulation.modelIdentifier, instance_name)
+    def __init__(self, fmu: FmuInterface, instance_name: str, unzipdir: str | None = None):
+        super().__init__(fmu, FMU2Slave, fmu.description.coSimulation.modelIdentifier, instance_name, unzipdir)
 
     def initialize(self, start_time, stop_time, params, inputs):
         self.instantiate(start_time, stop_time)
@@ -393,8 +410,8 @@ class _CSPlant(_CSInstance):
     # s_h at its midpoint value (error ~ substep squared).
     RAMP_SUBSTEP = 2.5e-4
 
-    def __init__(self, fmu: FmuInterface):
-        super().__init__(fmu, "plant")
+    def __init__(self, fmu: FmuInterface, unzipdir: str | None = None):
+        super().__init__(fmu, "plant", unzipdir)
 
     def advance(self, t: float, t_next: float, ramp: SHRamp | None = None) -> None:
         if ramp is None or ramp.rate == 0.0:
@@ -454,6 +471,12 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         raise InterfaceError(f"plant FMU {plant.path.name} has no Co-Simulation interface; use --plant-interface me")
     interface = config.plant_interface or ("me" if plant.supports_me else "cs")
     plant_params, controller_params = route_parameters(config.params, plant, controller)
+    for role, fmu, given, routed in (("plant", plant, config.plant_params, plant_params),
+                                     ("controller", controller, config.controller_params, controller_params)):
+        unknown = sorted(set(given) - set(fmu.tunable()))
+        if unknown:
+            raise InterfaceError(f"{role} FMU {fmu.path.name} has no parameter {', '.join(unknown)}")
+        routed.update(given)
 
     # Extra connections by name: controller inputs the plant provides (e.g. a
     # third-party controller reading psi0_ref), plant inputs the controller provides.
@@ -490,8 +513,9 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     plant_wall = np.zeros(n_steps)
 
     wall_start = wallclock.perf_counter()
-    plant_inst = _MEPlant(plant, config.rtol) if interface == "me" else _CSPlant(plant)
-    ctrl_inst = _CSInstance(controller, "controller")
+    plant_dir, ctrl_dir = config.extracted.get(str(plant.path)), config.extracted.get(str(controller.path))
+    plant_inst = _MEPlant(plant, config.rtol, plant_dir) if interface == "me" else _CSPlant(plant, plant_dir)
+    ctrl_inst = _CSInstance(controller, "controller", ctrl_dir)
     ctrl_out_names = to_plant + controller_extra
     ctrl_read_vr = controller_out_vr + [controller.vr(n) for n in controller_extra]
     plant_read_names = to_controller + [n for n in plant_extra if n not in to_controller]
@@ -520,9 +544,11 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
                 t, t_next = times[n], times[n + 1]
                 plant_values = plant_inst.call("getReal", plant_inst.fmu.getReal, plant_read_vr, t=t)
                 plant_row = dict(zip(plant_read_names, plant_values))
+                measured = plant_values[:len(to_controller)]
+                if config.measure is not None:
+                    measured = config.measure(n, t, measured)
                 tic = wallclock.perf_counter()
-                ctrl_inst.call("setReal", ctrl_inst.fmu.setReal, controller_in_vr,
-                               plant_values[:len(to_controller)], t=t)
+                ctrl_inst.call("setReal", ctrl_inst.fmu.setReal, controller_in_vr, measured, t=t)
                 ctrl_inst.advance(t, t_next)
                 ctrl_wall[n] = wallclock.perf_counter() - tic
                 ctrl_values = ctrl_inst.call("getReal", ctrl_inst.fmu.getReal, ctrl_read_vr, t=t)
@@ -548,6 +574,10 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         plant_values = plant_inst.call("getReal", plant_inst.fmu.getReal, plant_read_vr, t=config.t_end)
         held = dict(held, solve_time=0.0)
         _fill_row(data[n_steps], dict(zip(plant_read_names, plant_values)), held, psi0_ref_source)
+        fallbacks = None
+        if controller.has("fallbacks", "output"):
+            fallbacks = int(ctrl_inst.call("getInteger", ctrl_inst.fmu.getInteger,
+                                           [controller.vr("fallbacks")], t=config.t_end)[0])
     finally:
         ctrl_inst.close()
         plant_inst.close()
@@ -555,7 +585,7 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     return RunResult(data=data, plant_interface=interface, wall_s=wall,
                      controller_step_wall_s=ctrl_wall, plant_step_wall_s=plant_wall,
                      log=list(plant_inst.messages) + list(ctrl_inst.messages),
-                     controller_init_wall_s=ctrl_init_wall, s_h_ramp=rate_of is not None,
+                     controller_init_wall_s=ctrl_init_wall, s_h_ramp=rate_of is not None, fallbacks=fallbacks,
                      param_targets={name: [role for role, given in (("plant", plant_params),
                                                                     ("controller", controller_params))
                                            if name in given] for name in config.params})
