@@ -19,7 +19,8 @@ that name) and for the varied quantities (``[[vary]]`` entries):
 ``noise.CHANNEL``   standard deviation of the Gaussian noise added to the
                     measured theta, psi0, dtheta or dpsi0 (rad, rad/s)
 ``measurement.delay_steps``  the controller sees the state of that many steps ago
-``debug.fault``     test hook: "raise", "crash" (kills the worker), "hang"
+``debug.fault``     test hook: "raise", "crash" (kills the worker), "hang" (between
+                    steps), "hang-hard" (inside a step, as in an FMU's C code)
 ==================  ==========================================================
 
 Varied quantities are either grids (``values = [...]``; several names varied
@@ -46,7 +47,7 @@ RUN_FIELDS = {"dt": float, "t_end": float, "plant_interface": str, "rtol": float
               "coupling": str, "timeout_s": float}
 CHANNELS = ("theta", "psi0", "dtheta", "dpsi0")
 DISTRIBUTIONS = ("uniform", "loguniform", "normal", "choice")
-FAULTS = ("", "raise", "crash", "hang")
+FAULTS = ("", "raise", "crash", "hang", "hang-hard")
 MODE_NAMES = {0: "NSLQC", 1: "NMPC"}
 CRITERIA = {"max_abs_theta": "max |theta| over the run, rad (at most)",
             "min_head_z": "head_z over the run, m (at least)",

@@ -37,6 +37,7 @@ import re
 import shutil
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -55,6 +56,50 @@ CRASH_RETRIES = 1           # a run whose worker died is tried this many more ti
 
 class RunTimeout(Exception):
     """The run exceeded run.timeout_s of wall-clock time."""
+
+
+HARD_TIMEOUT_TOPIC = "sweep-hard-timeout"
+_WATCHDOG = {"key": None, "deadline": None, "thread": None, "worker": None}
+
+
+def hard_timeout_s(timeout: float) -> float:
+    """When a run stuck inside one FMU call (never reaching the per-step check) is ended."""
+    return timeout + max(2.0, 0.5 * timeout)
+
+
+def _arm_watchdog(key: str, seconds: float) -> None:
+    """End this process if the run is still going after ``seconds``.
+
+    The per-step check (Measurement) cannot stop a run stuck inside an FMU's
+    C code.  The kernel's SIGALRM, at its default action, ends the process
+    even while a C call holds the GIL; a thread first tells the scheduler why
+    (best effort), so the run is recorded as a timeout, not a crash.
+    """
+    from distributed import get_worker
+    # get_worker() works only in a task's thread: the watchdog thread keeps it
+    _WATCHDOG.update(key=key, deadline=time.monotonic() + seconds, worker=get_worker())
+    if _WATCHDOG["thread"] is None:
+        _WATCHDOG["thread"] = threading.Thread(target=_watch, name="sweep-watchdog", daemon=True)
+        _WATCHDOG["thread"].start()
+    signal.setitimer(signal.ITIMER_REAL, seconds + 1.0)
+
+
+def _disarm_watchdog() -> None:
+    signal.setitimer(signal.ITIMER_REAL, 0)
+    _WATCHDOG.update(key=None, deadline=None)
+
+
+def _watch() -> None:
+    told = None
+    while True:
+        time.sleep(0.2)
+        key, deadline = _WATCHDOG["key"], _WATCHDOG["deadline"]
+        if key is not None and key != told and deadline is not None and time.monotonic() > deadline:
+            told = key
+            try:
+                _WATCHDOG["worker"].log_event(HARD_TIMEOUT_TOPIC, {"key": key, "pid": os.getpid()})
+            except Exception:
+                pass
 
 
 _FMU_CACHE: dict = {}
@@ -111,7 +156,9 @@ class Measurement:
         self.samples = deque(maxlen=int(delay_steps) + 1)
         self.deadline = deadline
         self.fault = fault
-        self.fault_step = n_steps // 2
+        # mid-run; a hang inside a step from the first one (a slow start on a
+        # loaded machine must not reach the per-step timeout before it)
+        self.fault_step = 0 if fault == "hang-hard" else n_steps // 2
 
     def __call__(self, n: int, t: float, values):
         if self.fault and n == self.fault_step:
@@ -129,6 +176,9 @@ class Measurement:
             os.kill(os.getpid(), signal.SIGKILL)
         if self.fault == "hang":
             while time.perf_counter() <= self.deadline:
+                time.sleep(0.01)
+        if self.fault == "hang-hard":  # as a loop inside an FMU's C code: the step never returns
+            while True:
                 time.sleep(0.01)
 
 
@@ -177,6 +227,10 @@ def execute_run(run: dict, criteria: dict) -> dict:
     settings = run["settings"]
     row = _base_row(run)
     trace = None
+    timeout = float(settings["run.timeout_s"])
+    in_worker = bool(_worker_address())
+    if in_worker and threading.current_thread() is not threading.main_thread():
+        _arm_watchdog(run["key"], hard_timeout_s(timeout))
     try:
         parts = run_config_parts(settings)
         fault = settings.get("debug.fault", "")
@@ -185,7 +239,7 @@ def execute_run(run: dict, criteria: dict) -> dict:
         plant, plant_dir = _loaded_fmu(settings["fmus.plant"], "plant")
         controller, ctrl_dir = _loaded_fmu(settings["fmus.controller"], "controller")
         run_opts = dict(parts["run"])
-        timeout = float(run_opts.pop("timeout_s"))
+        run_opts.pop("timeout_s")
         dt, t_end = float(run_opts["dt"]), float(run_opts["t_end"])
         measure = Measurement([parts["noise"][c] for c in CHANNELS], int(settings["measurement.delay_steps"]),
                               int(settings["measurement.noise_seed"]), wall0 + timeout, fault,
@@ -214,6 +268,9 @@ def execute_run(run: dict, criteria: dict) -> dict:
         row.update(status="error", reason=str(exc))
     except Exception as exc:  # anything else in a run must not stop the campaign
         row.update(status="error", reason=f"{type(exc).__name__}: {exc}")
+    finally:
+        if in_worker:
+            _disarm_watchdog()
     _PROCESS["runs"] += 1
     row.update(wall_s=time.perf_counter() - wall0, cpu_s=time.thread_time() - cpu0,
                runs_in_process=_PROCESS["runs"], fmu_loads_in_process=_PROCESS["fmu_loads"],
@@ -395,9 +452,15 @@ def local_cluster(workers: int | None = None):
     """
     import dask
     from distributed import LocalCluster
+    # LocalCluster closes a worker's nanny when no worker of that name is back
+    # lost-worker-timeout after a removal (15 s): a timer left by one dead
+    # worker would then fire in the gap of its next death and lose the slot for
+    # good.  Our workers are always restarted by their nanny.  (Read when a
+    # worker goes, so set for the process, not only while creating the cluster.)
+    dask.config.set({"distributed.deploy.lost-worker-timeout": "7 days"})
     with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
         return LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                            dashboard_address=None, silence_logs=logging.CRITICAL,
+                            dashboard_address=":0", silence_logs=logging.CRITICAL,
                             scheduler_kwargs={"allowed_failures": CRASH_RETRIES})
 
 
@@ -408,6 +471,42 @@ def start_client(workers: int | None = None, scheduler: str | None = None):
         return Client(scheduler, timeout="20s"), None
     cluster = local_cluster(workers)
     return Client(cluster), cluster
+
+
+def collect(client, runs: list[dict], criteria: dict, on_row, key_prefix: str = "sweep") -> None:
+    """Submit every run as a task and give each finished row to ``on_row`` as it arrives.
+
+    A run whose worker died (twice) becomes a "crashed" row, or a "timeout"
+    row when the watchdog ended it.
+    """
+    from distributed import as_completed
+
+    def hard_timeouts() -> set:
+        try:
+            return {msg.get("key") for _, msg in client.get_events(HARD_TIMEOUT_TOPIC)}
+        except Exception:
+            return set()
+
+    token = f"{os.getpid()}-{time.time_ns() % 10**9}"
+    futures = {client.submit(execute_run, r, criteria, key=f"{key_prefix}-{r['key']}-{token}", pure=False,
+                             priority=-r["index"]): r for r in runs}
+    for future in as_completed(futures):
+        r = futures.pop(future)
+        try:
+            row = future.result()
+        except Exception as exc:  # the task itself never raises: its worker died
+            name = type(exc).__name__
+            reason = (f"the worker process died running it, {CRASH_RETRIES + 1} times "
+                      f"(crash in an FMU binary, out of memory or killed)" if name == "KilledWorker"
+                      else f"{name}: {exc}")
+            row = crashed_row(r, criteria, reason)
+            if r["key"] in hard_timeouts():
+                limit = float(r["settings"]["run.timeout_s"])
+                row.update(status="timeout", missed="timeout",
+                           reason=f"stuck inside an FMU call past run.timeout_s = {limit:g} s: its worker process "
+                                  f"was ended after {hard_timeout_s(limit):g} s, {CRASH_RETRIES + 1} times")
+        future.release()
+        on_row(row)
 
 
 def _quiet_distributed() -> None:
@@ -423,8 +522,6 @@ def run_campaign(campaign: Campaign, out, *, workers: int | None = None, schedul
                  retry_failed: bool = False, progress: bool | None = None, figures: bool = True,
                  client=None, log=print) -> dict:
     """Run the campaign's pending runs on Dask, record every row, then summarise (see module docstring)."""
-    from distributed import as_completed
-
     out = Path(out)
     if limit is not None and limit < 1:
         raise ValueError(f"--limit must be at least 1, got {limit}")
@@ -463,27 +560,14 @@ def run_campaign(campaign: Campaign, out, *, workers: int | None = None, schedul
                 client, cluster = start_client(workers, scheduler)
             n_workers = len(client.scheduler_info().get("workers", {}))
             log(f"dask: {n_workers} workers" + (f" at {scheduler}" if scheduler else " (LocalCluster)"))
-            token = f"{os.getpid()}-{time.time_ns() % 10**9}"
-            futures = {}
-            for r in pending:
-                future = client.submit(execute_run, r, campaign.criteria, key=f"sweep-{r['key']}-{token}",
-                                       pure=False, priority=-r["index"])
-                futures[future] = r
             progress_bar = _Progress(len(pending), progress, log)
-            for future in as_completed(futures):
-                r = futures.pop(future)
-                try:
-                    row = future.result()
-                except Exception as exc:  # the task itself never raises: its worker died
-                    name = type(exc).__name__
-                    reason = (f"the worker process died running it, {CRASH_RETRIES + 1} times "
-                              f"(crash in an FMU binary, out of memory or killed)" if name == "KilledWorker"
-                              else f"{name}: {exc}")
-                    row = crashed_row(r, campaign.criteria, reason)
+
+            def record(row):
                 store.add(row)
                 store.flush()
                 progress_bar.update(row)
-                future.release()
+
+            collect(client, pending, campaign.criteria, record)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -525,7 +609,7 @@ def _raise_interrupt(signum, frame):
 # ---------------------------------------------------------------- bench
 
 def run_bench(campaign: Campaign, runs: int, out: Path, log=print, worker_counts=(1, 2)) -> dict:
-    """Throughput with 1 and 2 workers on the same runs, and memory per worker over them.
+    """Throughput with 1 and 2 workers on the same runs, and memory per worker process over them.
 
     Each configuration gets a fresh LocalCluster; one warm-up run per worker
     (FMU extraction and loading, imports) is left out of the timed runs.
@@ -544,9 +628,8 @@ def run_bench(campaign: Campaign, runs: int, out: Path, log=print, worker_counts
                     for i, w in enumerate(client.scheduler_info()["workers"])]
             wait(warm)
             tic = time.perf_counter()
-            futures = [client.submit(execute_run, r, campaign.criteria, pure=False, key=f"bench-{n}-{r['key']}")
-                       for r in campaign.runs[:runs]]
-            rows = client.gather(futures)
+            rows = []
+            collect(client, campaign.runs[:runs], campaign.criteria, rows.append, key_prefix=f"bench-{n}")
             wall = time.perf_counter() - tic
         finally:
             client.close()
@@ -557,15 +640,18 @@ def run_bench(campaign: Campaign, runs: int, out: Path, log=print, worker_counts
                 "run_wall_s_median": float(np.median([r["wall_s"] for r in rows])),
                 "run_cpu_s_median": float(np.median([r["cpu_s"] for r in rows])),
                 "fmu_loads_per_process": max(r["fmu_loads_in_process"] for r in rows),
+                "worker_processes": len({r["pid"] for r in rows}),
                 "memory": memory}
         result["configurations"].append(conf)
         log(f"{n} worker{'s' if n > 1 else ''}: {runs} runs in {wall:.1f} s = {conf['runs_per_min']:.0f} runs/min "
             f"(median run {conf['run_wall_s_median']:.3f} s wall, {conf['run_cpu_s_median']:.3f} s CPU; "
-            f"{conf['failed']} failed; FMU loads per worker process {conf['fmu_loads_per_process']})")
+            f"{conf['failed']} failed; FMU loads per worker process {conf['fmu_loads_per_process']}; "
+            f"{conf['worker_processes']} worker processes)")
         for pid, m in memory.items():
             log(f"  worker pid {pid}: {m['runs']} runs, RSS {m['rss_mb_first']:.0f} MB after its first run, "
                 f"{m['rss_mb_last']:.0f} MB after its last (max {m['rss_mb_max']:.0f}); "
-                f"growth over its second half {m['rss_mb_growth_second_half']:+.1f} MB")
+                f"growth over its second half {m['rss_mb_growth_second_half']:+.1f} MB "
+                f"({m['rss_mb_per_run_second_half']:+.3f} MB/run)")
     confs = result["configurations"]
     if len(confs) >= 2:
         result["scaling_ratio"] = confs[1]["runs_per_min"] / confs[0]["runs_per_min"]
@@ -590,5 +676,7 @@ def _memory_per_worker(rows: list[dict]) -> dict:
         half = len(rss) // 2
         memory[str(pid)] = {"runs": len(rss), "rss_mb_first": rss[0], "rss_mb_last": rss[-1],
                             "rss_mb_max": max(rss),
-                            "rss_mb_growth_second_half": rss[-1] - rss[half] if len(rss) > 1 else 0.0}
+                            "rss_mb_growth_second_half": rss[-1] - rss[half] if len(rss) > 1 else 0.0,
+                            "rss_mb_per_run_second_half": ((rss[-1] - rss[half]) / (len(rss) - 1 - half)
+                                                           if len(rss) - 1 > half else 0.0)}
     return memory

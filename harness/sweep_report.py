@@ -116,8 +116,11 @@ def write_figures(out: Path, rows: list[dict], campaign, worst: list[dict]) -> l
         if len(cells) <= 0.5 * len(rows):  # grid x grid: one cell per pair, coloured by its pass rate
             xy = np.array(list(cells))
             rate = np.array([np.mean(v) for v in cells.values()])
-            sc = ax.scatter(xy[:, 0], xy[:, 1], c=rate, cmap="RdYlGn", vmin=0, vmax=1, s=260, marker="s")
-            fig.colorbar(sc, ax=ax, label="pass rate")
+            sc = ax.scatter(xy[:, 0], xy[:, 1], c=rate, cmap="RdYlGn", vmin=0, vmax=1, s=380, marker="s")
+            for (x, y), members in cells.items():
+                ax.annotate(f"{np.mean(members):.0%}\n{len(members)}", (x, y), ha="center", va="center",
+                            fontsize=6)
+            fig.colorbar(sc, ax=ax, label="pass rate (and runs per cell)")
         else:
             ax.scatter(xa[passed], xb[passed], c="tab:green", s=14, label="pass")
             ax.scatter(xa[~passed], xb[~passed], c="tab:red", marker="x", s=18, label="fail")

@@ -255,13 +255,13 @@ seed = 3
 dt = 0.01
 t_end = 1.0
 rtol = 1e-8
-timeout_s = 4
+timeout_s = 120
 [criteria]
 max_abs_theta = 0.5
 [[vary]]
-names = ["debug.fault", "controller.s_h_start", "plant.friction"]
-values = [["", 0.35, 0.0], ["raise", 0.35, 0.0], ["crash", 0.35, 0.0], ["hang", 0.35, 0.0],
-          ["", 0.2, 0.0], ["", 0.35, -0.1], ["", 0.36, 0.0]]
+names = ["debug.fault", "controller.s_h_start", "plant.friction", "run.timeout_s"]
+values = [["hang-hard", 0.35, 0.0, 3], ["", 0.35, 0.0, 120], ["raise", 0.35, 0.0, 120], ["crash", 0.35, 0.0, 120],
+          ["hang", 0.35, 0.0, 3], ["", 0.2, 0.0, 120], ["", 0.35, -0.1, 120], ["", 0.36, 0.0, 120]]
 """
 
 
@@ -273,7 +273,7 @@ def test_failed_runs_are_recorded_with_their_reason_and_the_campaign_goes_on(tmp
     assert proc.returncode == 0, proc.stderr
     rows = {(r["debug.fault"] or "", r["controller.s_h_start"], r["plant.friction"]): r
             for r in read_results(out / "results.csv")}
-    assert len(rows) == 7
+    assert len(rows) == 8
     assert rows[("", 0.35, 0.0)]["status"] == "ok" and rows[("", 0.36, 0.0)]["status"] == "ok"
     raised = rows[("raise", 0.35, 0.0)]
     assert raised["status"] == "error" and "RuntimeError: debug.fault = raise" in raised["reason"]
@@ -284,13 +284,16 @@ def test_failed_runs_are_recorded_with_their_reason_and_the_campaign_goes_on(tmp
     rejected = rows[("", 0.35, -0.1)]["reason"]
     assert rows[("", 0.35, -0.1)]["status"] == "error"
     assert "plant FMU" in rejected and "friction must be >= 0" in rejected
-    hung = rows[("hang", 0.35, 0.0)]
-    assert hung["status"] == "timeout" and "run.timeout_s = 4" in hung["reason"]
+    hung = rows[("hang", 0.35, 0.0)]  # between steps: stopped at the next one
+    assert hung["status"] == "timeout" and "over run.timeout_s = 3 s" in hung["reason"]
+    stuck = rows[("hang-hard", 0.35, 0.0)]  # inside a step: the watchdog ends the worker process
+    assert stuck["status"] == "timeout" and "stuck inside an FMU call" in stuck["reason"], stuck["reason"]
+    assert "ended after 5 s, 2 times" in stuck["reason"]
     crashed = rows[("crash", 0.35, 0.0)]
     assert crashed["status"] == "crashed" and "worker process died" in crashed["reason"]
     assert not any(r["passed"] for r in rows.values() if r["status"] != "ok")
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == {"ok": 2, "error": 3, "timeout": 1, "crashed": 1}
+    assert summary["status"] == {"ok": 2, "error": 3, "timeout": 2, "crashed": 1}
 
 
 def test_interrupt_loses_no_run_and_resume_runs_the_rest_through_a_killed_worker(tmp_path, fmus, cluster):
