@@ -468,7 +468,10 @@ def start_client(workers: int | None = None, scheduler: str | None = None):
     """(client, cluster or None): our LocalCluster, or a client of a running cluster at ``scheduler``."""
     from distributed import Client
     if scheduler:
-        return Client(scheduler, timeout="20s"), None
+        try:
+            return Client(scheduler, timeout="20s"), None
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ValueError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     cluster = local_cluster(workers)
     return Client(cluster), cluster
 

@@ -338,3 +338,28 @@ def test_interrupt_loses_no_run_and_resume_runs_the_rest_through_a_killed_worker
     pids = {r["pid"] for r in rows if r["key"] not in first}
     assert pids - pids_before, "no run on a replacement worker"
     assert len(client.run(os.getpid)) == 2  # the dead worker was replaced
+
+
+def test_resume_with_retry_failed_runs_only_the_failed_again(tmp_path, fmus, cluster):
+    address, client = cluster
+    text = """
+[run]
+dt = 0.01
+t_end = 0.3
+[[vary]]
+name = "plant.friction"
+values = [0.0, -0.1]
+"""
+    path = _campaign_file(tmp_path, fmus, text)
+    out = tmp_path / "out"
+    assert _sweep(path, "--out", out, "--scheduler", address, "--no-figures").returncode == 0
+    before = {r["plant.friction"]: r for r in read_results(out / "results.parquet")}
+    assert before[-0.1]["status"] == "error" and before[0.0]["status"] == "ok"
+    proc = _sweep(path, "--out", out, "--scheduler", address, "--no-figures", "--resume", "--retry-failed")
+    assert proc.returncode == 0, proc.stderr
+    assert "1 already in results.parquet, 1 to run" in proc.stderr
+    after = {r["plant.friction"]: r for r in read_results(out / "results.parquet")}
+    assert len(after) == 2
+    assert after[0.0]["wall_s"] == before[0.0]["wall_s"]        # kept
+    assert after[-0.1]["wall_s"] != before[-0.1]["wall_s"]      # run again (and fails again)
+    assert after[-0.1]["status"] == "error"
