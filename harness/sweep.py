@@ -389,7 +389,13 @@ def write_results(path: Path, rows: list[dict]) -> None:
     import pyarrow as pa
     rows = sorted(rows, key=lambda r: r["index"])
     columns = list(dict.fromkeys(k for r in rows for k in r))
-    table = pa.Table.from_pylist([{c: r.get(c) for c in columns} for r in rows])
+    records = [{c: r.get(c) for c in columns} for r in rows]
+    for c in columns:  # a column of text and numbers (e.g. a choice of both) is stored as text
+        kinds = {isinstance(r[c], str) for r in records if r[c] is not None}
+        if len(kinds) > 1:
+            for r in records:
+                r[c] = None if r[c] is None else str(r[c])
+    table = pa.Table.from_pylist(records)
     tmp = path.with_name(path.name + ".tmp")
     if path.suffix == ".csv":
         import pyarrow.csv as pcsv

@@ -180,6 +180,10 @@ def test_result_store_keeps_rows_through_a_torn_last_line(tmp_path):
     again.load()
     assert sorted(again.rows) == ["k0", "k1", "k2"]
     assert [r["key"] for r in read_results(tmp_path / "results.parquet")] == ["k0", "k1", "k2"]
+    # a quantity whose values mix text and numbers is stored as text
+    from harness.sweep import write_results
+    write_results(tmp_path / "mixed.parquet", [{"index": 0, "q": "a"}, {"index": 1, "q": 2}, {"index": 2, "q": None}])
+    assert [r["q"] for r in read_results(tmp_path / "mixed.parquet")] == ["a", "2", None]
 
 
 def test_a_run_applies_plant_and_controller_parameters_separately(tmp_path, fmus):
