@@ -4,6 +4,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -40,7 +41,9 @@ def _groups(rows, name: str) -> list[tuple[str, list]]:
 
 def summarize(rows: list[dict], campaign) -> dict:
     statuses = Counter(r["status"] for r in rows)
-    reasons = Counter(r["reason"].split(" at t = ")[0][:160] for r in rows if r["status"] != "ok")
+    # failures grouped by their message with the numbers (times, values) left out
+    reasons = Counter(re.sub(r"(?<![\w.])[-+]?\d+(\.\d*)?(e[-+]?\d+)?", "#", r["reason"])[:240]
+                      for r in rows if r["status"] != "ok")
     missed = Counter(m for r in rows if r["status"] == "ok" for m in r["missed"].split(";") if m)
     summary = {"campaign": campaign.name, "criteria": campaign.criteria, **_rate(rows),
                "status": dict(statuses), "criteria_missed_by_finished_runs": dict(missed),
