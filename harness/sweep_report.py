@@ -93,8 +93,13 @@ def write_summary(out: Path, summary: dict) -> None:
 def _axis_values(rows, name):
     """Numeric positions for a quantity: its values, or category indices for strings."""
     values = [r.get(name) for r in rows]
+    distinct = set(values)
     if all(_is_number(v) for v in values):
-        return np.asarray(values, float), None
+        if len(distinct) > 8:
+            return np.asarray(values, float), None
+        # a grid: its values evenly spaced, labelled
+        ordered = sorted(distinct)
+        return np.array([ordered.index(v) for v in values], float), [f"{v:g}" for v in ordered]
     cats = sorted({str(v) for v in values})
     return np.array([cats.index(str(v)) for v in values], float), cats
 
