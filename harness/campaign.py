@@ -256,12 +256,14 @@ def _draw(q: Quantity, rng: np.random.Generator):
     return value
 
 
-def controller_label(settings: dict) -> str:
-    """'NMPC', 'NSLQC', or the controller FMU's stem with its mode when the FMU is varied."""
+def controller_label(settings: dict, fmu_varied: bool = False) -> str:
+    """'NMPC' or 'NSLQC'; with the controller FMU's folder and name first when the campaign varies the FMU."""
     mode = settings.get("controller.mode")
     law = MODE_NAMES.get(int(mode), f"mode {mode}") if mode is not None else "default law"
-    stem = Path(str(settings["fmus.controller"])).stem
-    return law if stem == Path(DEFAULTS["fmus.controller"]).stem else f"{stem} {law}"
+    if not fmu_varied:
+        return law
+    path = Path(str(settings["fmus.controller"]))
+    return f"{path.parent.name}/{path.stem} {law}"  # e.g. "k4/RollingController NMPC"
 
 
 def run_key(settings: dict) -> str:
@@ -295,7 +297,7 @@ def expand(campaign: Campaign) -> list[dict]:
                                                if (folder / fmu).exists() else fmu.resolve())
             settings["measurement.noise_seed"] = int(noise_seed.generate_state(1)[0])
             runs.append({"index": len(runs), "sample": sample, "key": run_key(settings),
-                         "controller": controller_label(settings), "settings": settings,
+                         "controller": controller_label(settings, "fmus.controller" in campaign.varied), "settings": settings,
                          "varied": varied})
     return runs
 

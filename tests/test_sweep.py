@@ -110,6 +110,11 @@ def test_expansion_is_seeded_with_common_draws_and_stable_keys(tmp_path, fmus):
     assert {(r["settings"]["controller.mode"], r["settings"]["run.rtol"]) for r in runs} == {(0, 1e-8), (1, 1e-6)}
     assert all(r["settings"]["controller.m0"] == 0.16 for r in runs)
     assert {r["controller"] for r in runs} == {"NSLQC", "NMPC"}
+    # FMUs varied as pairs (e.g. built for another passive joint index): the label names them
+    pairs = SMALL + ('[[vary]]\nnames = ["fmus.plant", "fmus.controller"]\n'
+                     'values = [["k5/P.fmu", "k5/C.fmu"], ["k4/P.fmu", "k4/C.fmu"]]\n')
+    labels = {r["controller"] for r in load_campaign(_campaign_file(tmp_path, fmus, pairs, "p.toml")).runs}
+    assert labels == {"k5/C NSLQC", "k5/C NMPC", "k4/C NSLQC", "k4/C NMPC"}
     # another seed draws other values
     other = _campaign_file(tmp_path, fmus, SMALL.replace("seed = 7", "seed = 8"), "d.toml")
     assert load_campaign(other).runs[0]["settings"]["plant.theta"] != runs[0]["settings"]["plant.theta"]
