@@ -427,8 +427,13 @@ class _Progress:
         self.total, self.done, self.failed, self.log = total, 0, 0, log
         self.start = time.monotonic()
         tty = sys.stderr.isatty() if enabled is None else enabled
-        self.bar = tqdm(total=total, unit="run", desc="sweep", file=sys.stderr, disable=not tty,
-                        dynamic_ncols=True) if tty else None
+        size = {"dynamic_ncols": True}
+        try:  # a terminal that reports no size (a fresh pty) would get no bar from tqdm
+            if 0 in os.get_terminal_size(sys.stderr.fileno()):
+                size = {"ncols": 80, "nrows": 24}
+        except OSError:
+            size = {"ncols": 80, "nrows": 24}
+        self.bar = tqdm(total=total, unit="run", desc="sweep", file=sys.stderr, **size) if tty else None
         self.next_line = 0.1
 
     def update(self, row: dict) -> None:
