@@ -142,8 +142,8 @@ MUTANTS = (
     # ---- the harness
     Mutant("cosim-cs-ramp-at-substep-start", "harness/cosim.py", "[ramp.at(0.5 * (a + b))]", "[ramp.at(a)]",
            (PATHS,), "the CS plant's s_h ramp sampled at the substep start instead of its midpoint"),
-    Mutant("cosim-last-row-solve-time", "harness/cosim.py", "held = dict(held, solve_time=0.0)",
-           "held = dict(held)", (PATHS,), "the last row's solve_time counted twice in the CPU total"),
+    Mutant("cosim-last-row-solve-time", "harness/cosim.py", "data[\"solve_time\"][-1] = 0.0  # no step after t_end",
+           "pass", (PATHS,), "the last row's solve_time counted twice in the CPU total"),
     Mutant("results-rms-without-sqrt", "harness/results.py",
            "float(math.sqrt(np.mean(np.square(values))))", "float(np.mean(np.square(values)))", (PATHS,),
            "RMS figures without the root"),

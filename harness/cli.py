@@ -255,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-goal", action="store_true",
                    help="leave out the goal experiments (controller library on the multibody, re-fitted variants)")
     p.set_defaults(func=_cmd_validate)
+
+    from harness.sweep_cli import add_sweep_parser  # robustness campaigns on Dask (harness/sweep.py)
+    add_sweep_parser(sub)
     return parser
 
 
