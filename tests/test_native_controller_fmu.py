@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+import c_driver_support
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
@@ -30,7 +32,6 @@ from controller.rolling import RollingController
 from controller.settings import ControllerSettings
 from fmu_src.model import SnakeModel
 
-DRIVER_SOURCE = Path(__file__).parent / "c_driver" / "fmu_driver.c"
 STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
 DT = 1e-3
 
@@ -568,39 +569,15 @@ def test_instantiate_init_step_free_cycles_do_not_grow_memory(unzipdir, md):
 # C driver
 # ---------------------------------------------------------------------------
 
-def _compile_driver(unzipdir, output, extra_flags=()):
-    subprocess.run(["gcc", "-g", "-O1", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Wextra", "-Werror",
-                    *extra_flags, "-I", str(unzipdir / "sources"), str(DRIVER_SOURCE), "-o", str(output),
-                    "-ldl", "-lm"], check=True, capture_output=True, text=True)
-
-
-def _run_driver(command):
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert completed.returncode == 0, completed.stdout + completed.stderr
-    assert " 0 failed" in completed.stdout
-    return completed
-
-
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed (apt-get install valgrind)")
 def test_c_driver_under_valgrind(unzipdir, tmp_path):
-    driver = tmp_path / "fmu_driver"
-    _compile_driver(unzipdir, driver)
-    completed = _run_driver(["valgrind", "--error-exitcode=3", "--leak-check=full",
-                             "--errors-for-leak-kinds=definite,indirect,possible", str(driver),
-                             str(unzipdir / "binaries" / "linux64" / f"{MODEL_IDENTIFIER}.so")])
-    assert "ERROR SUMMARY: 0 errors" in completed.stderr or completed.stderr == ""
+    c_driver_support.run_under_valgrind(unzipdir, tmp_path, MODEL_IDENTIFIER)
 
 
-def test_c_driver_with_address_sanitizer(unzipdir, md, tmp_path):
+def test_c_driver_with_address_sanitizer(unzipdir, tmp_path):
     from fmu_src import native_fmu
-    sanitize = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=all"]
-    library = tmp_path / f"{MODEL_IDENTIFIER}_asan.so"
-    c_files = md.buildConfigurations[0].sourceFileSets[0].sourceFiles
-    native_fmu.compile_binary(unzipdir / "sources", c_files, library, [*sanitize, "-g", "-O0"],
-                              generated=["rc_casadi.c"])
-    driver = tmp_path / "fmu_driver_asan"
-    _compile_driver(unzipdir, driver, sanitize)
-    _run_driver([str(driver), str(library)])
+    c_driver_support.run_with_address_sanitizer(unzipdir, tmp_path, MODEL_IDENTIFIER, native_fmu.compile_binary,
+                                                generated=["rc_casadi.c"])
 
 
 def test_both_native_fmus_sources_link_into_one_binary(unzipdir, tmp_path):

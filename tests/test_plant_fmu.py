@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+import c_driver_support
 from fmpy import extract, read_model_description, simulate_fmu
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
@@ -26,7 +28,6 @@ from fmpy.validation import validate_fmu
 import build_fmu
 from fmu_src import model, plant_fmu
 
-DRIVER_SOURCE = Path(__file__).parent / "c_driver" / "fmu_driver.c"
 STATES = model.STATE_NAMES
 
 
@@ -819,39 +820,14 @@ def test_wrong_guid_is_refused(unzipdir, md):
 # C driver: the FMI API from C, under valgrind memcheck and AddressSanitizer
 # ---------------------------------------------------------------------------
 
-def _compile_driver(unzipdir, output, extra_flags=()):
-    subprocess.run(["gcc", "-g", "-O1", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Wextra", "-Werror",
-                    *extra_flags, "-I", str(unzipdir / "sources"), str(DRIVER_SOURCE), "-o", str(output),
-                    "-ldl", "-lm"], check=True, capture_output=True, text=True)
-
-
-def _run_driver(command):
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=120)
-    assert completed.returncode == 0, completed.stdout + completed.stderr
-    assert "0 failed" in completed.stdout
-    return completed
-
-
 @pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed (apt-get install valgrind)")
 def test_c_driver_under_valgrind(unzipdir, tmp_path):
-    driver = tmp_path / "fmu_driver"
-    _compile_driver(unzipdir, driver)
-    completed = _run_driver(["valgrind", "--error-exitcode=3", "--leak-check=full",
-                             "--errors-for-leak-kinds=definite,indirect,possible", str(driver),
-                             str(unzipdir / "binaries" / "linux64" / "SnakePassiveJoint.so")])
-    assert "ERROR SUMMARY: 0 errors" in completed.stderr or completed.stderr == ""
+    c_driver_support.run_under_valgrind(unzipdir, tmp_path, "SnakePassiveJoint")
 
 
 def test_c_driver_with_address_sanitizer(unzipdir, tmp_path):
-    sanitize = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=all"]
-    library = tmp_path / "SnakePassiveJoint_asan.so"
-    c_files = read_model_description(unzipdir).buildConfigurations[0].sourceFileSets[0].sourceFiles
-    # -O0 keeps the build of the large generated file short
-    plant_fmu.compile_binary(unzipdir / "sources", c_files, library, [*sanitize, "-g", "-O0"],
-                             generated=["snake_generated.c"])
-    driver = tmp_path / "fmu_driver_asan"
-    _compile_driver(unzipdir, driver, sanitize)
-    _run_driver([str(driver), str(library)])
+    c_driver_support.run_with_address_sanitizer(unzipdir, tmp_path, "SnakePassiveJoint", plant_fmu.compile_binary,
+                                                generated=["snake_generated.c"])
 
 
 # ---------------------------------------------------------------------------
