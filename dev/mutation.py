@@ -52,6 +52,7 @@ INTERFACES = "tests/test_independent_interfaces.py"
 PATHS = "tests/test_independent_paths.py"
 REPORT = "tests/test_independent_report.py"
 PLANT = "tests/test_plant_fmu.py"
+CONFORMANCE = "tests/test_fmi_conformance.py"
 RUNTIME = "tests/test_controller_runtime.py"
 
 MUTANTS = (
@@ -99,11 +100,10 @@ MUTANTS = (
            "next_stage[3] = {0.5, 1.0, 1.0}", (f"{PLANT}::test_co_simulation_matches_python_model",),
            "RK4's second stage evaluated at the wrong point"),
     Mutant("c-value-reference-bound", "fmu_src/c/fmi2_wrapper.c", "if (vr[i] >= MODEL_INFO.n_variables)",
-           "if (vr[i] > MODEL_INFO.n_variables)", (f"{PLANT}::test_unknown_value_references_are_rejected",),
-           "a value-reference bound off by one",
-           survivor_note="this tree's plant tests probe only far-out references (9999, 777); the boundary "
-                         "probing (last valid, one past it, the largest) is the shared FMI conformance module "
-                         "of branch pyfmu-conformance (issue 12, assigned there), not merged here yet"),
+           "if (vr[i] > MODEL_INFO.n_variables)",
+           (f"{CONFORMANCE}::test_fmi_conformance[plant-cs-value-reference:Real-get]",
+            f"{CONFORMANCE}::test_fmi_conformance[plant-cs-value-reference:Real-set]"),
+           "a value-reference bound off by one (getReal one past the last variable reads heap memory)"),
     Mutant("c-setreal-accepts-nan", "fmu_src/c/fmi2_wrapper.c",
            "if (!isfinite(value) && !(kind == VAR_INPUT", "if (0 && !isfinite(value) && !(kind == VAR_INPUT",
            (f"{PLANT}::test_non_finite_inputs_are_rejected",), "fmi2SetReal stores NaN with fmi2OK"),
