@@ -53,7 +53,7 @@ CRITERIA = {"max_abs_theta": "max |theta| over the run, rad (at most)",
             "min_head_z": "head_z over the run, m (at least)",
             "no_fallback": "no NMPC step rejected in favour of the NSLQC law"}
 DEFAULTS = {"run.dt": 0.01, "run.t_end": 10.0, "run.timeout_s": 600.0, "measurement.delay_steps": 0,
-            "fmus.plant": "build/SnakePassiveJoint.fmu", "fmus.controller": "build/RollingController.fmu",
+            "fmus.plant": "build/SnakePassiveJoint.fmu", "fmus.controller": "build/RollingControllerNative.fmu",
             "debug.fault": ""}
 
 
