@@ -38,6 +38,7 @@ import zipfile
 from pathlib import Path
 
 from controller.fmu import variables as controller_variables
+from fmu_src import pythonfmu_build
 from fmu_src.units import UNIT_EXPONENTS
 
 HERE = Path(__file__).resolve().parent
@@ -52,7 +53,6 @@ BUNDLE_DIR = "controller_bundle"
 MANIFEST_NAME = "rolling_controller_manifest.json"  # read by the slave script
 # pythonfmu ships binaries for linux64 and win64; the compiled controller
 # update in the bundle is for this platform only, so only its binary is kept.
-PYTHONFMU_PLATFORMS = {"Linux": "linux64", "Windows": "win64"}
 # Controller settings exposed as FMU parameters (INTERFACES.md, plus terminal_weight).
 SETTINGS_NAMES = tuple(controller_variables.SETTINGS)
 # pythonfmu's binary is kept beside the FMU's own (the shim) under this name.
@@ -133,22 +133,11 @@ def _slave_module_name(build_id: str) -> str:
 
 
 def _this_platform() -> str:
-    this_platform = PYTHONFMU_PLATFORMS.get(platform.system())
-    if this_platform is None:
-        raise ControllerFmuBuildError(f"pythonfmu has no binary for {platform.system()}")
-    return this_platform
+    return pythonfmu_build.this_platform(ControllerFmuBuildError)
 
 
 def _keep_only_this_platform(fmu_path: Path):
-    this_platform = _this_platform()
-    kept = fmu_path.with_suffix(".tmp")
-    with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(kept, "w", zipfile.ZIP_DEFLATED) as target:
-        for item in source.infolist():
-            parts = item.filename.split("/")
-            if parts[0] == "binaries" and len(parts) > 2 and parts[1] != this_platform:
-                continue
-            target.writestr(item, source.read(item.filename))
-    kept.replace(fmu_path)
+    pythonfmu_build.keep_only_platform(fmu_path, _this_platform())
 
 
 def _shim_config(guid: str, variables, categories) -> str:

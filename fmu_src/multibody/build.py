@@ -13,13 +13,13 @@ import argparse
 import hashlib
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
 import tempfile
-import zipfile
 from pathlib import Path
+
+from fmu_src import pythonfmu_build
 
 HERE = Path(__file__).resolve().parent
 REPO_ROOT = HERE.parents[1]
@@ -27,7 +27,6 @@ FMU_FILE_NAME = "SnakeMultibodyPlant.fmu"
 SLAVE_SCRIPT = HERE / "snake_multibody_plant_slave.py"
 CORE_SCRIPT = HERE / "snake_multibody_core.py"
 MANIFEST_NAME = "snake_multibody_plant_manifest.json"
-PYTHONFMU_PLATFORMS = {"Linux": "linux64", "Windows": "win64"}
 # units of the multibody parameters beyond the project's table (fmu_src/units.py)
 EXTRA_UNITS = {"N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1}, "kg.m2": {"kg": 1, "m": 2}}
 
@@ -56,9 +55,7 @@ def _build_in_this_process(out_dir: Path, k: int) -> Path:
     from fmu_src.multibody.snake_multibody_core import DEFAULTS
     from fmu_src.units import UNIT_EXPONENTS
 
-    this_platform = PYTHONFMU_PLATFORMS.get(platform.system())
-    if this_platform is None:
-        raise MultibodyFmuBuildError(f"pythonfmu has no binary for {platform.system()}")
+    this_platform = pythonfmu_build.this_platform(MultibodyFmuBuildError)
     if k < 2:
         raise MultibodyFmuBuildError(f"--k must be at least 2, got {k}")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -82,14 +79,7 @@ def _build_in_this_process(out_dir: Path, k: int) -> Path:
                              project_files=[staging / CORE_SCRIPT.name, staging / MANIFEST_NAME],
                              needsExecutionTool=False, canGetAndSetFMUstate=True,
                              canHandleVariableCommunicationStepSize=True)
-    kept = fmu_path.with_suffix(".tmp")
-    with zipfile.ZipFile(fmu_path) as source, zipfile.ZipFile(kept, "w", zipfile.ZIP_DEFLATED) as target:
-        for item in source.infolist():
-            parts = item.filename.split("/")
-            if parts[0] == "binaries" and len(parts) > 2 and parts[1] != this_platform:
-                continue
-            target.writestr(item, source.read(item.filename))
-    kept.replace(fmu_path)
+    pythonfmu_build.keep_only_platform(fmu_path, this_platform)
     problems = validate_fmu(str(fmu_path))
     if problems:
         raise MultibodyFmuBuildError(f"{fmu_path} fails fmpy validation:\n" + "\n".join(problems))
