@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.settings import DEFAULT_S_H_END, DEFAULT_S_H_START
 from harness.cosim import CosimError, RunConfig, _CSInstance, run_cosimulation
 from harness.interface import read_fmu
 from harness.paper import CASES
@@ -51,7 +52,14 @@ CLOSED_LOOP_CASES = ("nslqc_q1e7", "nslqc_q1e8", "nmpc_fig13")
 # Multibody settings of the validation runs: half the FMU's default internal step, which
 # keeps MuJoCo stable up to roll rates of ~100 rad/s (the default diverges near 40 rad/s,
 # which a controller losing the head reaches).
-MULTIBODY_PARAMS = {"timestep": 2.5e-4}
+# The robot's roll limits (a real robot's; the controllers' designs have none): a controller that
+# has lost the head commands 1e5-1e6 rad/s2 and roll rates of hundreds of rad/s, where MuJoCo
+# diverges; bounded, the run goes on to its end.  The simplified plant's loops stay far below.
+MULTIBODY_PARAMS = {"timestep": 2.5e-4, "roll_acc_limit": 1000.0, "roll_rate_limit": 30.0}
+# The gait's rate ds_h/dt of the paper's schedule (0.35 -> 2*pi*r_c in 10 s).  The closed loops
+# release the robot moving with it (gait_rate_start), as a robot whose gait is under way.
+GAIT_RATE = (DEFAULT_S_H_END - DEFAULT_S_H_START) / 10.0
+CLOSED_LOOP_PARAMS = dict(MULTIBODY_PARAMS, gait_rate_start=GAIT_RATE)
 FRAME_TIMES = (0.0, 0.5, 1.0, 2.0, 4.0, 6.0, 8.0, 10.0)
 
 
@@ -153,13 +161,18 @@ def friction_servo_sweep(frictions=SWEEP_FRICTION, servo_kps=SWEEP_SERVO_KP, dt:
     return rows
 
 
-GOAL_VARIANTS = ("as designed", "equilibrium re-fitted", "re-fitted, rates low-passed", "measured equilibrium")
-# s_h grid of the measured (settled) equilibrium of the last variant
-MEASURED_EQ_POINTS = 21
+GOAL_VARIANTS = ("as designed", "measured equilibrium", "gait moving at the start", "moving start, rates low-passed")
+# s_h grid and settling time of the measured (settled) equilibrium: 41 points (1.2 cm) because the
+# settled robot's equilibrium rises ~0.7 rad within 2.5 cm near s_h = 0.49 m; 1.5 s because at rolls
+# above ~1 rad the robot placed in the gait shape still rocks into its stance after 0.5 s.
+MEASURED_EQ_POINTS = 41
+MEASURED_EQ_SETTLE = 1.5
 # Time constant of the first-order low-pass on the measured rates in the last variant (s): the
-# multibody's dtheta carries ~0.4 rad/s of millisecond jitter (contacts, servos), which the
-# NSLQC gain turns into +-1000 rad/s2 of chattering u.
+# multibody's dtheta carries millisecond jitter (contacts, servos), which the NSLQC gain turns into
+# chattering u.
 RATE_FILTER_TAU = 0.01
+# A goal run stops once |theta| passes this (rad): the head is down, the rest only costs time.
+GOAL_STOP_THETA = 1.5
 
 
 # Controller settings of the goal experiments: the paper's, and NMPC with the faded LQ terminal
@@ -169,16 +182,36 @@ GOAL_CASES = {"nslqc_q1e8": CASES["nslqc_q1e8"], "nslqc_fig13": CASES["nslqc_fig
               "nmpc_fig13_terminal": dict(CASES["nmpc_fig13"], terminal_weight=1.0)}
 
 
+def measured_equilibrium_table(points: int = MEASURED_EQ_POINTS, settle_time: float = MEASURED_EQ_SETTLE):
+    """(s_h grid, psi0) of the settled robot's equilibrium (zero holding torque at theta = 0) over the
+    valid interval, and the largest residual torque (N.m).  ~75 s with the defaults."""
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, Params
+    snake = MultibodySnake(Params(**MULTIBODY_PARAMS), K)
+    lo, hi = snake.gait.s_range
+    grid = np.linspace(lo, hi - 1e-9, points)
+    measured, residual = snake.measured_equilibrium(grid, iterations=10, tol=1e-4, settle_time=settle_time)
+    return grid, measured, float(np.max(np.abs(residual)))
+
+
 def goal_runs(cases=tuple(GOAL_CASES), dt: float = 1e-3, t_end: float = 10.0,
-              variants=GOAL_VARIANTS) -> list[dict]:
+              variants=GOAL_VARIANTS, equilibrium=None) -> list[dict]:
     """Towards the goal (head up for 10 s on the multibody): the controller library itself in a
     plain loop with the multibody core (the same sampling as the harness: x(t_n) in, u held over
-    the step), as designed and with the equilibrium re-fitted to the multibody: the controller
-    is given psi0 - psi0_d_multibody(s_h) + psi0_d_simplified(s_h), so it regulates the roll to
-    this robot's own equilibrium (the re-fit is in the measurement: the controller's model,
-    gains and input gain are unchanged)."""
+    the step).  Variants, each adding to the one before:
+
+    * as designed: the paper's controller on the robot at rest;
+    * measured equilibrium: the controller is given psi0 - psi0_d_multibody(s_h) + psi0_d_simplified(s_h),
+      so it regulates the roll to this robot's own settled equilibrium (the re-fit is in the
+      measurement: the controller's model, gains and input gain are unchanged);
+    * gait moving at the start: the robot is released moving with the gait (gait_rate_start), not
+      at rest (a quasi-static s_h kicks the released head by ~-0.4 rad/s otherwise);
+    * rates low-passed: dtheta through a first-order filter of RATE_FILTER_TAU.
+
+    equilibrium: (grid, psi0) of measured_equilibrium_table (computed here if None and needed)."""
     from fmu_src.model import SnakeModel
     model = SnakeModel(k=K)
+    if equilibrium is None and any(v != "as designed" for v in variants):
+        equilibrium = measured_equilibrium_table()[:2]
     rows = []
     # the library logs every NMPC fallback; they are counted in the rows instead
     library_log = logging.getLogger("controller")
@@ -186,64 +219,65 @@ def goal_runs(cases=tuple(GOAL_CASES), dt: float = 1e-3, t_end: float = 10.0,
     library_log.setLevel(logging.ERROR)
     try:
         for case in cases:
-            rows += _goal_case(case, variants, model, dt, t_end)
+            for variant in variants:
+                rows.append(_goal_run(case, variant, model, dt, t_end, equilibrium))
     finally:
         library_log.setLevel(level)
     return rows
 
 
-def _goal_case(case, variants, model, dt, t_end) -> list[dict]:
+def _goal_run(case, variant, model, dt, t_end, equilibrium) -> dict:
+    """One controller setting and variant of goal_runs."""
     from controller import ControllerSettings, RollingController
     from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
-    """One controller setting of goal_runs, every variant."""
-    rows = []
-    settings = ControllerSettings(**GOAL_CASES[case])
-    for variant in variants:
-        snake = MultibodySnake(Params(**MULTIBODY_PARAMS), K)
-        ctrl = RollingController.from_model(model, settings)
-        refit = variant != "as designed"
-        lo, hi = ctrl.model.s_h_range_values
-        simplified_eq = lambda s_h: float(model.psi0_ref(min(max(s_h, lo), hi)))
-        own_eq = snake.psi0_ref
-        if variant == "measured equilibrium":
-            grid = np.linspace(lo, hi - 1e-9, MEASURED_EQ_POINTS)
-            measured, residual = snake.measured_equilibrium(grid)
-            own_eq = lambda s_h, g=grid, m=measured: float(np.interp(s_h, g, m))
-        shift = (lambda s_h: simplified_eq(s_h) - own_eq(s_h)) if refit else (lambda s_h: 0.0)
-        s_h0 = ctrl.s_h(0.0)
-        psi_start = own_eq(s_h0) if refit else 0.0
-        snake.reset(s_h0, psi0=psi_start)
-        n = int(round(t_end / dt))
-        theta, u_abs, head = [snake.theta], [0.0], [snake.head_z()]
-        failed = None
-        x = [snake.theta, snake.psi0 + shift(s_h0), snake.dtheta, snake.dpsi0]
-        ctrl.start(0.0, x)
-        filtered = "low-passed" in variant
-        rate = snake.dtheta
-        a = dt / (RATE_FILTER_TAU + dt)
-        for i in range(n):
-            t = i * dt
-            s_h = ctrl.s_h(t)
-            rate = rate + a * (snake.dtheta - rate) if filtered else snake.dtheta
-            x = [snake.theta, snake.psi0 + shift(s_h), rate, snake.dpsi0]
-            u, _ = ctrl.step(t, x)
-            try:
-                snake.step(u, s_h, dt)
-            except MultibodyError as exc:
-                failed = f"t = {t:.3f} s: {exc}"
-                break
-            theta.append(snake.theta)
-            u_abs.append(abs(u))
-            head.append(snake.head_z())
-        theta = np.array(theta)
-        lost = np.nonzero(np.abs(theta) > HEAD_LOST_THETA)[0]
-        rows.append({"case": case, "variant": variant, "max_abs_theta_rad": float(np.max(np.abs(theta))),
-                     "rms_theta_rad": float(np.sqrt(np.mean(theta ** 2))), "max_abs_u_rad_s2": float(max(u_abs)),
-                     "min_head_z_m": float(min(head)), "head_lost_at_s": float(lost[0] * dt) if len(lost) else None,
-                     "reached_s": float((len(theta) - 1) * dt), "failed": failed,
-                     "nmpc_fallbacks": int(ctrl.fallback_count),
-                     "head_up": not len(lost) and failed is None})
-    return rows
+    if variant not in GOAL_VARIANTS:
+        raise ValueError(f"unknown goal variant {variant!r} (one of {GOAL_VARIANTS})")
+    level = GOAL_VARIANTS.index(variant)
+    params = dict(MULTIBODY_PARAMS, gait_rate_start=GAIT_RATE if level >= 2 else 0.0)
+    snake = MultibodySnake(Params(**params), K)
+    ctrl = RollingController.from_model(model, ControllerSettings(**GOAL_CASES[case]))
+    lo, hi = ctrl.model.s_h_range_values
+    simplified_eq = lambda s_h: float(model.psi0_ref(min(max(s_h, lo), hi)))
+    if level >= 1:
+        grid, measured = equilibrium
+        shift = lambda s_h: simplified_eq(s_h) - float(np.interp(s_h, grid, measured))
+    else:
+        shift = lambda s_h: 0.0
+    s_h0 = ctrl.s_h(0.0)
+    snake.reset(s_h0, psi0=simplified_eq(s_h0) - shift(s_h0))
+    n = int(round(t_end / dt))
+    theta, u_abs, head, residual = [snake.theta], [0.0], [snake.head_z()], []
+    failed = None
+    ctrl.start(0.0, [snake.theta, snake.psi0 + shift(s_h0), snake.dtheta, snake.dpsi0])
+    filtered = level >= 3
+    rate = snake.dtheta
+    a = dt / (RATE_FILTER_TAU + dt)
+    for i in range(n):
+        t = i * dt
+        s_h = ctrl.s_h(t)
+        rate = rate + a * (snake.dtheta - rate) if filtered else snake.dtheta
+        u, info = ctrl.step(t, [snake.theta, snake.psi0 + shift(s_h), rate, snake.dpsi0])
+        residual.append(info.residual)
+        try:
+            snake.step(u, s_h, dt)
+        except MultibodyError as exc:
+            failed = f"t = {t:.3f} s: {exc}"
+            break
+        theta.append(snake.theta)
+        u_abs.append(abs(u))
+        head.append(snake.head_z())
+        if abs(snake.theta) > GOAL_STOP_THETA:
+            break
+    theta = np.array(theta)
+    lost = np.nonzero(np.abs(theta) > HEAD_LOST_THETA)[0]
+    reached = float((len(theta) - 1) * dt)
+    return {"case": case, "variant": variant, "max_abs_theta_rad": float(np.max(np.abs(theta))),
+            "rms_theta_rad": float(np.sqrt(np.mean(theta ** 2))), "max_abs_u_rad_s2": float(max(u_abs)),
+            "min_head_z_m": float(min(head)), "head_lost_at_s": float(lost[0] * dt) if len(lost) else None,
+            "reached_s": reached, "failed": failed,
+            "median_residual": float(np.median(residual)) if residual else 0.0,
+            "nmpc_fallbacks": int(ctrl.fallback_count),
+            "head_up": not len(lost) and failed is None and reached >= t_end - dt / 2}
 
 
 def _roll_step_summary(resp: dict) -> list[dict]:
@@ -425,7 +459,8 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
                  log=print, sweep: bool = True, goal: bool = True) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary = {"dt_s": dt, "t_end_s": t_end, "multibody_params": MULTIBODY_PARAMS}
+    summary = {"dt_s": dt, "t_end_s": t_end, "multibody_params": MULTIBODY_PARAMS,
+               "closed_loop_params": CLOSED_LOOP_PARAMS}
 
     log("roll-step response at five s_h ...")
     resp = roll_step_response(dt=dt, params=MULTIBODY_PARAMS)
@@ -447,7 +482,7 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
     runs, rows = {}, []
     for case in CLOSED_LOOP_CASES:
         for plant_label, plant, extra_params in (("simplified", simple, {}),
-                                                 ("multibody", multibody, MULTIBODY_PARAMS)):
+                                                 ("multibody", multibody, CLOSED_LOOP_PARAMS)):
             log(f"closed loop {case} on the {plant_label} plant ...")
             config = RunConfig(dt=dt, t_end=t_end, params=dict(CASES[case], **extra_params),
                                label=f"{case} {plant_label}")
@@ -473,7 +508,7 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
             extra = {"wall_s": result.wall_s,
                      "plant_step_us_median": float(np.median(result.plant_step_wall_s) * 1e6)}
             if plant_label == "multibody":
-                extra.update(replay_multibody(data, MULTIBODY_PARAMS, run_dir / "frames"))
+                extra.update(replay_multibody(data, CLOSED_LOOP_PARAMS, run_dir / "frames"))
             rows.append(_closed_loop_row(case, plant_label, data, extra, failed=failed))
     summary["closed_loop"] = rows
     _plot_theta(out_dir / "validate_theta.png", runs)
@@ -481,11 +516,14 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
     reference = runs.get(("nslqc_q1e8", "simplified"))
     if reference is not None:
         log("open loop: the NSLQC command of the simplified plant on the multibody, locked vs free ...")
-        ol = open_loop(mb_fmu, reference, MULTIBODY_PARAMS)
+        ol = open_loop(mb_fmu, reference, CLOSED_LOOP_PARAMS)
         summary["open_loop"] = {k: {kk: vv for kk, vv in v.items() if kk != "data"} for k, v in ol.items()}
     if goal:
         log("goal experiments: controller library + multibody core, as designed and re-fitted ...")
-        summary["goal"] = goal_runs(dt=dt, t_end=t_end)
+        grid, measured, residual = measured_equilibrium_table()
+        summary["goal_equilibrium"] = {"s_h": grid.tolist(), "psi0_d": measured.tolist()}
+        summary["goal_equilibrium_residual_nm"] = residual
+        summary["goal"] = goal_runs(dt=dt, t_end=t_end, equilibrium=(grid, measured))
     write_report(out_dir / "report.md", summary)
     with open(out_dir / "validate_summary.json", "w") as fh:
         json.dump(summary, fh, indent=2, default=float)
@@ -578,19 +616,24 @@ def write_report(path: Path, s: dict) -> None:
     if s.get("goal"):
         lines += ["", "## Goal: head up for the whole run under the controllers on the multibody", "",
                   "The controller library in a plain loop with the multibody core (same sampling as the "
-                  "harness). *As designed*: the paper's controller. *Equilibrium re-fitted*: the controller "
-                  "is given psi0 - psi0_d_multibody + psi0_d_simplified, i.e. it regulates the roll to this "
-                  "robot's kinematic equilibrium; *rates low-passed*: also dtheta through a first-order "
-                  f"filter of {RATE_FILTER_TAU:g} s; *measured equilibrium*: re-fitted to the equilibrium "
-                  "of the settled robot (zero holding torque, secant iterations, "
-                  f"{MEASURED_EQ_POINTS} points).", "",
+                  "harness). Each variant adds to the one before. *As designed*: the paper's controller, "
+                  "the robot released at rest. *Measured equilibrium*: the controller is given "
+                  "psi0 - psi0_d_multibody + psi0_d_simplified, psi0_d_multibody the settled robot's "
+                  f"equilibrium (zero holding torque; {MEASURED_EQ_POINTS} points, {MEASURED_EQ_SETTLE:g} s "
+                  "settling each"
+                  + (f", largest residual torque {_f(s.get('goal_equilibrium_residual_nm'))} N.m" if
+                     s.get('goal_equilibrium_residual_nm') is not None else "")
+                  + "). *Gait moving at the start*: the robot released moving with the gait "
+                  f"(gait_rate_start = {GAIT_RATE:.4g} m/s) instead of at rest. *Rates low-passed*: dtheta "
+                  f"through a first-order filter of {RATE_FILTER_TAU:g} s. A run stops once |theta| > "
+                  f"{GOAL_STOP_THETA:g} rad.", "",
                   "| case | variant | max abs theta [rad] | RMS theta [rad] | max abs u [rad/s2] | min head_z [m] | "
-                  "head up | head lost at [s] | reached [s] | NMPC fallbacks | failure |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "head up | head lost at [s] | reached [s] | median NMPC residual | NMPC fallbacks | failure |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in s["goal"]:
             lines.append(f"| {r['case']} | {r['variant']} | {_f(r['max_abs_theta_rad'])} | {_f(r['rms_theta_rad'])} | "
                          f"{_f(r['max_abs_u_rad_s2'])} | {_f(r['min_head_z_m'])} | {_f(r['head_up'])} | "
-                         f"{_f(r['head_lost_at_s'])} | {_f(r['reached_s'])} | {r.get('nmpc_fallbacks', '')} | "
-                         f"{r['failed'] or ''} |")
+                         f"{_f(r['head_lost_at_s'])} | {_f(r['reached_s'])} | {_f(r.get('median_residual'))} | "
+                         f"{r.get('nmpc_fallbacks', '')} | {r['failed'] or ''} |")
     lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -180,11 +180,48 @@ def test_measured_equilibrium_needs_no_holding_torque(settled):
 
 
 def test_goal_runs_rows():
-    from harness.validate import goal_runs
-    rows = goal_runs(cases=("nslqc_q1e8",), t_end=0.05, variants=("as designed", "equilibrium re-fitted"))
-    assert [r["variant"] for r in rows] == ["as designed", "equilibrium re-fitted"]
+    from harness.validate import GOAL_VARIANTS, goal_runs
+    # a flat made-up equilibrium table: the rows' plumbing, not the calibration (~75 s)
+    table = (np.array([0.35, 0.85]), np.array([0.1, 0.1]))
+    rows = goal_runs(cases=("nslqc_q1e8",), t_end=0.05, variants=GOAL_VARIANTS, equilibrium=table)
+    assert [r["variant"] for r in rows] == list(GOAL_VARIANTS)
     for r in rows:
         assert r["reached_s"] == pytest.approx(0.05) and r["head_up"] and r["failed"] is None
+    with pytest.raises(ValueError, match="unknown goal variant"):
+        goal_runs(cases=("nslqc_q1e8",), t_end=0.01, variants=("no such",), equilibrium=table)
+
+
+def test_gait_moving_at_the_start_does_not_kick_the_head():
+    """Released at rest, the gait's s_h motion turns link k+1 under the head: ~-0.46 rad/s of
+    passive-joint rate within 10 ms (measured); released moving with the gait, a fraction of it."""
+    rates = {}
+    for rate in (0.0, 0.0496):
+        snake = MultibodySnake(Params(gait_rate_start=rate, settle_time=0.3), K)
+        snake.reset(0.35, psi0=0.12)
+        for i in range(10):
+            snake.step(0.0, 0.35 + 0.0496 * (i + 1) * 1e-3, 1e-3)
+        rates[rate] = snake.dtheta
+    assert rates[0.0] < -0.3
+    assert abs(rates[0.0496]) < 0.3 * abs(rates[0.0])
+
+
+def test_roll_limits_clip_the_command():
+    snake = MultibodySnake(Params(roll_acc_limit=100.0, roll_rate_limit=0.15, settle_time=0.05), K)
+    snake.reset(0.35)
+    snake.step(1e4, 0.35, 1e-3)
+    assert snake.dpsi0 == pytest.approx(0.1)          # 100 rad/s2 over 1 ms
+    snake.step(1e4, 0.35, 1e-3)
+    assert snake.dpsi0 == pytest.approx(0.15)         # the rate limit
+    snake.step(-1e4, 0.35, 1e-3)
+    assert snake.dpsi0 == pytest.approx(0.05)
+    with pytest.raises(MultibodyError, match="roll_rate_limit"):
+        Params(roll_rate_limit=-1.0).check(K)
+
+
+def test_measured_equilibrium_settle_time_is_temporary(settled):
+    before = settled.p
+    settled.measured_equilibrium([0.35], iterations=0, settle_time=0.1)
+    assert settled.p is before
 
 
 def test_divergence_is_an_error_with_mujocos_reason_and_no_log_file(tmp_path, monkeypatch):

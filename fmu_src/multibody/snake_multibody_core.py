@@ -47,7 +47,7 @@ psi0, dpsi0 the commanded roll (the integral of u, as the robot knows it).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -74,7 +74,16 @@ DEFAULTS = {  # name: (default, unit, description)
     "timestep": (5e-4, "s", "MuJoCo internal step (upper bound; a communication step is split evenly)"),
     "settle_time": (0.5, "s", "settling at initialisation with the passive joint held"),
     "passive_locked": (0.0, "", "1 = passive joint held at its start angle for the whole run"),
+    "gait_rate_start": (0.0, "m/s", "ds_h/dt of the gait at the start: the robot is released moving with "
+                                    "the gait at this rate (0 = at rest)"),
+    "roll_acc_limit": (0.0, "rad/s2", "the robot's largest roll acceleration: |u| is clipped to it "
+                                      "(0 = unbounded)"),
+    "roll_rate_limit": (0.0, "rad/s", "the robot's largest roll rate: u is clipped so that |dpsi0| stays "
+                                      "within it over each step (0 = unbounded)"),
 }
+# Probe of the gait in motion at the start (gait_rate_start): how long the robot is driven along
+# the gait, passive joint held, to take its velocities (s).
+GAIT_START_PROBE = 0.02
 # Regularisation of the stick-slip term's sign (rad/s): well below the rates of interest.
 STICK_SLIP_EPS = 1e-3
 # Servo targets are recomputed at every MuJoCo step, for the middle of that step (a 1 ms
@@ -112,6 +121,9 @@ class Params:
     timestep: float = DEFAULTS["timestep"][0]
     settle_time: float = DEFAULTS["settle_time"][0]
     passive_locked: float = DEFAULTS["passive_locked"][0]
+    gait_rate_start: float = DEFAULTS["gait_rate_start"][0]
+    roll_acc_limit: float = DEFAULTS["roll_acc_limit"][0]
+    roll_rate_limit: float = DEFAULTS["roll_rate_limit"][0]
 
     def check(self, k: int) -> None:
         for f in fields(self):
@@ -124,7 +136,8 @@ class Params:
             if getattr(self, name) <= 0:
                 raise MultibodyError(f"parameter {name} = {getattr(self, name)} must be positive")
         for name in ("d_c", "damping", "friction", "static_friction", "floor_friction", "servo_kv",
-                     "armature", "settle_time"):
+                     "armature", "settle_time", "roll_acc_limit",
+                     "roll_rate_limit"):
             if getattr(self, name) < 0:
                 raise MultibodyError(f"parameter {name} = {getattr(self, name)} must not be negative")
         if self.n_links != int(self.n_links) or self.n_links < k + 3:
@@ -548,20 +561,61 @@ class MultibodySnake:
         self._check("settling", t0)
         # what holding the passive joint took: the gravity (and posture) torque about it
         self.settle_lock_torque = float(d.actuator_force[self.lock_id])
+        if self.p.gait_rate_start != 0.0:
+            self._start_moving(s_h, psi0, t0)
         self._set_lock(self.p.passive_locked == 1.0, theta)
-        d.qvel[self.dadr[self.k]] = dtheta
+        d.qvel[self.dadr[self.k]] += dtheta
         d.time = t0
         self.time, self.s_h, self.psi0, self.dpsi0 = t0, s_h, psi0, dpsi0
         mj.mj_forward(self.model, d)
         self.tail_start = self._tail_centre()
         self.psi0_start = psi0
 
-    def measured_equilibrium(self, s_values, iterations=6, step=0.05, tol=1e-3):
+    def _start_moving(self, s_h, psi0, t0):
+        """Give the settled robot the velocities of the gait moving at gait_rate_start.
+
+        Why: s_h is quasi-static in the simplified model, but on the robot the gait turns link
+        k+1 (it follows the head's first chord along the curve, ~v/r_c = 0.37 rad/s at the
+        paper's 0.05 m/s): a head released at rest lags behind it, a passive-joint rate of
+        ~-0.4 rad/s within 2 ms of the start (measured), a kick the paper's controllers are not
+        designed for.  A robot whose gait is already under way has its head moving with it.
+        The velocities are those of the robot driven along the gait for GAIT_START_PROBE, the
+        passive joint held; the positions stay the settled ones at s_h."""
+        mj, m, d = self._mj, self.model, self.data
+        qpos, act, ctrl, warm = d.qpos.copy(), d.act.copy(), d.ctrl.copy(), d.qacc_warmstart.copy()
+        lo, hi = self.gait.s_range
+        rate = self.p.gait_rate_start
+        n = max(1, int(round(GAIT_START_PROBE / m.opt.timestep)))
+        with self._quiet_warnings():
+            for i in range(n):
+                s = s_h + rate * (i + 0.5) * m.opt.timestep
+                self._set_targets(min(max(s, lo), hi), psi0)
+                mj.mj_step(m, d)
+        self._check("the start of the gait", t0)
+        qvel = d.qvel.copy()
+        d.qpos[:], d.act[:], d.ctrl[:], d.qacc_warmstart[:] = qpos, act, ctrl, warm
+        d.qvel[:] = qvel
+        self._set_targets(s_h, psi0, exact=True)
+
+    def measured_equilibrium(self, s_values, iterations=6, step=0.05, tol=1e-3, settle_time=None):
         """(psi0, residual torque) where the settled robot needs no torque to hold theta = 0, at
         each s_h: secant iterations from the kinematic psi0_ref, one settling per evaluation.
         It differs from psi0_ref because the robot does not settle exactly into the kinematic
         shape (at s_h near k*l0 link k+1, laid along the head's rising first chord, presses into
-        the ground and lifts the body ~2 cm).  Slow: calibration only, not used by the FMU."""
+        the ground and lifts the body ~2 cm).  Slow: calibration only, not used by the FMU.
+        settle_time overrides the parameter for these settlings: at rolls above ~1 rad the
+        robot placed in the gait shape is still rocking into its stance after the default
+        0.5 s (joint rates up to 1.4 rad/s, holding torque off by up to 0.5 N.m, measured at
+        s_h = 0.46 m); 1.5 s settles it."""
+        saved = self.p
+        if settle_time is not None:
+            self.p = replace(self.p, settle_time=float(settle_time))
+        try:
+            return self._measured_equilibrium(s_values, iterations, step, tol)
+        finally:
+            self.p = saved
+
+    def _measured_equilibrium(self, s_values, iterations, step, tol):
         psis, residuals = [], []
         for s_h in s_values:
             a = self.psi0_ref(s_h)
@@ -617,6 +671,11 @@ class MultibodySnake:
         self.gait.check_s_h(s_h)
         if not (math.isfinite(h) and h > 0):
             raise MultibodyError(f"communication step {h!r} s must be positive")
+        if self.p.roll_acc_limit > 0:   # the robot's roll acceleration limit (psi0 integrates it)
+            u = min(max(u, -self.p.roll_acc_limit), self.p.roll_acc_limit)
+        if self.p.roll_rate_limit > 0:  # and its roll rate limit, reached at the end of the step
+            lim = self.p.roll_rate_limit
+            u = min(max(u, (-lim - self.dpsi0) / h), (lim - self.dpsi0) / h)
         n_sub = max(1, math.ceil(h / self.p.timestep - 1e-9))
         dt = h / n_sub
         m.opt.timestep = dt
