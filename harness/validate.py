@@ -54,8 +54,9 @@ CLOSED_LOOP_CASES = ("nslqc_q1e7", "nslqc_q1e8", "nmpc_fig13")
 # which a controller losing the head reaches).
 # The robot's roll limits (a real robot's; the controllers' designs have none): a controller that
 # has lost the head commands 1e5-1e6 rad/s2 and roll rates of hundreds of rad/s, where MuJoCo
-# diverges; bounded, the run goes on to its end.  The simplified plant's loops stay far below.
-MULTIBODY_PARAMS = {"timestep": 2.5e-4, "roll_acc_limit": 1000.0, "roll_rate_limit": 30.0}
+# diverges; bounded, the run goes on to its end.  The simplified plant's loops stay far below
+# (|u| <= 8 rad/s2); 100 rad/s2 is the NMPC's own fallback_input.
+MULTIBODY_PARAMS = {"timestep": 2.5e-4, "roll_acc_limit": 100.0, "roll_rate_limit": 10.0}
 # The gait's rate ds_h/dt of the paper's schedule (0.35 -> 2*pi*r_c in 10 s).  The closed loops
 # release the robot moving with it (gait_rate_start), as a robot whose gait is under way.
 GAIT_RATE = (DEFAULT_S_H_END - DEFAULT_S_H_START) / 10.0
@@ -278,6 +279,54 @@ def _goal_run(case, variant, model, dt, t_end, equilibrium) -> dict:
             "median_residual": float(np.median(residual)) if residual else 0.0,
             "nmpc_fallbacks": int(ctrl.fallback_count),
             "head_up": not len(lost) and failed is None and reached >= t_end - dt / 2}
+
+
+GAIN_S_H = tuple(np.round(np.linspace(0.36, 0.84, 13), 3))
+GAIN_WINDOW = 0.15   # s: the roll step (0.1 s) and a little after, before the unstable mode dominates
+
+
+def input_gain_along_gait(equilibrium, s_values=GAIN_S_H, dt: float = 1e-3) -> list[dict]:
+    """The roll-step response of theta (as roll_step_response, window GAIN_WINDOW) on a finer s_h
+    grid, each plant at its own settled equilibrium (multibody: the measured table, 1.5 s of
+    settling), and what the step does to link k+1 (the passive joint's base): its rotation about
+    the passive axis and its tilt against the gait generator's frame, per radian of commanded roll.
+    The simplified model's base turns exactly by the commanded roll (the tail rolls without slip)."""
+    from scipy.spatial.transform import Rotation
+    from fmu_src.model import SnakeModel
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, Params
+    grid, measured = equilibrium
+    snake = MultibodySnake(Params(**dict(MULTIBODY_PARAMS, settle_time=MEASURED_EQ_SETTLE)), K)
+    model = SnakeModel(k=K)
+    n = int(round(GAIN_WINDOW / dt))
+    rows = []
+    for s_h in s_values:
+        snake.reset(s_h, psi0=float(np.interp(s_h, grid, measured)))
+        start = snake.snapshot()
+        end = {}
+        for label, law in (("step", _bang), ("none", lambda t: 0.0)):
+            snake.restore(start)
+            for i in range(n):
+                snake.step(law(i * dt), s_h, dt)
+            actual = snake.data.xmat[snake.root_body].reshape(3, 3)
+            _, ref, _ = snake.gait.root_frames(np.array([s_h]), np.array([snake.psi0]))
+            end[label] = (snake.theta, Rotation.from_matrix(ref[0].T @ actual).as_rotvec(), snake.psi0)
+        sm = {}
+        for label, law in (("step", _bang), ("none", lambda t: 0.0)):
+            x = np.array([0.0, float(model.psi0_ref(s_h)), 0.0, 0.0])
+            for i in range(n):
+                u = law(i * dt)
+                f = lambda z: np.asarray(model.rhs(z, u=u, s_h=s_h), float).reshape(-1)
+                k1 = f(x); k2 = f(x + dt / 2 * k1); k3 = f(x + dt / 2 * k2); k4 = f(x + dt * k3)
+                x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            sm[label] = x[0]
+        d_mb = end["step"][0] - end["none"][0]
+        d_sm = sm["step"] - sm["none"]
+        roll = end["step"][2] - end["none"][2]
+        base = (end["step"][1] - end["none"][1]) / roll
+        rows.append({"s_h": float(s_h), "dtheta_multibody_rad": float(d_mb), "dtheta_simplified_rad": float(d_sm),
+                     "ratio": float(d_mb / d_sm) if d_sm != 0 else None,
+                     "base_turn_per_roll": float(base[2]), "base_tilt_per_roll": float(np.hypot(base[0], base[1]))})
+    return rows
 
 
 def _roll_step_summary(resp: dict) -> list[dict]:
@@ -523,6 +572,8 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
         grid, measured, residual = measured_equilibrium_table()
         summary["goal_equilibrium"] = {"s_h": grid.tolist(), "psi0_d": measured.tolist()}
         summary["goal_equilibrium_residual_nm"] = residual
+        log("input gain along the gait (settled robot) ...")
+        summary["input_gain"] = input_gain_along_gait((grid, measured))
         summary["goal"] = goal_runs(dt=dt, t_end=t_end, equilibrium=(grid, measured))
     write_report(out_dir / "report.md", summary)
     with open(out_dir / "validate_summary.json", "w") as fh:
@@ -635,5 +686,18 @@ def write_report(path: Path, s: dict) -> None:
                          f"{_f(r['max_abs_u_rad_s2'])} | {_f(r['min_head_z_m'])} | {_f(r['head_up'])} | "
                          f"{_f(r['head_lost_at_s'])} | {_f(r['reached_s'])} | {_f(r.get('median_residual'))} | "
                          f"{r.get('nmpc_fallbacks', '')} | {r['failed'] or ''} |")
+    if s.get("input_gain"):
+        lines += ["", "## Input gain along the gait (settled robot)", "",
+                  f"The roll step above, {GAIN_WINDOW:g} s window, each plant at its own settled equilibrium "
+                  f"(multibody: the measured table, {MEASURED_EQ_SETTLE:g} s settling). *Base turn*: how far "
+                  "link k+1 (the passive joint's base) turns about the passive axis against the gait "
+                  "generator's frame, per radian of commanded roll; *base tilt*: its rotation about the other "
+                  "two axes. The simplified model's base follows the roll exactly (both 0); a base turn of b "
+                  "moves theta by -b per radian of roll with the head still.", "",
+                  "| s_h [m] | multibody [rad] | simplified [rad] | ratio | base turn [rad/rad] | base tilt [rad/rad] |",
+                  "|---|---|---|---|---|---|"]
+        for r in s["input_gain"]:
+            lines.append(f"| {r['s_h']:g} | {_f(r['dtheta_multibody_rad'])} | {_f(r['dtheta_simplified_rad'])} | "
+                         f"{_f(r['ratio'])} | {_f(r['base_turn_per_roll'])} | {_f(r['base_tilt_per_roll'])} |")
     lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

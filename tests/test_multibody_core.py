@@ -234,3 +234,13 @@ def test_divergence_is_an_error_with_mujocos_reason_and_no_log_file(tmp_path, mo
             snake.step(1500.0 * math.sin(2 * math.pi * 3 * i * 1e-3), 0.35, 1e-3)
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
     assert mujoco.get_mju_user_warning() is None   # the host's (default) handler is back
+
+
+def test_input_gain_along_gait_at_the_start_of_the_lift():
+    """At s_h = 0.36 the base follows the commanded roll and theta answers a roll step with the
+    simplified model's sign (measured ratio 0.62)."""
+    from harness.validate import input_gain_along_gait
+    table = (np.array([0.35, 0.85]), np.array([0.12, 0.12]))   # ~ the settled equilibrium at 0.36 m
+    (row,) = input_gain_along_gait(table, s_values=(0.36,))
+    assert row["dtheta_simplified_rad"] < 0 and 0.3 < row["ratio"] < 1.5
+    assert abs(row["base_turn_per_roll"]) < 0.05 and row["base_tilt_per_roll"] < 0.1
