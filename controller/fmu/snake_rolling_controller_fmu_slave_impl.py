@@ -256,7 +256,7 @@ class SnakeRollingControllerSlave(Fmi2Slave):
     """Co-Simulation slave around the vendored controller library (see module docstring).
 
     Failures are reported by logging them with Fmi2Status.error (or discard)
-    and returning normally: the FMU's binary (controller/fmu/shim/fmi2_shim.c)
+    and returning normally: the FMU's binary (fmu_src/pythonfmu_shim/fmi2_shim.c)
     turns that into the call's status.  An exception would reach pythonfmu,
     which can only answer fmi2Fatal.
     """

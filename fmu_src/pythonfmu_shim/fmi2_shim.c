@@ -1,5 +1,8 @@
 /*
- * Strict FMI 2.0 Co-Simulation front of RollingController.fmu.
+ * Strict FMI 2.0 Co-Simulation front of the project's pythonfmu FMUs
+ * (RollingController.fmu, SnakeMultibodyPlant.fmu).  One source for both:
+ * each build compiles it with its own generated shim_config.h
+ * (fmu_src/pythonfmu_build.py: install_shim).
  *
  * pythonfmu 0.7's exported binary runs the Python slave but leaves the FMI
  * rules to it, and some it cannot meet from Python: an exception in the
@@ -8,16 +11,18 @@
  * are not checked, fmi2FreeFMUstate keeps the caller's pointer and a second
  * free releases whatever Python object lives there now, and in a C host the
  * interpreter is finalised at exit by pythonfmu's worker thread after
- * libcasadi's static destructors ran (a segfault).
+ * libcasadi's static destructors ran (a segfault, measured with the controller).
  *
- * This file is the FMU's binary (binaries/<platform>/RollingController.so);
+ * This file is the FMU's binary (binaries/<platform>/<modelIdentifier>.so);
  * pythonfmu's binary sits beside it under another name and is called for
  * the work.  This layer owns, before anything reaches Python:
  *  - the call-sequence state machine (as fmu_src/c/fmi2_wrapper.c: a call out
  *    of sequence or with bad arguments is *rejected*: fmi2Error, a logged
  *    message, the instance unchanged; a failure while computing puts the
  *    instance in the error state, left by fmi2Reset or fmi2SetFMUstate);
- *  - GUID, fmuType, value references, types, causality rules of the setters,
+ *  - GUID, fmuType, value references, types, causality rules of the setters
+ *    (an output with initial = "exact" takes a start value before
+ *    initialisation, as FMI 2.0's table allows, and never after),
  *    finite parameter values, the doStep time line;
  *  - FMU states: a registry per instance, so a freed, foreign or garbage
  *    pointer is never dereferenced; serialised states carry a header with
@@ -47,7 +52,7 @@
 #include <string.h>
 
 #include "fmi2Functions.h"
-#include "shim_config.h" /* generated: SHIM_GUID, SHIM_INNER_LIBRARY, SHIM_VARIABLES, SHIM_CATEGORIES */
+#include "shim_config.h" /* generated: SHIM_GUID, SHIM_INNER_LIBRARY, SHIM_PYTHON_NEEDS, SHIM_VARIABLES, SHIM_CATEGORIES */
 
 /* ---------------------------------------------------------------------------
  * pythonfmu's binary, loaded once per process (a process-wide library
@@ -124,7 +129,7 @@ static void load_inner(void) {
     if (dlsym(RTLD_DEFAULT, "Py_IsInitialized") == NULL) {
         snprintf(INNER_ERROR, sizeof INNER_ERROR,
                  "libpython is not loaded in this process: a C host must preload it "
-                 "(LD_PRELOAD=libpython3.X.so, PYTHONHOME/PYTHONPATH naming an interpreter with numpy, scipy, casadi)");
+                 "(LD_PRELOAD=libpython3.X.so, PYTHONHOME/PYTHONPATH naming an interpreter with " SHIM_PYTHON_NEEDS ")");
         return;
     }
     start_python_if_needed();
@@ -183,7 +188,8 @@ static int is_valid_state(uint32_t state) {
 }
 
 typedef enum { TYPE_REAL, TYPE_INTEGER } VariableType;
-typedef enum { CAUSALITY_INPUT, CAUSALITY_OUTPUT, CAUSALITY_PARAMETER } Causality;
+/* CAUSALITY_OUTPUT_START: an output with initial = "exact" (a state's start value) */
+typedef enum { CAUSALITY_INPUT, CAUSALITY_OUTPUT, CAUSALITY_OUTPUT_START, CAUSALITY_PARAMETER } Causality;
 typedef struct {
     const char *name;
     VariableType type;
@@ -502,6 +508,9 @@ static fmi2Status check_references(Shim *shim, const char *function, const fmi2V
         if (var->causality == CAUSALITY_OUTPUT)
             return reject(shim, "%s: %s (value reference %u) is an output and cannot be set", function, var->name,
                           (unsigned)vr[i]);
+        if (var->causality == CAUSALITY_OUTPUT_START && !(shim->state & STATES_BEFORE_RUNNING))
+            return reject(shim, "%s: %s (value reference %u) is an output; its start value cannot be set in %s",
+                          function, var->name, (unsigned)vr[i], state_name(shim->state));
         if (var->causality == CAUSALITY_PARAMETER && !(shim->state & STATES_BEFORE_RUNNING))
             return reject(shim, "%s: %s is a fixed parameter; it cannot be set in %s", function, var->name,
                           state_name(shim->state));
@@ -546,9 +555,10 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     REQUIRE_POINTER(function, vr);
     REQUIRE_POINTER(function, value);
     if (check_references(shim, function, vr, nvr, TYPE_REAL, 1) != fmi2OK) return fmi2Error;
-    /* a non-finite input (a lost measurement) is reported by doStep; a parameter must be a number */
+    /* a non-finite input (a lost measurement) is reported by doStep; a parameter or start value must be a number */
     for (size_t i = 0; i < nvr; i++)
-        if (VARIABLES[vr[i]].causality == CAUSALITY_PARAMETER && !isfinite(value[i]))
+        if ((VARIABLES[vr[i]].causality == CAUSALITY_PARAMETER || VARIABLES[vr[i]].causality == CAUSALITY_OUTPUT_START) &&
+            !isfinite(value[i]))
             return reject(shim, "%s: %s = %g is not finite", function, VARIABLES[vr[i]].name, value[i]);
     return INNER_CALL(function, 0, INNER.SetReal(shim->inner, vr, nvr, value));
 }
@@ -893,7 +903,7 @@ fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boo
     ENTER("fmi2GetBooleanStatus", STATES_READABLE);
     REQUIRE_POINTER("fmi2GetBooleanStatus", value);
     if (s != fmi2Terminated) return reject(shim, "fmi2GetBooleanStatus: only fmi2Terminated");
-    *value = fmi2False; /* the controller never asks to end the simulation */
+    *value = fmi2False; /* neither slave ever asks to end the simulation */
     return fmi2OK;
 }
 
