@@ -60,6 +60,15 @@ def _native_controller(out: Path) -> Path:
     return Path(build(out, k=5))
 
 
+def _multibody_plant(out: Path) -> Path:
+    try:
+        import mujoco  # noqa: F401
+    except ImportError as exc:
+        raise NotAvailable(f"the multibody plant needs mujoco ({exc})") from None
+    from fmu_src.multibody.build import build_multibody_fmu
+    return Path(build_multibody_fmu(out, k=5))
+
+
 @dataclass(frozen=True)
 class FmuUnderTest:
     profile: str                      # key of fmi_cases.PROFILES (interface, inputs, bad values)
@@ -71,6 +80,7 @@ FMUS = [
     FmuUnderTest("plant-me", _plant),
     FmuUnderTest("pythonfmu-controller", _pythonfmu_controller),
     FmuUnderTest("native-controller", _native_controller),
+    FmuUnderTest("multibody-plant", _multibody_plant),
 ]
 
 # (profile, case) -> reason: known failures, strict (a fix makes them fail as XPASS).

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+from fmpy.fmi1 import FMICallException
 
 pytest.importorskip("mujoco")
 
@@ -56,7 +57,9 @@ def test_initialisation_outputs_and_bad_input(multibody_fmu):
         psi0_ref, head_z = inst.fmu.getReal([plant.vr("psi0_ref"), plant.vr("head_z")])
         assert 2.0 < psi0_ref < 2.7 and 0.1 < head_z < 0.3
         inst.call("exitInitializationMode", inst.fmu.exitInitializationMode)
-        inst.fmu.setReal([plant.vr("psi0")], [psi0_ref])   # ignored after initialisation (warning)
+        with pytest.raises(FMICallException, match="status 3"):   # a start value, only before initialisation
+            inst.fmu.setReal([plant.vr("psi0")], [psi0_ref])
+        assert inst.fmu.getReal([plant.vr("psi0")]) == [0.0]    # unchanged
         vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta")]
         inst.advance(0.0, 0.001)
         before = inst.fmu.getReal(vr)

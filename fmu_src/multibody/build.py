@@ -2,10 +2,16 @@
 
     python -m fmu_src.multibody.build --out build/ [--k 5]
 
-The FMU's resources hold the slave script, a copy of ``snake_multibody_core.py``
-and a manifest (k, parameter table, units).  It runs in Python hosts (fmpy)
-whose interpreter has numpy and mujoco.  The pythonfmu step runs in a
-fresh interpreter so the builder's imports do not linger in the caller's.
+The FMU's resources hold the slave script ``snake_multibody_plant_slave_<digest>.py``
+(from ``snake_multibody_plant_slave_script.py``) and the slave itself beside it
+(``..._impl.py``, from ``snake_multibody_plant_slave.py``; the digest keeps
+builds apart in one host process), a copy of ``snake_multibody_core.py`` and a
+manifest (k, the variable tables of ``variables.py``, parameter table, units).
+The FMU's binary is the strict C front ``fmu_src/pythonfmu_shim/fmi2_shim.c``
+(compiled here for this FMU), pythonfmu's binary beside it.  It runs in Python
+hosts (fmpy) whose interpreter has numpy and mujoco, and in C hosts that
+preload libpython.  The pythonfmu step runs in a fresh interpreter so the
+builder's imports do not linger in the caller's.
 """
 from __future__ import annotations
 
@@ -24,9 +30,14 @@ from fmu_src import pythonfmu_build
 HERE = Path(__file__).resolve().parent
 REPO_ROOT = HERE.parents[1]
 FMU_FILE_NAME = "SnakeMultibodyPlant.fmu"
-SLAVE_SCRIPT = HERE / "snake_multibody_plant_slave.py"
+SLAVE_SCRIPT = HERE / "snake_multibody_plant_slave_script.py"
+SLAVE_IMPLEMENTATION = HERE / "snake_multibody_plant_slave.py"
+SLAVE_STEM = "snake_multibody_plant_slave"
 CORE_SCRIPT = HERE / "snake_multibody_core.py"
+VARIABLES_SCRIPT = HERE / "variables.py"
 MANIFEST_NAME = "snake_multibody_plant_manifest.json"
+# pythonfmu's binary is kept beside the FMU's own (the shim) under this name.
+PYTHONFMU_BINARY = "SnakeMultibodyPlant_pythonfmu.so"
 # units of the multibody parameters beyond the project's table (fmu_src/units.py)
 EXTRA_UNITS = {"N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1}, "kg.m2": {"kg": 1, "m": 2}}
 
@@ -60,26 +71,38 @@ def _build_in_this_process(out_dir: Path, k: int) -> Path:
         raise MultibodyFmuBuildError(f"--k must be at least 2, got {k}")
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu_path = out_dir / FMU_FILE_NAME
+    from fmu_src.multibody import variables
+
+    sources = (CORE_SCRIPT, SLAVE_SCRIPT, SLAVE_IMPLEMENTATION, VARIABLES_SCRIPT)
+    build_id = hashlib.sha256(b"".join(p.read_bytes() for p in sources) + str(k).encode()).hexdigest()[:16]
+    # Module names per build: pythonfmu runs every FMU's script in the module of that name
+    # already in the host's sys.modules, so two builds in one process must not share one.
+    stem = f"{SLAVE_STEM}_{build_id[:12]}"
     with tempfile.TemporaryDirectory(prefix="snake_multibody_fmu_") as tmp:
         staging = Path(tmp)
         shutil.copy2(CORE_SCRIPT, staging / CORE_SCRIPT.name)
         manifest = {
             "k": k,
-            "build_id": hashlib.sha256(CORE_SCRIPT.read_bytes() + SLAVE_SCRIPT.read_bytes()
-                                       + str(k).encode()).hexdigest()[:16],
+            "build_id": build_id,
             "binary_platform": this_platform,
+            "pythonfmu_binary": PYTHONFMU_BINARY,
+            **variables.as_manifest(),
             "parameters": {name: list(v) for name, v in DEFAULTS.items()},
             "defaults": {name: v[0] for name, v in DEFAULTS.items()},
             "unit_exponents": {**UNIT_EXPONENTS, **EXTRA_UNITS},
         }
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
-        script = staging / SLAVE_SCRIPT.name
+        script = staging / f"{stem}.py"
         shutil.copy2(SLAVE_SCRIPT, script)
+        shutil.copy2(SLAVE_IMPLEMENTATION, staging / f"{stem}_impl.py")  # the script loads <its name>_impl
         FmuBuilder.build_FMU(script, dest=fmu_path,
-                             project_files=[staging / CORE_SCRIPT.name, staging / MANIFEST_NAME],
-                             needsExecutionTool=False, canGetAndSetFMUstate=True,
+                             project_files=[staging / CORE_SCRIPT.name, staging / MANIFEST_NAME,
+                                            staging / f"{stem}_impl.py"],
+                             needsExecutionTool=False, canGetAndSetFMUstate=True, canSerializeFMUstate=True,
                              canHandleVariableCommunicationStepSize=True)
     pythonfmu_build.keep_only_platform(fmu_path, this_platform)
+    pythonfmu_build.install_shim(fmu_path, PYTHONFMU_BINARY, "numpy, mujoco", "fmu_src/multibody/build.py",
+                                 MultibodyFmuBuildError)
     problems = validate_fmu(str(fmu_path))
     if problems:
         raise MultibodyFmuBuildError(f"{fmu_path} fails fmpy validation:\n" + "\n".join(problems))

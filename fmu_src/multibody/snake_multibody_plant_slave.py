@@ -1,69 +1,86 @@
-"""pythonfmu slave of ``SnakeMultibodyPlant.fmu``: the whole snake robot in MuJoCo.
+"""pythonfmu slave of ``SnakeMultibodyPlant.fmu`` (the implementation; see
+snake_multibody_plant_slave_script.py): the whole snake robot in MuJoCo.
 
-The FMU's ``resources/`` hold this script, a copy of ``snake_multibody_core.py``
-(numpy + mujoco only) and a manifest (k, parameter table).  The host's Python
-needs numpy and mujoco.  pythonfmu 0.7 executes this script again at
-every fmi2Instantiate inside the module object of the first instance, so
-nothing here reads files at module level and everything lives on ``self``;
+The FMU's ``resources/`` hold the slave script, this file (as
+``<script>_impl.py``), a copy of ``snake_multibody_core.py`` (numpy + mujoco
+only) and a manifest (k, the variable tables of ``variables.py``, the
+parameter table).  The host's Python needs numpy and mujoco.  pythonfmu 0.7
+executes the script again at every fmi2Instantiate, so nothing here reads
+files at module level and everything an instance needs lives on ``self``;
 the long module and class names keep apart from other pythonfmu FMUs in the
 same process (PITFALLS.md).
 
+The FMU's binary is the strict C front fmu_src/pythonfmu_shim/fmi2_shim.c: it
+checks the call sequence, value references, causalities, finite parameters
+and the doStep time line before anything reaches Python, and keeps the FMU
+states.  This slave reports a failure by logging it with Fmi2Status.error and
+returning normally; the front turns that into fmi2Error (an exception would
+reach pythonfmu, which can only answer fmi2Fatal).
+
 Co-Simulation: ``doStep(t, h)`` advances the robot over [t, t + h] with u and
 s_h held, in MuJoCo steps of at most ``timestep`` (0.5 ms; h is split
-evenly).  Bad input (s_h outside [k*l0, 2*pi*r_c], non-finite u, a bad step)
-gives fmi2Error with a logged message and leaves the robot as it was.
+evenly).  Bad input (s_h outside [k*l0, 2*pi*r_c], non-finite u, a diverging
+step) gives fmi2Error with a logged message and leaves the robot as it was.
 """
 from __future__ import annotations
 
 import atexit
-import copy
 import ctypes
 import functools
 import importlib.util
 import json
-import math
+import os
 import sys
+import threading
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
 
+import mujoco
 from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
 from pythonfmu.enums import Fmi2Status
 
 MANIFEST_NAME = "snake_multibody_plant_manifest.json"
 CORE_MODULE = "snake_multibody_plant_fmu_core"   # the copy of snake_multibody_core.py in resources/
 
-STATES = (  # name, unit, description (outputs with settable start values)
-    ("theta", "rad", "passive joint deviation theta from its reference angle (0 = gait shape)"),
-    ("psi0", "rad", "roll angle psi0 as commanded (integral of u)"),
-    ("dtheta", "rad/s", "passive joint rate"),
-    ("dpsi0", "rad/s", "commanded roll rate"),
-)
-CALCULATED = (
-    ("psi0_ref", "rad", "equilibrium roll angle psi0_d(s_h) of this robot (no gravity torque "
-                        "about the passive axis at theta = 0)"),
-    ("head_z", "m", "height of the head part's centre of mass (body centre line at rest: z = 0)"),
-    ("tail_slip", "m", "sideways displacement of the tail's centre of mass minus rolling without slip "
-                       "-r0*(psi0 - psi0(start))"),
-    ("tail_drift", "m", "fore-aft (world X) displacement of the tail's centre of mass since the start"),
-    ("servo_error", "rad", "largest servo tracking error over the servoed joints"),
-)
+# Slave methods pythonfmu calls; an exception in any of them becomes fmi2Fatal.
 FMI_ENTRY_POINTS = ("setup_experiment", "enter_initialization_mode", "exit_initialization_mode",
                     "do_step", "terminate", "get_real", "set_real", "_get_fmu_state", "_set_fmu_state")
 
+# One lock for every call into the slaves of this process: MuJoCo's warning
+# handler (the core installs its own around each step and puts the host's
+# back) is process-wide, so two instances stepping in two threads would
+# restore each other's.  Kept on the mujoco module, shared by every build.
+_LOCK = mujoco.__dict__.setdefault("_snake_multibody_plant_fmu_lock", threading.RLock())
 
-def _balance_pythonfmu_exception_cleanup(method):
-    """pythonfmu 0.7 drops references to the slave, its class and log queue once per escaping
-    exception and again at free: one extra reference each keeps the count right (see the
-    controller FMU's slave for the full story)."""
+
+def _entry_point(method):
+    """Serialise calls (_LOCK) and let an exception reach pythonfmu without corrupting
+    reference counts: pythonfmu 0.7 drops references to the slave, its class and log queue
+    once per escaping exception and again at free; one extra reference each keeps the count
+    right (see the controller FMU's slave for the full story)."""
     @functools.wraps(method)
     def guarded(self, *args, **kwargs):
         try:
-            return method(self, *args, **kwargs)
+            with _LOCK:
+                return method(self, *args, **kwargs)
         except BaseException:
             for obj in (self, type(self), self.log_queue):
                 ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
             raise
     return guarded
+
+
+def _undo_pythonfmu_import_side_effects(resources: Path):
+    """pythonfmu puts the resources folder first on sys.path for good, so the copy of
+    pythonfmu there becomes the process's ``pythonfmu``; this module keeps its own
+    references to what it imported, so both can go (as the controller FMU does)."""
+    folder = os.path.normpath(str(resources))
+    sys.path[:] = [p for p in sys.path if os.path.normpath(p) != folder]
+    embedded = sys.modules.get("pythonfmu")
+    origin = getattr(embedded, "__file__", None)
+    if origin and os.path.normpath(origin).startswith(folder + os.sep):
+        for name in [n for n in sys.modules if n == "pythonfmu" or n.startswith("pythonfmu.")]:
+            del sys.modules[name]
 
 
 def _guard_pythonfmu_exit(binary: Path):
@@ -91,6 +108,26 @@ def _load_core(resources: Path, build_id: str):
     return module
 
 
+def _psi0_ref(snake):
+    """This robot's equilibrium roll at the current s_h (clamped to the gait's range)."""
+    return snake.psi0_ref(min(max(snake.s_h, snake.gait.s_range[0]), snake.gait.s_range[1]))
+
+
+# calculated outputs' sources that are not a MultibodySnake method (variables.py)
+SOURCES = {"psi0_ref": _psi0_ref}
+
+
+def _source_function(source: str):
+    """snake -> value for a source of variables.CALCULATED_OUTPUTS."""
+    if source in SOURCES:
+        return SOURCES[source]
+    name, _, index = source.partition("[")
+    if index:
+        i = int(index.rstrip("]"))
+        return lambda snake: float(getattr(snake, name)()[i])
+    return lambda snake: float(getattr(snake, name)())
+
+
 class _RealWithUnit(Real):
     def __init__(self, name: str, unit: str = "", **kwargs):
         super().__init__(name, **kwargs)
@@ -108,6 +145,7 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
 
     author = "snake-rolling-fmu"
     version = "0.1.0"
+    _STATE_KEYS = {"variables", "start_time", "snapshot"}
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -116,8 +154,11 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
             self._manifest = json.load(f)
         self.modelName = "SnakeMultibodyPlant"
         self._k = int(self._manifest["k"])
-        binary = self._resources.parent / "binaries" / self._manifest["binary_platform"] / f"{self.modelName}.so"
+        # pythonfmu's own binary (beside the FMU's binary); absent when pythonfmu's builder instantiates
+        binary = (self._resources.parent / "binaries" / self._manifest["binary_platform"]
+                  / self._manifest["pythonfmu_binary"])
         if binary.is_file():
+            _undo_pythonfmu_import_side_effects(self._resources)
             _guard_pythonfmu_exit(binary)
         self.description = (
             f"Multibody snake robot (MuJoCo) with passive joint k = {self._k}: the plant of the "
@@ -127,28 +168,31 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
         self.default_experiment = DefaultExperiment(start_time=0.0, stop_time=10.0, step_size=1e-3)
         self._core = None
         self._snake = None
+        self._snake_parameters = None  # the parameter values the live robot was built from
         self._start = 0.0
         self._ref_gait = None   # kinematics before initialisation (Initialization Mode reads)
         self._ref_key = None
-        self.u = 0.0
-        self.s_h = self._k * self._manifest["defaults"]["l0"]
-        self.register_variable(_RealWithUnit("u", unit="rad/s2", description="roll acceleration command",
-                                             causality=Fmi2Causality.input,
-                                             variability=Fmi2Variability.continuous))
-        self.register_variable(_RealWithUnit("s_h", unit="m", description=(
-            "head position of the crawler gait, valid in [k*l0, 2*pi*r_c]"),
-            causality=Fmi2Causality.input, variability=Fmi2Variability.continuous))
-        for name, unit, description in STATES:
-            setattr(self, "_start_" + name, 0.0)
+        self._calculated = {}   # calculated outputs of the current robot state (cleared by a step)
+        self._parameter_names = list(self._manifest["parameters"])
+        self._state_names = [row["name"] for row in self._manifest["state_outputs"]]
+        defaults = self._manifest["defaults"]
+        initial_inputs = {"u": 0.0, "s_h": self._k * defaults["l0"]}
+        for row in self._manifest["inputs"]:
+            setattr(self, row["name"], float(initial_inputs.get(row["name"], 0.0)))
+            self.register_variable(_RealWithUnit(row["name"], unit=row["unit"], description=row["description"],
+                                                 causality=Fmi2Causality.input,
+                                                 variability=Fmi2Variability.continuous))
+        for row in self._manifest["state_outputs"]:
+            setattr(self, "_start_" + row["name"], 0.0)
             self.register_variable(_RealWithUnit(
-                name, unit=unit, description=description, causality=Fmi2Causality.output,
+                row["name"], unit=row["unit"], description=row["description"], causality=Fmi2Causality.output,
                 variability=Fmi2Variability.continuous, initial=Fmi2Initial.exact,
-                getter=self._state_getter(name), setter=self._state_setter(name)))
-        for name, unit, description in CALCULATED:
+                getter=self._state_getter(row["name"], row["source"]), setter=self._state_setter(row["name"])))
+        for row in self._manifest["calculated_outputs"]:
             self.register_variable(_RealWithUnit(
-                name, unit=unit, description=description, causality=Fmi2Causality.output,
+                row["name"], unit=row["unit"], description=row["description"], causality=Fmi2Causality.output,
                 variability=Fmi2Variability.continuous, initial=Fmi2Initial.calculated,
-                getter=self._calculated_getter(name)))
+                getter=self._calculated_getter(row["name"], _source_function(row["source"]))))
         for name, (default, unit, description) in self._manifest["parameters"].items():
             setattr(self, name, float(default))
             self.register_variable(_RealWithUnit(
@@ -157,19 +201,20 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
                 setter=self._parameter_setter(name)))
 
     # -- variables ---------------------------------------------------------------
-    def _state_getter(self, name):
+    def _state_getter(self, name, source):
+        start = "_start_" + name
+
         def get():
-            if self._snake is None:
-                return getattr(self, "_start_" + name)
             s = self._snake
-            return {"theta": s.theta, "psi0": s.psi0, "dtheta": s.dtheta, "dpsi0": s.dpsi0}[name]
+            return getattr(self, start) if s is None else getattr(s, source)
         return get
 
     def _state_setter(self, name):
         def put(value):
             if self._snake is not None:
-                self.log(f"{name} is a state output; setting it after initialisation is ignored",
-                         Fmi2Status.warning)
+                # the FMU's binary rejects this before Python; kept for other front ends
+                self.log(f"{name} is a state output; its start value cannot be set after initialisation",
+                         Fmi2Status.error)
                 return
             setattr(self, "_start_" + name, float(value))
         return put
@@ -177,26 +222,21 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
     def _parameter_setter(self, name):
         def put(value):
             if self._snake is not None:
-                self.log(f"parameter {name} is fixed after initialisation; new value {value} ignored",
-                         Fmi2Status.warning)
+                self.log(f"parameter {name} is fixed after initialisation", Fmi2Status.error)
                 return
             setattr(self, name, float(value))
         return put
 
-    def _calculated_getter(self, name):
+    def _calculated_getter(self, name, compute):
         def get():
             s = self._snake
             if s is None:  # Initialization Mode: from the parameters and inputs set so far
                 return self._initial_value(name)
-            if name == "psi0_ref":
-                return s.psi0_ref(min(max(s.s_h, s.gait.s_range[0]), s.gait.s_range[1]))
-            if name == "head_z":
-                return s.head_z()
-            if name == "tail_slip":
-                return s.tail_slip()
-            if name == "tail_drift":
-                return s.tail_shift()[1]
-            return s.servo_error()
+            # computed once per robot state: an importer may read an output more than once per step
+            value = self._calculated.get(name)
+            if value is None:
+                value = self._calculated[name] = compute(s)
+            return value
         return get
 
     def _initial_value(self, name):
@@ -217,7 +257,7 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
                 return snake.psi0_ref(s_h)
             pts = snake.gait.head_points(s_h, self._start_psi0)[0]
             return float((0.5 * (pts[1:] + pts[:-1])).mean(axis=0)[2])
-        except Exception as exc:  # bad parameters: reported at exitInitializationMode
+        except (ValueError, ArithmeticError, TypeError) as exc:  # bad parameters: reported at exitInitializationMode
             self.log(f"{name} not available yet: {exc}", Fmi2Status.warning)
             return 0.0
 
@@ -226,8 +266,11 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
             self._core = _load_core(self._resources, self._manifest["build_id"])
         return self._core
 
+    def _parameter_values(self) -> dict:
+        return {name: getattr(self, name) for name in self._parameter_names}
+
     def _params(self, core):
-        return core.Params(**{name: getattr(self, name) for name in self._manifest["parameters"]})
+        return core.Params(**self._parameter_values())
 
     # -- model description: what pythonfmu 0.7 leaves out ------------------------
     def to_xml(self, model_options=dict()) -> Element:
@@ -255,16 +298,28 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self._start = float(start_time)
 
-    def exit_initialization_mode(self):
-        # an exception here becomes the failed status of fmi2ExitInitializationMode, its message logged
+    def _build_robot(self):
+        """The robot from the parameters and start values set so far (raises MultibodyError)."""
         core = self._core_module()
         snake = core.MultibodySnake(self._params(core), self._k)
-        snake.reset(self.s_h, theta=self._start_theta, psi0=self._start_psi0, dtheta=self._start_dtheta,
-                    dpsi0=self._start_dpsi0, t0=self._start)
-        self._snake = snake
-        self._ref_gait = None
+        snake.reset(self.s_h, **{name: getattr(self, "_start_" + name) for name in self._state_names},
+                    t0=self._start)
+        return snake
+
+    def exit_initialization_mode(self):
+        # a failure is logged as an error naming the parameter: the FMU's binary returns
+        # fmi2Error and enters the error state
+        try:
+            snake = self._build_robot()
+        except (ValueError, ArithmeticError, TypeError) as exc:
+            self.log(f"fmi2ExitInitializationMode: {exc}", Fmi2Status.error)
+            return
+        self._snake, self._snake_parameters = snake, self._parameter_values()
+        self._calculated = {}
+        self._ref_gait = self._ref_key = None
 
     def do_step(self, current_time, step_size):
+        # sequence, time line and step size are checked by the FMU's binary
         if self._snake is None:
             self.log("doStep called before initialisation", Fmi2Status.error)
             return False
@@ -275,20 +330,64 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
             self._snake.restore(saved)
             self.log(f"doStep at t = {current_time}: {exc}; step rejected, state unchanged", Fmi2Status.error)
             return False
+        finally:
+            self._calculated = {}
         return True
 
-    # -- FMU state -----------------------------------------------------------------
+    # -- FMU state: plain data (pythonfmu serialises it as JSON, floats exactly) -----
     def _get_fmu_state(self):
-        return {"inputs": {"u": self.u, "s_h": self.s_h},
-                "snapshot": None if self._snake is None else copy.deepcopy(self._snake.snapshot())}
+        variables = {"u": self.u, "s_h": self.s_h, **self._parameter_values(),
+                     **{"_start_" + name: getattr(self, "_start_" + name) for name in self._state_names}}
+        snapshot = None
+        if self._snake is not None:
+            s = self._snake.snapshot()
+            snapshot = {"arrays": {name: getattr(s, name).tolist()
+                                   for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart")},
+                        "psi0": s.psi0, "dpsi0": s.dpsi0, "time": s.time,
+                        "extra": {key: value.tolist() if hasattr(value, "tolist") else value
+                                  for key, value in s.extra.items()},
+                        "parameters": dict(self._snake_parameters)}
+        return {"variables": variables, "start_time": self._start, "snapshot": snapshot}
 
     def _set_fmu_state(self, state):
-        self.u, self.s_h = state["inputs"]["u"], state["inputs"]["s_h"]
-        if state["snapshot"] is not None and self._snake is not None:
-            self._snake.restore(copy.deepcopy(state["snapshot"]))
+        if (not isinstance(state, dict) or set(state) != self._STATE_KEYS
+                or not isinstance(state["variables"], dict)):
+            self.log("fmi2SetFMUstate: not an FMU state of this plant", Fmi2Status.error)
+            return
+        previous = self._get_fmu_state()
+        try:
+            self._restore(state)
+        except (ValueError, TypeError, KeyError, ArithmeticError) as exc:
+            self._restore(previous)
+            self.log(f"fmi2SetFMUstate: state rejected ({exc})", Fmi2Status.error)
+
+    def _restore(self, state):
+        import numpy as np
+        expected = {"u", "s_h", *self._parameter_names, *("_start_" + n for n in self._state_names)}
+        if set(state["variables"]) != expected:
+            raise KeyError("the state's variables are not this FMU's")
+        for name, value in state["variables"].items():
+            setattr(self, name, float(value))
+        self._start = float(state["start_time"])
+        self._calculated = {}
+        saved = state["snapshot"]
+        if saved is None:  # saved before initialisation
+            self._snake = self._snake_parameters = None
+            return
+        for name, value in saved["parameters"].items():
+            setattr(self, name, float(value))
+        if self._snake is None or saved["parameters"] != self._snake_parameters:
+            # saved by a robot with other parameters (or this instance has none yet): build that
+            # robot (its lock servo and gait table are set up by reset), then overwrite its state
+            self._snake, self._snake_parameters = self._build_robot(), self._parameter_values()
+        core = self._core_module()
+        extra = dict(saved["extra"])
+        extra["tail_start"] = np.array(extra["tail_start"], dtype=float)
+        arrays = {name: np.array(value, dtype=float) for name, value in saved["arrays"].items()}
+        self._snake.restore(core.Snapshot(**arrays, psi0=float(saved["psi0"]), dpsi0=float(saved["dpsi0"]),
+                                          time=float(saved["time"]), extra=extra))
 
 
 for _name in FMI_ENTRY_POINTS:
-    setattr(SnakeMultibodyPlantSlave, _name,
-            _balance_pythonfmu_exception_cleanup(getattr(SnakeMultibodyPlantSlave, _name)))
+    setattr(SnakeMultibodyPlantSlave, _name, _entry_point(getattr(SnakeMultibodyPlantSlave, _name)))
 del _name

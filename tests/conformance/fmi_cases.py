@@ -50,6 +50,8 @@ class Profile:
     other_interface_exists: bool = False  # an ME+CS FMU: instantiating the other type is legal
     volatile_outputs: tuple = ()   # outputs that differ between identical runs (CPU time)
     init_output_equals: tuple = () # (output, parameter): equal in Initialization Mode at t = 0
+    setup_parameters: tuple = ()   # (name, value) set right after fmi2EnterInitializationMode, every run
+    leak_cycles: tuple = ()        # (warm-up, measured) lifecycle cycles, if not the suite's defaults
 
 
 _ROBOT_BAD = (("r0", -0.05), ("m0", 0.0), ("l0", -0.07), ("h_c", -0.3), ("n_links", 0.0))
@@ -75,6 +77,19 @@ PROFILES = {
 PROFILES["native-controller"] = Profile(
     "native-controller", CS, dict(PROFILES["pythonfmu-controller"].nominal_inputs), 0.01, CONTROLLER_BAD,
     ("q_theta", -1.0), volatile_outputs=("solve_time",), init_output_equals=(("s_h", "s_h_start"),))
+
+# The MuJoCo multibody plant (pythonfmu behind the shared C front).  Each run
+# settles for 0.05 s instead of 0.5 s (settle_time; the robot is placed in the
+# gait shape either way): initialisation ~0.1 s instead of ~0.2 s.  Leak
+# check: 10 + 30 cycles instead of 60 + 100 (0.1-0.2 s each), so it
+# sees a leak above ~5 kB/cycle only as the 1 MB one-off allowance (30 kB/cycle);
+# FMI_CONFORMANCE_LEAK_CYCLES overrides it as for the others.
+MULTIBODY_BAD = _ROBOT_BAD + (("damping", -1.0), ("friction", -1.0), ("floor_friction", -0.5),
+                              ("servo_kp", 0.0), ("timestep", 0.0), ("timestep", 0.1),
+                              ("passive_locked", 0.5), ("s_h", 0.1), ("s_h", 2.0))
+PROFILES["multibody-plant"] = Profile(
+    "multibody-plant", CS, {"u": 0.0, "s_h": 0.4}, 1e-3, MULTIBODY_BAD, ("s_h", 0.1),
+    setup_parameters=(("settle_time", 0.05),), leak_cycles=(10, 30))
 
 # ---------------------------------------------------------------------------
 # raw FMI binding
@@ -245,6 +260,8 @@ class Instance:
     def enter_init(self, start=0.0):
         expect(self.setup(start), OK, "fmi2SetupExperiment", self)
         expect(self.call("fmi2EnterInitializationMode"), OK, "fmi2EnterInitializationMode", self)
+        for name, value in self.fmu.profile.setup_parameters:
+            expect(self.set_value(name, value), OK, f"setting {name}", self)
         for name, value in self.fmu.profile.nominal_inputs.items():
             expect(self.set_value(name, value), OK, f"setting {name}", self)
 
@@ -912,18 +929,22 @@ def case_lifecycle_leak(fmu: Fmu):
         inst.call("fmi2FreeFMUstate", byref(state))
         inst.call("fmi2Terminate")
         inst.free()
-    for _ in range(LEAK_WARMUP):
+    warmup, cycles = LEAK_WARMUP, LEAK_CYCLES
+    if fmu.profile.leak_cycles and "FMI_CONFORMANCE_LEAK_CYCLES" not in os.environ:
+        warmup, cycles = fmu.profile.leak_cycles
+    limit = 5.0 * cycles / 1000 + 1.0  # as LEAK_LIMIT_MB
+    for _ in range(warmup):
         cycle()
     resident, heap = _memory_mb()
-    for _ in range(LEAK_CYCLES):
+    for _ in range(cycles):
         cycle()
     resident_end, heap_end = _memory_mb()
     growth = resident_end - resident
     print(f"MEASURE lifecycle {fmu.profile.name}: RSS {growth:+.3f} MB, heap in use {heap_end - heap:+.3f} MB "
-          f"over {LEAK_CYCLES} cycles ({growth * 1e3 / LEAK_CYCLES:.2f} kB/cycle RSS)", file=sys.stderr)
-    if growth > LEAK_LIMIT_MB:
-        raise CaseFailure(f"resident memory grew {growth:.2f} MB over {LEAK_CYCLES} cycles "
-                          f"({growth * 1e3 / LEAK_CYCLES:.1f} kB per cycle; heap in use {heap_end - heap:+.2f} MB)")
+          f"over {cycles} cycles ({growth * 1e3 / cycles:.2f} kB/cycle RSS)", file=sys.stderr)
+    if growth > limit:
+        raise CaseFailure(f"resident memory grew {growth:.2f} MB over {cycles} cycles "
+                          f"({growth * 1e3 / cycles:.1f} kB per cycle; heap in use {heap_end - heap:+.2f} MB)")
 
 
 def case_two_threads(fmu: Fmu):
