@@ -168,3 +168,46 @@ def test_two_instances_in_one_process_are_independent(multibody_fmu):
     finally:
         a.close()
         b.close()
+
+
+def test_fmu_steps_the_robot_exactly_as_the_core(multibody_fmu):
+    """The FMU (C front, pythonfmu, slave with its own get/set) runs the physics of
+    snake_multibody_core unchanged: the same outputs, bit for bit, as the core stepped
+    directly with the same parameters, start values and inputs."""
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, Params
+    params = {"settle_time": 0.1, "timestep": 2.5e-4}
+    plant, inst = _instance(multibody_fmu, params=params, s_h=0.4)
+    robot = MultibodySnake(Params(**params), 5)
+    robot.reset(0.4)
+    try:
+        inst.call("exitInitializationMode", inst.fmu.exitInitializationMode)
+        names = ("theta", "psi0", "dtheta", "dpsi0", "psi0_ref", "head_z", "tail_slip", "tail_drift",
+                 "servo_error")
+        vr = [plant.vr(n) for n in names]
+        for i in range(150):
+            u, s_h = 40.0 * np.sin(20e-3 * i), 0.4 + 2e-4 * i
+            inst.fmu.setReal([plant.vr("u"), plant.vr("s_h")], [u, s_h])
+            inst.advance(i * 1e-3, (i + 1) * 1e-3)
+            robot.step(u, s_h, (i + 1) * 1e-3 - i * 1e-3)   # the step size the FMU is given
+        expected = [robot.theta, robot.psi0, robot.dtheta, robot.dpsi0, robot.psi0_ref(robot.s_h), robot.head_z(),
+                    robot.tail_slip(), robot.tail_shift()[1], robot.servo_error()]
+        assert inst.fmu.getReal(vr) == expected
+        assert abs(expected[0]) > 1e-3   # the passive joint moved
+    finally:
+        inst.close()
+
+
+def test_bench_multibody_figures_add_up(multibody_fmu, fmus):
+    """harness bench's multibody figures on a short run: the FMU's per-step cost is its three
+    calls, the robot's step includes MuJoCo's, the loop ran its steps."""
+    from harness.bench import MULTIBODY_LOOP_TIMESTEP, MULTIBODY_TIMESTEPS, multibody_figures
+    figures = multibody_figures(multibody_fmu, fmus[1], t_end=0.05, n_steps=40, log=lambda line: None)
+    assert set(figures["steps"]) == {f"{t:g}" for t in MULTIBODY_TIMESTEPS}
+    for fig in figures["steps"].values():
+        assert fig["fmu_total_us"] == pytest.approx(fig["fmu_set_us"] + fig["fmu_do_step_us"] + fig["fmu_get_us"])
+        assert 0 < fig["mujoco_us"] < fig["core_step_us"]
+        assert fig["substeps"] == round(1e-3 / fig["timestep_s"])
+    fine, coarse = (figures["steps"][f"{t:g}"] for t in (2.5e-4, 5e-4))
+    assert fine["mujoco_us"] > coarse["mujoco_us"]          # twice the mj_step calls
+    loop = figures["loop"]
+    assert loop["timestep_s"] == MULTIBODY_LOOP_TIMESTEP and 0 < loop["stepping_wall_s"] < loop["wall_s"]
