@@ -211,3 +211,34 @@ def test_bench_multibody_figures_add_up(multibody_fmu, fmus):
     assert fine["mujoco_us"] > coarse["mujoco_us"]          # twice the mj_step calls
     loop = figures["loop"]
     assert loop["timestep_s"] == MULTIBODY_LOOP_TIMESTEP and 0 < loop["stepping_wall_s"] < loop["wall_s"]
+
+
+def test_serialised_state_moves_the_robot_into_a_fresh_instance(multibody_fmu):
+    """A state serialised by one instance (its own parameters) and restored in another that was
+    only instantiated: the second builds that robot and goes on exactly as the first."""
+    plant, a = _instance(multibody_fmu, params={"settle_time": 0.05, "floor_friction": 0.7}, s_h=0.42)
+    b = _CSInstance(plant, "second")
+    b.instantiate(0.0, 1.0)
+    try:
+        a.call("exitInitializationMode", a.fmu.exitInitializationMode)
+        vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta", "head_z", "tail_slip")]
+        a.fmu.setReal([plant.vr("u")], [30.0])
+        for i in range(20):
+            a.advance(i * 1e-3, (i + 1) * 1e-3)
+        state = a.fmu.getFMUstate()
+        data = a.fmu.serializeFMUstate(state)
+        a.fmu.freeFMUstate(state)
+        copied = b.fmu.deSerializeFMUstate(data)
+        b.fmu.setFMUstate(copied)
+        b.fmu.freeFMUstate(copied)
+        assert b.fmu.getReal(vr) == a.fmu.getReal(vr)
+        assert b.fmu.getReal([plant.vr("floor_friction")]) == [0.7]
+        for inst in (a, b):
+            inst.fmu.setReal([plant.vr("u")], [-50.0])
+            for i in range(20, 40):
+                inst.advance(i * 1e-3, (i + 1) * 1e-3)
+        assert b.fmu.getReal(vr) == a.fmu.getReal(vr)
+        assert a.fmu.getReal(vr)[0] != 0.0
+    finally:
+        a.close()
+        b.close()

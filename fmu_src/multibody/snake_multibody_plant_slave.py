@@ -188,17 +188,19 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
                 row["name"], unit=row["unit"], description=row["description"], causality=Fmi2Causality.output,
                 variability=Fmi2Variability.continuous, initial=Fmi2Initial.exact,
                 getter=self._state_getter(row["name"], row["source"]), setter=self._state_setter(row["name"])))
+        self._calculators = {row["name"]: _source_function(row["source"]) for row in self._manifest["calculated_outputs"]}
         for row in self._manifest["calculated_outputs"]:
             self.register_variable(_RealWithUnit(
                 row["name"], unit=row["unit"], description=row["description"], causality=Fmi2Causality.output,
                 variability=Fmi2Variability.continuous, initial=Fmi2Initial.calculated,
-                getter=self._calculated_getter(row["name"], _source_function(row["source"]))))
+                getter=self._calculated_getter(row["name"], self._calculators[row["name"]])))
         for name, (default, unit, description) in self._manifest["parameters"].items():
             setattr(self, name, float(default))
             self.register_variable(_RealWithUnit(
                 name, unit=unit, description=description, causality=Fmi2Causality.parameter,
                 variability=Fmi2Variability.fixed, initial=Fmi2Initial.exact,
                 setter=self._parameter_setter(name)))
+        self._vr_of = {var.name: vr for vr, var in self.vars.items()}
         # by value reference, for get_real / set_real
         self._getters = [self.vars[vr].getter for vr in range(len(self.vars))]
         self._setters = [self.vars[vr].setter for vr in range(len(self.vars))]
@@ -361,6 +363,10 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
                         "psi0": s.psi0, "dpsi0": s.dpsi0, "time": s.time,
                         "extra": {key: value.tolist() if hasattr(value, "tolist") else value
                                   for key, value in s.extra.items()},
+                        # as read now: after a step MuJoCo's body positions are those of the step's
+                        # start, after the restore's mj_forward those of its end, so head_z & co.
+                        # would differ from what was read when the state was saved
+                        "calculated": {name: self.vars[self._vr_of[name]].getter() for name in self._calculators},
                         "parameters": dict(self._snake_parameters)}
         return {"variables": variables, "start_time": self._start, "snapshot": snapshot}
 
@@ -401,6 +407,9 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
         arrays = {name: np.array(value, dtype=float) for name, value in saved["arrays"].items()}
         self._snake.restore(core.Snapshot(**arrays, psi0=float(saved["psi0"]), dpsi0=float(saved["dpsi0"]),
                                           time=float(saved["time"]), extra=extra))
+        if set(saved["calculated"]) != set(self._calculators):
+            raise KeyError("the state's outputs are not this FMU's")
+        self._calculated = {name: float(value) for name, value in saved["calculated"].items()}
 
 
 for _name in FMI_ENTRY_POINTS:
