@@ -60,7 +60,8 @@ def test_initialisation_outputs_and_bad_input(multibody_fmu):
         with pytest.raises(FMICallException, match="status 3"):   # a start value, only before initialisation
             inst.fmu.setReal([plant.vr("psi0")], [psi0_ref])
         assert inst.fmu.getReal([plant.vr("psi0")]) == [0.0]    # unchanged
-        vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta")]
+        vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta", "psi0_ref", "head_z", "tail_slip", "tail_drift",
+                                    "servo_error")]
         inst.advance(0.0, 0.001)
         before = inst.fmu.getReal(vr)
         inst.fmu.setReal([plant.vr("s_h")], [0.2])          # outside [k*l0, 2*pi*r_c]
@@ -242,3 +243,30 @@ def test_serialised_state_moves_the_robot_into_a_fresh_instance(multibody_fmu):
     finally:
         a.close()
         b.close()
+
+
+def test_diverged_step_is_undone(multibody_fmu):
+    """A roll command MuJoCo cannot follow makes it diverge within a few steps: fmi2Error naming
+    it, the robot's state as before the failed step; the instance stays usable (an FMU state
+    from before the command restores it and it steps on)."""
+    plant, inst = _instance(multibody_fmu, params={"settle_time": 0.05}, s_h=0.4)
+    try:
+        inst.call("exitInitializationMode", inst.fmu.exitInitializationMode)
+        vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta", "dpsi0", "head_z")]
+        start = inst.fmu.getFMUstate()
+        inst.fmu.setReal([plant.vr("u")], [2e6])
+        t, before = 0.0, None
+        with pytest.raises(CosimError, match="MuJoCo simulation diverged"):
+            for _ in range(200):
+                before = inst.fmu.getReal(vr)
+                inst.advance(t, t + 1e-3)
+                t += 1e-3
+        assert t > 0.0 and np.isfinite(before).all()
+        assert inst.fmu.getReal(vr)[:4] == before[:4]   # the failed step left no trace in the state
+        inst.fmu.setFMUstate(start)
+        inst.fmu.freeFMUstate(start)
+        inst.fmu.setReal([plant.vr("u")], [0.0])
+        inst.advance(0.0, 1e-3)
+        assert np.all(np.isfinite(inst.fmu.getReal(vr))) and abs(inst.fmu.getReal(vr)[3]) < 1e-12
+    finally:
+        inst.close()

@@ -128,6 +128,17 @@ def _source_function(source: str):
     return lambda snake: float(getattr(snake, name)())
 
 
+def _restore_robot(snake, snapshot):
+    """snake.restore(snapshot), and MuJoCo's warning counters back to 0: they count for the
+    life of the MjData and the core's divergence check fails a step once any bad-state warning
+    was counted, so after one diverged step (undone) every later step failed with "diverged"
+    (measured).  The counters are not part of the physics (nothing reads them but the check)."""
+    snake.restore(snapshot)
+    for warning in snake.data.warning:
+        warning.number = 0
+        warning.lastinfo = 0
+
+
 class _RealWithUnit(Real):
     def __init__(self, name: str, unit: str = "", **kwargs):
         super().__init__(name, **kwargs)
@@ -340,15 +351,21 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
         if self._snake is None:
             self.log("doStep called before initialisation", Fmi2Status.error)
             return False
-        saved = self._snake.snapshot()
+        snake = self._snake
+        saved = snake.snapshot()
         try:
-            self._snake.step(float(self.u), float(self.s_h), float(step_size))
+            snake.step(float(self.u), float(self.s_h), float(step_size))
         except self._core.MultibodyError as exc:
-            self._snake.restore(saved)
+            # Bad input is refused before MuJoCo steps: nothing to undo, every output as it was.
+            # A diverged step is undone; the restore's mj_forward then brings MuJoCo's body
+            # positions to the state's end (after a step they are those of its start), so the
+            # calculated outputs (head_z, ...) are recomputed from the same state (~1e-4 m apart).
+            if snake.data.time != saved.extra["d_time"]:
+                _restore_robot(snake, saved)
+                self._calculated = {}
             self.log(f"doStep at t = {current_time}: {exc}; step rejected, state unchanged", Fmi2Status.error)
             return False
-        finally:
-            self._calculated = {}
+        self._calculated = {}
         return True
 
     # -- FMU state: plain data (pythonfmu serialises it as JSON, floats exactly) -----
@@ -405,8 +422,8 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
         extra = dict(saved["extra"])
         extra["tail_start"] = np.array(extra["tail_start"], dtype=float)
         arrays = {name: np.array(value, dtype=float) for name, value in saved["arrays"].items()}
-        self._snake.restore(core.Snapshot(**arrays, psi0=float(saved["psi0"]), dpsi0=float(saved["dpsi0"]),
-                                          time=float(saved["time"]), extra=extra))
+        _restore_robot(self._snake, core.Snapshot(**arrays, psi0=float(saved["psi0"]), dpsi0=float(saved["dpsi0"]),
+                                                  time=float(saved["time"]), extra=extra))
         if set(saved["calculated"]) != set(self._calculators):
             raise KeyError("the state's outputs are not this FMU's")
         self._calculated = {name: float(value) for name, value in saved["calculated"].items()}
