@@ -266,7 +266,8 @@ def multibody_figures(multibody_path, controller_path, dt: float = 1e-3, t_end: 
 def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0, log=print,
               other_controllers=(), multibody_path=None) -> dict:
     """All figures; ``controller_path`` is the main controller FMU, ``other_controllers``
-    more builds to compare (CS plant only)."""
+    more builds to compare (CS plant only), ``multibody_path`` the multibody plant FMU
+    (default: SnakeMultibodyPlant.fmu beside the plant FMU; skipped when absent)."""
     started = time.perf_counter()
     log("controllers (library) ...")
     lib = _library_figures()
@@ -330,16 +331,22 @@ def run_bench(plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0
     multibody_path = Path(multibody_path) if multibody_path else Path(plant_path).parent / MULTIBODY_FMU_NAME
     if multibody_path.is_file():
         log(f"multibody plant {multibody_path} ...")
-        multibody = multibody_figures(multibody_path, controller_path, dt, t_end, log)
-        default_steps = multibody["steps"][f"{MULTIBODY_TIMESTEPS[0]:g}"]
-        loop_steps = multibody["steps"][f"{MULTIBODY_LOOP_TIMESTEP:g}"]
-        summary.update({
-            "multibody_step_us": default_steps["fmu_total_us"],
-            "multibody_step_fine_us": loop_steps["fmu_total_us"],
-            "multibody_fmi_layer_us": default_steps["fmi_layer_us"],
-            "multibody_nmpc_loop_wall_s": multibody.get("loop", {}).get("wall_s"),
-            "multibody": multibody,
-        })
+        try:
+            multibody = multibody_figures(multibody_path, controller_path, dt, t_end, log)
+        except Exception as exc:  # noqa: BLE001 - the other figures are measured already: keep them
+            message = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip()) or type(exc).__name__
+            log(f"  multibody figures failed: {message}")
+            summary["multibody"] = {"fmu": str(multibody_path), "error": message}
+        else:
+            default_steps = multibody["steps"][f"{MULTIBODY_TIMESTEPS[0]:g}"]
+            loop_steps = multibody["steps"][f"{MULTIBODY_LOOP_TIMESTEP:g}"]
+            summary.update({
+                "multibody_step_us": default_steps["fmu_total_us"],
+                "multibody_step_fine_us": loop_steps["fmu_total_us"],
+                "multibody_fmi_layer_us": default_steps["fmi_layer_us"],
+                "multibody_nmpc_loop_wall_s": multibody.get("loop", {}).get("wall_s"),
+                "multibody": multibody,
+            })
     else:
         log(f"multibody plant: no {multibody_path} (build it with build_fmu.py --only multibody); skipped")
     summary.update({"bench_wall_s": time.perf_counter() - started, "library": lib, "cosim": cosim})

@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -270,3 +271,41 @@ def test_diverged_step_is_undone(multibody_fmu):
         assert np.all(np.isfinite(inst.fmu.getReal(vr))) and abs(inst.fmu.getReal(vr)[3]) < 1e-12
     finally:
         inst.close()
+
+
+def test_bench_summary_takes_the_multibody_beside_the_plant(tmp_path, monkeypatch):
+    """run_bench's glue: the multibody FMU beside the plant FMU is measured and its figures
+    reach the summary's keys; a failure there is reported and the other figures kept; no FMU,
+    no keys.  (The measurements are replaced: the test is about the summary.)"""
+    from harness import bench
+    cosim = {"me": {"wall_s": 1.0, "controller_cpu_s": 0.1, "controller_fmu_overhead_us_median": 1.0,
+                    "plant_step_us_median": 1.0, "process_cpu_s": 1.0, "controller_init_s": 0.1,
+                    "controller_do_step_us_median": 1.0},
+             "fmu": "c.fmu"}
+    cosim["cs"] = dict(cosim["me"])
+    monkeypatch.setattr(bench, "_library_figures", lambda: {"nslqc_riccati_s": 0.1, "source": "test"})
+    monkeypatch.setattr(bench, "_cosim_figures", lambda *args: {"native": cosim})
+    monkeypatch.setattr(bench, "_native_step_figures", lambda path: None)
+    steps = {f"{t:g}": {"fmu_total_us": 100.0 * (i + 1), "fmi_layer_us": 30.0}
+             for i, t in enumerate(bench.MULTIBODY_TIMESTEPS)}
+    seen = []
+
+    def figures(path, controller, dt, t_end, log):
+        seen.append(Path(path))
+        return {"steps": steps, "loop": {"wall_s": 7.0}}
+    monkeypatch.setattr(bench, "multibody_figures", figures)
+    plant = tmp_path / "SnakePassiveJoint.fmu"
+    plant.write_bytes(b"")
+    quiet = dict(log=lambda line: None)
+    assert "multibody" not in bench.run_bench(plant, "c.fmu", **quiet)
+    (tmp_path / bench.MULTIBODY_FMU_NAME).write_bytes(b"")
+    summary = bench.run_bench(plant, "c.fmu", **quiet)
+    assert seen == [tmp_path / bench.MULTIBODY_FMU_NAME]
+    assert (summary["multibody_step_us"], summary["multibody_step_fine_us"], summary["multibody_fmi_layer_us"],
+            summary["multibody_nmpc_loop_wall_s"]) == (100.0, 200.0, 30.0, 7.0)
+
+    def failing(*args):
+        raise RuntimeError("the multibody FMU's doStep returned 3 at step 7")
+    monkeypatch.setattr(bench, "multibody_figures", failing)
+    summary = bench.run_bench(plant, "c.fmu", **quiet)
+    assert "returned 3" in summary["multibody"]["error"] and summary["nslqc_riccati_s"] == 0.1
