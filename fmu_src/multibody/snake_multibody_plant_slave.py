@@ -132,7 +132,7 @@ def _restore_robot(snake, snapshot):
     """snake.restore(snapshot), and MuJoCo's warning counters back to 0: they count for the
     life of the MjData and the core's divergence check fails a step once any bad-state warning
     was counted, so after one diverged step (undone) every later step failed with "diverged"
-    (measured).  The counters are not part of the physics (nothing reads them but the check)."""
+    (measured).  MuJoCo only counts them; nothing but that check reads them."""
     snake.restore(snapshot)
     for warning in snake.data.warning:
         warning.number = 0
