@@ -7,15 +7,17 @@ Three FMUs, all unless --only names one:
 - multibody: SnakeMultibodyPlant.fmu (pythonfmu + MuJoCo, CS: the whole robot, for validation).
 
 The native controller's structure is fixed at build time (--n-horizon, --kmax,
---u-max; default: the controller's defaults); a parameter set to another value
-gets fmi2Error naming the built one.
+--u-max; default: the controller's defaults; --derivative: the C/GMRES update,
+default lean); a parameter set to another value gets fmi2Error naming the
+built one.
 """
 import argparse
 import sys
 from pathlib import Path
 
 from controller.fmu.build import build_controller_fmu
-from controller.native_fmu import build_native_controller_fmu
+from controller.native_codegen import DERIVATIVES
+from controller.native_fmu import FMU_DERIVATIVE, build_native_controller_fmu
 from fmu_src.model import DEFAULT_K
 from fmu_src.plant_fmu import build_plant_fmu
 
@@ -33,6 +35,9 @@ def main(argv=None):
     native.add_argument("--kmax", type=int, help="GMRES iterations per update (default: the controller's, 5)")
     native.add_argument("--u-max", type=float,
                         help="0: unbounded input (default); > 0: bounded build, this the default bound (rad/s2)")
+    native.add_argument("--derivative", choices=DERIVATIVES,
+                        help=f"C/GMRES update (default: {FMU_DERIVATIVE}, the fastest within 1 %% of exact; "
+                             "exact: the reference, 5x slower)")
     args = parser.parse_args(argv)
     if args.n_horizon is not None and args.n_horizon < 1 or args.kmax is not None and args.kmax < 1 \
             or args.u_max is not None and not args.u_max >= 0:
@@ -43,7 +48,7 @@ def main(argv=None):
         print(build_controller_fmu(args.out, k=args.k))
     if args.only in (None, "native-controller"):
         print(build_native_controller_fmu(args.out, k=args.k, n_horizon=args.n_horizon, kmax=args.kmax,
-                                          u_max=args.u_max))
+                                          u_max=args.u_max, derivative=args.derivative))
     if args.only in (None, "multibody"):
         from fmu_src.multibody.build import build_multibody_fmu  # needs mujoco at build time only here
         print(build_multibody_fmu(args.out, k=args.k))

@@ -41,7 +41,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .cgmres import NX, UPDATE_INPUTS, UPDATE_OUTPUTS, CGMRESBuilder, _PAR
+from .cgmres import NPAR, NX, UPDATE_INPUTS, UPDATE_OUTPUTS, CGMRESBuilder, _BoundP, _PAR
 from .gmres import CASADI_OPS, gmres_fixed
 from .model_functions import ModelFunctions
 
@@ -173,22 +173,42 @@ class LeanCGMRESBuilder(CGMRESBuilder):
 
     def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool = False,
                  grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact",
-                 runtime_p: bool = False):
+                 runtime_p: bool = False, geometry_input: bool = False):
         # The parent's plain functions (residual, cost) keep the exact geometry:
         # the optimality checks measure against the untabulated problem.
-        # p is always compiled in (the table is the geometry of model.p);
-        # runtime_p only gives the public functions the same signature as
-        # CGMRESBuilder(runtime_p=True): a last input "p", unused.
-        super().__init__(model, n_horizon, kmax, bounded, derivative="difference")
-        if runtime_p:
+        # geometry_input = False (RollingController): p is compiled in (the
+        # CasADi table is the geometry of model.p); runtime_p only gives the
+        # public functions the same signature as CGMRESBuilder(runtime_p=True):
+        # a last input "p", unused.
+        # geometry_input = True (the native C core): p is a real run-time input
+        # of the dynamics, and the update takes the tabulated [G; dG/ds_h] at
+        # the N + 1 stage points of stage_points_function() as a further last
+        # input "geometry" (2 NG x (N + 1)); the C core builds the same cubic
+        # Hermite table from its run-time p at rc_solver_create
+        # (controller/c/rc_lean.c, the same nodes and formulas as geometry_table).
+        self.geometry_input = bool(geometry_input)
+        super().__init__(model, n_horizon, kmax, bounded, derivative="difference",
+                         runtime_p=self.geometry_input)
+        if runtime_p and not self.geometry_input:
             self.runtime_p = True
             self._p_mx = ca.MX.sym("p", self.NP)
         self.derivative = "lean"
         if tangent not in TANGENTS:
             raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
         self.tangent = tangent
-        self.table, self.grid = geometry_table(model, grid_points)
+        if self.geometry_input:
+            self.table, self.grid = None, np.concatenate(geometry_grid(model, grid_points))
+        else:
+            self.table, self.grid = geometry_table(model, grid_points)
         self._build_lean_stage_functions()
+
+    def _stage_function(self, name, ins, outs):
+        """SX stage function; with geometry_input p is its last input, bound
+        to the update's p symbol (as CGMRESBuilder does with runtime_p)."""
+        outs = ca.cse([ca.SX(o) for o in outs])
+        if self.geometry_input:
+            return _BoundP(ca.Function(name, [*ins, self._p], outs), self._p_mx)
+        return ca.Function(name, ins, outs)
 
     # ------------------------------------------------------------------------
     def _augmented_cost(self, x, w, G, weights):
@@ -241,18 +261,16 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             # the same by a forward difference: a second reverse sweep (a_z only)
             # at (x + h dx, G + h dG), h = 1e-7 / max(1, |(dx, dG)|_inf)
             h = 1e-7 / ca.fmax(ca.norm_inf(ca.vertcat(dx, dG)), 1)
-            a_z_only = ca.Function("a_z", [x, u, G], [ca.gradient(a, z)])
-            stage_data.append((a_z_only(x + h * dx, u, G + h * dG) - a_z) / h)
+            shifted = ca.substitute(ca.gradient(a, z), ca.vertcat(x, G), ca.vertcat(x + h * dx, G + h * dG))
+            stage_data.append((shifted - a_z) / h)
         D = ca.vertcat(*stage_data)
         self.n_lean_data = int(D.numel())
         outs = [x + dtau * f, dx + ddtau * f + dtau * df, x, dx, D]
-        self.lean_forward = ca.Function("lean_forward", [x, dx, w, G, dG, dtau, ddtau],
-                                        ca.cse([ca.SX(o) for o in outs]))
+        self.lean_forward = self._stage_function("lean_forward", [x, dx, w, G, dG, dtau, ddtau], outs)
         # first stage: its rate f(x_0, u_0, G_0) is the plant's xdot, the
         # tangent's initial value (saves one dynamics evaluation)
         first = [ca.substitute(o, dx, f) for o in outs] + [f]
-        self.lean_forward_first = ca.Function("lean_forward_first", [x, w, G, dG, dtau, ddtau],
-                                              ca.cse([ca.SX(o) for o in first]))
+        self.lean_forward_first = self._stage_function("lean_forward_first", [x, w, G, dG, dtau, ddtau], first)
 
         # backward sweep stage: exact costate and F from a_z, tangents
         Dsym = ca.SX.sym("D", self.n_lean_data)
@@ -267,9 +285,8 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             da_z = Dsym[NX + 1:]
             dHz = dHz + ca.vertcat(lam[_ROW_A] * da_z, *([0] * (nw - 1)))
         outs = [lam + dtau * Hz[:NX], dlam + ddtau * Hz[:NX] + dtau * dHz[:NX], Hz[NX:], dHz[NX:]]
-        self.lean_backward = ca.Function("lean_backward",
-                                         [lam, dlam, x, dx, w, G, dG, Dsym, dtau, ddtau, weights],
-                                         ca.cse([ca.SX(o) for o in outs]))
+        self.lean_backward = self._stage_function("lean_backward",
+                                                  [lam, dlam, x, dx, w, G, dG, Dsym, dtau, ddtau, weights], outs)
         # L_ww of the stage (x-block is diag(2 q), x-w block is zero)
         self._Lww = ca.Function("lean_Lww", [w, weights], [ca.hessian(L, w)[0]])
         self.gmres_lean = self._lean_gmres_function()
@@ -312,13 +329,17 @@ class LeanCGMRESBuilder(CGMRESBuilder):
                            ca.cse([Udot, est]))
 
     # ------------------------------------------------------------------------
-    def _sweeps(self, U, x, t, par, terminal):
+    def _sweeps(self, U, x, t, par, terminal, geometry=None):
         """Forward and backward sweeps at (U, x, t): F and its time tangent
-        F_x xdot + F_t (nw x N each), the stage data, and what the outputs need."""
+        F_x xdot + F_t (nw x N each), the stage data, and what the outputs need.
+        geometry: the tabulated [G; dG/ds] at the stage points (geometry_input)."""
         N, NG = self.N, self.NG
         weights = self._weights(par)
         s, ds, dtau, ddtau, s_N, ds_N = self._stage_schedule(t, par, terminal=True)
-        GT = self.table.map(N + 1)(ca.horzcat(s, s_N))          # [G; dG/ds] at the stages and at t + T
+        if geometry is None:
+            GT = self.table.map(N + 1)(ca.horzcat(s, s_N))      # [G; dG/ds] at the stages and at t + T
+        else:
+            GT = geometry
         G = GT[:NG, :N]
         dG = GT[NG:, :N] * ca.repmat(ds, NG, 1)
         psi_T = GT[self.model.g_psi0_ref, N]
@@ -342,22 +363,49 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         return {"F": F_rev[:, rev], "dF": dF_rev[:, rev], "D": D, "W": W, "G": G, "s": s, "dtau": dtau,
                 "P": P, "weights": weights, "xdot": xdot}
 
+    def _geometry_symbol(self):
+        return ca.MX.sym("geometry", 2 * self.NG, self.N + 1) if self.geometry_input else None
+
+    def _public(self, name, inputs, outputs, input_names, output_names, geometry):
+        """CGMRESBuilder._function (p last with runtime_p), then "geometry" if given."""
+        if geometry is None:
+            return self._function(name, inputs, outputs, input_names, output_names)
+        return ca.Function(name, [*inputs, self._p_mx, geometry], outputs,
+                           [*input_names, "p", "geometry"], list(output_names))
+
     def lean_residual_function(self) -> ca.Function:
-        """(U, x, t, params, terminal) -> (F, F_x xdot + F_t, xdot) of the lean
-        sweeps (tabulated geometry; xdot the plant rate with input U[0])."""
+        """(U, x, t, params, terminal[, p, geometry]) -> (F, F_x xdot + F_t, xdot)
+        of the lean sweeps (tabulated geometry; xdot the plant rate with input U[0])."""
         U, x, t, par, terminal = self._plain_symbols()
-        sw = self._sweeps(U, x, t, par, terminal)
-        return self._function("lean_residual", [U, x, t, par, terminal],
-                              [ca.vec(sw["F"]), ca.vec(sw["dF"]), sw["xdot"]],
-                              ["U", "x", "t", "params", "terminal"], ["F", "dF_time", "xdot"])
+        geometry = self._geometry_symbol()
+        sw = self._sweeps(U, x, t, par, terminal, geometry)
+        return self._public("lean_residual", [U, x, t, par, terminal],
+                            [ca.vec(sw["F"]), ca.vec(sw["dF"]), sw["xdot"]],
+                            ["U", "x", "t", "params", "terminal"], ["F", "dF_time", "xdot"], geometry)
+
+    def stage_points_function(self) -> ca.Function:
+        """(t, params) -> s_h at the N stage times and at t + T (1 x (N + 1)):
+        where the C core looks up the geometry table for one update."""
+        t, par = ca.MX.sym("t"), ca.MX.sym("params", NPAR)
+        s, _, _, _, s_N, _ = self._stage_schedule(t, par, terminal=True)
+        return ca.Function("rc_lean_stages", [t, par], [ca.horzcat(s, s_N)], ["t", "params"], ["s_h"])
+
+    def geometry_slope_function(self) -> ca.Function:
+        """(s_h, p) -> [G; dG/ds_h] (2 NG) of the exact geometry: the table's samples."""
+        s, p = ca.SX.sym("s_h"), ca.SX.sym("p", self.NP)
+        G = self.model.geometry(s, p)
+        return ca.Function("rc_geometry_slope", [s, p], ca.cse([ca.vertcat(G, ca.jacobian(G, s))]),
+                           ["s_h", "p"], ["G_and_slope"])
 
     def update_function(self) -> ca.Function:
-        """Same signature and outputs as CGMRESBuilder.update_function()."""
+        """Same signature and outputs as CGMRESBuilder.update_function()
+        (geometry_input: a further last input "geometry", after "p")."""
         U_prev, Udot_prev, x, t, elapsed, par, terminal = self._symbols()
+        geometry = self._geometry_symbol()
         U = U_prev + elapsed * Udot_prev
-        sw = self._sweeps(U, x, t, par, terminal)
+        sw = self._sweeps(U, x, t, par, terminal, geometry)
         Udot, gres = self.gmres_lean(sw["D"][:NX + 1, :], sw["W"], sw["F"], sw["dF"], Udot_prev,
                                      sw["dtau"], par[_PAR["zeta"]], sw["weights"], sw["P"])
         outs = self._outputs(U, Udot, ca.norm_2(ca.vec(sw["F"])), gres, sw["s"], sw["G"], par)
-        return self._function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
-                              UPDATE_INPUTS, UPDATE_OUTPUTS)
+        return self._public("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
+                            UPDATE_INPUTS, UPDATE_OUTPUTS, geometry)

@@ -34,14 +34,21 @@ import casadi as ca
 import numpy as np
 
 from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
+from .cgmres_lean import GEOMETRY_GRID_POINTS, LeanCGMRESBuilder
 from .model_functions import ModelFunctions
 from .nslqc import RICCATI_GRID_STEP, RICCATI_MAX_INTERVALS, RICCATI_SUBSTEPS, riccati_functions
 from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings
 from .rolling import FALLBACK_REASONS
 
-__all__ = ["write_controller_sources", "core_functions", "C_SETTING_FIELDS", "CORE_DIR"]
+__all__ = ["write_controller_sources", "core_functions", "C_SETTING_FIELDS", "CORE_DIR", "DERIVATIVES",
+           "DEFAULT_DERIVATIVE"]
 
 CORE_DIR = Path(__file__).resolve().parent / "c"
+# The C core's update (settings.derivative of the Python controller): "exact"
+# (cgmres.py) or a lean one (cgmres_lean.py, geometry table built in C from the
+# run-time p at rc_solver_create).
+DERIVATIVES = ("exact", "lean", "lean-gn", "lean-fd")
+DEFAULT_DERIVATIVE = "exact"
 NX = 4
 # RcSettings fields (rolling_core.h) in ControllerSettings terms; int fields.
 C_SETTING_FIELDS = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end",
@@ -58,10 +65,23 @@ def _default_model(k: int) -> ModelFunctions:
     return ModelFunctions.from_model(SnakeModel(k))
 
 
-def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool) -> list[ca.Function]:
-    """The CasADi functions of the C core (named as in rc_casadi.h)."""
+def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool,
+                   derivative: str = "exact") -> list[ca.Function]:
+    """The CasADi functions of the C core (named as in rc_casadi.h); a lean
+    derivative adds rc_lean_stages and rc_geometry_slope (the table's pieces,
+    controller/c/rc_lean.c) and its rc_update takes the "geometry" input."""
     NP = int(np.asarray(model.p).size)
-    update = CGMRESBuilder(model, n_horizon, kmax, bounded, "exact", runtime_p=True).update_function()
+    if derivative not in DERIVATIVES:
+        raise ValueError(f"derivative must be one of {DERIVATIVES}, got {derivative!r}")
+    extra = []
+    if derivative == "exact":
+        builder = CGMRESBuilder(model, n_horizon, kmax, bounded, "exact", runtime_p=True)
+    else:
+        from .rolling import LEAN_TANGENTS
+        builder = LeanCGMRESBuilder(model, n_horizon, kmax, bounded, tangent=LEAN_TANGENTS[derivative],
+                                    geometry_input=True)
+        extra = [builder.stage_points_function(), builder.geometry_slope_function()]
+    update = builder.update_function()
     ins = update.mx_in()
     update = ca.Function("rc_update", ins, update(*ins), update.name_in(), update.name_out())
     interval, rate = riccati_functions(model)
@@ -85,7 +105,7 @@ def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bo
     constraints = ca.Function("rc_constraints", [pc], [ca.densify(ca.SX(model.constraints(pc)))],
                               ["p"], ["ok"])
     s_h_range = ca.Function("rc_s_h_range", [pc], [ca.densify(ca.SX(model.s_h_range(pc)))], ["p"], ["range"])
-    return [update, interval, rate, lq, costate, constraints, s_h_range, psi_only]
+    return [update, interval, rate, lq, costate, constraints, s_h_range, psi_only, *extra]
 
 
 def _c_string(text: str) -> str:
@@ -107,7 +127,8 @@ def _constraint_name(message: str, names) -> str:
 
 def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: int = 5,
                              bounded: bool = False, model: ModelFunctions | None = None,
-                             defaults: ControllerSettings | None = None) -> list[Path]:
+                             defaults: ControllerSettings | None = None,
+                             derivative: str = DEFAULT_DERIVATIVE) -> list[Path]:
     """Write every C file of the controller core for this structure into
     ``directory``; returns the .c files to compile (all headers next to them).
     model: default fmu_src.model.SnakeModel(k) (its p becomes the C default p).
@@ -120,7 +141,7 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     if n_horizon < 1 or kmax < 1:
         raise ValueError(f"n_horizon and kmax must be >= 1, got {n_horizon}, {kmax}")
     model = _default_model(k) if model is None else ModelFunctions.from_model(model)
-    functions = core_functions(model, n_horizon, kmax, bool(bounded))
+    functions = core_functions(model, n_horizon, kmax, bool(bounded), derivative)
     generator = ca.CodeGenerator("rc_casadi.c", {"with_header": True, "with_export": False,
                                                 "casadi_real": "double", "casadi_int": "long long int"})
     for function in functions:
@@ -143,7 +164,7 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     rules = [r for r in SETTING_RULES if r[0] in C_SETTING_FIELDS]
 
     h = [f"/* Generated by controller/native_codegen.py for k = {k}, n_horizon = {n_horizon}, "
-         f"kmax = {kmax}, bounded = {int(bool(bounded))}. Do not edit. */",
+         f"kmax = {kmax}, bounded = {int(bool(bounded))}, derivative = {derivative}. Do not edit. */",
          "#ifndef RC_GENERATED_H", "#define RC_GENERATED_H", "", "#include <stddef.h>",
          '#include "rc_casadi.h"', "",
          f"#define RC_NX {NX}", f"#define RC_NP {NP}", f"#define RC_K {k}",
@@ -151,6 +172,9 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
          f"#define RC_BOUNDED {int(bool(bounded))}", f"#define RC_NW {nw}",
          f"#define RC_NU {nw * n_horizon}", f"#define RC_NPAR {NPAR}", f"#define RC_NTERMINAL {NTERMINAL}",
          f"#define RC_NG {model.n_geometry}",
+         f"#define RC_LEAN {int(derivative != 'exact')}  /* 1: lean update, geometry table (rc_lean.h) */",
+         f"#define RC_LEAN_GRID_POINTS {GEOMETRY_GRID_POINTS}",
+         f"#define RC_DERIVATIVE {_c_string(derivative)}",
          f"#define RC_RICCATI_SUBSTEPS {RICCATI_SUBSTEPS}",
          f"#define RC_RICCATI_GRID_STEP {RICCATI_GRID_STEP!r}",
          f"#define RC_RICCATI_MAX_INTERVALS {RICCATI_MAX_INTERVALS}",
@@ -184,7 +208,9 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
           "extern const char *const rc_constraint_names[RC_NCONSTRAINTS];",
           "extern const char *const rc_reason_names[RC_NREASONS];",
           "extern const char *const rc_parameter_names[RC_NP];",
-          "extern const double rc_default_p[RC_NP];", "",
+          "extern const double rc_default_p[RC_NP];",
+          "/* RC_DERIVATIVE, for a caller without the header (ctypes, the FMU's log) */",
+          "const char *rc_derivative(void);", "",
           "#endif", ""]
     (directory / "rc_generated.h").write_text("\n".join(h))
 
@@ -208,6 +234,7 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
              + ", ".join(_c_string(r) for r in FALLBACK_REASONS) + "};")
     c.append("const char *const rc_parameter_names[RC_NP] = {"
              + ", ".join(_c_string(n) for n in (names or [f"p{i}" for i in range(NP)])) + "};")
+    c.append("const char *rc_derivative(void) { return RC_DERIVATIVE; }")
     c.append("const double rc_default_p[RC_NP] = {" + ", ".join(_c_double(v) for v in model.p) + "};")
     c += ["", "void rc_settings_default(RcSettings *s) {", "    int i;"]
     values = dataclasses.asdict(defaults)
@@ -236,6 +263,7 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     c += ["}", ""]
     (directory / "rc_generated.c").write_text("\n".join(c))
 
-    for name in ("rolling_core.c", "rolling_core.h"):
+    for name in ("rolling_core.c", "rolling_core.h", "rc_lean.c", "rc_lean.h"):
         shutil.copyfile(CORE_DIR / name, directory / name)
-    return [directory / "rc_casadi.c", directory / "rc_generated.c", directory / "rolling_core.c"]
+    return [directory / "rc_casadi.c", directory / "rc_generated.c", directory / "rolling_core.c",
+            directory / "rc_lean.c"]

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from . import native
-from .native_codegen import C_SETTING_FIELDS, write_controller_sources
+from .native_codegen import C_SETTING_FIELDS, DEFAULT_DERIVATIVE, write_controller_sources
 from .rolling import FALLBACK_REASONS, StepInfo
 from .settings import ControllerSettings
 
@@ -74,9 +74,12 @@ def _settings_type(n_p: int):
 class CoreLibrary:
     """The compiled core for one structure, with its ctypes signatures (declared once here)."""
 
-    def __init__(self, path, n_p: int, n_u: int, n_horizon: int, kmax: int, bounded: bool):
+    def __init__(self, path, n_p: int, n_u: int, n_horizon: int, kmax: int, bounded: bool,
+                 derivative: str = DEFAULT_DERIVATIVE, n_geometry: int = 0):
         self.path = Path(path)
+        self.n_geometry = int(n_geometry)
         self.n_p, self.n_u, self.n_horizon, self.kmax, self.bounded = n_p, n_u, n_horizon, kmax, bounded
+        self.derivative = derivative
         self.Settings = _settings_type(n_p)
         lib = self.lib = ctypes.CDLL(str(self.path))
         S, E, O = ctypes.POINTER(self.Settings), ctypes.POINTER(RcError), ctypes.POINTER(RcStepOutput)
@@ -105,6 +108,11 @@ class CoreLibrary:
             "rc_riccati": (None, [vp, ctypes.c_double, D, D]),
             "rc_nslqc_law": (ctypes.c_double, [vp, ctypes.c_double, D]),
             "rc_care": (ctypes.c_int, [D, D, D, ctypes.c_double, D]),
+            "rc_derivative": (ctypes.c_char_p, []),
+            "rc_solver_lean_table": (vp, [vp]),
+            "rc_lean_table_eval": (None, [vp, ctypes.c_double, D]),
+            "rc_lean_table_cells": (ctypes.c_int, [vp]),
+            "rc_lean_table_build_time": (ctypes.c_double, [vp]),
         }
         for name, (restype, argtypes) in signatures.items():
             fn = getattr(lib, name)
@@ -112,6 +120,9 @@ class CoreLibrary:
         if lib.rc_sizeof_settings() != ctypes.sizeof(self.Settings):
             raise RuntimeError(f"RcSettings layout mismatch: C {lib.rc_sizeof_settings()} bytes, "
                                f"ctypes {ctypes.sizeof(self.Settings)}")
+        if lib.rc_derivative().decode() != derivative:
+            raise RuntimeError(f"{self.path} was built with derivative {lib.rc_derivative().decode()!r}, "
+                               f"not {derivative!r}")
         self.State = _state_type(n_u)
         self.state_size = int(lib.rc_sizeof_state())
         if self.state_size != ctypes.sizeof(self.State):
@@ -119,31 +130,37 @@ class CoreLibrary:
 
     @classmethod
     def build(cls, k: int = 5, n_horizon: int = 15, kmax: int = 5, bounded: bool = False,
-              model=None, cache_dir=None, compiler: str | None = None) -> "CoreLibrary":
-        """Generate the sources, compile them (strict flags) unless cached, load."""
+              model=None, cache_dir=None, compiler: str | None = None,
+              derivative: str = DEFAULT_DERIVATIVE, flags=STRICT_FLAGS) -> "CoreLibrary":
+        """Generate the sources, compile them (strict flags unless given: the
+        bench compares others) unless cached, load.  derivative: the update,
+        native_codegen.DERIVATIVES."""
+        flags = tuple(flags)
         compiler = compiler or native.find_compiler()
         if compiler is None:
             raise native.CompileError("no C compiler found (set CC or install gcc)")
         cache = Path(cache_dir) if cache_dir is not None else native.default_cache_dir()
         cache.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=str(cache)) as tmp:
-            files = write_controller_sources(tmp, k, n_horizon, kmax, bounded, model=model)
-            digest = hashlib.sha256(" ".join((compiler, *STRICT_FLAGS)).encode())
+            files = write_controller_sources(tmp, k, n_horizon, kmax, bounded, model=model, derivative=derivative)
+            digest = hashlib.sha256(" ".join((compiler, *flags)).encode())
             for path in sorted(Path(tmp).iterdir()):
                 digest.update(path.name.encode() + path.read_bytes())
             library = cache / f"rolling_core_{digest.hexdigest()[:20]}.so"
             if not library.exists():
                 fd, out = tempfile.mkstemp(suffix=".so", dir=str(cache))
                 os.close(fd)
-                cmd = [compiler, *STRICT_FLAGS, *map(str, files), "-o", out, "-lm"]
+                cmd = [compiler, *flags, *map(str, files), "-o", out, "-lm"]
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 if proc.returncode != 0:
                     os.unlink(out)
                     raise native.CompileError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
                 os.replace(out, library)
-            n_p = int(next(line.split()[2] for line in (Path(tmp) / "rc_generated.h").read_text().splitlines()
-                           if line.startswith("#define RC_NP ")))
-        return cls(library, n_p, (3 if bounded else 1) * int(n_horizon), int(n_horizon), int(kmax), bool(bounded))
+            header = (Path(tmp) / "rc_generated.h").read_text().splitlines()
+            n_p = int(next(line.split()[2] for line in header if line.startswith("#define RC_NP ")))
+            n_g = int(next(line.split()[2] for line in header if line.startswith("#define RC_NG ")))
+        return cls(library, n_p, (3 if bounded else 1) * int(n_horizon), int(n_horizon), int(kmax), bool(bounded),
+                   derivative, n_g)
 
     # -- settings -------------------------------------------------------------------------
     def settings(self, settings: ControllerSettings | None = None, p=None):
@@ -275,6 +292,28 @@ class CoreController:
         self.library.lib.rc_riccati(self._solver, float(t), S, dS)
         return np.array(S[:]).reshape(4, 4, order="F"), np.array(dS[:]).reshape(4, 4, order="F")
 
+    # -- the lean update's geometry table (built at rc_solver_create from p) -------------------
+    def geometry_table(self, s_h) -> np.ndarray:
+        """[G; dG/ds_h] of the C table at each s_h (2 NG x n); NaN in an exact build."""
+        s_h = np.atleast_1d(np.asarray(s_h, dtype=float))
+        table = self.library.lib.rc_solver_lean_table(self._solver)
+        n_out = 2 * int(self.library.n_geometry)
+        out = np.empty((n_out, s_h.size))
+        buf = (ctypes.c_double * n_out)()
+        for j, s in enumerate(s_h):
+            self.library.lib.rc_lean_table_eval(table, float(s), buf)
+            out[:, j] = buf[:]
+        return out
+
+    @property
+    def table_cells(self) -> int:
+        return int(self.library.lib.rc_lean_table_cells(self.library.lib.rc_solver_lean_table(self._solver)))
+
+    @property
+    def table_build_time(self) -> float:
+        """s, thread CPU of building the geometry table (part of setup_time)."""
+        return float(self.library.lib.rc_lean_table_build_time(self.library.lib.rc_solver_lean_table(self._solver)))
+
     def nslqc_law(self, t: float, x) -> float:
         self._x[:] = [float(v) for v in x]
         return float(self.library.lib.rc_nslqc_law(self._solver, float(t), self._x))
@@ -298,6 +337,10 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
 
     functions = ModelFunctions.from_model(model)
     events = events or {}
+    if settings.derivative != library.derivative and not (settings.derivative == "difference"
+                                                          and library.derivative == "exact"):
+        raise ValueError(f"settings.derivative {settings.derivative!r} but the core was built with "
+                         f"{library.derivative!r}")
     py = RollingController(functions, settings)
     core = CoreController(library, settings, p=functions.p)
     plant = _plant(functions, py.schedule, dt, 2.5e-4, "continuous", {})

@@ -27,16 +27,28 @@ MODEL_DIR = Path(__file__).resolve().parent / "c" / "RollingController"
 _KINDS = {"input": "input", "output": "discrete_output", "parameter": "parameter"}
 
 
+# The C/GMRES update compiled into the FMU by default: the fastest variant that
+# keeps the closed loop within 1 % of the exact update (controller/README.md,
+# "Lean C/GMRES update in the native core": "lean" is 0.01-0.03 % off,
+# "lean-gn" 1.2-1.4 %).  --derivative exact builds the reference.
+FMU_DERIVATIVE = "lean"
+
+
 def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None = None,
-                    u_max: float | None = None) -> native_fmu.FmuSpec:
+                    u_max: float | None = None, derivative: str | None = None) -> native_fmu.FmuSpec:
     """Spec of the native controller FMU for passive joint k.
 
     n_horizon, kmax: structure of the C/GMRES update (default: ControllerSettings').
     u_max: 0 = unbounded input (default), > 0 = bounded build with this default bound.
+    derivative: the update (native_codegen.DERIVATIVES; default FMU_DERIVATIVE).
     """
     from controller.fmu.variables import controller_variables
-    from controller.native_codegen import write_controller_sources
+    from controller.native_codegen import DERIVATIVES, write_controller_sources
     from controller.settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings
+
+    derivative = FMU_DERIVATIVE if derivative is None else str(derivative)
+    if derivative not in DERIVATIVES:
+        raise ValueError(f"derivative must be one of {DERIVATIVES}, got {derivative!r}")
 
     variables = list(controller_variables(k))
     defaults = {v.name: v.start for v in variables}
@@ -57,8 +69,8 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
     if names[first_robot:first_robot + len(PARAMETERS)] != [p.name for p in PARAMETERS]:
         raise RuntimeError("the robot parameters must be the last block of the controller variables, "
                            "in model PARAMETERS order (the core's p)")
-    rebuild = (f"python build_fmu.py --only native-controller --n-horizon N --kmax K --u-max U builds another "
-               f"structure")
+    rebuild = (f"python build_fmu.py --only native-controller --n-horizon N --kmax K --u-max U "
+               f"--derivative D builds another structure")
     defines = "\n".join([
         f"#define RCFMU_FIRST_ROBOT_PARAMETER {first_robot}",
         f"#define RCFMU_N_ROBOT_PARAMETERS {len(PARAMETERS)}",
@@ -74,10 +86,11 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
         # the C defaults (rc_settings_default; the FMU overwrites every parameter) of this structure
         defaults_of_build = ControllerSettings(n_horizon=n_horizon, kmax=kmax, u_max=u_max)
         files = write_controller_sources(sources, k=k, n_horizon=n_horizon, kmax=kmax, bounded=bounded,
-                                         defaults=defaults_of_build)
+                                         defaults=defaults_of_build, derivative=derivative)
         return [Path(f).name for f in files]
 
-    structure = f"n_horizon = {n_horizon}, kmax = {kmax}, {'bounded (u_max > 0)' if bounded else 'unbounded'}"
+    structure = (f"n_horizon = {n_horizon}, kmax = {kmax}, {'bounded (u_max > 0)' if bounded else 'unbounded'}, "
+                 f"derivative = {derivative}")
     return native_fmu.FmuSpec(
         identifier=MODEL_IDENTIFIER,
         description=(f"Roll controllers of the passive-joint snake robot (k = {k}, Ariizumi et al.): "
@@ -100,6 +113,7 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
 
 
 def build_native_controller_fmu(out_dir: str | Path = "build", k: int = 5, n_horizon: int | None = None,
-                                kmax: int | None = None, u_max: float | None = None) -> Path:
+                                kmax: int | None = None, u_max: float | None = None,
+                                derivative: str | None = None) -> Path:
     """Build ``<out_dir>/RollingControllerNative.fmu``; returns its path."""
-    return native_fmu.build_fmu(controller_spec(k, n_horizon, kmax, u_max), out_dir)
+    return native_fmu.build_fmu(controller_spec(k, n_horizon, kmax, u_max, derivative), out_dir)

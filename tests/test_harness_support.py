@@ -279,7 +279,10 @@ def native_controller_fmu(base_dir: Path, k: int = 5) -> Path | None:
             from controller.native_fmu import build_native_controller_fmu
         except ImportError:
             return None
-        _BUILT[key] = Path(build_native_controller_fmu(base_dir / f"project_k{k}", k=k))
+        # the exact update: these tests hold it equal to the Python and pythonfmu
+        # controllers, which use the exact update (the default build's lean one is
+        # held equal to Python's lean update in tests/test_native_controller_fmu.py)
+        _BUILT[key] = Path(build_native_controller_fmu(base_dir / f"project_k{k}", k=k, derivative="exact"))
     return _BUILT[key]
 
 

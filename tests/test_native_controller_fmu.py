@@ -27,7 +27,7 @@ from fmpy.validation import validate_fmu
 from controller.closed_loop import _plant, equilibrium_state
 from controller.fmu.variables import SETTINGS, controller_variables
 from controller.model_functions import ModelFunctions
-from controller.native_fmu import MODEL_IDENTIFIER, build_native_controller_fmu
+from controller.native_fmu import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
 from controller.rolling import RollingController
 from controller.settings import ControllerSettings
 from fmu_src.model import SnakeModel
@@ -151,7 +151,7 @@ def closed_loop(inst, functions, settings, t_end, x0=None, disturbance=None, nan
     every sample (a replay: for comparing the FMU with the C core, which must
     agree bit for bit on the same inputs). Returns (t, u_python, u_native,
     statuses, x, python)."""
-    python = RollingController(functions, settings)
+    python = RollingController(functions, settings.replace(derivative=FMU_DERIVATIVE))  # the FMU's update
     settings = python.settings  # resolved (schedule ends filled in)
     inst.initialize(start_time=settings.t_start, **fmu_parameters(settings))
     plant = _plant(functions, python.schedule, DT, 2.5e-4, "continuous", {})
@@ -190,9 +190,10 @@ def lockstep(inst, functions, settings, t_end, x0=None, events=None):
     lockstep. (Replaying one loop's measurements into the other controller
     is no test: C/GMRES at 1 ms is not contractive on measurements it does not
     drive, tests/test_rolling_core.py.) events: {step: x -> measured x}; a
-    finite result also sets the plant state (a disturbance)."""
+    finite result also sets the plant state (a disturbance).  The Python
+    controller runs the FMU's update (FMU_DERIVATIVE, the default build's)."""
     events = events or {}
-    python = RollingController(functions, settings)
+    python = RollingController(functions, settings.replace(derivative=FMU_DERIVATIVE))
     inst.initialize(start_time=0.0, **fmu_parameters(python.settings))
     plant = _plant(functions, python.schedule, DT, 2.5e-4, "continuous", {})
     x_py = equilibrium_state(functions, python.schedule.s_h(0.0)) if x0 is None else np.array(x0, float)
@@ -290,7 +291,7 @@ def _scenario_loop(instance, functions, name, t_end):
 @pytest.fixture(scope="session")
 def core_library():
     from controller.native_core import CoreLibrary
-    return CoreLibrary.build(k=5, n_horizon=15, kmax=5, bounded=False)
+    return CoreLibrary.build(k=5, n_horizon=15, kmax=5, bounded=False, derivative=FMU_DERIVATIVE)
 
 
 @pytest.mark.parametrize("name", ["nslqc_fig12", "theta_0.5_mid_run", "nan_measurement", "terminal_weight_1"])
@@ -318,6 +319,21 @@ def test_the_fmu_is_the_c_core_bit_for_bit(instance, functions, core_library, na
 # ---------------------------------------------------------------------------
 # interface
 # ---------------------------------------------------------------------------
+
+def test_the_description_names_the_update_built_in(md, unzipdir):
+    """The default build is the lean update (controller/README.md: the fastest
+    within 1 % of the exact one); the description and the generated header say so."""
+    assert FMU_DERIVATIVE == "lean"
+    assert f"derivative = {FMU_DERIVATIVE}" in md.description
+    assert f'#define RC_DERIVATIVE "{FMU_DERIVATIVE}"' in (unzipdir / "sources" / "rc_generated.h").read_text()
+
+
+def test_build_refuses_an_unknown_derivative(tmp_path, capsys):
+    import build_fmu
+    with pytest.raises(SystemExit) as stop:
+        build_fmu.main(["--out", str(tmp_path), "--only", "native-controller", "--derivative", "newton"])
+    assert stop.value.code != 0 and "--derivative" in capsys.readouterr().err
+
 
 def test_validate_fmu_reports_no_problem(fmu_path):
     assert validate_fmu(str(fmu_path)) == []

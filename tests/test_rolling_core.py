@@ -319,11 +319,12 @@ int main(void) {
 
 
 @pytest.mark.slow
-def test_core_is_clean_under_address_sanitizer(tmp_path):
-    """~90 s of gcc: the generated update compiled with -fsanitize."""
+@pytest.mark.parametrize("derivative", ["exact", "lean"])
+def test_core_is_clean_under_address_sanitizer(tmp_path, derivative):
+    """~90 s of gcc (exact; lean ~30 s): the generated update compiled with -fsanitize."""
     import subprocess
     from controller.native_codegen import write_controller_sources
-    files = write_controller_sources(tmp_path, 5, 15, 5, False)
+    files = write_controller_sources(tmp_path, 5, 15, 5, False, derivative=derivative)
     (tmp_path / "driver.c").write_text(ASAN_DRIVER)
     exe = tmp_path / "driver"
     cmd = ["gcc", "-std=c99", "-O1", "-g", "-fsanitize=address,undefined", "-fno-omit-frame-pointer",
@@ -332,3 +333,68 @@ def test_core_is_clean_under_address_sanitizer(tmp_path):
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     run = subprocess.run([str(exe)], capture_output=True, text=True, env={"ASAN_OPTIONS": "detect_leaks=1"})
     assert run.returncode == 0 and "ok 299 steps" in run.stdout, run.stdout + run.stderr
+
+
+# -- the lean update (derivative "lean"): geometry table built in C from the run-time p ----------
+#
+# The C core's lean update is cgmres_lean.py's graph with the tabulated
+# geometry as an input; rc_lean.c builds the cubic Hermite table from the
+# run-time p at rc_solver_create (same nodes and formulas as
+# geometry_table).  Python's RollingController(derivative="lean") has the
+# table of model.p compiled in: same p, same u to round-off.
+
+@pytest.fixture(scope="module")
+def lean_lib(model):
+    from controller.native_core import CoreLibrary
+    return CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False, derivative="lean")
+
+
+def test_lean_core_table_matches_the_exact_geometry(model, functions, lean_lib):
+    import casadi as ca
+    from controller.cgmres_lean import _geometry_samples, geometry_table
+    core = _core(lean_lib, ControllerSettings(derivative="lean"), model)
+    lo, hi = functions.s_h_range_values
+    s = lo + (hi - lo) * (np.arange(4000) + 0.37) / 4000
+    c_table = core.geometry_table(s)
+    exact = _geometry_samples(functions, s)
+    python_table = np.asarray(geometry_table(functions)[0].map(s.size)(ca.DM(s).T))
+    ng = functions.n_geometry
+    error = np.abs(c_table - exact)
+    # measured over 20000 points: G 8.0e-9, dG/ds_h 2.5e-5 absolute (README)
+    assert error[:ng].max() < 2e-8 and error[ng:].max() < 1e-4, (error[:ng].max(), error[ng:].max())
+    assert error[functions.g_psi0_ref].max() < 2e-8
+    # the same table as Python's to round-off (measured 1.3e-15 / 1.0e-12)
+    assert np.abs(c_table - python_table)[:ng].max() < 1e-13
+    assert np.abs(c_table - python_table)[ng:].max() < 1e-10
+    assert core.table_cells == 503 and 0 < core.table_build_time < 0.5
+    assert core.heap_bytes < 2_000_000  # Riccati grid + ~285 kB of table
+
+
+LEAN_RUNS = {"nmpc_fig13": 2.0, "terminal_weight_1": 2.0, "disturbance": 5.5}
+
+
+@pytest.mark.parametrize("name", sorted(LEAN_RUNS))
+def test_lean_core_gives_the_python_lean_controllers_u(name, model, functions, lean_lib):
+    settings, x0, events = _scenario(name, functions)
+    from controller.native_core import lockstep
+    run = lockstep(model, settings.replace(derivative="lean"), lean_lib, LEAN_RUNS[name], DT, x0=x0,
+                   events=events, stop_theta=FALLEN)
+    assert not run["mismatch"], f"{name}: first mismatch at {run['mismatch'][0]}"
+    assert run["until"] == LEAN_RUNS[name] and run["fallbacks"][0] == run["fallbacks"][1]
+    # measured: 3.7e-12 over 10 s of nmpc_fig13 (|u| up to 3.8)
+    assert run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
+    if name == "disturbance":
+        assert run["fallback_steps"] >= 1
+
+
+def test_lean_core_takes_other_robot_parameters_at_run_time(lean_lib):
+    """The same library with another p: its table is rebuilt from that p
+    (Python's lean update is compiled for the other robot)."""
+    from controller.native_core import lockstep
+    other = SnakeModel(m0=0.2, h_c=0.27)  # another mass and gait (s_h interval, kinks)
+    run = lockstep(other, ControllerSettings(derivative="lean"), lean_lib, 1.0, DT)
+    assert not run["mismatch"] and run["until"] == 1.0
+    assert run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
+    default = lockstep(SnakeModel(), ControllerSettings(derivative="lean"), lean_lib, 1.0, DT)
+    assert abs(default["max_u"] - run["max_u"]) > 1e-3  # the parameters do change the loop
+

@@ -13,6 +13,7 @@
 #endif
 
 #include "rolling_core.h"
+#include "rc_lean.h"
 
 #include <float.h>
 #include <math.h>
@@ -42,6 +43,9 @@ struct RcSolver {
     double setup_time;
     size_t heap_bytes;
     double terminal[RC_NTERMINAL];
+    /* lean update (RC_LEAN): geometry table for p, the update's geometry input */
+    RcLeanTable table;
+    double geometry[RC_LEAN ? 2 * RC_NG * (RC_N_HORIZON + 1) : 1];
     /* scratch of the generated functions */
     const casadi_real *arg[RC_SZ_ARG_MAX];
     casadi_real *res[RC_SZ_RES_MAX];
@@ -570,6 +574,11 @@ RcSolver *rc_solver_create(const RcSettings *settings, RcAllocate allocate, RcFr
     clamp_schedule(&sv->s);
     sv->heap_bytes = sizeof(RcSolver);
     rc_runtime_vector(&sv->s, sv->s.t_start, sv->par);
+    if (rc_lean_table_build(&sv->table, sv->s.p, allocate, err) != RC_OK) {
+        rc_solver_free(sv);
+        return NULL;
+    }
+    sv->heap_bytes += sv->table.bytes;
     if (solve_riccati(sv, err) != RC_OK) {
         if (err && err->message[0] == 0) set_error(err, "", "the Riccati solution failed%.0s%.0s", 0.0, 0.0);
         rc_solver_free(sv);
@@ -584,6 +593,7 @@ void rc_solver_free(RcSolver *sv) {
     if (sv == NULL) return;
     release = sv->release;
     if (sv->knot) release(sv->knot);
+    rc_lean_table_free(&sv->table, release);
     release(sv);
 }
 
@@ -591,6 +601,7 @@ const RcSettings *rc_solver_settings(const RcSolver *sv) { return &sv->s; }
 double rc_solver_setup_time(const RcSolver *sv) { return sv->setup_time; }
 size_t rc_solver_heap_bytes(const RcSolver *sv) { return sv->heap_bytes; }
 int rc_solver_grid_intervals(const RcSolver *sv) { return sv->n_intervals; }
+const RcLeanTable *rc_solver_lean_table(const RcSolver *sv) { return &sv->table; }
 
 /* -- C/GMRES pieces ------------------------------------------------------------------ */
 
@@ -775,7 +786,9 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
     sv->arg[5] = sv->par; sv->arg[6] = sv->terminal; sv->arg[7] = s->p;
     sv->res[0] = U; sv->res[1] = Udot; sv->res[2] = &u; sv->res[3] = &residual; sv->res[4] = &gres;
     sv->res[5] = &s_h; sv->res[6] = &psi;
-    if (call(rc_update, sv->arg, sv->res, sv->iw, sv->w)) u = NAN;
+    if (RC_LEAN) sv->arg[8] = sv->geometry; /* the table at the stage points */
+    if (rc_lean_geometry_input(&sv->table, t, sv->par, sv->geometry) || call(rc_update, sv->arg, sv->res, sv->iw, sv->w))
+        u = NAN;
     /* RollingController._rejection */
     if (!(isfinite(u) && isfinite(residual) && all_finite(U, RC_NU) && all_finite(Udot, RC_NU)))
         reason = RC_REASON_NON_FINITE;
