@@ -1,6 +1,15 @@
 """Benchmark of the controllers on the paper's scenarios (not a timed test).
 
-    python -m controller.bench [--json] [--no-difference] [--no-recovery] [--core]
+    python -m controller.bench [--json] [--no-difference] [--no-recovery] [--core] [--native]
+
+--native: the native C core's updates (what RollingControllerNative.fmu
+runs: exact, lean, lean-fdh = the FMU's default, lean-gn), same flags, one
+run: flops per update, median / p99 / max, total CPU, closed loop against
+exact, IPOPT check at ten instants for exact and the FMU default.  The
+JSON's headline keys nmpc_update_us_median, nmpc_update_us_exact_median,
+nmpc_speedup, nmpc_total_s, nmpc_max_cost_excess are these native figures
+of the FMU's default at the Fig. 13 setting (the full run prints them too,
+after the Python/CasADi ones, which are python_nmpc_*).
 
 --core: the C core (controller/c/rolling_core.c, built and cached on first
 use, ~20 s of gcc) against RollingController on every scenario of
@@ -26,10 +35,9 @@ paper's Fig. 13) and at the defaults: flops per update, native update
 median / p99 / max, total CPU, closed-loop figures; the IPOPT optimality
 check at ten instants of the Fig. 13 loop (exact, lean, lean-gn); and the
 disturbance-recovery search (theta := value at t = 5 s, terminal_weight 0
-and 1, exact and lean).  JSON: nmpc_update_us_median, nmpc_total_s,
-nmpc_speedup and nmpc_max_cost_excess are the "lean" update's at the Fig.
-13 setting (nmpc_update_us_exact_median the exact one's, same run); the
-defaults' exact figures are reference_* / defaults_exact_*.
+and 1, exact and lean).  JSON: python_nmpc_* are the Python "lean"
+update's at the Fig. 13 setting; the defaults' exact figures are
+reference_* / defaults_exact_*.
 
 Why the defaults (N = 15, kmax = 5, 10 ms; measured with this command and a
 sweep of N in {5, 8, 10, 15, 20, 30}, kmax in {1, 2, 3, 5}, zeta in
@@ -320,11 +328,11 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
             figures[f"{tag}_{name}_max_abs_psi0_error"] = r["max_abs_psi0_error"]
         if tag == "fig13":
             fig13 = runs
-            figures["nmpc_update_us_median"] = runs[LEAN]["native_us_median"]
-            figures["nmpc_update_us_exact_median"] = exact["native_us_median"]
-            figures["nmpc_speedup"] = exact["native_us_median"] / runs[LEAN]["native_us_median"]
-            figures["nmpc_total_s"] = runs[LEAN]["total_cpu_s"]
-            figures["nmpc_native_total_s"] = runs[LEAN]["native_total_s"]
+            figures["python_nmpc_update_us_median"] = runs[LEAN]["native_us_median"]
+            figures["python_nmpc_update_us_exact_median"] = exact["native_us_median"]
+            figures["python_nmpc_speedup"] = exact["native_us_median"] / runs[LEAN]["native_us_median"]
+            figures["python_nmpc_total_s"] = runs[LEAN]["total_cpu_s"]
+            figures["python_nmpc_native_total_s"] = runs[LEAN]["native_total_s"]
     # optimality at ten instants of the Fig. 13 loop
     print("Optimality (IPOPT, tol 1e-10, same discretised OCP with the exact geometry, from the same (t, x)):")
     excess = {}
@@ -342,8 +350,8 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
         ratio = max(le / max(ex, 1e-300) for le, ex in zip(excess[variant], excess["exact"]))
         print(f"  {variant}: largest ratio of cost excess lean/exact over the ten instants {ratio:.2f} (target <= 2)")
         figures[f"{variant}_max_excess_ratio"] = ratio
-    figures["nmpc_max_cost_excess"] = max(excess[LEAN])
-    figures["nmpc_exact_max_cost_excess"] = max(excess["exact"])
+    figures["python_nmpc_max_cost_excess"] = max(excess[LEAN])
+    figures["python_nmpc_exact_max_cost_excess"] = max(excess["exact"])
     if recovery:
         print(f"Disturbance recovery (Fig. 13 loop at 1 ms, theta := value at t = {DISTURBANCE_TIME:g} s; "
               f"recovered = |theta| < {RECOVERY_THETA} rad from {RECOVERY_TIME:g} s after on, head kept up):")
@@ -356,6 +364,147 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
                           f"{run['theta']:g}: max|theta| {run['max_abs_theta_after']:.3g}, "
                           f"fallback steps {run['fallback_steps']}" for run in found["runs"]) + ")")
                 figures[f"recovery_w{weight:g}_{name}"] = found["largest"]
+    return figures
+
+
+# -- the native C core (what the native controller FMU runs) -------------------------------------
+
+def native_flops(model, settings: ControllerSettings, derivative: str) -> dict:
+    """Flops of one native update: the generated rc_update (expanded CasADi
+    graph) plus, for a lean one, the hand-written table lookups of rc_lean.c
+    (per stage point: 2 NG Horner forms, 6 + 7 flops per entry, and the cell
+    index: ~5)."""
+    from .cgmres_lean import count_flops
+    from .native_codegen import core_functions
+    functions = ModelFunctions.from_model(model)
+    s = settings.resolved(functions.s_h_range_values)
+    update = core_functions(functions, s.n_horizon, s.kmax, s.bounded, derivative)[0]
+    lookups = 0 if derivative == "exact" else (s.n_horizon + 1) * (13 * functions.n_geometry + 5)
+    graph = count_flops(update)
+    return {"graph": graph, "lookups": lookups, "total": graph + lookups}
+
+
+def native_run(model, settings: ControllerSettings, library, dt: float, instants=(), t_end=None) -> dict:
+    """The C core (controller/native_core.py) in its own closed loop on the
+    reference plant integration (controller.closed_loop), as the native FMU
+    runs it: per step the core's own solve_time (thread CPU of rc_step), the
+    closed-loop figures, and at each of ``instants`` the inputs and plan U
+    of the update there (for optimality_check)."""
+    from .closed_loop import _plant, equilibrium_state
+    from .native_core import CoreController
+    from .settings import RUNTIME_PARAMETER_NAMES
+    functions = ModelFunctions.from_model(model)
+    core = CoreController(library, settings, p=functions.p)
+    python = RollingController(functions, settings.replace(derivative="exact"))  # terminal input only
+    s = python.settings
+    plant = _plant(functions, python.schedule, dt, 2.5e-4, "continuous", {})
+    t_end = s.t_end if t_end is None else t_end
+    n = int(round((t_end - s.t_start) / dt))
+    x = equilibrium_state(functions, python.schedule.s_h(s.t_start))
+    pending, records = sorted(instants), []
+    solve, theta, psi_error = [], 0.0, 0.0
+    horizon_start = RUNTIME_PARAMETER_NAMES.index("horizon_start")
+    for k in range(n + 1):
+        t = s.t_start + k * dt
+        u, info = core.step(t, x)
+        solve.append(info.solve_time)
+        theta, psi_error = max(theta, abs(x[0])), max(psi_error, abs(x[1] - info.psi0_ref))
+        if pending and t >= pending[0] - 1e-12:
+            pending.pop(0)
+            state = core.state
+            params = s.runtime_vector()
+            params[horizon_start] = state.horizon_start
+            python._horizon_start = state.horizon_start
+            records.append({"t": t, "x": np.array(x, float), "params": params,
+                            "terminal": np.array(python._terminal(t), float), "U": np.array(state.U[:], float)})
+        if k < n:
+            x = np.asarray(plant(x, u, t)[0]).reshape(4).copy()
+    us = np.array(solve) * 1e6
+    return {"updates": int(us.size), "native_us_median": float(np.median(us)),
+            "native_us_p99": float(np.percentile(us, 99)), "native_us_max": float(np.max(us)),
+            "total_cpu_s": float(np.sum(us) * 1e-6), "max_abs_theta": theta, "max_abs_psi0_error": psi_error,
+            "fallbacks": int(core.state.fallback_steps), "records": records,
+            "setup_s": core.setup_time, "table_s": core.table_build_time}
+
+
+NATIVE_VARIANTS = ("exact", "lean", "lean-fdh", "lean-gn")
+
+
+def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIANTS, optimality=True) -> dict:
+    """The native core's exact and lean updates side by side, same flags
+    (native_core.STRICT_FLAGS, the FMU's), same machine, one run: flops,
+    update median / p99 / max, total CPU, closed loop against exact, and the
+    IPOPT check at ten instants of the Fig. 13 loop for exact and the FMU's
+    default.  JSON: the headline nmpc_* keys are the FMU default's."""
+    from .native_core import CoreLibrary
+    from .native_fmu import FMU_DERIVATIVE
+    figures = {"native_fmu_derivative": FMU_DERIVATIVE}
+    print(f"\nNative C core (controller/c/rolling_core.c + rc_lean.c; the native FMU's update; FMU default "
+          f"{FMU_DERIVATIVE}), compiled with the FMU's flags, each update's thread CPU from rc_step:")
+    for label, settings, dt, tag in (("Fig. 13 (N=20, kmax=5, 1 ms)", defaults.replace(**REFERENCE), REFERENCE_DT,
+                                      "fig13"),
+                                     ("defaults (N=15, kmax=5, 10 ms)", defaults, RECOMMENDED_SAMPLING_PERIOD,
+                                      "defaults")):
+        runs, flops = {}, {}
+        for name in variants:
+            library = CoreLibrary.build(model.k, settings.n_horizon, settings.kmax, settings.bounded, derivative=name)
+            instants = OPTIMALITY_INSTANTS if tag == "fig13" and name in ("exact", FMU_DERIVATIVE) else ()
+            # two loops each, interleaved below: the smaller median counts (shared machine)
+            runs[name] = native_run(model, settings, library, dt, instants)
+            flops[name] = native_flops(model, settings, name)
+        for name in variants:
+            library = CoreLibrary.build(model.k, settings.n_horizon, settings.kmax, settings.bounded, derivative=name)
+            again = native_run(model, settings, library, dt)
+            if again["native_us_median"] < runs[name]["native_us_median"]:
+                again["records"] = runs[name]["records"]
+                runs[name] = again
+        exact = runs["exact"]
+        print(f"{label}:")
+        for name, r in runs.items():
+            speedup = exact["native_us_median"] / r["native_us_median"]
+            d_theta = r["max_abs_theta"] / exact["max_abs_theta"] - 1
+            d_psi = r["max_abs_psi0_error"] / exact["max_abs_psi0_error"] - 1
+            print(f"  {name:<8s} {flops[name]['total']:>7d} flops/update; update {r['native_us_median']:.2f} us median, "
+                  f"{r['native_us_p99']:.1f} p99, {r['native_us_max']:.1f} max; total CPU {r['total_cpu_s']:.4f} s; "
+                  f"{speedup:.2f}x cheaper than exact; max|theta| {r['max_abs_theta']:.6f} ({d_theta:+.3%}), "
+                  f"max|psi0 - psi0_d| {r['max_abs_psi0_error']:.6f} ({d_psi:+.3%}); fallback steps {r['fallbacks']}")
+            for key, value in (("flops", flops[name]["total"]), ("update_us_median", r["native_us_median"]),
+                               ("update_us_p99", r["native_us_p99"]), ("update_us_max", r["native_us_max"]),
+                               ("total_s", r["total_cpu_s"]), ("speedup", speedup), ("theta_change", d_theta),
+                               ("psi0_error_change", d_psi), ("max_abs_theta", r["max_abs_theta"]),
+                               ("max_abs_psi0_error", r["max_abs_psi0_error"])):
+                figures[f"native_{tag}_{name}_{key}"] = value
+        if tag == "fig13":
+            fig13 = runs
+            lean = runs[FMU_DERIVATIVE]
+            figures["nmpc_update_us_median"] = lean["native_us_median"]
+            figures["nmpc_update_us_exact_median"] = exact["native_us_median"]
+            figures["nmpc_speedup"] = exact["native_us_median"] / lean["native_us_median"]
+            figures["nmpc_total_s"] = lean["total_cpu_s"]
+            figures["nmpc_exact_total_s"] = exact["total_cpu_s"]
+            figures["native_table_build_s"] = lean["table_s"]
+    if optimality:
+        print("  Optimality (IPOPT, tol 1e-10, the same discretised OCP with the exact geometry, from the same "
+              "(t, x) of each native loop):")
+        excess = {}
+        for name in ("exact", FMU_DERIVATIVE):
+            checks = optimality_check(model, defaults.replace(**REFERENCE), fig13[name]["records"])
+            excess[name] = [c["cost_excess"] for c in checks]
+            figures[f"native_optimality_{name}"] = checks
+            print(f"  {name:<8s} t = " + " ".join(f"{c['t']:.1f}" for c in checks))
+            print(f"  {'':<8s} cost excess " + " ".join(f"{c['cost_excess']:.2e}" for c in checks))
+            print(f"  {'':<8s} |u - u*|    " + " ".join(f"{c['u_error']:.2e}" for c in checks))
+            bad = [c["t"] for c in checks if c["status"] != "Solve_Succeeded"]
+            if bad:
+                print(f"  {'':<8s} IPOPT not Solve_Succeeded at t = {bad}")
+        ratios = [le / max(ex, 1e-300) for le, ex in zip(excess[FMU_DERIVATIVE], excess["exact"])]
+        worst = int(np.argmax(ratios))
+        print(f"  {FMU_DERIVATIVE}: largest ratio of cost excess lean/exact {ratios[worst]:.2f} at t = "
+              f"{OPTIMALITY_INSTANTS[worst]:g} s (target <= 2); instants above 2: "
+              f"{[OPTIMALITY_INSTANTS[i] for i, r in enumerate(ratios) if r > 2]}")
+        figures["nmpc_max_cost_excess"] = max(excess[FMU_DERIVATIVE])
+        figures["nmpc_exact_max_cost_excess"] = max(excess["exact"])
+        figures["nmpc_max_excess_ratio"] = ratios[worst]
     return figures
 
 
@@ -390,6 +539,9 @@ def main(argv=None):
                         help="skip the disturbance-recovery search (about 30 closed loops)")
     parser.add_argument("--core", action="store_true",
                         help="only the C core against RollingController, every scenario, 10 s at 1 ms")
+    parser.add_argument("--native", action="store_true",
+                        help="only the native core's exact and lean updates side by side (and IPOPT check)")
+    parser.add_argument("--no-optimality", action="store_true", help="with --native: skip the IPOPT check")
     args = parser.parse_args(argv)
     from fmu_src.model import SnakeModel  # the tool, not the run-time core, uses the project model
 
@@ -405,6 +557,11 @@ def main(argv=None):
             print(json.dumps(figures))
         return
     defaults = ControllerSettings()
+    if args.native:
+        figures = native_comparison(model, defaults, optimality=not args.no_optimality)
+        if args.json:
+            print(json.dumps(figures))
+        return
     print("Paper NMPC scenario: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1, 10 s, "
           "start at equilibrium (compiled updates cached; first run compiles)")
     ours = run_nmpc(model, defaults, RECOMMENDED_SAMPLING_PERIOD)
@@ -424,6 +581,7 @@ def main(argv=None):
         diff = run_nmpc(model, defaults.replace(derivative="difference"), RECOMMENDED_SAMPLING_PERIOD)
         print(_line("defaults, forward differences", diff))
     lean = lean_comparison(model, defaults, ours, ref, recovery=not args.no_recovery)
+    native = native_comparison(model, defaults)
     t7, t8 = riccati_time(model, 1e7), riccati_time(model, 1e8)
     print(f"NSLQC Riccati solve (S_f by CARE + fixed-step RK4 sweep, 4 steps per 2 ms + spline): "
           f"{t7:.4f} s for Q = diag(1e7,1,1,1), {t8:.4f} s for diag(1e8,1,1,1)")
@@ -431,16 +589,19 @@ def main(argv=None):
           "(N = 10 gives 1.28x); kmax = 5 (3 is the minimum that converges at N = 15); 10 ms "
           "sampling changes max|theta| by < 2 % against 1 ms at a tenth of the updates.")
     if args.json:
-        figures = {"nmpc_total_s": ours["total_cpu_s"], "nmpc_update_us_median": ours["step_us_median"],
+        figures = {"defaults_exact_total_s": ours["total_cpu_s"],
+                   "defaults_exact_update_us_median": ours["step_us_median"],
                    "nslqc_riccati_s": t7,
-                   "nmpc_update_us_max": ours["step_us_max"], "nmpc_native_us_median": ours["native_us_median"],
-                   "nmpc_max_abs_theta": ours["max_abs_theta"],
+                   "defaults_exact_update_us_max": ours["step_us_max"],
+                   "defaults_exact_native_us_median": ours["native_us_median"],
+                   "defaults_exact_max_abs_theta": ours["max_abs_theta"],
                    "reference_total_s": ref["total_cpu_s"], "reference_update_us_median": ref["step_us_median"],
                    "reference_max_abs_theta": ref["max_abs_theta"], "theta_ratio": ratio,
                    "perturbed_max_abs_theta": perturbed["max_abs_theta"],
                    "perturbed_fallbacks": perturbed["fallbacks"],
                    "defaults": {"n_horizon": ours["n_horizon"], "kmax": ours["kmax"], "dt": ours["dt"]}}
         figures.update(lean)
+        figures.update(native)  # the headline nmpc_* keys: the native FMU's update
         if diff is not None:
             figures["difference_total_s"] = diff["total_cpu_s"]
             figures["difference_update_us_median"] = diff["step_us_median"]

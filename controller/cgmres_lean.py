@@ -61,7 +61,10 @@ GEOMETRY_GRID_POINTS = 501
 # Time tangent F_x xdot + F_t: "exact" (forward over reverse along the stage's
 # time direction), "difference" (the same by a forward difference of a_z) or
 # "gauss-newton" (lam' f_zz dropped, as in F_U v).
-TANGENTS = ("exact", "difference", "gauss-newton")
+# "exact-half" / "difference-half": the exact / forward-difference tangent at
+# the first ceil(N / 2) stages only, Gauss-Newton at the others.  "state" /
+# "geometry": the exact tangent along dx only / dG only (measurements, README).
+TANGENTS = ("exact", "difference", "gauss-newton", "exact-half", "difference-half", "state", "geometry")
 _ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
 
 
@@ -173,7 +176,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
 
     def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool = False,
                  grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact",
-                 runtime_p: bool = False, geometry_input: bool = False):
+                 runtime_p: bool = False, geometry_input: bool = False, tangent_stages: int | None = None):
         # The parent's plain functions (residual, cost) keep the exact geometry:
         # the optimality checks measure against the untabulated problem.
         # geometry_input = False (RollingController): p is compiled in (the
@@ -195,7 +198,12 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         self.derivative = "lean"
         if tangent not in TANGENTS:
             raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
+        if tangent.endswith("-half"):
+            tangent, tangent_stages = tangent[:-5], (self.N + 1) // 2 if tangent_stages is None else tangent_stages
         self.tangent = tangent
+        # tangent_stages M: the tangent's second-order term at the first M
+        # stages only, Gauss-Newton at the others (None: all stages)
+        self.tangent_stages = self.N if tangent_stages is None else max(0, min(int(tangent_stages), self.N))
         if self.geometry_input:
             self.table, self.grid = None, np.concatenate(geometry_grid(model, grid_points))
         else:
@@ -257,10 +265,19 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         if self.tangent == "exact":
             # d/dt a_z along (dx, dG): forward mode over the reverse sweep
             stage_data.append(ca.jtimes(a_z, ca.vertcat(x, G), ca.vertcat(dx, dG)))
+        elif self.tangent == "state":
+            stage_data.append(ca.jtimes(a_z, x, dx))
+        elif self.tangent == "geometry":
+            stage_data.append(ca.jtimes(a_z, G, dG))
         elif self.tangent == "difference":
             # the same by a forward difference: a second reverse sweep (a_z only)
-            # at (x + h dx, G + h dG), h = 1e-7 / max(1, |(dx, dG)|_inf)
-            h = 1e-7 / ca.fmax(ca.norm_inf(ca.vertcat(dx, dG)), 1)
+            # at (x + h dx, G + h dG), h = 1e-5 / max(1, |(dx, dG)|_inf).  Not the
+            # sqrt(eps) step: the difference divides round-off by h, and two
+            # builds of the same loop (C core with p at run time, Python with
+            # p folded) drifted apart by 4e-8 relative in u with h = 1e-7; the
+            # truncation error ~h (1e-5 of a term worth < 1 % of the loop) is
+            # below what the closed loop shows.
+            h = 1e-5 / ca.fmax(ca.norm_inf(ca.vertcat(dx, dG)), 1)
             shifted = ca.substitute(ca.gradient(a, z), ca.vertcat(x, G), ca.vertcat(x + h * dx, G + h * dG))
             stage_data.append((shifted - a_z) / h)
         D = ca.vertcat(*stage_data)
@@ -271,6 +288,12 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         # tangent's initial value (saves one dynamics evaluation)
         first = [ca.substitute(o, dx, f) for o in outs] + [f]
         self.lean_forward_first = self._stage_function("lean_forward_first", [x, w, G, dG, dtau, ddtau], first)
+        # the same stage without the tangent's second-order term (zeros in its place)
+        gn_outs = outs[:4] + [ca.vertcat(a_z, ca.SX.zeros(self.n_lean_data - (NX + 1)))]
+        self.lean_forward_gn = self._stage_function("lean_forward_gn", [x, dx, w, G, dG, dtau, ddtau], gn_outs)
+        gn_first = [ca.substitute(o, dx, f) for o in gn_outs] + [f]
+        self.lean_forward_first_gn = self._stage_function("lean_forward_first_gn", [x, w, G, dG, dtau, ddtau],
+                                                          gn_first)
 
         # backward sweep stage: exact costate and F from a_z, tangents
         Dsym = ca.SX.sym("D", self.n_lean_data)
@@ -345,14 +368,21 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         psi_T = GT[self.model.g_psi0_ref, N]
         dpsi_T = GT[NG + self.model.g_psi0_ref, N] * ds_N
         W = ca.reshape(U, self.nw, N)
-        x1, dx1, _, xdot, D0, _ = self.lean_forward_first(x, W[:, 0], G[:, 0], dG[:, 0], dtau, ddtau)
-        if N > 1:
-            X_next, dX_next, X_rest, dX_rest, D_rest = self.lean_forward.mapaccum(
-                "lean_forward_sweep", N - 1, 2, {})(x1, dx1, W[:, 1:], G[:, 1:], dG[:, 1:], dtau, ddtau)
-            x_N, dx_N = X_next[:, N - 2], dX_next[:, N - 2]
-            X, dX, D = ca.horzcat(x, X_rest), ca.horzcat(xdot, dX_rest), ca.horzcat(D0, D_rest)
-        else:
-            x_N, dx_N, X, dX, D = x1, dx1, x, xdot, D0
+        M = self.tangent_stages
+        first = self.lean_forward_first if M >= 1 else self.lean_forward_first_gn
+        x_N, dx_N, xdot, D0, _ = (lambda o: (o[0], o[1], o[3], o[4], o[5]))(
+            first(x, W[:, 0], G[:, 0], dG[:, 0], dtau, ddtau))
+        X, dX, D = [x], [xdot], [D0]
+        # stages 1 .. M-1 with the tangent, M .. N-1 without (Gauss-Newton)
+        for name, stage, lo, hi in (("lean_forward_sweep", self.lean_forward, 1, max(M, 1)),
+                                    ("lean_forward_sweep_gn", self.lean_forward_gn, max(M, 1), N)):
+            if hi <= lo:
+                continue
+            X_next, dX_next, X_seg, dX_seg, D_seg = stage.mapaccum(name, hi - lo, 2, {})(
+                x_N, dx_N, W[:, lo:hi], G[:, lo:hi], dG[:, lo:hi], dtau, ddtau)
+            x_N, dx_N = X_next[:, hi - lo - 1], dX_next[:, hi - lo - 1]
+            X.append(X_seg), dX.append(dX_seg), D.append(D_seg)
+        X, dX, D = ca.horzcat(*X), ca.horzcat(*dX), ca.horzcat(*D)
         P, dP = self._terminal_matrices(par, terminal)
         e_N = x_N - self._reference_state(psi_T)
         de_N = dx_N - self._reference_state(dpsi_T)

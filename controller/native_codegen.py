@@ -38,7 +38,7 @@ from .cgmres_lean import GEOMETRY_GRID_POINTS, LeanCGMRESBuilder
 from .model_functions import ModelFunctions
 from .nslqc import RICCATI_GRID_STEP, RICCATI_MAX_INTERVALS, RICCATI_SUBSTEPS, riccati_functions
 from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings
-from .rolling import FALLBACK_REASONS
+from .rolling import FALLBACK_REASONS, LEAN_TANGENTS
 
 __all__ = ["write_controller_sources", "core_functions", "C_SETTING_FIELDS", "CORE_DIR", "DERIVATIVES",
            "DEFAULT_DERIVATIVE"]
@@ -47,7 +47,7 @@ CORE_DIR = Path(__file__).resolve().parent / "c"
 # The C core's update (settings.derivative of the Python controller): "exact"
 # (cgmres.py) or a lean one (cgmres_lean.py, geometry table built in C from the
 # run-time p at rc_solver_create).
-DERIVATIVES = ("exact", "lean", "lean-gn", "lean-fd")
+DERIVATIVES = ("exact", *LEAN_TANGENTS)
 DEFAULT_DERIVATIVE = "exact"
 NX = 4
 # RcSettings fields (rolling_core.h) in ControllerSettings terms; int fields.
@@ -77,7 +77,6 @@ def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bo
     if derivative == "exact":
         builder = CGMRESBuilder(model, n_horizon, kmax, bounded, "exact", runtime_p=True)
     else:
-        from .rolling import LEAN_TANGENTS
         builder = LeanCGMRESBuilder(model, n_horizon, kmax, bounded, tangent=LEAN_TANGENTS[derivative],
                                     geometry_input=True)
         extra = [builder.stage_points_function(), builder.geometry_slope_function()]

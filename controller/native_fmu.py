@@ -31,7 +31,7 @@ _KINDS = {"input": "input", "output": "discrete_output", "parameter": "parameter
 # keeps the closed loop within 1 % of the exact update (controller/README.md,
 # "Lean C/GMRES update in the native core": "lean" is 0.01-0.03 % off,
 # "lean-gn" 1.2-1.4 %).  --derivative exact builds the reference.
-FMU_DERIVATIVE = "lean"
+FMU_DERIVATIVE = "lean-fdh"
 
 
 def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None = None,
@@ -69,8 +69,8 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
     if names[first_robot:first_robot + len(PARAMETERS)] != [p.name for p in PARAMETERS]:
         raise RuntimeError("the robot parameters must be the last block of the controller variables, "
                            "in model PARAMETERS order (the core's p)")
-    rebuild = (f"python build_fmu.py --only native-controller --n-horizon N --kmax K --u-max U "
-               f"--derivative D builds another structure")
+    rebuild = ("python build_fmu.py --only native-controller --n-horizon N --kmax K --u-max U "
+               "--derivative D builds another structure")
     defines = "\n".join([
         f"#define RCFMU_FIRST_ROBOT_PARAMETER {first_robot}",
         f"#define RCFMU_N_ROBOT_PARAMETERS {len(PARAMETERS)}",

@@ -38,7 +38,8 @@ from .schedule import GaitSchedule, horizon_length, horizon_rate
 from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
 
 # settings.derivative of the lean updates -> their time tangent
-LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton"}
+LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton",
+                 "lean-h": "exact-half", "lean-fdh": "difference-half"}
 
 __all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "update_key"]
 

@@ -41,7 +41,7 @@ DEFAULT_S_H_START = 5 * 0.07
 DEFAULT_S_H_END = 2 * math.pi * 0.5 * math.sqrt(0.25 ** 2 + (0.2 / 2) ** 2)
 
 # Ways to get the C/GMRES update's directional derivatives (settings.derivative).
-DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn")
+DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn", "lean-h", "lean-fdh")
 
 # Numeric settings passed to the compiled update at run time, in this order.
 # Changing any of them needs no recompilation (structural ones are n_horizon,
@@ -109,9 +109,11 @@ class ControllerSettings:
         linearisation), "difference" (Ohtsuka's forward differences, step
         fd_step), "lean" (cgmres_lean.py: tabulated geometry, exact F,
         Gauss-Newton F_U v, exact time tangent; 3.3x cheaper, closed loop
-        equal to 4 digits), "lean-fd" (that tangent by a forward difference)
-        or "lean-gn" (also the time tangent Gauss-Newton; 5x cheaper, closed
-        loop within ~1.5 %).
+        equal to 4 digits), "lean-fd" (that tangent by a forward difference),
+        "lean-fdh" (the forward difference at the first half of the stages,
+        Gauss-Newton at the rest: the native FMU's default, ~5.8x cheaper in
+        C, closed loop within 0.1 %) or "lean-gn" (also the time tangent
+        Gauss-Newton; 5x cheaper, closed loop within ~1.5 %).
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
     fallback_hold: after such a step C/GMRES restarts from a zero horizon at

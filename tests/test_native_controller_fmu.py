@@ -184,7 +184,7 @@ FALLEN = 0.5 * math.pi  # |theta| beyond which the robot has fallen over (compar
 U_TOLERANCE = 1e-9      # relative to max(1, max|u|)
 
 
-def lockstep(inst, functions, settings, t_end, x0=None, events=None):
+def lockstep(inst, functions, settings, t_end, x0=None, events=None, derivative=FMU_DERIVATIVE):
     """The Python RollingController and the native FMU, each closing its own
     loop on the reference plant integration (controller/closed_loop.py), in
     lockstep. (Replaying one loop's measurements into the other controller
@@ -193,7 +193,7 @@ def lockstep(inst, functions, settings, t_end, x0=None, events=None):
     finite result also sets the plant state (a disturbance).  The Python
     controller runs the FMU's update (FMU_DERIVATIVE, the default build's)."""
     events = events or {}
-    python = RollingController(functions, settings.replace(derivative=FMU_DERIVATIVE))
+    python = RollingController(functions, settings.replace(derivative=derivative))
     inst.initialize(start_time=0.0, **fmu_parameters(python.settings))
     plant = _plant(functions, python.schedule, DT, 2.5e-4, "continuous", {})
     x_py = equilibrium_state(functions, python.schedule.s_h(0.0)) if x0 is None else np.array(x0, float)
@@ -323,7 +323,7 @@ def test_the_fmu_is_the_c_core_bit_for_bit(instance, functions, core_library, na
 def test_the_description_names_the_update_built_in(md, unzipdir):
     """The default build is the lean update (controller/README.md: the fastest
     within 1 % of the exact one); the description and the generated header say so."""
-    assert FMU_DERIVATIVE == "lean"
+    assert FMU_DERIVATIVE == "lean-fdh"
     assert f"derivative = {FMU_DERIVATIVE}" in md.description
     assert f'#define RC_DERIVATIVE "{FMU_DERIVATIVE}"' in (unzipdir / "sources" / "rc_generated.h").read_text()
 
@@ -621,17 +621,23 @@ def test_both_native_fmus_sources_link_into_one_binary(unzipdir, tmp_path):
 
 @pytest.mark.slow
 def test_a_bounded_build_of_another_structure(tmp_path, functions):
-    """build_fmu.py --n-horizon 10 --u-max 3: the bounded NMPC (dummy input),
-    its structure in the start values, the same u as the Python controller."""
+    """build_fmu.py --n-horizon 10 --u-max 3 --derivative exact: the bounded
+    NMPC (dummy input), its structure in the start values, the same u as the
+    Python controller.  The exact update: the bounded continuation at u_max =
+    3 amplifies round-off (README: p folded or not moves u by 0.93 rad/s2
+    over 10 s), and only the exact update runs the same arithmetic in C and
+    Python (the lean ones: Python folds p into its table; measured 0.09 for
+    "lean", 0.22 for "lean-fdh" after 10 s, with max|u| 2.9)."""
     import build_fmu
-    build_fmu.main(["--out", str(tmp_path), "--only", "native-controller", "--n-horizon", "10", "--u-max", "3"])
+    build_fmu.main(["--out", str(tmp_path), "--only", "native-controller", "--n-horizon", "10", "--u-max", "3",
+                    "--derivative", "exact"])
     unzipped = Path(extract(tmp_path / f"{MODEL_IDENTIFIER}.fmu", tmp_path / "unzipped"))
     bounded_md = read_model_description(unzipped)
     starts = {v.name: v.start for v in bounded_md.modelVariables}
     assert (int(starts["n_horizon"]), int(starts["kmax"]), float(starts["u_max"])) == (10, 5, 3.0)
     inst = Instance(unzipped, bounded_md)
     try:
-        run = lockstep(inst, functions, ControllerSettings(u_max=3.0, n_horizon=10), 10.0)
+        run = lockstep(inst, functions, ControllerSettings(u_max=3.0, n_horizon=10), 10.0, derivative="exact")
         assert run["until"] == 10.0 and run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
         assert run["max_u"] <= 3.0 + 1e-6  # the bound holds
         inst.fmu.reset()

@@ -335,24 +335,28 @@ def test_core_is_clean_under_address_sanitizer(tmp_path, derivative):
     assert run.returncode == 0 and "ok 299 steps" in run.stdout, run.stdout + run.stderr
 
 
-# -- the lean update (derivative "lean"): geometry table built in C from the run-time p ----------
+# -- the lean update (the native FMU's, "lean-fdh"): geometry table built in C from the run-time p
 #
 # The C core's lean update is cgmres_lean.py's graph with the tabulated
 # geometry as an input; rc_lean.c builds the cubic Hermite table from the
 # run-time p at rc_solver_create (same nodes and formulas as
-# geometry_table).  Python's RollingController(derivative="lean") has the
-# table of model.p compiled in: same p, same u to round-off.
+# geometry_table).  Python's RollingController(derivative=LEAN) has the
+# table of model.p compiled in: same p, same u to round-off.  (The lean
+# variants differ only in the generated graph; the FMU's one is tested, and
+# the same library serves tests/test_native_controller_fmu.py from the cache.)
+from controller.native_fmu import FMU_DERIVATIVE as LEAN  # noqa: E402
+
 
 @pytest.fixture(scope="module")
 def lean_lib(model):
     from controller.native_core import CoreLibrary
-    return CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False, derivative="lean")
+    return CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False, derivative=LEAN)
 
 
 def test_lean_core_table_matches_the_exact_geometry(model, functions, lean_lib):
     import casadi as ca
     from controller.cgmres_lean import _geometry_samples, geometry_table
-    core = _core(lean_lib, ControllerSettings(derivative="lean"), model)
+    core = _core(lean_lib, ControllerSettings(derivative=LEAN), model)
     lo, hi = functions.s_h_range_values
     s = lo + (hi - lo) * (np.arange(4000) + 0.37) / 4000
     c_table = core.geometry_table(s)
@@ -377,11 +381,12 @@ LEAN_RUNS = {"nmpc_fig13": 2.0, "terminal_weight_1": 2.0, "disturbance": 5.5}
 def test_lean_core_gives_the_python_lean_controllers_u(name, model, functions, lean_lib):
     settings, x0, events = _scenario(name, functions)
     from controller.native_core import lockstep
-    run = lockstep(model, settings.replace(derivative="lean"), lean_lib, LEAN_RUNS[name], DT, x0=x0,
+    run = lockstep(model, settings.replace(derivative=LEAN), lean_lib, LEAN_RUNS[name], DT, x0=x0,
                    events=events, stop_theta=FALLEN)
     assert not run["mismatch"], f"{name}: first mismatch at {run['mismatch'][0]}"
     assert run["until"] == LEAN_RUNS[name] and run["fallbacks"][0] == run["fallbacks"][1]
-    # measured: 3.7e-12 over 10 s of nmpc_fig13 (|u| up to 3.8)
+    # measured over 10 s ("lean-fdh"): 2.3e-12 relative (nmpc_fig13), 1.9e-12
+    # (terminal_weight_1), 9.1e-11 (disturbance, |u| up to 100)
     assert run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
     if name == "disturbance":
         assert run["fallback_steps"] >= 1
@@ -392,9 +397,9 @@ def test_lean_core_takes_other_robot_parameters_at_run_time(lean_lib):
     (Python's lean update is compiled for the other robot)."""
     from controller.native_core import lockstep
     other = SnakeModel(m0=0.2, h_c=0.27)  # another mass and gait (s_h interval, kinks)
-    run = lockstep(other, ControllerSettings(derivative="lean"), lean_lib, 1.0, DT)
+    run = lockstep(other, ControllerSettings(derivative=LEAN), lean_lib, 1.0, DT)
     assert not run["mismatch"] and run["until"] == 1.0
     assert run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
-    default = lockstep(SnakeModel(), ControllerSettings(derivative="lean"), lean_lib, 1.0, DT)
+    default = lockstep(SnakeModel(), ControllerSettings(derivative=LEAN), lean_lib, 1.0, DT)
     assert abs(default["max_u"] - run["max_u"]) > 1e-3  # the parameters do change the loop
 
