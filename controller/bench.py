@@ -427,7 +427,7 @@ def native_run(model, settings: ControllerSettings, library, dt: float, instants
             "setup_s": core.setup_time, "table_s": core.table_build_time}
 
 
-NATIVE_VARIANTS = ("exact", "lean", "lean-fdh", "lean-gn")
+NATIVE_VARIANTS = ("exact", "lean", "lean-fd", "lean-fdh", "lean-gn")
 
 
 def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIANTS, optimality=True) -> dict:
@@ -448,7 +448,7 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
         runs, flops = {}, {}
         for name in variants:
             library = CoreLibrary.build(model.k, settings.n_horizon, settings.kmax, settings.bounded, derivative=name)
-            instants = OPTIMALITY_INSTANTS if tag == "fig13" and name in ("exact", FMU_DERIVATIVE) else ()
+            instants = OPTIMALITY_INSTANTS if tag == "fig13" else ()
             # two loops each, interleaved below: the smaller median counts (shared machine)
             runs[name] = native_run(model, settings, library, dt, instants)
             flops[name] = native_flops(model, settings, name)
@@ -487,7 +487,7 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
         print("  Optimality (IPOPT, tol 1e-10, the same discretised OCP with the exact geometry, from the same "
               "(t, x) of each native loop):")
         excess = {}
-        for name in ("exact", FMU_DERIVATIVE):
+        for name in variants:
             checks = optimality_check(model, defaults.replace(**REFERENCE), fig13[name]["records"])
             excess[name] = [c["cost_excess"] for c in checks]
             figures[f"native_optimality_{name}"] = checks
@@ -497,11 +497,15 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
             bad = [c["t"] for c in checks if c["status"] != "Solve_Succeeded"]
             if bad:
                 print(f"  {'':<8s} IPOPT not Solve_Succeeded at t = {bad}")
+        for name in variants[1:]:
+            ratios = [le / max(ex, 1e-300) for le, ex in zip(excess[name], excess["exact"])]
+            worst = int(np.argmax(ratios))
+            print(f"  {name}: largest ratio of cost excess lean/exact {ratios[worst]:.2f} at t = "
+                  f"{OPTIMALITY_INSTANTS[worst]:g} s (target <= 2); instants above 2: "
+                  f"{[OPTIMALITY_INSTANTS[i] for i, r in enumerate(ratios) if r > 2]}")
+            figures[f"native_{name}_max_excess_ratio"] = ratios[worst]
         ratios = [le / max(ex, 1e-300) for le, ex in zip(excess[FMU_DERIVATIVE], excess["exact"])]
         worst = int(np.argmax(ratios))
-        print(f"  {FMU_DERIVATIVE}: largest ratio of cost excess lean/exact {ratios[worst]:.2f} at t = "
-              f"{OPTIMALITY_INSTANTS[worst]:g} s (target <= 2); instants above 2: "
-              f"{[OPTIMALITY_INSTANTS[i] for i, r in enumerate(ratios) if r > 2]}")
         figures["nmpc_max_cost_excess"] = max(excess[FMU_DERIVATIVE])
         figures["nmpc_exact_max_cost_excess"] = max(excess["exact"])
         figures["nmpc_max_excess_ratio"] = ratios[worst]

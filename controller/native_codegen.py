@@ -49,6 +49,7 @@ CORE_DIR = Path(__file__).resolve().parent / "c"
 # run-time p at rc_solver_create).
 DERIVATIVES = ("exact", *LEAN_TANGENTS)
 DEFAULT_DERIVATIVE = "exact"
+OPTIMIZE_GENERATED = True
 NX = 4
 # RcSettings fields (rolling_core.h) in ControllerSettings terms; int fields.
 C_SETTING_FIELDS = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end",
@@ -150,7 +151,13 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     # not use every one: silence only that warning, only in the generated file,
     # so the whole core still builds with -Wall -Wextra -Wpedantic -Werror.
     source = directory / "rc_casadi.c"
+    # -O3 and no errno for the generated numerics only, whatever the build's
+    # flags (the FMU's -O2): neither changes a result (no fast-math, no
+    # contraction), both are portable; measured on the lean update ~5 % faster
+    # (README).  gcc only: clang ignores GCC optimize.
     source.write_text('#if defined(__GNUC__)\n#pragma GCC diagnostic ignored "-Wunused-parameter"\n#endif\n'
+                      + ('#if defined(__GNUC__) && !defined(__clang__)\n#pragma GCC optimize("O3", "no-math-errno")\n'
+                         '#endif\n' if OPTIMIZE_GENERATED else '')
                       + source.read_text())
 
     NP = int(np.asarray(model.p).size)
