@@ -1,14 +1,19 @@
 """All generated C of the native controller core (controller/c/rolling_core.c).
 
-    write_controller_sources(directory, k, n_horizon, kmax, bounded) -> [C files]
+    write_controller_sources(directory, k, n_horizon, kmax, bounded, derivative=...) -> [C files]
 
 writes into ``directory``:
 
 * ``rc_casadi.c`` / ``rc_casadi.h``: the CasADi functions, every one with the
   robot parameter vector p as a RUN-TIME input (the FMU accepts other robot
   parameters without a compiler):
-  - ``rc_update``: the C/GMRES update of controller/cgmres.py
-    (CGMRESBuilder(..., runtime_p=True), derivative "exact");
+  - ``rc_update``: the C/GMRES update: derivative "exact" = controller/cgmres.py
+    (CGMRESBuilder(..., runtime_p=True)); a lean one ("lean", "lean-fdh", ...)
+    = controller/cgmres_lean.py (LeanCGMRESBuilder(..., geometry_input=True)),
+    with the tabulated geometry at the stage points as a last input, plus
+    ``rc_lean_stages(t, params)`` (those stage points) and
+    ``rc_geometry_slope(s_h, p)`` (the exact [G; dG/ds_h], the table's
+    samples) for controller/c/rc_lean.c;
   - ``rc_riccati_interval``, ``rc_riccati_rate``: the fixed-step backward
     Riccati sweep of controller/nslqc.py (riccati_functions), the same
     function the Python NSLQC evaluates;
@@ -20,7 +25,7 @@ writes into ``directory``:
   work sizes of the functions above, table types;
 * ``rc_generated.c``: the settings' rules (controller/settings.py SETTING_RULES),
   the model's constraint messages, the Python defaults;
-* ``rolling_core.c`` / ``rolling_core.h`` copied from controller/c/.
+* ``rolling_core.c`` / ``rolling_core.h``, ``rc_lean.c`` / ``rc_lean.h`` copied from controller/c/.
 
 Compile all ``*.c`` together (``-std=c99 -lm``).
 """

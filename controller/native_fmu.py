@@ -29,8 +29,9 @@ _KINDS = {"input": "input", "output": "discrete_output", "parameter": "parameter
 
 # The C/GMRES update compiled into the FMU by default: the fastest variant that
 # keeps the closed loop within 1 % of the exact update (controller/README.md,
-# "Lean C/GMRES update in the native core": "lean" is 0.01-0.03 % off,
-# "lean-gn" 1.2-1.4 %).  --derivative exact builds the reference.
+# "The lean update in the native core and FMU": "lean-fdh" 5.5-6x cheaper than
+# exact, max|theta| and max|psi0 - psi0_d| within 0.06 %; "lean-gn" is 7-8x
+# but 1.2-1.4 % off; "lean" 4.4-4.9x).  --derivative exact builds the reference.
 FMU_DERIVATIVE = "lean-fdh"
 
 

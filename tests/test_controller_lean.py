@@ -93,6 +93,23 @@ def test_lean_time_tangent_is_the_derivative_of_f(functions, builders):
     assert np.max(np.abs(dF_gn - central)) > 1e-2 * scale
 
 
+def test_half_horizon_tangent_is_gauss_newton_on_the_second_half(functions, builders):
+    """"lean-fdh" (tangent "difference-half", the native FMU's default): the
+    tangent's second-order term at the first ceil(N/2) stages only.  dF_i
+    collects the stages j >= i (backward sweep), so from stage ceil(N/2) on
+    it is lean-gn's exactly, and at the first stage it is not."""
+    half = LeanCGMRESBuilder(functions, N, 5, tangent="difference-half")
+    M = half.tangent_stages
+    assert M == (N + 1) // 2
+    U, x, t, params, terminal = _point(functions, 1.0)
+    _, dF_half, _ = (np.asarray(v).ravel() for v in half.lean_residual_function()(U, x, t, params, terminal))
+    _, dF_gn, _ = (np.asarray(v).ravel() for v in builders["lean-gn"].lean_residual_function()(
+        U, x, t, params, terminal))
+    scale = np.max(np.abs(dF_gn))
+    np.testing.assert_allclose(dF_half[M:], dF_gn[M:], rtol=0, atol=1e-12 * scale)
+    assert abs(dF_half[0] - dF_gn[0]) > 1e-3 * scale
+
+
 def test_bounded_lean_matches_exact(functions):
     """Dummy-input bound: F and its time tangent of the lean sweeps against
     the exact update's residual and a central difference of it."""
