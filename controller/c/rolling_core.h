@@ -9,9 +9,11 @@
  * generated CasADi functions, robot parameters p a run-time input),
  * "rc_generated.h" (structural macros, work sizes), "rc_generated.c" (the
  * settings' validation table, the model's constraint messages, the defaults)
- * and a copy of rolling_core.c/.h.  Compile rc_casadi.c, rc_generated.c and
- * rolling_core.c together (C99; the whole passes -Wall -Wextra -Wpedantic
- * -Werror; generated code only has "unused parameter" silenced); link -lm.
+ * and copies of rolling_core.c/.h and rc_lean.c/.h (the lean update's geometry
+ * table, built from p in rc_solver_create; a no-op in an exact build).
+ * Compile rc_casadi.c, rc_generated.c, rolling_core.c and rc_lean.c together
+ * (C99; the whole passes -Wall -Wextra -Wpedantic -Werror; generated code
+ * only has "unused parameter" silenced); link -lm.
  *
  * Properties:
  * - no globals with state, no malloc: the only heap memory (the Riccati grid,
