@@ -109,7 +109,7 @@ def geometry_table(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS):
 
     CasADi's interpolants are linear or B-splines, so the per-cell Hermite
     coefficients are stored in a linear interpolant on a grid with two nodes
-    per cell (at its ends, moved inside by 1e-7 of the cell): the
+    per cell (at its ends, moved inside by 1e-12 of the cell): the
     coefficients are then constant inside a cell and t = (s - s_c)/h_c is
     linear, exactly; the polynomial is evaluated in the graph (Horner).
     Values per table node: t, 1/h, and c0..c3 of G = c0 + t (c1 + t (c2 + t c3))."""
@@ -124,7 +124,11 @@ def geometry_table(model: ModelFunctions, n_points: int = GEOMETRY_GRID_POINTS):
             g0, g1, m0, m1 = G[:, j], G[:, j + 1], h * dG[:, j], h * dG[:, j + 1]
             c2 = 3 * (g1 - g0) - 2 * m0 - m1
             c3 = 2 * (g0 - g1) + m0 + m1
-            delta = 1e-7
+            # between two cells' nodes (a gap of 2 delta h) the linear interpolant
+            # blends two cells' coefficients, which is no Hermite polynomial
+            # (error up to ~h |dG/ds|): keep that gap a few ulp of s_h wide
+            # (1e-7 made it 2e-10 m, hit by ~1 in 5e6 lookups)
+            delta = 1e-12
             for t in (delta, 1 - delta):
                 nodes.append(piece[j] + t * h)
                 rows.append(np.concatenate([[t, 1 / h], g0, m0, c2, c3]))
