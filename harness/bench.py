@@ -84,7 +84,13 @@ def _cosim_figures(plant_path, controller_paths, dt: float, t_end: float) -> dic
     out = {}
     for i, path in enumerate(controller_paths):
         controller = read_fmu(path, "controller")
+        # keyed by build kind; a second FMU of the same kind (two native builds,
+        # e.g. exact vs lean) gets its file name too, or it would replace the first
         kind = controller_kind(controller)
+        if kind in out:
+            kind = f"{kind}-{Path(path).stem}"
+        while kind in out:
+            kind += f"-{i}"
         out[kind] = {"fmu": str(path)}
         for interface in (("me", "cs") if i == 0 else ("cs",)):
             out[kind][interface] = _cosim_run(plant, controller, dt, t_end, interface)
