@@ -3,8 +3,8 @@
 What it measures (issue 14), written to ``--out``:
 
 1. ``roll_step.csv/.png``: the roll-step response of theta at five s_h, multibody
-   vs simplified model.  Each plant starts at its own equilibrium roll with the
-   passive joint just released; a roll step of ``ROLL_STEP`` rad (bang-bang u
+   vs simplified model.  Each plant starts at its own equilibrium roll (the
+   multibody at its settled one, measured first) with the passive joint just released; a roll step of ``ROLL_STEP`` rad (bang-bang u
    over ``ROLL_STEP_TIME``) is applied, and the response is theta with the step
    minus theta without it (the unstable equilibrium's own drift cancels to
    first order).
@@ -69,20 +69,33 @@ def _bang(t: float) -> float:
     return a if t < ROLL_STEP_TIME / 2 else (-a if t < ROLL_STEP_TIME else 0.0)
 
 
-def roll_step_response(dt: float = 1e-3, s_values=ROLL_STEP_S_H, params: dict | None = None) -> dict:
-    """theta response to a roll step on both plants, at each s_h (see module docstring)."""
+def roll_step_response(dt: float = 1e-3, s_values=ROLL_STEP_S_H, params: dict | None = None,
+                       equilibrium=None) -> dict:
+    """theta response to a roll step on both plants, at each s_h (see module docstring).
+
+    equilibrium: (s_h grid, psi0) of measured_equilibrium_table: the multibody then starts at its
+    settled equilibrium after MEASURED_EQ_SETTLE of settling (what validate reports).  Without it
+    (a quick look only) it starts at the kinematic psi0_ref after the FMU's settle_time: from
+    s_h ~0.47 m on, that robot is still rocking into its stance when the step comes."""
     from fmu_src.model import SnakeModel
     from fmu_src.multibody.snake_multibody_core import MultibodySnake, Params
 
     params = dict(params or {})
+    if equilibrium is not None:
+        params["settle_time"] = MEASURED_EQ_SETTLE
+        start_roll = lambda s_h: float(np.interp(s_h, *equilibrium))
+    else:
+        start_roll = None
     snake = MultibodySnake(Params(**params), K)
+    if start_roll is None:
+        start_roll = snake.psi0_ref
     model = SnakeModel(k=K)
     n = int(round(ROLL_STEP_WINDOW / dt))
     times = dt * np.arange(n + 1)
     rows = {}
     for s_h in s_values:
         # multibody: settle at its equilibrium, then with and without the step from the same state
-        snake.reset(s_h, psi0=snake.psi0_ref(s_h))
+        snake.reset(s_h, psi0=start_roll(s_h))
         start = snake.snapshot()
         mb = {}
         for label, law in (("step", _bang), ("none", lambda t: 0.0)):
@@ -93,7 +106,7 @@ def roll_step_response(dt: float = 1e-3, s_values=ROLL_STEP_S_H, params: dict | 
                 theta.append(snake.theta)
             mb[label] = np.array(theta)
         # growth of a small passive-joint perturbation (the unstable mode), from the same settling
-        snake.reset(s_h, theta=GROWTH_THETA0, psi0=snake.psi0_ref(s_h))
+        snake.reset(s_h, theta=GROWTH_THETA0, psi0=start_roll(s_h))
         theta = [snake.theta]
         for i in range(n):
             snake.step(0.0, s_h, dt)
@@ -118,7 +131,7 @@ def roll_step_response(dt: float = 1e-3, s_values=ROLL_STEP_S_H, params: dict | 
         rows[s_h] = {"multibody": mb["step"] - mb["none"], "simplified": sm["step"] - sm["none"],
                      "growth_multibody": growth_mb, "growth_simplified": growth_sm,
                      "drift_multibody": float(mb["none"][-1]),
-                     "psi0_ref_multibody": snake.psi0_ref(s_h), "psi0_ref_simplified": float(model.psi0_ref(s_h))}
+                     "psi0_ref_multibody": start_roll(s_h), "psi0_ref_simplified": float(model.psi0_ref(s_h))}
     return {"times": times, "rows": rows}
 
 
@@ -129,11 +142,13 @@ SWEEP_ROLL = 1.0          # rad of commanded roll for the slip figure
 SWEEP_ROLL_TIME = 0.5     # s
 
 
-def friction_servo_sweep(frictions=SWEEP_FRICTION, servo_kps=SWEEP_SERVO_KP, dt: float = 1e-3) -> list[dict]:
+def friction_servo_sweep(frictions=SWEEP_FRICTION, servo_kps=SWEEP_SERVO_KP, dt: float = 1e-3,
+                         equilibrium=None) -> list[dict]:
     """Where the simplified model's assumptions stop holding: for each ground friction and servo
     gain, the roll-step response ratio multibody/simplified at SWEEP_S_H (the input gain), the tail
     slip of a SWEEP_ROLL rad roll as a fraction of rolling without slip (r0 * roll), and the
-    largest servo error during it."""
+    largest servo error during it.  equilibrium: as roll_step_response (the default robot's settled
+    table is used for every combination: re-measuring it per combination would cost ~75 s each)."""
     from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
     rows = []
     for mu in frictions:
@@ -141,7 +156,7 @@ def friction_servo_sweep(frictions=SWEEP_FRICTION, servo_kps=SWEEP_SERVO_KP, dt:
             params = dict(MULTIBODY_PARAMS, floor_friction=mu, servo_kp=kp)
             row = {"floor_friction": mu, "servo_kp": kp}
             try:
-                resp = roll_step_response(dt=dt, s_values=SWEEP_S_H, params=params)
+                resp = roll_step_response(dt=dt, s_values=SWEEP_S_H, params=params, equilibrium=equilibrium)
                 for r in _roll_step_summary(resp):
                     row[f"ratio_s{r['s_h']:g}"] = r["ratio"]
                 snake = MultibodySnake(Params(**params), K)
@@ -282,26 +297,69 @@ def _goal_run(case, variant, model, dt, t_end, equilibrium) -> dict:
 
 
 GAIN_S_H = tuple(np.round(np.linspace(0.36, 0.84, 13), 3))
+# rolls over which the gait's ground contact is checked (5 deg)
+CONTACT_ROLLS = np.linspace(0.0, 2 * math.pi, 73)
+
+
+def gait_ground_contact(equilibrium, s_values=GAIN_S_H) -> list[dict]:
+    """The gait generator's tail against the paper's cart on two ground lines, at each s_h: the
+    deepest point of the tail's centre line below the ground and the largest height error of the
+    points the reference grounds (kinematic, Gait.ground_contact), at the settled equilibrium roll
+    and the worst over all rolls, with the roll where it is worst."""
+    from fmu_src.multibody.snake_multibody_core import Gait, Params
+    gait = Gait(Params(), K)
+    grid, measured = equilibrium
+    rows = []
+    for s_h in s_values:
+        psi_eq = float(np.interp(s_h, grid, measured))
+        pen_eq, err_eq = gait.ground_contact(np.array([s_h]), np.array([psi_eq]))
+        pen, err = gait.ground_contact(np.full(len(CONTACT_ROLLS), s_h), CONTACT_ROLLS)
+        rows.append({"s_h": float(s_h), "psi0_d": psi_eq, "penetration_at_eq_m": float(pen_eq[0]),
+                     "ground_error_at_eq_m": float(err_eq[0]), "worst_penetration_m": float(pen.max()),
+                     "worst_ground_error_m": float(err.max()),
+                     "worst_roll_rad": float(CONTACT_ROLLS[np.argmax(np.maximum(pen, err))])})
+    return rows
+
+
 GAIN_WINDOW = 0.15   # s: the roll step (0.1 s) and a little after, before the unstable mode dominates
 
 
-def input_gain_along_gait(equilibrium, s_values=GAIN_S_H, dt: float = 1e-3) -> list[dict]:
+def input_gain_along_gait(equilibrium, s_values=GAIN_S_H, dt: float = 1e-3, fitted_tail: bool = False) -> list[dict]:
     """The roll-step response of theta (as roll_step_response, window GAIN_WINDOW) on a finer s_h
     grid, each plant at its own settled equilibrium (multibody: the measured table, 1.5 s of
     settling), and what the step does to link k+1 (the passive joint's base): its rotation about
     the passive axis and its tilt against the gait generator's frame, per radian of commanded roll.
-    The simplified model's base turns exactly by the commanded roll (the tail rolls without slip)."""
+    The simplified model's base turns exactly by the commanded roll (the tail rolls without slip).
+
+    fitted_tail: the same with the tail's joints fitted to the ground lines (LocalTailFitTable, a
+    +-1 rad roll band around the equilibrium at each s_h), the robot's settled equilibrium
+    re-measured with that tail (secant from the table's equilibrium): what a grounded tail changes."""
     from scipy.spatial.transform import Rotation
     from fmu_src.model import SnakeModel
-    from fmu_src.multibody.snake_multibody_core import MultibodySnake, Params
+    from fmu_src.multibody.snake_multibody_core import LocalTailFitTable, MultibodySnake, Params
     grid, measured = equilibrium
     snake = MultibodySnake(Params(**dict(MULTIBODY_PARAMS, settle_time=MEASURED_EQ_SETTLE)), K)
     model = SnakeModel(k=K)
     n = int(round(GAIN_WINDOW / dt))
     rows = []
     for s_h in s_values:
-        snake.reset(s_h, psi0=float(np.interp(s_h, grid, measured)))
+        psi_eq = float(np.interp(s_h, grid, measured))
+        residual = None
+        if fitted_tail:
+            snake.table = LocalTailFitTable(snake.gait, s_h, psi_eq)
+            (psi_eq,), (residual,) = snake.measured_equilibrium([s_h], iterations=10, tol=1e-4, start=[psi_eq])
+            q_eq = snake.table(s_h, psi_eq)[None]
+        else:
+            snake.table = None
+            q_eq = None
+        snake.reset(s_h, psi0=psi_eq)
         start = snake.snapshot()
+        # the gait shape's ground contact there (kinematic), and how far the settled base sits
+        # from the gait generator's frame (the robot tilted onto its contacts)
+        penetration, ground_error = snake.gait.ground_contact(np.array([s_h]), np.array([psi_eq]), q_eq)
+        _, ref0, _ = snake.gait.root_frames(np.array([s_h]), np.array([psi_eq]))
+        settled_tilt = float(np.linalg.norm(Rotation.from_matrix(
+            ref0[0].T @ snake.data.xmat[snake.root_body].reshape(3, 3)).as_rotvec()))
         end = {}
         for label, law in (("step", _bang), ("none", lambda t: 0.0)):
             snake.restore(start)
@@ -325,7 +383,12 @@ def input_gain_along_gait(equilibrium, s_values=GAIN_S_H, dt: float = 1e-3) -> l
         base = (end["step"][1] - end["none"][1]) / roll
         rows.append({"s_h": float(s_h), "dtheta_multibody_rad": float(d_mb), "dtheta_simplified_rad": float(d_sm),
                      "ratio": float(d_mb / d_sm) if d_sm != 0 else None,
-                     "base_turn_per_roll": float(base[2]), "base_tilt_per_roll": float(np.hypot(base[0], base[1]))})
+                     "base_turn_per_roll": float(base[2]), "base_tilt_per_roll": float(np.hypot(base[0], base[1])),
+                     "gait_penetration_m": float(penetration[0]), "gait_ground_error_m": float(ground_error[0]),
+                     "settled_base_offset_rad": settled_tilt, "psi0_d_multibody": psi_eq,
+                     "psi0_d_simplified": float(model.psi0_ref(s_h)),
+                     "equilibrium_residual_nm": None if residual is None else float(residual)})
+    snake.table = None
     return rows
 
 
@@ -511,8 +574,20 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
     summary = {"dt_s": dt, "t_end_s": t_end, "multibody_params": MULTIBODY_PARAMS,
                "closed_loop_params": CLOSED_LOOP_PARAMS}
 
-    log("roll-step response at five s_h ...")
-    resp = roll_step_response(dt=dt, params=MULTIBODY_PARAMS)
+    log("settled equilibrium of the multibody (41 s_h, ~75 s) ...")
+    grid, measured, residual = measured_equilibrium_table()
+    summary["goal_equilibrium"] = {"s_h": grid.tolist(), "psi0_d": measured.tolist()}
+    summary["goal_equilibrium_residual_nm"] = residual
+    summary["gait_ground_contact"] = gait_ground_contact((grid, measured))
+    from fmu_src.model import SnakeModel
+    simplified = np.array([float(SnakeModel(k=K).psi0_ref(x)) for x in grid])
+    summary["equilibrium_vs_simplified"] = {
+        "max_abs_difference_rad": float(np.max(np.abs(measured - simplified))),
+        "at_s_h_m": float(grid[np.argmax(np.abs(measured - simplified))]),
+        "largest_step_between_points_rad": float(np.max(np.abs(np.diff(measured)))),
+        "at_s_h_step_m": float(grid[1:][np.argmax(np.abs(np.diff(measured)))])}
+    log("roll-step response at five s_h (settled robot) ...")
+    resp = roll_step_response(dt=dt, params=MULTIBODY_PARAMS, equilibrium=(grid, measured))
     _plot_roll_step(out_dir / "roll_step.png", resp)
     with open(out_dir / "roll_step.csv", "w") as fh:
         fh.write("s_h,time,theta_multibody,theta_simplified\n")
@@ -523,7 +598,7 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
 
     if sweep:
         log("friction / servo stiffness sweep ...")
-        summary["sweep"] = friction_servo_sweep(dt=dt)
+        summary["sweep"] = friction_servo_sweep(dt=dt, equilibrium=(grid, measured))
 
     simple = read_fmu(simple_fmu, "plant")
     multibody = read_fmu(mb_fmu, "plant")
@@ -568,12 +643,11 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
         ol = open_loop(mb_fmu, reference, CLOSED_LOOP_PARAMS)
         summary["open_loop"] = {k: {kk: vv for kk, vv in v.items() if kk != "data"} for k, v in ol.items()}
     if goal:
-        log("goal experiments: controller library + multibody core, as designed and re-fitted ...")
-        grid, measured, residual = measured_equilibrium_table()
-        summary["goal_equilibrium"] = {"s_h": grid.tolist(), "psi0_d": measured.tolist()}
-        summary["goal_equilibrium_residual_nm"] = residual
         log("input gain along the gait (settled robot) ...")
         summary["input_gain"] = input_gain_along_gait((grid, measured))
+        log("input gain along the gait with the tail fitted to the ground lines ...")
+        summary["input_gain_fitted_tail"] = input_gain_along_gait((grid, measured), fitted_tail=True)
+        log("goal experiments: controller library + multibody core, as designed and re-fitted ...")
         summary["goal"] = goal_runs(dt=dt, t_end=t_end, equilibrium=(grid, measured))
     write_report(out_dir / "report.md", summary)
     with open(out_dir / "validate_summary.json", "w") as fh:
@@ -609,10 +683,11 @@ def write_report(path: Path, s: dict) -> None:
              f"{s['multibody_params']} (others at their defaults).", "",
              "## Roll-step response of theta",
              f"A {ROLL_STEP:g} rad roll step (bang-bang u over {ROLL_STEP_TIME:g} s) from each plant's own "
-             f"equilibrium; theta with the step minus theta without, at t = {ROLL_STEP_WINDOW:g} s.", "",
+             f"equilibrium (multibody: its settled one, {MEASURED_EQ_SETTLE:g} s settling); theta with the "
+             f"step minus theta without, at t = {ROLL_STEP_WINDOW:g} s.", "",
              "Also: the growth rate of a 0.01 rad passive-joint perturbation (multibody, fitted over the "
              "last two thirds of the window) against the simplified model's unstable eigenvalue, and how far "
-             "theta drifts in the window when released at the multibody's kinematic equilibrium.", "",
+             "theta drifts in the window when released at the multibody's settled equilibrium.", "",
              "| s_h [m] | multibody [rad] | simplified [rad] | same sign | ratio | psi0_d multibody | psi0_d simplified "
              "| growth multibody [1/s] | growth simplified [1/s] | drift from equilibrium [rad] |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -686,18 +761,50 @@ def write_report(path: Path, s: dict) -> None:
                          f"{_f(r['max_abs_u_rad_s2'])} | {_f(r['min_head_z_m'])} | {_f(r['head_up'])} | "
                          f"{_f(r['head_lost_at_s'])} | {_f(r['reached_s'])} | {_f(r.get('median_residual'))} | "
                          f"{r.get('nmpc_fallbacks', '')} | {r['failed'] or ''} |")
-    if s.get("input_gain"):
-        lines += ["", "## Input gain along the gait (settled robot)", "",
+    if s.get("equilibrium_vs_simplified"):
+        e = s["equilibrium_vs_simplified"]
+        lines += ["", "## Settled equilibrium against the simplified model's", "",
+                  f"psi0_d of the settled multibody ({MEASURED_EQ_POINTS} s_h, {MEASURED_EQ_SETTLE:g} s settling) "
+                  f"differs from the simplified model's by up to {_f(e['max_abs_difference_rad'])} rad (at s_h = "
+                  f"{_f(e['at_s_h_m'])} m); its largest step between neighbouring points is "
+                  f"{_f(e['largest_step_between_points_rad'])} rad (at s_h = {_f(e['at_s_h_step_m'])} m)."]
+    if s.get("gait_ground_contact"):
+        lines += ["", "## The gait's tail on the ground (kinematic)", "",
+                  "The paper's tail is a cart on two ground lines. Deepest point of the gait shape's tail "
+                  "centre line below the ground (penetration) and the largest height error of the points "
+                  "the reference puts on the lines, at the settled equilibrium roll and the worst over "
+                  "all rolls (5 deg grid).", "",
+                  "| s_h [m] | psi0_d [rad] | penetration at psi0_d [mm] | line error at psi0_d [mm] | "
+                  "worst penetration [mm] | worst line error [mm] | worst at roll [rad] |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in s["gait_ground_contact"]:
+            lines.append(f"| {r['s_h']:g} | {_f(r['psi0_d'])} | {r['penetration_at_eq_m'] * 1e3:.1f} | "
+                         f"{r['ground_error_at_eq_m'] * 1e3:.1f} | {r['worst_penetration_m'] * 1e3:.1f} | "
+                         f"{r['worst_ground_error_m'] * 1e3:.1f} | {_f(r['worst_roll_rad'])} |")
+    for key, title in (("input_gain", "Input gain along the gait (settled robot)"),
+                       ("input_gain_fitted_tail", "Input gain with the tail fitted to the ground lines (settled robot)")):
+        if not s.get(key):
+            continue
+        lines += ["", f"## {title}", "",
                   f"The roll step above, {GAIN_WINDOW:g} s window, each plant at its own settled equilibrium "
                   f"(multibody: the measured table, {MEASURED_EQ_SETTLE:g} s settling). *Base turn*: how far "
                   "link k+1 (the passive joint's base) turns about the passive axis against the gait "
                   "generator's frame, per radian of commanded roll; *base tilt*: its rotation about the other "
                   "two axes. The simplified model's base follows the roll exactly (both 0); a base turn of b "
                   "moves theta by -b per radian of roll with the head still.", "",
-                  "| s_h [m] | multibody [rad] | simplified [rad] | ratio | base turn [rad/rad] | base tilt [rad/rad] |",
-                  "|---|---|---|---|---|---|"]
-        for r in s["input_gain"]:
+                  "*Settled base offset*: the settled base's rotation from the gait generator's frame "
+                  "before the step (the robot tilted onto its contacts).", "",
+                  "*Tail penetration / line error*: the gait shape's tail at psi0_d (kinematic, as the "
+                  "ground-contact table).", "",
+                  "| s_h [m] | multibody [rad] | simplified [rad] | ratio | base turn [rad/rad] | base tilt [rad/rad] "
+                  "| settled base offset [rad] | tail penetration [mm] | tail line error [mm] | psi0_d multibody [rad] "
+                  "| psi0_d simplified [rad] |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in s[key]:
             lines.append(f"| {r['s_h']:g} | {_f(r['dtheta_multibody_rad'])} | {_f(r['dtheta_simplified_rad'])} | "
-                         f"{_f(r['ratio'])} | {_f(r['base_turn_per_roll'])} | {_f(r['base_tilt_per_roll'])} |")
+                         f"{_f(r['ratio'])} | {_f(r['base_turn_per_roll'])} | {_f(r['base_tilt_per_roll'])} | "
+                         f"{_f(r.get('settled_base_offset_rad'))} | {r['gait_penetration_m'] * 1e3:.1f} | "
+                         f"{r['gait_ground_error_m'] * 1e3:.1f} | {_f(r.get('psi0_d_multibody'))} | "
+                         f"{_f(r.get('psi0_d_simplified'))} |")
     lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")

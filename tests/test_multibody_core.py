@@ -244,3 +244,57 @@ def test_input_gain_along_gait_at_the_start_of_the_lift():
     (row,) = input_gain_along_gait(table, s_values=(0.36,))
     assert row["dtheta_simplified_rad"] < 0 and 0.3 < row["ratio"] < 1.5
     assert abs(row["base_turn_per_roll"]) < 0.05 and row["base_tilt_per_roll"] < 0.1
+
+
+def test_closed_form_tail_misses_the_ground_where_the_fit_does_not(gait):
+    """The closed-form tail pushes the rising arc's end up to 8 cm into the ground at rolls near
+    1.3 rad (measured: 81 mm at s_h = 0.44); the least-squares fit stands on the lines to < 5 mm
+    where link k+1 is high enough (s_h >= 0.52)."""
+    pen, err = gait.ground_contact(np.array([0.44]), np.array([1.31]))
+    assert pen[0] > 0.05 and err[0] > 0.05
+    s_h, psi0 = np.array([0.52, 0.60, 0.76]), np.array([2.05, 1.4, 1.05])
+    closed_pen, closed_err = gait.ground_contact(s_h, psi0)
+    q = gait.joint_angles_batch(s_h, psi0)
+    q[:, K + 1:] = gait.fit_tail(s_h, psi0)
+    pen, err = gait.ground_contact(s_h, psi0, q)
+    assert np.all(pen < 0.005) and np.all(err < 0.005)
+    assert np.max(closed_err) > 0.02            # the closed form there: 10-45 mm off the lines
+    # the fit leaves the head's joints and the passive reference alone
+    assert np.array_equal(q[:, :K + 1], gait.joint_angles_batch(s_h, psi0)[:, :K + 1])
+
+
+def test_local_tail_fit_table_is_one_smooth_branch(gait):
+    from fmu_src.multibody.snake_multibody_core import LocalTailFitTable
+    table = LocalTailFitTable(gait, 0.52, 2.05, half_width=0.5, n=21)
+    assert table.max_jump < 0.15                  # neighbours 0.05 rad apart: no branch jump
+    q = table(0.52, 2.05)
+    assert q[K] == 0.0
+    pen, err = gait.ground_contact(np.array([0.52]), np.array([2.05]), q[None])
+    assert pen[0] < 0.005 and err[0] < 0.005
+    with pytest.raises(MultibodyError, match="s_h = 0.52 m only"):
+        table(0.53, 2.05)
+
+
+def test_fitted_tail_grounds_the_base_but_the_gain_keeps_its_sign():
+    """With the tail on the ground lines the settled base sits in the gait generator's frame and
+    follows the roll; at s_h = 0.52 the roll-step response still has the opposite sign to the
+    simplified model's (measured ratio -0.57): the tail is not what flips it."""
+    from harness.validate import input_gain_along_gait
+    table = (np.array([0.35, 0.85]), np.array([2.05, 2.05]))
+    (row,) = input_gain_along_gait(table, s_values=(0.52,), fitted_tail=True)
+    assert abs(row["equilibrium_residual_nm"]) < 1e-3
+    assert row["gait_penetration_m"] < 0.005 and row["gait_ground_error_m"] < 0.005
+    assert row["settled_base_offset_rad"] < 0.02
+    assert row["base_tilt_per_roll"] < 0.15 and abs(row["base_turn_per_roll"]) < 0.1
+    assert row["dtheta_simplified_rad"] < 0 < row["dtheta_multibody_rad"]
+
+
+def test_roll_step_starts_at_the_given_settled_equilibrium():
+    from harness.validate import MULTIBODY_PARAMS, gait_ground_contact, roll_step_response
+    table = (np.array([0.35, 0.85]), np.array([0.12, 0.12]))
+    resp = roll_step_response(s_values=(0.36,), params=MULTIBODY_PARAMS, equilibrium=table)
+    row = resp["rows"][0.36]
+    assert row["psi0_ref_multibody"] == pytest.approx(0.12)
+    assert np.sign(row["multibody"][-1]) == np.sign(row["simplified"][-1])
+    (contact,) = gait_ground_contact(table, s_values=(0.44,))
+    assert contact["worst_penetration_m"] > 0.05 and contact["psi0_d"] == pytest.approx(0.12)

@@ -94,6 +94,16 @@ LOCK_KP, LOCK_KV = 2e3, 5.0
 
 _TABLES: dict = {}   # gait tables by geometry (see MultibodySnake._table)
 
+# The tail fit (Gait.fit_tail): weights of its least-squares residuals, in metres per metre of
+# error (per radian for the joint term).  The paper's tail is a cart on two ground lines, so the
+# points the reference grounds are held at the ground's height (z) most, the line's place on the
+# ground (y, x) matters little (the ground is uniform); the lifted points only keep the tail near
+# the reference curve and above the ground; the small joint term keeps the fit well posed.
+TAIL_FIT_GROUND = np.array([0.03, 0.1, 1.0])    # grounded points: x, y, z
+TAIL_FIT_LIFTED = 0.03                          # lifted points, all three
+TAIL_FIT_PENETRATION = 3.0                      # lifted points below the ground (z < 0)
+TAIL_FIT_JOINTS = 0.003                         # joint angles (m/rad)
+
 
 class MultibodyError(ValueError):
     """Bad parameter or input, or a failed simulation step (message says which)."""
@@ -321,6 +331,108 @@ class Gait:
     def joint_angles(self, s_h, psi0):
         return self.joint_angles_batch(np.array([s_h]), np.array([psi0]))[0]
 
+    def tail_points(self, s_h, psi0, q=None):
+        """The gait shape's tail: rear ends of links k+1..n (B, n-k, 3) at theta = 0, and which of
+        them the reference puts on a grounded line (B, n-k) (the two lines y = -/+w_c/2)."""
+        s_h, psi0 = np.atleast_1d(s_h).astype(float), np.atleast_1d(psi0).astype(float)
+        if q is None:
+            q = self.joint_angles_batch(s_h, psi0)
+        J0, R, _ = self.root_frames(s_h, psi0)
+        p = J0 - self.p.l0 * R[:, :, 0]
+        pts = [p]
+        for j in range(self.k + 1, self.n):
+            R = _turn(R, q[:, j], self.joint_is_yaw[j])
+            p = p - self.p.l0 * R[:, :, 0]
+            pts.append(p)
+        s = (s_h - self.k * self.p.l0)[:, None] - self.p.l0 * np.arange(1, self.n - self.k + 1)[None, :]
+        grounded = ((s <= 0) & (s >= -self.line)) | (s <= -self.line - self.hump)
+        return np.stack(pts, axis=1), grounded
+
+    def _tail_residuals(self, pts, ref, grounded, qt):
+        w = np.where(grounded[..., None], TAIL_FIT_GROUND, TAIL_FIT_LIFTED)[:, 1:]
+        z = pts[:, 1:, 2]
+        pen = TAIL_FIT_PENETRATION * np.minimum(z, 0.0) * ~grounded[:, 1:]
+        return np.concatenate([(w * (pts[:, 1:] - ref[:, 1:])).reshape(len(z), -1), pen,
+                               TAIL_FIT_JOINTS * qt], axis=1)
+
+    def _tail_jacobian(self, pts, R_list, grounded):
+        """d residuals / d tail joints: a joint turns every point behind it about its axis,
+        dp_i/dq_m = a_m x (p_i - p_m) (written out per component: np.cross on 4-d arrays is ~10x
+        slower)."""
+        B, N1, _ = pts.shape
+        N = N1 - 1
+        axes = R_list
+        mask = (np.arange(1, N1)[:, None] > np.arange(N)[None, :])[None]
+        d = [pts[:, 1:, None, c] - pts[:, None, :N, c] for c in range(3)]
+        a = [axes[:, None, :, c] for c in range(3)]
+        J = np.empty((B, N, 3, N))
+        J[:, :, 0] = (a[1] * d[2] - a[2] * d[1]) * mask
+        J[:, :, 1] = (a[2] * d[0] - a[0] * d[2]) * mask
+        J[:, :, 2] = (a[0] * d[1] - a[1] * d[0]) * mask
+        w = np.where(grounded[..., None], TAIL_FIT_GROUND, TAIL_FIT_LIFTED)[:, 1:]
+        active = (pts[:, 1:, 2] < 0) & ~grounded[:, 1:]
+        return np.concatenate([(J * w[..., None]).reshape(B, 3 * N, N),
+                               TAIL_FIT_PENETRATION * J[:, :, 2, :] * active[:, :, None],
+                               np.broadcast_to(TAIL_FIT_JOINTS * np.eye(N), (B, N, N))], axis=1)
+
+    def _tail_chain(self, J0, R, qt):
+        l0 = self.p.l0
+        p = J0 - l0 * R[:, :, 0]
+        pts, axes = [p], []
+        for m, j in enumerate(range(self.k + 1, self.n)):
+            yaw = self.joint_is_yaw[j]
+            axes.append(R[:, :, 2] if yaw else R[:, :, 1])
+            R = _turn(R, qt[:, m], yaw)
+            p = p - l0 * R[:, :, 0]
+            pts.append(p)
+        return np.stack(pts, axis=1), np.stack(axes, axis=1)
+
+    def fit_tail(self, s_h, psi0, qt=None, iterations=40, tol=1e-9):
+        """Tail joint angles (B, n-k-1: joints k+1..n-1) fitted by least squares so that the tail
+        stands on the two ground lines (TAIL_FIT_* weights), batched, Levenberg-Marquardt from qt
+        (default: the closed-form aim of joint_angles_batch).  Why a fit: the closed form aims
+        each joint at the curve one link on; at rolls near 1.3 rad the joints behind link k+1
+        bend ~75 deg away from the plane the rising arc needs, and it pushes the tail up to 8 cm
+        into the ground where the arc meets the first line (measured).  Written by hand (not
+        scipy.optimize.least_squares) because it solves thousands of small problems at once."""
+        s_h, psi0 = np.atleast_1d(s_h).astype(float), np.atleast_1d(psi0).astype(float)
+        if qt is None:
+            qt = self.joint_angles_batch(s_h, psi0)[:, self.k + 1:]
+        qt = np.array(qt, float)
+        J0, R, _ = self.root_frames(s_h, psi0)
+        s = (s_h - self.k * self.p.l0)[:, None] - self.p.l0 * np.arange(1, self.n - self.k + 1)[None, :]
+        ref = self.points(s)
+        grounded = ((s <= 0) & (s >= -self.line)) | (s <= -self.line - self.hump)
+        N = qt.shape[1]
+        mu = np.full(len(s_h), 1e-3)
+        pts, axes = self._tail_chain(J0, R, qt)
+        r = self._tail_residuals(pts, ref, grounded, qt)
+        cost = (r ** 2).sum(axis=1)
+        for _ in range(iterations):
+            Jm = self._tail_jacobian(pts, axes, grounded)
+            JtJ = np.matmul(Jm.transpose(0, 2, 1), Jm)
+            Jtr = np.matmul(Jm.transpose(0, 2, 1), r[..., None])[..., 0]
+            qn = qt - np.linalg.solve(JtJ + mu[:, None, None] * np.eye(N), Jtr[..., None])[..., 0]
+            pn, an = self._tail_chain(J0, R, qn)
+            rn = self._tail_residuals(pn, ref, grounded, qn)
+            cn = (rn ** 2).sum(axis=1)
+            ok = cn < cost
+            gain = np.where(ok, cost - cn, 0.0)
+            qt[ok], pts[ok], axes[ok], r[ok], cost[ok] = qn[ok], pn[ok], an[ok], rn[ok], cn[ok]
+            mu = np.where(ok, mu / 3, mu * 5)
+            if np.all((gain < tol * np.maximum(cost, 1e-12)) & (mu < 1e6)) and np.all(ok):
+                break
+        return qt
+
+    def ground_contact(self, s_h, psi0, q=None):
+        """How well the gait shape stands on the ground (m), batched: (deepest point of the tail's
+        centre line below the ground's rest height z = 0 (>= 0), largest height error |z| of the
+        points the reference grounds).  Kinematic: the shape the servos are asked for, before the
+        robot settles onto it."""
+        pts, grounded = self.tail_points(s_h, psi0, q)
+        z = pts[:, :, 2]
+        return np.maximum(-z.min(axis=1), 0.0), np.where(grounded, np.abs(z), 0.0).max(axis=1)
+
     def head_points(self, s_h, psi0, q=None):
         """Head joint points J_0..J_k (B, k+1, 3) the chain reaches at theta = 0."""
         s_h, psi0 = np.atleast_1d(s_h).astype(float), np.atleast_1d(psi0).astype(float)
@@ -384,6 +496,46 @@ class GaitTable:
         q = self.q
         return ((1 - a) * ((1 - b) * q[i, j] + b * q[i, j + 1])
                 + a * ((1 - b) * q[i + 1, j] + b * q[i + 1, j + 1]))
+
+
+class LocalTailFitTable:
+    """Servo targets at one s_h with the tail fitted to the ground (Gait.fit_tail), on a psi0 band
+    around psi_center, continued along psi0 from the closed form at the centre (one branch).
+
+    Why only locally: over the whole (s_h, psi0) grid the fit has many local minima, and
+    neighbouring grid points land on different ones (joint jumps up to 3.5 rad, measured), so a
+    table for the FMU's whole range is not smooth.  At one s_h near one roll it is, which is
+    enough to measure what a grounded tail changes (equilibrium, input gain): harness.validate's
+    input gain with the fitted tail.  Same interface as GaitTable for MultibodySnake (set
+    ``snake.table``); outside the band the targets are those of the band's edge."""
+
+    def __init__(self, gait: Gait, s_h: float, psi_center: float, half_width=1.0, n=41):
+        self.gait, self.s_h = gait, float(s_h)
+        self.psi = psi_center + np.linspace(-half_width, half_width, n)
+        self.dpsi = self.psi[1] - self.psi[0]
+        mid = n // 2
+        q = gait.joint_angles_batch(np.full(n, self.s_h), self.psi)
+        fitted = np.zeros((n, gait.n - gait.k - 1))
+        for order in (range(mid, n), range(mid, -1, -1)):
+            qt = None
+            for i in order:
+                qt = gait.fit_tail(np.array([self.s_h]), self.psi[i:i + 1], qt, iterations=60)
+                fitted[i] = qt[0]
+        q[:, gait.k + 1:] = fitted
+        self.q = q
+        self.max_jump = float(np.abs(np.diff(q, axis=0)).max())
+
+    def psi0_ref(self, s_h):
+        # the head is the closed form's: the kinematic equilibrium is GaitTable's (not needed here)
+        raise MultibodyError("LocalTailFitTable has no equilibrium of its own; use GaitTable's")
+
+    def __call__(self, s_h, psi0):
+        if abs(s_h - self.s_h) > 1e-9:
+            raise MultibodyError(f"LocalTailFitTable is for s_h = {self.s_h:g} m only, asked for {s_h:g} m")
+        f = min(max((psi0 - self.psi[0]) / self.dpsi, 0.0), len(self.psi) - 1 - 1e-12)
+        i = int(f)
+        a = f - i
+        return (1 - a) * self.q[i] + a * self.q[i + 1]
 
 
 def stick_slip_torque(rate, coulomb, static, v_s):
@@ -522,10 +674,17 @@ class MultibodySnake:
     # -- servo targets ---------------------------------------------------------
     def _set_targets(self, s_h, psi0, exact=False):
         if exact:
-            q = self.gait.joint_angles(s_h, psi0)
+            q = self._exact_targets(s_h, psi0)
         else:
             q = self._table()(s_h, psi0)
         self.data.ctrl[self._servo_act] = q[self._servo_joint]
+
+    def _exact_targets(self, s_h, psi0):
+        """Targets straight from the gait generator (placing the robot, settling); a
+        LocalTailFitTable set as ``table`` is its own generator."""
+        if isinstance(self.table, LocalTailFitTable):
+            return self.table(s_h, psi0)
+        return self.gait.joint_angles(s_h, psi0)
 
     def _set_lock(self, on: bool, target: float = 0.0):
         m, a = self.model, self.lock_id
@@ -545,7 +704,7 @@ class MultibodySnake:
             if not math.isfinite(v):
                 raise MultibodyError(f"start value {name} = {v} is not finite")
         mj.mj_resetData(self.model, d)
-        q = self.gait.joint_angles(s_h, psi0)
+        q = self._exact_targets(s_h, psi0)
         J0, R_root, _ = self.gait.root_frames(np.array([s_h]), np.array([psi0]))
         d.qpos[0:3] = J0[0]
         d.qpos[3:7] = _mat_to_quat(R_root[0])
@@ -597,7 +756,7 @@ class MultibodySnake:
         d.qvel[:] = qvel
         self._set_targets(s_h, psi0, exact=True)
 
-    def measured_equilibrium(self, s_values, iterations=6, step=0.05, tol=1e-3, settle_time=None):
+    def measured_equilibrium(self, s_values, iterations=6, step=0.05, tol=1e-3, settle_time=None, start=None):
         """(psi0, residual torque) where the settled robot needs no torque to hold theta = 0, at
         each s_h: secant iterations from the kinematic psi0_ref, one settling per evaluation.
         It differs from psi0_ref because the robot does not settle exactly into the kinematic
@@ -606,19 +765,19 @@ class MultibodySnake:
         settle_time overrides the parameter for these settlings: at rolls above ~1 rad the
         robot placed in the gait shape is still rocking into its stance after the default
         0.5 s (joint rates up to 1.4 rad/s, holding torque off by up to 0.5 N.m, measured at
-        s_h = 0.46 m); 1.5 s settles it."""
+        s_h = 0.46 m); 1.5 s settles it.  start: the first roll at each s_h (default: psi0_ref)."""
         saved = self.p
         if settle_time is not None:
             self.p = replace(self.p, settle_time=float(settle_time))
         try:
-            return self._measured_equilibrium(s_values, iterations, step, tol)
+            return self._measured_equilibrium(s_values, iterations, step, tol, start)
         finally:
             self.p = saved
 
-    def _measured_equilibrium(self, s_values, iterations, step, tol):
+    def _measured_equilibrium(self, s_values, iterations, step, tol, start):
         psis, residuals = [], []
-        for s_h in s_values:
-            a = self.psi0_ref(s_h)
+        for n, s_h in enumerate(s_values):
+            a = self.psi0_ref(s_h) if start is None else float(start[n])
             self.reset(s_h, psi0=a)
             fa = self.settle_lock_torque
             b = a + step
