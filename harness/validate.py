@@ -367,7 +367,8 @@ def input_gain_along_gait(equilibrium, s_values=GAIN_S_H, dt: float = 1e-3, fitt
                 snake.step(law(i * dt), s_h, dt)
             actual = snake.data.xmat[snake.root_body].reshape(3, 3)
             _, ref, _ = snake.gait.root_frames(np.array([s_h]), np.array([snake.psi0]))
-            end[label] = (snake.theta, Rotation.from_matrix(ref[0].T @ actual).as_rotvec(), snake.psi0)
+            end[label] = (snake.theta, Rotation.from_matrix(ref[0].T @ actual).as_rotvec(), snake.psi0,
+                          snake.data.xpos[snake.root_body].copy())
         sm = {}
         for label, law in (("step", _bang), ("none", lambda t: 0.0)):
             x = np.array([0.0, float(model.psi0_ref(s_h)), 0.0, 0.0])
@@ -381,9 +382,13 @@ def input_gain_along_gait(equilibrium, s_values=GAIN_S_H, dt: float = 1e-3, fitt
         d_sm = sm["step"] - sm["none"]
         roll = end["step"][2] - end["none"][2]
         base = (end["step"][1] - end["none"][1]) / roll
+        # the base's (passive joint's) sideways shift per radian of roll: the simplified model's
+        # cart carries it by -r0 along Y (its inertial reaction is most of the model's input coupling)
+        shift = (end["step"][3] - end["none"][3]) / roll
         rows.append({"s_h": float(s_h), "dtheta_multibody_rad": float(d_mb), "dtheta_simplified_rad": float(d_sm),
                      "ratio": float(d_mb / d_sm) if d_sm != 0 else None,
                      "base_turn_per_roll": float(base[2]), "base_tilt_per_roll": float(np.hypot(base[0], base[1])),
+                     "base_shift_y_per_roll_m": float(shift[1]), "base_shift_xz_per_roll_m": float(np.hypot(shift[0], shift[2])),
                      "gait_penetration_m": float(penetration[0]), "gait_ground_error_m": float(ground_error[0]),
                      "settled_base_offset_rad": settled_tilt, "psi0_d_multibody": psi_eq,
                      "psi0_d_simplified": float(model.psi0_ref(s_h)),
@@ -794,16 +799,18 @@ def write_report(path: Path, s: dict) -> None:
                   "moves theta by -b per radian of roll with the head still.", "",
                   "*Settled base offset*: the settled base's rotation from the gait generator's frame "
                   "before the step (the robot tilted onto its contacts).", "",
-                  "*Tail penetration / line error*: the gait shape's tail at psi0_d (kinematic, as the "
-                  "ground-contact table).", "",
+                  "*Base sideways*: the base's sideways (Y) shift per radian of roll in the step (the simplified "
+                  f"model's cart: -r0 = -28 mm/rad). *Tail penetration / line error*: the gait shape's tail at "
+                  "psi0_d (kinematic, as the ground-contact table).", "",
                   "| s_h [m] | multibody [rad] | simplified [rad] | ratio | base turn [rad/rad] | base tilt [rad/rad] "
-                  "| settled base offset [rad] | tail penetration [mm] | tail line error [mm] | psi0_d multibody [rad] "
-                  "| psi0_d simplified [rad] |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| settled base offset [rad] | base sideways [mm/rad] | tail penetration [mm] | tail line error [mm] "
+                  "| psi0_d multibody [rad] | psi0_d simplified [rad] |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in s[key]:
             lines.append(f"| {r['s_h']:g} | {_f(r['dtheta_multibody_rad'])} | {_f(r['dtheta_simplified_rad'])} | "
                          f"{_f(r['ratio'])} | {_f(r['base_turn_per_roll'])} | {_f(r['base_tilt_per_roll'])} | "
-                         f"{_f(r.get('settled_base_offset_rad'))} | {r['gait_penetration_m'] * 1e3:.1f} | "
+                         f"{_f(r.get('settled_base_offset_rad'))} | {r['base_shift_y_per_roll_m'] * 1e3:.1f} | "
+                         f"{r['gait_penetration_m'] * 1e3:.1f} | "
                          f"{r['gait_ground_error_m'] * 1e3:.1f} | {_f(r.get('psi0_d_multibody'))} | "
                          f"{_f(r.get('psi0_d_simplified'))} |")
     lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]

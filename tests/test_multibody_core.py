@@ -255,7 +255,7 @@ def test_closed_form_tail_misses_the_ground_where_the_fit_does_not(gait):
     s_h, psi0 = np.array([0.52, 0.60, 0.76]), np.array([2.05, 1.4, 1.05])
     closed_pen, closed_err = gait.ground_contact(s_h, psi0)
     q = gait.joint_angles_batch(s_h, psi0)
-    q[:, K + 1:] = gait.fit_tail(s_h, psi0)
+    q[:, K + 1:] = gait.fit_tail(s_h, psi0)[0]
     pen, err = gait.ground_contact(s_h, psi0, q)
     assert np.all(pen < 0.005) and np.all(err < 0.005)
     assert np.max(closed_err) > 0.02            # the closed form there: 10-45 mm off the lines
@@ -263,22 +263,38 @@ def test_closed_form_tail_misses_the_ground_where_the_fit_does_not(gait):
     assert np.array_equal(q[:, :K + 1], gait.joint_angles_batch(s_h, psi0)[:, :K + 1])
 
 
-def test_local_tail_fit_table_is_one_smooth_branch(gait):
+def _grounded_link_rolls(gait, s_h, psi0, q):
+    J0, R, _ = gait.root_frames(np.array([s_h]), np.array([psi0]))
+    _, _, _, roll = gait._tail_chain(J0, R, q[None, K + 1:])
+    pts, grounded = gait.tail_points(s_h, psi0, q[None])
+    return roll[0][grounded[0, :-1] & grounded[0, 1:]]
+
+
+def test_local_tail_fit_table_is_one_smooth_branch_and_can_roll_as_a_cart(gait):
+    """The fitted tail stands on the lines; its grounded links roll by a fraction of psi0 (-0.15
+    at s_h = 0.52, measured), with cart=True one-to-one as the paper's cart."""
     from fmu_src.multibody.snake_multibody_core import LocalTailFitTable
-    table = LocalTailFitTable(gait, 0.52, 2.05, half_width=0.5, n=21)
-    assert table.max_jump < 0.15                  # neighbours 0.05 rad apart: no branch jump
-    q = table(0.52, 2.05)
+    cart = LocalTailFitTable(gait, 0.52, 2.05, half_width=0.2, n=9, cart=True)
+    plain = LocalTailFitTable(gait, 0.52, 2.05, half_width=0.2, n=9)
+    assert plain.max_jump < 0.15                  # neighbours 0.05 rad apart: no branch jump
+    q = plain(0.52, 2.05)
     assert q[K] == 0.0
     pen, err = gait.ground_contact(np.array([0.52]), np.array([2.05]), q[None])
     assert pen[0] < 0.005 and err[0] < 0.005
+    for table, lo, hi in ((cart, 0.85, 1.15), (plain, -0.5, 0.5)):
+        a, b = 2.05 - 0.1, 2.05 + 0.1
+        rate = (_grounded_link_rolls(gait, 0.52, b, table(0.52, b))
+                - _grounded_link_rolls(gait, 0.52, a, table(0.52, a))) / (b - a)
+        assert len(rate) > 5 and np.all((lo < rate) & (rate < hi)), rate
     with pytest.raises(MultibodyError, match="s_h = 0.52 m only"):
-        table(0.53, 2.05)
+        plain(0.53, 2.05)
 
 
-def test_fitted_tail_grounds_the_base_but_the_gain_keeps_its_sign():
+def test_fitted_tail_grounds_the_base_but_does_not_carry_it_like_the_cart():
     """With the tail on the ground lines the settled base sits in the gait generator's frame and
-    follows the roll; at s_h = 0.52 the roll-step response still has the opposite sign to the
-    simplified model's (measured ratio -0.57): the tail is not what flips it."""
+    follows the roll, but at s_h = 0.52 it moves sideways +81 mm per radian of roll, the opposite
+    of the simplified model's cart (-r0 = -28 mm/rad), and theta answers a roll step with the
+    opposite sign (measured ratio -0.56): the open problem README describes."""
     from harness.validate import input_gain_along_gait
     table = (np.array([0.35, 0.85]), np.array([2.05, 2.05]))
     (row,) = input_gain_along_gait(table, s_values=(0.52,), fitted_tail=True)
@@ -286,6 +302,7 @@ def test_fitted_tail_grounds_the_base_but_the_gain_keeps_its_sign():
     assert row["gait_penetration_m"] < 0.005 and row["gait_ground_error_m"] < 0.005
     assert row["settled_base_offset_rad"] < 0.02
     assert row["base_tilt_per_roll"] < 0.15 and abs(row["base_turn_per_roll"]) < 0.1
+    assert row["base_shift_y_per_roll_m"] > 0.04
     assert row["dtheta_simplified_rad"] < 0 < row["dtheta_multibody_rad"]
 
 

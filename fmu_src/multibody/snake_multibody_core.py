@@ -103,6 +103,7 @@ TAIL_FIT_GROUND = np.array([0.03, 0.1, 1.0])    # grounded points: x, y, z
 TAIL_FIT_LIFTED = 0.03                          # lifted points, all three
 TAIL_FIT_PENETRATION = 3.0                      # lifted points below the ground (z < 0)
 TAIL_FIT_JOINTS = 0.003                         # joint angles (m/rad)
+TAIL_FIT_ROLL = 1.0                            # grounded links' roll off its target (m/rad)
 
 
 class MultibodyError(ValueError):
@@ -376,25 +377,34 @@ class Gait:
                                np.broadcast_to(TAIL_FIT_JOINTS * np.eye(N), (B, N, N))], axis=1)
 
     def _tail_chain(self, J0, R, qt):
+        """Tail points (B, N+1, 3), joint axes (B, N, 3), and the x axes and roll about the world
+        X (B, N) of links k+2..n."""
         l0 = self.p.l0
         p = J0 - l0 * R[:, :, 0]
-        pts, axes = [p], []
+        pts, axes, xs, zs = [p], [], [], []
         for m, j in enumerate(range(self.k + 1, self.n)):
             yaw = self.joint_is_yaw[j]
             axes.append(R[:, :, 2] if yaw else R[:, :, 1])
             R = _turn(R, qt[:, m], yaw)
             p = p - l0 * R[:, :, 0]
             pts.append(p)
-        return np.stack(pts, axis=1), np.stack(axes, axis=1)
+            xs.append(R[:, :, 0])
+            zs.append(R[:, :, 2])
+        zs = np.stack(zs, axis=1)
+        return np.stack(pts, axis=1), np.stack(axes, axis=1), np.stack(xs, axis=1), np.arctan2(-zs[..., 1], zs[..., 2])
 
-    def fit_tail(self, s_h, psi0, qt=None, iterations=40, tol=1e-9):
+    def fit_tail(self, s_h, psi0, qt=None, iterations=40, tol=1e-9, roll_target=None):
         """Tail joint angles (B, n-k-1: joints k+1..n-1) fitted by least squares so that the tail
         stands on the two ground lines (TAIL_FIT_* weights), batched, Levenberg-Marquardt from qt
-        (default: the closed-form aim of joint_angles_batch).  Why a fit: the closed form aims
-        each joint at the curve one link on; at rolls near 1.3 rad the joints behind link k+1
-        bend ~75 deg away from the plane the rising arc needs, and it pushes the tail up to 8 cm
-        into the ground where the arc meets the first line (measured).  Written by hand (not
-        scipy.optimize.least_squares) because it solves thousands of small problems at once."""
+        (default: the closed-form aim of joint_angles_batch).  Returns (angles, roll of links
+        k+2..n about X (B, n-k-1)).  roll_target (B, n-k-1): the roll the grounded links should
+        have (a cart: LocalTailFitTable asks for the previous roll plus the change of psi0).
+
+        Why a fit: the closed form aims each joint at the curve one link on; at rolls near 1.3
+        rad the joints behind link k+1 bend ~75 deg away from the plane the rising arc needs,
+        and it pushes the tail up to 8 cm into the ground where the arc meets the first line
+        (measured).  Written by hand (not scipy.optimize.least_squares) because it solves many
+        small problems at once."""
         s_h, psi0 = np.atleast_1d(s_h).astype(float), np.atleast_1d(psi0).astype(float)
         if qt is None:
             qt = self.joint_angles_batch(s_h, psi0)[:, self.k + 1:]
@@ -403,26 +413,39 @@ class Gait:
         s = (s_h - self.k * self.p.l0)[:, None] - self.p.l0 * np.arange(1, self.n - self.k + 1)[None, :]
         ref = self.points(s)
         grounded = ((s <= 0) & (s >= -self.line)) | (s <= -self.line - self.hump)
+        grounded_link = grounded[:, :-1] & grounded[:, 1:]
         N = qt.shape[1]
-        mu = np.full(len(s_h), 1e-3)
-        pts, axes = self._tail_chain(J0, R, qt)
-        r = self._tail_residuals(pts, ref, grounded, qt)
+        below = np.arange(N)[None, :, None] >= np.arange(N)[None, None, :]   # link m after joint j <= m
+
+        def evaluate(q):
+            pts, axes, xs, roll = self._tail_chain(J0, R, q)
+            r = self._tail_residuals(pts, ref, grounded, q)
+            if roll_target is not None:
+                off = (roll - roll_target + math.pi) % (2 * math.pi) - math.pi
+                r = np.concatenate([r, TAIL_FIT_ROLL * np.where(grounded_link, off, 0.0)], axis=1)
+            return r, pts, axes, xs, roll
+
+        r, pts, axes, xs, roll = evaluate(qt)
         cost = (r ** 2).sum(axis=1)
+        mu = np.full(len(s_h), 1e-3)
         for _ in range(iterations):
             Jm = self._tail_jacobian(pts, axes, grounded)
+            if roll_target is not None:
+                # a joint turns the links behind it about its axis: d roll_m / d q_j = a_j . x_m
+                Jr = np.einsum("bjc,bmc->bmj", axes, xs) * below
+                Jm = np.concatenate([Jm, TAIL_FIT_ROLL * Jr * grounded_link[..., None]], axis=1)
             JtJ = np.matmul(Jm.transpose(0, 2, 1), Jm)
             Jtr = np.matmul(Jm.transpose(0, 2, 1), r[..., None])[..., 0]
             qn = qt - np.linalg.solve(JtJ + mu[:, None, None] * np.eye(N), Jtr[..., None])[..., 0]
-            pn, an = self._tail_chain(J0, R, qn)
-            rn = self._tail_residuals(pn, ref, grounded, qn)
+            rn, pn, an, xn, rolln = evaluate(qn)
             cn = (rn ** 2).sum(axis=1)
             ok = cn < cost
             gain = np.where(ok, cost - cn, 0.0)
-            qt[ok], pts[ok], axes[ok], r[ok], cost[ok] = qn[ok], pn[ok], an[ok], rn[ok], cn[ok]
+            qt[ok], pts[ok], axes[ok], xs[ok], roll[ok], r[ok], cost[ok] = qn[ok], pn[ok], an[ok], xn[ok], rolln[ok], rn[ok], cn[ok]
             mu = np.where(ok, mu / 3, mu * 5)
-            if np.all((gain < tol * np.maximum(cost, 1e-12)) & (mu < 1e6)) and np.all(ok):
+            if np.all(ok) and np.all(gain < tol * np.maximum(cost, 1e-12)):
                 break
-        return qt
+        return qt, roll
 
     def ground_contact(self, s_h, psi0, q=None):
         """How well the gait shape stands on the ground (m), batched: (deepest point of the tail's
@@ -500,7 +523,12 @@ class GaitTable:
 
 class LocalTailFitTable:
     """Servo targets at one s_h with the tail fitted to the ground (Gait.fit_tail), on a psi0 band
-    around psi_center, continued along psi0 from the closed form at the centre (one branch).
+    around psi_center, continued step by step along psi0 from the centre (one branch).
+    ``cart=True`` also asks every grounded link to roll by each step of psi0 (the paper's cart
+    rolls one-to-one with psi0; the plain fit's grounded links roll by -0.2..0.6 rad per radian,
+    the lifted joints take up the rest).  Measured (README): the cart fit realises it to a few
+    per cent but costs ground contact (10-15 mm at 0.2 rad from the centre) and does not bring
+    the base's sideways motion to the model's -r0 per radian.
 
     Why only locally: over the whole (s_h, psi0) grid the fit has many local minima, and
     neighbouring grid points land on different ones (joint jumps up to 3.5 rad, measured), so a
@@ -509,17 +537,21 @@ class LocalTailFitTable:
     input gain with the fitted tail.  Same interface as GaitTable for MultibodySnake (set
     ``snake.table``); outside the band the targets are those of the band's edge."""
 
-    def __init__(self, gait: Gait, s_h: float, psi_center: float, half_width=1.0, n=41):
-        self.gait, self.s_h = gait, float(s_h)
+    def __init__(self, gait: Gait, s_h: float, psi_center: float, half_width=1.0, n=41, cart=False):
+        self.gait, self.s_h, self.cart = gait, float(s_h), cart
         self.psi = psi_center + np.linspace(-half_width, half_width, n)
         self.dpsi = self.psi[1] - self.psi[0]
         mid = n // 2
         q = gait.joint_angles_batch(np.full(n, self.s_h), self.psi)
         fitted = np.zeros((n, gait.n - gait.k - 1))
-        for order in (range(mid, n), range(mid, -1, -1)):
-            qt = None
+        centre, centre_roll = gait.fit_tail(np.array([self.s_h]), self.psi[mid:mid + 1], iterations=60, tol=0.0)
+        fitted[mid] = centre[0]
+        for order, sign in ((range(mid + 1, n), 1), (range(mid - 1, -1, -1), -1)):
+            qt, roll = centre, centre_roll
             for i in order:
-                qt = gait.fit_tail(np.array([self.s_h]), self.psi[i:i + 1], qt, iterations=60)
+                target = roll + sign * self.dpsi if cart else None
+                qt, roll = gait.fit_tail(np.array([self.s_h]), self.psi[i:i + 1], qt, iterations=60,
+                                         tol=0.0, roll_target=target)
                 fitted[i] = qt[0]
         q[:, gait.k + 1:] = fitted
         self.q = q
