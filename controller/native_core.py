@@ -54,7 +54,7 @@ class RcError(ctypes.Structure):
 class RcStepOutput(ctypes.Structure):
     _fields_ = [(n, ctypes.c_double) for n in ("u", "s_h", "psi0_ref", "s_h_rate", "residual",
                                                 "gmres_residual", "solve_time")] + \
-               [(n, ctypes.c_int) for n in ("fallback", "reason", "warnings")]
+               [(n, ctypes.c_int) for n in ("fallback", "reason", "warnings", "lost", "lost_now")]
 
 
 def _state_type(n_u: int):
@@ -63,6 +63,7 @@ def _state_type(n_u: int):
               ("holding", ctypes.c_int32), ("U", ctypes.c_double * n_u), ("Udot", ctypes.c_double * n_u)]
     fields += [(n, ctypes.c_double) for n in ("t_last", "horizon_start", "hold_until", "u_last")]
     fields += [(n, ctypes.c_int64) for n in ("steps", "fallbacks", "fallback_steps")]
+    fields += [("lost_at", ctypes.c_double), ("lost", ctypes.c_int32), ("reserved", ctypes.c_int32)]
     return type("RcState", (ctypes.Structure,), {"_fields_": fields})
 
 
@@ -102,6 +103,7 @@ class CoreLibrary:
             "rc_sizeof_state": (ctypes.c_size_t, []),
             "rc_reason_name": (ctypes.c_char_p, [ctypes.c_int]),
             "rc_log_fallback": (ctypes.c_int, [ctypes.c_int64]),
+            "rc_loss_indicator": (ctypes.c_double, [D]),
             "rc_riccati": (None, [vp, ctypes.c_double, D, D]),
             "rc_nslqc_law": (ctypes.c_double, [vp, ctypes.c_double, D]),
             "rc_care": (ctypes.c_int, [D, D, D, ctypes.c_double, D]),
@@ -244,7 +246,7 @@ class CoreController:
             raise ValueError(f"controller step failed at t = {t} (time must be finite)")
         reason = FALLBACK_REASONS[o.reason - 1] if o.reason else None
         return o.u, StepInfo(o.solve_time, o.residual, bool(o.fallback), o.s_h, o.psi0_ref, o.gmres_residual,
-                             reason)
+                             reason, bool(o.lost))
 
     def last_output(self) -> RcStepOutput:
         return self._out
@@ -269,6 +271,19 @@ class CoreController:
     @property
     def fallback_count(self) -> int:
         return int(self._state.fallbacks)
+
+    @property
+    def control_lost(self) -> bool:
+        return bool(self._state.lost)
+
+    @property
+    def control_lost_at(self) -> float | None:
+        return float(self._state.lost_at) if self._state.lost else None
+
+    def loss_indicator(self, x) -> float:
+        """rc_loss_indicator (the C side of rolling.loss_indicator)."""
+        self._x[:] = [float(v) for v in x]
+        return float(self.library.lib.rc_loss_indicator(self._x))
 
     def riccati(self, t: float):
         S, dS = (ctypes.c_double * 16)(), (ctypes.c_double * 16)()
@@ -320,7 +335,8 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
         out["max_u"] = max(out["max_u"], abs(u_py))
         out["c_cpu"].append(info_c.solve_time)
         out["py_cpu"].append(info_py.solve_time)
-        if (info_c.fallback, info_c.fallback_reason) != (info_py.fallback, info_py.fallback_reason) \
+        if (info_c.fallback, info_c.fallback_reason, info_c.control_lost) != \
+                (info_py.fallback, info_py.fallback_reason, info_py.control_lost) \
                 or abs(info_c.s_h - info_py.s_h) > 1e-12 or abs(info_c.psi0_ref - info_py.psi0_ref) > 1e-9:
             out["mismatch"].append((t, info_py, info_c))
         out["fallback_steps"] += info_py.fallback
@@ -333,6 +349,7 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
             x_py = plant(x_py, u_py, t)[0].copy()
             x_c = plant(x_c, u_c, t)[0].copy()
     out["fallbacks"] = (py.fallback_count, core.fallback_count)
+    out["lost_at"] = (py.control_lost_at, core.control_lost_at)
     return out
 
 

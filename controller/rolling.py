@@ -40,7 +40,8 @@ from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
 # settings.derivative of the lean updates -> their time tangent
 LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton"}
 
-__all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "update_key"]
+__all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "LOSS_ANGLE", "LOSS_LOOKAHEAD",
+           "loss_indicator", "update_key"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,31 @@ _LOGGED_FALLBACKS = 10
 #   "hold"              within fallback_hold after one of the above (C/GMRES idle)
 FALLBACK_REASONS = ("non-finite-state", "non-finite", "residual", "input", "hold")
 
+# The declared loss of control (StepInfo.control_lost, the controller FMUs'
+# output control_lost; the same rule in controller/c/rolling_core.c, RC_LOSS_*):
+# lost once max(|theta|, |theta + LOSS_LOOKAHEAD * dtheta|) >= LOSS_ANGLE on a
+# finite measured sample, in either mode; latched until reset() or start().
+#   LOSS_ANGLE      the head-fall angle: at |theta| = pi/2 the head is as low as
+#                   the recovery criterion's fallen head (controller/bench.py,
+#                   head_kept_up: head_z at theta = +-pi/2)
+#   LOSS_LOOKAHEAD  s, about the time constant of the passive joint's unstable
+#                   mode (its rate is up to ~9 1/s over the schedule): theta +
+#                   dtheta / lambda is that mode's coordinate for the pendulum
+#                   theta'' = lambda^2 theta, so the rule fires one time
+#                   constant before theta reaches the head-fall angle at the
+#                   current rate.  Measured (README, "Declared loss"): the
+#                   runaways pass it at |theta| ~ 1.1-1.3 rad, 0.05-0.1 s before
+#                   |theta| = pi/2; the recovered disturbances stay below ~1.2.
+LOSS_ANGLE = 0.5 * math.pi
+LOSS_LOOKAHEAD = 0.1
+
+
+def loss_indicator(x) -> float:
+    """max(|theta|, |theta + LOSS_LOOKAHEAD * dtheta|) of x = (theta, psi0, dtheta, dpsi0):
+    control is declared lost once it reaches LOSS_ANGLE."""
+    theta, dtheta = float(x[0]), float(x[2])
+    return max(abs(theta), abs(theta + LOSS_LOOKAHEAD * dtheta))
+
 
 class StepInfo(NamedTuple):
     solve_time: float      # s, CPU time of this step (thread time)
@@ -76,6 +102,7 @@ class StepInfo(NamedTuple):
     psi0_ref: float        # psi0_d(s_h(t))
     gmres_residual: float  # GMRES residual estimate (0 for NSLQC)
     fallback_reason: str | None = None  # None, or one of FALLBACK_REASONS
+    control_lost: bool = False  # the loss is declared (latched; see LOSS_ANGLE)
 
     def get(self, name, default=None):
         """Mapping-style access (info.get("fallback"))."""
@@ -228,6 +255,16 @@ class RollingController:
     def n_steps(self) -> int:
         return self._steps
 
+    @property
+    def control_lost(self) -> bool:
+        """The loss of control is declared (latched until reset() or start(); see LOSS_ANGLE)."""
+        return self._lost_at is not None
+
+    @property
+    def control_lost_at(self) -> float | None:
+        """Time of the step that declared the loss (None: not declared)."""
+        return self._lost_at
+
     def s_h(self, t: float) -> float:
         return self.schedule.s_h(t)
 
@@ -248,6 +285,7 @@ class RollingController:
         self._fallback_steps = 0
         self._hold_until = -math.inf
         self._u_last = 0.0
+        self._lost_at = None
 
     def start(self, t0: float, x0) -> None:
         """Zero-horizon start of C/GMRES at (t0, x0), now.
@@ -260,7 +298,8 @@ class RollingController:
         does the same by itself at its first call; start() lets a caller do it
         at a chosen moment (e.g. an FMU in exit_initialization_mode when its
         run begins after t_start).  Counters are kept; a pending fallback
-        hold is cleared.  NSLQC: only records t0 (the law has no state)."""
+        hold is cleared, and so is a declared loss of control (control_lost).
+        NSLQC: only records t0 (the law has no state)."""
         t0 = float(t0)
         x0 = np.asarray(x0, dtype=float).reshape(-1)
         if x0.size != 4:
@@ -271,6 +310,7 @@ class RollingController:
             self._restart(max(t0, self.settings.t_start), x0, t0)
         self._hold_until = -math.inf
         self._t_last = t0
+        self._lost_at = None
 
     def get_state(self) -> dict:
         """Everything step() depends on besides its arguments, as plain data."""
@@ -278,7 +318,7 @@ class RollingController:
                 "horizon_start": self._horizon_start,
                 "hold_until": None if self._hold_until == -math.inf else self._hold_until,
                 "steps": self._steps, "fallbacks": self._fallbacks, "fallback_steps": self._fallback_steps,
-                "u_last": self._u_last,
+                "u_last": self._u_last, "lost_at": self._lost_at,
                 "mode": self.mode, "n_horizon": self.settings.n_horizon,
                 "stage_inputs": self.settings.stage_inputs}
 
@@ -297,6 +337,7 @@ class RollingController:
         self._fallbacks = int(state["fallbacks"])
         self._fallback_steps = int(state["fallback_steps"])
         self._u_last = float(state.get("u_last", 0.0))
+        self._lost_at = None if state.get("lost_at") is None else float(state["lost_at"])
 
     # -- stepping ------------------------------------------------------------------------
     def step(self, t: float, x) -> tuple[float, StepInfo]:
@@ -313,6 +354,9 @@ class RollingController:
         it (the terminal cost); with fallback_hold > 0 the NSLQC law stays in
         charge that long, C/GMRES idle, and the restart happens when it ends.
         info.fallback_reason says why (None, or one of FALLBACK_REASONS).
+        info.control_lost: the loss of control is declared (loss_indicator(x)
+        >= LOSS_ANGLE at this or an earlier step; logged once, latched until
+        reset() or start(); the controller keeps stepping as before).
         A non-finite x is a discarded sample: the previous command is returned
         (0 before any) with fallback_reason "non-finite-state" and the
         controller's state is left as it was (see FALLBACK_REASONS).
@@ -327,14 +371,25 @@ class RollingController:
         if not np.all(np.isfinite(x)):
             s_h, psi_ref = self.nslqc.reference(t)
             return self._u_last, StepInfo(time.thread_time() - started, 0.0, True, s_h, psi_ref, 0.0,
-                                          "non-finite-state")
+                                          "non-finite-state", self.control_lost)
         if self._update is None:
             u, s_h, psi_ref = self.nslqc.law(t, x)
             self._t_last = t
             self._steps += 1
             self._u_last = u
-            return u, StepInfo(time.thread_time() - started, 0.0, False, s_h, psi_ref, 0.0)
+            self._check_loss(t, x)
+            return u, StepInfo(time.thread_time() - started, 0.0, False, s_h, psi_ref, 0.0, None,
+                               self.control_lost)
         return self._step_nmpc(t, x, started)
+
+    def _check_loss(self, t, x):
+        """The declared loss of control (LOSS_ANGLE), at the end of an accepted
+        step (after a first step's own start(), which clears it), as the C core."""
+        if self._lost_at is None and loss_indicator(x) >= LOSS_ANGLE:
+            self._lost_at = t
+            log.warning("control lost at t = %.6g s: theta = %.4g rad, dtheta = %.4g rad/s (|theta + %g s * "
+                        "dtheta| or |theta| >= %.4g rad, the head-fall angle); the controller keeps "
+                        "stepping", t, x[0], x[2], LOSS_LOOKAHEAD, LOSS_ANGLE)
 
     def _step_nmpc(self, t, x, started):
         if self._t_last is None:
@@ -353,8 +408,9 @@ class RollingController:
                 self._steps += 1
                 s_h, psi_ref = self.nslqc.reference(t)
                 self._u_last = self._fallback_input(t, x)
+                self._check_loss(t, x)
                 return self._u_last, StepInfo(time.thread_time() - started, 0.0, True,
-                                              s_h, psi_ref, 0.0, "hold")
+                                              s_h, psi_ref, 0.0, "hold", self.control_lost)
             # end of the hold: zero-horizon start at the current state
             self._hold_until = -math.inf
             self._restart(max(t, self.settings.t_start), x, t)
@@ -381,8 +437,9 @@ class RollingController:
         self._t_last = t
         self._steps += 1
         self._u_last = u
+        self._check_loss(t, x)
         return u, StepInfo(time.thread_time() - started, residual, reason is not None,
-                           float(s_h[0]), float(psi_ref[0]), gres, reason)
+                           float(s_h[0]), float(psi_ref[0]), gres, reason, self.control_lost)
 
     def _fallback_input(self, t, x):
         """The NSLQC law, limited to what an NMPC output may be (+-fallback_input,

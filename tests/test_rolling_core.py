@@ -80,6 +80,12 @@ def _compare(name, model, functions, lib, t_end):
     assert not run["mismatch"], f"{name}: first mismatch of flags/reference at {run['mismatch'][0]}"
     if run["until"] == t_end:
         assert run["fallbacks"][0] == run["fallbacks"][1]
+    # the declared loss: the same step in both (the flag is compared at every step above)
+    assert run["lost_at"][0] == run["lost_at"][1], f"{name}: loss declared at {run['lost_at']} (Python, C)"
+    if name == "disturbance_fall":  # the runaway: declared before the robot has fallen (|theta| > pi/2)
+        assert run["lost_at"][0] is not None and run["lost_at"][0] < run["until"], run["lost_at"]
+    else:
+        assert run["lost_at"][0] is None, f"{name}: loss declared at {run['lost_at'][0]} s"
     return run["max_du"], max(1.0, run["max_u"]), run["fallback_steps"], run["reasons"], run["until"]
 
 
@@ -332,3 +338,37 @@ def test_core_is_clean_under_address_sanitizer(tmp_path):
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     run = subprocess.run([str(exe)], capture_output=True, text=True, env={"ASAN_OPTIONS": "detect_leaks=1"})
     assert run.returncode == 0 and "ok 299 steps" in run.stdout, run.stdout + run.stderr
+
+
+def test_loss_rule_is_the_same_in_c_and_python(model, functions, lib):
+    """One rule: rc_loss_indicator equals rolling.loss_indicator, RC_LOSS_ANGLE the
+    Python LOSS_ANGLE (checked through the declaration), and the flag is latched
+    until reset or start, also across a state copy."""
+    from controller.native_core import CoreController
+    from controller.rolling import LOSS_ANGLE, RollingController, loss_indicator
+    core = CoreController(lib, ControllerSettings(), p=functions.p)
+    rng = np.random.default_rng(3)
+    for x in rng.normal(scale=[1.0, 1.0, 10.0, 1.0], size=(200, 4)):
+        assert core.loss_indicator(x) == loss_indicator(x)
+    py = RollingController(functions, ControllerSettings())
+    psi = functions.psi0_ref(ControllerSettings().s_h_start)
+    below = np.array([LOSS_ANGLE - 0.1, psi, 0.999, 0.0])     # indicator just below pi/2
+    above = np.array([LOSS_ANGLE - 0.1, psi, 1.001, 0.0])     # just above: moving out fast enough
+    for ctrl in (core, py):
+        ctrl.step(0.0, np.array([0.0, psi, 0.0, 0.0]))
+        assert not ctrl.step(0.001, below)[1].control_lost
+        assert ctrl.step(0.002, above)[1].control_lost and ctrl.control_lost_at == 0.002
+        assert ctrl.step(0.003, np.array([0.0, psi, 0.0, 0.0]))[1].control_lost  # latched
+        assert ctrl.step(0.004, np.array([math.nan, psi, 0.0, 0.0]))[1].control_lost  # discarded sample too
+        saved = ctrl.get_state()
+        ctrl.start(0.005, np.array([0.0, psi, 0.0, 0.0]))
+        assert not ctrl.control_lost and not ctrl.step(0.006, np.array([0.0, psi, 0.0, 0.0]))[1].control_lost
+        ctrl.set_state(saved)
+        assert ctrl.control_lost and ctrl.control_lost_at == 0.002
+        ctrl.reset()
+        assert not ctrl.control_lost
+    # NSLQC declares it by the same rule; a first step beyond it is declared too
+    nslqc = CoreController(lib, ControllerSettings.paper_nslqc(1e7), p=functions.p)
+    for ctrl in (nslqc, RollingController(functions, ControllerSettings.paper_nslqc(1e7)),
+                 CoreController(lib, ControllerSettings(), p=functions.p)):
+        assert ctrl.step(0.0, np.array([-LOSS_ANGLE, psi, 0.0, 0.0]))[1].control_lost

@@ -123,6 +123,11 @@ const char *rc_reason_name(int reason) {
 
 int rc_log_fallback(int64_t count) { return count <= 10 || count % 1000 == 0; }
 
+double rc_loss_indicator(const double x[NX]) {
+    double a = fabs(x[0]), b = fabs(x[0] + RC_LOSS_LOOKAHEAD * x[2]);
+    return a > b ? a : b;
+}
+
 int rc_check_structure(const RcSettings *s, RcError *err) {
     if (s->n_horizon != RC_N_HORIZON) {
         set_error(err, "n_horizon", "n_horizon = %.0f is not the built value %.0f (structural: rebuild the "
@@ -704,7 +709,20 @@ int rc_start(RcSolver *sv, RcState *st, double t0, const double x0[NX], RcError 
     st->hold_until = -HUGE_VAL;
     st->t_last = t0;
     st->started = 1;
+    st->lost = 0;
+    st->lost_at = 0.0;
     return RC_OK;
+}
+
+/* The declared loss of control (rolling_core.h), at the end of an accepted step
+ * (after a first step's own start, which clears it), as RollingController.step. */
+static void check_loss(RcState *st, double t, const double *x, RcStepOutput *out) {
+    if (!st->lost && rc_loss_indicator(x) >= RC_LOSS_ANGLE) {
+        st->lost = 1;
+        st->lost_at = t;
+        out->lost_now = 1;
+    }
+    out->lost = st->lost;
 }
 
 static void fill_reference(RcSolver *sv, double t, RcStepOutput *out) {
@@ -728,9 +746,11 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
         fill_reference(sv, t, out);
         out->fallback = 1;
         out->reason = RC_REASON_NON_FINITE_STATE;
+        out->lost = st->lost;
         out->solve_time = thread_cpu_time() - started;
         return RC_DISCARD;
     }
+
     if (s->mode == RC_NSLQC) {
         u = rc_nslqc_law(sv, t, x);
         fill_reference(sv, t, out);
@@ -739,6 +759,7 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
         st->steps += 1;
         st->u_last = u;
         out->u = u;
+        check_loss(st, t, x, out);
         out->solve_time = thread_cpu_time() - started;
         return RC_OK;
     }
@@ -762,6 +783,7 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
             out->u = u;
             out->fallback = 1;
             out->reason = RC_REASON_HOLD;
+            check_loss(st, t, x, out);
             out->solve_time = thread_cpu_time() - started;
             return RC_OK;
         }
@@ -807,6 +829,7 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
     out->gmres_residual = gres;
     out->fallback = reason != RC_REASON_NONE;
     out->reason = reason;
+    check_loss(st, t, x, out);
     out->solve_time = thread_cpu_time() - started;
     return RC_OK;
 }

@@ -31,6 +31,15 @@
  * command held (out->u = state->u_last, 0 before any command) with
  * out->fallback = 1, out->reason = RC_REASON_NON_FINITE_STATE.  The next finite
  * sample continues from the last good one.
+ *
+ * Declared loss of control (the same rule as controller/rolling.py's
+ * loss_indicator / LOSS_ANGLE / LOSS_LOOKAHEAD): on a finite measured sample,
+ * in either mode, once max(|theta|, |theta + RC_LOSS_LOOKAHEAD * dtheta|) >=
+ * RC_LOSS_ANGLE (the head-fall angle pi/2; the lookahead is about one time
+ * constant of the passive joint's unstable mode), state->lost is set and
+ * state->lost_at records the time; out->lost_now is 1 at that step only,
+ * out->lost at every step after.  Latched until rc_reset or rc_start; the
+ * step itself goes on as before (NMPC, fallback, restart).
  */
 #ifndef ROLLING_CORE_H
 #define ROLLING_CORE_H
@@ -56,7 +65,11 @@
 extern "C" {
 #endif
 
-#define RC_STATE_MAGIC 0x52435331u /* "RCS1": bump when RcState changes */
+#define RC_STATE_MAGIC 0x52435332u /* "RCS2": bump when RcState changes */
+
+/* The declared loss of control (see above; Python: rolling.LOSS_ANGLE, LOSS_LOOKAHEAD). */
+#define RC_LOSS_ANGLE 1.5707963267948966 /* rad, pi/2: the head-fall angle */
+#define RC_LOSS_LOOKAHEAD 0.1            /* s */
 
 enum { RC_NSLQC = 0, RC_NMPC = 1 };
 
@@ -112,6 +125,9 @@ typedef struct {
     double hold_until;
     double u_last;            /* last command output (held for a discarded sample) */
     int64_t steps, fallbacks, fallback_steps;
+    double lost_at;           /* time of the step that declared the loss (valid when lost) */
+    int32_t lost;             /* 1: loss of control declared (latched until rc_reset / rc_start) */
+    int32_t reserved;         /* 0 (padding, so the layout has no hidden bytes) */
 } RcState;
 
 typedef struct {
@@ -123,6 +139,8 @@ typedef struct {
     int fallback;             /* 1: output is not the NMPC solution */
     int reason;               /* RC_REASON_* */
     int warnings;             /* RC_WARN_* bits */
+    int lost;                 /* the loss of control is declared (state->lost) */
+    int lost_now;             /* 1: declared at this step */
 } RcStepOutput;
 
 typedef struct RcSolver RcSolver;
@@ -186,6 +204,9 @@ int rc_state_check(const RcState *state);
 /* sizeof(RcSettings), sizeof(RcState): lets a foreign-function caller (ctypes) check its layout. */
 size_t rc_sizeof_settings(void);
 size_t rc_sizeof_state(void);
+
+/* max(|theta|, |theta + RC_LOSS_LOOKAHEAD * dtheta|): the loss is declared once it reaches RC_LOSS_ANGLE. */
+double rc_loss_indicator(const double x[RC_NX]);
 
 /* "non-finite-state", ... (NULL for RC_REASON_NONE or unknown). */
 const char *rc_reason_name(int reason);
