@@ -122,6 +122,7 @@ class RunResult:
     s_h_ramp: bool = False               # whether the plant got s_h as a ramp
     param_targets: dict = field(default_factory=dict)  # --param name -> the FMUs it was given to
     fallbacks: int | None = None         # the controller's ``fallbacks`` output at t_end, when it has one
+    control_lost_at: float | None = None  # first communication point with the controller's control_lost = 1
 
 
 def route_parameters(params: dict[str, float], plant: FmuInterface, controller: FmuInterface):
@@ -460,6 +461,23 @@ class _RealPort:
             self.inst.fail("setReal", "fmi2SetReal", status, t, before)
 
 
+class _IntegerPort:
+    """Integer variables read at every communication point (fmi2GetInteger, buffers allocated once)."""
+
+    def __init__(self, inst: _Instance, vrs: list[int]):
+        self.inst = inst
+        self.n = len(vrs)
+        self.vr = (ctypes.c_uint * self.n)(*vrs)
+        self.buffer = (ctypes.c_int * self.n)()
+        self._get = inst.fmu._functions["fmi2GetInteger"]
+
+    def get(self, t: float) -> None:
+        before = self.inst.logged
+        status = self._get(self.inst.fmu.component, self.vr, self.n, self.buffer)
+        if status > 1:
+            self.inst.fail("getInteger", "fmi2GetInteger", status, t, before)
+
+
 class _CSPlant(_CSInstance):
     interface = "cs"
     # A CS plant cannot take a ramp input (FMI 2.0 canInterpolateInputs is rare):
@@ -554,6 +572,10 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     # s_h_rate: slope of the s_h ramp the plant got over [t_n, t_n+1] (0: held)
     columns = ["time", *STATE_NAMES, "u", "s_h", "s_h_rate", "psi0_ref"]
     columns += [n for n in ("solve_time", "residual") if n in controller_extra]
+    # the declared loss of control (an Integer output of this project's controllers, latched)
+    lost_port_name = "control_lost" if controller.has("control_lost", "output") else None
+    if lost_port_name:
+        columns.append("control_lost")
     columns += [n for n in plant_extra if n != "psi0_ref"]
     if "psi0_ref" not in plant_extra and "psi0_ref" not in controller_extra:
         columns.remove("psi0_ref")
@@ -611,6 +633,8 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         plant_out = _RealPort(plant_inst, plant_read_vr)
         ctrl_in = _RealPort(ctrl_inst, controller_in_vr)
         ctrl_out = _RealPort(ctrl_inst, ctrl_read_vr)
+        lost_port = _IntegerPort(ctrl_inst, [controller.vr(lost_port_name)]) if lost_port_name else None
+        lost_rows = np.zeros(n_steps + 1)
         plant_in = _RealPort(plant_inst, plant_in_vr)
         # what the plant holds: the controller's outputs after initialisation
         # first, then (jacobi) the command of the step before
@@ -638,6 +662,9 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
                 ctrl_wall[n] = wallclock.perf_counter() - tic
                 ctrl_out.get(t)
                 ctrl_rows[n] = ctrl_out.values
+                if lost_port is not None:
+                    lost_port.get(t)
+                    lost_rows[n] = lost_port.buffer[0]
                 if not (math.isfinite(ctrl_out.buffer[0]) and math.isfinite(ctrl_out.buffer[1])):
                     _check_finite(dict(zip(ctrl_out_names, ctrl_out.values)), controller, t)
                 if gauss_seidel:
@@ -660,8 +687,14 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         plant_out.get(config.t_end)
         plant_rows[n_steps] = plant_out.values
         ctrl_rows[n_steps] = ctrl_rows[n_steps - 1]  # the command held up to t_end
+        lost_rows[n_steps] = lost_rows[n_steps - 1]
         data = _table(columns, times, plant_read_names, plant_rows, ctrl_out_names, ctrl_rows, s_h_rate,
                       psi0_ref_source)
+        control_lost_at = None
+        if lost_port is not None:
+            data["control_lost"] = lost_rows
+            lost = np.nonzero(lost_rows)[0]
+            control_lost_at = float(times[lost[0]]) if lost.size else None
         fallbacks = None
         if controller.has("fallbacks", "output"):
             fallbacks = int(ctrl_inst.call("getInteger", ctrl_inst.fmu.getInteger,
@@ -674,6 +707,7 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
                      controller_step_wall_s=ctrl_wall, plant_step_wall_s=plant_wall,
                      log=list(plant_inst.messages) + list(ctrl_inst.messages),
                      controller_init_wall_s=ctrl_init_wall, s_h_ramp=rate_of is not None, fallbacks=fallbacks,
+                     control_lost_at=control_lost_at,
                      param_targets={name: [role for role, given in (("plant", plant_params),
                                                                     ("controller", controller_params))
                                            if name in given] for name in config.params})

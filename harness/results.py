@@ -53,6 +53,10 @@ def metrics(data: np.ndarray) -> dict:
     }
     if "residual" in names:
         result["max_residual"] = float(np.max(data["residual"][:-1])) if u.size else 0.0
+    if "control_lost" in names:  # the controller's declared loss of control (latched output)
+        lost = np.nonzero(data["control_lost"])[0]
+        result["control_lost"] = bool(lost.size)
+        result["control_lost_at_s"] = float(data["time"][lost[0]]) if lost.size else None
     return result
 
 

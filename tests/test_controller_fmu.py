@@ -34,6 +34,7 @@ INTERFACE = {
     "u": ("output", "rad/s2"), "s_h": ("output", "m"), "psi0_ref": ("output", "rad"),
     "solve_time": ("output", "s"), "residual": ("output", None),
     "fallbacks": ("output", None),  # beyond INTERFACES.md: count of NMPC fallbacks (Integer)
+    "control_lost": ("output", None),  # beyond INTERFACES.md: the declared loss of control (Integer)
     "t_start": ("parameter", "s"), "t_end": ("parameter", "s"),
     "s_h_start": ("parameter", "m"), "s_h_end": ("parameter", "m"),
     "horizon": ("parameter", "s"), "alpha": ("parameter", "1/s"), "zeta": ("parameter", "1/s"),
@@ -105,7 +106,7 @@ def test_variables_units_and_capabilities_follow_interfaces(fmu_path):
         assert (variables[name].causality, variables[name].unit) == (causality, unit), name
     for name in SETTINGS_NAMES:
         assert variables[name].causality == "parameter" and variables[name].variability == "fixed"
-    for name in ("mode", "n_horizon", "kmax", "fallbacks"):
+    for name in ("mode", "n_horizon", "kmax", "fallbacks", "control_lost"):
         assert variables[name].type == "Integer"
     for name, par in robot.items():  # same names, defaults and units as the plant's
         var = variables[name]
@@ -405,6 +406,29 @@ def test_fallbacks_output_counts_what_the_library_counts_and_the_log_says_so(fmu
         assert count == reference.fallback_count >= 1
         logged = [text for _, text in fmu.messages if "NMPC solution not used" in text]
         assert len(logged) == count
+
+
+def test_control_lost_is_declared_once_with_a_warning_and_latched_until_reset(fmu_path, model):
+    """The declared loss (controller/rolling.py, LOSS_ANGLE): a measured state
+    beyond the rule gives fmi2Warning with one logStatusWarning message at that
+    step, the Integer output control_lost 1 from there on (0 before), and 0
+    again after fmi2Reset and a new initialisation."""
+    psi = model.psi0_ref(0.35)
+    up, falling = [0.0, psi, 0.0, 0.0], [1.5, psi, 1.0, 0.0]   # 1.5 + 0.1 * 1.0 >= pi/2
+    with initialised(fmu_path, NMPC_SETTINGS, up, name="lost") as fmu:
+        lost_ref = fmu.variables["control_lost"].valueReference
+        statuses, lost = [], []
+        for k, x in enumerate((up, up, falling, up, up)):
+            statuses.append(fmu.step_status(k * DT, DT, x))
+            lost.append(fmu.slave.getInteger([lost_ref])[0])
+        assert statuses == [0, 0, 1, 0, 0] and lost == [0, 0, 1, 1, 1]
+        declared = [r for r in fmu.records if "control lost" in r[2]]
+        assert len(declared) == 1 and declared[0][:2] == ("WARNING", "logStatusWarning"), declared
+        assert f"t = {2 * DT:g} s" in declared[0][2]
+        fmu.slave.reset()
+        fmu.initialize(0.0, up, fmu_parameters(NMPC_SETTINGS))
+        assert fmu.slave.getInteger([lost_ref])[0] == 0
+        assert fmu.step_status(0.0, DT, up) == 0 and fmu.slave.getInteger([lost_ref])[0] == 0
 
 
 def test_nmpc_update_is_built_in_the_cache_directory_the_importer_sets(fmu_path, tmp_path, monkeypatch):

@@ -91,6 +91,23 @@ def test_cosimulation_matches_the_reference_closed_loop(fmus, request, tmp_path,
     assert summary["max_abs_theta_rad"] == pytest.approx(reference.max_abs_theta(), abs=1e-6)
     assert summary["controller_cpu_s"] > 0 and summary["wall_s"] > 0
     assert (out / "result.png").stat().st_size > 30_000
+    # the paper's runs never declare the loss of control
+    assert np.all(data["control_lost"] == 0) and summary["control_lost"] is False
+    assert summary["control_lost_at_s"] is None
+
+
+@pytest.mark.parametrize("controller", ["pythonfmu", "native"])
+def test_declared_loss_of_control_is_a_csv_column_and_a_metric(fmus, request, tmp_path, controller):
+    """A start beyond the loss rule (theta + 0.1 s * dtheta >= pi/2): the controller's
+    control_lost output is 1 from the first row, metrics.json says when."""
+    controller_fmu = fmus[1] if controller == "pythonfmu" else request.getfixturevalue("native_controller")
+    result = _harness("run", "--mode", "nmpc", "--plant", fmus[0], "--controller", controller_fmu,
+                      "--t-end", 0.05, *_params({"theta": 1.2, "dtheta": 5.0}), "--out", tmp_path)
+    assert result.returncode == 0, result.stderr
+    data = read_csv(tmp_path / "result.csv")
+    summary = json.loads((tmp_path / "metrics.json").read_text())
+    assert np.all(data["control_lost"] == 1) and summary["control_lost"] is True
+    assert summary["control_lost_at_s"] == 0.0
 
 
 def test_cs_plant_matches_the_reference_too(fmus, tmp_path):
@@ -257,6 +274,7 @@ def test_paper_reproduces_every_claim(fmus, tmp_path):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 50_000
     for run in ("nslqc_q1e7", "nslqc_q1e8", "nslqc_fig13", "nmpc_fig13"):
         assert (tmp_path / "runs" / run / "result.csv").exists()
+        assert np.all(read_csv(tmp_path / "runs" / run / "result.csv")["control_lost"] == 0), run
     # every verdict (the timed ones too) recomputed from the run CSVs with the documented criteria
     from paper_check import check_report
 

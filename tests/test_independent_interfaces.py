@@ -25,7 +25,8 @@ Interpretation of the tables (written down once, here):
 * the outputs the spec's Initialization Mode paragraph names must have
   initial="calculated";
 * the controller's ``terminal_weight`` and the plant's ``cs_max_step`` are
-  allowed extra parameters.
+  allowed extra parameters, the controller's ``control_lost`` (Integer, the
+  declared loss of control) an allowed extra output.
 """
 from __future__ import annotations
 
@@ -45,9 +46,13 @@ INTERFACES = SPEC_DIR / "INTERFACES.md"
 # MODEL.md's units of the robot and gait parameters (the table writes "–" for them).
 MODEL_MD_UNITS = {"n_links": "", "r0": "m", "m0": "kg", "l0": "m", "h_c": "m", "w_c": "m", "d_c": "m",
                   "g": "m/s2"}
-# Extras beyond the tables: the plant's Co-Simulation RK4 step bound and the
-# controller's opt-in terminal cost weight (both parameters, never connected).
-ALLOWED_EXTRAS = {"plant": {"cs_max_step"}, "controller": {"terminal_weight"}}
+# Extras beyond the tables, name -> (causality, type): the plant's Co-Simulation
+# RK4 step bound and the controller's terminal cost weight (parameters, never
+# connected), and the controller's declared loss of control (an output an
+# importer may watch; never connected to the plant).
+ALLOWED_EXTRAS = {"plant": {"cs_max_step": ("parameter", "Real")},
+                  "controller": {"terminal_weight": ("parameter", "Real"),
+                                 "control_lost": ("output", "Integer")}}
 
 # The FMUs to check: (id, role, builder).  A builder returns the FMU path or None
 # when that FMU is not in this tree.  The native controller FMU (branch native-fmu)
@@ -266,12 +271,15 @@ def check_model_description(xml_text: str, role: str, spec: dict) -> list[str]:
                 problems.append(f"der({name}): causality/variability {der_var.get('causality')}/"
                                 f"{der_var.get('variability')}, expected local/continuous")
     derivatives = {f"der({n})" for n, w in expected.items() if w["state"]}
-    extras = set(by_name) - set(expected) - derivatives - ALLOWED_EXTRAS[role]
+    extras = set(by_name) - set(expected) - derivatives - set(ALLOWED_EXTRAS[role])
     for name in sorted(extras):
         problems.append(f"{name}: not in INTERFACES.md (and not an allowed extra)")
-    for name in sorted(ALLOWED_EXTRAS[role] & set(by_name)):
-        if by_name[name][1].get("causality") != "parameter":
-            problems.append(f"{name}: an allowed extra only as a parameter")
+    for name in sorted(set(ALLOWED_EXTRAS[role]) & set(by_name)):
+        causality, type_name = ALLOWED_EXTRAS[role][name]
+        if by_name[name][1].get("causality") != causality:
+            problems.append(f"{name}: an allowed extra only as a {causality}")
+        if type_and_unit(by_name[name][1])[0] != type_name:
+            problems.append(f"{name}: an allowed extra only of type {type_name}")
     return problems
 
 

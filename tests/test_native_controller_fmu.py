@@ -100,15 +100,14 @@ class Instance:
         self.fmu.exitInitializationMode()
 
     def step(self, t, x, h=DT) -> int:
-        """Measurement x at t, fmi2DoStep(t, h); returns the status (OK or Discard)."""
+        """Measurement x at t, fmi2DoStep(t, h); returns the status (OK, Warning or Discard)."""
         self.fmu.setReal([self.vr[n] for n in STATE_NAMES], [float(v) for v in x])
         try:
-            self.fmu.doStep(currentCommunicationPoint=t, communicationStepSize=h)
+            return int(self.fmu.fmi2DoStep(self.fmu.component, t, h, 1))
         except FMICallException as error:
             if error.status != fmi2Discard:
                 raise
             return fmi2Discard
-        return 0
 
 
 @pytest.fixture
@@ -233,12 +232,15 @@ def _check_same_u_as_python(instance, functions, name, t_end):
     else:
         assert run["until"] == t_end
         assert inst.get("fallbacks")[0] == run["python"].fallback_count
+    assert inst.get("control_lost") == [int(run["python"].control_lost)]
     statuses = np.array(run["statuses"])
     if name == "nan_measurement":
         k = next(iter(events))
         assert statuses[k] == fmi2Discard and not np.any(np.delete(statuses, k))
         assert run["u"][k] == run["u"][k - 1]  # held
         assert any("not finite" in text and "discarded" in text for _, _, text in inst.messages)
+    elif name == "disturbance_fall":  # the declared loss: one fmi2Warning, before the fall
+        assert list(statuses[statuses != 0]) == [1] and inst.get("control_lost") == [1]
     else:
         assert not np.any(statuses)
     if name == "disturbance":
@@ -313,6 +315,35 @@ def test_the_fmu_is_the_c_core_bit_for_bit(instance, functions, core_library, na
         # the disturbance throws the NMPC off: fallbacks logged as warnings and counted
         warnings = [text for status, cat, text in inst.messages if cat == "logStatusWarning"]
         assert inst.get("fallbacks")[0] > 0 and any("rejected" in w for w in warnings), warnings[:3]
+
+
+def test_control_lost_is_declared_once_with_a_warning_and_latched_until_reset(instance, functions):
+    """The declared loss (rolling_core.h, RC_LOSS_ANGLE): fmi2Warning with one
+    logStatusWarning message at the step, the Integer output control_lost 1 from
+    there on (0 before, also in Initialization Mode), 0 after fmi2Reset."""
+    inst = instance()
+    psi = functions.psi0_ref(0.35)
+    up, falling = [0.0, psi, 0.0, 0.0], [1.5, psi, 1.0, 0.0]   # 1.5 + 0.1 * 1.0 >= pi/2
+
+    def step(k, x):
+        inst.fmu.setReal([inst.vr[n] for n in STATE_NAMES], x)
+        return inst.fmu.fmi2DoStep(inst.fmu.component, k * DT, DT, 1)
+
+    inst.fmu.setupExperiment(startTime=0.0)
+    inst.fmu.enterInitializationMode()
+    assert inst.get("control_lost") == [0]
+    inst.fmu.exitInitializationMode()
+    statuses, lost = [], []
+    for k, x in enumerate((up, up, falling, up, up)):
+        statuses.append(step(k, x))
+        lost.append(inst.get("control_lost")[0])
+    assert statuses == [0, 0, 1, 0, 0] and lost == [0, 0, 1, 1, 1]
+    declared = [m for m in inst.messages if "control lost" in m[2]]
+    assert len(declared) == 1 and declared[0][:2] == (1, "logStatusWarning"), declared
+    assert f"t = {2 * DT:g} s" in declared[0][2]
+    inst.fmu.reset()
+    inst.initialize(0.0)
+    assert inst.get("control_lost") == [0] and step(0, up) == 0 and inst.get("control_lost") == [0]
 
 
 # ---------------------------------------------------------------------------

@@ -21,7 +21,8 @@ STATUS_NAMES = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING")
 class ControllerFmu:
     """One instance of the controller FMU, extracted into its own folder.
 
-    ``messages`` collects (status name, text) of everything the FMU logs.
+    ``messages`` collects (status name, text) of everything the FMU logs,
+    ``records`` the same with the category: (status name, category, text).
     """
 
     def __init__(self, fmu_path, instance_name: str = "controller", unzip_dir=None):
@@ -31,6 +32,7 @@ class ControllerFmu:
         self._owns_unzip_dir = unzip_dir is None
         self.unzip_dir = extract(str(self.fmu_path)) if unzip_dir is None else str(unzip_dir)
         self.messages: list[tuple[str, str]] = []
+        self.records: list[tuple[str, str, str]] = []
         # kept on self: the C side holds pointers to these for the instance's life
         self._callbacks = fmi2CallbackFunctions()
         self._callbacks.logger = fmi2CallbackLoggerTYPE(self._on_log)
@@ -51,7 +53,9 @@ class ControllerFmu:
 
     def _on_log(self, env, instance_name, status, category, message):
         text = message.decode("utf-8", "replace") if message else ""
-        self.messages.append((STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status), text))
+        name = STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status)
+        self.messages.append((name, text))
+        self.records.append((name, category.decode("utf-8", "replace") if category else "", text))
 
     def log_text(self) -> str:
         return "\n".join(f"[{status}] {text}" for status, text in self.messages)
@@ -83,9 +87,14 @@ class ControllerFmu:
 
     def step(self, t: float, dt: float, x) -> dict:
         """Sample x at t, step to t + dt, return the outputs (the command for [t, t + dt])."""
-        self.set_state_inputs(x)
-        self.slave.doStep(t, dt)
+        self.step_status(t, dt, x)
         return self.outputs()
+
+    def step_status(self, t: float, dt: float, x) -> int:
+        """Sample x at t, fmi2DoStep(t, dt); its status (0 OK, 1 Warning; fmpy raises
+        FMICallException from Discard on)."""
+        self.set_state_inputs(x)
+        return int(self.slave.fmi2DoStep(self.slave.component, t, dt, 1))
 
     def close(self) -> None:
         if self.slave is not None:

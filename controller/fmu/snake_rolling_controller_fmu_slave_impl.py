@@ -420,6 +420,7 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         self.solve_time = 0.0
         self.residual = 0.0
         self.fallbacks = 0
+        self.control_lost = 0
         self._initializing = False
         self._refresh_schedule_outputs(self._start_time)
 
@@ -475,6 +476,13 @@ class SnakeRollingControllerSlave(Fmi2Slave):
                 return False
         for warning in caught:  # numpy's RuntimeWarnings and the like: to the FMI logger, not stderr
             self.log(f"t = {current_time}: {warning.message}", Fmi2Status.warning)
+        lost = int(bool(getattr(info, "control_lost", False)))
+        if lost and not self.control_lost:
+            # declared at this step, whatever follows (latched in the library until a new initialisation)
+            self.log(f"control lost at t = {current_time:.6g} s: theta = {x[0]:.4g} rad, dtheta = {x[2]:.4g} "
+                     f"rad/s (|theta + 0.1 s * dtheta| or |theta| >= pi/2, the head-fall angle); output "
+                     f"control_lost = 1, the controller keeps stepping", Fmi2Status.warning)
+        self.control_lost = lost
         outputs = {"u": u, "solve_time": info.solve_time, "residual": info.residual,
                    "s_h": info.s_h, "psi0_ref": info.psi0_ref}
         bad = [name for name, value in outputs.items() if not math.isfinite(value)]

@@ -42,6 +42,10 @@ OUTPUTS = (  # name, type, unit, description; discrete, initial = calculated
     ("residual", "Real", "", "NMPC optimality residual norm |F| after the last update (0 for NSLQC)"),
     ("fallbacks", "Integer", "", "number of steps so far where the NMPC result was rejected "
                                  "and the NSLQC law used"),
+    # beyond INTERFACES.md: the declared loss of control (controller/rolling.py, LOSS_ANGLE)
+    ("control_lost", "Integer", "", "1 once control is declared lost (|theta + 0.1 s * dtheta| or |theta| "
+                                    "reached pi/2, the head-fall angle; fmi2Warning at that step), latched "
+                                    "until fmi2Reset; 0 otherwise"),
 )
 SETTINGS = {  # name -> (unit, description); defaults are ControllerSettings' (schedule resolved for k)
     "mode": ("", "controller: 0 = nonstationary LQ (NSLQC), 1 = NMPC by C/GMRES"),
@@ -64,7 +68,7 @@ SETTINGS = {  # name -> (unit, description); defaults are ControllerSettings' (s
     "terminal_weight": ("", "NMPC terminal cost weight on the LQ cost-to-go, faded as the horizon "
                             "grows; 0 = the paper's formulation, 1 = recommended off the equilibrium"),
 }
-INTEGER_NAMES = frozenset({"mode", "n_horizon", "kmax", "fallbacks"})
+INTEGER_NAMES = frozenset({"mode", "n_horizon", "kmax", "fallbacks", "control_lost"})
 
 
 def controller_variables(k: int = 5) -> tuple[ControllerVariable, ...]:

@@ -513,8 +513,9 @@ def _all_finite(values):
 def case_bad_input(fmu: Fmu, name: str, value: float):
     """A non-finite or huge input: rejected at set, or the step is not OK, or
     it is OK with finite outputs; with a message when not OK; then the next
-    sample with the nominal input works (no lasting damage)."""
-    inst = fmu.instance()
+    sample with the nominal input works (no lasting damage).  Logging on: a
+    warning (unlike an error) is only logged to an instance that asked for it."""
+    inst = fmu.instance(logging_on=True)
     try:
         inst.initialize()
         expect(inst.advance(), OK, "first step", inst)
@@ -527,11 +528,16 @@ def case_bad_input(fmu: Fmu, name: str, value: float):
             expect(status, OK, f"fmi2SetReal {name} = {value}", inst)
             if fmu.profile.interface == CS:
                 status = inst.advance()
-                expect(status, {OK, DISCARD, ERROR}, f"doStep with {name} = {value}", inst)
+                # fmi2Warning: a step that is taken but flagged (the controllers declare the
+                # loss of control for theta = +-1e300), with a warning logged and finite outputs
+                expect(status, {OK, WARNING, DISCARD, ERROR}, f"doStep with {name} = {value}", inst)
                 _, after = inst.real_outputs()
-                if status == OK:
+                if status in (OK, WARNING):
                     if not _all_finite(after.values()):
-                        raise CaseFailure(f"doStep with {name} = {value} gave fmi2OK and outputs {after}")
+                        raise CaseFailure(f"doStep with {name} = {value} gave fmi2{STATUS[status]} and "
+                                          f"outputs {after}")
+                    if status == WARNING:
+                        expect_error_logged(inst, since, f"doStep with {name} = {value}", status)
                 else:
                     expect_error_logged(inst, since, f"doStep with {name} = {value}", status)
                     if after.get("u") is not None and after["u"] != before["u"]:
@@ -546,7 +552,7 @@ def case_bad_input(fmu: Fmu, name: str, value: float):
                 if status == ERROR:
                     expect_error_logged(inst, since, f"fmi2GetDerivatives with {name} = {value}")
                     return  # the ME instance is in the error state now
-        if status in (OK, DISCARD) or (status == ERROR and fmu.profile.interface == CS):
+        if status in (OK, WARNING, DISCARD) or (status == ERROR and fmu.profile.interface == CS):
             expect(inst.set_value(name, fmu.profile.nominal_inputs[name]), {OK, ERROR}, "restoring the input", inst)
             recovered = inst.advance()
             if status == ERROR and recovered == ERROR:

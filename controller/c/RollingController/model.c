@@ -105,6 +105,7 @@ static int initial_outputs(Instance *inst, double time, double *values, void *st
     values[VR_SOLVE_TIME] = 0.0;
     values[VR_RESIDUAL] = 0.0;
     values[VR_FALLBACKS] = 0.0;
+    values[VR_CONTROL_LOST] = 0.0;
     return 0;
 }
 
@@ -206,6 +207,14 @@ static fmi2Status do_step(Instance *inst, double t, double h, double *values, vo
     /* a non-finite |F| (rejected solution) is not an output value: the last finite one is held */
     if (isfinite(out.residual)) values[VR_RESIDUAL] = out.residual;
     values[VR_FALLBACKS] = (double)rc->fallbacks;
+    values[VR_CONTROL_LOST] = out.lost ? 1.0 : 0.0;
+    if (out.lost_now) { /* once: latched in the core until fmi2Reset / a new initialization */
+        fmu_log(inst, fmi2Warning, LOG_STATUS_WARNING,
+                "control lost at t = %.6g s: theta = %.4g rad, dtheta = %.4g rad/s (|theta + %g s * dtheta| or "
+                "|theta| >= %.4g rad, the head-fall angle); output control_lost = 1, the controller keeps stepping",
+                t, x[0], x[2], RC_LOSS_LOOKAHEAD, RC_LOSS_ANGLE);
+        if (status == fmi2OK) status = fmi2Warning;
+    }
     return status;
 }
 
