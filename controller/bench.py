@@ -1,6 +1,16 @@
 """Benchmark of the controllers on the paper's scenarios (not a timed test).
 
     python -m controller.bench [--json] [--no-difference] [--no-recovery] [--core]
+    python -m controller.bench --recovery [NAME ...] [--negative] [--json]
+
+--recovery: only the disturbance-recovery table (issue 11): for each setting
+of RECOVERY_SETTINGS (or the names given), the Fig. 13 loop (N = 20, kmax =
+5, 1 ms, exact update) with theta set to a value at t = 5 s; the largest
+value on a 0.01 rad grid (bisection, up to 1.5 rad) from which theta is back
+below 0.05 rad within 2 s and stays there with the head kept up (head_z above
+its value at theta = +-pi/2), the first failure, and for it when the loss of
+control was declared against when |theta| reached pi/2.  --negative: theta
+set to minus the value.  About 8 loops of 3 s per setting (~15 s each).
 
 --core: the C core (controller/c/rolling_core.c, built and cached on first
 use, ~20 s of gcc) against RollingController on every scenario of
@@ -41,7 +51,7 @@ horizon within 1.2x of the N = 20 reference (N = 10: 1.28x), kmax = 5
 keeps a margin over the minimum of 3 (2 does not bring the perturbed start
 back), and 10 ms is about 11 samples per time constant of the unstable
 passive-joint mode.  Without the terminal cost (the paper's formulation,
-terminal_weight = 0, the default): 0.063, 0.049, 0.044 rad at N = 10, 15,
+terminal_weight = 0, paper_nmpc()): 0.063, 0.049, 0.044 rad at N = 10, 15,
 20, the maximum always in the short-horizon phase t < 1 s, so N = 15 is
 again the smallest horizon within 1.2x (1.11x).
 
@@ -58,6 +68,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import time
 
@@ -160,7 +171,29 @@ def head_kept_up(model, result) -> bool:
 RECOVERY_THETA = 0.05     # rad: theta back below this ...
 RECOVERY_TIME = 2.0       # s:   ... within this time after the disturbance, and stays there
 DISTURBANCE_TIME = 5.0    # s
-DISTURBANCE_GRID = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+# theta := k * 0.01 rad, k = 1 .. 150: the bisection's grid (0.01 rad resolution, up to 1.5 rad)
+DISTURBANCE_STEP = 0.01
+DISTURBANCE_GRID = tuple(round(DISTURBANCE_STEP * k, 10) for k in range(1, 151))
+# the settings the recovery search compares (name -> overrides of the Fig. 13
+# setting, N = 20, kmax = 5, 1 ms, exact update unless derivative is given)
+RECOVERY_SETTINGS = {
+    "paper (terminal_weight=0)": dict(terminal_weight=0.0),
+    "terminal_weight=0.5": dict(terminal_weight=0.5),
+    "terminal_weight=1": dict(terminal_weight=1.0),
+    "terminal_weight=2": dict(terminal_weight=2.0),
+    "terminal_weight=3": dict(terminal_weight=3.0),
+    "terminal_weight=10": dict(terminal_weight=10.0),
+    "terminal_weight=1, fallback_input=50": dict(terminal_weight=1.0, fallback_input=50.0),
+    "terminal_weight=1, fallback_input=200": dict(terminal_weight=1.0, fallback_input=200.0),
+    "terminal_weight=1, fallback_input=1000": dict(terminal_weight=1.0, fallback_input=1000.0),
+    "terminal_weight=1, fallback_hold=0.3": dict(terminal_weight=1.0, fallback_hold=0.3),
+    "terminal_weight=1, fallback_residual=1e4": dict(terminal_weight=1.0, fallback_residual=1e4),
+    "terminal_weight=1, horizon=0.5": dict(terminal_weight=1.0, horizon=0.5),
+    "terminal_weight=1, horizon=2": dict(terminal_weight=1.0, horizon=2.0),
+    "terminal_weight=1, zeta=10": dict(terminal_weight=1.0, zeta=10.0),
+    "terminal_weight=1, zeta=200": dict(terminal_weight=1.0, zeta=200.0),
+    "NSLQC, same Q and r": dict(mode="nslqc"),
+}
 
 
 def recovered(model, result, t_disturb=DISTURBANCE_TIME) -> bool:
@@ -176,23 +209,123 @@ def _subset(result, mask):
                         result.backend, result.wall_time)
 
 
+class _LossRecorder:
+    """Wraps a controller for closed_loop.simulate and notes the step at which
+    it declared the loss of control (StepInfo.control_lost)."""
+
+    def __init__(self, ctrl):
+        self.ctrl, self.settings, self.schedule = ctrl, ctrl.settings, ctrl.schedule
+        self.backend = ctrl.backend
+        self.lost_at = None
+
+    def step(self, t, x):
+        u, info = self.ctrl.step(t, x)
+        if info.control_lost and self.lost_at is None:
+            self.lost_at = (float(t), float(x[0]))
+        return u, info
+
+
+def disturbance_trial(model, ctrl, saved, x_disturb, theta_d, dt, t_end) -> dict:
+    """One disturbance from a saved controller state: theta := theta_d at
+    DISTURBANCE_TIME, the loop run to t_end; the verdict and its figures."""
+    import logging
+    ctrl.set_state(saved)
+    x = np.array(x_disturb, dtype=float)
+    x[0] = theta_d
+    recorder = _LossRecorder(ctrl)
+    quiet = logging.getLogger("controller.rolling")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # the runaways log their fallbacks
+    try:
+        result = simulate(model, controller=recorder, dt=dt, x0=x, t0=DISTURBANCE_TIME, t_end=t_end)
+    finally:
+        quiet.setLevel(level)
+    theta = result.x[:, 0]
+    fallen = np.nonzero(~(np.abs(theta) < np.pi / 2))[0]
+    return {"theta": theta_d, "recovered": bool(recovered(model, result)),
+            "max_abs_theta": float(np.max(np.abs(theta))) if np.all(np.isfinite(theta)) else math.inf,
+            "fallback_steps": int(np.sum(result.fallback)),
+            "lost_at": None if recorder.lost_at is None else recorder.lost_at[0],
+            "theta_when_lost": None if recorder.lost_at is None else recorder.lost_at[1],
+            "fallen_at": float(result.t[fallen[0]]) if fallen.size else None}
+
+
 def largest_recovered_disturbance(model, settings, dt=REFERENCE_DT, grid=DISTURBANCE_GRID,
-                                  t_end=DISTURBANCE_TIME + RECOVERY_TIME + 1.0) -> dict:
-    """Largest theta := value at t = 5 s (ascending grid, stops at the first
-    failure) from which theta is below 0.05 rad from 2 s after on, with the
-    head kept up.  The loop runs to t_end (the criterion's window + 1 s)."""
-    best, first_failure, runs = 0.0, None, []
-    for theta_d in grid:
+                                  t_end=DISTURBANCE_TIME + RECOVERY_TIME + 1.0, sign=1.0) -> dict:
+    """Largest theta := sign * value at t = 5 s on ``grid`` from which theta is
+    below 0.05 rad from 2 s after on, with the head kept up, by bisection: the
+    grid's first point is tried, then the interval between the last recovered
+    and the first failed point is halved (assumes one boundary: every size
+    below a recovered one recovers; the ascending search it replaced saw no
+    exception on its coarser grid).  One loop to 5 s per setting, then each
+    trial from the controller state saved there; the loop runs to t_end (the
+    criterion's window + 1 s).  Also: at each failure, when the loss was
+    declared (StepInfo.control_lost) and when |theta| first reached pi/2."""
+    import logging
+    quiet = logging.getLogger("controller.rolling")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # fallbacks before the disturbance are not this figure's
+    try:
         ctrl = RollingController.from_model(model, settings)
-        result = _disturbed_loop(model, ctrl, dt, None, DISTURBANCE_TIME, theta_d, t_end=t_end)
-        ok = recovered(model, result)
-        runs.append({"theta": theta_d, "recovered": ok, "max_abs_theta_after": float(
-            np.max(np.abs(result.x[result.t >= DISTURBANCE_TIME, 0]))), "fallback_steps": int(np.sum(result.fallback))})
-        if not ok:
-            first_failure = theta_d
-            break
-        best = theta_d
-    return {"largest": best, "first_failure": first_failure, "runs": runs}
+        before = simulate(model, controller=ctrl, dt=dt, t_end=DISTURBANCE_TIME)
+    finally:
+        quiet.setLevel(level)
+    saved, x_disturb = ctrl.get_state(), before.x[-1].copy()
+    ctrl.set_state(saved)
+    runs = {}
+
+    def trial(i):
+        if i not in runs:
+            runs[i] = disturbance_trial(model, ctrl, saved, x_disturb, sign * grid[i], dt, t_end)
+        return runs[i]["recovered"]
+
+    lo, hi = -1, len(grid)  # grid[lo] recovered (-1: none), grid[hi] failed (len: none)
+    if not trial(0):
+        hi = 0
+    else:
+        lo = 0
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if trial(mid):
+                lo = mid
+            else:
+                hi = mid
+    ordered = [runs[i] for i in sorted(runs)]
+    return {"largest": sign * grid[lo] if lo >= 0 else 0.0,
+            "first_failure": sign * grid[hi] if hi < len(grid) else None,
+            "runs": ordered,
+            "lost_in_recovered": [r["theta"] for r in ordered if r["recovered"] and r["lost_at"] is not None],
+            "failures_not_declared_before_fall": [
+                r["theta"] for r in ordered if not r["recovered"] and r["fallen_at"] is not None
+                and (r["lost_at"] is None or r["lost_at"] >= r["fallen_at"])]}
+
+
+def recovery_table(model, names=None, base=None, sign=1.0, echo=print) -> dict:
+    """largest_recovered_disturbance for each of RECOVERY_SETTINGS (or the
+    given names), on the Fig. 13 setting (N = 20, kmax = 5, 1 ms) of ``base``
+    (default ControllerSettings()); echo prints one line per setting."""
+    base = ControllerSettings() if base is None else base
+    table = {}
+    for name in names or RECOVERY_SETTINGS:
+        settings = base.replace(**REFERENCE).replace(**RECOVERY_SETTINGS[name])
+        started = time.perf_counter()
+        found = largest_recovered_disturbance(model, settings, sign=sign)
+        found["wall_s"] = time.perf_counter() - started
+        table[name] = found
+        failure = next((r for r in found["runs"] if r["theta"] == found["first_failure"]), None)
+        detail = ("" if failure is None else
+                  f"; at {failure['theta']:g}: max|theta| {failure['max_abs_theta']:.3g}, "
+                  f"{failure['fallback_steps']} fallback steps, loss declared at "
+                  + ("-" if failure["lost_at"] is None else
+                     f"{failure['lost_at']:.3f} s (theta {failure['theta_when_lost']:.3g})")
+                  + ", |theta| >= pi/2 at " + ("-" if failure["fallen_at"] is None else
+                                               f"{failure['fallen_at']:.3f} s"))
+        echo(f"  {name:<40s} largest recovered {found['largest']:g} rad, first failure "
+             f"{found['first_failure']}{detail} ({len(found['runs'])} loops, {found['wall_s']:.0f} s)")
+        if found["lost_in_recovered"] or found["failures_not_declared_before_fall"]:
+            echo(f"  {'':<40s} LOSS RULE: declared in recovered runs {found['lost_in_recovered']}, "
+                 f"not declared before the fall in {found['failures_not_declared_before_fall']}")
+    return table
 
 
 def optimality_check(model, settings: ControllerSettings, records) -> list[dict]:
@@ -345,16 +478,15 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
     figures["nmpc_max_cost_excess"] = max(excess[LEAN])
     figures["nmpc_exact_max_cost_excess"] = max(excess["exact"])
     if recovery:
-        print(f"Disturbance recovery (Fig. 13 loop at 1 ms, theta := value at t = {DISTURBANCE_TIME:g} s; "
-              f"recovered = |theta| < {RECOVERY_THETA} rad from {RECOVERY_TIME:g} s after on, head kept up):")
-        for weight in (0.0, 1.0):
+        print(f"Disturbance recovery, exact and {LEAN} (Fig. 13 loop at 1 ms, theta := value at t = "
+              f"{DISTURBANCE_TIME:g} s, bisection on a {DISTURBANCE_STEP:g} rad grid; recovered = |theta| < "
+              f"{RECOVERY_THETA} rad from {RECOVERY_TIME:g} s after on, head kept up):")
+        for weight in sorted({0.0, ControllerSettings().terminal_weight}):  # the paper's and the default
             for name in ("exact", LEAN):
-                settings = defaults.replace(**REFERENCE, derivative=name, terminal_weight=weight)
-                found = largest_recovered_disturbance(model, settings)
+                found = largest_recovered_disturbance(
+                    model, defaults.replace(**REFERENCE, derivative=name, terminal_weight=weight))
                 print(f"  terminal_weight={weight:g} {name:<6s}: largest recovered {found['largest']:g} rad, "
-                      f"first failure {found['first_failure']} (" + ", ".join(
-                          f"{run['theta']:g}: max|theta| {run['max_abs_theta_after']:.3g}, "
-                          f"fallback steps {run['fallback_steps']}" for run in found["runs"]) + ")")
+                      f"first failure {found['first_failure']}")
                 figures[f"recovery_w{weight:g}_{name}"] = found["largest"]
     return figures
 
@@ -388,12 +520,29 @@ def main(argv=None):
                         help="skip the forward-difference comparison run")
     parser.add_argument("--no-recovery", action="store_true",
                         help="skip the disturbance-recovery search (about 30 closed loops)")
+    parser.add_argument("--recovery", nargs="*", metavar="NAME", default=None,
+                        help="only the disturbance-recovery table (every setting, or the names given)")
+    parser.add_argument("--negative", action="store_true", help="--recovery with theta set to -value")
     parser.add_argument("--core", action="store_true",
                         help="only the C core against RollingController, every scenario, 10 s at 1 ms")
     args = parser.parse_args(argv)
     from fmu_src.model import SnakeModel  # the tool, not the run-time core, uses the project model
 
     model = SnakeModel()
+    if args.recovery is not None:
+        unknown = [n for n in args.recovery if n not in RECOVERY_SETTINGS]
+        if unknown:
+            parser.error(f"unknown recovery setting(s) {unknown}; known: {list(RECOVERY_SETTINGS)}")
+        sign = -1.0 if args.negative else 1.0
+        print(f"Disturbance recovery (Fig. 13 loop, N = 20, kmax = 5, 1 ms, exact update; theta := "
+              f"{'-' if sign < 0 else ''}value at t = {DISTURBANCE_TIME:g} s; bisection on a "
+              f"{DISTURBANCE_STEP:g} rad grid up to {DISTURBANCE_GRID[-1]:g} rad; recovered = |theta| < "
+              f"{RECOVERY_THETA} rad from {RECOVERY_TIME:g} s after on, head kept up):")
+        table = recovery_table(model, args.recovery or None, sign=sign)
+        if args.json:
+            print(json.dumps({name: {"largest": f["largest"], "first_failure": f["first_failure"],
+                                     "runs": f["runs"]} for name, f in table.items()}))
+        return
     if args.core:
         figures = core_comparison(model)
         for name, f in figures.items():
@@ -404,7 +553,7 @@ def main(argv=None):
         if args.json:
             print(json.dumps(figures))
         return
-    defaults = ControllerSettings()
+    defaults = ControllerSettings.paper_nmpc()  # the paper's formulation (the default is terminal_weight = 1)
     print("Paper NMPC scenario: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1, 10 s, "
           "start at equilibrium (compiled updates cached; first run compiles)")
     ours = run_nmpc(model, defaults, RECOMMENDED_SAMPLING_PERIOD)

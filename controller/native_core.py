@@ -353,7 +353,7 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
     return out
 
 
-CORE_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "perturbed_start", "disturbance", "disturbance_fall",
+CORE_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "defaults", "perturbed_start", "disturbance", "disturbance_fall",
                   "nan_measurement", "terminal_weight_1", "hold", "bounded", "bounded_terminal")
 
 
@@ -367,7 +367,8 @@ def core_scenarios(functions) -> dict:
     perturbed = np.array([0.02, psi0 - 0.05, 0.0, 0.0])
     table = {
         "nslqc_fig12": (ControllerSettings.paper_nslqc(1e7), None, {}),
-        "nmpc_fig13": (ControllerSettings(), None, {}),
+        "nmpc_fig13": (ControllerSettings.paper_nmpc(), None, {}),
+        "defaults": (ControllerSettings(), None, {}),
         "perturbed_start": (ControllerSettings(terminal_weight=1.0), perturbed, {}),
         # theta set to 0.2 rad at 5 s: recovered (one rejection and restart, then
         # a second one); 0.5 rad (the size) is beyond what the NMPC
@@ -377,7 +378,7 @@ def core_scenarios(functions) -> dict:
                         {disturbance_step: lambda x: np.array([0.2, *x[1:]])}),
         "disturbance_fall": (ControllerSettings(terminal_weight=1.0), None,
                              {disturbance_step: lambda x: np.array([0.5, *x[1:]])}),
-        "nan_measurement": (ControllerSettings(), None,
+        "nan_measurement": (ControllerSettings.paper_nmpc(), None,
                             {nan_step: lambda x: np.array([x[0], math.nan, x[2], x[3]])}),
         "terminal_weight_1": (ControllerSettings(terminal_weight=1.0), None, {}),
         # rejections by a tight residual limit, each followed by 20 ms of the NSLQC law
@@ -385,7 +386,7 @@ def core_scenarios(functions) -> dict:
         "hold": (ControllerSettings(terminal_weight=1.0, fallback_residual=50.0, fallback_hold=0.02), None, {}),
         # the bounded variant (dummy input), its own build: the paper's run with
         # u_max = 3, and the perturbed start with the terminal cost (README)
-        "bounded": (ControllerSettings(u_max=3.0), None, {}),
+        "bounded": (ControllerSettings.paper_nmpc(u_max=3.0), None, {}),
         "bounded_terminal": (ControllerSettings(terminal_weight=1.0, u_max=10.0, dummy_weight=100.0),
                              perturbed, {}),
     }

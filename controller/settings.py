@@ -121,11 +121,12 @@ class ControllerSettings:
         fallback is limited to +-fallback_input (and +-u_max if bounded).
     terminal_weight: w_T of the NMPC terminal cost w_T e_N' S(t + T) e_N, S the
         NSLQC Riccati solution for the same Q and r (the LQ cost-to-go of the
-        rest of the schedule).  0 (default) = the paper's eq. 33 without
-        terminal cost (MODEL.md), which cannot start from a state away from the
-        equilibrium (the horizon grows from zero, and a short horizon does not
-        see the passive joint; controller/README.md); 1 = that cost-to-go,
-        recommended whenever the loop may start off the equilibrium.
+        rest of the schedule), faded as the horizon grows.  1 (default) = that
+        cost-to-go: the largest disturbance recovered (controller/README.md,
+        "Disturbance recovery"); 0 = the paper's eq. 33 without terminal cost
+        (MODEL.md; paper_nmpc() sets it), which cannot start from a state away
+        from the equilibrium (the horizon grows from zero, and a short horizon
+        does not see the passive joint) and recovers about half as far.
     """
 
     mode: int | str = NMPC
@@ -152,16 +153,16 @@ class ControllerSettings:
     kmax: int = 5
     u_max: float = 0.0
     # r_v depends on the terminal cost (measured, bounded variant, 10 ms):
-    # * paper formulation (terminal_weight = 0, the default): r_v = 1; the
+    # * paper formulation (terminal_weight = 0, paper_nmpc()): r_v = 1; the
     #   paper run with u_max = 3 gives max|theta| 0.060 (r_v = 10: 0.088,
     #   r_v = 100 falls over);
-    # * terminal_weight = 1: use r_v = 100.  The terminal cost puts the
-    #   costates (and dH/du) at ~1e3-1e4 and the dummy's penalty must count
+    # * terminal_weight = 1 (the default): r_v = 100 (the default).  The terminal
+    #   cost puts the costates (and dH/du) at ~1e3-1e4 and the dummy's penalty must count
     #   against that or v collapses to 0 where the bound is active: from
     #   theta0 = 0.02, psi0_d - 0.05 with u_max = 10, r_v = 1, 10, 30 fall
     #   over, 100 and 300 recover (max|theta| 0.107, 0.126; the IPOPT
     #   open-loop optimum 0.095); the paper run with u_max = 3 gives 0.036.
-    dummy_weight: float = 1.0
+    dummy_weight: float = 100.0
     derivative: str = "exact"
     fd_step: float = 1e-6
     # Healthy runs of the paper scenarios stay below |F| ~ 1e4 and |u| ~ 10
@@ -173,16 +174,20 @@ class ControllerSettings:
     # to bridge.  (Before the terminal cost this was 1 s of NSLQC while C/GMRES
     # regrew in the background, tracking a trajectory driven by another input.)
     fallback_hold: float = 0.0
-    # Default 0: the paper's formulation, so the paper's scenarios and the
-    # FMU's defaults are the paper's.  w_T = 1: the LQ cost-to-go (faded by
-    # 1 - T/T_f as the horizon grows, see RollingController._terminal).  From theta(0) = 0.02 rad, psi0(0) = psi0_d
+    # Default 1 (issue 11): the LQ cost-to-go (faded by 1 - T/T_f as the
+    # horizon grows, see RollingController._terminal).  Measured with
+    # `python -m controller.bench --recovery` (Fig. 13 loop, theta set at 5 s,
+    # 0.01 rad grid): 0.41 rad recovered against 0.23 for the paper's
+    # formulation (0: paper_nmpc(), the paper scenarios); 0.5 -> 0.35, 2 ->
+    # 0.41, 3 -> 0.40, 10 -> 0.32; an open-loop optimum (IPOPT, |u| <= the
+    # fallback's 100 rad/s2) exists from 0.40 but not from 0.45.  From theta(0) = 0.02 rad, psi0(0) = psi0_d
     # - 0.05 rad the paper's formulation (0) falls over at N = 15 (10 and 1 ms)
     # and the exact solution of its discretised problem does too; N = 20 at 1
     # ms survives with theta up to 0.27 rad.  With 1 theta peaks at 0.053 and is
     # back on the unperturbed run within ~1 s; the paper run (start at the
     # equilibrium) improves from max|theta| 0.049 to 0.011 rad, as its maximum
     # was also in the short-horizon phase.
-    terminal_weight: float = 0.0
+    terminal_weight: float = 1.0
 
     # -- constructors for the paper's scenarios ---------------------------------
     @classmethod
@@ -194,8 +199,12 @@ class ControllerSettings:
 
     @classmethod
     def paper_nmpc(cls, **overrides) -> "ControllerSettings":
-        """Section 5.4: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1."""
-        return cls(**overrides)
+        """Section 5.4: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1, and no
+        terminal cost (eq. 33, MODEL.md: terminal_weight = 0, with the dummy
+        weight r_v = 1 that goes with it)."""
+        base = dict(terminal_weight=0.0, dummy_weight=1.0)
+        base.update(overrides)
+        return cls(**base)
 
     def replace(self, **changes) -> "ControllerSettings":
         return dataclasses.replace(self, **changes)

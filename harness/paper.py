@@ -32,7 +32,8 @@ CASES = {  # name -> controller FMU parameters
     "nslqc_q1e7": dict(mode=0, q_theta=1e7, q_psi0=1.0, q_dtheta=1.0, q_dpsi0=1.0, r=1.0),
     "nslqc_q1e8": dict(mode=0, q_theta=1e8, q_psi0=1.0, q_dtheta=1.0, q_dpsi0=1.0, r=1.0),
     "nslqc_fig13": dict(mode=0, **Q_FIG13),
-    "nmpc_fig13": dict(mode=1, horizon=1.0, alpha=1.0, **Q_FIG13),
+    # the paper's formulation, eq. 33 without terminal cost (the FMUs' default is terminal_weight = 1)
+    "nmpc_fig13": dict(mode=1, horizon=1.0, alpha=1.0, terminal_weight=0.0, **Q_FIG13),
 }
 # Every number the report's verdicts are judged by, in one place (each claim
 # row below cites the entries it uses; tests/paper_check.py recomputes the
@@ -252,12 +253,15 @@ def write_report(path: Path, rows: list[dict], runs: dict, settings: dict) -> No
                      f"{'yes' if r['holds'] else '**no**'} |")
     lines += ["", "## Runs", "",
               "| run | max abs theta [rad] | RMS theta [rad] | max abs psi0-psi0_d [rad] | max abs u [rad/s2] | "
-              "RMS u [rad/s2] | controller CPU [s] | wall [s] |",
-              "|---|---|---|---|---|---|---|---|"]
+              "RMS u [rad/s2] | controller CPU [s] | wall [s] | control lost |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for name, m in runs.items():
+        # the controller's declared loss of control (its control_lost output; "-" if it has none)
+        lost = ("-" if "control_lost" not in m else
+                f"**yes**, at {m['control_lost_at_s']:.4g} s" if m["control_lost"] else "no")
         lines.append(f"| {name} | {m['max_abs_theta_rad']:.4g} | {m['rms_theta_rad']:.4g} | "
                      f"{m['max_abs_psi0_error_rad']:.4g} | {m['max_abs_u_rad_s2']:.4g} | {m['rms_u_rad_s2']:.4g} | "
-                     f"{m['controller_cpu_s']:.4g} | {m['wall_s']:.3g} |")
+                     f"{m['controller_cpu_s']:.4g} | {m['wall_s']:.3g} | {lost} |")
     lines += ["", "Figures: `controllability.png` (Figs. 10-11), `fig12_nslqc.png`, `fig13_nmpc_vs_nslqc.png`; "
               "per-run CSV and metrics in `runs/`.", ""]
     failed = [r for r in rows if not r["holds"]]

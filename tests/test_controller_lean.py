@@ -130,7 +130,7 @@ def test_lean_closed_loop_matches_exact(derivative, tolerance, u_max):
     model = SnakeModel()
     runs = {}
     for name in ("exact", derivative):
-        settings = ControllerSettings(n_horizon=10, derivative=name, u_max=u_max)
+        settings = ControllerSettings.paper_nmpc(n_horizon=10, derivative=name, u_max=u_max)
         runs[name] = simulate(model, settings, dt=1e-2, t_end=3.0, backend="vm")
     exact, lean = runs["exact"], runs[derivative]
     assert not lean.fallback.any()

@@ -141,3 +141,40 @@ def test_larger_perturbations_within_the_documented_range(model):
         assert np.all(np.isfinite(run.x)) and run.max_abs_u() <= settings.fallback_input
         assert run.max_abs_theta() < 0.4 and abs(run.theta[-1]) < 0.01, x0
         assert np.max(np.abs(run.theta[_after(run, 2.0)])) < 0.01, x0
+
+
+# -- issue 11: the largest disturbance recovered by default, and the declared loss ------
+
+def _disturbances(model, settings, sizes):
+    """controller.bench's trials (Fig. 13 loop, N = 20, kmax = 5, 1 ms, theta :=
+    size at 5 s, 3 s after it) from one loop to 5 s: {size: trial figures}."""
+    from controller import bench
+    ctrl = RollingController.from_model(model, settings.replace(n_horizon=20, kmax=5))
+    logging.getLogger("controller.rolling").setLevel(logging.ERROR)
+    try:
+        before = simulate(model, controller=ctrl, dt=1e-3, t_end=bench.DISTURBANCE_TIME)
+        saved = ctrl.get_state()
+        return {size: bench.disturbance_trial(model, ctrl, saved, before.x[-1], size, 1e-3,
+                                              bench.DISTURBANCE_TIME + bench.RECOVERY_TIME + 1.0)
+                for size in sizes}
+    finally:
+        logging.getLogger("controller.rolling").setLevel(logging.NOTSET)
+
+
+def test_default_recovers_the_largest_disturbance_and_declares_the_loss_beyond():
+    """The default (terminal_weight = 1) recovers theta := 0.41 rad at 5 s (the
+    bench's largest, README table), the paper's formulation does not (its limit
+    is 0.23); in every recovered run the loss is never declared, and beyond the
+    limit (0.42, and the issue's 0.5) it is declared before |theta| reaches pi/2."""
+    model = SnakeModel()
+    assert ControllerSettings().terminal_weight == 1.0
+    default = _disturbances(model, ControllerSettings(), (0.41, 0.42, 0.5))
+    paper = _disturbances(model, ControllerSettings.paper_nmpc(), (0.23, 0.41))
+    assert default[0.41]["recovered"] and paper[0.23]["recovered"]
+    assert not paper[0.41]["recovered"]
+    for run in (default[0.41], paper[0.23]):
+        assert run["lost_at"] is None, run
+    for run in (default[0.42], default[0.5], paper[0.41]):
+        assert not run["recovered"] and run["fallen_at"] is not None, run
+        assert run["lost_at"] is not None and run["lost_at"] < run["fallen_at"], run
+        assert abs(run["theta_when_lost"]) < np.pi / 2

@@ -269,6 +269,7 @@ def test_paper_reproduces_every_claim(fmus, tmp_path):
     assert failing == []
     report = (tmp_path / "report.md").read_text()
     assert report.count("\n| 5.") == 12 and "| yes |" in report
+    assert report.count(" | no |\n") >= 4  # the runs table's "control lost" column: never in the paper runs
     for png in ("controllability.png", "fig12_nslqc.png", "fig13_nmpc_vs_nslqc.png"):
         data = (tmp_path / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 50_000

@@ -64,9 +64,10 @@ SETTINGS = {  # name -> (unit, description); defaults are ControllerSettings' (s
     "zeta": ("1/s", "C/GMRES continuation stabilisation rate"),
     "kmax": ("", "C/GMRES number of GMRES iterations per update"),
     "u_max": ("rad/s2", "NMPC input bound |u| <= u_max, 0 = unbounded"),
-    # beyond INTERFACES.md: the paper's NMPC has no terminal cost (0, default)
+    # beyond INTERFACES.md: the paper's NMPC has no terminal cost (0); 1 (default) recovers twice as far
     "terminal_weight": ("", "NMPC terminal cost weight on the LQ cost-to-go, faded as the horizon "
-                            "grows; 0 = the paper's formulation, 1 = recommended off the equilibrium"),
+                            "grows; 1 (default) = recovers from the largest disturbances, 0 = the paper's "
+                            "formulation (eq. 33, no terminal cost)"),
 }
 INTEGER_NAMES = frozenset({"mode", "n_horizon", "kmax", "fallbacks", "control_lost"})
 
