@@ -36,7 +36,7 @@ import numpy as np
 from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
 from .model_functions import ModelFunctions
 from .nslqc import RICCATI_GRID_STEP, RICCATI_MAX_INTERVALS, RICCATI_SUBSTEPS, riccati_functions
-from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings
+from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings, auto_dummy_weight
 from .rolling import FALLBACK_REASONS
 
 __all__ = ["write_controller_sources", "core_functions", "C_SETTING_FIELDS", "CORE_DIR"]
@@ -217,6 +217,8 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
         value = values[name]
         if name in _INT_FIELDS:
             c.append(f"    s->{name} = {int(value)};")
+        elif name == "dummy_weight" and value is None:  # by the terminal weight (settings.py)
+            c.append(f"    s->{name} = {_c_double(auto_dummy_weight(values['terminal_weight']))};")
         elif name in ("s_h_start", "s_h_end") and value is None:
             lo, hi = model.s_h_range_values
             c.append(f"    s->{name} = {_c_double(lo if name == 's_h_start' else hi)};")

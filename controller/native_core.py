@@ -28,7 +28,7 @@ import numpy as np
 from . import native
 from .native_codegen import C_SETTING_FIELDS, write_controller_sources
 from .rolling import FALLBACK_REASONS, StepInfo
-from .settings import ControllerSettings
+from .settings import ControllerSettings, auto_dummy_weight
 
 __all__ = ["CoreLibrary", "CoreController", "CoreError", "STRICT_FLAGS", "lockstep", "core_scenarios",
            "CORE_SCENARIOS"]
@@ -104,6 +104,7 @@ class CoreLibrary:
             "rc_reason_name": (ctypes.c_char_p, [ctypes.c_int]),
             "rc_log_fallback": (ctypes.c_int, [ctypes.c_int64]),
             "rc_loss_indicator": (ctypes.c_double, [D]),
+            "rc_auto_dummy_weight": (ctypes.c_double, [ctypes.c_double]),
             "rc_riccati": (None, [vp, ctypes.c_double, D, D]),
             "rc_nslqc_law": (ctypes.c_double, [vp, ctypes.c_double, D]),
             "rc_care": (ctypes.c_int, [D, D, D, ctypes.c_double, D]),
@@ -158,6 +159,8 @@ class CoreLibrary:
                 value = getattr(settings, name)
                 if name == "mode":
                     value = settings.mode_id
+                if name == "dummy_weight" and value is None:
+                    value = auto_dummy_weight(settings.terminal_weight)
                 if value is None:
                     raise ValueError(f"{name} must be set for the C core (None = model interval is Python only)")
                 setattr(out, name, int(value) if name in _INT_FIELDS else float(value))

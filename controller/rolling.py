@@ -80,9 +80,11 @@ FALLBACK_REASONS = ("non-finite-state", "non-finite", "residual", "input", "hold
 #                   dtheta / lambda is that mode's coordinate for the pendulum
 #                   theta'' = lambda^2 theta, so the rule fires one time
 #                   constant before theta reaches the head-fall angle at the
-#                   current rate.  Measured (README, "Declared loss"): the
-#                   runaways pass it at |theta| ~ 1.1-1.3 rad, 0.05-0.1 s before
-#                   |theta| = pi/2; the recovered disturbances stay below ~1.2.
+#                   current rate.  Measured (controller/README.md, "Disturbance
+#                   recovery and the declared loss"): the 54 runaways of the
+#                   recovery table pass it at |theta| = 0.81-1.39 rad, 0.03-0.09 s
+#                   before |theta| = pi/2; none of its 70 recovered runs does
+#                   (swings up to 1.19 rad).
 LOSS_ANGLE = 0.5 * math.pi
 LOSS_LOOKAHEAD = 0.1
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["ControllerSettings", "NSLQC", "NMPC", "RECOMMENDED_SAMPLING_PERIOD",
-           "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE", "SETTING_RULES"]
+           "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE", "SETTING_RULES", "auto_dummy_weight"]
 
 NSLQC, NMPC = 0, 1
 _MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC}
@@ -39,6 +39,18 @@ S_H_TOLERANCE = 1e-3
 # them to None to take the valid interval of whatever model is used.
 DEFAULT_S_H_START = 5 * 0.07
 DEFAULT_S_H_END = 2 * math.pi * 0.5 * math.sqrt(0.25 ** 2 + (0.2 / 2) ** 2)
+
+# dummy_weight = None (default): r_v follows the terminal cost (measured, see the
+# dummy_weight field below); the C core's rc_auto_dummy_weight is the same rule
+# (RC_DUMMY_WEIGHT_*), which the FMUs apply (dummy_weight is not an FMU parameter).
+DUMMY_WEIGHT_TERMINAL = 100.0  # terminal_weight > 0
+DUMMY_WEIGHT_PAPER = 1.0       # terminal_weight = 0, the paper's formulation
+
+
+def auto_dummy_weight(terminal_weight: float) -> float:
+    """The dummy weight r_v for dummy_weight = None: 100 with a terminal cost, 1 without."""
+    return DUMMY_WEIGHT_TERMINAL if float(terminal_weight) > 0 else DUMMY_WEIGHT_PAPER
+
 
 # Ways to get the C/GMRES update's directional derivatives (settings.derivative).
 DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn")
@@ -104,7 +116,9 @@ class ControllerSettings:
     kmax: GMRES iterations per update.
     u_max: input bound |u| <= u_max by the dummy-input method; 0 = unbounded.
     dummy_weight: weight r_v of the dummy input's linear penalty -r_v v
-        (keeps the dummy away from 0 where the bound's Jacobian is singular).
+        (keeps the dummy away from 0 where the bound's Jacobian is singular);
+        None (default) = auto_dummy_weight(terminal_weight): 100 with the
+        terminal cost, 1 without (resolved() fills it in).
     derivative: "exact" (directional derivatives by CasADi AD, per-stage
         linearisation), "difference" (Ohtsuka's forward differences, step
         fd_step), "lean" (cgmres_lean.py: tabulated geometry, exact F,
@@ -153,16 +167,17 @@ class ControllerSettings:
     kmax: int = 5
     u_max: float = 0.0
     # r_v depends on the terminal cost (measured, bounded variant, 10 ms):
+    # None = by the terminal weight (auto_dummy_weight), as measured:
     # * paper formulation (terminal_weight = 0, paper_nmpc()): r_v = 1; the
     #   paper run with u_max = 3 gives max|theta| 0.060 (r_v = 10: 0.088,
     #   r_v = 100 falls over);
-    # * terminal_weight = 1 (the default): r_v = 100 (the default).  The terminal
+    # * terminal_weight = 1 (the default): r_v = 100.  The terminal
     #   cost puts the costates (and dH/du) at ~1e3-1e4 and the dummy's penalty must count
     #   against that or v collapses to 0 where the bound is active: from
     #   theta0 = 0.02, psi0_d - 0.05 with u_max = 10, r_v = 1, 10, 30 fall
     #   over, 100 and 300 recover (max|theta| 0.107, 0.126; the IPOPT
     #   open-loop optimum 0.095); the paper run with u_max = 3 gives 0.036.
-    dummy_weight: float = 100.0
+    dummy_weight: float | None = None
     derivative: str = "exact"
     fd_step: float = 1e-6
     # Healthy runs of the paper scenarios stay below |F| ~ 1e4 and |u| ~ 10
@@ -200,9 +215,9 @@ class ControllerSettings:
     @classmethod
     def paper_nmpc(cls, **overrides) -> "ControllerSettings":
         """Section 5.4: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1, and no
-        terminal cost (eq. 33, MODEL.md: terminal_weight = 0, with the dummy
-        weight r_v = 1 that goes with it)."""
-        base = dict(terminal_weight=0.0, dummy_weight=1.0)
+        terminal cost (eq. 33, MODEL.md: terminal_weight = 0; the dummy weight
+        r_v then resolves to 1)."""
+        base = dict(terminal_weight=0.0)
         base.update(overrides)
         return cls(**base)
 
@@ -244,9 +259,13 @@ class ControllerSettings:
         lo, hi = (float(v) for v in s_h_range)
         s_start = lo if self.s_h_start is None else float(self.s_h_start)
         s_end = hi if self.s_h_end is None else float(self.s_h_end)
+        dummy = self.dummy_weight
+        if dummy is None:
+            _require("terminal_weight", self.terminal_weight, lambda v: v >= 0, ">= 0 (0 = no terminal cost)")
+            dummy = auto_dummy_weight(self.terminal_weight)
         out = self.replace(s_h_start=s_start, s_h_end=s_end, mode=self.mode_id,
                            n_horizon=_as_int(self.n_horizon, "n_horizon"),
-                           kmax=_as_int(self.kmax, "kmax"))
+                           kmax=_as_int(self.kmax, "kmax"), dummy_weight=dummy)
         out.validate(s_h_range)
         return out.replace(s_h_start=min(max(s_start, lo), hi), s_h_end=min(max(s_end, lo), hi))
 
@@ -255,6 +274,8 @@ class ControllerSettings:
         _mode_id(self.mode)
         for name, kind, bound, expectation in SETTING_RULES:
             value = getattr(self, name)
+            if name == "dummy_weight" and value is None:
+                continue  # by the terminal weight (auto_dummy_weight)
             if kind == "int>=":
                 _require(name, _as_int(value, name), lambda v: v >= bound, expectation)
             elif kind == ">=":
@@ -282,8 +303,8 @@ class ControllerSettings:
 
     def runtime_vector(self) -> np.ndarray:
         """Numeric settings in RUNTIME_PARAMETER_NAMES order (schedule resolved)."""
-        if self.s_h_start is None or self.s_h_end is None:
-            raise ValueError("resolve the schedule first (ControllerSettings.resolved)")
+        if self.s_h_start is None or self.s_h_end is None or self.dummy_weight is None:
+            raise ValueError("resolve the schedule and dummy weight first (ControllerSettings.resolved)")
         values = {n: getattr(self, n) for n in RUNTIME_PARAMETER_NAMES if n != "horizon_start"}
         values["horizon_start"] = self.t_start
         return np.array([float(values[n]) for n in RUNTIME_PARAMETER_NAMES])

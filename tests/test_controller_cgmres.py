@@ -128,7 +128,8 @@ def test_zero_horizon_start_is_an_exact_solution(model, bounded):
     update = builder.update_function()
     # without terminal cost: U = initial_guess at any state
     par0 = _params(model, u_max=u_max, terminal_weight=0.0)
-    r_v = ControllerSettings().dummy_weight
+    # the dummy weight each parameter vector resolves to (auto: by the terminal weight)
+    r_v = ControllerSettings(terminal_weight=0.0).resolved(model.s_h_range_values).dummy_weight
     U0 = initial_guess(N_SMALL, u_max, r_v)
     x_eq = np.array([0.0, 0.0, 0.0, 0.0])  # psi0_d(0.35) = 0
     term = _terminal()
@@ -141,6 +142,7 @@ def test_zero_horizon_start_is_an_exact_solution(model, bounded):
     assert np.all(np.isfinite(Udot)) and np.max(np.abs(Udot)) > 1.0
     # with the terminal cost: zero_horizon_solution from g = lam_N' f_u at the state
     par = _params(model, u_max=u_max, terminal_weight=0.7)
+    r_v = ControllerSettings(terminal_weight=0.7).resolved(model.s_h_range_values).dummy_weight
     S_T = _terminal_pair()[0]
     G = np.asarray(model.geometry(0.35, model.p)).ravel()
     for x in (np.array([0.02, -0.05, 0.0, 0.0]), np.array([-0.3, 0.2, 1.0, -2.0])):

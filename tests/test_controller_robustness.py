@@ -165,16 +165,17 @@ def test_default_recovers_the_largest_disturbance_and_declares_the_loss_beyond()
     """The default (terminal_weight = 1) recovers theta := 0.41 rad at 5 s (the
     bench's largest, README table), the paper's formulation does not (its limit
     is 0.23); in every recovered run the loss is never declared, and beyond the
-    limit (0.42, and the issue's 0.5) it is declared before |theta| reaches pi/2."""
+    limit (0.42; the issue's 0.5: tests/test_rolling_core.py, disturbance_fall) it
+    is declared before |theta| reaches pi/2."""
     model = SnakeModel()
     assert ControllerSettings().terminal_weight == 1.0
-    default = _disturbances(model, ControllerSettings(), (0.41, 0.42, 0.5))
+    default = _disturbances(model, ControllerSettings(), (0.41, 0.42))
     paper = _disturbances(model, ControllerSettings.paper_nmpc(), (0.23, 0.41))
     assert default[0.41]["recovered"] and paper[0.23]["recovered"]
     assert not paper[0.41]["recovered"]
     for run in (default[0.41], paper[0.23]):
         assert run["lost_at"] is None, run
-    for run in (default[0.42], default[0.5], paper[0.41]):
+    for run in (default[0.42], paper[0.41]):
         assert not run["recovered"] and run["fallen_at"] is not None, run
         assert run["lost_at"] is not None and run["lost_at"] < run["fallen_at"], run
         assert abs(run["theta_when_lost"]) < np.pi / 2

@@ -646,7 +646,10 @@ def test_a_bounded_build_of_another_structure(tmp_path, functions):
     assert (int(starts["n_horizon"]), int(starts["kmax"]), float(starts["u_max"])) == (10, 5, 3.0)
     inst = Instance(unzipped, bounded_md)
     try:
-        run = lockstep(inst, functions, ControllerSettings(u_max=3.0, n_horizon=10), 10.0)
+        # the paper's bounded run (terminal_weight = 0, r_v = 1; the FMU derives r_v from
+        # terminal_weight as the Python settings do): with the terminal cost the bounded loop
+        # amplifies round-off (1e-3 apart after 10 s at N = 10)
+        run = lockstep(inst, functions, ControllerSettings.paper_nmpc(u_max=3.0, n_horizon=10), 10.0)
         assert run["until"] == 10.0 and run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
         assert run["max_u"] <= 3.0 + 1e-6  # the bound holds
         inst.fmu.reset()

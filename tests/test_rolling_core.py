@@ -350,6 +350,14 @@ def test_loss_rule_is_the_same_in_c_and_python(model, functions, lib):
     rng = np.random.default_rng(3)
     for x in rng.normal(scale=[1.0, 1.0, 10.0, 1.0], size=(200, 4)):
         assert core.loss_indicator(x) == loss_indicator(x)
+    # the same auto rule for the dummy weight (the FMUs have no dummy_weight parameter)
+    from controller.settings import auto_dummy_weight
+    for weight in (0.0, 1e-9, 0.5, 1.0, 10.0):
+        assert lib.lib.rc_auto_dummy_weight(weight) == auto_dummy_weight(weight)
+        assert ControllerSettings(terminal_weight=weight).resolved(functions.s_h_range_values).dummy_weight \
+            == auto_dummy_weight(weight)
+    assert ControllerSettings.paper_nmpc().resolved(functions.s_h_range_values).dummy_weight == 1.0
+    assert ControllerSettings().resolved(functions.s_h_range_values).dummy_weight == 100.0
     py = RollingController(functions, ControllerSettings())
     psi = functions.psi0_ref(ControllerSettings().s_h_start)
     below = np.array([LOSS_ANGLE - 0.1, psi, 0.999, 0.0])     # indicator just below pi/2

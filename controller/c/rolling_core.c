@@ -123,6 +123,10 @@ const char *rc_reason_name(int reason) {
 
 int rc_log_fallback(int64_t count) { return count <= 10 || count % 1000 == 0; }
 
+double rc_auto_dummy_weight(double terminal_weight) {
+    return terminal_weight > 0 ? RC_DUMMY_WEIGHT_TERMINAL : RC_DUMMY_WEIGHT_PAPER;
+}
+
 double rc_loss_indicator(const double x[NX]) {
     double a = fabs(x[0]), b = fabs(x[0] + RC_LOSS_LOOKAHEAD * x[2]);
     return a > b ? a : b;

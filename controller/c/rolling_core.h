@@ -205,6 +205,13 @@ int rc_state_check(const RcState *state);
 size_t rc_sizeof_settings(void);
 size_t rc_sizeof_state(void);
 
+/* The dummy weight r_v for a terminal weight (controller/settings.py, auto_dummy_weight):
+ * RC_DUMMY_WEIGHT_TERMINAL if terminal_weight > 0, else RC_DUMMY_WEIGHT_PAPER.  The
+ * FMU, where dummy_weight is no parameter, sets it so from its terminal_weight. */
+#define RC_DUMMY_WEIGHT_TERMINAL 100.0
+#define RC_DUMMY_WEIGHT_PAPER 1.0
+double rc_auto_dummy_weight(double terminal_weight);
+
 /* max(|theta|, |theta + RC_LOSS_LOOKAHEAD * dtheta|): the loss is declared once it reaches RC_LOSS_ANGLE. */
 double rc_loss_indicator(const double x[RC_NX]);
 

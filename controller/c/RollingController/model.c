@@ -57,6 +57,7 @@ static void settings_from_values(const double *values, RcSettings *s) {
     s->kmax = (int)values[VR_KMAX];
     s->u_max = values[VR_U_MAX];
     s->terminal_weight = values[VR_TERMINAL_WEIGHT];
+    s->dummy_weight = rc_auto_dummy_weight(s->terminal_weight); /* no FMU parameter: by the terminal weight */
     for (int i = 0; i < RC_NP; i++) s->p[i] = values[RCFMU_FIRST_ROBOT_PARAMETER + i];
 }
 
