@@ -10,7 +10,7 @@ value on a 0.01 rad grid (bisection, up to 1.5 rad) from which theta is back
 below 0.05 rad within 2 s and stays there with the head kept up (head_z above
 its value at theta = +-pi/2), the first failure, and for it when the loss of
 control was declared against when |theta| reached pi/2.  --negative: theta
-set to minus the value.  About 8 loops of 3 s per setting (~15 s each).
+set to minus the value.  About 8 loops of 3 s per setting (3-30 s each).
 
 --core: the C core (controller/c/rolling_core.c, built and cached on first
 use, ~20 s of gcc) against RollingController on every scenario of
