@@ -532,7 +532,8 @@ def main(argv=None):
     if args.recovery is not None:
         unknown = [n for n in args.recovery if n not in RECOVERY_SETTINGS]
         if unknown:
-            parser.error(f"unknown recovery setting(s) {unknown}; known: {list(RECOVERY_SETTINGS)}")
+            raise SystemExit(f"controller.bench: unknown recovery setting(s) {unknown}; known: "
+                             f"{list(RECOVERY_SETTINGS)}")
         sign = -1.0 if args.negative else 1.0
         print(f"Disturbance recovery (Fig. 13 loop, N = 20, kmax = 5, 1 ms, exact update; theta := "
               f"{'-' if sign < 0 else ''}value at t = {DISTURBANCE_TIME:g} s; bisection on a "

@@ -179,3 +179,14 @@ def test_default_recovers_the_largest_disturbance_and_declares_the_loss_beyond()
         assert not run["recovered"] and run["fallen_at"] is not None, run
         assert run["lost_at"] is not None and run["lost_at"] < run["fallen_at"], run
         assert abs(run["theta_when_lost"]) < np.pi / 2
+
+
+def test_recovery_search_bisects_to_the_boundary():
+    """controller.bench's search (python -m controller.bench --recovery) on a small
+    grid: the last recovered and the first failed size, and the failure's loss time."""
+    from controller import bench
+    found = bench.largest_recovered_disturbance(SnakeModel(), ControllerSettings().replace(**bench.REFERENCE),
+                                                grid=(0.1, 0.2, 0.41, 0.42, 0.6))
+    assert (found["largest"], found["first_failure"]) == (0.41, 0.42)
+    assert [r["theta"] for r in found["runs"]] == [0.1, 0.41, 0.42]  # bisection, not every point
+    assert found["lost_in_recovered"] == [] and found["failures_not_declared_before_fall"] == []
