@@ -28,7 +28,7 @@ import numpy as np
 from . import native
 from .native_codegen import C_SETTING_FIELDS, DEFAULT_DERIVATIVE, write_controller_sources
 from .rolling import FALLBACK_REASONS, StepInfo
-from .settings import ControllerSettings
+from .settings import ControllerSettings, auto_dummy_weight
 
 __all__ = ["CoreLibrary", "CoreController", "CoreError", "STRICT_FLAGS", "lockstep", "core_scenarios",
            "CORE_SCENARIOS"]
@@ -54,7 +54,7 @@ class RcError(ctypes.Structure):
 class RcStepOutput(ctypes.Structure):
     _fields_ = [(n, ctypes.c_double) for n in ("u", "s_h", "psi0_ref", "s_h_rate", "residual",
                                                 "gmres_residual", "solve_time")] + \
-               [(n, ctypes.c_int) for n in ("fallback", "reason", "warnings")]
+               [(n, ctypes.c_int) for n in ("fallback", "reason", "warnings", "lost", "lost_now")]
 
 
 def _state_type(n_u: int):
@@ -63,6 +63,7 @@ def _state_type(n_u: int):
               ("holding", ctypes.c_int32), ("U", ctypes.c_double * n_u), ("Udot", ctypes.c_double * n_u)]
     fields += [(n, ctypes.c_double) for n in ("t_last", "horizon_start", "hold_until", "u_last")]
     fields += [(n, ctypes.c_int64) for n in ("steps", "fallbacks", "fallback_steps")]
+    fields += [("lost_at", ctypes.c_double), ("lost", ctypes.c_int32), ("reserved", ctypes.c_int32)]
     return type("RcState", (ctypes.Structure,), {"_fields_": fields})
 
 
@@ -105,6 +106,8 @@ class CoreLibrary:
             "rc_sizeof_state": (ctypes.c_size_t, []),
             "rc_reason_name": (ctypes.c_char_p, [ctypes.c_int]),
             "rc_log_fallback": (ctypes.c_int, [ctypes.c_int64]),
+            "rc_loss_indicator": (ctypes.c_double, [D]),
+            "rc_auto_dummy_weight": (ctypes.c_double, [ctypes.c_double]),
             "rc_riccati": (None, [vp, ctypes.c_double, D, D]),
             "rc_nslqc_law": (ctypes.c_double, [vp, ctypes.c_double, D]),
             "rc_care": (ctypes.c_int, [D, D, D, ctypes.c_double, D]),
@@ -173,6 +176,8 @@ class CoreLibrary:
                 value = getattr(settings, name)
                 if name == "mode":
                     value = settings.mode_id
+                if name == "dummy_weight" and value is None:
+                    value = auto_dummy_weight(settings.terminal_weight)
                 if value is None:
                     raise ValueError(f"{name} must be set for the C core (None = model interval is Python only)")
                 setattr(out, name, int(value) if name in _INT_FIELDS else float(value))
@@ -261,7 +266,7 @@ class CoreController:
             raise ValueError(f"controller step failed at t = {t} (time must be finite)")
         reason = FALLBACK_REASONS[o.reason - 1] if o.reason else None
         return o.u, StepInfo(o.solve_time, o.residual, bool(o.fallback), o.s_h, o.psi0_ref, o.gmres_residual,
-                             reason)
+                             reason, bool(o.lost))
 
     def last_output(self) -> RcStepOutput:
         return self._out
@@ -286,6 +291,19 @@ class CoreController:
     @property
     def fallback_count(self) -> int:
         return int(self._state.fallbacks)
+
+    @property
+    def control_lost(self) -> bool:
+        return bool(self._state.lost)
+
+    @property
+    def control_lost_at(self) -> float | None:
+        return float(self._state.lost_at) if self._state.lost else None
+
+    def loss_indicator(self, x) -> float:
+        """rc_loss_indicator (the C side of rolling.loss_indicator)."""
+        self._x[:] = [float(v) for v in x]
+        return float(self.library.lib.rc_loss_indicator(self._x))
 
     def riccati(self, t: float):
         S, dS = (ctypes.c_double * 16)(), (ctypes.c_double * 16)()
@@ -363,7 +381,8 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
         out["max_u"] = max(out["max_u"], abs(u_py))
         out["c_cpu"].append(info_c.solve_time)
         out["py_cpu"].append(info_py.solve_time)
-        if (info_c.fallback, info_c.fallback_reason) != (info_py.fallback, info_py.fallback_reason) \
+        if (info_c.fallback, info_c.fallback_reason, info_c.control_lost) != \
+                (info_py.fallback, info_py.fallback_reason, info_py.control_lost) \
                 or abs(info_c.s_h - info_py.s_h) > 1e-12 or abs(info_c.psi0_ref - info_py.psi0_ref) > 1e-9:
             out["mismatch"].append((t, info_py, info_c))
         out["fallback_steps"] += info_py.fallback
@@ -376,10 +395,11 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
             x_py = plant(x_py, u_py, t)[0].copy()
             x_c = plant(x_c, u_c, t)[0].copy()
     out["fallbacks"] = (py.fallback_count, core.fallback_count)
+    out["lost_at"] = (py.control_lost_at, core.control_lost_at)
     return out
 
 
-CORE_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "perturbed_start", "disturbance", "disturbance_fall",
+CORE_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "defaults", "perturbed_start", "disturbance", "disturbance_fall",
                   "nan_measurement", "terminal_weight_1", "hold", "bounded", "bounded_terminal")
 
 
@@ -393,7 +413,8 @@ def core_scenarios(functions) -> dict:
     perturbed = np.array([0.02, psi0 - 0.05, 0.0, 0.0])
     table = {
         "nslqc_fig12": (ControllerSettings.paper_nslqc(1e7), None, {}),
-        "nmpc_fig13": (ControllerSettings(), None, {}),
+        "nmpc_fig13": (ControllerSettings.paper_nmpc(), None, {}),
+        "defaults": (ControllerSettings(), None, {}),
         "perturbed_start": (ControllerSettings(terminal_weight=1.0), perturbed, {}),
         # theta set to 0.2 rad at 5 s: recovered (one rejection and restart, then
         # a second one); 0.5 rad (the issue's size) is beyond what the NMPC
@@ -403,7 +424,7 @@ def core_scenarios(functions) -> dict:
                         {disturbance_step: lambda x: np.array([0.2, *x[1:]])}),
         "disturbance_fall": (ControllerSettings(terminal_weight=1.0), None,
                              {disturbance_step: lambda x: np.array([0.5, *x[1:]])}),
-        "nan_measurement": (ControllerSettings(), None,
+        "nan_measurement": (ControllerSettings.paper_nmpc(), None,
                             {nan_step: lambda x: np.array([x[0], math.nan, x[2], x[3]])}),
         "terminal_weight_1": (ControllerSettings(terminal_weight=1.0), None, {}),
         # rejections by a tight residual limit, each followed by 20 ms of the NSLQC law
@@ -411,7 +432,7 @@ def core_scenarios(functions) -> dict:
         "hold": (ControllerSettings(terminal_weight=1.0, fallback_residual=50.0, fallback_hold=0.02), None, {}),
         # the bounded variant (dummy input), its own build: the paper's run with
         # u_max = 3, and the perturbed start with the terminal cost (README)
-        "bounded": (ControllerSettings(u_max=3.0), None, {}),
+        "bounded": (ControllerSettings.paper_nmpc(u_max=3.0), None, {}),
         "bounded_terminal": (ControllerSettings(terminal_weight=1.0, u_max=10.0, dummy_weight=100.0),
                              perturbed, {}),
     }

@@ -80,6 +80,12 @@ def _compare(name, model, functions, lib, t_end):
     assert not run["mismatch"], f"{name}: first mismatch of flags/reference at {run['mismatch'][0]}"
     if run["until"] == t_end:
         assert run["fallbacks"][0] == run["fallbacks"][1]
+    # the declared loss: the same step in both (the flag is compared at every step above)
+    assert run["lost_at"][0] == run["lost_at"][1], f"{name}: loss declared at {run['lost_at']} (Python, C)"
+    if name == "disturbance_fall":  # the runaway: declared before the robot has fallen (|theta| > pi/2)
+        assert run["lost_at"][0] is not None and run["lost_at"][0] < run["until"], run["lost_at"]
+    else:
+        assert run["lost_at"][0] is None, f"{name}: loss declared at {run['lost_at'][0]} s"
     return run["max_du"], max(1.0, run["max_u"]), run["fallback_steps"], run["reasons"], run["until"]
 
 
@@ -403,3 +409,44 @@ def test_lean_core_takes_other_robot_parameters_at_run_time(lean_lib):
     default = lockstep(SnakeModel(), ControllerSettings(derivative=LEAN), lean_lib, 1.0, DT)
     assert abs(default["max_u"] - run["max_u"]) > 1e-3  # the parameters do change the loop
 
+
+def test_loss_rule_is_the_same_in_c_and_python(model, functions, lib):
+    """One rule: rc_loss_indicator equals rolling.loss_indicator, RC_LOSS_ANGLE the
+    Python LOSS_ANGLE (checked through the declaration), and the flag is latched
+    until reset or start, also across a state copy."""
+    from controller.native_core import CoreController
+    from controller.rolling import LOSS_ANGLE, RollingController, loss_indicator
+    core = CoreController(lib, ControllerSettings(), p=functions.p)
+    rng = np.random.default_rng(3)
+    for x in rng.normal(scale=[1.0, 1.0, 10.0, 1.0], size=(200, 4)):
+        assert core.loss_indicator(x) == loss_indicator(x)
+    # the same auto rule for the dummy weight (the FMUs have no dummy_weight parameter)
+    from controller.settings import auto_dummy_weight
+    for weight in (0.0, 1e-9, 0.5, 1.0, 10.0):
+        assert lib.lib.rc_auto_dummy_weight(weight) == auto_dummy_weight(weight)
+        assert ControllerSettings(terminal_weight=weight).resolved(functions.s_h_range_values).dummy_weight \
+            == auto_dummy_weight(weight)
+    assert ControllerSettings.paper_nmpc().resolved(functions.s_h_range_values).dummy_weight == 1.0
+    assert ControllerSettings().resolved(functions.s_h_range_values).dummy_weight == 100.0
+    py = RollingController(functions, ControllerSettings())
+    psi = functions.psi0_ref(ControllerSettings().s_h_start)
+    below = np.array([LOSS_ANGLE - 0.1, psi, 0.999, 0.0])     # indicator just below pi/2
+    above = np.array([LOSS_ANGLE - 0.1, psi, 1.001, 0.0])     # just above: moving out fast enough
+    for ctrl in (core, py):
+        ctrl.step(0.0, np.array([0.0, psi, 0.0, 0.0]))
+        assert not ctrl.step(0.001, below)[1].control_lost
+        assert ctrl.step(0.002, above)[1].control_lost and ctrl.control_lost_at == 0.002
+        assert ctrl.step(0.003, np.array([0.0, psi, 0.0, 0.0]))[1].control_lost  # latched
+        assert ctrl.step(0.004, np.array([math.nan, psi, 0.0, 0.0]))[1].control_lost  # discarded sample too
+        saved = ctrl.get_state()
+        ctrl.start(0.005, np.array([0.0, psi, 0.0, 0.0]))
+        assert not ctrl.control_lost and not ctrl.step(0.006, np.array([0.0, psi, 0.0, 0.0]))[1].control_lost
+        ctrl.set_state(saved)
+        assert ctrl.control_lost and ctrl.control_lost_at == 0.002
+        ctrl.reset()
+        assert not ctrl.control_lost
+    # NSLQC declares it by the same rule; a first step beyond it is declared too
+    nslqc = CoreController(lib, ControllerSettings.paper_nslqc(1e7), p=functions.p)
+    for ctrl in (nslqc, RollingController(functions, ControllerSettings.paper_nslqc(1e7)),
+                 CoreController(lib, ControllerSettings(), p=functions.p)):
+        assert ctrl.step(0.0, np.array([-LOSS_ANGLE, psi, 0.0, 0.0]))[1].control_lost
