@@ -242,19 +242,71 @@ def goal_runs(cases=tuple(GOAL_CASES), dt: float = 1e-3, t_end: float = 10.0,
     return rows
 
 
-def _goal_run(case, variant, model, dt, t_end, equilibrium) -> dict:
-    """One controller setting and variant of goal_runs."""
+# The controller's model re-fitted to the multibody (refit_model_functions), each on the variant
+# "gait moving at the start": the u-term of theta'' scaled by the measured input-gain ratio, the
+# equilibrium moved to the settled one, both.
+REFIT_VARIANTS = ("gain fit", "equilibrium fit", "gain and equilibrium fit")
+# Where the re-fitted runs also start the gait, past the region (0.40-0.53 m) every run loses the head in.
+REFIT_LATE_START = 0.53
+
+
+def refit_goal_runs(gain, equilibrium, cases=("nmpc_fig13",), dt: float = 1e-3, t_end: float = 10.0,
+                    variants=REFIT_VARIANTS, s_h_start: float | None = None) -> list[dict]:
+    """goal_runs with the controller's model re-fitted (REFIT_VARIANTS). gain: (s_h, ratio) of
+    input_gain_along_gait; equilibrium: (s_h, psi0) of measured_equilibrium_table.  s_h_start: the
+    gait (schedule and robot) starts there instead of at DEFAULT_S_H_START, at the same rate
+    GAIT_RATE, and the run is shortened to the rest of the gait."""
+    from controller.model_functions import ModelFunctions
+    from fmu_src.model import SnakeModel
+    model = SnakeModel(k=K)
+    base = ModelFunctions.from_model(model)
+    fits = {"gain fit": lambda: refit_model_functions(base, gain=gain),
+            "equilibrium fit": lambda: refit_model_functions(base, equilibrium=equilibrium),
+            "gain and equilibrium fit": lambda: refit_model_functions(base, gain=gain, equilibrium=equilibrium)}
+    unknown = [v for v in variants if v not in fits]
+    if unknown:
+        raise ValueError(f"unknown re-fit variant(s) {unknown} (one of {REFIT_VARIANTS})")
+    settings, suffix = None, ""
+    if s_h_start is not None:
+        duration = (DEFAULT_S_H_END - s_h_start) / GAIT_RATE
+        if not duration > 0:
+            raise ValueError(f"s_h_start = {s_h_start:g} m is not before the gait's end {DEFAULT_S_H_END:g} m")
+        settings, suffix = {"s_h_start": s_h_start, "t_end": duration}, f", gait from {s_h_start:g} m"
+        t_end = min(t_end, duration)
+    rows = []
+    library_log = logging.getLogger("controller")
+    level = library_log.level
+    library_log.setLevel(logging.ERROR)
+    try:
+        for case in cases:
+            for variant in variants:
+                row = _goal_run(case, variant, model, dt, t_end, None, controller_model=fits[variant](),
+                                settings=settings)
+                rows.append(dict(row, variant=f"refit: {variant}{suffix}"))
+    finally:
+        library_log.setLevel(level)
+    return rows
+
+
+def _goal_run(case, variant, model, dt, t_end, equilibrium, controller_model=None, settings=None) -> dict:
+    """One controller setting and variant of goal_runs.  controller_model: a re-fitted model
+    (refit_model_functions) for the controller instead of ``model``: the run is then the variant
+    "gait moving at the start" with the robot released at and regulated to that model's
+    equilibrium (no shift of the measurement: the model carries any equilibrium re-fit).
+    settings: controller settings replacing those of GOAL_CASES[case] (e.g. a later s_h_start)."""
     from controller import ControllerSettings, RollingController
     from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
-    if variant not in GOAL_VARIANTS:
+    if controller_model is None and variant not in GOAL_VARIANTS:
         raise ValueError(f"unknown goal variant {variant!r} (one of {GOAL_VARIANTS})")
-    level = GOAL_VARIANTS.index(variant)
+    level = GOAL_VARIANTS.index("gait moving at the start") if controller_model is not None \
+        else GOAL_VARIANTS.index(variant)
     params = dict(MULTIBODY_PARAMS, gait_rate_start=GAIT_RATE if level >= 2 else 0.0)
     snake = MultibodySnake(Params(**params), K)
-    ctrl = RollingController.from_model(model, ControllerSettings(**GOAL_CASES[case]))
+    ctrl = RollingController.from_model(model if controller_model is None else controller_model,
+                                        ControllerSettings(**dict(GOAL_CASES[case], **(settings or {}))))
     lo, hi = ctrl.model.s_h_range_values
-    simplified_eq = lambda s_h: float(model.psi0_ref(min(max(s_h, lo), hi)))
-    if level >= 1:
+    simplified_eq = lambda s_h: float(ctrl.model.psi0_ref(min(max(s_h, lo), hi)))
+    if level >= 1 and controller_model is None:
         grid, measured = equilibrium
         shift = lambda s_h: simplified_eq(s_h) - float(np.interp(s_h, grid, measured))
     else:
@@ -294,6 +346,64 @@ def _goal_run(case, variant, model, dt, t_end, equilibrium) -> dict:
             "median_residual": float(np.median(residual)) if residual else 0.0,
             "nmpc_fallbacks": int(ctrl.fallback_count),
             "head_up": not len(lost) and failed is None and reached >= t_end - dt / 2}
+
+
+def refit_model_functions(base, gain=None, equilibrium=None):
+    """The controller's model (a controller.ModelFunctions) re-fitted to the multibody, for the
+    goal experiments in Python (the controller FMUs are not touched):
+
+    * gain: (s_h grid, ratio) of input_gain_along_gait: the u-term of the theta'' row (the model's
+      p_c*u / m_c) is scaled by ratio(s_h), piecewise linear, held constant outside the grid; the
+      psi0'' = u row is unchanged;
+    * equilibrium: (s_h grid, psi0) of measured_equilibrium_table: the model's equilibrium is moved
+      to the multibody's settled psi0_d_mb(s_h) by shifting the model's roll coordinate,
+      f(x) = f_base(x + [0, psi0_d_base(s_h) - psi0_d_mb(s_h), 0, 0]) (the same shift the variant
+      "measured equilibrium" applies to the measurement, now inside the model), and G's psi0_d
+      entry (the controllers' reference) is psi0_d_mb(s_h).
+
+    Both tables enter G (the per-s_h geometry vector every update already evaluates or tabulates) as
+    two appended entries: the base model's own psi0_d and the ratio, so the re-fitted dynamics stay
+    a function of (x, u, G, p) and every builder (exact, lean, Riccati sweep) takes them as they are.
+    casadi.pw_lin keeps the tables symbolic (SX) so they are differentiated and code-generated like
+    the rest of the model."""
+    import casadi as ca
+    from controller.model_functions import ModelFunctions
+    lo, hi = base.s_h_range_values
+    idx, ng = base.g_psi0_ref, base.n_geometry
+
+    def table(s, grid, values):
+        # padded with the end values so pw_lin (which extrapolates linearly) holds them instead
+        grid, values = np.asarray(grid, float), np.asarray(values, float)
+        if not (grid.ndim == 1 and grid.shape == values.shape and grid.size >= 2
+                and np.all(np.diff(grid) > 0) and np.all(np.isfinite(values))):
+            raise ValueError("a re-fit table needs an increasing s_h grid and finite values of the same length")
+        g = np.concatenate(([min(lo, grid[0]) - 1.0], grid, [max(hi, grid[-1]) + 1.0]))
+        v = np.concatenate(([values[0]], values, [values[-1]]))
+        return ca.pw_lin(s, ca.DM(g), ca.DM(v))
+
+    s = ca.SX.sym("s_h")
+    p = ca.SX.sym("p", base.p.size)
+    G = base.geometry(s, p)
+    ratio = table(s, *gain) if gain is not None else ca.SX(1.0)
+    psi_fit = table(s, *equilibrium) if equilibrium is not None else G[idx]
+    G_fit = ca.vertcat(G[:idx], psi_fit, G[idx + 1:], G[idx], ratio)
+    geometry = ca.Function("geometry", [s, p], [G_fit], ["s_h", "p"], ["G"])
+
+    x, u, Gs = ca.SX.sym("x", 4), ca.SX.sym("u"), ca.SX.sym("G", ng + 2)
+    G_base = ca.vertcat(Gs[:idx], Gs[ng], Gs[idx + 1:ng])
+    x_base = x + ca.vertcat(0, Gs[ng] - Gs[idx], 0, 0)
+    f0 = base.dynamics(x_base, 0, G_base, p)
+    f_u = base.dynamics(x_base, 1, G_base, p) - f0    # the model is affine in u
+    xdot = f0 + u * ca.vertcat(f_u[0], f_u[1], Gs[ng + 1] * f_u[2], f_u[3])
+    dynamics = ca.Function("dynamics", [x, u, Gs, p], [xdot], ["x", "u", "G", "p"], ["xdot"])
+    ode_expr = dynamics(x, u, geometry(s, p), p)
+    ode = ca.Function("ode", [x, u, s, p], [ode_expr], ["x", "u", "s_h", "p"], ["xdot"])
+    at_eq = ca.vertcat(0, psi_fit, 0, 0, 0)   # x = [0, psi0_d, 0, 0], u = 0
+    A = ca.substitute(ca.jacobian(ode_expr, x), ca.vertcat(x, u), at_eq)
+    B = ca.substitute(ca.jacobian(ode_expr, u), ca.vertcat(x, u), at_eq)
+    linearize = ca.Function("linearize", [s, p], [A, B], ["s_h", "p"], ["A", "B"])
+    return ModelFunctions(geometry, dynamics, ode, linearize, base.s_h_range, base.p, base.k, idx,
+                          base.parameter_names, base.constraints, base.constraint_messages)._checked()
 
 
 GAIN_S_H = tuple(np.round(np.linspace(0.36, 0.84, 13), 3))
@@ -654,6 +764,13 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
         summary["input_gain_fitted_tail"] = input_gain_along_gait((grid, measured), fitted_tail=True)
         log("goal experiments: controller library + multibody core, as designed and re-fitted ...")
         summary["goal"] = goal_runs(dt=dt, t_end=t_end, equilibrium=(grid, measured))
+        log("goal experiments with NMPC's model re-fitted to the multibody (input gain, equilibrium) ...")
+        gain = [(r["s_h"], r["ratio"]) for r in summary["input_gain"] if r["ratio"] is not None]
+        gain = tuple(np.array(c) for c in zip(*gain))
+        summary["goal"] += refit_goal_runs(gain, (grid, measured), dt=dt, t_end=t_end)
+        # the same past the equilibrium's jump (0.49 m) and the input gain's sign change (0.52 m)
+        summary["goal"] += refit_goal_runs(gain, (grid, measured), dt=dt, t_end=t_end, s_h_start=REFIT_LATE_START,
+                                           variants=("equilibrium fit", "gain and equilibrium fit"))
     write_report(out_dir / "report.md", summary)
     with open(out_dir / "validate_summary.json", "w") as fh:
         json.dump(summary, fh, indent=2, default=float)
@@ -756,8 +873,14 @@ def write_report(path: Path, s: dict) -> None:
                      s.get('goal_equilibrium_residual_nm') is not None else "")
                   + "). *Gait moving at the start*: the robot released moving with the gait "
                   f"(gait_rate_start = {GAIT_RATE:.4g} m/s) instead of at rest. *Rates low-passed*: dtheta "
-                  f"through a first-order filter of {RATE_FILTER_TAU:g} s. A run stops once |theta| > "
-                  f"{GOAL_STOP_THETA:g} rad.", "",
+                  f"through a first-order filter of {RATE_FILTER_TAU:g} s. *refit*: the controller's model "
+                  "re-fitted to the multibody (refit_model_functions) on the moving-start variant, the robot "
+                  "released at and regulated to the model's equilibrium: *gain fit* scales the u-term of "
+                  "theta'' by the input-gain ratio of the table below (closed-form tail), *equilibrium fit* "
+                  "moves the model's equilibrium to the settled one (the measured-equilibrium shift, inside "
+                  "the model), then both; *gait from ... m*: the same with the gait (schedule and robot) "
+                  "started there at the same rate, the run shortened to the rest of the gait. A run stops "
+                  f"once |theta| > {GOAL_STOP_THETA:g} rad.", "",
                   "| case | variant | max abs theta [rad] | RMS theta [rad] | max abs u [rad/s2] | min head_z [m] | "
                   "head up | head lost at [s] | reached [s] | median NMPC residual | NMPC fallbacks | failure |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
