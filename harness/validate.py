@@ -246,7 +246,8 @@ def goal_runs(cases=tuple(GOAL_CASES), dt: float = 1e-3, t_end: float = 10.0,
 # "gait moving at the start": the u-term of theta'' scaled by the measured input-gain ratio, the
 # equilibrium moved to the settled one, both.
 REFIT_VARIANTS = ("gain fit", "equilibrium fit", "gain and equilibrium fit")
-# Where the re-fitted runs also start the gait, past the region (0.40-0.53 m) every run loses the head in.
+# Where the re-fitted runs also start the gait: runs started at 0.515 m or earlier lose the head by
+# s_h = 0.56 m (README, multibody section); from here NMPC with the equilibrium fit holds it.
 REFIT_LATE_START = 0.53
 
 
