@@ -58,7 +58,6 @@ def test_bad_tables_are_refused(base):
 def test_equilibrium_fit_in_the_model_is_the_measured_equilibrium_shift():
     """NSLQC's gain depends on A and B only, which the equilibrium fit leaves as they are, so the
     fit inside the model must give the very loop of round 1's measurement shift (same table)."""
-    import logging
     from harness import validate
     model = SnakeModel(k=5)
     grid = np.linspace(0.35, 0.84, 12)
