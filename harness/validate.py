@@ -924,7 +924,7 @@ def write_report(path: Path, s: dict) -> None:
                   "*Settled base offset*: the settled base's rotation from the gait generator's frame "
                   "before the step (the robot tilted onto its contacts).", "",
                   "*Base sideways*: the base's sideways (Y) shift per radian of roll in the step (the simplified "
-                  f"model's cart: -r0 = -28 mm/rad). *Tail penetration / line error*: the gait shape's tail at "
+                  "model's cart: -r0 = -28 mm/rad). *Tail penetration / line error*: the gait shape's tail at "
                   "psi0_d (kinematic, as the ground-contact table).", "",
                   "| s_h [m] | multibody [rad] | simplified [rad] | ratio | base turn [rad/rad] | base tilt [rad/rad] "
                   "| settled base offset [rad] | base sideways [mm/rad] | tail penetration [mm] | tail line error [mm] "
