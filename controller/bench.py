@@ -1,12 +1,14 @@
 """Benchmark of the controllers on the paper's scenarios (not a timed test).
 
     python -m controller.bench [--json] [--no-difference] [--no-recovery] [--core] [--native]
+    python -m controller.bench --native [--variants DERIVATIVE ...] [--no-optimality]
     python -m controller.bench --recovery [NAME ...] [--negative] [--json]
 
 --native: the native C core's updates (what RollingControllerNative.fmu
-runs: exact, lean, lean-fdh = the FMU's default, lean-gn), same flags, one
-run: flops per update, median / p99 / max, total CPU, closed loop against
-exact, IPOPT check at ten instants for exact and the FMU default.  The
+runs: exact, lean, lean-fd, lean-fdh = the FMU's default, lean-gn, lean-fw;
+--variants picks some), same flags, one run: flops per update, median /
+p99 / max, total CPU, closed loop against exact, IPOPT check at ten
+instants for each.  The
 JSON's headline keys nmpc_update_us_median, nmpc_update_us_exact_median,
 nmpc_speedup, nmpc_total_s, nmpc_max_cost_excess are these native figures
 of the FMU's default at the Fig. 13 setting (the full run prints them too,
@@ -39,11 +41,11 @@ of the exact ones, the defaults with the faded terminal cost
 psi0(0) = psi0_d - 0.05 rad, and the NSLQC Riccati solve time (paper Q =
 diag(1e7, 1, 1, 1)).
 
-Then the lean updates (controller/cgmres_lean.py, derivative "lean" and
-"lean-gn") side by side with the exact one, at N = 20, kmax = 5, 1 ms (the
+Then the lean updates (controller/cgmres_lean.py, derivative "lean",
+"lean-gn" and "lean-fw") side by side with the exact one, at N = 20, kmax = 5, 1 ms (the
 paper's Fig. 13) and at the defaults: flops per update, native update
 median / p99 / max, total CPU, closed-loop figures; the IPOPT optimality
-check at ten instants of the Fig. 13 loop (exact, lean, lean-gn); and the
+check at ten instants of the Fig. 13 loop (exact and those); and the
 disturbance-recovery search (theta := value at t = 5 s, terminal_weight 0
 and 1, exact and lean).  JSON: python_nmpc_* are the Python "lean"
 update's at the Fig. 13 setting; the defaults' exact figures are
@@ -402,7 +404,7 @@ def _line(label, r):
 # Ten instants of the closed loop for the IPOPT optimality check (s).
 OPTIMALITY_INSTANTS = tuple(0.5 + k for k in range(10))
 LEAN = "lean"            # the lean update the targets are about (settings.derivative)
-LEAN_VARIANTS = ("lean", "lean-gn")
+LEAN_VARIANTS = ("lean", "lean-gn", "lean-fw")
 SPEEDUP_TARGET = 5.0
 
 
@@ -559,7 +561,7 @@ def native_run(model, settings: ControllerSettings, library, dt: float, instants
             "setup_s": core.setup_time, "table_s": core.table_build_time}
 
 
-NATIVE_VARIANTS = ("exact", "lean", "lean-fd", "lean-fdh", "lean-gn")
+NATIVE_VARIANTS = ("exact", "lean", "lean-fd", "lean-fdh", "lean-gn", "lean-fw")
 
 
 def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIANTS, optimality=True) -> dict:
@@ -681,6 +683,9 @@ def main(argv=None):
     parser.add_argument("--native", action="store_true",
                         help="only the native core's exact and lean updates side by side (and IPOPT check)")
     parser.add_argument("--no-optimality", action="store_true", help="with --native: skip the IPOPT check")
+    parser.add_argument("--variants", nargs="+", metavar="DERIVATIVE", default=None,
+                        help=f"with --native: the updates to compare (default {' '.join(NATIVE_VARIANTS)}; "
+                             "exact and the FMU's default are always included)")
     args = parser.parse_args(argv)
     from fmu_src.model import SnakeModel  # the tool, not the run-time core, uses the project model
 
@@ -713,7 +718,15 @@ def main(argv=None):
     # the paper's formulation (the controllers' default is terminal_weight = 1)
     defaults = ControllerSettings.paper_nmpc()
     if args.native:
-        figures = native_comparison(model, defaults, optimality=not args.no_optimality)
+        variants = NATIVE_VARIANTS
+        if args.variants:
+            from .native_codegen import DERIVATIVES as CORE_DERIVATIVES
+            from .native_fmu import FMU_DERIVATIVE
+            unknown = [v for v in args.variants if v not in CORE_DERIVATIVES]
+            if unknown:
+                parser.exit(1, f"bench: unknown --variants {unknown}; known: {', '.join(CORE_DERIVATIVES)}\n")
+            variants = tuple(dict.fromkeys(["exact", FMU_DERIVATIVE, *args.variants]))
+        figures = native_comparison(model, defaults, variants=variants, optimality=not args.no_optimality)
         if args.json:
             print(json.dumps(figures))
         return

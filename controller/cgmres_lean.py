@@ -65,6 +65,16 @@ GEOMETRY_GRID_POINTS = 501
 # the first ceil(N / 2) stages only, Gauss-Newton at the others.  "state" /
 # "geometry": the exact tangent along dx only / dG only (measurements, README).
 TANGENTS = ("exact", "difference", "gauss-newton", "exact-half", "difference-half", "state", "geometry")
+# Suffix "-warm" on a tangent (derivative "lean-fdw" = "difference-half-warm"):
+# the tangent is taken along the warm start too, d/dt F(U + t Udot_prev, x +
+# t xdot, t), so GMRES's initial residual -zeta F - F_x xdot - F_t - F_U
+# Udot_prev carries the second-order term lam' f_zz Udot_prev (at the stages
+# where the tangent has it), and GMRES solves the Gauss-Newton M dUdot = that
+# residual for the correction dUdot = Udot - Udot_prev.  A defect correction
+# carried across updates by the warm start: its fixed point solves the exact
+# F_U Udot = b, the Gauss-Newton M only sets how fast it gets there.  Cost:
+# the tangent's, plus the du and dw terms of the linear parts.
+WARM_SUFFIX = "-warm"
 _ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
 
 
@@ -200,8 +210,14 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             self.runtime_p = True
             self._p_mx = ca.MX.sym("p", self.NP)
         self.derivative = "lean"
+        self.warm_residual = tangent.endswith(WARM_SUFFIX) and tangent[:-len(WARM_SUFFIX)] in TANGENTS
+        if self.warm_residual:
+            tangent = tangent[:-len(WARM_SUFFIX)]
+            if tangent in ("state", "geometry"):
+                raise ValueError(f"tangent {tangent!r} has no {WARM_SUFFIX!r} form")
         if tangent not in TANGENTS:
-            raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
+            raise ValueError(f"tangent must be one of {TANGENTS} (or exact/difference/gauss-newton[-half]"
+                             f"{WARM_SUFFIX}), got {tangent!r}")
         if tangent.endswith("-half"):
             tangent, tangent_stages = tangent[:-5], (self.N + 1) // 2 if tangent_stages is None else tangent_stages
         self.tangent = tangent
@@ -253,6 +269,11 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         dtau, ddtau = ca.SX.sym("dtau"), ca.SX.sym("ddtau")
         weights = ca.SX.sym("weights", 7)
         u = w[0]
+        # warm_residual: the direction of the tangent includes the warm start's
+        # input rate dw = Udot_prev of the stage (du = dw[0])
+        dw = ca.SX.sym("dw", nw) if self.warm_residual else ca.SX.zeros(nw)
+        du = dw[0]
+        dw_in = [dw] if self.warm_residual else []
         f = self.model.dynamics(x, u, G, self._p)
         # the recursions below hard-code f = [dtheta, dpsi0, a(x, u, G), u]
         for row, expected in ((0, x[2]), (1, x[3]), (3, u)):
@@ -263,12 +284,15 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         z = ca.vertcat(x, u)
         a_zG = ca.gradient(a, ca.vertcat(z, G))  # one reverse sweep: a_z and a_G
         a_z, a_G = a_zG[:NX + 1], a_zG[NX + 1:]
-        # forward sweep stage with the time tangent (U fixed: du = 0)
-        df = self._fz_times(a_z, dx, 0) + ca.vertcat(0, 0, ca.dot(a_G, dG), 0)
+        # forward sweep stage with the time tangent (U fixed: du = 0, unless warm_residual)
+        df = self._fz_times(a_z, dx, du) + ca.vertcat(0, 0, ca.dot(a_G, dG), 0)
         stage_data = [a_z]
         if self.tangent == "exact":
             # d/dt a_z along (dx, dG): forward mode over the reverse sweep
-            stage_data.append(ca.jtimes(a_z, ca.vertcat(x, G), ca.vertcat(dx, dG)))
+            if self.warm_residual:
+                stage_data.append(ca.jtimes(a_z, ca.vertcat(x, u, G), ca.vertcat(dx, du, dG)))
+            else:
+                stage_data.append(ca.jtimes(a_z, ca.vertcat(x, G), ca.vertcat(dx, dG)))
         elif self.tangent == "state":
             stage_data.append(ca.jtimes(a_z, x, dx))
         elif self.tangent == "geometry":
@@ -281,23 +305,27 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             # p folded) drifted apart by 4e-8 relative in u with h = 1e-7; the
             # truncation error ~h (1e-5 of a term worth < 1 % of the loop) is
             # below what the closed loop shows.
-            h = 1e-5 / ca.fmax(ca.norm_inf(ca.vertcat(dx, dG)), 1)
-            shifted = ca.substitute(ca.gradient(a, z), ca.vertcat(x, G), ca.vertcat(x + h * dx, G + h * dG))
+            moved, by = (ca.vertcat(x, u, G), ca.vertcat(dx, du, dG)) if self.warm_residual else \
+                (ca.vertcat(x, G), ca.vertcat(dx, dG))
+            h = 1e-5 / ca.fmax(ca.norm_inf(by), 1)
+            shifted = ca.substitute(ca.gradient(a, z), moved, moved + h * by)
             stage_data.append((shifted - a_z) / h)
         D = ca.vertcat(*stage_data)
         self.n_lean_data = int(D.numel())
         outs = [x + dtau * f, dx + ddtau * f + dtau * df, x, dx, D]
-        self.lean_forward = self._stage_function("lean_forward", [x, dx, w, G, dG, dtau, ddtau], outs)
+        self.lean_forward = self._stage_function("lean_forward", [x, dx, w, *dw_in, G, dG, dtau, ddtau], outs)
         # first stage: its rate f(x_0, u_0, G_0) is the plant's xdot, the
         # tangent's initial value (saves one dynamics evaluation)
         first = [ca.substitute(o, dx, f) for o in outs] + [f]
-        self.lean_forward_first = self._stage_function("lean_forward_first", [x, w, G, dG, dtau, ddtau], first)
+        self.lean_forward_first = self._stage_function("lean_forward_first", [x, w, *dw_in, G, dG, dtau, ddtau],
+                                                       first)
         # the same stage without the tangent's second-order term (zeros in its place)
         gn_outs = outs[:4] + [ca.vertcat(a_z, ca.SX.zeros(self.n_lean_data - (NX + 1)))]
-        self.lean_forward_gn = self._stage_function("lean_forward_gn", [x, dx, w, G, dG, dtau, ddtau], gn_outs)
+        self.lean_forward_gn = self._stage_function("lean_forward_gn", [x, dx, w, *dw_in, G, dG, dtau, ddtau],
+                                                    gn_outs)
         gn_first = [ca.substitute(o, dx, f) for o in gn_outs] + [f]
-        self.lean_forward_first_gn = self._stage_function("lean_forward_first_gn", [x, w, G, dG, dtau, ddtau],
-                                                          gn_first)
+        self.lean_forward_first_gn = self._stage_function("lean_forward_first_gn",
+                                                          [x, w, *dw_in, G, dG, dtau, ddtau], gn_first)
 
         # backward sweep stage: exact costate and F from a_z, tangents
         Dsym = ca.SX.sym("D", self.n_lean_data)
@@ -306,14 +334,15 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         zw = ca.vertcat(x, w)
         Lz = ca.gradient(L, zw)
         Hz = Lz + self._fz_transpose_times(a_z_in, lam, nw)
-        dLz = ca.jtimes(Lz, ca.vertcat(x, G), ca.vertcat(dx, dG))  # L is quadratic: cheap
+        dLz = ca.jtimes(Lz, ca.vertcat(x, w, G), ca.vertcat(dx, dw, dG))  # L is quadratic: cheap
         dHz = dLz + self._fz_transpose_times(a_z_in, dlam, nw)
         if self.tangent != "gauss-newton":
             da_z = Dsym[NX + 1:]
             dHz = dHz + ca.vertcat(lam[_ROW_A] * da_z, *([0] * (nw - 1)))
         outs = [lam + dtau * Hz[:NX], dlam + ddtau * Hz[:NX] + dtau * dHz[:NX], Hz[NX:], dHz[NX:]]
         self.lean_backward = self._stage_function("lean_backward",
-                                                  [lam, dlam, x, dx, w, G, dG, Dsym, dtau, ddtau, weights], outs)
+                                                  [lam, dlam, x, dx, w, *dw_in, G, dG, Dsym, dtau, ddtau, weights],
+                                                  outs)
         # L_ww of the stage (x-block is diag(2 q), x-w block is zero)
         self._Lww = ca.Function("lean_Lww", [w, weights], [ca.hessian(L, w)[0]])
         self.gmres_lean = self._lean_gmres_function()
@@ -356,10 +385,11 @@ class LeanCGMRESBuilder(CGMRESBuilder):
                            ca.cse([Udot, est]))
 
     # ------------------------------------------------------------------------
-    def _sweeps(self, U, x, t, par, terminal, geometry=None):
+    def _sweeps(self, U, x, t, par, terminal, geometry=None, Udot=None):
         """Forward and backward sweeps at (U, x, t): F and its time tangent
         F_x xdot + F_t (nw x N each), the stage data, and what the outputs need.
-        geometry: the tabulated [G; dG/ds] at the stage points (geometry_input)."""
+        geometry: the tabulated [G; dG/ds] at the stage points (geometry_input).
+        Udot (warm_residual only): the direction of U in the tangent."""
         N, NG = self.N, self.NG
         weights = self._weights(par)
         s, ds, dtau, ddtau, s_N, ds_N = self._stage_schedule(t, par, terminal=True)
@@ -372,10 +402,15 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         psi_T = GT[self.model.g_psi0_ref, N]
         dpsi_T = GT[NG + self.model.g_psi0_ref, N] * ds_N
         W = ca.reshape(U, self.nw, N)
+        if self.warm_residual:
+            dW = ca.reshape(ca.MX.zeros(self.nU) if Udot is None else Udot, self.nw, N)
+            dw_at = lambda lo, hi: [dW[:, lo:hi]]  # noqa: E731
+        else:
+            dw_at = lambda lo, hi: []  # noqa: E731
         M = self.tangent_stages
         first = self.lean_forward_first if M >= 1 else self.lean_forward_first_gn
         x_N, dx_N, xdot, D0, _ = (lambda o: (o[0], o[1], o[3], o[4], o[5]))(
-            first(x, W[:, 0], G[:, 0], dG[:, 0], dtau, ddtau))
+            first(x, W[:, 0], *dw_at(0, 1), G[:, 0], dG[:, 0], dtau, ddtau))
         X, dX, D = [x], [xdot], [D0]
         # stages 1 .. M-1 with the tangent, M .. N-1 without (Gauss-Newton)
         for name, stage, lo, hi in (("lean_forward_sweep", self.lean_forward, 1, max(M, 1)),
@@ -383,7 +418,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             if hi <= lo:
                 continue
             X_next, dX_next, X_seg, dX_seg, D_seg = stage.mapaccum(name, hi - lo, 2, {})(
-                x_N, dx_N, W[:, lo:hi], G[:, lo:hi], dG[:, lo:hi], dtau, ddtau)
+                x_N, dx_N, W[:, lo:hi], *dw_at(lo, hi), G[:, lo:hi], dG[:, lo:hi], dtau, ddtau)
             x_N, dx_N = X_next[:, hi - lo - 1], dX_next[:, hi - lo - 1]
             X.append(X_seg), dX.append(dX_seg), D.append(D_seg)
         X, dX, D = ca.horzcat(*X), ca.horzcat(*dX), ca.horzcat(*D)
@@ -392,7 +427,8 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         de_N = dx_N - self._reference_state(dpsi_T)
         rev = list(range(N - 1, -1, -1))
         _, _, F_rev, dF_rev = self.lean_backward.mapaccum("lean_backward_sweep", N, 2, {})(
-            P @ e_N, dP @ e_N + P @ de_N, X[:, rev], dX[:, rev], W[:, rev], G[:, rev], dG[:, rev],
+            P @ e_N, dP @ e_N + P @ de_N, X[:, rev], dX[:, rev], W[:, rev],
+            *[d[:, rev] for d in dw_at(0, N)], G[:, rev], dG[:, rev],
             D[:, rev], dtau, ddtau, weights)
         return {"F": F_rev[:, rev], "dF": dF_rev[:, rev], "D": D, "W": W, "G": G, "s": s, "dtau": dtau,
                 "P": P, "weights": weights, "xdot": xdot}
@@ -417,6 +453,21 @@ class LeanCGMRESBuilder(CGMRESBuilder):
                             [ca.vec(sw["F"]), ca.vec(sw["dF"]), sw["xdot"]],
                             ["U", "x", "t", "params", "terminal"], ["F", "dF_time", "xdot"], geometry)
 
+    def warm_tangent_function(self) -> ca.Function:
+        """warm_residual only: (U, Udot, x, t, params, terminal[, p, geometry])
+        -> (F, dF) with dF = F_x xdot + F_t + F_U Udot of the lean sweeps (the
+        second-order term at the tangent's stages): the right-hand side of the
+        update's GMRES is -zeta F - dF at Udot = Udot_prev."""
+        if not self.warm_residual:
+            raise ValueError("warm_tangent_function needs a tangent with the '-warm' suffix")
+        U, x, t, par, terminal = self._plain_symbols()
+        Udot = ca.MX.sym("Udot", self.nU)
+        geometry = self._geometry_symbol()
+        sw = self._sweeps(U, x, t, par, terminal, geometry, Udot=Udot)
+        return self._public("lean_warm_tangent", [U, Udot, x, t, par, terminal],
+                            [ca.vec(sw["F"]), ca.vec(sw["dF"])],
+                            ["U", "Udot", "x", "t", "params", "terminal"], ["F", "dF"], geometry)
+
     def stage_points_function(self) -> ca.Function:
         """(t, params) -> s_h at the N stage times and at t + T (1 x (N + 1)):
         where the C core looks up the geometry table for one update."""
@@ -437,9 +488,18 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         U_prev, Udot_prev, x, t, elapsed, par, terminal = self._symbols()
         geometry = self._geometry_symbol()
         U = U_prev + elapsed * Udot_prev
-        sw = self._sweeps(U, x, t, par, terminal, geometry)
-        Udot, gres = self.gmres_lean(sw["D"][:NX + 1, :], sw["W"], sw["F"], sw["dF"], Udot_prev,
-                                     sw["dtau"], par[_PAR["zeta"]], sw["weights"], sw["P"])
+        if self.warm_residual:
+            # dF = F_x xdot + F_t + F_U Udot_prev: GMRES from zero solves the
+            # Gauss-Newton M dUdot = -zeta F - dF, the correction of the warm start
+            sw = self._sweeps(U, x, t, par, terminal, geometry, Udot=Udot_prev)
+            dUdot, gres = self.gmres_lean(sw["D"][:NX + 1, :], sw["W"], sw["F"], sw["dF"],
+                                          ca.MX.zeros(self.nU), sw["dtau"], par[_PAR["zeta"]],
+                                          sw["weights"], sw["P"])
+            Udot = Udot_prev + dUdot
+        else:
+            sw = self._sweeps(U, x, t, par, terminal, geometry)
+            Udot, gres = self.gmres_lean(sw["D"][:NX + 1, :], sw["W"], sw["F"], sw["dF"], Udot_prev,
+                                         sw["dtau"], par[_PAR["zeta"]], sw["weights"], sw["P"])
         outs = self._outputs(U, Udot, ca.norm_2(ca.vec(sw["F"])), gres, sw["s"], sw["G"], par)
         return self._public("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
                             UPDATE_INPUTS, UPDATE_OUTPUTS, geometry)

@@ -39,7 +39,8 @@ from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
 
 # settings.derivative of the lean updates -> their time tangent
 LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton",
-                 "lean-h": "exact-half", "lean-fdh": "difference-half"}
+                 "lean-h": "exact-half", "lean-fdh": "difference-half",
+                 "lean-fw": "difference-warm"}
 
 __all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "LOSS_ANGLE", "LOSS_LOOKAHEAD",
            "loss_indicator", "update_key"]

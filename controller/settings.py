@@ -53,7 +53,7 @@ def auto_dummy_weight(terminal_weight: float) -> float:
 
 
 # Ways to get the C/GMRES update's directional derivatives (settings.derivative).
-DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn", "lean-h", "lean-fdh")
+DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn", "lean-h", "lean-fdh", "lean-fw")
 
 # Numeric settings passed to the compiled update at run time, in this order.
 # Changing any of them needs no recompilation (structural ones are n_horizon,
@@ -126,8 +126,12 @@ class ControllerSettings:
         equal to 4 digits), "lean-fd" (that tangent by a forward difference),
         "lean-fdh" (the forward difference at the first half of the stages,
         Gauss-Newton at the rest: the native FMU's default, ~5.8x cheaper in
-        C, closed loop within 0.1 %) or "lean-gn" (also the time tangent
-        Gauss-Newton; 5x cheaper, closed loop within ~1.5 %).
+        C, closed loop within 0.1 %), "lean-gn" (also the time tangent
+        Gauss-Newton; 5x cheaper, closed loop within ~1.5 %) or "lean-fw"
+        (lean-fd's tangent taken along the warm start U-dot too, GMRES on the
+        Gauss-Newton F_U for the correction: converges to the exact update's
+        U-dot; 5.0x cheaper in C, optimality as exact; recovers from smaller
+        disturbances, controller/README.md).
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
     fallback_hold: after such a step C/GMRES restarts from a zero horizon at

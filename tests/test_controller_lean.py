@@ -13,6 +13,7 @@ from controller.cgmres_lean import (LeanCGMRESBuilder, count_flops, geometry_bre
                                     geometry_table_error)
 from controller.closed_loop import simulate
 from controller.model_functions import ModelFunctions
+from controller.rolling import RollingController
 from controller.settings import ControllerSettings
 from fmu_src.model import SnakeModel
 
@@ -154,3 +155,69 @@ def test_lean_closed_loop_matches_exact(derivative, tolerance, u_max):
     assert abs(lean.max_abs_theta() / exact.max_abs_theta() - 1) < tolerance
     assert abs(lean.max_abs_psi0_error() / exact.max_abs_psi0_error() - 1) < tolerance
     assert np.max(np.abs(lean.u - exact.u)) < 10 * tolerance * np.max(np.abs(exact.u))
+
+
+def _total_derivative(functions, U, Udot, x, xdot, t, params, terminal, h=1e-5):
+    """Central difference of the exact F along (U + s Udot, x + s xdot, t + s)."""
+    exact = CGMRESBuilder(functions, N, 5).residual_function()
+    S, dS = terminal[:16], terminal[16:]
+
+    def F(sign):
+        return np.asarray(exact(U + sign * h * Udot, x + sign * h * xdot, t + sign * h, params,
+                                np.concatenate([S + sign * h * dS, dS]))).ravel()
+
+    return (F(1) - F(-1)) / (2 * h)
+
+
+def test_warm_tangent_is_the_total_derivative_of_f(functions, builders):
+    """"lean-fw" (tangent "difference-warm"): the tangent along the warm
+    start too, F_x xdot + F_t + F_U Udot, equals the central difference of
+    the exact F along (U + h Udot, x + h xdot, t + h); without the second-order
+    term ("gauss-newton-warm") it does not (so the check can fail)."""
+    U, x, t, params, terminal = _point(functions, 1.0)
+    xdot = np.asarray(builders["lean"].lean_residual_function()(U, x, t, params, terminal)[2]).ravel()
+    Udot = np.random.default_rng(5).standard_normal(N)
+    central = _total_derivative(functions, U, Udot, x, xdot, t, params, terminal)
+    scale = np.max(np.abs(central))
+    assert scale > 1.0
+    for tangent, bound in (("difference-warm", 1e-5), ("exact-warm", 1e-6)):
+        _, dF = (np.asarray(v).ravel() for v in LeanCGMRESBuilder(functions, N, 5, tangent=tangent)
+                 .warm_tangent_function()(U, Udot, x, t, params, terminal))
+        assert np.max(np.abs(dF - central)) < bound * scale, tangent
+    _, dF_gn = (np.asarray(v).ravel() for v in LeanCGMRESBuilder(functions, N, 5, tangent="gauss-newton-warm")
+                .warm_tangent_function()(U, Udot, x, t, params, terminal))
+    assert np.max(np.abs(dF_gn - central)) > 1e-2 * scale
+
+
+def test_warm_residual_update_converges_to_the_exact_udot(functions):
+    """The point of "lean-fw": GMRES on the Gauss-Newton M corrects the warm
+    start against the exact right-hand side, so repeating the update at the
+    same (U, x, t) (elapsed = 0: U stays) converges to the exact update's
+    U-dot, the solution of F_U Udot = -zeta F - F_x xdot - F_t; plain
+    Gauss-Newton ("lean") converges to M^-1 of it, visibly elsewhere.  At a
+    point of the paper's closed loop (t = 0.3 s, N = 10): a defect
+    correction converges where M^-1 F_U is near I, near the optimum (at the
+    far-off random point of _point it diverges, as measured)."""
+    n = 10
+    model = SnakeModel()
+    ctrl = RollingController.from_model(model, ControllerSettings.paper_nmpc(n_horizon=n), backend="vm")
+    loop = simulate(model, controller=ctrl, dt=1e-2, t_end=0.3)
+    t, x = float(loop.t[-1]), loop.x[-1]
+    U, params, terminal, p = ctrl._U.copy(), ctrl._params.copy(), ctrl._terminal(t), functions.p
+
+    def fixed_point(builder, iterations=12):
+        update = builder.update_function()
+        Udot = np.zeros(n)
+        for _ in range(iterations):
+            Udot = np.asarray(update(U, Udot, x, t, 0.0, params, terminal, p)[1]).ravel()
+        return Udot
+
+    exact = fixed_point(CGMRESBuilder(functions, n, 5, runtime_p=True))
+    scale = np.max(np.abs(exact))
+    assert scale > 1.0
+    # measured: 2e-7 (exact-warm: the table's geometry), 4e-7 (difference-warm), 3e-2 (lean)
+    for tangent, bound in (("exact-warm", 2e-6), ("difference-warm", 2e-6)):
+        warm = fixed_point(LeanCGMRESBuilder(functions, n, 5, tangent=tangent, runtime_p=True))
+        assert np.max(np.abs(warm - exact)) < bound * scale, tangent
+    plain = fixed_point(LeanCGMRESBuilder(functions, n, 5, runtime_p=True))
+    assert np.max(np.abs(plain - exact)) > 1e-2 * scale
