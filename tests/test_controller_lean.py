@@ -221,3 +221,14 @@ def test_warm_residual_update_converges_to_the_exact_udot(functions):
         assert np.max(np.abs(warm - exact)) < bound * scale, tangent
     plain = fixed_point(LeanCGMRESBuilder(functions, n, 5, runtime_p=True))
     assert np.max(np.abs(plain - exact)) > 1e-2 * scale
+
+
+def test_bench_native_variants_rejects_an_unknown_name(capsys):
+    """python -m controller.bench --native --variants NAME: an unknown update
+    is one readable line and exit 1, before anything is built."""
+    from controller import bench
+    with pytest.raises(SystemExit) as stop:
+        bench.main(["--native", "--variants", "lean-fw", "no-such-update"])
+    assert stop.value.code == 1
+    err = capsys.readouterr().err.strip()
+    assert "no-such-update" in err and "lean-fw" in err and len(err.splitlines()) == 1
