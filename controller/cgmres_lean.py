@@ -75,6 +75,14 @@ TANGENTS = ("exact", "difference", "gauss-newton", "exact-half", "difference-hal
 # F_U Udot = b, the Gauss-Newton M only sets how fast it gets there.  Cost:
 # the tangent's, plus the du and dw terms of the linear parts.
 WARM_SUFFIX = "-warm"
+# GMRES's relative breakdown test (gmres.gmres_fixed): at the zero-horizon
+# start (dtau = 0) the Gauss-Newton F_U is 2 r I and the right-hand side the
+# same at every stage, so the second Arnoldi vector is round-off; without
+# the test it was normalised and kept, and the update gave U-dot = 0 (Python
+# table) or 1.8e47 (the C core's table, 1e-15 apart) at N = 20, terminal
+# weight 1, where the answer is 346.  Round-off of the orthogonalisation is
+# ~1e-15 |A v|; 1e-12 leaves a margin and drops nothing a solve needs.
+GMRES_BREAKDOWN_RTOL = 1e-12
 _ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
 
 
@@ -380,7 +388,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             return ca.vertcat(*out)
 
         b = -zeta * ca.vec(F) - ca.vec(dF)
-        Udot, est = gmres_fixed(matvec, b, guess, self.kmax, CASADI_OPS)
+        Udot, est = gmres_fixed(matvec, b, guess, self.kmax, CASADI_OPS, breakdown_rtol=GMRES_BREAKDOWN_RTOL)
         return ca.Function("lean_gmres", [A, W, F, dF, guess, dtau, zeta, weights, P],
                            ca.cse([Udot, est]))
 

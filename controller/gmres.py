@@ -8,6 +8,13 @@ update is then constant, and the continuation tolerates an inexact solve.
 Written out instead of calling scipy.sparse.linalg.gmres because it must also
 run on symbolic vectors (no branches on values, no early exit); exact
 breakdowns are handled with guarded divisions that give 0 instead of NaN.
+A breakdown in floating point is usually not exact: the new Arnoldi vector
+is then round-off, normalised to length 1, and (when the stages of the
+problem are identical, as at the zero-horizon start of C/GMRES, where F_U is
+a multiple of I) can be parallel to the basis already built; the Hessenberg
+matrix is then singular to round-off and the back substitution divides
+round-off by round-off (1e47 measured).  breakdown_rtol > 0 treats a new
+vector shorter than breakdown_rtol |A v_j| as an exact breakdown.
 """
 from __future__ import annotations
 
@@ -38,6 +45,10 @@ class _NumpyOps:
     def zeros_like(v):
         return np.zeros_like(v)
 
+    @staticmethod
+    def zero_below(value, threshold):
+        return value if value > threshold else 0.0
+
 
 class _CasadiOps:
     @staticmethod
@@ -62,6 +73,11 @@ class _CasadiOps:
     def zeros_like(v):
         return 0.0 * v
 
+    @staticmethod
+    def zero_below(value, threshold):
+        import casadi as ca
+        return ca.if_else(value > threshold, value, 0.0)
+
 
 NUMPY_OPS = _NumpyOps()
 CASADI_OPS = _CasadiOps()
@@ -73,13 +89,15 @@ def _givens(a, b, ops):
     return ops.safe_divide(a, rho, default=1.0), ops.safe_divide(b, rho)
 
 
-def gmres_fixed(matvec, b, x0, kmax, ops=NUMPY_OPS, r0=None):
+def gmres_fixed(matvec, b, x0, kmax, ops=NUMPY_OPS, r0=None, breakdown_rtol: float = 0.0):
     """Approximately solve ``A x = b`` with exactly ``kmax`` Arnoldi steps.
 
     matvec(v) -> A v; x0: initial guess (warm start); r0: b - A x0 if the
     caller already has it (saves one matvec, as in Ohtsuka's C/GMRES).
     Modified Gram-Schmidt orthogonalisation, Givens rotations on the
     Hessenberg matrix, back substitution.  Returns (x, |residual| estimate).
+    breakdown_rtol: relative breakdown test (module docstring); 0 = only
+    exact zeros (the graph is then the same as before the option existed).
     """
     kmax = int(kmax)
     if kmax < 1:
@@ -94,12 +112,16 @@ def gmres_fixed(matvec, b, x0, kmax, ops=NUMPY_OPS, r0=None):
     g = [beta]  # rotated right-hand side beta*e1
     for j in range(kmax):
         w = matvec(basis[j])
+        if breakdown_rtol > 0:
+            w_norm = ops.sqrt(ops.dot(w, w))
         column = []
         for i in range(j + 1):
             h_ij = ops.dot(w, basis[i])
             w = w - h_ij * basis[i]
             column.append(h_ij)
         h_next = ops.sqrt(ops.dot(w, w))
+        if breakdown_rtol > 0:  # round-off left by the orthogonalisation: a breakdown
+            h_next = ops.zero_below(h_next, breakdown_rtol * w_norm)
         basis.append(ops.safe_divide(w, h_next))
         # apply the previous rotations to the new column
         for i in range(j):

@@ -66,3 +66,28 @@ def test_casadi_unrolled_gmres_equals_numpy():
 def test_kmax_below_one_is_rejected():
     with pytest.raises(ValueError, match="kmax"):
         gmres_fixed(lambda v: v, np.ones(2), np.zeros(2), kmax=0)
+
+
+def test_relative_breakdown_test_drops_a_round_off_arnoldi_vector():
+    """The lean update's zero-horizon start (cgmres_lean.GMRES_BREAKDOWN_RTOL):
+    A = 2 I and b equal in every entry.  Unrolled in CasADi, the second Arnoldi
+    vector is round-off parallel to the first; kept (breakdown_rtol = 0) the
+    back substitution divides round-off by round-off (measured: x = 0 here,
+    1.8e47 in the generated C of the N = 20 update)."""
+    n, k = 20, 5
+    b_value = np.full(n, 692.2707153676794)  # the measured right-hand side
+    bs = ca.SX.sym("b", n)
+    xs, es = gmres_fixed(lambda v: 2.0 * v, bs, ca.SX.zeros(n), k, CASADI_OPS, breakdown_rtol=1e-12)
+    x, estimate = (np.asarray(v).ravel() for v in ca.Function("g", [bs], [xs, es])(b_value))
+    assert np.allclose(x, b_value / 2, rtol=1e-14, atol=0) and estimate[0] < 1e-9
+    x_np, _ = gmres_fixed(lambda v: 2.0 * v, b_value, np.zeros(n), k, NUMPY_OPS, breakdown_rtol=1e-12)
+    assert np.allclose(x_np, b_value / 2, rtol=1e-14, atol=0)
+
+
+@pytest.mark.parametrize("n,k,seed", [(9, 5, 7), (20, 5, 8)])
+def test_relative_breakdown_test_leaves_a_normal_solve_unchanged(n, k, seed):
+    A, b = _well_posed(n, seed)
+    x0 = np.random.default_rng(seed).normal(size=n)
+    plain = gmres_fixed(lambda v: A @ v, b, x0, k)
+    tested = gmres_fixed(lambda v: A @ v, b, x0, k, breakdown_rtol=1e-12)
+    assert np.array_equal(plain[0], tested[0]) and plain[1] == tested[1]

@@ -450,3 +450,22 @@ def test_loss_rule_is_the_same_in_c_and_python(model, functions, lib):
     for ctrl in (nslqc, RollingController(functions, ControllerSettings.paper_nslqc(1e7)),
                  CoreController(lib, ControllerSettings(), p=functions.p)):
         assert ctrl.step(0.0, np.array([-LOSS_ANGLE, psi, 0.0, 0.0]))[1].control_lost
+
+
+def test_lean_core_at_n20_with_terminal_cost_starts_like_python(model):
+    """N = 20 with the terminal cost (ControllerSettings()'s terminal_weight 1):
+    at the zero-horizon start the Gauss-Newton F_U is 2 r I and the GMRES
+    right-hand side equal at every stage, so the second Arnoldi vector is
+    round-off.  Kept and normalised (before gmres' relative breakdown test),
+    it gave U-dot = 1.8e47 in C (the table 1e-15 from Python's) against 346
+    in Python: a non-finite update at t = 1 ms, one C fallback, the loops
+    0.5 rad/s2 apart."""
+    from controller.native_core import CoreLibrary, lockstep
+    library = CoreLibrary.build(k=model.k, n_horizon=20, kmax=5, bounded=False, derivative=LEAN)
+    settings = ControllerSettings(derivative=LEAN, n_horizon=20)
+    assert settings.terminal_weight == 1.0
+    run = lockstep(model, settings, library, 1.0, DT, stop_theta=FALLEN)
+    assert not run["mismatch"], f"first mismatch at {run['mismatch'][0]}"
+    assert run["until"] == 1.0 and run["fallbacks"] == (0, 0) and run["fallback_steps"] == 0
+    # measured: 5.5e-12 relative over 1 s
+    assert run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
