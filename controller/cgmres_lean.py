@@ -78,9 +78,10 @@ WARM_SUFFIX = "-warm"
 # GMRES's relative breakdown test (gmres.gmres_fixed): at the zero-horizon
 # start (dtau = 0) the Gauss-Newton F_U is 2 r I and the right-hand side the
 # same at every stage, so the second Arnoldi vector is round-off; without
-# the test it was normalised and kept, and the update gave U-dot = 0 (Python
-# table) or 1.8e47 (the C core's table, 1e-15 apart) at N = 20, terminal
-# weight 1, where the answer is 346.  Round-off of the orthogonalisation is
+# the test it was normalised and kept, and at N = 20, terminal weight 1 the
+# update on the C core's table gave U-dot = 1.8e47 (generated C) or 0 (the
+# graph in CasADi), where the answer is 346 (Python's table, 1e-15 from the
+# C one, got it by luck).  Round-off of the orthogonalisation is
 # ~1e-15 |A v|; 1e-12 leaves a margin and drops nothing a solve needs.
 GMRES_BREAKDOWN_RTOL = 1e-12
 _ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
