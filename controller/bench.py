@@ -338,6 +338,17 @@ def recovery_table(model, names=None, base=None, sign=1.0, echo=print) -> dict:
     return table
 
 
+def print_optimality(name: str, checks) -> None:
+    """One update variant's rows of the IPOPT check (optimality_check's records)."""
+    print(f"  {name:<8s} t = " + " ".join(f"{c['t']:.1f}" for c in checks))
+    print(f"  {'':<8s} cost excess " + " ".join(f"{c['cost_excess']:.2e}" for c in checks))
+    print(f"  {'':<8s} |u - u*|    " + " ".join(f"{c['u_error']:.2e}" for c in checks))
+    bad = [c for c in checks if c["status"] != "Solve_Succeeded"]
+    if bad:
+        print(f"  {'':<8s} IPOPT not Solve_Succeeded at t = {[c['t'] for c in bad]}: "
+              f"{sorted({c['status'] for c in bad})}")
+
+
 def optimality_check(model, settings: ControllerSettings, records) -> list[dict]:
     """The discretised OCP of the update (exact geometry, same N, horizon,
     terminal cost) solved to convergence by IPOPT (tol 1e-10) from the same
@@ -475,12 +486,7 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
         checks = optimality_check(model, defaults.replace(**REFERENCE, derivative=name), r["records"])
         excess[name] = [c["cost_excess"] for c in checks]
         figures[f"optimality_{name}"] = checks
-        print(f"  {name:<8s} t = " + " ".join(f"{c['t']:.1f}" for c in checks))
-        print(f"  {'':<8s} cost excess " + " ".join(f"{c['cost_excess']:.2e}" for c in checks))
-        print(f"  {'':<8s} |u - u*|    " + " ".join(f"{c['u_error']:.2e}" for c in checks))
-        bad = [c["status"] for c in checks if c["status"] != "Solve_Succeeded"]
-        if bad:
-            print(f"  {'':<8s} IPOPT status not Solve_Succeeded at {len(bad)} instants: {sorted(set(bad))}")
+        print_optimality(name, checks)
     for variant in LEAN_VARIANTS:
         ratio = max(le / max(ex, 1e-300) for le, ex in zip(excess[variant], excess["exact"]))
         print(f"  {variant}: largest ratio of cost excess lean/exact over the ten instants {ratio:.2f} (target <= 2)")
@@ -625,12 +631,7 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
             checks = optimality_check(model, defaults.replace(**REFERENCE), fig13[name]["records"])
             excess[name] = [c["cost_excess"] for c in checks]
             figures[f"native_optimality_{name}"] = checks
-            print(f"  {name:<8s} t = " + " ".join(f"{c['t']:.1f}" for c in checks))
-            print(f"  {'':<8s} cost excess " + " ".join(f"{c['cost_excess']:.2e}" for c in checks))
-            print(f"  {'':<8s} |u - u*|    " + " ".join(f"{c['u_error']:.2e}" for c in checks))
-            bad = [c["t"] for c in checks if c["status"] != "Solve_Succeeded"]
-            if bad:
-                print(f"  {'':<8s} IPOPT not Solve_Succeeded at t = {bad}")
+            print_optimality(name, checks)
         for name in variants[1:]:
             ratios = [le / max(ex, 1e-300) for le, ex in zip(excess[name], excess["exact"])]
             worst = int(np.argmax(ratios))

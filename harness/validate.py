@@ -21,6 +21,7 @@ What it measures (issue 14), written to ``--out``:
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -229,17 +230,23 @@ def goal_runs(cases=tuple(GOAL_CASES), dt: float = 1e-3, t_end: float = 10.0,
     if equilibrium is None and any(v != "as designed" for v in variants):
         equilibrium = measured_equilibrium_table()[:2]
     rows = []
-    # the library logs every NMPC fallback; they are counted in the rows instead
+    with _controller_log_quiet():
+        for case in cases:
+            for variant in variants:
+                rows.append(_goal_run(case, variant, model, dt, t_end, equilibrium))
+    return rows
+
+
+@contextlib.contextmanager
+def _controller_log_quiet():
+    """The library logs every NMPC fallback; the goal rows count them instead."""
     library_log = logging.getLogger("controller")
     level = library_log.level
     library_log.setLevel(logging.ERROR)
     try:
-        for case in cases:
-            for variant in variants:
-                rows.append(_goal_run(case, variant, model, dt, t_end, equilibrium))
+        yield
     finally:
         library_log.setLevel(level)
-    return rows
 
 
 # The controller's model re-fitted to the multibody (refit_model_functions), each on the variant
@@ -275,17 +282,12 @@ def refit_goal_runs(gain, equilibrium, cases=("nmpc_fig13",), dt: float = 1e-3, 
         settings, suffix = {"s_h_start": s_h_start, "t_end": duration}, f", gait from {s_h_start:g} m"
         t_end = min(t_end, duration)
     rows = []
-    library_log = logging.getLogger("controller")
-    level = library_log.level
-    library_log.setLevel(logging.ERROR)
-    try:
+    with _controller_log_quiet():
         for case in cases:
             for variant in variants:
                 row = _goal_run(case, variant, model, dt, t_end, None, controller_model=fits[variant](),
                                 settings=settings)
                 rows.append(dict(row, variant=f"refit: {variant}{suffix}"))
-    finally:
-        library_log.setLevel(level)
     return rows
 
 

@@ -6,27 +6,15 @@
  * (geometry_breakpoints, geometry_grid, geometry_table) step by step, so the
  * C table equals the Python one to round-off (tests/test_rolling_core.py).
  */
-#if !defined(_POSIX_C_SOURCE) && !defined(_WIN32)
-#define _POSIX_C_SOURCE 199309L /* clock_gettime(CLOCK_THREAD_CPUTIME_ID) */
-#endif
-
 #include "rc_lean.h"
 
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <time.h>
 
 #if RC_LEAN
 
-static double lean_cpu_time(void) {
-#if defined(CLOCK_THREAD_CPUTIME_ID)
-    struct timespec ts;
-    if (clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts) == 0) return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-#endif
-    return (double)clock() / (double)CLOCKS_PER_SEC;
-}
 
 static void lean_fail(RcError *err, const char *message, double value) {
     if (err == NULL) return;
@@ -68,7 +56,6 @@ int rc_lean_table_build(RcLeanTable *tab, const double *p, RcAllocate allocate, 
     casadi_real w[RC_S_H_RANGE_SZ_W];
     double range[2], lo, hi, l0, margin, spacing, eps, points[3 * (RC_K + 1)], sample0[2 * RC_NG],
         sample1[2 * RC_NG];
-    double started = lean_cpu_time();
     int k = RC_K > 1 ? RC_K : 1, n_points = 0, j, b, i, piece, cell;
     memset(tab, 0, sizeof *tab);
     arg[0] = p;
@@ -147,7 +134,6 @@ int rc_lean_table_build(RcLeanTable *tab, const double *p, RcAllocate allocate, 
             memcpy(sample0, sample1, sizeof sample0);
         }
     }
-    tab->build_time = lean_cpu_time() - started;
     return RC_OK;
 }
 

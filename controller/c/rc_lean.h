@@ -32,7 +32,7 @@ typedef struct {
     int first_cell[RC_LEAN_MAX_PIECES + 1]; /* cells of piece j: first_cell[j] .. first_cell[j + 1] - 1 */
     double *cells;            /* n_cells * RC_LEAN_CELL, from the caller's allocator */
     size_t bytes;
-    double build_time;        /* s, thread CPU of rc_lean_table_build */
+    double build_time;        /* s, thread CPU of rc_lean_table_build (timed by rc_solver_create) */
 } RcLeanTable;
 
 /* Build the table for p (RC_OK; RC_ERROR with err filled if allocation fails

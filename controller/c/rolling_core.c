@@ -583,10 +583,12 @@ RcSolver *rc_solver_create(const RcSettings *settings, RcAllocate allocate, RcFr
     clamp_schedule(&sv->s);
     sv->heap_bytes = sizeof(RcSolver);
     rc_runtime_vector(&sv->s, sv->s.t_start, sv->par);
+    double table_started = thread_cpu_time();
     if (rc_lean_table_build(&sv->table, sv->s.p, allocate, err) != RC_OK) {
         rc_solver_free(sv);
         return NULL;
     }
+    if (RC_LEAN) sv->table.build_time = thread_cpu_time() - table_started; /* exact build: no table, 0 */
     sv->heap_bytes += sv->table.bytes;
     if (solve_riccati(sv, err) != RC_OK) {
         if (err && err->message[0] == 0) set_error(err, "", "the Riccati solution failed%.0s%.0s", 0.0, 0.0);
