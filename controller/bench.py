@@ -2,7 +2,7 @@
 
     python -m controller.bench [--json] [--no-difference] [--no-recovery] [--core] [--native]
     python -m controller.bench --native [--variants DERIVATIVE ...] [--no-optimality]
-    python -m controller.bench --recovery [NAME ...] [--negative] [--json]
+    python -m controller.bench --recovery [NAME ...] [--negative] [--derivative D] [--json]
 
 --native: the native C core's updates (what RollingControllerNative.fmu
 runs: exact, lean, lean-fd, lean-fdh = the FMU's default, lean-gn, lean-fw;
@@ -21,7 +21,9 @@ value on a 0.01 rad grid (bisection, up to 1.5 rad) from which theta is back
 below 0.05 rad within 2 s and stays there with the head kept up (head_z above
 its value at theta = +-pi/2), the first failure, and for it when the loss of
 control was declared against when |theta| reached pi/2.  --negative: theta
-set to minus the value.  About 8 loops of 3 s per setting (3-30 s each).
+set to minus the value.  --derivative: the update of every setting (default
+exact; e.g. lean-fw, whose warm guard's events are counted per loop).  About
+8 loops of 3 s per setting (3-30 s each).
 
 --core: the C core (controller/c/rolling_core.c, built and cached on first
 use, ~20 s of gcc) against RollingController on every scenario of
@@ -253,6 +255,7 @@ def disturbance_trial(model, ctrl, saved, x_disturb, theta_d, dt, t_end) -> dict
     theta = result.x[:, 0]
     fallen = np.nonzero(~(np.abs(theta) < np.pi / 2))[0]
     return {"theta": theta_d, "recovered": bool(recovered(model, result)),
+            "warm_guard_events": ctrl.warm_guard_events - int(saved.get("warm_events", 0)),
             "max_abs_theta": float(np.max(np.abs(theta))) if np.all(np.isfinite(theta)) else math.inf,
             "fallback_steps": int(np.sum(result.fallback)),
             "lost_at": None if recorder.lost_at is None else recorder.lost_at[0],
@@ -310,11 +313,14 @@ def largest_recovered_disturbance(model, settings, dt=REFERENCE_DT, grid=DISTURB
                 and (r["lost_at"] is None or r["lost_at"] >= r["fallen_at"])]}
 
 
-def recovery_table(model, names=None, base=None, sign=1.0, echo=print) -> dict:
+def recovery_table(model, names=None, base=None, sign=1.0, echo=print, derivative=None) -> dict:
     """largest_recovered_disturbance for each of RECOVERY_SETTINGS (or the
     given names), on the Fig. 13 setting (N = 20, kmax = 5, 1 ms) of ``base``
-    (default ControllerSettings()); echo prints one line per setting."""
+    (default ControllerSettings()), with ``derivative`` if given; echo prints
+    one line per setting."""
     base = ControllerSettings() if base is None else base
+    if derivative is not None:
+        base = base.replace(derivative=derivative)
     table = {}
     for name in names or RECOVERY_SETTINGS:
         settings = base.replace(**REFERENCE).replace(**RECOVERY_SETTINGS[name])
@@ -330,8 +336,11 @@ def recovery_table(model, names=None, base=None, sign=1.0, echo=print) -> dict:
                      f"{failure['lost_at']:.3f} s (theta {failure['theta_when_lost']:.3g})")
                   + ", |theta| >= pi/2 at " + ("-" if failure["fallen_at"] is None else
                                                f"{failure['fallen_at']:.3f} s"))
+        guard = ("" if not any(r["warm_guard_events"] for r in found["runs"]) else
+                 "; warm guard fired in " + ", ".join(f"{r['theta']:g} ({r['warm_guard_events']}x)"
+                                                       for r in found["runs"] if r["warm_guard_events"]))
         echo(f"  {name:<40s} largest recovered {found['largest']:g} rad, first failure "
-             f"{found['first_failure']}{detail} ({len(found['runs'])} loops, {found['wall_s']:.0f} s)")
+             f"{found['first_failure']}{detail}{guard} ({len(found['runs'])} loops, {found['wall_s']:.0f} s)")
         if found["lost_in_recovered"] or found["failures_not_declared_before_fall"]:
             echo(f"  {'':<40s} LOSS RULE: declared in recovered runs {found['lost_in_recovered']}, "
                  f"not declared before the fall in {found['failures_not_declared_before_fall']}")
@@ -563,7 +572,8 @@ def native_run(model, settings: ControllerSettings, library, dt: float, instants
     return {"updates": int(us.size), "native_us_median": float(np.median(us)),
             "native_us_p99": float(np.percentile(us, 99)), "native_us_max": float(np.max(us)),
             "total_cpu_s": float(np.sum(us) * 1e-6), "max_abs_theta": theta, "max_abs_psi0_error": psi_error,
-            "fallbacks": int(core.state.fallback_steps), "records": records,
+            "fallbacks": int(core.state.fallback_steps), "warm_guard_events": core.warm_guard_events,
+            "records": records,
             "setup_s": core.setup_time, "table_s": core.table_build_time}
 
 
@@ -578,6 +588,7 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
     default.  JSON: the headline nmpc_* keys are the FMU default's."""
     from .native_core import CoreLibrary
     from .native_fmu import FMU_DERIVATIVE
+    from .rolling import is_warm
     figures = {"native_fmu_derivative": FMU_DERIVATIVE}
     print(f"\nNative C core (controller/c/rolling_core.c + rc_lean.c; the native FMU's update; FMU default "
           f"{FMU_DERIVATIVE}), compiled with the FMU's flags, each update's thread CPU from rc_step:")
@@ -607,11 +618,13 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
             print(f"  {name:<8s} {flops[name]['total']:>7d} flops/update; update {r['native_us_median']:.2f} us median, "
                   f"{r['native_us_p99']:.1f} p99, {r['native_us_max']:.1f} max; total CPU {r['total_cpu_s']:.4f} s; "
                   f"{speedup:.2f}x cheaper than exact; max|theta| {r['max_abs_theta']:.6f} ({d_theta:+.3%}), "
-                  f"max|psi0 - psi0_d| {r['max_abs_psi0_error']:.6f} ({d_psi:+.3%}); fallback steps {r['fallbacks']}")
+                  f"max|psi0 - psi0_d| {r['max_abs_psi0_error']:.6f} ({d_psi:+.3%}); fallback steps {r['fallbacks']}"
+                  + (f"; warm guard events {r['warm_guard_events']}" if is_warm(name) else ""))
             for key, value in (("flops", flops[name]["total"]), ("update_us_median", r["native_us_median"]),
                                ("update_us_p99", r["native_us_p99"]), ("update_us_max", r["native_us_max"]),
                                ("total_s", r["total_cpu_s"]), ("speedup", speedup), ("theta_change", d_theta),
                                ("psi0_error_change", d_psi), ("max_abs_theta", r["max_abs_theta"]),
+                               ("warm_guard_events", r["warm_guard_events"]),
                                ("max_abs_psi0_error", r["max_abs_psi0_error"])):
                 figures[f"native_{tag}_{name}_{key}"] = value
         if tag == "fig13":
@@ -679,6 +692,7 @@ def main(argv=None):
     parser.add_argument("--recovery", nargs="*", metavar="NAME", default=None,
                         help="only the disturbance-recovery table (every setting, or the names given)")
     parser.add_argument("--negative", action="store_true", help="--recovery with theta set to -value")
+    parser.add_argument("--derivative", default=None, help="--recovery with this update (default exact)")
     parser.add_argument("--core", action="store_true",
                         help="only the C core against RollingController, every scenario, 10 s at 1 ms")
     parser.add_argument("--native", action="store_true",
@@ -697,11 +711,14 @@ def main(argv=None):
             raise SystemExit(f"controller.bench: unknown recovery setting(s) {unknown}; known: "
                              f"{list(RECOVERY_SETTINGS)}")
         sign = -1.0 if args.negative else 1.0
-        print(f"Disturbance recovery (Fig. 13 loop, N = 20, kmax = 5, 1 ms, exact update; theta := "
+        from .settings import DERIVATIVES
+        if args.derivative is not None and args.derivative not in DERIVATIVES:
+            raise SystemExit(f"controller.bench: unknown --derivative {args.derivative!r}; known: {list(DERIVATIVES)}")
+        print(f"Disturbance recovery (Fig. 13 loop, N = 20, kmax = 5, 1 ms, {args.derivative or 'exact'} update; theta := "
               f"{'-' if sign < 0 else ''}value at t = {DISTURBANCE_TIME:g} s; bisection on a "
               f"{DISTURBANCE_STEP:g} rad grid up to {DISTURBANCE_GRID[-1]:g} rad; recovered = |theta| < "
               f"{RECOVERY_THETA} rad from {RECOVERY_TIME:g} s after on, head kept up):")
-        table = recovery_table(model, args.recovery or None, sign=sign)
+        table = recovery_table(model, args.recovery or None, sign=sign, derivative=args.derivative)
         if args.json:
             print(json.dumps({name: {"largest": f["largest"], "first_failure": f["first_failure"],
                                      "runs": f["runs"]} for name, f in table.items()}))

@@ -498,13 +498,22 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         geometry = self._geometry_symbol()
         U = U_prev + elapsed * Udot_prev
         if self.warm_residual:
-            # dF = F_x xdot + F_t + F_U Udot_prev: GMRES from zero solves the
-            # Gauss-Newton M dUdot = -zeta F - dF, the correction of the warm start
-            sw = self._sweeps(U, x, t, par, terminal, geometry, Udot=Udot_prev)
-            dUdot, gres = self.gmres_lean(sw["D"][:NX + 1, :], sw["W"], sw["F"], sw["dF"],
-                                          ca.MX.zeros(self.nU), sw["dtau"], par[_PAR["zeta"]],
-                                          sw["weights"], sw["P"])
-            Udot = Udot_prev + dUdot
+            # omega = params["warm_weight"] in [0, 1] (set per step by the warm
+            # guard, RollingController.step / rc_step): the tangent is taken along
+            # (dx, omega Udot_prev, dG), so dF = F_x xdot + F_t + omega F_U Udot_prev,
+            # and GMRES (Gauss-Newton M) starts from (1 - omega) Udot_prev:
+            # omega = 1: from zero, M dUdot = -zeta F - dF, Udot = Udot_prev + dUdot,
+            #   the defect correction carried across updates (lean-fw);
+            # omega = 0: lean-fd's update exactly (tangent along (dx, dG), GMRES on
+            #   M Udot = -zeta F - dF warm-started at Udot_prev).
+            # One graph for both: the generated C calls lean_gmres with its guess
+            # as an input either way (the matvec of the guess is paid by both).
+            omega = par[_PAR["warm_weight"]]
+            sw = self._sweeps(U, x, t, par, terminal, geometry, Udot=omega * Udot_prev)
+            step, gres = self.gmres_lean(sw["D"][:NX + 1, :], sw["W"], sw["F"], sw["dF"],
+                                         (1 - omega) * Udot_prev, sw["dtau"], par[_PAR["zeta"]],
+                                         sw["weights"], sw["P"])
+            Udot = omega * Udot_prev + step
         else:
             sw = self._sweeps(U, x, t, par, terminal, geometry)
             Udot, gres = self.gmres_lean(sw["D"][:NX + 1, :], sw["W"], sw["F"], sw["dF"], Udot_prev,

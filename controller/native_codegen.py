@@ -43,7 +43,7 @@ from .cgmres_lean import GEOMETRY_GRID_POINTS, LeanCGMRESBuilder
 from .model_functions import ModelFunctions
 from .nslqc import RICCATI_GRID_STEP, RICCATI_MAX_INTERVALS, RICCATI_SUBSTEPS, riccati_functions
 from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings, auto_dummy_weight
-from .rolling import FALLBACK_REASONS, LEAN_TANGENTS
+from .rolling import FALLBACK_REASONS, LEAN_TANGENTS, is_warm
 
 __all__ = ["write_controller_sources", "core_functions", "C_SETTING_FIELDS", "CORE_DIR", "DERIVATIVES",
            "DEFAULT_DERIVATIVE"]
@@ -185,6 +185,7 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
          f"#define RC_NG {model.n_geometry}",
          f"#define RC_LEAN {int(derivative != 'exact')}  /* 1: lean update, geometry table (rc_lean.h) */",
          f"#define RC_LEAN_GRID_POINTS {GEOMETRY_GRID_POINTS}",
+         f"#define RC_WARM {int(is_warm(derivative))}  /* 1: a warm defect correction: the warm guard applies */",
          f"#define RC_DERIVATIVE {_c_string(derivative)}",
          f"#define RC_RICCATI_SUBSTEPS {RICCATI_SUBSTEPS}",
          f"#define RC_RICCATI_GRID_STEP {RICCATI_GRID_STEP!r}",
@@ -269,6 +270,8 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     for i, name in enumerate(RUNTIME_PARAMETER_NAMES):
         if name == "horizon_start":
             c.append(f"    par[{i}] = horizon_start;")
+        elif name == "warm_weight":  # the defect correction; rc_step's warm guard sets it per step
+            c.append(f"    par[{i}] = 1.0;")
         elif name == "fd_step":
             c.append(f"    par[{i}] = {_c_double(defaults.fd_step)};")
         else:

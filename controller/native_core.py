@@ -54,7 +54,7 @@ class RcError(ctypes.Structure):
 class RcStepOutput(ctypes.Structure):
     _fields_ = [(n, ctypes.c_double) for n in ("u", "s_h", "psi0_ref", "s_h_rate", "residual",
                                                 "gmres_residual", "solve_time")] + \
-               [(n, ctypes.c_int) for n in ("fallback", "reason", "warnings", "lost", "lost_now")]
+               [(n, ctypes.c_int) for n in ("fallback", "reason", "warnings", "lost", "lost_now", "warm_guard")]
 
 
 def _state_type(n_u: int):
@@ -64,6 +64,8 @@ def _state_type(n_u: int):
     fields += [(n, ctypes.c_double) for n in ("t_last", "horizon_start", "hold_until", "u_last")]
     fields += [(n, ctypes.c_int64) for n in ("steps", "fallbacks", "fallback_steps")]
     fields += [("lost_at", ctypes.c_double), ("lost", ctypes.c_int32), ("reserved", ctypes.c_int32)]
+    fields += [("warm_until", ctypes.c_double), ("warm_last", ctypes.c_double), ("warm_events", ctypes.c_int64),
+               ("warm_growing", ctypes.c_int32), ("warm_reserved", ctypes.c_int32)]
     return type("RcState", (ctypes.Structure,), {"_fields_": fields})
 
 
@@ -107,6 +109,7 @@ class CoreLibrary:
             "rc_reason_name": (ctypes.c_char_p, [ctypes.c_int]),
             "rc_log_fallback": (ctypes.c_int, [ctypes.c_int64]),
             "rc_loss_indicator": (ctypes.c_double, [D]),
+            "rc_warm_guard_rule": (None, [D]),
             "rc_auto_dummy_weight": (ctypes.c_double, [ctypes.c_double]),
             "rc_riccati": (None, [vp, ctypes.c_double, D, D]),
             "rc_nslqc_law": (ctypes.c_double, [vp, ctypes.c_double, D]),
@@ -166,6 +169,12 @@ class CoreLibrary:
                    derivative, n_g)
 
     # -- settings -------------------------------------------------------------------------
+    def warm_guard_rule(self) -> tuple[float, int, float]:
+        """(RC_WARM_GUARD_GROWTH, RC_WARM_GUARD_COUNT, RC_WARM_GUARD_HOLD) of the C core."""
+        rule = (ctypes.c_double * 3)()
+        self.lib.rc_warm_guard_rule(rule)
+        return float(rule[0]), int(rule[1]), float(rule[2])
+
     def settings(self, settings: ControllerSettings | None = None, p=None):
         """RcSettings from ControllerSettings (the defaults of rc_settings_default
         for None), p default the C defaults (the model's)."""
@@ -266,7 +275,7 @@ class CoreController:
             raise ValueError(f"controller step failed at t = {t} (time must be finite)")
         reason = FALLBACK_REASONS[o.reason - 1] if o.reason else None
         return o.u, StepInfo(o.solve_time, o.residual, bool(o.fallback), o.s_h, o.psi0_ref, o.gmres_residual,
-                             reason, bool(o.lost))
+                             reason, bool(o.lost), bool(o.warm_guard))
 
     def last_output(self) -> RcStepOutput:
         return self._out
@@ -295,6 +304,10 @@ class CoreController:
     @property
     def control_lost(self) -> bool:
         return bool(self._state.lost)
+
+    @property
+    def warm_guard_events(self) -> int:
+        return int(self._state.warm_events)
 
     @property
     def control_lost_at(self) -> float | None:
@@ -348,7 +361,9 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
     Stops early once the Python loop's |theta| > stop_theta (fallen over: from
     there the spinning robot's loop is chaotic and two loops at round-off
     distance separate).  Returns max_du, max_u, the time compared up to, the
-    fallback steps and reasons of both, and per-step CPU times (s)."""
+    fallback steps and reasons of both, the warm guard's events of both
+    (warm_events), and per-step CPU times (s).  A step whose flags (fallback,
+    reason, control_lost, warm_guard) or reference differ is in "mismatch"."""
     from .closed_loop import _plant, equilibrium_state
     from .model_functions import ModelFunctions
     from .rolling import RollingController
@@ -381,8 +396,8 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
         out["max_u"] = max(out["max_u"], abs(u_py))
         out["c_cpu"].append(info_c.solve_time)
         out["py_cpu"].append(info_py.solve_time)
-        if (info_c.fallback, info_c.fallback_reason, info_c.control_lost) != \
-                (info_py.fallback, info_py.fallback_reason, info_py.control_lost) \
+        if (info_c.fallback, info_c.fallback_reason, info_c.control_lost, info_c.warm_guard) != \
+                (info_py.fallback, info_py.fallback_reason, info_py.control_lost, info_py.warm_guard) \
                 or abs(info_c.s_h - info_py.s_h) > 1e-12 or abs(info_c.psi0_ref - info_py.psi0_ref) > 1e-9:
             out["mismatch"].append((t, info_py, info_c))
         out["fallback_steps"] += info_py.fallback
@@ -396,6 +411,7 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
             x_c = plant(x_c, u_c, t)[0].copy()
     out["fallbacks"] = (py.fallback_count, core.fallback_count)
     out["lost_at"] = (py.control_lost_at, core.control_lost_at)
+    out["warm_events"] = (py.warm_guard_events, core.warm_guard_events)
     return out
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from . import native
 from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
-from .cgmres_lean import LeanCGMRESBuilder
+from .cgmres_lean import WARM_SUFFIX, LeanCGMRESBuilder
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC, sweep_functions, sweep_key
 from .schedule import GaitSchedule, horizon_length, horizon_rate
@@ -43,7 +43,7 @@ LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-new
                  "lean-fw": "difference-warm"}
 
 __all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "LOSS_ANGLE", "LOSS_LOOKAHEAD",
-           "loss_indicator", "update_key"]
+           "WARM_GUARD_GROWTH", "WARM_GUARD_COUNT", "WARM_GUARD_HOLD", "is_warm", "loss_indicator", "update_key"]
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +91,35 @@ LOSS_ANGLE = 0.5 * math.pi
 LOSS_LOOKAHEAD = 0.1
 
 
+# The warm guard (derivatives whose tangent has the "-warm" suffix, e.g. "lean-fw";
+# the same rule in controller/c/rolling_core.c, RC_WARM_GUARD_*).  Such an update is a
+# defect correction carried across updates, Udot <- Udot + M^-1 (b - F_U Udot) with the
+# Gauss-Newton M: it converges while M^-1 F_U is near I and diverges geometrically
+# where it is not (after a large disturbance: the costates are large).  The guard
+# watches the correction c_k = |Udot_k - Udot_(k-1)| of consecutive accepted updates:
+# once c_k > WARM_GUARD_GROWTH * c_(k-1) in WARM_GUARD_COUNT updates in a row, the
+# correction is diverging, and the update runs with omega = 0 (params "warm_weight":
+# the plain Gauss-Newton GMRES, lean-fd's update, which converges to M^-1 b whatever
+# the costates) for WARM_GUARD_HOLD s, then goes back to omega = 1 (and fires again if
+# it still diverges).  A restart (rejection, end of a fallback hold, start) begins the
+# count afresh: its first correction starts from Udot = 0.  Measured (controller/
+# README.md, "lean-fw"): the nominal loops (Fig. 13 at 1 ms, N = 20; the defaults, N =
+# 15 at 10 ms; with and without the terminal cost) grow at most 2 updates in a row by
+# 1.5x (from the zero-horizon start, and at round-off level mid-run); the corrections
+# that diverge after theta := 0.35 rad at 5 s grow 9 to 17 updates in a row, by 2-2.5x
+# each.  The hold: a diverging correction that resumes at once costs another
+# WARM_GUARD_COUNT steps of growth each time; 1 s covers the recovery transient.
+WARM_GUARD_GROWTH = 1.5
+WARM_GUARD_COUNT = 4
+WARM_GUARD_HOLD = 1.0
+
+
+def is_warm(derivative: str) -> bool:
+    """The update of this settings.derivative is a warm defect correction (the
+    warm guard applies, and its params "warm_weight" is omega)."""
+    return derivative in LEAN_TANGENTS and LEAN_TANGENTS[derivative].endswith(WARM_SUFFIX)
+
+
 def loss_indicator(x) -> float:
     """max(|theta|, |theta + LOSS_LOOKAHEAD * dtheta|) of x = (theta, psi0, dtheta, dpsi0):
     control is declared lost once it reaches LOSS_ANGLE."""
@@ -107,6 +136,7 @@ class StepInfo(NamedTuple):
     gmres_residual: float  # GMRES residual estimate (0 for NSLQC)
     fallback_reason: str | None = None  # None, or one of FALLBACK_REASONS
     control_lost: bool = False  # the loss is declared (latched; see LOSS_ANGLE)
+    warm_guard: bool = False    # this step's update ran with omega = 0 (WARM_GUARD_*)
 
     def get(self, name, default=None):
         """Mapping-style access (info.get("fallback"))."""
@@ -157,6 +187,7 @@ class RollingController:
         self._terminal_rows = self._terminal_buffer.reshape(2, 16)  # a view: (S_T row, rate row)
         self._update = None
         self._key = None
+        self._warm = self.settings.mode_id == NMPC and is_warm(self.settings.derivative)
         if self.settings.mode_id == NMPC:
             self._warn_if_horizon_step_is_coarse()
             self._key = update_key(model, self.settings)
@@ -260,6 +291,16 @@ class RollingController:
         return self._steps
 
     @property
+    def warm_guard_events(self) -> int:
+        """How often the warm guard switched the update to omega = 0 (WARM_GUARD_*)."""
+        return self._warm_events
+
+    @property
+    def warm_guard_until(self) -> float | None:
+        """The update runs with omega = 0 until this time (None: omega = 1)."""
+        return None if self._warm_until == -math.inf else self._warm_until
+
+    @property
     def control_lost(self) -> bool:
         """The loss of control is declared (latched until reset() or start(); see LOSS_ANGLE)."""
         return self._lost_at is not None
@@ -290,6 +331,14 @@ class RollingController:
         self._hold_until = -math.inf
         self._u_last = 0.0
         self._lost_at = None
+        self._warm_events = 0
+        self._warm_clear()
+
+    def _warm_clear(self):
+        """The warm guard's hold off and its count begun afresh (reset, start)."""
+        self._warm_until = -math.inf
+        self._warm_last = 0.0   # |Udot - Udot_prev| of the last accepted omega = 1 update (0: none)
+        self._warm_growing = 0  # consecutive updates in which it grew by WARM_GUARD_GROWTH
 
     def start(self, t0: float, x0) -> None:
         """Zero-horizon start of C/GMRES at (t0, x0), now.
@@ -302,7 +351,8 @@ class RollingController:
         does the same by itself at its first call; start() lets a caller do it
         at a chosen moment (e.g. an FMU in exit_initialization_mode when its
         run begins after t_start).  Counters are kept; a pending fallback
-        hold is cleared, and so is a declared loss of control (control_lost).
+        hold is cleared, and so is the warm guard's hold (WARM_GUARD_HOLD) and
+        a declared loss of control (control_lost).
         NSLQC: only records t0 (the law has no state)."""
         t0 = float(t0)
         x0 = np.asarray(x0, dtype=float).reshape(-1)
@@ -315,6 +365,7 @@ class RollingController:
         self._hold_until = -math.inf
         self._t_last = t0
         self._lost_at = None
+        self._warm_clear()
 
     def get_state(self) -> dict:
         """Everything step() depends on besides its arguments, as plain data."""
@@ -323,6 +374,9 @@ class RollingController:
                 "hold_until": None if self._hold_until == -math.inf else self._hold_until,
                 "steps": self._steps, "fallbacks": self._fallbacks, "fallback_steps": self._fallback_steps,
                 "u_last": self._u_last, "lost_at": self._lost_at,
+                "warm_until": None if self._warm_until == -math.inf else self._warm_until,
+                "warm_last": self._warm_last, "warm_growing": self._warm_growing,
+                "warm_events": self._warm_events,
                 "mode": self.mode, "n_horizon": self.settings.n_horizon,
                 "stage_inputs": self.settings.stage_inputs}
 
@@ -342,6 +396,10 @@ class RollingController:
         self._fallback_steps = int(state["fallback_steps"])
         self._u_last = float(state.get("u_last", 0.0))
         self._lost_at = None if state.get("lost_at") is None else float(state["lost_at"])
+        self._warm_until = -math.inf if state.get("warm_until") is None else float(state["warm_until"])
+        self._warm_last = float(state.get("warm_last", 0.0))
+        self._warm_growing = int(state.get("warm_growing", 0))
+        self._warm_events = int(state.get("warm_events", 0))
 
     # -- stepping ------------------------------------------------------------------------
     def step(self, t: float, x) -> tuple[float, StepInfo]:
@@ -419,11 +477,16 @@ class RollingController:
             self._hold_until = -math.inf
             self._restart(max(t, self.settings.t_start), x, t)
         self._params[_HORIZON_START] = self._horizon_start
+        guarded = self._warm and t < self._warm_until  # the warm guard holds omega = 0
+        if self._warm:
+            self._params[_WARM_WEIGHT] = 0.0 if guarded else 1.0
         U, Udot, u, residual, gres, s_h, psi_ref = self._update(
             self._U, self._Udot, x, t, elapsed, self._params, self._terminal(t), self._p)
         u, residual, gres = float(u[0]), float(residual[0]), float(gres[0])
         reason, detail = self._rejection(U, Udot, u, residual)
         if reason is None:
+            if self._warm:
+                self._warm_guard(t, Udot, guarded)
             self._U[:] = U
             self._Udot[:] = Udot
         else:
@@ -443,7 +506,26 @@ class RollingController:
         self._u_last = u
         self._check_loss(t, x)
         return u, StepInfo(time.thread_time() - started, residual, reason is not None,
-                           float(s_h[0]), float(psi_ref[0]), gres, reason, self.control_lost)
+                           float(s_h[0]), float(psi_ref[0]), gres, reason, self.control_lost, guarded)
+
+    def _warm_guard(self, t, Udot, guarded):
+        """The warm guard's rule (WARM_GUARD_*) after an accepted update, before
+        Udot_prev (self._Udot) is overwritten by Udot."""
+        if guarded:  # omega = 0: no defect correction to watch
+            self._warm_last, self._warm_growing = 0.0, 0
+            return
+        change = math.sqrt(float(np.dot(Udot - self._Udot, Udot - self._Udot)))
+        grew = self._warm_last > 0 and change > WARM_GUARD_GROWTH * self._warm_last
+        self._warm_growing = self._warm_growing + 1 if grew else 0
+        self._warm_last = change
+        if self._warm_growing >= WARM_GUARD_COUNT:
+            self._warm_until = t + WARM_GUARD_HOLD
+            self._warm_last, self._warm_growing = 0.0, 0
+            self._warm_events += 1
+            if self._warm_events <= _LOGGED_FALLBACKS or self._warm_events % 1000 == 0:
+                log.info("warm guard at t = %.6g s: the defect correction grew %d updates in a row "
+                         "(|dUdot| = %.3g); plain Gauss-Newton update (omega = 0) for %g s (event %d)",
+                         t, WARM_GUARD_COUNT, change, WARM_GUARD_HOLD, self._warm_events)
 
     def _fallback_input(self, t, x):
         """The NSLQC law, limited to what an NMPC output may be (+-fallback_input,
@@ -484,6 +566,7 @@ class RollingController:
             self._U = zero_horizon_solution(s.n_horizon, s.u_max, s.dummy_weight, s.r,
                                             self._zero_horizon_costate_input(t, x))
         self._Udot = np.zeros_like(self._U)
+        self._warm_last, self._warm_growing = 0.0, 0  # the warm guard's count begins afresh
 
     def _zero_horizon_costate_input(self, t, x):
         """g = lam_N' f_u(x, G(t)) with lam_N = 2 w_T S(t) (x - x_d(t)): the
@@ -529,3 +612,4 @@ class RollingController:
 
 
 _HORIZON_START = RUNTIME_PARAMETER_NAMES.index("horizon_start")
+_WARM_WEIGHT = RUNTIME_PARAMETER_NAMES.index("warm_weight")

@@ -64,6 +64,11 @@ RUNTIME_PARAMETER_NAMES = (
     "t_start", "t_end", "s_h_start", "s_h_end",
     "u_max", "dummy_weight", "fd_step", "terminal_weight",
     "horizon_start",  # time at which T = 0: t_start, or a later (re)start of C/GMRES
+    # omega of a "-warm" lean update (cgmres_lean.WARM_SUFFIX), set per step by
+    # the step logic (RollingController.step, rc_step: the warm guard): 1 = the
+    # defect correction (lean-fw), 0 = the plain Gauss-Newton correction (lean-fd's
+    # update).  Every other update ignores it.
+    "warm_weight",
 )
 
 # The numeric settings' rules, in checking order: ONE table read by
@@ -130,8 +135,9 @@ class ControllerSettings:
         Gauss-Newton; 5x cheaper, closed loop within ~1.5 %) or "lean-fw"
         (lean-fd's tangent taken along the warm start U-dot too, GMRES on the
         Gauss-Newton F_U for the correction: converges to the exact update's
-        U-dot; 5.0x cheaper in C, optimality as exact; recovers from smaller
-        disturbances, controller/README.md).
+        U-dot; 5.0x cheaper in C, optimality as exact; where that correction
+        diverges, after a large disturbance, the warm guard switches it to
+        lean-fd's update for a while: rolling.WARM_GUARD_*, controller/README.md).
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
     fallback_hold: after such a step C/GMRES restarts from a zero horizon at
@@ -311,8 +317,9 @@ class ControllerSettings:
         """Numeric settings in RUNTIME_PARAMETER_NAMES order (schedule resolved)."""
         if self.s_h_start is None or self.s_h_end is None or self.dummy_weight is None:
             raise ValueError("resolve the schedule and dummy weight first (ControllerSettings.resolved)")
-        values = {n: getattr(self, n) for n in RUNTIME_PARAMETER_NAMES if n != "horizon_start"}
+        values = {n: getattr(self, n) for n in RUNTIME_PARAMETER_NAMES if n not in ("horizon_start", "warm_weight")}
         values["horizon_start"] = self.t_start
+        values["warm_weight"] = 1.0  # the defect correction; the warm guard sets 0 (rolling.py)
         return np.array([float(values[n]) for n in RUNTIME_PARAMETER_NAMES])
 
 

@@ -136,6 +136,12 @@ double rc_loss_indicator(const double x[NX]) {
     return a > b ? a : b;
 }
 
+void rc_warm_guard_rule(double rule[3]) {
+    rule[0] = RC_WARM_GUARD_GROWTH;
+    rule[1] = RC_WARM_GUARD_COUNT;
+    rule[2] = RC_WARM_GUARD_HOLD;
+}
+
 int rc_check_structure(const RcSettings *s, RcError *err) {
     if (s->n_horizon != RC_N_HORIZON) {
         set_error(err, "n_horizon", "n_horizon = %.0f is not the built value %.0f (structural: rebuild the "
@@ -672,6 +678,8 @@ static void restart(RcSolver *sv, RcState *st, double horizon_start, const doubl
         else zero_horizon(sv, g, st->U);
     }
     memset(st->Udot, 0, sizeof st->Udot);
+    st->warm_last = 0.0; /* the warm guard's count begins afresh */
+    st->warm_growing = 0;
 }
 
 /* RollingController._terminal: the faded (1 - T/T_f) S(t + T) and its rate into sv->terminal. */
@@ -709,6 +717,7 @@ void rc_reset(const RcSolver *sv, RcState *st) {
     st->size = (uint32_t)sizeof(RcState);
     st->horizon_start = sv->s.t_start;
     st->hold_until = -HUGE_VAL;
+    st->warm_until = -HUGE_VAL;
     initial_guess(sv, st->U);
 }
 
@@ -728,7 +737,33 @@ int rc_start(RcSolver *sv, RcState *st, double t0, const double x0[NX], RcError 
     st->started = 1;
     st->lost = 0;
     st->lost_at = 0.0;
+    st->warm_until = -HUGE_VAL;
+    st->warm_last = 0.0;
+    st->warm_growing = 0;
     return RC_OK;
+}
+
+/* The warm guard's rule (rolling_core.h, RC_WARM_GUARD_*; RollingController._warm_guard)
+ * after an accepted update, before st->Udot (Udot_prev) is overwritten by Udot. */
+static void warm_guard(RcState *st, double t, const double *Udot, int guarded) {
+    double change = 0.0;
+    int i, grew;
+    if (guarded) { /* omega = 0: no defect correction to watch */
+        st->warm_last = 0.0;
+        st->warm_growing = 0;
+        return;
+    }
+    for (i = 0; i < RC_NU; ++i) change += (Udot[i] - st->Udot[i]) * (Udot[i] - st->Udot[i]);
+    change = sqrt(change);
+    grew = st->warm_last > 0 && change > RC_WARM_GUARD_GROWTH * st->warm_last;
+    st->warm_growing = grew ? st->warm_growing + 1 : 0;
+    st->warm_last = change;
+    if (st->warm_growing >= RC_WARM_GUARD_COUNT) {
+        st->warm_until = t + RC_WARM_GUARD_HOLD;
+        st->warm_last = 0.0;
+        st->warm_growing = 0;
+        st->warm_events += 1;
+    }
 }
 
 /* The declared loss of control (rolling_core.h), at the end of an accepted step
@@ -751,7 +786,7 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
     const RcSettings *s = &sv->s;
     double started = thread_cpu_time(), elapsed = 0.0, U[RC_NU], Udot[RC_NU], u = 0, residual = 0, gres = 0;
     double s_h = 0, psi = 0;
-    int reason = RC_REASON_NONE, i;
+    int reason = RC_REASON_NONE, i, guarded = 0;
     memset(out, 0, sizeof *out);
     out->u = st->u_last;
     if (!isfinite(t)) {
@@ -809,6 +844,10 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
         restart(sv, st, t > s->t_start ? t : s->t_start, x, t);
     }
     sv->par[RC_PAR_HORIZON_START] = st->horizon_start;
+    if (RC_WARM) { /* the warm guard holds omega = 0 */
+        guarded = t < st->warm_until;
+        sv->par[RC_PAR_WARM_WEIGHT] = guarded ? 0.0 : 1.0;
+    }
     terminal_input(sv, st, t);
     sv->arg[0] = st->U; sv->arg[1] = st->Udot; sv->arg[2] = x; sv->arg[3] = &t; sv->arg[4] = &elapsed;
     sv->arg[5] = sv->par; sv->arg[6] = sv->terminal; sv->arg[7] = s->p;
@@ -825,6 +864,7 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
     else if (fabs(u) > s->fallback_input)
         reason = RC_REASON_INPUT;
     if (reason == RC_REASON_NONE) {
+        if (RC_WARM) warm_guard(st, t, Udot, guarded);
         for (i = 0; i < RC_NU; ++i) { st->U[i] = U[i]; st->Udot[i] = Udot[i]; }
     } else {
         st->fallbacks += 1;
@@ -848,6 +888,7 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
     out->gmres_residual = gres;
     out->fallback = reason != RC_REASON_NONE;
     out->reason = reason;
+    out->warm_guard = guarded;
     check_loss(st, t, x, out);
     out->solve_time = thread_cpu_time() - started;
     return RC_OK;

@@ -67,11 +67,21 @@
 extern "C" {
 #endif
 
-#define RC_STATE_MAGIC 0x52435332u /* "RCS2": bump when RcState changes */
+#define RC_STATE_MAGIC 0x52435333u /* "RCS3": bump when RcState changes */
 
 /* The declared loss of control (see above; Python: rolling.LOSS_ANGLE, LOSS_LOOKAHEAD). */
 #define RC_LOSS_ANGLE 1.5707963267948966 /* rad, pi/2: the head-fall angle */
 #define RC_LOSS_LOOKAHEAD 0.1            /* s */
+
+/* The warm guard of a "-warm" lean update (RC_WARM; Python: rolling.WARM_GUARD_*, the
+ * rule and why in controller/rolling.py): once |Udot_k - Udot_(k-1)| of consecutive
+ * accepted updates grew by more than RC_WARM_GUARD_GROWTH in RC_WARM_GUARD_COUNT updates
+ * in a row (the defect correction diverging), the update runs with omega = 0 (params
+ * RC_PAR_WARM_WEIGHT: the plain Gauss-Newton correction, lean-fd's update) for
+ * RC_WARM_GUARD_HOLD s, then with omega = 1 again.  A restart begins the count afresh. */
+#define RC_WARM_GUARD_GROWTH 1.5
+#define RC_WARM_GUARD_COUNT 4
+#define RC_WARM_GUARD_HOLD 1.0 /* s */
 
 enum { RC_NSLQC = 0, RC_NMPC = 1 };
 
@@ -130,6 +140,12 @@ typedef struct {
     double lost_at;           /* time of the step that declared the loss (valid when lost) */
     int32_t lost;             /* 1: loss of control declared (latched until rc_reset / rc_start) */
     int32_t reserved;         /* 0 (padding, so the layout has no hidden bytes) */
+    /* the warm guard (RC_WARM builds; untouched otherwise) */
+    double warm_until;        /* omega = 0 while t < warm_until (-HUGE_VAL: off) */
+    double warm_last;         /* |Udot - Udot_prev| of the last accepted omega = 1 update (0: none) */
+    int64_t warm_events;      /* times the guard switched to omega = 0 */
+    int32_t warm_growing;     /* consecutive updates in which that grew by RC_WARM_GUARD_GROWTH */
+    int32_t warm_reserved;    /* 0 (padding) */
 } RcState;
 
 typedef struct {
@@ -143,6 +159,7 @@ typedef struct {
     int warnings;             /* RC_WARN_* bits */
     int lost;                 /* the loss of control is declared (state->lost) */
     int lost_now;             /* 1: declared at this step */
+    int warm_guard;           /* 1: this step's update ran with omega = 0 (the warm guard) */
 } RcStepOutput;
 
 typedef struct RcSolver RcSolver;
@@ -216,6 +233,10 @@ double rc_auto_dummy_weight(double terminal_weight);
 
 /* max(|theta|, |theta + RC_LOSS_LOOKAHEAD * dtheta|): the loss is declared once it reaches RC_LOSS_ANGLE. */
 double rc_loss_indicator(const double x[RC_NX]);
+
+/* The warm guard's numbers {RC_WARM_GUARD_GROWTH, RC_WARM_GUARD_COUNT, RC_WARM_GUARD_HOLD},
+ * for a caller without the header (the tests hold them equal to Python's). */
+void rc_warm_guard_rule(double rule[3]);
 
 /* "non-finite-state", ... (NULL for RC_REASON_NONE or unknown). */
 const char *rc_reason_name(int reason);
