@@ -194,3 +194,16 @@ def test_guard_state_is_saved_restored_and_cleared(functions, warm_lib, model):
         ctrl.set_state(saved)
         ctrl.reset()
         assert ctrl.warm_guard_events == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("weight, largest", [(1.0, 0.41), (0.0, 0.23)])
+def test_guarded_lean_fw_recovers_as_far_as_lean_fd(weight, largest, model):
+    """The recovery search of `python -m controller.bench --recovery ... --derivative
+    lean-fw` (Fig. 13 loop, N = 20, 1 ms, theta := value at 5 s): measured 0.41 /
+    0.23 rad with the guard, as lean-fd and exact; 0.29 / 0.16 without it."""
+    from controller.bench import REFERENCE, largest_recovered_disturbance
+    settings = ControllerSettings(derivative=WARM, terminal_weight=weight).replace(**REFERENCE)
+    found = largest_recovered_disturbance(model, settings)
+    assert found["largest"] >= largest, found["largest"]
+    assert any(r["warm_guard_events"] for r in found["runs"] if r["recovered"])
