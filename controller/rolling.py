@@ -106,7 +106,7 @@ LOSS_LOOKAHEAD = 0.1
 # README.md, "lean-fw"): the nominal loops (Fig. 13 at 1 ms, N = 20; the defaults, N =
 # 15 at 10 ms; with and without the terminal cost) grow at most 2 updates in a row by
 # 1.5x (from the zero-horizon start, and at round-off level mid-run); the corrections
-# that diverge after theta := 0.35 rad at 5 s grow 9 to 17 updates in a row, by 2-2.5x
+# that diverge after theta := 0.35 / 0.41 rad at 5 s grow 17 / 9 updates in a row, by 2-2.5x
 # each.  The hold: a diverging correction that resumes at once costs another
 # WARM_GUARD_COUNT steps of growth each time; 1 s covers the recovery transient.
 WARM_GUARD_GROWTH = 1.5
@@ -419,6 +419,8 @@ class RollingController:
         info.control_lost: the loss of control is declared (loss_indicator(x)
         >= LOSS_ANGLE at this or an earlier step; logged once, latched until
         reset() or start(); the controller keeps stepping as before).
+        info.warm_guard: this step's update ran with omega = 0 ("-warm" updates
+        only, e.g. lean-fw: the warm guard, WARM_GUARD_*).
         A non-finite x is a discarded sample: the previous command is returned
         (0 before any) with fallback_reason "non-finite-state" and the
         controller's state is left as it was (see FALLBACK_REASONS).
@@ -514,7 +516,8 @@ class RollingController:
         if guarded:  # omega = 0: no defect correction to watch
             self._warm_last, self._warm_growing = 0.0, 0
             return
-        change = math.sqrt(float(np.dot(Udot - self._Udot, Udot - self._Udot)))
+        correction = Udot - self._Udot
+        change = math.sqrt(float(np.dot(correction, correction)))
         grew = self._warm_last > 0 and change > WARM_GUARD_GROWTH * self._warm_last
         self._warm_growing = self._warm_growing + 1 if grew else 0
         self._warm_last = change
