@@ -38,6 +38,8 @@ setting derivative = "lean" and nothing else changes.
 """
 from __future__ import annotations
 
+import re
+
 import casadi as ca
 import numpy as np
 
@@ -45,7 +47,8 @@ from .cgmres import NPAR, NX, UPDATE_INPUTS, UPDATE_OUTPUTS, CGMRESBuilder, _Bou
 from .gmres import CASADI_OPS, gmres_fixed
 from .model_functions import ModelFunctions
 
-__all__ = ["LeanCGMRESBuilder", "GEOMETRY_GRID_POINTS", "geometry_table", "geometry_table_error", "count_flops"]
+__all__ = ["LeanCGMRESBuilder", "GEOMETRY_GRID_POINTS", "geometry_table", "geometry_table_error", "count_flops",
+           "computed_stages", "interpolation_matrix"]
 
 # Nodes of the geometry table over [k l0, 2 pi r_c] (0.5 m for the default
 # robot: ~1 mm spacing), cubic Hermite: error ~ h^4; measured by
@@ -75,6 +78,24 @@ TANGENTS = ("exact", "difference", "gauss-newton", "exact-half", "difference-hal
 # F_U Udot = b, the Gauss-Newton M only sets how fast it gets there.  Cost:
 # the tangent's, plus the du and dw terms of the linear parts.
 WARM_SUFFIX = "-warm"
+# Suffix "-every<m>[-linear|-cubic]" on "exact"/"difference"[-warm] (derivative
+# "lean-fwi2" = "difference-warm-every2"): the tangent's second-order term
+# (the stage data da_z after a_z, 5 numbers) is computed only at every m-th
+# stage and at the last (computed_stages), the Gauss-Newton stage function
+# runs at the others, and their da_z is interpolated along the horizon from
+# the computed ones (interpolation_matrix: linear between the two neighbours,
+# or cubic through the four nearest) before the backward sweep.  Why that
+# can do: da_z = a_zz (dx, du, dG) varies smoothly along the horizon, and the
+# difference of a_z (~1570 flops per stage, the trig functions of a again)
+# is the expensive part of a full stage; the interpolation is 10-20 flops.
+EVERY_INFIX = "-every"
+INTERPOLATIONS = ("linear", "cubic")
+# The interpolation skips a kink of the direction (a stage whose window spans
+# one is computed in full, chosen at run time: _interpolation_kinks); the
+# suffix "-unguarded" drops that (measured, README).
+UNGUARDED_SUFFIX = "-unguarded"
+_EVERY_PATTERN = re.compile(r"^(?P<base>.+)" + EVERY_INFIX + r"(?P<every>[0-9]+)(?:-(?P<kind>[a-z]+))?"
+                            r"(?P<unguarded>" + UNGUARDED_SUFFIX + r")?$")
 # GMRES's relative breakdown test (gmres.gmres_fixed): at the zero-horizon
 # start (dtau = 0) the Gauss-Newton F_U is 2 r I and the right-hand side the
 # same at every stage, so the second Arnoldi vector is round-off; without
@@ -184,6 +205,40 @@ def geometry_table_error(model: ModelFunctions, n_points: int = GEOMETRY_GRID_PO
             "psi0_ref_slope_abs": float(np.max(err[ng + model.g_psi0_ref]))}
 
 
+def computed_stages(n_stages: int, every: int) -> list[int]:
+    """Stages whose second-order data is computed: 0, m, 2m, ... and the last
+    (so no stage is extrapolated)."""
+    if int(every) < 1:
+        raise ValueError(f"every must be >= 1, got {every!r}")
+    return sorted(set(range(0, int(n_stages), int(every))) | {int(n_stages) - 1})
+
+
+def interpolation_matrix(n_stages: int, every: int, kind: str = "linear") -> np.ndarray:
+    """B (N x N) with da_z[:, i] = sum_j da_z[:, j] B[j, i] over the computed
+    stages j (computed_stages; zero rows at the others, the unit column at a
+    computed stage).  In the stage index (the stages are uniform in tau):
+    "linear" between the two computed neighbours, "cubic" the Lagrange
+    polynomial through the four nearest computed stages (two on each side
+    where there are, else shifted inwards; fewer nodes if fewer computed)."""
+    if kind not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {kind!r}")
+    nodes = computed_stages(n_stages, every)
+    B = np.zeros((n_stages, n_stages))
+    for i in range(n_stages):
+        if i in nodes:
+            B[i, i] = 1.0
+            continue
+        right = next(k for k, j in enumerate(nodes) if j > i)  # position of the first node after i
+        if kind == "linear":
+            window = nodes[right - 1:right + 1]
+        else:
+            start = min(max(right - 2, 0), max(len(nodes) - 4, 0))
+            window = nodes[start:start + 4]
+        for j in window:  # Lagrange basis polynomial of node j at i
+            B[j, i] = np.prod([(i - k) / (j - k) for k in window if k != j])
+    return B
+
+
 def count_flops(function: ca.Function) -> int:
     """Floating-point operations of one call, counted on the expanded SX graph:
     every instruction that is not an input, output, constant or a call.  The
@@ -219,6 +274,17 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             self.runtime_p = True
             self._p_mx = ca.MX.sym("p", self.NP)
         self.derivative = "lean"
+        # "-every<m>[-kind]": the second-order term at computed_stages only, interpolated between
+        self.every, self.interpolation, self.guard = None, None, False
+        found = _EVERY_PATTERN.match(tangent)
+        if found:
+            base, kind = found["base"], found["kind"] or "linear"
+            if base not in ("exact", "difference", "exact" + WARM_SUFFIX, "difference" + WARM_SUFFIX) \
+                    or kind not in INTERPOLATIONS or int(found["every"]) < 1:
+                raise ValueError(f"tangent {tangent!r}: {EVERY_INFIX}<m>[-{'|-'.join(INTERPOLATIONS)}] needs "
+                                 f"m >= 1 and exact/difference[{WARM_SUFFIX}] before it")
+            tangent, self.every, self.interpolation = base, int(found["every"]), kind
+            self.guard = not found["unguarded"]
         self.warm_residual = tangent.endswith(WARM_SUFFIX) and tangent[:-len(WARM_SUFFIX)] in TANGENTS
         if self.warm_residual:
             tangent = tangent[:-len(WARM_SUFFIX)]
@@ -421,16 +487,21 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         x_N, dx_N, xdot, D0, _ = (lambda o: (o[0], o[1], o[3], o[4], o[5]))(
             first(x, W[:, 0], *dw_at(0, 1), G[:, 0], dG[:, 0], dtau, ddtau))
         X, dX, D = [x], [xdot], [D0]
-        # stages 1 .. M-1 with the tangent, M .. N-1 without (Gauss-Newton)
+        if self.every is not None:
+            kinks = self._interpolation_kinks(s, ds) if self.guard else {}
+            x_N, dx_N = self._interpolated_forward(x_N, dx_N, W, dw_at, G, dG, dtau, ddtau, kinks, X, dX, D)
+        # (else) stages 1 .. M-1 with the tangent, M .. N-1 without (Gauss-Newton)
         for name, stage, lo, hi in (("lean_forward_sweep", self.lean_forward, 1, max(M, 1)),
                                     ("lean_forward_sweep_gn", self.lean_forward_gn, max(M, 1), N)):
-            if hi <= lo:
+            if hi <= lo or self.every is not None:
                 continue
             X_next, dX_next, X_seg, dX_seg, D_seg = stage.mapaccum(name, hi - lo, 2, {})(
                 x_N, dx_N, W[:, lo:hi], *dw_at(lo, hi), G[:, lo:hi], dG[:, lo:hi], dtau, ddtau)
             x_N, dx_N = X_next[:, hi - lo - 1], dX_next[:, hi - lo - 1]
             X.append(X_seg), dX.append(dX_seg), D.append(D_seg)
         X, dX, D = ca.horzcat(*X), ca.horzcat(*dX), ca.horzcat(*D)
+        if self.every is not None:
+            D = self._interpolated_stage_data(D, kinks)
         P, dP = self._terminal_matrices(par, terminal)
         e_N = x_N - self._reference_state(psi_T)
         de_N = dx_N - self._reference_state(dpsi_T)
@@ -441,6 +512,81 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             D[:, rev], dtau, ddtau, weights)
         return {"F": F_rev[:, rev], "dF": dF_rev[:, rev], "D": D, "W": W, "G": G, "s": s, "dtau": dtau,
                 "P": P, "weights": weights, "xdot": xdot}
+
+    def _interpolated_forward(self, x_N, dx_N, W, dw_at, G, dG, dtau, ddtau, kinks, X, dX, D):
+        """Forward sweep stages 1 .. N-1 of an "-every<m>" tangent (appends to
+        X, dX, D; returns the state and tangent after the last stage): the
+        full stage at computed_stages, the Gauss-Newton one between, or, at a
+        stage whose interpolation window spans a kink (kinks[i], run time),
+        the full one chosen by a CasADi conditional (only that branch runs).
+        Stage by stage: the pattern alternates too often for mapaccum runs."""
+        computed = set(computed_stages(self.N, self.every))
+        if kinks:
+            full, gn = self.lean_forward, self.lean_forward_gn
+            if isinstance(full, _BoundP):  # geometry_input: p bound as the last input
+                choice = _BoundP(ca.Function.conditional("lean_forward_at_kink", [gn.function], full.function),
+                                 full.p)
+            else:
+                choice = ca.Function.conditional("lean_forward_at_kink", [gn], full)
+        for i in range(1, self.N):
+            args = (x_N, dx_N, W[:, i], *dw_at(i, i + 1), G[:, i], dG[:, i], dtau, ddtau)
+            if i in computed:
+                out = self.lean_forward(*args)
+            elif i in kinks:
+                out = choice(kinks[i], *args)  # index 0: Gauss-Newton, otherwise the full stage
+            else:
+                out = self.lean_forward_gn(*args)
+            x_N, dx_N, X_i, dX_i, D_i = out
+            X.append(X_i), dX.append(dX_i), D.append(D_i)
+        return x_N, dx_N
+
+    def _interpolation_kinks(self, s, ds):
+        """{stage: flag} for the stages that are interpolated: 1 where the
+        stage points spanned by the stage's interpolation window (nonzero rows of
+        interpolation_matrix) contain a kink of the direction (dx, du, dG),
+        else 0 (the window widened by one stage each side).  Kinks: the end
+        of the schedule (d s_h/dt jumps to 0 there, and U-dot with it: at t =
+        9.5 s the unguarded interpolation failed the IPOPT 2x rule, 4.4x with
+        m = 3) and the geometry's kink (dG/ds_h jumps; with geometry_input
+        from the run-time p).  The stage points' s_h never decrease along
+        the horizon."""
+        B = interpolation_matrix(self.N, self.every, self.interpolation)
+        # Of geometry_breakpoints only s_h = k l0 + pi r_c (the head part's last
+        # link end at the backbone joint pi r_c) is a kink that shows: dG/ds_h
+        # jumps by 5.5 there, by <= 1e-4 at the others (measured, default robot,
+        # m0 = 0.2 / h_c = 0.27 and k = 4 alike; README).  Guarding those too
+        # computed a stage pair most of the time (a kink every 1.4 s, horizon 1 s)
+        # and cost the speed-up (5.3x instead of 5.7x, lean-fwi2).
+        lo_hi = self.model.s_h_range(self._p_mx) if self.geometry_input else self.model.s_h_range_values
+        points = [lo_hi[0] + 0.5 * lo_hi[1]]
+        computed = set(computed_stages(self.N, self.every))
+        kinks, spans = {}, {}
+        for i in range(self.N):
+            if i in computed:
+                continue
+            window = np.flatnonzero(B[:, i])
+            # one stage more on each side: U-dot (the previous plan's rate) has its
+            # jump a stage off the schedule end's (measured, t = 9.5 s)
+            a, b = max(int(window.min()) - 1, 0), min(int(window.max()) + 1, self.N - 1)
+            if (a, b) not in spans:  # stages of one bracket share it
+                flag = ca.ne(ds[a] == 0, ds[b] == 0)
+                for point in points:
+                    flag = ca.logic_or(flag, ca.logic_and(s[a] < point, point < s[b]))
+                spans[a, b] = flag
+            kinks[i] = spans[a, b]
+        return kinks
+
+    def _interpolated_stage_data(self, D, kinks):
+        """D with the second-order rows (after a_z) of the Gauss-Newton stages
+        filled in from the computed ones (interpolation_matrix, a constant
+        sparse matrix: only its nonzeros cost flops); a stage with its kink
+        flag set keeps its own (computed) data."""
+        B = ca.sparsify(ca.DM(interpolation_matrix(self.N, self.every, self.interpolation)))
+        second = ca.mtimes(D[NX + 1:, :], B)
+        if kinks:
+            second = ca.horzcat(*[ca.if_else(kinks[i], D[NX + 1:, i], second[:, i]) if i in kinks
+                                  else second[:, i] for i in range(self.N)])
+        return ca.vertcat(D[:NX + 1, :], second)
 
     def _geometry_symbol(self):
         return ca.MX.sym("geometry", 2 * self.NG, self.N + 1) if self.geometry_input else None

@@ -40,7 +40,11 @@ from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
 # settings.derivative of the lean updates -> their time tangent
 LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton",
                  "lean-h": "exact-half", "lean-fdh": "difference-half",
-                 "lean-fw": "difference-warm"}
+                 "lean-fw": "difference-warm",
+                 # lean-fw with the second-order term at every m-th stage only, linear (i) or
+                 # cubic (c) interpolation between (cgmres_lean.EVERY_INFIX)
+                 **{f"lean-fw{letter}{m}": f"difference-warm-every{m}-{kind}"
+                    for letter, kind in (("i", "linear"), ("c", "cubic")) for m in (2, 3, 4)}}
 
 __all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "LOSS_ANGLE", "LOSS_LOOKAHEAD",
            "loss_indicator", "update_key"]

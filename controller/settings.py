@@ -53,7 +53,8 @@ def auto_dummy_weight(terminal_weight: float) -> float:
 
 
 # Ways to get the C/GMRES update's directional derivatives (settings.derivative).
-DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn", "lean-h", "lean-fdh", "lean-fw")
+DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn", "lean-h", "lean-fdh", "lean-fw",
+               "lean-fwi2", "lean-fwi3", "lean-fwi4", "lean-fwc2", "lean-fwc3", "lean-fwc4")
 
 # Numeric settings passed to the compiled update at run time, in this order.
 # Changing any of them needs no recompilation (structural ones are n_horizon,

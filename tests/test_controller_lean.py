@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from controller.cgmres import CGMRESBuilder, terminal_vector
-from controller.cgmres_lean import (LeanCGMRESBuilder, count_flops, geometry_breakpoints,
-                                    geometry_table_error)
+from controller.cgmres_lean import (LeanCGMRESBuilder, computed_stages, count_flops, geometry_breakpoints,
+                                    geometry_table_error, interpolation_matrix)
 from controller.closed_loop import simulate
 from controller.model_functions import ModelFunctions
 from controller.rolling import RollingController
@@ -232,3 +232,101 @@ def test_bench_native_variants_rejects_an_unknown_name(capsys):
     assert stop.value.code == 1
     err = capsys.readouterr().err.strip()
     assert "no-such-update" in err and "lean-fw" in err and len(err.splitlines()) == 1
+
+
+# -- "lean-fwi<m>" / "lean-fwc<m>": the second-order term at every m-th stage, interpolated between
+
+@pytest.mark.parametrize("n_stages", [8, 15, 20])
+@pytest.mark.parametrize("every", [2, 3, 4])
+def test_interpolation_matrix_keeps_computed_stages_and_reproduces_polynomials(n_stages, every):
+    """cgmres_lean.interpolation_matrix: a computed stage keeps its own data
+    (unit column), the others take nothing from a stage that was not
+    computed; linear reproduces a linear profile along the stages, cubic a
+    cubic one (so a quadratic too), and linear does not reproduce a quadratic."""
+    nodes = computed_stages(n_stages, every)
+    assert nodes[0] == 0 and nodes[-1] == n_stages - 1 and all(b - a <= every for a, b in zip(nodes, nodes[1:]))
+    i = np.arange(n_stages, dtype=float)
+    others = [j for j in range(n_stages) if j not in nodes]
+    # (cubic: through all nodes if there are fewer than four, N = 8, m = 4: a quadratic)
+    for kind, degree in (("linear", 1), ("cubic", min(3, len(nodes) - 1))):
+        B = interpolation_matrix(n_stages, every, kind)
+        np.testing.assert_array_equal(B[:, nodes], np.eye(n_stages)[:, nodes])
+        assert not B[others].any()
+        profile = np.vstack([(i - 3.3) ** k for k in range(degree + 1)])  # 1, i, ... rows
+        np.testing.assert_allclose(profile @ B, profile, rtol=0, atol=1e-9 * n_stages ** degree)
+    quadratic = (i - 3.3) ** 2
+    assert np.max(np.abs(quadratic @ interpolation_matrix(n_stages, every, "linear") - quadratic)) > 0.2
+
+
+def _stage_data(functions, tangent, U, Udot, x, t, params, terminal):
+    """The forward sweep's stage data D ([a_z; da_z] per stage, what the backward sweep gets)."""
+    import casadi as ca
+    b = LeanCGMRESBuilder(functions, N, 5, tangent=tangent)
+    symbols = b._plain_symbols()
+    Ud = ca.MX.sym("Udot", b.nU)
+    f = ca.Function("stage_data", [*symbols, Ud], [b._sweeps(*symbols, Udot=Ud)["D"]])
+    return np.asarray(f(U, x, t, params, terminal, Udot))
+
+
+def test_interpolated_tangent_takes_the_computed_stages_of_the_full_one(functions):
+    """"difference-warm-every<m>" against "difference-warm" (lean-fw) at the
+    same point: the forward sweep is the same (a_z at every stage), the
+    second-order data of the computed stages is the full tangent's, and at
+    the others (without the kink guard) the interpolation of it."""
+    U, x, t, params, terminal = _point(functions, 1.0)
+    Udot = np.random.default_rng(5).standard_normal(N)
+    full = _stage_data(functions, "difference-warm", U, Udot, x, t, params, terminal)
+    scale = np.abs(full).max()
+    assert np.abs(full[5:]).max() > 1.0
+    for every, kind in ((2, "cubic"), (3, "linear")):
+        D = _stage_data(functions, f"difference-warm-every{every}-{kind}-unguarded", U, Udot, x, t, params, terminal)
+        np.testing.assert_allclose(D[:5], full[:5], rtol=1e-13, atol=1e-13 * np.abs(full[:5]).max())
+        nodes = computed_stages(N, every)
+        np.testing.assert_allclose(D[5:, nodes], full[5:, nodes], rtol=1e-13, atol=1e-13 * scale)
+        np.testing.assert_allclose(D[5:], full[5:] @ interpolation_matrix(N, every, kind), rtol=1e-12,
+                                   atol=1e-12 * scale)
+        others = [j for j in range(N) if j not in nodes]
+        assert np.abs(D[5:, others] - full[5:, others]).max() > 1e-9  # interpolated, not recomputed
+
+
+def test_interpolation_guard_computes_the_stages_around_a_kink(functions):
+    """With the guard (the default): a stage whose interpolation window,
+    widened by one stage, spans a kink of the direction is computed in full
+    at run time (its data is lean-fw's), the others are interpolated.  At
+    t = 8.2 s the stage points cross the geometry's kink k l0 + pi r_c
+    (~0.773 m), at 9.6 s the schedule's end (s_h stops); at 2.3 s they cross
+    the breakpoint pi r_c + l0 (~0.493 m), where G is smooth to what the
+    interpolation sees (not guarded)."""
+    U, x, _, params, terminal = _point(functions, 1.0)
+    Udot = np.random.default_rng(5).standard_normal(N)
+    lin = interpolation_matrix(N, 3, "linear")
+    lo, hi = functions.s_h_range_values
+    s_end = ControllerSettings().resolved(functions.s_h_range_values).s_h_end
+    points = LeanCGMRESBuilder(functions, N, 5).stage_points_function()
+    for t, expect_guard in ((8.2, True), (9.6, True), (2.3, False)):
+        full = _stage_data(functions, "difference-warm", U, Udot, x, t, params, terminal)
+        D = _stage_data(functions, "difference-warm-every3-linear", U, Udot, x, t, params, terminal)
+        s = np.asarray(points(t, params)).ravel()[:N]
+        guarded, interpolated = [], []
+        for i in (j for j in range(N) if j not in computed_stages(N, 3)):
+            window = np.flatnonzero(lin[:, i])
+            a, b = max(window.min() - 1, 0), min(window.max() + 1, N - 1)
+            kink = s[a] < lo + hi / 2 < s[b] or ((s[a] == s_end) != (s[b] == s_end))
+            (guarded if kink else interpolated).append(i)
+        assert bool(guarded) == expect_guard, (t, guarded)
+        scale = np.abs(full).max()
+        if guarded:
+            np.testing.assert_allclose(D[5:, guarded], full[5:, guarded], rtol=1e-13, atol=1e-13 * scale)
+            assert np.abs(D[5:, guarded] - (full[5:] @ lin)[:, guarded]).max() > 1e-6 * scale  # it matters
+        np.testing.assert_allclose(D[5:, interpolated], (full[5:] @ lin)[:, interpolated], rtol=1e-12,
+                                   atol=1e-12 * scale)
+    assert any(s[0] < p < s[-1] for p in geometry_breakpoints(functions))  # t = 2.3 s: a breakpoint inside
+
+
+def test_interpolated_tangent_names_are_checked(functions):
+    for tangent in ("gauss-newton-every2", "difference-half-every2", "difference-warm-every0",
+                    "difference-warm-every2-spline"):
+        with pytest.raises(ValueError, match="every"):
+            LeanCGMRESBuilder(functions, N, 5, tangent=tangent)
+    b = LeanCGMRESBuilder(functions, N, 5, tangent="difference-warm-every3")
+    assert (b.every, b.interpolation, b.tangent, b.warm_residual) == (3, "linear", "difference", True)
