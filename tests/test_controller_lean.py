@@ -330,3 +330,21 @@ def test_interpolated_tangent_names_are_checked(functions):
             LeanCGMRESBuilder(functions, N, 5, tangent=tangent)
     b = LeanCGMRESBuilder(functions, N, 5, tangent="difference-warm-every3")
     assert (b.every, b.interpolation, b.tangent, b.warm_residual) == (3, "linear", "difference", True)
+
+
+def test_interpolated_core_gives_the_python_controllers_u():
+    """C core (native_codegen: the same graph, the run-time conditional of
+    the kink guard in generated C) against RollingController for "lean-fwc3"
+    in lockstep, N = 15, 1 ms, on a 3 s schedule: the horizon crosses the
+    geometry's kink (s_h = k l0 + pi r_c at t ~ 2.56 s) and the schedule's end,
+    so the guarded stages run too.  Measured: 2.9e-10 relative (max|u| 19.7);
+    over the 10 s schedule 4.7e-10 (N = 15), 6.9e-8 (N = 20, paper formulation:
+    the difference step divides the two tables' round-off, as for lean-fw)."""
+    from controller.native_core import CoreLibrary, lockstep
+    model = SnakeModel()
+    settings = ControllerSettings(derivative="lean-fwc3", t_end=3.0)
+    library = CoreLibrary.build(model.k, settings.n_horizon, settings.kmax, False, derivative="lean-fwc3")
+    run = lockstep(model, settings, library, 3.5, 1e-3)
+    assert not run["mismatch"] and run["until"] == 3.5 and run["fallbacks"] == (0, 0)
+    assert run["max_u"] > 5.0
+    assert run["max_du"] <= 1e-9 * max(1.0, run["max_u"]), run["max_du"]
