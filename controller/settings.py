@@ -132,7 +132,12 @@ class ControllerSettings:
         (lean-fd's tangent taken along the warm start U-dot too, GMRES on the
         Gauss-Newton F_U for the correction: converges to the exact update's
         U-dot; 5.0x cheaper in C, optimality as exact; recovers from smaller
-        disturbances, controller/README.md).
+        disturbances, controller/README.md), "lean-fwi<m>" / "lean-fwc<m>"
+        (m = 2, 3, 4: lean-fw with its second-order term computed at every
+        m-th stage only, linear / cubic interpolation between, full stages
+        around the schedule's end and the geometry's kink; lean-fwc3 /
+        lean-fwc4: 5.8x / 6.0x cheaper in C, optimality within 1.03x / 1.3x
+        of exact, controller/README.md).
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
     fallback_hold: after such a step C/GMRES restarts from a zero horizon at
