@@ -556,7 +556,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         # jumps by 5.5 there, by <= 1e-4 at the others (measured, default robot,
         # m0 = 0.2 / h_c = 0.27 and k = 4 alike; README).  Guarding those too
         # computed a stage pair most of the time (a kink every 1.4 s, horizon 1 s)
-        # and cost the speed-up (5.3x instead of 5.7x, lean-fwi2).
+        # and cost the speed-up (lean-fwi2 at N = 20: 5.3x instead of 5.5x).
         lo_hi = self.model.s_h_range(self._p_mx) if self.geometry_input else self.model.s_h_range_values
         points = [lo_hi[0] + 0.5 * lo_hi[1]]
         computed = set(computed_stages(self.N, self.every))
