@@ -53,7 +53,8 @@ def auto_dummy_weight(terminal_weight: float) -> float:
 
 
 # Ways to get the C/GMRES update's directional derivatives (settings.derivative).
-DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn", "lean-h", "lean-fdh", "lean-fw")
+DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn", "lean-h", "lean-fdh", "lean-fw",
+               "lean-fwi2", "lean-fwi3", "lean-fwi4", "lean-fwc2", "lean-fwc3", "lean-fwc4")
 
 # Numeric settings passed to the compiled update at run time, in this order.
 # Changing any of them needs no recompilation (structural ones are n_horizon,
@@ -137,7 +138,12 @@ class ControllerSettings:
         Gauss-Newton F_U for the correction: converges to the exact update's
         U-dot; 5.0x cheaper in C, optimality as exact; where that correction
         diverges, after a large disturbance, the warm guard switches it to
-        lean-fd's update for a while: rolling.WARM_GUARD_*, controller/README.md).
+        lean-fd's update for a while: rolling.WARM_GUARD_*, controller/README.md),
+        "lean-fwi<m>" / "lean-fwc<m>" (m = 2, 3, 4: lean-fw with its
+        second-order term computed at every m-th stage only, linear / cubic
+        interpolation between, full stages around the schedule's end and the
+        geometry's kink; lean-fwc3 / lean-fwc4: 5.8x / 6.0x cheaper in C,
+        optimality within 1.03x / 1.3x of exact, controller/README.md).
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
     fallback_hold: after such a step C/GMRES restarts from a zero horizon at
