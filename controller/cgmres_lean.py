@@ -96,6 +96,16 @@ INTERPOLATIONS = ("linear", "cubic")
 UNGUARDED_SUFFIX = "-unguarded"
 _EVERY_PATTERN = re.compile(r"^(?P<base>.+)" + EVERY_INFIX + r"(?P<every>[0-9]+)(?:-(?P<kind>[a-z]+))?"
                             r"(?P<unguarded>" + UNGUARDED_SUFFIX + r")?$")
+
+
+def is_warm_tangent(tangent: str) -> bool:
+    """The tangent takes the warm start's direction (WARM_SUFFIX, also under an
+    "-every<m>" interpolation): the update is a warm defect correction."""
+    found = _EVERY_PATTERN.match(tangent)
+    base = found["base"] if found else tangent
+    return base.endswith(WARM_SUFFIX) and base[:-len(WARM_SUFFIX)] in TANGENTS
+
+
 # GMRES's relative breakdown test (gmres.gmres_fixed): at the zero-horizon
 # start (dtau = 0) the Gauss-Newton F_U is 2 r I and the right-hand side the
 # same at every stage, so the second Arnoldi vector is round-off; without

@@ -31,7 +31,7 @@ import numpy as np
 
 from . import native
 from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
-from .cgmres_lean import WARM_SUFFIX, LeanCGMRESBuilder
+from .cgmres_lean import LeanCGMRESBuilder, is_warm_tangent
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC, sweep_functions, sweep_key
 from .schedule import GaitSchedule, horizon_length, horizon_rate
@@ -121,7 +121,7 @@ WARM_GUARD_HOLD = 1.0
 def is_warm(derivative: str) -> bool:
     """The update of this settings.derivative is a warm defect correction (the
     warm guard applies, and its params "warm_weight" is omega)."""
-    return derivative in LEAN_TANGENTS and LEAN_TANGENTS[derivative].endswith(WARM_SUFFIX)
+    return derivative in LEAN_TANGENTS and is_warm_tangent(LEAN_TANGENTS[derivative])
 
 
 def loss_indicator(x) -> float:

@@ -61,7 +61,7 @@ def test_only_warm_updates_read_the_warm_weight(functions):
     lean ones (their graphs compute what they did before the slot existed),
     present in lean-fw's."""
     slot = RUNTIME_PARAMETER_NAMES.index("warm_weight")
-    for derivative in ("exact", "lean", "lean-fd", "lean-fdh", WARM):
+    for derivative in ("exact", "lean", "lean-fd", "lean-fdh", WARM, "lean-fwc3", "lean-fwi2"):
         settings = ControllerSettings(n_horizon=4, derivative=derivative).resolved(functions.s_h_range_values)
         update = update_builder(functions, settings).update_function()
         params = update.index_in("params")
