@@ -3,6 +3,13 @@
     python -m controller.bench [--json] [--no-difference] [--no-recovery] [--core] [--native]
     python -m controller.bench --native [--variants DERIVATIVE ...] [--no-optimality]
     python -m controller.bench --recovery [NAME ...] [--negative] [--derivative D] [--json]
+    python -m controller.bench --rti [--no-recovery] [--json]
+
+--rti: the real-time iteration (mode 2, controller/rti.py, beyond the paper)
+beside the compiled exact C/GMRES update in the same run, at the Fig. 13
+setting and the defaults: median / p99 update time, closed loop, every warm
+start of rti.WARM_STARTS, the IPOPT check at the ten instants, and the
+disturbance recovery (unless --no-recovery).
 
 --native: the native C core's updates (what RollingControllerNative.fmu
 runs: exact, lean, lean-fd, lean-fdh = the FMU's default, lean-gn, lean-fw;
@@ -131,9 +138,10 @@ PERTURBED_START = (0.02, -0.05)  # theta(0), psi0(0) - psi0_d(s_h(0))
 
 
 def run_nmpc(model, settings: ControllerSettings, dt: float, x0=None, instants=(),
-             disturbance=None) -> dict:
-    """One closed loop; disturbance = (t_d, theta_d): theta set to theta_d at t_d."""
-    ctrl = RollingController.from_model(model, settings)
+             disturbance=None, ctrl=None) -> dict:
+    """One closed loop; disturbance = (t_d, theta_d): theta set to theta_d at t_d.
+    ctrl: a controller built for ``settings`` (default: built here)."""
+    ctrl = RollingController.from_model(model, settings) if ctrl is None else ctrl
     timed = _TimedUpdate(ctrl._update, instants)
     ctrl._update = timed
     if disturbance is None:
@@ -516,6 +524,92 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
     return figures
 
 
+# -- real-time iteration (mode 2, controller/rti.py), beside exact C/GMRES ---------------------------
+
+def rti_controller(model, settings: ControllerSettings, warm_start: str) -> RollingController:
+    """RollingController in mode 2 whose update carries the plan by ``warm_start``
+    (rti.WARM_STARTS; the default one is what mode 2 builds)."""
+    from . import native
+    from .rti import DEFAULT_WARM_START, RTIBuilder
+    from .rolling import update_key
+    ctrl = RollingController.from_model(model, settings)
+    if warm_start != DEFAULT_WARM_START:
+        functions = ModelFunctions.from_model(model)
+        s = ctrl.settings
+        ctrl._update = native.load_or_compile(
+            lambda: RTIBuilder(functions, s.n_horizon, warm_start=warm_start).update_function(),
+            "cg_update", update_key(functions, s) + f"|warm={warm_start}")
+    return ctrl
+
+
+def rti_comparison(model, defaults: ControllerSettings, recovery=True) -> dict:
+    """The RTI update against the compiled exact C/GMRES update, same run: the
+    Fig. 13 setting (N = 20, kmax = 5, 1 ms) and the defaults (N = 15, 10 ms):
+    median / p99 update time, closed-loop figures, every warm start of
+    rti.WARM_STARTS; IPOPT cost excess at the ten instants of the Fig. 13 loop;
+    the disturbance recovery (terminal weight 0 and 1).  Returns the JSON figures."""
+    from .cgmres_lean import count_flops
+    from .rti import DEFAULT_WARM_START, WARM_STARTS, RTIBuilder
+    from .settings import RTI
+    figures = {}
+    functions = ModelFunctions.from_model(model)
+    print(f"\nReal-time iteration (mode 2, controller/rti.py: one Gauss-Newton SQP step per sample by a "
+          f"Riccati recursion, same OCP and tabulated geometry as the lean update; default warm start "
+          f"{DEFAULT_WARM_START!r}) against exact C/GMRES, compiled, same run:")
+    scenarios = (("Fig. 13 (N=20, kmax=5, 1 ms)", defaults.replace(**REFERENCE), REFERENCE_DT, "fig13"),
+                 ("defaults (N=15, kmax=5, 10 ms)", defaults, RECOMMENDED_SAMPLING_PERIOD, "defaults"))
+    records = {}
+    for label, settings, dt, tag in scenarios:
+        instants = OPTIMALITY_INSTANTS if tag == "fig13" else ()
+        rti_settings = settings.replace(mode=RTI)
+        runs = {"exact": run_nmpc(model, settings, dt, instants=instants)}
+        for warm in WARM_STARTS:
+            runs[f"rti-{warm}"] = run_nmpc(model, rti_settings, dt, instants=instants,
+                                           ctrl=rti_controller(model, rti_settings, warm))
+        s_res = rti_settings.resolved(functions.s_h_range_values)
+        flops = {"exact": update_flops(model, settings),
+                 **{f"rti-{w}": count_flops(RTIBuilder(functions, s_res.n_horizon, warm_start=w).update_function())
+                    for w in WARM_STARTS}}
+        print(f"{label}:")
+        exact = runs["exact"]
+        for name, r in runs.items():
+            print(_timing_line(name, r, flops[name]))
+            if name != "exact":
+                d_theta = r["max_abs_theta"] / exact["max_abs_theta"] - 1
+                d_psi = r["max_abs_psi0_error"] / exact["max_abs_psi0_error"] - 1
+                speed = exact["native_us_median"] / r["native_us_median"]
+                print(f"    {name}: median update {speed:.2f}x cheaper than exact (p99 "
+                      f"{exact['native_us_p99'] / r['native_us_p99']:.2f}x); max|theta| {d_theta:+.3%}, "
+                      f"max|psi0 - psi0_d| {d_psi:+.3%} against exact")
+                figures[f"rti_{tag}_{name}_speedup"] = speed
+                figures[f"rti_{tag}_{name}_theta_change"] = d_theta
+                figures[f"rti_{tag}_{name}_psi0_error_change"] = d_psi
+            for key in ("native_us_median", "native_us_p99", "native_us_max", "total_cpu_s", "max_abs_theta",
+                        "max_abs_psi0_error", "fallbacks"):
+                figures[f"rti_{tag}_{name}_{key}"] = r[key]
+        if tag == "fig13":
+            records = {name: r["records"] for name, r in runs.items()}
+    print("Optimality at the ten instants of the Fig. 13 loop (IPOPT, tol 1e-10, same discretised OCP with "
+          "the exact geometry, from the same (t, x)):")
+    for name, recs in records.items():
+        checks = optimality_check(model, defaults.replace(**REFERENCE), recs)
+        print_optimality(name, checks)
+        figures[f"rti_optimality_{name}"] = checks
+        figures[f"rti_max_cost_excess_{name}"] = max(c["cost_excess"] for c in checks)
+    if recovery:
+        print(f"Disturbance recovery (Fig. 13 loop at 1 ms, theta := value at t = {DISTURBANCE_TIME:g} s, "
+              f"bisection on a {DISTURBANCE_STEP:g} rad grid; recovered = |theta| < {RECOVERY_THETA} rad from "
+              f"{RECOVERY_TIME:g} s after on, head kept up):")
+        for weight in sorted({0.0, ControllerSettings().terminal_weight}):
+            for name, mode in (("exact", 1), ("rti", RTI)):
+                found = largest_recovered_disturbance(
+                    model, defaults.replace(**REFERENCE, mode=mode, terminal_weight=weight))
+                print(f"  terminal_weight={weight:g} {name:<6s}: largest recovered {found['largest']:g} rad, "
+                      f"first failure {found['first_failure']}")
+                figures[f"rti_recovery_w{weight:g}_{name}"] = found["largest"]
+    return figures
+
+
 # -- the native C core (what the native controller FMU runs) -------------------------------------
 
 def native_flops(model, settings: ControllerSettings, derivative: str) -> dict:
@@ -698,6 +792,9 @@ def main(argv=None):
     parser.add_argument("--native", action="store_true",
                         help="only the native core's exact and lean updates side by side (and IPOPT check)")
     parser.add_argument("--no-optimality", action="store_true", help="with --native: skip the IPOPT check")
+    parser.add_argument("--rti", action="store_true",
+                        help="only the real-time iteration (mode 2) beside exact C/GMRES (with --no-recovery: "
+                             "without the recovery search)")
     parser.add_argument("--variants", nargs="+", metavar="DERIVATIVE", default=None,
                         help=f"with --native: the updates to compare (default {' '.join(NATIVE_VARIANTS)}; "
                              "exact and the FMU's default are always included)")
@@ -735,6 +832,11 @@ def main(argv=None):
         return
     # the paper's formulation (the controllers' default is terminal_weight = 1)
     defaults = ControllerSettings.paper_nmpc()
+    if args.rti:
+        figures = rti_comparison(model, defaults, recovery=not args.no_recovery)
+        if args.json:
+            print(json.dumps(figures))
+        return
     if args.native:
         variants = NATIVE_VARIANTS
         if args.variants:

@@ -35,7 +35,8 @@ from .cgmres_lean import LeanCGMRESBuilder, is_warm_tangent
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC, sweep_functions, sweep_key
 from .schedule import GaitSchedule, horizon_length, horizon_rate
-from .settings import NMPC, RUNTIME_PARAMETER_NAMES, ControllerSettings
+from .rti import RTIBuilder
+from .settings import NMPC, RTI, RUNTIME_PARAMETER_NAMES, ControllerSettings
 
 # settings.derivative of the lean updates -> their time tangent
 LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton",
@@ -56,7 +57,9 @@ _BUNDLE_FILE = "bundle.json"
 _UPDATE_NAME = "cg_update"
 # Sources whose text defines the generated update: part of the cache key, so
 # editing them never reuses a stale library.
-_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "schedule.py", "settings.py")
+_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py")
+# Modes with a compiled update (C/GMRES, or the real-time iteration of rti.py)
+_UPDATE_MODES = (NMPC, RTI)
 # Fallback events logged individually before switching to every 1000th.
 _LOGGED_FALLBACKS = 10
 
@@ -150,8 +153,11 @@ class StepInfo(NamedTuple):
 def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRESBuilder:
     """The builder of the compiled update for settings.derivative (every
     update takes p as its last input; the lean one has p compiled into its
-    geometry table and ignores that input, see update_key)."""
+    geometry table and ignores that input, see update_key).  Mode 2 (rti):
+    the real-time iteration of rti.py (same OCP, signature and step logic)."""
     s = settings
+    if s.mode_id == RTI:
+        return RTIBuilder(model, s.n_horizon, s.bounded)
     if s.derivative in LEAN_TANGENTS:
         return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, tangent=LEAN_TANGENTS[s.derivative],
                                  runtime_p=True)
@@ -163,9 +169,14 @@ def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
     parameters p: a run-time input of the update), structural settings, and
     the text of the code that builds the graph."""
     # the lean update tabulates the geometry of model.p at build: p is part of its key
-    digest = hashlib.sha256((model.key() if settings.derivative in LEAN_TANGENTS else model.graph_key()).encode())
-    digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
-                  f"derivative={settings.derivative}".encode())
+    # (so does the RTI update, mode 2; kmax and derivative do not enter its graph)
+    compiled_p = settings.derivative in LEAN_TANGENTS or settings.mode_id == RTI
+    digest = hashlib.sha256((model.key() if compiled_p else model.graph_key()).encode())
+    if settings.mode_id == RTI:
+        digest.update(f"rti|N={settings.n_horizon}|bounded={settings.bounded}".encode())
+    else:
+        digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
+                      f"derivative={settings.derivative}".encode())
     here = Path(__file__).resolve().parent
     for name in _GRAPH_SOURCES:
         digest.update((here / name).read_bytes())
@@ -173,7 +184,7 @@ def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
 
 
 class RollingController:
-    """NSLQC or NMPC (C/GMRES) for the passive joint, per ``settings.mode``."""
+    """NSLQC, NMPC (C/GMRES) or RTI (mode 2) for the passive joint, per ``settings.mode``."""
 
     def __init__(self, model: ModelFunctions, settings: ControllerSettings | None = None, *,
                  backend: str = "auto", cache_dir=None, search_dirs=()):
@@ -192,7 +203,7 @@ class RollingController:
         self._update = None
         self._key = None
         self._warm = self.settings.mode_id == NMPC and is_warm(self.settings.derivative)
-        if self.settings.mode_id == NMPC:
+        if self.settings.mode_id in _UPDATE_MODES:
             self._warn_if_horizon_step_is_coarse()
             self._key = update_key(model, self.settings)
             s = self.settings

@@ -12,11 +12,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ControllerSettings", "NSLQC", "NMPC", "RECOMMENDED_SAMPLING_PERIOD",
+__all__ = ["ControllerSettings", "NSLQC", "NMPC", "RTI", "RECOMMENDED_SAMPLING_PERIOD",
            "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE", "SETTING_RULES", "auto_dummy_weight"]
 
-NSLQC, NMPC = 0, 1
-_MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC}
+# RTI (mode 2, beyond the paper): the same OCP as NMPC solved by one Gauss-Newton
+# SQP iteration per sample (controller/rti.py); same step logic and fallbacks.
+NSLQC, NMPC, RTI = 0, 1, 2
+_MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC, "rti": RTI}
+_MODE_TEXT = "0/'nslqc', 1/'nmpc' or 2/'rti'"
 
 # Sampling period the defaults below are tuned for (and the bench's default).
 # Measured on the paper's NMPC scenario (python -m controller.bench and the
@@ -109,7 +112,11 @@ SETTING_RULES = (
 class ControllerSettings:
     """All settings of both controllers; defaults = the paper's NMPC scenario.
 
-    mode: 0 / "nslqc" (nonstationary LQ) or 1 / "nmpc" (C/GMRES).
+    mode: 0 / "nslqc" (nonstationary LQ), 1 / "nmpc" (C/GMRES) or 2 / "rti"
+        (real-time iteration on the same OCP, beyond the paper: one
+        Gauss-Newton SQP step per sample by a Riccati recursion,
+        controller/rti.py; unbounded only, u_max = 0; kmax, zeta and
+        derivative do not apply to it).
     q_*, r: state weights Q = diag(q_theta, q_psi0, q_dtheta, q_dpsi0) on
         x - x_d and input weight r (cost x~'Q x~ + r u^2, paper eqs. 29, 33).
     t_start, t_end, s_h_start, s_h_end: the linear gait schedule s_h(t),
@@ -289,7 +296,7 @@ class ControllerSettings:
 
     def validate(self, s_h_range=None) -> None:
         """Raise ValueError naming the first bad parameter."""
-        _mode_id(self.mode)
+        mode = _mode_id(self.mode)
         for name, kind, bound, expectation in SETTING_RULES:
             value = getattr(self, name)
             if name == "dummy_weight" and value is None:
@@ -307,6 +314,8 @@ class ControllerSettings:
                 _require(name, value, lambda v: v > other, expectation.format(bound=f"{float(other):.16g}"))
             else:  # pragma: no cover - a typo in the table
                 raise AssertionError(f"unknown rule kind {kind!r}")
+        if mode == RTI and float(self.u_max) > 0:
+            raise ValueError(f"u_max must be 0 with mode 2 (rti: unbounded only), got {self.u_max!r}")
         if self.derivative not in DERIVATIVES:
             raise ValueError(f"derivative must be one of {DERIVATIVES}, got {self.derivative!r}")
         if s_h_range is not None:
@@ -337,10 +346,10 @@ def _mode_id(mode) -> int:
         try:
             mode = float(key)
         except ValueError:
-            raise ValueError(f"mode must be 0/'nslqc' or 1/'nmpc', got {mode!r}") from None
-    if mode in (NSLQC, NMPC):
+            raise ValueError(f"mode must be {_MODE_TEXT}, got {mode!r}") from None
+    if mode in (NSLQC, NMPC, RTI):
         return int(mode)
-    raise ValueError(f"mode must be 0/'nslqc' or 1/'nmpc', got {mode!r}")
+    raise ValueError(f"mode must be {_MODE_TEXT}, got {mode!r}")
 
 
 def _as_int(value, name) -> int:

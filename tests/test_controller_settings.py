@@ -16,7 +16,7 @@ RANGE = (0.35, 2 * math.pi * 0.5 * math.sqrt(0.25 ** 2 + 0.1 ** 2))
     ("r", 0.0), ("r", -1.0), ("n_horizon", 0), ("n_horizon", 2.5), ("kmax", 0),
     ("zeta", 0.0), ("zeta", -10.0), ("horizon", 0.0), ("horizon", -1.0), ("alpha", 0.0),
     ("u_max", -1.0), ("t_end", 0.0), ("t_end", -1.0), ("s_h_start", 0.3), ("s_h_end", 0.9),
-    ("s_h_start", float("nan")), ("q_theta", float("inf")), ("mode", 2), ("mode", "pid"),
+    ("s_h_start", float("nan")), ("q_theta", float("inf")), ("mode", 3), ("mode", "pid"),
 ])
 def test_bad_setting_names_the_parameter(name, value):
     with pytest.raises(ValueError, match=name):

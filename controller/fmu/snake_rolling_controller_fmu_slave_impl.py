@@ -426,6 +426,9 @@ class SnakeRollingControllerSlave(Fmi2Slave):
 
     def _structure_problem(self):
         """A message if n_horizon or kmax exceed what may be compiled here."""
+        if int(self.mode) == 2:  # ControllerSettings knows it; this FMU's interface does not (yet)
+            return ("fmi2ExitInitializationMode: mode = 2 (real-time iteration) is not offered by this FMU: "
+                    "mode must be 0 (NSLQC) or 1 (NMPC by C/GMRES)")
         if int(self.mode) != 1:
             return None  # NSLQC compiles nothing
         for name, maximum in (("n_horizon", MAX_N_HORIZON), ("kmax", MAX_KMAX)):

@@ -1,0 +1,142 @@
+"""Real-time iteration (controller/rti.py, mode 2) against independent solves.
+
+The step checks run in CasADi's virtual machine at N = 8 (fractions of a
+second); the closed loop compiles the N = 20 RTI update once (cached in
+~/.cache/snake_rolling) and runs 10 s at 10 ms beside the exact C/GMRES update."""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from controller.cgmres import CGMRESBuilder, terminal_vector, zero_horizon_solution
+from controller.closed_loop import simulate
+from controller.model_functions import ModelFunctions
+from controller.rolling import RollingController
+from controller.rti import RTIBuilder
+from controller.settings import RTI, ControllerSettings
+from fmu_src.model import SnakeModel
+
+N = 8
+
+
+@pytest.fixture(scope="module")
+def functions():
+    return ModelFunctions.from_model(SnakeModel())
+
+
+def _point(functions, seed=3):
+    settings = ControllerSettings(terminal_weight=1.0).resolved(functions.s_h_range_values)
+    rng = np.random.default_rng(seed)
+    U = 0.5 * rng.standard_normal(N)
+    x = np.array([0.03, functions.psi0_ref(0.5) - 0.02, 0.1, -0.05])
+    A = rng.standard_normal((4, 4))
+    return U, x, 2.3, settings.runtime_vector(), terminal_vector(A @ A.T + np.eye(4))
+
+
+def _dense_gauss_newton(model, U, x, t, params, terminal, settings):
+    """The Gauss-Newton step written independently of rti.py: J = |r(U)|^2 with
+    r = [sqrt(dtau q_j) e_ij; sqrt(dtau r) u_i; C' e_N] (P / 2 = C C', exact
+    geometry), step = -(R' R)^-1 R' r with R = dr/dU by CasADi AD (dense)."""
+    s = settings
+    T = s.horizon * (1 - np.exp(-s.alpha * (t - s.t_start)))
+    dtau = T / N
+    schedule = lambda tt: s.s_h_start + (s.s_h_end - s.s_h_start) * min(max((tt - s.t_start) / (s.t_end - s.t_start), 0), 1)  # noqa: E731
+    Us = ca.MX.sym("U", N)
+    xi, res = ca.MX(x), []
+    for i in range(N):
+        G = model.geometry(schedule(t + i * dtau), model.p)
+        err = xi - ca.vertcat(0, G[model.g_psi0_ref], 0, 0)
+        res += [np.sqrt(dtau * np.array(s.Q.diagonal())) * err, np.sqrt(dtau * s.r) * Us[i]]
+        xi = xi + dtau * model.dynamics(xi, Us[i], G, model.p)
+    G_T = model.geometry(schedule(t + T), model.p)
+    P = 2 * s.terminal_weight * np.asarray(terminal[:16]).reshape(4, 4, order="F")
+    C = np.linalg.cholesky(P / 2)
+    res.append(C.T @ (xi - ca.vertcat(0, G_T[model.g_psi0_ref], 0, 0)))
+    r = ca.vertcat(*res)
+    fun = ca.Function("dense", [Us], [r, ca.jacobian(r, Us)])
+    rv, R = (np.asarray(v) for v in fun(U))
+    return -np.linalg.solve(R.T @ R, R.T @ rv).ravel()
+
+
+def test_riccati_step_equals_dense_gauss_newton_solve(functions):
+    U, x, t, params, terminal = _point(functions)
+    settings = ControllerSettings(terminal_weight=1.0).resolved(functions.s_h_range_values)
+    builder = RTIBuilder(functions, N)
+    dU, F = (np.asarray(v).ravel() for v in builder.step_function()(U, x, t, params, terminal))
+    dense = _dense_gauss_newton(functions, U, x, t, params, terminal, settings)
+    # tabulated (RTI) against exact (dense) geometry: ~1e-9 relative
+    assert np.max(np.abs(dU - dense)) < 1e-6 * np.max(np.abs(dense)), (dU, dense)
+    # the gradient it reports is C/GMRES's F (same OCP)
+    F_exact = np.asarray(CGMRESBuilder(functions, N, 5, derivative="difference")
+                         .residual_function()(U, x, t, params, terminal)).ravel()
+    assert np.max(np.abs(F - F_exact)) < 1e-7 * np.max(np.abs(F_exact))
+
+
+def test_zero_horizon_step_is_the_exact_zero_horizon_solution(functions):
+    """dtau = 0 (the restart): the cancelled-dtau Riccati gives the LQ law of cgmres."""
+    settings = ControllerSettings(terminal_weight=1.0).resolved(functions.s_h_range_values)
+    U, x, _, params, terminal = _point(functions)
+    out = RTIBuilder(functions, N).update_function()(U, np.zeros(N), x, 0.0, 0.0, params, terminal, functions.p)
+    U_new = np.asarray(out[0]).ravel()
+    # g = lam_N' f_u with lam_N = P e_0
+    G = np.asarray(functions.geometry(settings.s_h_start, functions.p)).ravel()
+    f_u = (np.asarray(functions.dynamics(x, 1.0, G, functions.p)) - np.asarray(functions.dynamics(x, 0.0, G, functions.p))).ravel()
+    e = x - np.array([0, G[functions.g_psi0_ref], 0, 0])
+    P = 2 * np.asarray(terminal[:16]).reshape(4, 4, order="F")
+    want = zero_horizon_solution(N, 0.0, 1.0, settings.r, float((P @ e) @ f_u))
+    assert np.all(np.isfinite(U_new))
+    assert np.max(np.abs(U_new - want)) < 1e-7 * np.max(np.abs(want))
+
+
+def _linear_model(reference: ModelFunctions) -> ModelFunctions:
+    """Dynamics of the form [dtheta, dpsi0, a, u] with a affine in (x, u) (the
+    geometry enters only additively): the Gauss-Newton QP is the OCP itself."""
+    s, p = ca.SX.sym("s"), ca.SX.sym("p", reference.p.size)
+    x, u, G = ca.SX.sym("x", 4), ca.SX.sym("u"), ca.SX.sym("G", 2)
+    a = 30.0 * x[0] - 20.0 * (x[1] - G[0]) + 0.5 * x[2] - 0.2 * x[3] + 3.0 * u + G[1]
+    geometry = ca.Function("geometry", [s, p], [ca.vertcat(0.2 + 0.3 * s, ca.sin(4 * s))])
+    dynamics = ca.Function("dynamics", [x, u, G, p], [ca.vertcat(x[2], x[3], a, u)])
+    lo_hi = ca.Function("s_h_range", [p], [ca.DM(reference.s_h_range_values)])
+    return ModelFunctions(geometry, dynamics, reference.ode, reference.linearize, lo_hi,
+                          reference.p, reference.k, 0)
+
+
+def test_one_step_solves_the_linear_quadratic_problem(functions):
+    """On a linear model one RTI step from any plan is the optimum: the exact
+    gradient (C/GMRES's F, exact geometry) vanishes there, and the next step is 0."""
+    model = _linear_model(functions)
+    U, x, t, params, terminal = _point(model)
+    step = RTIBuilder(model, N).step_function()
+    F_of = CGMRESBuilder(model, N, 5, derivative="difference").residual_function()
+    dU, F0 = (np.asarray(v).ravel() for v in step(U, x, t, params, terminal))
+    U1 = U + dU
+    F1 = np.asarray(F_of(U1, x, t, params, terminal)).ravel()
+    assert np.linalg.norm(F0) > 1.0
+    assert np.linalg.norm(F1) < 1e-8 * np.linalg.norm(F0), (np.linalg.norm(F1), np.linalg.norm(F0))
+    dU1, _ = (np.asarray(v).ravel() for v in step(U1, x, t, params, terminal))
+    assert np.linalg.norm(dU1) < 1e-8 * np.linalg.norm(dU)
+
+
+def test_bounded_settings_refused(functions):
+    with pytest.raises(ValueError, match="unbounded only"):
+        RTIBuilder(functions, N, bounded=True)
+    with pytest.raises(ValueError, match="u_max"):
+        ControllerSettings(mode=RTI, u_max=3.0).resolved(functions.s_h_range_values)
+    assert ControllerSettings(mode="rti").resolved(functions.s_h_range_values).mode_id == RTI == 2
+
+
+def test_fig13_closed_loop_at_10ms_matches_exact_cgmres():
+    """N = 20 at 10 ms, paper formulation: RTI within a measured bound of exact C/GMRES
+    (measured: max|theta| 0.04439 vs 0.04464 rad (-0.56 %), max|psi0 - psi0_d|
+    0.02356 vs 0.02370 rad (-0.60 %); bound 2 %)."""
+    model = SnakeModel()
+    base = ControllerSettings.paper_nmpc(n_horizon=20)
+    runs = {}
+    for name, settings in (("exact", base), ("rti", base.replace(mode=RTI))):
+        result = simulate(model, controller=RollingController.from_model(model, settings), dt=0.01)
+        runs[name] = result
+        assert not np.any(result.fallback), name
+    for figure in ("max_abs_theta", "max_abs_psi0_error"):
+        exact, rti = getattr(runs["exact"], figure)(), getattr(runs["rti"], figure)()
+        assert abs(rti / exact - 1) < 0.02, (figure, rti, exact)
