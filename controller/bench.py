@@ -272,7 +272,8 @@ def disturbance_trial(model, ctrl, saved, x_disturb, theta_d, dt, t_end) -> dict
 
 
 def largest_recovered_disturbance(model, settings, dt=REFERENCE_DT, grid=DISTURBANCE_GRID,
-                                  t_end=DISTURBANCE_TIME + RECOVERY_TIME + 1.0, sign=1.0) -> dict:
+                                  t_end=DISTURBANCE_TIME + RECOVERY_TIME + 1.0, sign=1.0,
+                                  make_controller=None) -> dict:
     """Largest theta := sign * value at t = 5 s on ``grid`` from which theta is
     below 0.05 rad from 2 s after on, with the head kept up, by bisection: the
     grid's first point is tried, then the interval between the last recovered
@@ -281,13 +282,14 @@ def largest_recovered_disturbance(model, settings, dt=REFERENCE_DT, grid=DISTURB
     exception on its coarser grid).  One loop to 5 s per setting, then each
     trial from the controller state saved there; the loop runs to t_end (the
     criterion's window + 1 s).  Also: at each failure, when the loss was
-    declared (StepInfo.control_lost) and when |theta| first reached pi/2."""
+    declared (StepInfo.control_lost) and when |theta| first reached pi/2.
+    make_controller(model, settings): the controller (default RollingController.from_model)."""
     import logging
     quiet = logging.getLogger("controller.rolling")
     level = quiet.level
     quiet.setLevel(logging.ERROR)  # fallbacks before the disturbance are not this figure's
     try:
-        ctrl = RollingController.from_model(model, settings)
+        ctrl = (make_controller or RollingController.from_model)(model, settings)
         before = simulate(model, controller=ctrl, dt=dt, t_end=DISTURBANCE_TIME)
     finally:
         quiet.setLevel(level)
@@ -600,11 +602,13 @@ def rti_comparison(model, defaults: ControllerSettings, recovery=True) -> dict:
         print(f"Disturbance recovery (Fig. 13 loop at 1 ms, theta := value at t = {DISTURBANCE_TIME:g} s, "
               f"bisection on a {DISTURBANCE_STEP:g} rad grid; recovered = |theta| < {RECOVERY_THETA} rad from "
               f"{RECOVERY_TIME:g} s after on, head kept up):")
+        variants = [("exact", 1, None)] + [(f"rti-{warm}", RTI, warm) for warm in WARM_STARTS]
         for weight in sorted({0.0, ControllerSettings().terminal_weight}):
-            for name, mode in (("exact", 1), ("rti", RTI)):
+            for name, mode, warm in variants:
+                make = None if warm is None else (lambda m, st, w=warm: rti_controller(m, st, w))
                 found = largest_recovered_disturbance(
-                    model, defaults.replace(**REFERENCE, mode=mode, terminal_weight=weight))
-                print(f"  terminal_weight={weight:g} {name:<6s}: largest recovered {found['largest']:g} rad, "
+                    model, defaults.replace(**REFERENCE, mode=mode, terminal_weight=weight), make_controller=make)
+                print(f"  terminal_weight={weight:g} {name:<16s}: largest recovered {found['largest']:g} rad, "
                       f"first failure {found['first_failure']}")
                 figures[f"rti_recovery_w{weight:g}_{name}"] = found["largest"]
     return figures

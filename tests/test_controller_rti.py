@@ -13,7 +13,7 @@ from controller.cgmres import CGMRESBuilder, terminal_vector, zero_horizon_solut
 from controller.closed_loop import simulate
 from controller.model_functions import ModelFunctions
 from controller.rolling import RollingController
-from controller.rti import RTIBuilder
+from controller.rti import WARM_STARTS, RTIBuilder
 from controller.settings import RTI, ControllerSettings
 from fmu_src.model import SnakeModel
 
@@ -140,3 +140,42 @@ def test_fig13_closed_loop_at_10ms_matches_exact_cgmres():
     for figure in ("max_abs_theta", "max_abs_psi0_error"):
         exact, rti = getattr(runs["exact"], figure)(), getattr(runs["rti"], figure)()
         assert abs(rti / exact - 1) < 0.02, (figure, rti, exact)
+
+
+def test_warm_starts_carry_the_plan_as_documented(functions):
+    """Udot of each warm start (rti.WARM_STARTS): hold 0, extrapolate the plan's
+    change per time, shift the plan's slope along its stage times."""
+    U_prev, x, t, params, terminal = _point(functions)
+    Udot_prev, elapsed = 0.3 * np.cos(np.arange(N)), 0.01
+    outs = {}
+    for warm in WARM_STARTS:
+        out = RTIBuilder(functions, N, warm_start=warm).update_function()(
+            U_prev, Udot_prev, x, t, elapsed, params, terminal, functions.p)
+        outs[warm] = [np.asarray(v).ravel() for v in out]
+    U = outs["hold"][0]
+    for warm in WARM_STARTS:  # the iteration itself does not depend on how the plan is carried on
+        assert np.allclose(outs[warm][0], U, rtol=0, atol=1e-12 * np.max(np.abs(U)))
+    assert np.all(outs["hold"][1] == 0)
+    assert np.allclose(outs["extrapolate"][1], (U - U_prev) / elapsed, rtol=1e-12)
+    s = ControllerSettings(terminal_weight=1.0).resolved(functions.s_h_range_values)
+    dtau = s.horizon * (1 - np.exp(-s.alpha * t)) / N
+    ddtau = s.horizon * s.alpha * np.exp(-s.alpha * t) / N
+    slope = np.append(np.diff(U), U[-1] - U[-2]) / dtau
+    assert np.allclose(outs["shift"][1], slope * (1 + np.arange(N) * ddtau), rtol=1e-10)
+
+
+def test_step_logic_falls_back_and_restarts_as_nmpc(functions):
+    """Mode 2 goes through RollingController's NMPC step logic: a residual above
+    fallback_residual is rejected, the NSLQC law used, the plan restarted."""
+    model = SnakeModel()
+    settings = ControllerSettings(mode="rti", n_horizon=10, fallback_residual=1e-9)
+    ctrl = RollingController.from_model(model, settings, backend="vm")
+    x = np.array([0.02, functions.psi0_ref(0.35), 0.0, 0.0])
+    for k in range(1, 4):
+        u, info = ctrl.step(0.01 * k, x)
+        assert info.fallback and info.fallback_reason == "residual"
+        assert u == pytest.approx(ctrl.nslqc.law(0.01 * k, x)[0])
+    assert ctrl.fallback_count == 3 and ctrl.mode == RTI
+    accepted = RollingController.from_model(model, settings.replace(fallback_residual=1e6), backend="vm")
+    u, info = accepted.step(0.0, x)
+    assert not info.fallback and np.isfinite(u) and info.residual > 0
