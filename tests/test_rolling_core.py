@@ -182,7 +182,7 @@ BAD_SETTINGS = [("q_theta", -1.0), ("q_dpsi0", math.nan), ("r", 0.0), ("t_start"
                 ("horizon", 0.0), ("alpha", -1.0), ("zeta", math.inf), ("u_max", -1.0),
                 ("terminal_weight", -0.5), ("dummy_weight", 0.0), ("fallback_residual", 0.0),
                 ("fallback_input", -1.0), ("fallback_hold", -1.0), ("s_h_end", 2.0), ("s_h_start", 0.1),
-                ("mode", 2)]
+                ("mode", 3)]
 
 
 @pytest.mark.parametrize("name, value", BAD_SETTINGS)
@@ -194,8 +194,20 @@ def test_validation_names_the_same_setting_as_python(name, value, functions, lib
     setattr(c_settings, name, int(value) if name == "mode" else value)
     failure = lib.validate(c_settings)
     assert failure is not None and failure[0] == name
+    if name == "mode":  # Python also knows mode 2 (rti, controller/rti.py); the C core has 0 and 1 only
+        assert "0/'nslqc' or 1/'nmpc'" in failure[1] and "2/'rti'" in str(python_error.value)
+        return
     # the same text up to the number formatting of the value
     assert failure[1].split(", got")[0] == str(python_error.value).split(", got")[0]
+
+
+def test_core_refuses_mode_2_which_python_runs(functions, lib):
+    """The real-time iteration (mode 2) exists in Python only: the C core names mode."""
+    ControllerSettings(mode=2).resolved(functions.s_h_range_values)  # valid for RollingController
+    c_settings = lib.settings(ControllerSettings())
+    c_settings.mode = 2
+    failure = lib.validate(c_settings)
+    assert failure is not None and failure[0] == "mode"
 
 
 @pytest.mark.parametrize("parameter, value", [("l0", -0.07), ("n_links", 3.0), ("g", math.inf),
