@@ -40,6 +40,7 @@ import numpy as np
 
 from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
 from .cgmres_lean import GEOMETRY_GRID_POINTS, LeanCGMRESBuilder
+from .rti import RTIBuilder
 from .model_functions import ModelFunctions
 from .nslqc import RICCATI_GRID_STEP, RICCATI_MAX_INTERVALS, RICCATI_SUBSTEPS, riccati_functions
 from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings, auto_dummy_weight
@@ -52,7 +53,10 @@ CORE_DIR = Path(__file__).resolve().parent / "c"
 # The C core's update (settings.derivative of the Python controller): "exact"
 # (cgmres.py) or a lean one (cgmres_lean.py, geometry table built in C from the
 # run-time p at rc_solver_create).
-DERIVATIVES = ("exact", *LEAN_TANGENTS)
+# "rti": the real-time iteration of controller/rti.py (Python's mode 2) as the core's
+# update, run under the core's mode 1 (same step logic; geometry table as the lean ones).
+RTI_DERIVATIVE = "rti"
+DERIVATIVES = ("exact", *LEAN_TANGENTS, RTI_DERIVATIVE)
 DEFAULT_DERIVATIVE = "exact"
 OPTIMIZE_GENERATED = True
 NX = 4
@@ -82,6 +86,10 @@ def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bo
     extra = []
     if derivative == "exact":
         builder = CGMRESBuilder(model, n_horizon, kmax, bounded, "exact", runtime_p=True)
+    elif derivative == RTI_DERIVATIVE:
+        builder = RTIBuilder(model, n_horizon, bounded, geometry_input=True)
+        stages = LeanCGMRESBuilder(model, n_horizon, kmax, bounded, geometry_input=True)  # the table's pieces
+        extra = [stages.stage_points_function(), stages.geometry_slope_function()]
     else:
         builder = LeanCGMRESBuilder(model, n_horizon, kmax, bounded, tangent=LEAN_TANGENTS[derivative],
                                     geometry_input=True)

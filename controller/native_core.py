@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from . import native
-from .native_codegen import C_SETTING_FIELDS, DEFAULT_DERIVATIVE, write_controller_sources
+from .native_codegen import C_SETTING_FIELDS, DEFAULT_DERIVATIVE, RTI_DERIVATIVE, write_controller_sources
 from .rolling import FALLBACK_REASONS, StepInfo
-from .settings import ControllerSettings, auto_dummy_weight
+from .settings import NMPC, RTI, ControllerSettings, auto_dummy_weight
 
 __all__ = ["CoreLibrary", "CoreController", "CoreError", "STRICT_FLAGS", "lockstep", "core_scenarios",
            "CORE_SCENARIOS"]
@@ -185,6 +185,8 @@ class CoreLibrary:
                 value = getattr(settings, name)
                 if name == "mode":
                     value = settings.mode_id
+                    if value == RTI and self.derivative == RTI_DERIVATIVE:
+                        value = NMPC  # the core runs its "rti" update under its NMPC step (mode 1)
                 if name == "dummy_weight" and value is None:
                     value = auto_dummy_weight(settings.terminal_weight)
                 if value is None:
@@ -370,8 +372,13 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
 
     functions = ModelFunctions.from_model(model)
     events = events or {}
-    if settings.derivative != library.derivative and not (settings.derivative == "difference"
-                                                          and library.derivative == "exact"):
+    if settings.mode_id == RTI or library.derivative == RTI_DERIVATIVE:
+        # Python's mode 2 against a core built with the "rti" update (run as its mode 1)
+        if settings.mode_id != RTI or library.derivative != RTI_DERIVATIVE:
+            raise ValueError(f"mode {settings.mode_id} but the core was built with {library.derivative!r} "
+                             f"(mode 2 needs a core built with derivative {RTI_DERIVATIVE!r}, and back)")
+    elif settings.derivative != library.derivative and not (settings.derivative == "difference"
+                                                            and library.derivative == "exact"):
         raise ValueError(f"settings.derivative {settings.derivative!r} but the core was built with "
                          f"{library.derivative!r}")
     py = RollingController(functions, settings)

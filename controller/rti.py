@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import casadi as ca
 
-from .cgmres import NX, UPDATE_INPUTS, UPDATE_OUTPUTS, CGMRESBuilder
+from .cgmres import NX, UPDATE_INPUTS, UPDATE_OUTPUTS, CGMRESBuilder, _BoundP
 from .cgmres_lean import GEOMETRY_GRID_POINTS, geometry_table
 from .model_functions import ModelFunctions
 
@@ -76,20 +76,27 @@ class RTIBuilder(CGMRESBuilder):
     optimality check measure against."""
 
     def __init__(self, model: ModelFunctions, n_horizon: int, bounded: bool = False,
-                 warm_start: str = DEFAULT_WARM_START, grid_points: int = GEOMETRY_GRID_POINTS):
+                 warm_start: str = DEFAULT_WARM_START, grid_points: int = GEOMETRY_GRID_POINTS,
+                 geometry_input: bool = False):
         if bounded:
             raise ValueError("the RTI update (mode 2) is unbounded only: set u_max = 0 "
                              "(an input bound would need an inequality-constrained QP)")
         if warm_start not in WARM_STARTS:
             raise ValueError(f"warm_start must be one of {WARM_STARTS}, got {warm_start!r}")
         # kmax is unused (no GMRES); derivative "difference" builds only the plain functions.
-        # runtime_p: the update takes "p" as its last input like every update (unused:
-        # the geometry table and the dynamics have model.p compiled in, as the lean update).
-        super().__init__(model, n_horizon, 1, False, derivative="difference", runtime_p=False)
-        self.runtime_p = True
-        self._p_mx = ca.MX.sym("p", self.NP)
+        # geometry_input = False (RollingController): the update takes "p" as its last input
+        # like every update, unused (the geometry table and the dynamics have model.p
+        # compiled in, as the lean update).  geometry_input = True (the native C core,
+        # native_codegen derivative "rti"): p is a real run-time input of the dynamics and
+        # the tabulated [G; dG/ds_h] at the N + 1 stage points (LeanCGMRESBuilder.
+        # stage_points_function, built by controller/c/rc_lean.c) a further last input.
+        self.geometry_input = bool(geometry_input)
+        super().__init__(model, n_horizon, 1, False, derivative="difference", runtime_p=self.geometry_input)
+        if not self.geometry_input:
+            self.runtime_p = True
+            self._p_mx = ca.MX.sym("p", self.NP)
         self.warm_start = warm_start
-        self.table, self.grid = geometry_table(model, grid_points)
+        self.table, self.grid = (None, None) if self.geometry_input else geometry_table(model, grid_points)
         self._build_rti_stage_functions()
 
     # ------------------------------------------------------------------------
@@ -112,8 +119,11 @@ class RTIBuilder(CGMRESBuilder):
             if not ca.is_equal(ca.simplify(f[row] - expected), ca.SX(0)):
                 raise ValueError("the RTI update needs dynamics of the form [dtheta, dpsi0, a(x, u, G), u]")
         a_z = ca.gradient(f[_ROW_A], ca.vertcat(x, u))  # one reverse sweep: (a_x, a_u)
-        self.rti_forward = ca.Function("rti_forward", [x, u, G, dtau],
-                                       ca.cse([x + dtau * f, x, a_z]))
+        outs = ca.cse([x + dtau * f, x, a_z])
+        if self.geometry_input:  # p as the last input, bound to the update's "p" symbol
+            self.rti_forward = _BoundP(ca.Function("rti_forward", [x, u, G, dtau, self._p], outs), self._p_mx)
+        else:
+            self.rti_forward = ca.Function("rti_forward", [x, u, G, dtau], outs)
 
         # backward stage: Riccati (P, p) and the costate lam of the true gradient
         Pv, p, lam = ca.SX.sym("P", NX * NX), ca.SX.sym("p", NX), ca.SX.sym("lam", NX)
@@ -147,12 +157,16 @@ class RTIBuilder(CGMRESBuilder):
         self.rti_step = ca.Function("rti_step", [dx, K, k, az, dtau], ca.cse([dx_next, du]))
 
     # ------------------------------------------------------------------------
-    def _iteration(self, U, x, t, par, terminal):
-        """One Gauss-Newton step at (U, x, t): (dU, F at U, s_h, G, dtau, T rate / N)."""
+    def _iteration(self, U, x, t, par, terminal, geometry=None):
+        """One Gauss-Newton step at (U, x, t): (dU, F at U, s_h, G, dtau, T rate / N).
+        geometry: the tabulated [G; dG/ds] at the stage points (geometry_input)."""
         N, NG = self.N, self.NG
         weights = self._weights(par)
         s, _, dtau, ddtau, s_N, _ = self._stage_schedule(t, par, terminal=True)
-        GT = self.table.map(N + 1)(ca.horzcat(s, s_N))   # [G; dG/ds] at the stages and at t + T
+        if geometry is None:  # [G; dG/ds] at the stages and at t + T
+            GT = self.table.map(N + 1)(ca.horzcat(s, s_N))
+        else:
+            GT = geometry
         G = GT[:NG, :N]
         psi_T = GT[self.model.g_psi0_ref, N]
         W = ca.reshape(U, 1, N)
@@ -182,6 +196,8 @@ class RTIBuilder(CGMRESBuilder):
     def step_function(self) -> ca.Function:
         """(U, x, t, params, terminal) -> (dU, F): the Gauss-Newton step at U and
         the gradient dJ/dU / dtau there (tabulated geometry), for tests."""
+        if self.geometry_input:
+            raise ValueError("step_function needs the compiled-in table (geometry_input=False)")
         U, x, t, par, terminal = self._plain_symbols()
         dU, F, *_ = self._iteration(U, x, t, par, terminal)
         return ca.Function("rti_step_at", [U, x, t, par, terminal], [dU, F],
@@ -191,10 +207,14 @@ class RTIBuilder(CGMRESBuilder):
         """Same signature and outputs as CGMRESBuilder.update_function(),
         with the meanings of the module docstring."""
         U_prev, Udot_prev, x, t, elapsed, par, terminal = self._symbols()
+        geometry = ca.MX.sym("geometry", 2 * self.NG, self.N + 1) if self.geometry_input else None
         U_warm = U_prev + elapsed * Udot_prev
-        dU, F, s, G, dtau, ddtau = self._iteration(U_warm, x, t, par, terminal)
+        dU, F, s, G, dtau, ddtau = self._iteration(U_warm, x, t, par, terminal, geometry)
         U = U_warm + dU
         Udot = self._next_rate(U, U_prev, elapsed, dtau, ddtau)
         outs = [U, Udot, U[0], ca.norm_2(F), ca.norm_2(dU), s[0], G[self.model.g_psi0_ref, 0]]
-        return self._function("cg_update", [U_prev, Udot_prev, x, t, elapsed, par, terminal], outs,
-                              UPDATE_INPUTS, UPDATE_OUTPUTS)
+        inputs = [U_prev, Udot_prev, x, t, elapsed, par, terminal]
+        if geometry is not None:  # (..., p, geometry), as LeanCGMRESBuilder(geometry_input=True)
+            return ca.Function("cg_update", [*inputs, self._p_mx, geometry], outs,
+                               [*UPDATE_INPUTS, "p", "geometry"], list(UPDATE_OUTPUTS))
+        return self._function("cg_update", inputs, outs, UPDATE_INPUTS, UPDATE_OUTPUTS)

@@ -179,3 +179,26 @@ def test_step_logic_falls_back_and_restarts_as_nmpc(functions):
     accepted = RollingController.from_model(model, settings.replace(fallback_residual=1e6), backend="vm")
     u, info = accepted.step(0.0, x)
     assert not info.fallback and np.isfinite(u) and info.residual > 0
+
+
+def test_native_core_rti_build_runs_the_same_loop_as_python():
+    """The C core built with derivative "rti" (native_codegen; run under its mode 1,
+    geometry table built in C from the run-time p) against RollingController in
+    mode 2, each closing its own loop, with a disturbance (theta := 0.05 rad at
+    2 s: rejections and restarts in both).  Measured: max|du| 2.5e-11 with max|u| 100
+    (14 fallback steps, "residual" and "input"); 7e-13 without the disturbance."""
+    from controller.native_core import CoreLibrary, lockstep
+    model = SnakeModel()
+    library = CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False, derivative="rti")
+
+    def disturb(x):
+        x = np.array(x, dtype=float)
+        x[0] = 0.05
+        return x
+
+    out = lockstep(model, ControllerSettings(mode=RTI), library, t_end=4.0, dt=1e-2, events={200: disturb})
+    assert out["until"] == 4.0 and not out["mismatch"], out["mismatch"][:3]
+    assert out["fallback_steps"] >= 1 and "residual" in out["reasons"], out["reasons"]
+    assert out["max_du"] < 1e-8 * out["max_u"], (out["max_du"], out["max_u"])
+    with pytest.raises(ValueError, match="rti"):
+        lockstep(model, ControllerSettings(mode=1), library, t_end=0.1, dt=1e-2)
