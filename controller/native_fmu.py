@@ -90,12 +90,15 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
                                          defaults=defaults_of_build, derivative=derivative)
         return [Path(f).name for f in files]
 
+    # derivative "rti": mode 1 runs the real-time iteration (controller/rti.py) instead of C/GMRES
+    nmpc_method = ("real-time iteration (one Gauss-Newton SQP step per sample, beyond the paper)"
+                   if derivative == "rti" else "C/GMRES")
     structure = (f"n_horizon = {n_horizon}, kmax = {kmax}, {'bounded (u_max > 0)' if bounded else 'unbounded'}, "
                  f"derivative = {derivative}")
     return native_fmu.FmuSpec(
         identifier=MODEL_IDENTIFIER,
         description=(f"Roll controllers of the passive-joint snake robot (k = {k}, Ariizumi et al.): "
-                     f"nonstationary LQ (NSLQC) and NMPC by C/GMRES, in native C; built for {structure}. "
+                     f"nonstationary LQ (NSLQC) and NMPC by {nmpc_method}, in native C; built for {structure}. "
                      "doStep(t, h) reads the plant state measured at t and holds the command u over "
                      "[t, t + h]; the NMPC advances by the time elapsed since its previous step. "
                      "Parameters are read at initialisation."),

@@ -202,3 +202,44 @@ def test_native_core_rti_build_runs_the_same_loop_as_python():
     assert out["max_du"] < 1e-8 * out["max_u"], (out["max_du"], out["max_u"])
     with pytest.raises(ValueError, match="rti"):
         lockstep(model, ControllerSettings(mode=1), library, t_end=0.1, dt=1e-2)
+
+
+def test_native_fmu_built_with_rti_runs_the_python_mode_2_loop(tmp_path):
+    """build_fmu.py --only native-controller --derivative rti: the native FMU's
+    mode 1 runs the RTI update; against RollingController in mode 2, each closing
+    its own loop, 2 s at 1 ms (measured over 3 s: max|du| 6.4e-13)."""
+    import zipfile
+
+    from fmpy import read_model_description
+
+    import test_native_controller_fmu as native_fmu_tests  # its fmpy Instance wrapper
+    from controller.closed_loop import _plant, equilibrium_state
+    from controller.native_fmu import build_native_controller_fmu
+
+    path = build_native_controller_fmu(tmp_path, derivative="rti")
+    zipfile.ZipFile(path).extractall(tmp_path / "unzipped")
+    md = read_model_description(str(path))
+    assert "real-time iteration" in md.description and "derivative = rti" in md.description
+    functions = ModelFunctions.from_model(SnakeModel())
+    inst = native_fmu_tests.Instance(tmp_path / "unzipped", md)
+    try:
+        python = RollingController(functions, ControllerSettings(mode=RTI))
+        parameters = native_fmu_tests.fmu_parameters(python.settings)
+        parameters["mode"] = 1  # the FMU's NMPC mode, with the update it was built with
+        inst.initialize(0.0, **parameters)
+        dt = native_fmu_tests.DT
+        plant = _plant(functions, python.schedule, dt, 2.5e-4, "continuous", {})
+        x_py = equilibrium_state(functions, python.schedule.s_h(0.0))
+        x_fmu, max_du, max_u = x_py.copy(), 0.0, 0.0
+        for k in range(int(round(2.0 / dt)) + 1):
+            t = k * dt
+            u_py, _ = python.step(t, x_py)
+            inst.step(t, x_fmu, dt)
+            u_fmu = inst.get("u")[0]
+            max_du, max_u = max(max_du, abs(u_fmu - u_py)), max(max_u, abs(u_py))
+            x_py = np.asarray(plant(x_py, u_py, t)[0]).reshape(4).copy()
+            x_fmu = np.asarray(plant(x_fmu, u_fmu, t)[0]).reshape(4).copy()
+        assert not inst.errors() and max_u > 1.0
+        assert max_du < 1e-9 * max_u, (max_du, max_u)
+    finally:
+        inst.fmu.freeInstance()
