@@ -13,7 +13,9 @@ writes into ``directory``:
     with the tabulated geometry at the stage points as a last input, plus
     ``rc_lean_stages(t, params)`` (those stage points) and
     ``rc_geometry_slope(s_h, p)`` (the exact [G; dG/ds_h], the table's
-    samples) for controller/c/rc_lean.c;
+    samples) for controller/c/rc_lean.c; "rti" = the real-time iteration of
+    controller/rti.py (RTIBuilder(..., geometry_input=True), Python's mode 2),
+    with the same inputs and table as a lean one, run under the core's mode 1;
   - ``rc_riccati_interval``, ``rc_riccati_rate``: the fixed-step backward
     Riccati sweep of controller/nslqc.py (riccati_functions), the same
     function the Python NSLQC evaluates;

@@ -63,7 +63,14 @@ _ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
 #                  dtau = 0
 #   "extrapolate"  Udot = (U - U_prev) / elapsed: the plan's change over the
 #                  last sample continued (0 at elapsed = 0)
-# Measured by `python -m controller.bench --rti` (controller/README.md).
+# Measured by `python -m controller.bench --rti` (controller/README.md): the
+# same speed and closed loop to 0.1 %; IPOPT cost excess at ten instants of
+# the Fig. 13 loop at most 1.3e-7 (hold), 1.8e-8 (shift), 1.5e-11
+# (extrapolate); largest disturbance recovered (terminal weight 0 / 1) 0.17 /
+# 0.29, 0.17 / 0.30, 0.13 / 0.30 rad.  "shift" is the default: the standard
+# RTI shift, optimal to 1e-8, and no loss of recovery against "hold"
+# ("extrapolate" is the most accurate nominally but recovers less without the
+# terminal cost; why was not investigated).
 WARM_STARTS = ("hold", "shift", "extrapolate")
 DEFAULT_WARM_START = "shift"
 
