@@ -194,6 +194,97 @@ def count_flops(function: ca.Function) -> int:
     return sum(1 for k in range(sx.n_instructions()) if sx.instruction_id(k) not in skipped)
 
 
+# The forward-difference tangent's shifted point (x + h dx, G + h dG): its
+# trigonometric functions of theta and psi0 and the friction's tanh are not
+# re-evaluated but continued from the base point's by the addition theorems,
+# sin(a + e) = sin a C(e) + cos a S(e), cos(a + e) = cos a C(e) - sin a S(e),
+# tanh(b + d) = (tanh b + T(d)) / (1 + tanh b T(d)), with the Taylor series
+# S, C, T of the shift's sin, cos, tanh.  The shift is tiny by construction:
+# |e| = h |dx_j| <= 1e-5 (h = 1e-5 / max(1, |direction|_inf)) and |d| = |e| /
+# FRICTION_SMOOTHING_VELOCITY <= 1e-2, so the series below are exact to
+# round-off (first dropped terms: e^7 / 5040 ~ 2e-39 relative to S; 1382 d^11
+# / 155925 ~ 1e-24 relative to T).  Saves 2 sincos and 1 tanh per stage
+# (callgrind, README "Where its time goes").  TRIG_CONTINUATION = False
+# re-evaluates them (the measurements' "before").
+TRIG_CONTINUATION = True
+_SHIFT_SIN = (1.0, -1.0 / 6, 1.0 / 120)                   # S(e) = e (1 + e^2 (-1/6 + e^2/120))
+_SHIFT_COS = (1.0, -1.0 / 2, 1.0 / 24, -1.0 / 720)        # C(e) = 1 - e^2/2 + e^4/24 - e^6/720
+_SHIFT_TANH = (1.0, -1.0 / 3, 2.0 / 15, -17.0 / 315, 62.0 / 2835)  # T(d) = d - d^3/3 + ...
+
+
+def _odd_series(coefficients, e):
+    """sum_k c_k e^(2k+1) by Horner in e^2."""
+    e2, acc = e * e, 0
+    for c in reversed(coefficients):
+        acc = acc * e2 + c
+    return acc * e
+
+
+def _even_series(coefficients, e):
+    e2, acc = e * e, 0
+    for c in reversed(coefficients):
+        acc = acc * e2 + c
+    return acc
+
+
+def _replay_shifted(function: ca.Function, base, shift, angles, rates) -> tuple[list, int]:
+    """Outputs of the SX ``function`` at the inputs base + shift (lists of SX,
+    one per input), re-executing its instruction list, with sin / cos of the
+    entries ``angles`` ((input, nz) pairs) continued from the base point by the
+    addition theorems and tanh(entry / c) of the entries ``rates`` likewise
+    (c a constant divisor, as the friction's tanh(dtheta / v_s)).  Returns the
+    outputs and the number of operations continued (the caller checks it:
+    a model that spells its trig differently must not silently fall back)."""
+    point = [b + d for b, d in zip(base, shift)]
+    work = [None] * function.sz_w()
+    origin = {}  # work slot -> ("in", i, nz) straight from an input, ("div", i, nz, c) entry / c
+    constants = {}  # work slot -> the constant it holds
+    nonzeros = [[ca.SX(0)] * function.nnz_out(i) for i in range(function.n_out())]
+    continued = 0
+    for k in range(function.n_instructions()):
+        op, ins, res = function.instruction_id(k), function.instruction_input(k), function.instruction_output(k)
+        if op == ca.OP_INPUT:
+            work[res[0]] = point[ins[0]][ins[1]]
+            origin[res[0]] = ("in", ins[0], ins[1])
+            continue
+        if op == ca.OP_OUTPUT:
+            nonzeros[res[0]][res[1]] = work[ins[0]]
+            continue
+        src = origin.get(ins[0]) if ins else None
+        if op == ca.OP_CONST:
+            value = ca.SX(function.instruction_constant(k))
+            new_origin = None
+        elif op in (ca.OP_SIN, ca.OP_COS) and src is not None and src[0] == "in" and src[1:] in angles:
+            i, nz = src[1:]
+            a, e = base[i][nz], shift[i][nz]
+            s, c = ca.sin(a), ca.cos(a)
+            S, C = _odd_series(_SHIFT_SIN, e), _even_series(_SHIFT_COS, e)
+            value = s * C + c * S if op == ca.OP_SIN else c * C - s * S
+            continued, new_origin = continued + 1, None
+        elif op == ca.OP_TANH and src is not None and src[0] == "div" and src[1:3] in rates:
+            i, nz, divisor = src[1:]
+            tb, T = ca.tanh(base[i][nz] / divisor), _odd_series(_SHIFT_TANH, shift[i][nz] / divisor)
+            value = (tb + T) / (1 + tb * T)
+            continued, new_origin = continued + 1, None
+        else:
+            args = [work[j] for j in ins]
+            value = ca.SX.unary(op, args[0]) if len(args) == 1 else ca.SX.binary(op, args[0], args[1])
+            new_origin = None
+            if op == ca.OP_DIV and src is not None and src[0] == "in" and ins[1] in constants:
+                new_origin = ("div", src[1], src[2], constants[ins[1]])
+        work[res[0]] = value
+        origin.pop(res[0], None)
+        if new_origin is not None:
+            origin[res[0]] = new_origin
+        if op == ca.OP_CONST:
+            constants[res[0]] = function.instruction_constant(k)
+        else:
+            constants.pop(res[0], None)
+    outs = [ca.SX(function.sparsity_out(i), ca.vertcat(*nz) if nz else ca.SX(0, 1))
+            for i, nz in enumerate(nonzeros)]
+    return outs, continued
+
+
 class LeanCGMRESBuilder(CGMRESBuilder):
     """C/GMRES update with tabulated geometry, exact F, Gauss-Newton F_U v."""
 
@@ -269,6 +360,23 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         """f_z [dx; du]."""
         return ca.vertcat(dx[2], dx[3], ca.dot(a_z[:NX], dx) + a_z[NX] * du, du)
 
+    def _shifted_gradient(self, x, u, G, ex, eu, eG):
+        """a_z at (x + ex, u + eu, G + eG) with the trig functions of theta,
+        psi0 and the friction's tanh continued from (x, u, G) (_replay_shifted)."""
+        xs, us, Gs = ca.SX.sym("x", NX), ca.SX.sym("u"), ca.SX.sym("G", self.NG)
+        ps = ca.SX.sym("p", self.NP)
+        a = self.model.dynamics(xs, us, Gs, ps)[_ROW_A]
+        gradient = ca.Function("a_z", [xs, us, Gs, ps], [ca.gradient(a, ca.vertcat(xs, us))])
+        p = ca.SX(self._p)
+        (shifted,), continued = _replay_shifted(
+            gradient, [x, u, G, p], [ex, eu, eG, ca.SX.zeros(self.NP)],
+            angles={(0, 0), (0, 1)}, rates={(0, 2)})
+        if continued == 0:
+            raise ValueError("the model's dynamics have no sin/cos of theta, psi0 or tanh of dtheta to continue; "
+                             "set cgmres_lean.TRIG_CONTINUATION = False")
+        self.trig_continued = continued
+        return shifted
+
     def _build_lean_stage_functions(self):
         nw, NG = self.nw, self.NG
         x, dx = ca.SX.sym("x", NX), ca.SX.sym("dx", NX)
@@ -317,7 +425,10 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             moved, by = (ca.vertcat(x, u, G), ca.vertcat(dx, du, dG)) if self.warm_residual else \
                 (ca.vertcat(x, G), ca.vertcat(dx, dG))
             h = 1e-5 / ca.fmax(ca.norm_inf(by), 1)
-            shifted = ca.substitute(ca.gradient(a, z), moved, moved + h * by)
+            if TRIG_CONTINUATION:
+                shifted = self._shifted_gradient(x, u, G, h * dx, h * du, h * dG)
+            else:
+                shifted = ca.substitute(ca.gradient(a, z), moved, moved + h * by)
             stage_data.append((shifted - a_z) / h)
         D = ca.vertcat(*stage_data)
         self.n_lean_data = int(D.numel())

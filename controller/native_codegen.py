@@ -113,6 +113,83 @@ def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bo
     return [update, interval, rate, lq, costate, constraints, s_h_range, psi_only, *extra]
 
 
+# Optimisation of the generated numerics only (rc_casadi.c), whatever the
+# build's flags (the FMU's -O2 -fPIC); none changes a result (no fast-math, no
+# contraction, the same libm), all are portable (gcc only: clang ignores GCC
+# optimize and binds calls inside a file locally anyway).  Measured on the lean
+# update (README, "Where its time goes"):
+# * O3, no errno: ~5 % (lean-fdh 16.5 -> 15.3 us);
+# * no-semantic-interposition: -7.5 % on lean-fw (17.6 -> 16.3 us in the
+#   replay driver of dev/profile_lean.py).  With -fPIC (every shared library,
+#   the FMU) gcc must assume CasADi's global helpers (casadi_copy, casadi_clear,
+#   casadi_dot, casadi_fmax, ...) can be replaced at load time, so it calls them
+#   through the PLT instead of inlining them: ~200 calls per update from the
+#   mapaccum wrappers and the update's own MX code.  Nothing outside this file
+#   calls them (rc_update and the other entry points are still exported).
+GENERATED_PRAGMAS = ('#if defined(__GNUC__) && !defined(__clang__)\n'
+                     '#pragma GCC optimize("O3", "no-math-errno", "no-semantic-interposition")\n#endif\n')
+# CasADi's casadi_fmax / casadi_fmin call libm's fmax / fmin, which gcc does
+# not inline on x86-64 without -ffinite-math-only (maxsd's NaN rule differs):
+# 462 calls per lean-fw update at N = 20 (the difference step's norm_inf), and
+# every call spills the live SSE registers.  The same C99 rule written inline
+# (a NaN argument gives the other one); -1.7 % on lean-fw.  The result
+# differs from libm's only in which zero max(-0, +0) returns.
+_MIN_MAX_INLINE = {"  return fmax(x, y);": "  return (x >= y || y != y) ? x : y; /* C99 fmax, inline */",
+                   "  return fmin(x, y);": "  return (x <= y || y != y) ? x : y; /* C99 fmin, inline */"}
+
+
+# A second copy of the update compiled for AVX (rc_casadi_avx.c, "#pragma GCC
+# target"), taken at run time when the CPU has it (__builtin_cpu_supports,
+# which also checks that the OS saves the AVX registers), the baseline x86-64
+# code otherwise: the FMU still runs on every x86-64.  AVX alone (no FMA, no
+# contraction) computes the same IEEE operations, so the results are
+# bit-identical; the gain is the three-operand encoding (SSE2's two-operand
+# form costs a register copy per operation: 1000 movapd in the forward stage).
+# Measured: -7 % on lean-fw (README).  Off for other compilers and CPUs (the
+# copy is then compiled but never called).
+DISPATCH_AVX = True
+_AVX_GUARD = "defined(__GNUC__) && !defined(__clang__) && (defined(__x86_64__) || defined(__i386__))"
+_UPDATE_BODY = "  return casadi_f0(arg, res, iw, w, mem);\n}"
+_UPDATE_HEAD = "int rc_update(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){\n"
+_AVX_SELECT = f"""/* the AVX copy of rc_update (rc_casadi_avx.c, native_codegen.DISPATCH_AVX) */
+int rc_update_avx(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int rc_update_avx_supported(void);
+int rc_update_avx_supported(void) {{
+#if {_AVX_GUARD}
+  static int supported = -1; /* a benign race: every thread stores the same value */
+  if (supported < 0) {{
+    __builtin_cpu_init();
+    supported = __builtin_cpu_supports("avx") ? 1 : 0;
+  }}
+  return supported;
+#else
+  return 0;
+#endif
+}}
+
+"""
+
+
+def _dispatch_update(text: str) -> str | None:
+    """rc_casadi.c with rc_update calling rc_update_avx where the CPU has AVX
+    (None if CasADi spelled rc_update differently: then no AVX copy)."""
+    call = _UPDATE_HEAD + _UPDATE_BODY
+    if text.count(call) != 1:
+        return None
+    return text.replace(call, _AVX_SELECT + _UPDATE_HEAD + "  if (rc_update_avx_supported()) "
+                        "return rc_update_avx(arg, res, iw, w, mem);\n" + _UPDATE_BODY)
+
+
+def _inline_min_max(text: str) -> str:
+    """rc_casadi.c with casadi_fmax / casadi_fmin's libm calls written inline
+    (each pattern at most once: CasADi's helper; another CasADi version that
+    spells it differently keeps its libm call)."""
+    for call, inline in _MIN_MAX_INLINE.items():
+        if text.count(call) == 1:
+            text = text.replace(call, inline)
+    return text
+
+
 def _c_string(text: str) -> str:
     return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
@@ -156,14 +233,32 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     # not use every one: silence only that warning, only in the generated file,
     # so the whole core still builds with -Wall -Wextra -Wpedantic -Werror.
     source = directory / "rc_casadi.c"
-    # -O3 and no errno for the generated numerics only, whatever the build's
-    # flags (the FMU's -O2): neither changes a result (no fast-math, no
-    # contraction), both are portable; measured on the lean update ~5 % faster
-    # (README).  gcc only: clang ignores GCC optimize.
-    source.write_text('#if defined(__GNUC__)\n#pragma GCC diagnostic ignored "-Wunused-parameter"\n#endif\n'
-                      + ('#if defined(__GNUC__) && !defined(__clang__)\n#pragma GCC optimize("O3", "no-math-errno")\n'
-                         '#endif\n' if OPTIMIZE_GENERATED else '')
-                      + source.read_text())
+    quiet = '#if defined(__GNUC__)\n#pragma GCC diagnostic ignored "-Wunused-parameter"\n#endif\n'
+    text = _inline_min_max(source.read_text()) if OPTIMIZE_GENERATED else source.read_text()
+    dispatched = _dispatch_update(text) if OPTIMIZE_GENERATED and DISPATCH_AVX else None
+    source.write_text(quiet + (GENERATED_PRAGMAS if OPTIMIZE_GENERATED else '') + (dispatched or text))
+    extra_c = []
+    if dispatched is not None:
+        update = functions[0]
+        ins = update.mx_in()
+        avx = ca.CodeGenerator("rc_casadi_avx.c", {"with_header": False, "with_export": False,
+                                                   "casadi_real": "double", "casadi_int": "long long int"})
+        copy = ca.Function("rc_update_avx", ins, update(*ins), update.name_in(), update.name_out())
+        # rc_update's work arrays (RC_UPDATE_SZ_*) are what the core passes to either
+        for size in ("sz_arg", "sz_res", "sz_iw", "sz_w"):
+            if getattr(copy, size)() > getattr(update, size)():
+                raise RuntimeError(f"rc_update_avx needs a larger {size} than rc_update")
+        avx.add(copy)
+        avx.generate(str(directory) + "/")
+        avx_source = directory / "rc_casadi_avx.c"
+        # in a unity build (the FMU's sources/all.c) this file follows
+        # rc_casadi.c in one translation unit: its own helper prefix
+        # (rc_casadi_avx_), and the target pragma popped at its end
+        avx_source.write_text(quiet + "#undef CASADI_PREFIX\n#ifdef CODEGEN_PREFIX\n#undef CODEGEN_PREFIX\n#endif\n"
+                              + f"#if {_AVX_GUARD}\n#pragma GCC push_options\n#pragma GCC target(\"avx\")\n#endif\n"
+                              + GENERATED_PRAGMAS + _inline_min_max(avx_source.read_text())
+                              + f"\n#if {_AVX_GUARD}\n#pragma GCC pop_options\n#endif\n")
+        extra_c = [avx_source]
 
     NP = int(np.asarray(model.p).size)
     nw = 3 if bounded else 1
@@ -279,4 +374,4 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     for name in ("rolling_core.c", "rolling_core.h", "rc_lean.c", "rc_lean.h"):
         shutil.copyfile(CORE_DIR / name, directory / name)
     return [directory / "rc_casadi.c", directory / "rc_generated.c", directory / "rolling_core.c",
-            directory / "rc_lean.c"]
+            directory / "rc_lean.c", *extra_c]

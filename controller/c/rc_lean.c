@@ -6,6 +6,13 @@
  * (geometry_breakpoints, geometry_grid, geometry_table) step by step, so the
  * C table equals the Python one to round-off (tests/test_rolling_core.py).
  */
+/* -O3 for the per-update lookup (the 2 NG Horner forms vectorise; no
+ * fast-math, no contraction: the same results), whatever the build's -O2:
+ * -1.3 % of a lean-fw update (README, "Where its time goes").  gcc only. */
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC push_options /* popped at the end: a unity build (all.c) includes more after this file */
+#pragma GCC optimize("O3")
+#endif
 #include "rc_lean.h"
 
 #include <math.h>
@@ -95,6 +102,7 @@ int rc_lean_table_build(RcLeanTable *tab, const double *p, RcAllocate allocate, 
         tab->first_cell[piece] = tab->n_cells;
         tab->first_node[piece] = a + eps;
         tab->step[piece] = ((bb - eps) - (a + eps)) / (double)cells;
+        tab->inv_step[piece] = 1.0 / tab->step[piece];
         tab->n_cells += cells;
     }
     tab->first_cell[tab->n_pieces] = tab->n_cells;
@@ -149,8 +157,10 @@ void rc_lean_table_eval(const RcLeanTable *tab, double s, double *out) {
     while (piece < tab->n_pieces - 1 && s >= tab->cut[piece + 1]) ++piece;
     first = tab->first_cell[piece];
     last = tab->first_cell[piece + 1] - 1;
-    /* uniform nodes up to round-off: index by division, then correct by comparison */
-    t = floor((s - tab->first_node[piece]) / tab->step[piece]);
+    /* uniform nodes up to round-off: index by the reciprocal step (the
+     * rounding may be one cell off at a node, either way), then correct by
+     * comparison with the cells' own left ends: the same cell as a search */
+    t = floor((s - tab->first_node[piece]) * tab->inv_step[piece]);
     cell = first + (t < 0 ? 0 : (t > (double)(last - first) ? last - first : (int)t));
     if (cell > first && s < tab->cells[(size_t)cell * RC_LEAN_CELL]) --cell;
     if (cell < last && s >= tab->cells[(size_t)(cell + 1) * RC_LEAN_CELL]) ++cell;
@@ -210,3 +220,7 @@ int rc_lean_geometry_input(const RcLeanTable *tab, double t, const double *param
 
 int rc_lean_table_cells(const RcLeanTable *tab) { return tab->n_cells; }
 double rc_lean_table_build_time(const RcLeanTable *tab) { return tab->build_time; }
+
+#if defined(__GNUC__) && !defined(__clang__)
+#pragma GCC pop_options
+#endif

@@ -28,7 +28,7 @@ extern "C" {
 typedef struct {
     int n_pieces, n_cells;
     double cut[RC_LEAN_MAX_PIECES + 1];   /* piece j covers [cut[j], cut[j + 1]] */
-    double first_node[RC_LEAN_MAX_PIECES], step[RC_LEAN_MAX_PIECES];
+    double first_node[RC_LEAN_MAX_PIECES], step[RC_LEAN_MAX_PIECES], inv_step[RC_LEAN_MAX_PIECES];
     int first_cell[RC_LEAN_MAX_PIECES + 1]; /* cells of piece j: first_cell[j] .. first_cell[j + 1] - 1 */
     double *cells;            /* n_cells * RC_LEAN_CELL, from the caller's allocator */
     size_t bytes;
