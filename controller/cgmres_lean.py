@@ -207,6 +207,11 @@ def count_flops(function: ca.Function) -> int:
 # (callgrind, README "Where its time goes").  TRIG_CONTINUATION = False
 # re-evaluates them (the measurements' "before").
 TRIG_CONTINUATION = True
+# a's value and gradient with each division x / m by a non-constant m written
+# x * (1 / m), one reciprocal per divisor (most of a's 17 divisions per
+# gradient are by the mass coefficient m_c): fewer divisions, round-off of
+# 1 ulp more per quotient.
+RECIPROCALS = True
 _SHIFT_SIN = (1.0, -1.0 / 6, 1.0 / 120)                   # S(e) = e (1 + e^2 (-1/6 + e^2/120))
 _SHIFT_COS = (1.0, -1.0 / 2, 1.0 / 24, -1.0 / 720)        # C(e) = 1 - e^2/2 + e^4/24 - e^6/720
 _SHIFT_TANH = (1.0, -1.0 / 3, 2.0 / 15, -17.0 / 315, 62.0 / 2835)  # T(d) = d - d^3/3 + ...
@@ -227,7 +232,7 @@ def _even_series(coefficients, e):
     return acc
 
 
-def _replay_shifted(function: ca.Function, base, shift, angles, rates) -> tuple[list, int]:
+def _replay_shifted(function: ca.Function, base, shift, angles, rates, reciprocals=False) -> tuple[list, int]:
     """Outputs of the SX ``function`` at the inputs base + shift (lists of SX,
     one per input), re-executing its instruction list, with sin / cos of the
     entries ``angles`` ((input, nz) pairs) continued from the base point by the
@@ -235,8 +240,10 @@ def _replay_shifted(function: ca.Function, base, shift, angles, rates) -> tuple[
     (c a constant divisor, as the friction's tanh(dtheta / v_s)).  Returns the
     outputs and the number of operations continued (the caller checks it:
     a model that spells its trig differently must not silently fall back)."""
-    point = [b + d for b, d in zip(base, shift)]
+    point = base if shift is None else [b + d for b, d in zip(base, shift)]
     work = [None] * function.sz_w()
+    version = [0] * function.sz_w()  # instruction that last wrote the slot
+    inverse = {}  # (slot, version) -> 1 / its value (reciprocals)
     origin = {}  # work slot -> ("in", i, nz) straight from an input, ("div", i, nz, c) entry / c
     constants = {}  # work slot -> the constant it holds
     nonzeros = [[ca.SX(0)] * function.nnz_out(i) for i in range(function.n_out())]
@@ -245,6 +252,7 @@ def _replay_shifted(function: ca.Function, base, shift, angles, rates) -> tuple[
         op, ins, res = function.instruction_id(k), function.instruction_input(k), function.instruction_output(k)
         if op == ca.OP_INPUT:
             work[res[0]] = point[ins[0]][ins[1]]
+            version[res[0]] = k
             origin[res[0]] = ("in", ins[0], ins[1])
             continue
         if op == ca.OP_OUTPUT:
@@ -266,6 +274,13 @@ def _replay_shifted(function: ca.Function, base, shift, angles, rates) -> tuple[
             tb, T = ca.tanh(base[i][nz] / divisor), _odd_series(_SHIFT_TANH, shift[i][nz] / divisor)
             value = (tb + T) / (1 + tb * T)
             continued, new_origin = continued + 1, None
+        elif reciprocals and op == ca.OP_DIV and ins[1] not in constants:
+            key = (ins[1], version[ins[1]])
+            if key not in inverse:
+                # 0.5 (2 / m): exactly 1 / m, spelled so that CasADi does not
+                # simplify x * (1 / m) back to x / m
+                inverse[key] = 0.5 * (2 / work[ins[1]])
+            value, new_origin = work[ins[0]] * inverse[key], None
         else:
             args = [work[j] for j in ins]
             value = ca.SX.unary(op, args[0]) if len(args) == 1 else ca.SX.binary(op, args[0], args[1])
@@ -273,6 +288,7 @@ def _replay_shifted(function: ca.Function, base, shift, angles, rates) -> tuple[
             if op == ca.OP_DIV and src is not None and src[0] == "in" and ins[1] in constants:
                 new_origin = ("div", src[1], src[2], constants[ins[1]])
         work[res[0]] = value
+        version[res[0]] = k
         origin.pop(res[0], None)
         if new_origin is not None:
             origin[res[0]] = new_origin
@@ -360,17 +376,27 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         """f_z [dx; du]."""
         return ca.vertcat(dx[2], dx[3], ca.dot(a_z[:NX], dx) + a_z[NX] * du, du)
 
-    def _shifted_gradient(self, x, u, G, ex, eu, eG):
-        """a_z at (x + ex, u + eu, G + eG) with the trig functions of theta,
-        psi0 and the friction's tanh continued from (x, u, G) (_replay_shifted)."""
+    def _model_gradient_function(self, with_geometry: bool) -> ca.Function:
+        """(x, u, G, p) -> (a, gradient of a in (x, u[, G])) of the model's dynamics."""
         xs, us, Gs = ca.SX.sym("x", NX), ca.SX.sym("u"), ca.SX.sym("G", self.NG)
         ps = ca.SX.sym("p", self.NP)
         a = self.model.dynamics(xs, us, Gs, ps)[_ROW_A]
-        gradient = ca.Function("a_z", [xs, us, Gs, ps], [ca.gradient(a, ca.vertcat(xs, us))])
+        wrt = ca.vertcat(xs, us, Gs) if with_geometry else ca.vertcat(xs, us)
+        return ca.Function("a_and_gradient", [xs, us, Gs, ps], [a, ca.gradient(a, wrt)])
+
+    def _value_and_gradient(self, x, u, G):
+        """a and its gradient in (x, u, G) with reciprocals (RECIPROCALS)."""
+        (a, a_zG), _ = _replay_shifted(self._model_gradient_function(True), [x, u, G, ca.SX(self._p)], None,
+                                       angles=set(), rates=set(), reciprocals=True)
+        return a, a_zG
+
+    def _shifted_gradient(self, x, u, G, ex, eu, eG):
+        """a_z at (x + ex, u + eu, G + eG) with the trig functions of theta,
+        psi0 and the friction's tanh continued from (x, u, G) (_replay_shifted)."""
         p = ca.SX(self._p)
-        (shifted,), continued = _replay_shifted(
-            gradient, [x, u, G, p], [ex, eu, eG, ca.SX.zeros(self.NP)],
-            angles={(0, 0), (0, 1)}, rates={(0, 2)})
+        (_, shifted), continued = _replay_shifted(
+            self._model_gradient_function(False), [x, u, G, p], [ex, eu, eG, ca.SX.zeros(self.NP)],
+            angles={(0, 0), (0, 1)}, rates={(0, 2)}, reciprocals=RECIPROCALS)
         if continued == 0:
             raise ValueError("the model's dynamics have no sin/cos of theta, psi0 or tanh of dtheta to continue; "
                              "set cgmres_lean.TRIG_CONTINUATION = False")
@@ -400,6 +426,9 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         a = f[_ROW_A]
         z = ca.vertcat(x, u)
         a_zG = ca.gradient(a, ca.vertcat(z, G))  # one reverse sweep: a_z and a_G
+        if RECIPROCALS:
+            a, a_zG = self._value_and_gradient(x, u, G)
+            f = ca.vertcat(f[0], f[1], a, f[3])
         a_z, a_G = a_zG[:NX + 1], a_zG[NX + 1:]
         # forward sweep stage with the time tangent (U fixed: du = 0, unless warm_residual)
         df = self._fz_times(a_z, dx, du) + ca.vertcat(0, 0, ca.dot(a_G, dG), 0)

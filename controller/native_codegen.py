@@ -25,7 +25,9 @@ writes into ``directory``:
   work sizes of the functions above, table types;
 * ``rc_generated.c``: the settings' rules (controller/settings.py SETTING_RULES),
   the model's constraint messages, the Python defaults;
-* ``rolling_core.c`` / ``rolling_core.h``, ``rc_lean.c`` / ``rc_lean.h`` copied from controller/c/.
+* ``rolling_core.c`` / ``rolling_core.h``, ``rc_lean.c`` / ``rc_lean.h`` copied from controller/c/;
+* ``rc_casadi_avx.c``: rc_update again as ``rc_update_avx``, compiled for AVX
+  and called by rc_update where the CPU has it (DISPATCH_AVX; bit-identical).
 
 Compile all ``*.c`` together (``-std=c99 -lm``).
 """

@@ -120,3 +120,24 @@ def test_generated_update_dispatches_to_its_avx_copy(tmp_path):
     assert "int rc_update_avx(const casadi_real** arg" in avx
     # a CasADi that spells rc_update differently: no dispatch (and no copy)
     assert native_codegen._dispatch_update("int rc_update(void) { return 0; }") is None
+
+
+def test_reciprocal_replay_equals_the_model_value_and_gradient():
+    """a and its gradient in (x, u, G) with x / m written x * (1 / m)
+    (cgmres_lean.RECIPROCALS) against the model's own graph, to round-off."""
+    model = ModelFunctions.from_model(SnakeModel(5))
+    builder = LeanCGMRESBuilder(model, 2, 1, tangent="difference", geometry_input=True)
+    reference = builder._model_gradient_function(True)
+    x, u, G, p = ca.SX.sym("x", 4), ca.SX.sym("u"), ca.SX.sym("G", model.n_geometry), ca.SX.sym("p", model.p.size)
+    (a, grad), _ = _replay_shifted(reference, [x, u, G, p], None, angles=set(), rates=set(), reciprocals=True)
+    replayed = ca.Function("replayed", [x, u, G, p], [a, grad])
+    ops = [replayed.instruction_id(k) for k in range(replayed.n_instructions())]
+    assert ops.count(ca.OP_DIV) < 5  # of 17 (the ones by constants stay)
+    lo, hi = model.s_h_range_values
+    rng = np.random.default_rng(11)
+    for s_h in np.linspace(lo, hi, 6)[1:-1]:
+        G0 = np.asarray(model.geometry(s_h, model.p), float).reshape(-1)
+        args = [rng.normal(0, 0.5, size=4), rng.normal(), G0, model.p]
+        for got, want in zip(replayed(*args), reference(*args)):
+            got, want = np.asarray(got, float), np.asarray(want, float)
+            assert np.allclose(got, want, rtol=1e-13, atol=1e-13 * np.max(np.abs(want))), np.max(np.abs(got - want))
