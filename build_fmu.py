@@ -36,7 +36,7 @@ def main(argv=None):
     native.add_argument("--u-max", type=float,
                         help="0: unbounded input (default); > 0: bounded build, this the default bound (rad/s2)")
     native.add_argument("--derivative", choices=DERIVATIVES,
-                        help=f"C/GMRES update (default: {FMU_DERIVATIVE}, the fastest within 1 %% of exact; "
+                        help=f"C/GMRES update (default: {FMU_DERIVATIVE}: >= 5x cheaper than exact with its optimality; "
                              "exact: the reference, 5x slower)")
     args = parser.parse_args(argv)
     if args.n_horizon is not None and args.n_horizon < 1 or args.kmax is not None and args.kmax < 1 \

@@ -12,7 +12,8 @@ start of rti.WARM_STARTS, the IPOPT check at the ten instants, and the
 disturbance recovery (unless --no-recovery).
 
 --native: the native C core's updates (what RollingControllerNative.fmu
-runs: exact, lean, lean-fd, lean-fdh = the FMU's default, lean-gn, lean-fw;
+runs: exact, lean, lean-fd, lean-fdh, lean-gn, lean-fw, lean-fwc3, lean-fwc4 = the
+FMU's default, rti;
 --variants picks some), same flags, one run: flops per update, median /
 p99 / max, total CPU, closed loop against exact, IPOPT check at ten
 instants for each.  The
@@ -675,7 +676,7 @@ def native_run(model, settings: ControllerSettings, library, dt: float, instants
             "setup_s": core.setup_time, "table_s": core.table_build_time}
 
 
-NATIVE_VARIANTS = ("exact", "lean", "lean-fd", "lean-fdh", "lean-gn", "lean-fw")
+NATIVE_VARIANTS = ("exact", "lean", "lean-fd", "lean-fdh", "lean-gn", "lean-fw", "lean-fwc3", "lean-fwc4", "rti")
 
 
 def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIANTS, optimality=True) -> dict:

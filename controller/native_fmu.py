@@ -27,12 +27,15 @@ MODEL_DIR = Path(__file__).resolve().parent / "c" / "RollingController"
 _KINDS = {"input": "input", "output": "discrete_output", "parameter": "parameter"}
 
 
-# The C/GMRES update compiled into the FMU by default: the fastest variant that
-# keeps the closed loop within 1 % of the exact update (controller/README.md,
-# "The lean update in the native core and FMU": "lean-fdh" 5.5-6x cheaper than
-# exact, max|theta| and max|psi0 - psi0_d| within 0.06 %; "lean-gn" is 7-8x
-# but 1.2-1.4 % off; "lean" 4.4-4.9x).  --derivative exact builds the reference.
-FMU_DERIVATIVE = "lean-fdh"
+# The C/GMRES update compiled into the FMU by default: "lean-fwc4" is the one
+# variant that meets all of issue 11's targets in one run (controller/README.md,
+# "The FMU's default"): 6.0x / 6.1x cheaper than exact at Fig. 13 / the
+# defaults, IPOPT cost excess within 1.3x of exact's at all ten instants, closed
+# loop within 0.03 %, disturbance recovery as exact's (with the warm guard).
+# "lean-fdh" (the earlier default) is as fast but its plans are up to 2364x
+# further from the optimum; "rti" (mode 2's update) is beyond the paper.
+# --derivative exact builds the reference.
+FMU_DERIVATIVE = "lean-fwc4"
 
 
 def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None = None,

@@ -25,6 +25,7 @@ from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi
 from fmpy.validation import validate_fmu
 
 from controller.closed_loop import _plant, equilibrium_state
+from controller.rolling import is_warm
 from controller.fmu.variables import SETTINGS, controller_variables
 from controller.model_functions import ModelFunctions
 from controller.native_fmu import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
@@ -181,23 +182,41 @@ FMU_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "perturbed_start", "disturbance", 
                  "nan_measurement", "terminal_weight_1")
 FALLEN = 0.5 * math.pi  # |theta| beyond which the robot has fallen over (compared up to there)
 U_TOLERANCE = 1e-9      # relative to max(1, max|u|)
+# A warm defect correction (lean-fw*, the default lean-fwc4) carries the C and
+# Python tables' 1e-15 difference across updates: measured 2.0e-7 relative in
+# the disturbance scenario (tests/test_rolling_core.py, LEAN_U_TOLERANCE).
+U_TOLERANCE_WARM = 1e-6
 
 
-def lockstep(inst, functions, settings, t_end, x0=None, events=None, derivative=FMU_DERIVATIVE):
+def u_tolerance(derivative: str) -> float:
+    return U_TOLERANCE_WARM if is_warm(derivative) else U_TOLERANCE
+
+
+def lockstep(inst, functions, settings, t_end, x0=None, events=None, derivative=FMU_DERIVATIVE,
+             diverge_tolerance=None):
     """The Python RollingController and the native FMU, each closing its own
     loop on the reference plant integration (controller/closed_loop.py), in
     lockstep. (Replaying one loop's measurements into the other controller
     is no test: C/GMRES at 1 ms is not contractive on measurements it does not
     drive, tests/test_rolling_core.py.) events: {step: x -> measured x}; a
     finite result also sets the plant state (a disturbance).  The Python
-    controller runs the FMU's update (FMU_DERIVATIVE, the default build's)."""
+    controller runs the FMU's update (FMU_DERIVATIVE, the default build's).
+    diverge_tolerance (relative to max(1, max|u|)): comparing u stops at
+    the first step that differs by more (run["diverged_at"]); both loops step
+    on to the fall, recording when each one's warm guard fired (the FMU logs
+    it) and each declared the loss: run["guard_at"], run["lost_at"] =
+    [Python, FMU].  For a warm update after a large disturbance (measured in
+    disturbance_fall, lean-fwc4): from ~5.085 s its defect correction is
+    unstable and amplifies the two builds' round-off about 3x per update
+    (1e-6 at 5.09 s, 1.6 at 5.116 s) while the guard's signal still decays."""
     events = events or {}
     python = RollingController(functions, settings.replace(derivative=derivative))
     inst.initialize(start_time=0.0, **fmu_parameters(python.settings))
     plant = _plant(functions, python.schedule, DT, 2.5e-4, "continuous", {})
     x_py = equilibrium_state(functions, python.schedule.s_h(0.0)) if x0 is None else np.array(x0, float)
     x_fmu = x_py.copy()
-    run = {"max_du": 0.0, "max_u": 0.0, "until": t_end, "statuses": [], "u": [], "python": python}
+    run = {"max_du": 0.0, "max_u": 0.0, "until": t_end, "statuses": [], "u": [], "python": python,
+           "diverged_at": None, "guard_at": [None, None], "lost_at": [None, None]}
     for k in range(int(round(t_end / DT)) + 1):
         t = k * DT
         seen_py, seen_fmu = x_py, x_fmu
@@ -205,12 +224,24 @@ def lockstep(inst, functions, settings, t_end, x0=None, events=None, derivative=
             seen_py, seen_fmu = events[k](x_py), events[k](x_fmu)
             if np.all(np.isfinite(seen_py)):
                 x_py, x_fmu = seen_py, seen_fmu
+        logged = len(inst.messages)
         u_py, _ = python.step(t, seen_py)
         run["statuses"].append(inst.step(t, seen_fmu))
         u_fmu = inst.get("u")[0]
         run["u"].append(u_fmu)
-        run["max_du"] = max(run["max_du"], abs(u_fmu - u_py))
-        run["max_u"] = max(run["max_u"], abs(u_py))
+        fmu_guard = any("warm guard" in text for _, _, text in inst.messages[logged:])
+        for key, flags in (("guard_at", (python.warm_guard_events > 0, fmu_guard)),
+                           ("lost_at", (python.control_lost, inst.get("control_lost")[0] == 1))):
+            for side, flag in enumerate(flags):
+                if flag and run[key][side] is None:
+                    run[key][side] = t
+        if run["diverged_at"] is None:
+            du = abs(u_fmu - u_py)
+            if diverge_tolerance is not None and du > diverge_tolerance * max(1.0, run["max_u"], abs(u_py)):
+                run["diverged_at"] = t  # compared up to the step before
+            else:
+                run["max_du"] = max(run["max_du"], du)
+                run["max_u"] = max(run["max_u"], abs(u_py))
         if abs(x_py[0]) > FALLEN:
             run["until"] = t
             break
@@ -223,13 +254,23 @@ def _check_same_u_as_python(instance, functions, name, t_end):
     from controller.native_core import core_scenarios
     settings, x0, events = core_scenarios(functions)[name]
     inst = instance()
-    run = lockstep(inst, functions, settings, t_end, x0, events)
+    warm_fall = name == "disturbance_fall" and is_warm(FMU_DERIVATIVE)
+    run = lockstep(inst, functions, settings, t_end, x0, events,
+                   diverge_tolerance=u_tolerance(FMU_DERIVATIVE) if warm_fall else None)
     scale = max(1.0, run["max_u"])
-    assert run["max_du"] <= U_TOLERANCE * scale, \
+    assert run["max_du"] <= u_tolerance(FMU_DERIVATIVE) * scale, \
         f"{name}: max|u_native - u_python| = {run['max_du']:.3g} (max|u| {scale:.3g}, compared to {run['until']} s)"
     assert np.all(np.isfinite(run["u"]))
     if name == "disturbance_fall":
         assert run["until"] < t_end  # fallen over: compared up to there
+        if warm_fall:
+            # the same u through the disturbance and the fallbacks' restarts, until the
+            # defect correction turned unstable (lockstep's docstring); from there both
+            # guards fire and both loops declare the loss, a few steps apart
+            assert run["diverged_at"] is not None and run["diverged_at"] >= 5.05, run["diverged_at"]
+            for key, apart in (("guard_at", 0.005), ("lost_at", 0.02)):
+                py_at, fmu_at = run[key]
+                assert py_at is not None and fmu_at is not None and abs(py_at - fmu_at) <= apart, (key, run[key])
     else:
         assert run["until"] == t_end
         assert inst.get("fallbacks")[0] == run["python"].fallback_count
@@ -354,7 +395,7 @@ def test_control_lost_is_declared_once_with_a_warning_and_latched_until_reset(in
 def test_the_description_names_the_update_built_in(md, unzipdir):
     """The default build is the lean update (controller/README.md: the fastest
     within 1 % of the exact one); the description and the generated header say so."""
-    assert FMU_DERIVATIVE == "lean-fdh"
+    assert FMU_DERIVATIVE == "lean-fwc4"
     assert f"derivative = {FMU_DERIVATIVE}" in md.description
     assert f'#define RC_DERIVATIVE "{FMU_DERIVATIVE}"' in (unzipdir / "sources" / "rc_generated.h").read_text()
 

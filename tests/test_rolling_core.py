@@ -353,7 +353,7 @@ def test_core_is_clean_under_address_sanitizer(tmp_path, derivative):
     assert run.returncode == 0 and "ok 299 steps" in run.stdout, run.stdout + run.stderr
 
 
-# -- the lean update (the native FMU's, "lean-fdh"): geometry table built in C from the run-time p
+# -- the lean update (the native FMU's, FMU_DERIVATIVE): geometry table built in C from the run-time p
 #
 # The C core's lean update is cgmres_lean.py's graph with the tabulated
 # geometry as an input; rc_lean.c builds the cubic Hermite table from the
@@ -363,6 +363,13 @@ def test_core_is_clean_under_address_sanitizer(tmp_path, derivative):
 # variants differ only in the generated graph; the FMU's one is tested, and
 # the same library serves tests/test_native_controller_fmu.py from the cache.)
 from controller.native_fmu import FMU_DERIVATIVE as LEAN  # noqa: E402
+from controller.rolling import is_warm  # noqa: E402
+
+# A warm defect correction (lean-fw*, the FMU's lean-fwc4) carries the two
+# tables' 1e-15 difference across updates instead of solving afresh: measured
+# 2.0e-7 relative over 10 s in the disturbance scenario (two restarts), 1e-11
+# or less in the nominal ones; lean-fdh (no warm direction) 9.1e-11.
+LEAN_U_TOLERANCE = 1e-6 if is_warm(LEAN) else U_TOLERANCE
 
 
 @pytest.fixture(scope="module")
@@ -403,9 +410,10 @@ def test_lean_core_gives_the_python_lean_controllers_u(name, model, functions, l
                    events=events, stop_theta=FALLEN)
     assert not run["mismatch"], f"{name}: first mismatch at {run['mismatch'][0]}"
     assert run["until"] == LEAN_RUNS[name] and run["fallbacks"][0] == run["fallbacks"][1]
-    # measured over 10 s ("lean-fdh"): 2.3e-12 relative (nmpc_fig13), 1.9e-12
-    # (terminal_weight_1), 9.1e-11 (disturbance, |u| up to 100)
-    assert run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
+    # measured over 10 s, lean-fdh: 2.3e-12 relative (nmpc_fig13), 1.9e-12
+    # (terminal_weight_1), 9.1e-11 (disturbance, |u| up to 100); lean-fwc4: 2.0e-7
+    # (disturbance), as LEAN_U_TOLERANCE says
+    assert run["max_du"] <= LEAN_U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
     if name == "disturbance":
         assert run["fallback_steps"] >= 1
 
@@ -417,7 +425,7 @@ def test_lean_core_takes_other_robot_parameters_at_run_time(lean_lib):
     other = SnakeModel(m0=0.2, h_c=0.27)  # another mass and gait (s_h interval, kinks)
     run = lockstep(other, ControllerSettings(derivative=LEAN), lean_lib, 1.0, DT)
     assert not run["mismatch"] and run["until"] == 1.0
-    assert run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
+    assert run["max_du"] <= LEAN_U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
     default = lockstep(SnakeModel(), ControllerSettings(derivative=LEAN), lean_lib, 1.0, DT)
     assert abs(default["max_u"] - run["max_u"]) > 1e-3  # the parameters do change the loop
 
@@ -480,4 +488,4 @@ def test_lean_core_at_n20_with_terminal_cost_starts_like_python(model):
     assert not run["mismatch"], f"first mismatch at {run['mismatch'][0]}"
     assert run["until"] == 1.0 and run["fallbacks"] == (0, 0) and run["fallback_steps"] == 0
     # measured: 5.5e-12 relative over 1 s
-    assert run["max_du"] <= U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
+    assert run["max_du"] <= LEAN_U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]

@@ -179,6 +179,7 @@ static fmi2Status do_step(Instance *inst, double t, double h, double *values, vo
     const double x[RC_NX] = {values[VR_THETA], values[VR_PSI0], values[VR_DTHETA], values[VR_DPSI0]};
     fmi2Status status = fmi2OK;
     int result;
+    const int64_t warm_events = rc->warm_events;
     (void)h;
     memset(&out, 0, sizeof out);
     result = rc_step(w->solver, rc, t, x, &out);
@@ -199,6 +200,13 @@ static fmi2Status do_step(Instance *inst, double t, double h, double *values, vo
                     "NMPC step at t = %.6g s rejected (%s, |F| = %g): NSLQC law used, C/GMRES restarted (event %lld)",
                     t, rc_reason_name(out.reason), out.residual, (long long)rc->fallbacks);
     }
+    if (rc->warm_events > warm_events && rc_log_fallback(rc->warm_events))
+        /* a warm build's defect correction diverged (rolling_core.h, RC_WARM_GUARD_*): the
+         * same event as the Python controller's log, so an importer can tell the two apart */
+        fmu_log(inst, fmi2OK, LOG_EVENTS,
+                "warm guard at t = %.6g s: the defect correction grew %d updates in a row; plain "
+                "Gauss-Newton update (omega = 0) for %g s (event %lld)",
+                t, RC_WARM_GUARD_COUNT, RC_WARM_GUARD_HOLD, (long long)rc->warm_events);
     if (isfinite(out.u)) values[VR_U] = out.u; /* the core never commands a non-finite u; held if it did */
     if (isfinite(out.s_h) && isfinite(out.psi0_ref)) {
         values[VR_S_H] = out.s_h;
