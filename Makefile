@@ -18,7 +18,7 @@ venv: $(PY)
 
 demo: venv
 	$(PY) build_fmu.py --out build/
-	$(PY) -m harness paper --out out/
+	$(PY) -m harness paper --out out/ --beyond-paper
 	$(PY) -m harness validate --out out/validate
 
 test: venv

@@ -129,9 +129,12 @@ def _cmd_paper(args) -> None:
     if not (args.dt > 0):
         raise UserError(f"--dt must be a positive number of seconds, got {args.dt:g}")
     result = run_paper(Path(args.out), args.plant, args.controller, dt=args.dt, t_end=args.t_end,
-                       plant_interface=args.plant_interface, rtol=args.rtol)
+                       plant_interface=args.plant_interface, rtol=args.rtol, beyond_paper=args.beyond_paper)
     for row in result["claims"]:
         print(f"[{'holds' if row['holds'] else 'FAILS'}] {row['section']} {row['claim']}: {row['measured']}")
+    for label, m in (result["beyond_paper"] or {}).items():
+        print(f"[beyond the paper] {label}: max |theta| {m['max_abs_theta']:.4g} rad, max |psi0 - psi0_d| "
+              f"{m['max_abs_psi0_error']:.4g} rad, controller CPU {m['controller_cpu_s']:.4g} s")
     print(f"{result['claims_holding']} of {result['claims_total']} claims hold; report: {Path(args.out) / 'report.md'}")
 
 
@@ -233,6 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant-interface", choices=("me", "cs"), default=None,
                    help="plant as Model Exchange with CVode (default) or Co-Simulation")
     p.add_argument("--rtol", type=float, default=1e-12, help="CVode tolerance for an ME plant (default 1e-12)")
+    p.add_argument("--beyond-paper", action="store_true",
+                   help="also the real-time iteration (mode 2) beside C/GMRES on Fig. 13, in the controller "
+                        "library's loop (a section of report.md)")
     p.set_defaults(func=_cmd_paper)
 
     p = sub.add_parser("bench", help="controller timing, co-simulation wall time and FMU overheads")

@@ -228,7 +228,33 @@ def _extra_metrics(data: np.ndarray) -> dict:
             "max_solve_time_s": float(np.max(data["solve_time"])) if "solve_time" in data.dtype.names else 0.0}
 
 
-def write_report(path: Path, rows: list[dict], runs: dict, settings: dict) -> None:
+# Beyond the paper (issue 11's optional third mode): the real-time iteration
+# (controller/rti.py, mode 2) beside C/GMRES on the Fig. 13 scenario.  Through
+# the controller library's closed loop, not the FMUs: INTERFACES.md names
+# modes 0 and 1, so the pythonfmu controller FMU refuses mode 2 and the native
+# one runs RTI only as a separate build (build_fmu.py --derivative rti).
+def beyond_paper_runs(dt: float, t_end: float) -> dict:
+    """{label: ClosedLoopResult.summary() + the update} of the Fig. 13 NMPC
+    case (paper formulation, N = 15) with C/GMRES (the native FMU's lean
+    update, compiled) and with the RTI, each closing the library's loop."""
+    from controller import ControllerSettings
+    from controller.closed_loop import simulate
+    from controller.model_functions import ModelFunctions
+    from controller.native_fmu import FMU_DERIVATIVE
+    from fmu_src.model import SnakeModel
+
+    functions = ModelFunctions.from_model(SnakeModel())
+    runs = {}
+    for label, overrides in ((f"C/GMRES ({FMU_DERIVATIVE})", dict(mode=1, derivative=FMU_DERIVATIVE)),
+                             ("real-time iteration (mode 2)", dict(mode=2))):
+        settings = ControllerSettings.paper_nmpc(**overrides)
+        result = simulate(functions, settings, dt=dt, t_end=t_end)
+        runs[label] = {**result.summary(), "update_us_median": float(np.median(result.solve_time[1:]) * 1e6),
+                       "mode": int(result.settings.mode_id), "derivative": result.settings.derivative}
+    return runs
+
+
+def write_report(path: Path, rows: list[dict], runs: dict, settings: dict, beyond: dict | None = None) -> None:
     held = sum(r["holds"] for r in rows)
     lines = [
         "# Reproduction of Sections 5.2-5.4 with the FMUs",
@@ -264,6 +290,20 @@ def write_report(path: Path, rows: list[dict], runs: dict, settings: dict) -> No
                      f"{m['controller_cpu_s']:.4g} | {m['wall_s']:.3g} | {lost} |")
     lines += ["", "Figures: `controllability.png` (Figs. 10-11), `fig12_nslqc.png`, `fig13_nmpc_vs_nslqc.png`; "
               "per-run CSV and metrics in `runs/`.", ""]
+    if beyond:
+        lines += ["## Beyond the paper: real-time iteration beside C/GMRES", "",
+                  f"Fig. 13's NMPC case (paper formulation, N = 15) in the controller library's closed loop "
+                  f"at {settings['dt']:g} s (not through the FMUs: the FMU interface names modes 0 and 1; "
+                  f"controller/README.md, \"Real-time iteration\"). Controller CPU = the compiled updates' "
+                  f"solve_time summed, with the Python call around each.", "",
+                  "| update | max abs theta [rad] | max abs psi0-psi0_d [rad] | max abs u [rad/s2] | "
+                  "controller CPU [s] | update median [us] | fallbacks |",
+                  "|---|---|---|---|---|---|---|"]
+        for label, m in beyond.items():
+            lines.append(f"| {label} | {m['max_abs_theta']:.4g} | {m['max_abs_psi0_error']:.4g} | "
+                         f"{m['max_abs_u']:.4g} | {m['controller_cpu_s']:.4g} | {m['update_us_median']:.3g} | "
+                         f"{m['fallbacks']} |")
+        lines.append("")
     failed = [r for r in rows if not r["holds"]]
     if failed:
         lines += ["## Claims that do not hold here", ""]
@@ -274,7 +314,8 @@ def write_report(path: Path, rows: list[dict], runs: dict, settings: dict) -> No
 
 
 def run_paper(out_dir: Path, plant_path, controller_path, dt: float = 1e-3, t_end: float = 10.0,
-              plant_interface: str | None = None, rtol: float = 1e-12, progress: bool | None = None) -> dict:
+              plant_interface: str | None = None, rtol: float = 1e-12, progress: bool | None = None,
+              beyond_paper: bool = False) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     plant = read_fmu(plant_path, "plant")
@@ -326,8 +367,10 @@ def run_paper(out_dir: Path, plant_path, controller_path, dt: float = 1e-3, t_en
     first = summaries["nmpc_fig13"]
     settings = dict(plant=plant.path.name, controller=controller.path.name, dt=dt, t_end=t_end,
                     plant_interface=first["plant_interface"], rtol=rtol, s_h_input=first["s_h_input"])
-    write_report(out_dir / "report.md", rows, summaries, settings)
+    beyond = beyond_paper_runs(dt, t_end) if beyond_paper else None
+    write_report(out_dir / "report.md", rows, summaries, settings, beyond)
     result = {"claims_total": len(rows), "claims_holding": int(sum(r["holds"] for r in rows)),
+              "beyond_paper": beyond,
               "claims": rows, "criteria": dict(CRITERIA), "fast_dt": fast_dt if fast else None,
               "controllability": controllability, "runs": summaries,
               "riccati_solve_s": riccati_s, "settings": settings}
