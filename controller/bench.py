@@ -439,6 +439,14 @@ LEAN_VARIANTS = ("lean", "lean-gn", "lean-fw")
 SPEEDUP_TARGET = 5.0
 
 
+def _against_exact(r, exact) -> tuple[float, float, float]:
+    """(median speed-up, relative change of max|theta|, of max|psi0 - psi0_d|)
+    of run r against the exact update's run of the same scenario."""
+    return (exact["native_us_median"] / r["native_us_median"],
+            r["max_abs_theta"] / exact["max_abs_theta"] - 1,
+            r["max_abs_psi0_error"] / exact["max_abs_psi0_error"] - 1)
+
+
 def _timing_line(label, r, flops):
     return (f"  {label:<8s} {flops:>7d} flops/update; native update {r['native_us_median']:.2f} us median, "
             f"{r['native_us_p99']:.2f} p99, {r['native_us_max']:.2f} max; total CPU step() "
@@ -474,9 +482,7 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
             print(_timing_line(name, r, flops[name]))
         for variant in LEAN_VARIANTS:
             r = runs[variant]
-            speedup = exact["native_us_median"] / r["native_us_median"]
-            d_theta = r["max_abs_theta"] / exact["max_abs_theta"] - 1
-            d_psi = r["max_abs_psi0_error"] / exact["max_abs_psi0_error"] - 1
+            speedup, d_theta, d_psi = _against_exact(r, exact)
             print(f"  {variant}: median update {speedup:.2f}x cheaper than exact (target >= {SPEEDUP_TARGET:g}), "
                   f"{flops['exact'] / flops[variant]:.2f}x "
                   f"fewer flops; max|theta| {d_theta:+.2%}, max|psi0 - psi0_d| {d_psi:+.2%} against exact "
@@ -578,9 +584,7 @@ def rti_comparison(model, defaults: ControllerSettings, recovery=True) -> dict:
         for name, r in runs.items():
             print(_timing_line(name, r, flops[name]))
             if name != "exact":
-                d_theta = r["max_abs_theta"] / exact["max_abs_theta"] - 1
-                d_psi = r["max_abs_psi0_error"] / exact["max_abs_psi0_error"] - 1
-                speed = exact["native_us_median"] / r["native_us_median"]
+                speed, d_theta, d_psi = _against_exact(r, exact)
                 print(f"    {name}: median update {speed:.2f}x cheaper than exact (p99 "
                       f"{exact['native_us_p99'] / r['native_us_p99']:.2f}x); max|theta| {d_theta:+.3%}, "
                       f"max|psi0 - psi0_d| {d_psi:+.3%} against exact")
@@ -711,9 +715,7 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
         exact = runs["exact"]
         print(f"{label}:")
         for name, r in runs.items():
-            speedup = exact["native_us_median"] / r["native_us_median"]
-            d_theta = r["max_abs_theta"] / exact["max_abs_theta"] - 1
-            d_psi = r["max_abs_psi0_error"] / exact["max_abs_psi0_error"] - 1
+            speedup, d_theta, d_psi = _against_exact(r, exact)
             print(f"  {name:<8s} {flops[name]['total']:>7d} flops/update; update {r['native_us_median']:.2f} us median, "
                   f"{r['native_us_p99']:.1f} p99, {r['native_us_max']:.1f} max; total CPU {r['total_cpu_s']:.4f} s; "
                   f"{speedup:.2f}x cheaper than exact; max|theta| {r['max_abs_theta']:.6f} ({d_theta:+.3%}), "

@@ -118,6 +118,16 @@ GMRES_BREAKDOWN_RTOL = 1e-12
 _ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
 
 
+def check_rolling_dynamics(f, x, u, update: str) -> None:
+    """The lean update's and the RTI's recursions hard-code f = [dtheta,
+    dpsi0, a(x, u, G), u] (f_z is the gradient of the one row a): refuse
+    dynamics of another form with a clear error."""
+    for row, expected in ((0, x[2]), (1, x[3]), (3, u)):
+        if not ca.is_equal(ca.simplify(f[row] - expected), ca.SX(0)):
+            raise ValueError(f"the {update} needs dynamics of the form [dtheta, dpsi0, a(x, u, G), u]; "
+                             "use derivative='exact'")
+
+
 def _geometry_samples(model: ModelFunctions, grid) -> np.ndarray:
     """Exact [G; dG/ds_h] at the grid points (2 NG x n), by CasADi AD."""
     s = ca.SX.sym("s")
@@ -494,11 +504,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         du = dw[0]
         dw_in = [dw] if self.warm_residual else []
         f = self.model.dynamics(x, u, G, self._p)
-        # the recursions below hard-code f = [dtheta, dpsi0, a(x, u, G), u]
-        for row, expected in ((0, x[2]), (1, x[3]), (3, u)):
-            if not ca.is_equal(ca.simplify(f[row] - expected), ca.SX(0)):
-                raise ValueError("the lean update needs dynamics of the form "
-                                 "[dtheta, dpsi0, a(x, u, G), u]; use derivative='exact'")
+        check_rolling_dynamics(f, x, u, "lean update")
         a = f[_ROW_A]
         z = ca.vertcat(x, u)
         a_zG = ca.gradient(a, ca.vertcat(z, G))  # one reverse sweep: a_z and a_G

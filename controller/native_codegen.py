@@ -87,17 +87,15 @@ def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bo
     NP = int(np.asarray(model.p).size)
     if derivative not in DERIVATIVES:
         raise ValueError(f"derivative must be one of {DERIVATIVES}, got {derivative!r}")
-    extra = []
     if derivative == "exact":
         builder = CGMRESBuilder(model, n_horizon, kmax, bounded, "exact", runtime_p=True)
     elif derivative == RTI_DERIVATIVE:
         builder = RTIBuilder(model, n_horizon, bounded, geometry_input=True)
-        stages = LeanCGMRESBuilder(model, n_horizon, kmax, bounded, geometry_input=True)  # the table's pieces
-        extra = [stages.stage_points_function(), stages.geometry_slope_function()]
     else:
         builder = LeanCGMRESBuilder(model, n_horizon, kmax, bounded, tangent=LEAN_TANGENTS[derivative],
                                     geometry_input=True)
-        extra = [builder.stage_points_function(), builder.geometry_slope_function()]
+    # the table's pieces (controller/c/rc_lean.c), for every update that takes the geometry
+    extra = [] if derivative == "exact" else [builder.stage_points_function(), builder.geometry_slope_function()]
     update = builder.update_function()
     ins = update.mx_in()
     update = ca.Function("rc_update", ins, update(*ins), update.name_in(), update.name_out())

@@ -46,12 +46,10 @@ from __future__ import annotations
 import casadi as ca
 
 from .cgmres import NX, UPDATE_INPUTS, UPDATE_OUTPUTS, CGMRESBuilder, _BoundP
-from .cgmres_lean import GEOMETRY_GRID_POINTS, geometry_table
+from .cgmres_lean import _ROW_A, GEOMETRY_GRID_POINTS, LeanCGMRESBuilder, check_rolling_dynamics, geometry_table
 from .model_functions import ModelFunctions
 
 __all__ = ["RTIBuilder", "WARM_STARTS", "DEFAULT_WARM_START"]
-
-_ROW_A = 2  # the nonlinear row of f = [dtheta, dpsi0, a(x, u, G), u]
 
 # How the plan is carried to the next sample (the output Udot; the next
 # update starts from U + elapsed * Udot):
@@ -106,6 +104,12 @@ class RTIBuilder(CGMRESBuilder):
         self.table, self.grid = (None, None) if self.geometry_input else geometry_table(model, grid_points)
         self._build_rti_stage_functions()
 
+    # The C core's table pieces (geometry_input: rc_lean.c builds the table and
+    # looks it up at these stage points), the lean update's own: they read only
+    # what CGMRESBuilder has (the schedule, the model).
+    stage_points_function = LeanCGMRESBuilder.stage_points_function
+    geometry_slope_function = LeanCGMRESBuilder.geometry_slope_function
+
     # ------------------------------------------------------------------------
     @staticmethod
     def _fx_times(a_x, dx):
@@ -122,9 +126,7 @@ class RTIBuilder(CGMRESBuilder):
         x, G = ca.SX.sym("x", NX), ca.SX.sym("G", self.NG)
         u, dtau = ca.SX.sym("u"), ca.SX.sym("dtau")
         f = self.model.dynamics(x, u, G, self._p)
-        for row, expected in ((0, x[2]), (1, x[3]), (3, u)):
-            if not ca.is_equal(ca.simplify(f[row] - expected), ca.SX(0)):
-                raise ValueError("the RTI update needs dynamics of the form [dtheta, dpsi0, a(x, u, G), u]")
+        check_rolling_dynamics(f, x, u, "RTI update")
         a_z = ca.gradient(f[_ROW_A], ca.vertcat(x, u))  # one reverse sweep: (a_x, a_u)
         outs = ca.cse([x + dtau * f, x, a_z])
         if self.geometry_input:  # p as the last input, bound to the update's "p" symbol
