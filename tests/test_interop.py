@@ -26,10 +26,11 @@ from harness.interface import read_fmu
 from harness.interop import compare_with_harness, harness_jacobi
 from harness.paper import CASES
 from harness.results import read_csv
+from system_deps import import_or_skip
 from test_harness_support import native_controller_fmu, project_fmus
 
 pytest.importorskip("libcosimpy", reason="libcosimpy (pip, Python >= 3.11) is in the test extra")
-pytest.importorskip("ecospy", reason="ecospy (pip) is in the test extra; it needs Debian's libtbb12")
+import_or_skip("ecospy", "libtbb12")  # the wheel links libtbb.so.12 without declaring it
 
 SCENARIOS = {"nslqc_fig12": CASES["nslqc_q1e7"], "nmpc_fig13": CASES["nmpc_fig13"]}
 DT, T_END = 1e-3, 10.0

@@ -9,7 +9,6 @@ from __future__ import annotations
 import ctypes
 import gc
 import math
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 
 import c_driver_support
+import system_deps
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
@@ -657,8 +657,8 @@ def test_instantiate_init_step_free_cycles_do_not_grow_memory(unzipdir, md):
 # C driver
 # ---------------------------------------------------------------------------
 
-@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed (apt-get install valgrind)")
 def test_c_driver_under_valgrind(unzipdir, tmp_path):
+    system_deps.require_program("valgrind", "valgrind")
     c_driver_support.run_under_valgrind(unzipdir, tmp_path, MODEL_IDENTIFIER)
 
 

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import c_driver_support
+import system_deps
 from fmpy import extract, read_model_description, simulate_fmu
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
@@ -820,8 +821,8 @@ def test_wrong_guid_is_refused(unzipdir, md):
 # C driver: the FMI API from C, under valgrind memcheck and AddressSanitizer
 # ---------------------------------------------------------------------------
 
-@pytest.mark.skipif(shutil.which("valgrind") is None, reason="valgrind not installed (apt-get install valgrind)")
 def test_c_driver_under_valgrind(unzipdir, tmp_path):
+    system_deps.require_program("valgrind", "valgrind")
     c_driver_support.run_under_valgrind(unzipdir, tmp_path, "SnakePassiveJoint")
 
 
