@@ -99,7 +99,7 @@ from .model_functions import ModelFunctions
 from .nslqc import solve_riccati
 from .rolling import RollingController
 from .schedule import GaitSchedule
-from .settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings
+from .settings import RECOMMENDED_SAMPLING_PERIOD, RUNTIME_PARAMETER_NAMES, ControllerSettings
 
 REFERENCE = dict(n_horizon=20, kmax=5)
 REFERENCE_DT = 1e-3
@@ -107,30 +107,26 @@ THETA_TOLERANCE = 1.2   # max|theta| at the defaults may exceed the reference's 
 PAPER_CPU_S = 0.53      # the paper's figure for the 10 s run
 
 
-class _TimedUpdate:
-    """Wraps the native update to time the call alone (thread CPU time, like
-    step()'s solve_time, so other processes on the machine do not count), and
-    keeps the inputs and the plan U of the first update at or after each of
-    ``instants`` (for the optimality check)."""
+class _PlanRecorder:
+    """Keeps the inputs and the plan U of the first step at or after each of
+    ``instants`` (for the optimality check), from the controller's state and
+    its terminal input (the C core's)."""
 
-    def __init__(self, update, instants=()):
-        self.update = update
-        self.durations = []
-        self.backend = update.backend
-        self.path = update.path
-        self.function = update.function
+    def __init__(self, ctrl, instants=()):
+        self.ctrl = ctrl
         self.pending = sorted(instants)
         self.records = []
 
-    def __call__(self, *args):
-        started = time.thread_time()
-        out = self.update(*args)
-        self.durations.append(time.thread_time() - started)
-        if self.pending and args[3] >= self.pending[0] - 1e-12:
+    def __call__(self, step, t, x):
+        out = step(t, x)
+        if self.pending and t >= self.pending[0] - 1e-12:
             self.pending.pop(0)
-            x, t, params, terminal = args[2], args[3], args[5], args[6]  # (args[7]: p)
-            self.records.append({"t": float(t), "x": np.array(x, float), "params": np.array(params, float),
-                                 "terminal": np.array(terminal, float), "U": np.array(out[0], float)})
+            state = self.ctrl.get_state()
+            params = self.ctrl.settings.runtime_vector()
+            params[RUNTIME_PARAMETER_NAMES.index("horizon_start")] = state["horizon_start"]
+            self.records.append({"t": float(t), "x": np.array(x, float), "params": params,
+                                 "terminal": np.asarray(self.ctrl.terminal_input(t), float).reshape(-1),
+                                 "U": np.array(state["U"], float)})
         return out
 
 
@@ -143,14 +139,17 @@ def run_nmpc(model, settings: ControllerSettings, dt: float, x0=None, instants=(
     """One closed loop; disturbance = (t_d, theta_d): theta set to theta_d at t_d.
     ctrl: a controller built for ``settings`` (default: built here)."""
     ctrl = RollingController.from_model(model, settings) if ctrl is None else ctrl
-    timed = _TimedUpdate(ctrl._update, instants)
-    ctrl._update = timed
-    if disturbance is None:
-        result = simulate(model, controller=ctrl, dt=dt, x0=x0)
-    else:
-        result = _disturbed_loop(model, ctrl, dt, x0, *disturbance)
+    recorder, step = _PlanRecorder(ctrl, instants), ctrl.step
+    ctrl.step = lambda t, x: recorder(step, t, x)
+    try:
+        if disturbance is None:
+            result = simulate(model, controller=ctrl, dt=dt, x0=x0)
+        else:
+            result = _disturbed_loop(model, ctrl, dt, x0, *disturbance)
+    finally:
+        del ctrl.step
     step_us = result.solve_time * 1e6
-    native_us = np.array(timed.durations) * 1e6
+    native_us = step_us  # the C core's rc_step: the update and its step logic
     return {
         "n_horizon": ctrl.settings.n_horizon, "kmax": ctrl.settings.kmax, "dt": dt,
         "derivative": ctrl.settings.derivative, "backend": ctrl.backend,
@@ -161,7 +160,7 @@ def run_nmpc(model, settings: ControllerSettings, dt: float, x0=None, instants=(
         "total_cpu_s": result.controller_cpu(),
         "max_abs_theta": result.max_abs_theta(), "max_abs_psi0_error": result.max_abs_psi0_error(),
         "max_abs_u": result.max_abs_u(), "fallbacks": int(np.sum(result.fallback)),
-        "records": timed.records, "result": result,
+        "records": recorder.records, "result": result,
     }
 
 
@@ -540,9 +539,10 @@ def rti_controller(model, settings: ControllerSettings, warm_start: str) -> Roll
     (rti.WARM_STARTS; the default one is what mode 2 builds)."""
     from . import native
     from .rti import DEFAULT_WARM_START, RTIBuilder
-    from .rolling import update_key
     ctrl = RollingController.from_model(model, settings)
-    if warm_start != DEFAULT_WARM_START:
+    if warm_start != DEFAULT_WARM_START:  # the C core has the default one: the oracle's Python step
+        from tests.oracle.rolling_reference import ReferenceController, update_key
+        ctrl = ReferenceController.from_model(model, settings)
         functions = ModelFunctions.from_model(model)
         s = ctrl.settings
         ctrl._update = native.load_or_compile(
@@ -644,15 +644,14 @@ def native_run(model, settings: ControllerSettings, library, dt: float, instants
     of the update there (for optimality_check)."""
     from .closed_loop import _plant, equilibrium_state
     from .native_core import CoreController
-    from .settings import RUNTIME_PARAMETER_NAMES
     functions = ModelFunctions.from_model(model)
     core = CoreController(library, settings, p=functions.p)
-    python = RollingController(functions, settings.replace(derivative="exact"))  # terminal input only
-    s = python.settings
-    plant = _plant(functions, python.schedule, dt, 2.5e-4, "continuous", {})
+    s = settings.resolved(functions.s_h_range_values)
+    schedule = GaitSchedule.from_settings(s)
+    plant = _plant(functions, schedule, dt, 2.5e-4, "continuous", {})
     t_end = s.t_end if t_end is None else t_end
     n = int(round((t_end - s.t_start) / dt))
-    x = equilibrium_state(functions, python.schedule.s_h(s.t_start))
+    x = equilibrium_state(functions, schedule.s_h(s.t_start))
     pending, records = sorted(instants), []
     solve, theta, psi_error = [], 0.0, 0.0
     horizon_start = RUNTIME_PARAMETER_NAMES.index("horizon_start")
@@ -666,9 +665,8 @@ def native_run(model, settings: ControllerSettings, library, dt: float, instants
             state = core.state
             params = s.runtime_vector()
             params[horizon_start] = state.horizon_start
-            python._horizon_start = state.horizon_start
             records.append({"t": t, "x": np.array(x, float), "params": params,
-                            "terminal": np.array(python._terminal(t), float), "U": np.array(state.U[:], float)})
+                            "terminal": core.terminal_input(t).reshape(-1), "U": np.array(state.U[:], float)})
         if k < n:
             x = np.asarray(plant(x, u, t)[0]).reshape(4).copy()
     us = np.array(solve) * 1e6
@@ -764,7 +762,8 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
 def core_comparison(model, t_end: float = 10.0) -> dict:
     """Figures of the C core against RollingController (see --core)."""
     import logging
-    from .native_core import CORE_SCENARIOS, CoreLibrary, core_scenarios, lockstep
+    from tests.oracle.lockstep import lockstep  # the C core against the former Python step
+    from .native_core import CORE_SCENARIOS, CoreLibrary, core_scenarios
     functions = ModelFunctions.from_model(model)
     libraries = {}
     figures = {}

@@ -48,7 +48,8 @@ from .rti import RTIBuilder
 from .model_functions import ModelFunctions
 from .nslqc import RICCATI_GRID_STEP, RICCATI_MAX_INTERVALS, RICCATI_SUBSTEPS, riccati_functions
 from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings, auto_dummy_weight
-from .rolling import FALLBACK_REASONS, LEAN_TANGENTS, is_warm
+from .rolling import LEAN_TANGENTS, is_warm
+from .step_rules import FALLBACK_REASONS, c_macros
 
 __all__ = ["write_controller_sources", "core_functions", "C_SETTING_FIELDS", "CORE_DIR", "DERIVATIVES",
            "DEFAULT_DERIVATIVE"]
@@ -297,7 +298,11 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
          f"#define RC_RICCATI_MAX_INTERVALS {RICCATI_MAX_INTERVALS}",
          f"#define RC_S_H_TOLERANCE {S_H_TOLERANCE!r}",
          f"#define RC_NCONSTRAINTS {n_constraints}", f"#define RC_NSETTINGS_RULES {len(rules)}",
-         f"#define RC_NREASONS {len(FALLBACK_REASONS) + 1}", ""]
+         f"#define RC_NREASONS {len(FALLBACK_REASONS) + 1}", "", *c_macros(),
+         "/* why a step's output is not the NMPC solution (step_rules.FALLBACK_REASONS, 1-based) */",
+         "enum {", "    RC_REASON_NONE = 0,",
+         *[f"    RC_REASON_{reason.upper().replace('-', '_')} = {i}," for i, reason in enumerate(FALLBACK_REASONS, 1)],
+         "};", ""]
     h.append("/* work sizes (arg, res, iw, w) of the generated functions */")
     for f in functions:
         tag = f.name().upper()

@@ -1,17 +1,20 @@
-"""ctypes facade of the C core (controller/c/rolling_core.{c,h}).
+"""ctypes binding of the C core (controller/c/rolling_core.{c,h}): its signatures, declared once.
 
-    lib = CoreLibrary.build(k=5, n_horizon=15, kmax=5, bounded=False)   # gcc, cached
+    lib = CoreLibrary.for_model(functions, n_horizon=15, kmax=5, bounded=False)  # gcc, cached
     core = CoreController(lib, ControllerSettings(), p=model.p)
     u, info = core.step(t, x)          # info: StepInfo of controller/rolling.py
     blob = core.get_state()            # bytes of RcState (memcpy); core.set_state(blob)
 
-Used by the tests (tests/test_rolling_core.py) to hold the C core equal to
-RollingController, and by whoever wants the native step from Python.  The
-library is built from write_controller_sources with the flags of the FMU's
-strict build (-Wall -Wextra -Wpedantic -Werror, no FMA contraction so it
-reproduces CasADi's own arithmetic) and cached under native.default_cache_dir()
-by the hash of every source and the flags (the generated update is ~1 MB of C:
-~20 s of gcc, once).
+controller/rolling.RollingController (the library's run-time object) wraps
+CoreController; the bench and the tests use both directly.  The library is
+built from write_controller_sources with the flags of the FMU's strict build
+(-Wall -Wextra -Wpedantic -Werror, no FMA contraction so it reproduces
+CasADi's own arithmetic) and cached under native.default_cache_dir():
+CoreLibrary.build by the hash of every generated source and the flags,
+CoreLibrary.for_model by a key of the model's functions, the structure and
+the text of every source that generates the C (known before generating, so a
+cached core loads without CasADi code generation; the generated update is
+~1 MB of C: ~20 s of gcc, once per structure).
 """
 from __future__ import annotations
 
@@ -26,16 +29,22 @@ from pathlib import Path
 import numpy as np
 
 from . import native
-from .native_codegen import C_SETTING_FIELDS, DEFAULT_DERIVATIVE, RTI_DERIVATIVE, write_controller_sources
-from .rolling import FALLBACK_REASONS, StepInfo
-from .settings import NMPC, RTI, ControllerSettings, auto_dummy_weight
+from .native_codegen import C_SETTING_FIELDS, DEFAULT_DERIVATIVE, DERIVATIVES, write_controller_sources
+from .rolling import StepInfo
+from .settings import ControllerSettings, auto_dummy_weight
+from .step_rules import FALLBACK_REASONS
 
-__all__ = ["CoreLibrary", "CoreController", "CoreError", "STRICT_FLAGS", "lockstep", "core_scenarios",
-           "CORE_SCENARIOS"]
+__all__ = ["CoreLibrary", "CoreController", "CoreError", "STRICT_FLAGS", "core_scenarios", "CORE_SCENARIOS",
+           "RC_WARN_BACKWARDS"]
 
 STRICT_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fPIC", "-shared",
                 "-Wall", "-Wextra", "-Wpedantic", "-Werror")
 RC_OK, RC_DISCARD, RC_ERROR = 0, 1, -1
+RC_WARN_BACKWARDS = 1  # RcStepOutput.warnings: t < t_last, U not advanced
+# Everything whose text defines a core library's C (its cache key in for_model).
+_CORE_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py", "nslqc.py",
+                 "model_functions.py", "native_codegen.py", "native_core.py", "rolling.py", "step_rules.py",
+                 "c/rolling_core.c", "c/rolling_core.h", "c/rc_lean.c", "c/rc_lean.h")
 _INT_FIELDS = ("mode", "n_horizon", "kmax")
 
 
@@ -72,6 +81,18 @@ def _state_type(n_u: int):
 def _settings_type(n_p: int):
     fields = [(n, ctypes.c_int if n in _INT_FIELDS else ctypes.c_double) for n in C_SETTING_FIELDS]
     return type("RcSettings", (ctypes.Structure,), {"_fields_": fields + [("p", ctypes.c_double * n_p)]})
+
+
+def _compile(compiler: str, flags, files, library: Path) -> None:
+    """gcc the core's sources into library (atomically: concurrent processes see all or nothing)."""
+    fd, out = tempfile.mkstemp(suffix=".so", dir=str(library.parent))
+    os.close(fd)
+    cmd = [compiler, *flags, *map(str, files), "-o", out, "-lm"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        os.unlink(out)
+        raise native.CompileError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
+    os.replace(out, library)
 
 
 class CoreLibrary:
@@ -119,6 +140,7 @@ class CoreLibrary:
             "rc_lean_table_eval": (None, [vp, ctypes.c_double, D]),
             "rc_lean_table_cells": (ctypes.c_int, [vp]),
             "rc_lean_table_build_time": (ctypes.c_double, [vp]),
+            "rc_terminal_input": (None, [vp, vp, ctypes.c_double, D]),
         }
         for name, (restype, argtypes) in signatures.items():
             fn = getattr(lib, name)
@@ -133,6 +155,62 @@ class CoreLibrary:
         self.state_size = int(lib.rc_sizeof_state())
         if self.state_size != ctypes.sizeof(self.State):
             raise RuntimeError(f"RcState layout mismatch: C {self.state_size} bytes, ctypes {ctypes.sizeof(self.State)}")
+
+    @staticmethod
+    def structure_key(model, n_horizon: int, kmax: int, bounded: bool, derivative: str) -> str:
+        """Identifies the C a core library is built from, without generating it:
+        the model's functions (not p: a run-time input), its constraints, the
+        structure, CasADi's version and the text of every source (_CORE_SOURCES)."""
+        import casadi
+        digest = hashlib.sha256(model.graph_key().encode())
+        if model.constraints is not None:
+            digest.update(model.constraints.serialize().encode())
+        digest.update(repr((tuple(model.constraint_messages), tuple(model.parameter_names), int(n_horizon),
+                            int(kmax), bool(bounded), derivative, casadi.__version__)).encode())
+        here = Path(__file__).resolve().parent
+        for name in _CORE_SOURCES:
+            digest.update(name.encode() + (here / name).read_bytes())
+        return digest.hexdigest()
+
+    @classmethod
+    def for_model(cls, model, n_horizon: int, kmax: int, bounded: bool, derivative: str = DEFAULT_DERIVATIVE,
+                  cache_dir=None, search_dirs=(), compiler: str | None = None) -> "CoreLibrary":
+        """The core for this model (ModelFunctions) and structure: from a search
+        directory (e.g. a bundle's native/, named by structure_key alone), else
+        the cache (named by the key and the compiler), else generated and
+        compiled there.  Loading a cached core needs no C compiler."""
+        if derivative not in DERIVATIVES:
+            raise ValueError(f"derivative must be one of {DERIVATIVES} (the C core's updates), got {derivative!r}")
+        key = cls.structure_key(model, n_horizon, kmax, bounded, derivative)
+        shape = dict(n_p=int(np.asarray(model.p).size), n_u=(3 if bounded else 1) * int(n_horizon),
+                     n_horizon=int(n_horizon), kmax=int(kmax), bounded=bool(bounded), derivative=derivative,
+                     n_geometry=int(model.n_geometry))
+        for directory in search_dirs:
+            shipped = Path(directory) / cls.shipped_name(key)
+            if shipped.exists():
+                try:
+                    return cls(shipped, **shape)
+                except OSError:  # another platform's library: build here
+                    pass
+        compiler = compiler or native.find_compiler()
+        if compiler is None:
+            raise native.CompileError("no C compiler found (set CC or install gcc): the controller step is "
+                                      "the C core, compiled once per structure (docs/controller-core.md)")
+        cache = Path(cache_dir) if cache_dir is not None else native.default_cache_dir()
+        compiler_id = hashlib.sha256(" ".join((native._compiler_id(compiler), *STRICT_FLAGS)).encode()).hexdigest()
+        library = cache / f"rolling_core_{key[:20]}_{compiler_id[:8]}.so"
+        if not library.exists():
+            cache.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=str(cache)) as tmp:
+                files = write_controller_sources(tmp, model.k, n_horizon, kmax, bounded, model=model,
+                                                 derivative=derivative)
+                _compile(compiler, STRICT_FLAGS, files, library)
+        return cls(library, **shape)
+
+    @staticmethod
+    def shipped_name(key: str) -> str:
+        """A core library's file name in a bundle (compiler-independent)."""
+        return f"rolling_core_{key[:20]}.so"
 
     @classmethod
     def build(cls, k: int = 5, n_horizon: int = 15, kmax: int = 5, bounded: bool = False,
@@ -154,19 +232,16 @@ class CoreLibrary:
                 digest.update(path.name.encode() + path.read_bytes())
             library = cache / f"rolling_core_{digest.hexdigest()[:20]}.so"
             if not library.exists():
-                fd, out = tempfile.mkstemp(suffix=".so", dir=str(cache))
-                os.close(fd)
-                cmd = [compiler, *flags, *map(str, files), "-o", out, "-lm"]
-                proc = subprocess.run(cmd, capture_output=True, text=True)
-                if proc.returncode != 0:
-                    os.unlink(out)
-                    raise native.CompileError(f"{' '.join(cmd)} failed:\n{proc.stderr[-4000:]}")
-                os.replace(out, library)
+                _compile(compiler, flags, files, library)
             header = (Path(tmp) / "rc_generated.h").read_text().splitlines()
             n_p = int(next(line.split()[2] for line in header if line.startswith("#define RC_NP ")))
             n_g = int(next(line.split()[2] for line in header if line.startswith("#define RC_NG ")))
         return cls(library, n_p, (3 if bounded else 1) * int(n_horizon), int(n_horizon), int(kmax), bool(bounded),
                    derivative, n_g)
+
+    def log_event(self, count: int) -> bool:
+        """The one log throttle (rc_log_fallback): log the count-th fallback / warm-guard event?"""
+        return bool(self.lib.rc_log_fallback(int(count)))
 
     # -- settings -------------------------------------------------------------------------
     def warm_guard_rule(self) -> tuple[float, int, float]:
@@ -182,11 +257,7 @@ class CoreLibrary:
         self.lib.rc_settings_default(ctypes.byref(out))
         if settings is not None:
             for name in C_SETTING_FIELDS:
-                value = getattr(settings, name)
-                if name == "mode":
-                    value = settings.mode_id
-                    if value == RTI and self.derivative == RTI_DERIVATIVE:
-                        value = NMPC  # the core runs its "rti" update under its NMPC step (mode 1)
+                value = settings.mode_id if name == "mode" else getattr(settings, name)
                 if name == "dummy_weight" and value is None:
                     value = auto_dummy_weight(settings.terminal_weight)
                 if value is None:
@@ -274,13 +345,18 @@ class CoreController:
                                                 ctypes.byref(self._out))
         o = self._out
         if self.status == RC_ERROR:
-            raise ValueError(f"controller step failed at t = {t} (time must be finite)")
+            raise ValueError(f"controller step needs a finite time, got t = {t}")
         reason = FALLBACK_REASONS[o.reason - 1] if o.reason else None
         return o.u, StepInfo(o.solve_time, o.residual, bool(o.fallback), o.s_h, o.psi0_ref, o.gmres_residual,
                              reason, bool(o.lost), bool(o.warm_guard))
 
     def last_output(self) -> RcStepOutput:
         return self._out
+
+    @property
+    def stepped_backwards(self) -> bool:
+        """The last step's t was before the previous one (U not advanced)."""
+        return bool(self._out.warnings & RC_WARN_BACKWARDS)
 
     # -- state: the raw RcState bytes ---------------------------------------------------------
     def get_state(self) -> bytes:
@@ -351,75 +427,12 @@ class CoreController:
         self._x[:] = [float(v) for v in x]
         return float(self.library.lib.rc_nslqc_law(self._solver, float(t), self._x))
 
+    def terminal_input(self, t: float) -> np.ndarray:
+        """The update's terminal input at t for the live state (rc_terminal_input): 2 x 16."""
+        out = (ctypes.c_double * 32)()
+        self.library.lib.rc_terminal_input(self._solver, ctypes.byref(self._state), float(t), out)
+        return np.array(out[:]).reshape(2, 16)
 
-
-def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: float, dt: float = 1e-3,
-             x0=None, events=None, stop_theta: float = 0.5 * np.pi) -> dict:
-    """The C core and RollingController, each closing its own loop on the
-    reference plant integration of controller.closed_loop, in lockstep.
-
-    events: {step index: x -> measured x}; a finite result also resets that
-    loop's plant state (a disturbance), a non-finite one is only measured.
-    Stops early once the Python loop's |theta| > stop_theta (fallen over: from
-    there the spinning robot's loop is chaotic and two loops at round-off
-    distance separate).  Returns max_du, max_u, the time compared up to, the
-    fallback steps and reasons of both, the warm guard's events of both
-    (warm_events), and per-step CPU times (s).  A step whose flags (fallback,
-    reason, control_lost, warm_guard) or reference differ is in "mismatch"."""
-    from .closed_loop import _plant, equilibrium_state
-    from .model_functions import ModelFunctions
-    from .rolling import RollingController
-
-    functions = ModelFunctions.from_model(model)
-    events = events or {}
-    if settings.mode_id == RTI or library.derivative == RTI_DERIVATIVE:
-        # Python's mode 2 against a core built with the "rti" update (run as its mode 1)
-        if settings.mode_id != RTI or library.derivative != RTI_DERIVATIVE:
-            raise ValueError(f"mode {settings.mode_id} but the core was built with {library.derivative!r} "
-                             f"(mode 2 needs a core built with derivative {RTI_DERIVATIVE!r}, and back)")
-    elif settings.derivative != library.derivative and not (settings.derivative == "difference"
-                                                            and library.derivative == "exact"):
-        raise ValueError(f"settings.derivative {settings.derivative!r} but the core was built with "
-                         f"{library.derivative!r}")
-    py = RollingController(functions, settings)
-    core = CoreController(library, settings, p=functions.p)
-    plant = _plant(functions, py.schedule, dt, 2.5e-4, "continuous", {})
-    n = int(round(t_end / dt))
-    x_py = (equilibrium_state(functions, py.schedule.s_h(0.0)) if x0 is None
-            else np.array(x0, dtype=float).reshape(4))
-    x_c = x_py.copy()
-    out = {"max_du": 0.0, "max_u": 0.0, "until": t_end, "mismatch": [], "reasons": set(),
-           "fallback_steps": 0, "c_cpu": [], "py_cpu": [], "core": core, "python": py}
-    for k in range(n + 1):
-        t = k * dt
-        seen_py, seen_c = x_py, x_c
-        if k in events:
-            seen_py, seen_c = events[k](x_py), events[k](x_c)
-            if np.all(np.isfinite(seen_py)):
-                x_py, x_c = seen_py, seen_c
-        u_py, info_py = py.step(t, seen_py)
-        u_c, info_c = core.step(t, seen_c)
-        out["max_du"] = max(out["max_du"], abs(u_c - u_py))
-        out["max_u"] = max(out["max_u"], abs(u_py))
-        out["c_cpu"].append(info_c.solve_time)
-        out["py_cpu"].append(info_py.solve_time)
-        if (info_c.fallback, info_c.fallback_reason, info_c.control_lost, info_c.warm_guard) != \
-                (info_py.fallback, info_py.fallback_reason, info_py.control_lost, info_py.warm_guard) \
-                or abs(info_c.s_h - info_py.s_h) > 1e-12 or abs(info_c.psi0_ref - info_py.psi0_ref) > 1e-9:
-            out["mismatch"].append((t, info_py, info_c))
-        out["fallback_steps"] += info_py.fallback
-        if info_py.fallback_reason:
-            out["reasons"].add(info_py.fallback_reason)
-        if abs(x_py[0]) > stop_theta:
-            out["until"] = t
-            break
-        if k < n:
-            x_py = plant(x_py, u_py, t)[0].copy()
-            x_c = plant(x_c, u_c, t)[0].copy()
-    out["fallbacks"] = (py.fallback_count, core.fallback_count)
-    out["lost_at"] = (py.control_lost_at, core.control_lost_at)
-    out["warm_events"] = (py.warm_guard_events, core.warm_guard_events)
-    return out
 
 
 CORE_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "defaults", "perturbed_start", "disturbance", "disturbance_fall",

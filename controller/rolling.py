@@ -1,8 +1,8 @@
-"""RollingController: the run-time object of both controllers.
+"""RollingController: the run-time object of both controllers, a facade over the C core.
 
 Construction:
     RollingController.from_model(model, settings)   # a model per fmu_src/CONTRACT.md
-    RollingController.from_bundle(directory)        # serialised functions (+ compiled library)
+    RollingController.from_bundle(directory)        # serialised functions (+ compiled core)
     ctrl.export_bundle(directory)
 
 Use:
@@ -11,32 +11,37 @@ Use:
     state = ctrl.get_state()       # plain dict (lists, floats): FMU get/set state
     ctrl.set_state(state)
 
-Only numpy, scipy, casadi and this package (relative imports) are needed at
-run time, so the directory can be copied elsewhere (e.g. into an FMU).
+The step (zero-horizon start, acceptance and rejection, the NSLQC fallback,
+restart and hold, the warm guard, the terminal fade, the declared loss, the
+non-finite-input rule) is controller/c/rolling_core.c, the one implementation,
+called through ctypes (controller/native_core.py); its numbers are
+controller/step_rules.py.  This module only converts, logs and keeps the
+public API.  A C compiler is needed once per structure (n_horizon, kmax,
+bounded, derivative): the core is compiled into the cache, or shipped in a
+bundle (docs/controller-core.md).  Only numpy, scipy, casadi and this package
+(relative imports) are needed at run time, so the directory can be copied
+elsewhere (e.g. into an FMU).
 """
 from __future__ import annotations
 
-import copy
-import hashlib
 import json
 import logging
 import math
 import shutil
-import time
 import warnings
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from . import native
-from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
+from .cgmres import CGMRESBuilder
 from .cgmres_lean import LeanCGMRESBuilder, is_warm_tangent
 from .model_functions import ModelFunctions
-from .nslqc import NSLQC, sweep_functions, sweep_key
-from .schedule import GaitSchedule, horizon_length, horizon_rate
+from .schedule import GaitSchedule
 from .rti import RTIBuilder
-from .settings import NMPC, RTI, RUNTIME_PARAMETER_NAMES, ControllerSettings
+from .settings import NMPC, RTI_UPDATE, ControllerSettings
+from .step_rules import (FALLBACK_REASONS, LOSS_ANGLE, LOSS_LOOKAHEAD, WARM_GUARD_COUNT, WARM_GUARD_GROWTH,
+                         WARM_GUARD_HOLD)
 
 # settings.derivative of the lean updates -> their time tangent
 LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton",
@@ -48,77 +53,15 @@ LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-new
                     for letter, kind in (("i", "linear"), ("c", "cubic")) for m in (2, 3, 4)}}
 
 __all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "LOSS_ANGLE", "LOSS_LOOKAHEAD",
-           "WARM_GUARD_GROWTH", "WARM_GUARD_COUNT", "WARM_GUARD_HOLD", "is_warm", "loss_indicator", "update_key"]
+           "WARM_GUARD_GROWTH", "WARM_GUARD_COUNT", "WARM_GUARD_HOLD", "is_warm", "loss_message", "discarded_message",
+           "update_builder"]
 
 log = logging.getLogger(__name__)
 
-BUNDLE_FORMAT = 1
+BUNDLE_FORMAT = 2  # 2: the compiled C core (1: a compiled CasADi update plus the Python step)
 _BUNDLE_FILE = "bundle.json"
-_UPDATE_NAME = "cg_update"
-# Sources whose text defines the generated update: part of the cache key, so
-# editing them never reuses a stale library.
-_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py")
-# Modes with a compiled update (C/GMRES, or the real-time iteration of rti.py)
-_UPDATE_MODES = (NMPC, RTI)
-# Fallback events logged individually before switching to every 1000th.
-_LOGGED_FALLBACKS = 10
-
-
-# Why a step's output is the NSLQC law instead of NMPC (StepInfo.fallback_reason):
-#   "non-finite-state"  the measured state has a NaN or inf: the sample is
-#                       DISCARDED (the one rule of both front ends and the C
-#                       core, controller/c/rolling_core.h): state untouched (no
-#                       counter, no restart, U not advanced), the previous
-#                       command held (0 before any); the next finite sample
-#                       continues from the last good one
-#   "non-finite"        the NMPC solution (U, U-dot, u or |F|) is not finite
-#   "residual"          |F(U, x, t)| > fallback_residual
-#   "input"             |u| > fallback_input
-#   "hold"              within fallback_hold after one of the above (C/GMRES idle)
-FALLBACK_REASONS = ("non-finite-state", "non-finite", "residual", "input", "hold")
-
-# The declared loss of control (StepInfo.control_lost, the controller FMUs'
-# output control_lost; the same rule in controller/c/rolling_core.c, RC_LOSS_*):
-# lost once max(|theta|, |theta + LOSS_LOOKAHEAD * dtheta|) >= LOSS_ANGLE on a
-# finite measured sample, in either mode; latched until reset() or start().
-#   LOSS_ANGLE      the head-fall angle: at |theta| = pi/2 the head is as low as
-#                   the recovery criterion's fallen head (controller/bench.py,
-#                   head_kept_up: head_z at theta = +-pi/2)
-#   LOSS_LOOKAHEAD  s, about the time constant of the passive joint's unstable
-#                   mode (its rate is up to ~9 1/s over the schedule): theta +
-#                   dtheta / lambda is that mode's coordinate for the pendulum
-#                   theta'' = lambda^2 theta, so the rule fires one time
-#                   constant before theta reaches the head-fall angle at the
-#                   current rate.  Measured (controller/README.md, "Disturbance
-#                   recovery and the declared loss"): the 54 runaways of the
-#                   recovery table pass it at |theta| = 0.81-1.39 rad, 0.03-0.09 s
-#                   before |theta| = pi/2; none of its 70 recovered runs does
-#                   (swings up to 1.19 rad).
-LOSS_ANGLE = 0.5 * math.pi
-LOSS_LOOKAHEAD = 0.1
-
-
-# The warm guard (derivatives whose tangent has the "-warm" suffix, e.g. "lean-fw";
-# the same rule in controller/c/rolling_core.c, RC_WARM_GUARD_*).  Such an update is a
-# defect correction carried across updates, Udot <- Udot + M^-1 (b - F_U Udot) with the
-# Gauss-Newton M: it converges while M^-1 F_U is near I and diverges geometrically
-# where it is not (after a large disturbance: the costates are large).  The guard
-# watches the correction c_k = |Udot_k - Udot_(k-1)| of consecutive accepted updates:
-# once c_k > WARM_GUARD_GROWTH * c_(k-1) in WARM_GUARD_COUNT updates in a row, the
-# correction is diverging, and the update runs with omega = 0 (params "warm_weight":
-# the plain Gauss-Newton GMRES, lean-fd's update, which converges to M^-1 b whatever
-# the costates) for WARM_GUARD_HOLD s, then goes back to omega = 1 (and fires again if
-# it still diverges).  A restart (rejection, end of a fallback hold, start) begins the
-# count afresh: its first correction starts from Udot = 0.  Measured (controller/
-# README.md, "lean-fw"): the nominal loops (Fig. 13 at 1 ms, N = 20; the defaults, N =
-# 15 at 10 ms; with and without the terminal cost) grow at most 2 updates in a row by
-# 1.5x (from the zero-horizon start, and at round-off level mid-run); the corrections
-# that diverge after theta := 0.35 / 0.41 rad at 5 s grow 17 / 9 updates in a row, by 2-2.5x
-# each.  The hold: a diverging correction that resumes at once costs another
-# WARM_GUARD_COUNT steps of growth each time; 1 s covers the recovery transient.
-WARM_GUARD_GROWTH = 1.5
-WARM_GUARD_COUNT = 4
-WARM_GUARD_HOLD = 1.0
+_STATE_FIELDS = ("t_last", "horizon_start", "hold_until", "u_last", "steps", "fallbacks", "fallback_steps",
+                 "lost_at", "warm_until", "warm_last", "warm_events", "warm_growing")
 
 
 def is_warm(derivative: str) -> bool:
@@ -127,15 +70,22 @@ def is_warm(derivative: str) -> bool:
     return derivative in LEAN_TANGENTS and is_warm_tangent(LEAN_TANGENTS[derivative])
 
 
-def loss_indicator(x) -> float:
-    """max(|theta|, |theta + LOSS_LOOKAHEAD * dtheta|) of x = (theta, psi0, dtheta, dpsi0):
-    control is declared lost once it reaches LOSS_ANGLE."""
-    theta, dtheta = float(x[0]), float(x[2])
-    return max(abs(theta), abs(theta + LOSS_LOOKAHEAD * dtheta))
+def loss_message(t: float, x) -> str:
+    """The message of a declared loss of control (the library's log and the FMUs')."""
+    return (f"control lost at t = {t:.6g} s: theta = {float(x[0]):.4g} rad, dtheta = {float(x[2]):.4g} rad/s "
+            f"(|theta + {LOSS_LOOKAHEAD:g} s * dtheta| or |theta| >= "
+            f"{'pi/2' if LOSS_ANGLE == 0.5 * math.pi else f'{LOSS_ANGLE:.4g} rad'}, the head-fall angle)")
+
+
+def discarded_message(t: float, names, x, u_held: float) -> str:
+    """The message of a discarded sample (the core's non-finite-input rule decided:
+    fallback_reason "non-finite-state"), naming the inputs that are not finite."""
+    values = ", ".join(f"{name} = {float(v)}" for name, v in zip(names, x) if not math.isfinite(float(v)))
+    return f"non-finite input ({values}) at t = {t}: step discarded, u stays {u_held}"
 
 
 class StepInfo(NamedTuple):
-    solve_time: float      # s, CPU time of this step (thread time)
+    solve_time: float      # s, CPU time of this step (thread time, in the C core)
     residual: float        # |F(U, x, t)| of C/GMRES (0 for NSLQC)
     fallback: bool         # NMPC replaced by the NSLQC law in this step
     s_h: float             # gait schedule s_h(t)
@@ -151,12 +101,11 @@ class StepInfo(NamedTuple):
 
 
 def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRESBuilder:
-    """The builder of the compiled update for settings.derivative (every
-    update takes p as its last input; the lean one has p compiled into its
-    geometry table and ignores that input, see update_key).  Mode 2 (rti):
-    the real-time iteration of rti.py (same OCP, signature and step logic)."""
+    """The CasADi builder of settings.derivative's update (the graph the C core's
+    rc_update is generated from, controller/native_codegen.py; here for flop
+    counts and the IPOPT check of the bench)."""
     s = settings
-    if s.mode_id == RTI:
+    if s.derivative == RTI_UPDATE:
         return RTIBuilder(model, s.n_horizon, s.bounded)
     if s.derivative in LEAN_TANGENTS:
         return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, tangent=LEAN_TANGENTS[s.derivative],
@@ -164,60 +113,34 @@ def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRE
     return CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative, runtime_p=True)
 
 
-def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
-    """Hash identifying the compiled update: model functions (not the robot
-    parameters p: a run-time input of the update), structural settings, and
-    the text of the code that builds the graph."""
-    # the lean update tabulates the geometry of model.p at build: p is part of its key
-    # (so does the RTI update, mode 2; kmax and derivative do not enter its graph)
-    compiled_p = settings.derivative in LEAN_TANGENTS or settings.mode_id == RTI
-    digest = hashlib.sha256((model.key() if compiled_p else model.graph_key()).encode())
-    if settings.mode_id == RTI:
-        digest.update(f"rti|N={settings.n_horizon}|bounded={settings.bounded}".encode())
-    else:
-        digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
-                      f"derivative={settings.derivative}".encode())
-    here = Path(__file__).resolve().parent
-    for name in _GRAPH_SOURCES:
-        digest.update((here / name).read_bytes())
-    return digest.hexdigest()
-
-
 class RollingController:
-    """NSLQC, NMPC (C/GMRES) or RTI (mode 2) for the passive joint, per ``settings.mode``."""
+    """NSLQC (mode 0) or NMPC (mode 1: C/GMRES, or the real-time iteration with
+    derivative "rti") for the passive joint, per ``settings``: the C core's step."""
 
     def __init__(self, model: ModelFunctions, settings: ControllerSettings | None = None, *,
                  backend: str = "auto", cache_dir=None, search_dirs=()):
+        from .native_core import CoreController  # (native_core imports this module)
+        if backend not in ("auto", "compiled"):
+            raise ValueError(f"backend must be 'auto' or 'compiled' (the C core), got {backend!r}; the CasADi "
+                             "virtual machine is not offered (docs/controller-core.md)")
         settings = ControllerSettings() if settings is None else settings
         self.model = model
-        self.settings = settings.resolved(model.s_h_range_values)
-        self.schedule = GaitSchedule.from_settings(self.settings)
-        self._params = self.settings.runtime_vector()
-        # the robot parameters: a run-time input of the update (as in the C core,
-        # controller/c/rolling_core.c), so both run the same generated arithmetic
-        self._p = np.asarray(model.p, dtype=float).copy()
-        # NSLQC is the law in mode 0 and the fallback of NMPC.
-        self.nslqc = NSLQC(model, self.settings, search_dirs=search_dirs)
-        self._terminal_buffer = terminal_vector(np.zeros((4, 4)))
-        self._terminal_rows = self._terminal_buffer.reshape(2, 16)  # a view: (S_T row, rate row)
-        self._update = None
-        self._key = None
-        self._warm = self.settings.mode_id == NMPC and is_warm(self.settings.derivative)
-        if self.settings.mode_id in _UPDATE_MODES:
+        self.settings = s = settings.resolved(model.s_h_range_values)
+        self.schedule = GaitSchedule.from_settings(s)
+        if s.mode_id == NMPC:
             self._warn_if_horizon_step_is_coarse()
-            self._key = update_key(model, self.settings)
-            s = self.settings
-            self._update = native.load_or_compile(
-                lambda: update_builder(model, s).update_function(),
-                _UPDATE_NAME, self._key, cache_dir=cache_dir, backend=backend, search_dirs=search_dirs)
-        self.reset()
+        # NSLQC runs no update: the smallest core serves every mode-0 controller
+        core_settings = s if s.mode_id == NMPC else s.replace(**_NSLQC_STRUCTURE)
+        self._library = _core_library(model, core_settings, cache_dir, search_dirs)
+        self._core = CoreController(self._library, core_settings, p=model.p)
 
     def _warn_if_horizon_step_is_coarse(self):
         """Forward Euler over tau steps T_f/N mispredicts an unstable mode of
         rate lambda once lambda*T_f/N > 1 (N = 5 and 8 let the head fall on the
         paper's scenario while C/GMRES converged happily); say so up front."""
         lo, hi = sorted((self.schedule.s_h_start, self.schedule.s_h_end))
-        rates = [np.max(np.real(np.linalg.eigvals(np.asarray(self.nslqc.linearization(s)[0]))))
+        m = self.model
+        rates = [np.max(np.real(np.linalg.eigvals(np.asarray(m.linearize(s, m.p)[0], dtype=float))))
                  for s in np.linspace(lo, hi, 25)]
         step = self.settings.horizon / self.settings.n_horizon
         if max(rates) * step > 1.0:
@@ -238,10 +161,10 @@ class RollingController:
         """From a directory written by export_bundle.
 
         settings: default the exported ones.  p: robot parameter vector
-        (model PARAMETERS order), default the exported one.  A shipped
-        compiled library is used when it matches (model and p, structural
-        settings, code); otherwise the update is compiled into the cache (or
-        run in the virtual machine without a compiler)."""
+        (model PARAMETERS order), default the exported one (a run-time input
+        of the core: the shipped library serves any p).  The shipped core is
+        used when it matches (model, structure, code); otherwise one is
+        compiled into the cache."""
         directory = Path(directory)
         meta = json.loads((directory / _BUNDLE_FILE).read_text())
         if meta.get("format") != BUNDLE_FORMAT:
@@ -255,30 +178,21 @@ class RollingController:
         return cls(model, settings, **options)
 
     def export_bundle(self, directory) -> Path:
-        """Write serialised model functions, settings and (NMPC) the compiled
-        update library plus its C source into ``directory``."""
+        """Write serialised model functions, settings and the compiled C cores (this
+        controller's, and mode 0's) into ``directory``."""
         directory = Path(directory)
         self.model.save(directory / "model")
-        meta = {"format": BUNDLE_FORMAT, "settings": self.settings.to_dict(),
-                "update_key": self._key, "library": None, "c_source": None, "riccati_libraries": []}
         native_dir = directory / "native"
-        # the compiled Riccati sweep (both modes), so a bundle needs no compiler for it either
-        sweep = sweep_key(self.model)
-        for function in sweep_functions(self.model):
-            if function.path is not None:
-                native_dir.mkdir(parents=True, exist_ok=True)
-                shipped = native.library_name(function.name, f"{sweep}|{function.name}", None)
-                shutil.copyfile(function.path, native_dir / shipped)
-                meta["riccati_libraries"].append(shipped)
-        if self._update is not None:
-            native_dir.mkdir(parents=True, exist_ok=True)
-            s = self.settings
-            function = self._update.function or update_builder(self.model, s).update_function()
-            meta["c_source"] = native.generate_c(function, native_dir, _UPDATE_NAME).name
-            if self._update.path is not None:
-                shipped = native.library_name(_UPDATE_NAME, self._key, None)
-                shutil.copyfile(self._update.path, native_dir / shipped)
-                meta["library"] = shipped
+        native_dir.mkdir(parents=True, exist_ok=True)
+        shipped = []
+        for settings in (self.settings, self.settings.replace(mode=0, **_NSLQC_STRUCTURE)):
+            library = _core_library(self.model, settings)
+            name = library.shipped_name(library.structure_key(self.model, settings.n_horizon, settings.kmax,
+                                                              settings.bounded, settings.derivative))
+            if name not in shipped:
+                shutil.copyfile(library.path, native_dir / name)
+                shipped.append(name)
+        meta = {"format": BUNDLE_FORMAT, "settings": self.settings.to_dict(), "core_libraries": shipped}
         (directory / _BUNDLE_FILE).write_text(json.dumps(meta, indent=1))
         return directory
 
@@ -289,71 +203,86 @@ class RollingController:
 
     @property
     def backend(self) -> str:
-        return "python" if self._update is None else self._update.backend
+        return "C core"
+
+    @property
+    def library_path(self) -> Path:
+        """The compiled core this controller runs."""
+        return self._library.path
 
     @property
     def fallback_count(self) -> int:
         """Rejected NMPC solutions (each restarts C/GMRES)."""
-        return self._fallbacks
+        return int(self._core.state.fallbacks)
 
     @property
     def fallback_steps(self) -> int:
         """Steps whose output was the NSLQC law (rejections and hold periods)."""
-        return self._fallback_steps
+        return int(self._core.state.fallback_steps)
 
     @property
     def n_steps(self) -> int:
-        return self._steps
+        return int(self._core.state.steps)
 
     @property
     def warm_guard_events(self) -> int:
         """How often the warm guard switched the update to omega = 0 (WARM_GUARD_*)."""
-        return self._warm_events
+        return int(self._core.state.warm_events)
 
     @property
     def warm_guard_until(self) -> float | None:
         """The update runs with omega = 0 until this time (None: omega = 1)."""
-        return None if self._warm_until == -math.inf else self._warm_until
+        until = float(self._core.state.warm_until)
+        return None if until == -math.inf else until
 
     @property
     def control_lost(self) -> bool:
         """The loss of control is declared (latched until reset() or start(); see LOSS_ANGLE)."""
-        return self._lost_at is not None
+        return self._core.control_lost
 
     @property
     def control_lost_at(self) -> float | None:
         """Time of the step that declared the loss (None: not declared)."""
-        return self._lost_at
-
-    def s_h(self, t: float) -> float:
-        return self.schedule.s_h(t)
-
-    def psi0_ref(self, t: float) -> float:
-        return self.nslqc.reference(t)[1]
+        return self._core.control_lost_at
 
     def reference(self, t: float) -> tuple[float, float]:
         """(s_h(t), psi0_d(s_h(t))) of the schedule."""
-        return self.nslqc.reference(t)
+        s_h, psi0_ref, _ = self._library.reference(self._core.c_settings, float(t))
+        return s_h, psi0_ref
+
+    def s_h(self, t: float) -> float:
+        return self.reference(t)[0]
+
+    def psi0_ref(self, t: float) -> float:
+        return self.reference(t)[1]
+
+    def nslqc_law(self, t: float, x) -> float:
+        """The NSLQC law u = -B' S(t) (x - x_d) / r at (t, x), unlimited (mode 0's command)."""
+        return self._core.nslqc_law(t, x)
+
+    def riccati(self, t: float):
+        """(S(t), dS/dt) of the NSLQC Riccati solution the core solved."""
+        return self._core.riccati(t)
+
+    def terminal_input(self, t: float) -> np.ndarray:
+        """The update's terminal input at t for the present state: the faded
+        (1 - T/T_f) S(t + T) and its time derivative along t (rows of 16)."""
+        return self._core.terminal_input(t)
+
+    def log_event(self, count: int) -> bool:
+        """The one log throttle of fallback and warm-guard events (the core's
+        rc_log_fallback): log the count-th event?"""
+        return self._library.log_event(count)
+
+    @property
+    def core(self):
+        """The CoreController underneath (native_core), for diagnostics."""
+        return self._core
 
     # -- state ------------------------------------------------------------------------
     def reset(self) -> None:
         """Zero counters; the next step() starts C/GMRES (see start())."""
-        self._restart(self.settings.t_start, None)
-        self._t_last = None
-        self._steps = 0
-        self._fallbacks = 0
-        self._fallback_steps = 0
-        self._hold_until = -math.inf
-        self._u_last = 0.0
-        self._lost_at = None
-        self._warm_events = 0
-        self._warm_clear()
-
-    def _warm_clear(self):
-        """The warm guard's hold off and its count begun afresh (reset, start)."""
-        self._warm_until = -math.inf
-        self._warm_last = 0.0   # |Udot - Udot_prev| of the last accepted omega = 1 update (0: none)
-        self._warm_growing = 0  # consecutive updates in which it grew by WARM_GUARD_GROWTH
+        self._core.reset()
 
     def start(self, t0: float, x0) -> None:
         """Zero-horizon start of C/GMRES at (t0, x0), now.
@@ -369,52 +298,44 @@ class RollingController:
         hold is cleared, and so is the warm guard's hold (WARM_GUARD_HOLD) and
         a declared loss of control (control_lost).
         NSLQC: only records t0 (the law has no state)."""
-        t0 = float(t0)
-        x0 = np.asarray(x0, dtype=float).reshape(-1)
-        if x0.size != 4:
-            raise ValueError(f"state must have 4 entries (theta, psi0, dtheta, dpsi0), got {x0.size}")
-        if not (math.isfinite(t0) and np.all(np.isfinite(x0))):
-            raise ValueError(f"start needs a finite time and state, got t0 = {t0}, x0 = {x0.tolist()}")
-        if self._update is not None:
-            self._restart(max(t0, self.settings.t_start), x0, t0)
-        self._hold_until = -math.inf
-        self._t_last = t0
-        self._lost_at = None
-        self._warm_clear()
+        self._core.start(float(t0), _state_vector(x0))
 
     def get_state(self) -> dict:
         """Everything step() depends on besides its arguments, as plain data."""
-        return {"U": self._U.tolist(), "Udot": self._Udot.tolist(), "t_last": self._t_last,
-                "horizon_start": self._horizon_start,
-                "hold_until": None if self._hold_until == -math.inf else self._hold_until,
-                "steps": self._steps, "fallbacks": self._fallbacks, "fallback_steps": self._fallback_steps,
-                "u_last": self._u_last, "lost_at": self._lost_at,
-                "warm_until": None if self._warm_until == -math.inf else self._warm_until,
-                "warm_last": self._warm_last, "warm_growing": self._warm_growing,
-                "warm_events": self._warm_events,
-                "mode": self.mode, "n_horizon": self.settings.n_horizon,
-                "stage_inputs": self.settings.stage_inputs}
+        st = self._core.state
+        out = {name: getattr(st, name) for name in _STATE_FIELDS}
+        n_u = self._library.n_u
+        out.update(U=list(st.U[:n_u]), Udot=list(st.Udot[:n_u]),
+                   t_last=float(st.t_last) if st.started else None,
+                   hold_until=float(st.hold_until) if st.holding else None,
+                   lost_at=float(st.lost_at) if st.lost else None,
+                   warm_until=None if st.warm_until == -math.inf else float(st.warm_until),
+                   mode=self.mode, n_horizon=self.settings.n_horizon, stage_inputs=self.settings.stage_inputs)
+        return out
 
     def set_state(self, state: dict) -> None:
-        state = copy.deepcopy(state)
-        U = np.asarray(state["U"], dtype=float)
-        if (state.get("mode", self.mode) != self.mode or U.shape != self._U.shape
+        U = np.asarray(state["U"], dtype=float).reshape(-1)
+        if (state.get("mode", self.mode) != self.mode or U.size != self._library.n_u
                 or state.get("stage_inputs", self.settings.stage_inputs) != self.settings.stage_inputs):
             raise ValueError("controller state does not match this controller's mode/structure")
-        self._U = U.copy()
-        self._Udot = np.asarray(state["Udot"], dtype=float).reshape(U.shape).copy()
-        self._t_last = None if state["t_last"] is None else float(state["t_last"])
-        self._horizon_start = float(state["horizon_start"])
-        self._hold_until = -math.inf if state["hold_until"] is None else float(state["hold_until"])
-        self._steps = int(state["steps"])
-        self._fallbacks = int(state["fallbacks"])
-        self._fallback_steps = int(state["fallback_steps"])
-        self._u_last = float(state.get("u_last", 0.0))
-        self._lost_at = None if state.get("lost_at") is None else float(state["lost_at"])
-        self._warm_until = -math.inf if state.get("warm_until") is None else float(state["warm_until"])
-        self._warm_last = float(state.get("warm_last", 0.0))
-        self._warm_growing = int(state.get("warm_growing", 0))
-        self._warm_events = int(state.get("warm_events", 0))
+        Udot = np.asarray(state["Udot"], dtype=float).reshape(U.shape)
+        st = self._core.state
+        st.U[:] = U.tolist()
+        st.Udot[:] = Udot.tolist()
+        st.started = int(state["t_last"] is not None)
+        st.t_last = 0.0 if state["t_last"] is None else float(state["t_last"])
+        st.horizon_start = float(state["horizon_start"])
+        st.holding = int(state["hold_until"] is not None)
+        st.hold_until = -math.inf if state["hold_until"] is None else float(state["hold_until"])
+        st.steps, st.fallbacks = int(state["steps"]), int(state["fallbacks"])
+        st.fallback_steps = int(state["fallback_steps"])
+        st.u_last = float(state.get("u_last", 0.0))
+        st.lost = int(state.get("lost_at") is not None)
+        st.lost_at = 0.0 if state.get("lost_at") is None else float(state["lost_at"])
+        st.warm_until = -math.inf if state.get("warm_until") is None else float(state["warm_until"])
+        st.warm_last = float(state.get("warm_last", 0.0))
+        st.warm_growing = int(state.get("warm_growing", 0))
+        st.warm_events = int(state.get("warm_events", 0))
 
     # -- stepping ------------------------------------------------------------------------
     def step(self, t: float, x) -> tuple[float, StepInfo]:
@@ -440,194 +361,42 @@ class RollingController:
         (0 before any) with fallback_reason "non-finite-state" and the
         controller's state is left as it was (see FALLBACK_REASONS).
         """
-        started = time.thread_time()
-        t = float(t)
-        x = np.asarray(x, dtype=float).reshape(-1)
-        if x.size != 4:
-            raise ValueError(f"state must have 4 entries (theta, psi0, dtheta, dpsi0), got {x.size}")
-        if not math.isfinite(t):
-            raise ValueError(f"controller step needs a finite time, got t = {t}")
-        if not np.all(np.isfinite(x)):
-            s_h, psi_ref = self.nslqc.reference(t)
-            return self._u_last, StepInfo(time.thread_time() - started, 0.0, True, s_h, psi_ref, 0.0,
-                                          "non-finite-state", self.control_lost)
-        if self._update is None:
-            u, s_h, psi_ref = self.nslqc.law(t, x)
-            self._t_last = t
-            self._steps += 1
-            self._u_last = u
-            self._check_loss(t, x)
-            return u, StepInfo(time.thread_time() - started, 0.0, False, s_h, psi_ref, 0.0, None,
-                               self.control_lost)
-        return self._step_nmpc(t, x, started)
-
-    def _check_loss(self, t, x):
-        """The declared loss of control (LOSS_ANGLE), at the end of an accepted
-        step (after a first step's own start(), which clears it), as the C core."""
-        if self._lost_at is None and loss_indicator(x) >= LOSS_ANGLE:
-            self._lost_at = t
-            log.warning("control lost at t = %.6g s: theta = %.4g rad, dtheta = %.4g rad/s (|theta + %g s * "
-                        "dtheta| or |theta| >= %.4g rad, the head-fall angle); the controller keeps "
-                        "stepping", t, x[0], x[2], LOSS_LOOKAHEAD, LOSS_ANGLE)
-
-    def _step_nmpc(self, t, x, started):
-        if self._t_last is None:
-            elapsed = 0.0
-            self.start(t, x)  # zero horizon from max(t, t_start), exact at (t, x)
-        else:
-            elapsed = t - self._t_last
-            if elapsed < 0:
-                warnings.warn(f"controller stepped backwards in time ({self._t_last} -> {t}); "
-                              "U is not advanced (restore a saved state to roll back)", RuntimeWarning)
-                elapsed = 0.0
-        if self._hold_until > -math.inf:
-            if t < self._hold_until:  # NSLQC in charge after a rejection; C/GMRES idle
-                self._fallback_steps += 1
-                self._t_last = t
-                self._steps += 1
-                s_h, psi_ref = self.nslqc.reference(t)
-                self._u_last = self._fallback_input(t, x)
-                self._check_loss(t, x)
-                return self._u_last, StepInfo(time.thread_time() - started, 0.0, True,
-                                              s_h, psi_ref, 0.0, "hold", self.control_lost)
-            # end of the hold: zero-horizon start at the current state
-            self._hold_until = -math.inf
-            self._restart(max(t, self.settings.t_start), x, t)
-        self._params[_HORIZON_START] = self._horizon_start
-        guarded = self._warm and t < self._warm_until  # the warm guard holds omega = 0
-        if self._warm:
-            self._params[_WARM_WEIGHT] = 0.0 if guarded else 1.0
-        U, Udot, u, residual, gres, s_h, psi_ref = self._update(
-            self._U, self._Udot, x, t, elapsed, self._params, self._terminal(t), self._p)
-        u, residual, gres = float(u[0]), float(residual[0]), float(gres[0])
-        reason, detail = self._rejection(U, Udot, u, residual)
-        if reason is None:
-            if self._warm:
-                self._warm_guard(t, Udot, guarded)
-            self._U[:] = U
-            self._Udot[:] = Udot
-        else:
-            self._fallbacks += 1
-            if self._fallbacks <= _LOGGED_FALLBACKS or self._fallbacks % 1000 == 0:
-                log.warning("NMPC step at t = %.6g s rejected (%s): NSLQC law used, C/GMRES restarted "
-                            "(event %d)", t, detail, self._fallbacks)
-            if self.settings.fallback_hold > 0:
-                self._hold_until = t + self.settings.fallback_hold  # restart when it ends
-            else:  # (horizon from t_start at the earliest, as in start())
-                self._restart(max(t, self.settings.t_start), x, t)
-        if reason is not None:
-            self._fallback_steps += 1
-            u = self._fallback_input(t, x)
-        self._t_last = t
-        self._steps += 1
-        self._u_last = u
-        self._check_loss(t, x)
-        return u, StepInfo(time.thread_time() - started, residual, reason is not None,
-                           float(s_h[0]), float(psi_ref[0]), gres, reason, self.control_lost, guarded)
-
-    def _warm_guard(self, t, Udot, guarded):
-        """The warm guard's rule (WARM_GUARD_*) after an accepted update, before
-        Udot_prev (self._Udot) is overwritten by Udot."""
-        if guarded:  # omega = 0: no defect correction to watch
-            self._warm_last, self._warm_growing = 0.0, 0
-            return
-        correction = Udot - self._Udot
-        change = math.sqrt(float(np.dot(correction, correction)))
-        grew = self._warm_last > 0 and change > WARM_GUARD_GROWTH * self._warm_last
-        self._warm_growing = self._warm_growing + 1 if grew else 0
-        self._warm_last = change
-        if self._warm_growing >= WARM_GUARD_COUNT:
-            self._warm_until = t + WARM_GUARD_HOLD
-            self._warm_last, self._warm_growing = 0.0, 0
-            self._warm_events += 1
-            if self._warm_events <= _LOGGED_FALLBACKS or self._warm_events % 1000 == 0:
-                log.info("warm guard at t = %.6g s: the defect correction grew %d updates in a row "
-                         "(|dUdot| = %.3g); plain Gauss-Newton update (omega = 0) for %g s (event %d)",
-                         t, WARM_GUARD_COUNT, change, WARM_GUARD_HOLD, self._warm_events)
-
-    def _fallback_input(self, t, x):
-        """The NSLQC law, limited to what an NMPC output may be (+-fallback_input,
-        and +-u_max if bounded): far from the reference the linear law's
-        command grows without bound (|u| ~ 1e8 on a fallen robot), which no
-        actuator follows and which only drives the model's states to overflow."""
-        s = self.settings
-        limit = min(s.fallback_input, s.u_max) if s.bounded else s.fallback_input
-        return min(max(self.nslqc.law(t, x)[0], -limit), limit)
-
-    def _rejection(self, U, Udot, u, residual):
-        """(reason, message) why this NMPC solution must not reach the plant
-        ((None, None) if it may); reason is one of FALLBACK_REASONS (a
-        non-finite measurement never gets here: step() discards it)."""
-        if not (math.isfinite(u) and math.isfinite(residual) and np.all(np.isfinite(U))
-                and np.all(np.isfinite(Udot))):
-            return "non-finite", "non-finite NMPC solution"
-        if residual > self.settings.fallback_residual:
-            return "residual", f"residual |F| = {residual:.3g} > fallback_residual"
-        if abs(u) > self.settings.fallback_input:
-            return "input", f"|u| = {abs(u):.3g} > fallback_input"
-        return None, None
-
-    def _restart(self, horizon_start, x, t=None):
-        """Zero-horizon start of C/GMRES: T = 0 at horizon_start, growing as
-        T_f (1 - exp(-alpha (t' - horizon_start))) after it; U solves F = 0
-        exactly at (t, x) (t default horizon_start) for that zero horizon.
-        x = None (state unknown yet, or not finite): the solution without
-        terminal cost (U = 0, exact only at the equilibrium); step() calls
-        start() at its first step anyway."""
-        s = self.settings
-        horizon_start = float(horizon_start)
-        t = horizon_start if t is None else float(t)
-        self._horizon_start = horizon_start
-        if x is None or s.terminal_weight == 0 or not np.all(np.isfinite(x)):
-            self._U = initial_guess(s.n_horizon, s.u_max, s.dummy_weight)
-        else:
-            self._U = zero_horizon_solution(s.n_horizon, s.u_max, s.dummy_weight, s.r,
-                                            self._zero_horizon_costate_input(t, x))
-        self._Udot = np.zeros_like(self._U)
-        self._warm_last, self._warm_growing = 0.0, 0  # the warm guard's count begins afresh
-
-    def _zero_horizon_costate_input(self, t, x):
-        """g = lam_N' f_u(x, G(t)) with lam_N = 2 w_T S(t) (x - x_d(t)): the
-        terminal costate of a zero horizon times the input direction of the
-        dynamics (which are affine in u: f_u = f(x, 1) - f(x, 0))."""
-        m = self.model
-        G = np.asarray(m.geometry(self.schedule.s_h(t), m.p)).reshape(-1)
-        f_u = (np.asarray(m.dynamics(x, 1.0, G, m.p)) - np.asarray(m.dynamics(x, 0.0, G, m.p))).reshape(-1)
-        error = np.array(x, dtype=float)
-        error[1] -= G[m.g_psi0_ref]
-        lam = 2.0 * self.settings.terminal_weight * (self.nslqc.riccati.S(t) @ error)
-        return float(lam @ f_u)
-
-    def _terminal(self, t):
-        """The update's terminal input: the faded terminal matrix
-        (1 - T/T_f) S(t + T) and its time derivative along t (T = T(t)).
-
-        The fade makes the terminal cost a homotopy from the LQ law (T = 0:
-        the zero-horizon start gives the NSLQC command on the measured
-        state) to the paper's NMPC without terminal cost (T -> T_f).  A short
-        horizon needs the tail cost (it cannot see the passive joint); a
-        long one must not keep it: single shooting through the unstable
-        mode then weights the most sensitive state, x_N, with S ~ 1e5, F_U's
-        eigenvalues spread from 2 to 1e8 and turn negative, and C/GMRES
-        diverges (t ~ 2.5-3 s of the paper run at every sampling tried)."""
-        s = self.settings
-        if s.terminal_weight == 0:
-            # the update multiplies this input by w_T: skip the spline on the
-            # per-step path (the buffer is only ever written below, so stays 0)
-            return self._terminal_buffer
-        T = horizon_length(t, self._horizon_start, s.horizon, s.alpha)
-        T_rate = horizon_rate(t, self._horizon_start, s.horizon, s.alpha)
-        fade = max(1.0 - T / s.horizon, 0.0)
-        block, h = self.nslqc.riccati.piece(t + T)
-        # vec S(t + T) = [h^3, h^2, h, 1] C; d/dt [fade S(t + T)] =
-        # fade (1 + dT/dt) dS/dt - (dT/dt / T_f) S  (S symmetric: any vec order)
-        h2 = h * h
-        a, b = fade * (1.0 + T_rate), T_rate / s.horizon
-        weights = np.array([[fade * h2 * h, fade * h2, fade * h, fade],
-                            [3.0 * a * h2 - b * h2 * h, 2.0 * a * h - b * h2, a - b * h, -b]])
-        np.dot(weights, block, out=self._terminal_rows)
-        return self._terminal_buffer
+        core = self._core
+        x = _state_vector(x)
+        fallbacks, warm_events, t_last = core.state.fallbacks, core.state.warm_events, core.state.t_last
+        u, info = core.step(float(t), x)
+        if core.stepped_backwards:
+            warnings.warn(f"controller stepped backwards in time ({t_last} -> {t}); "
+                          "U is not advanced (restore a saved state to roll back)", RuntimeWarning, stacklevel=2)
+        if core.state.fallbacks > fallbacks and self.log_event(core.state.fallbacks):
+            log.warning("NMPC step at t = %.6g s rejected (%s): NSLQC law used, C/GMRES restarted (event %d)",
+                        t, _REJECTIONS[info.fallback_reason], core.state.fallbacks)
+        if core.state.warm_events > warm_events and self.log_event(core.state.warm_events):
+            log.info("warm guard at t = %.6g s: the defect correction grew %d updates in a row; plain "
+                     "Gauss-Newton update (omega = 0) for %g s (event %d)", t, WARM_GUARD_COUNT,
+                     WARM_GUARD_HOLD, core.state.warm_events)
+        if core.last_output().lost_now:
+            log.warning("%s; the controller keeps stepping", loss_message(t, x))
+        return u, info
 
 
-_HORIZON_START = RUNTIME_PARAMETER_NAMES.index("horizon_start")
-_WARM_WEIGHT = RUNTIME_PARAMETER_NAMES.index("warm_weight")
+# the core of mode 0 (the NSLQC law needs no update: the smallest structure)
+_NSLQC_STRUCTURE = dict(n_horizon=1, kmax=1, u_max=0.0, derivative="exact")
+
+
+def _core_library(model, settings, cache_dir=None, search_dirs=()):
+    from .native_core import CoreLibrary
+    return CoreLibrary.for_model(model, settings.n_horizon, settings.kmax, settings.bounded, settings.derivative,
+                                 cache_dir=cache_dir, search_dirs=search_dirs)
+
+
+# what the log says of a rejection (the reasons are the C core's, RC_REASON_*)
+_REJECTIONS = {"non-finite": "non-finite NMPC solution", "residual": "residual |F| > fallback_residual",
+               "input": "|u| > fallback_input"}
+
+
+def _state_vector(x) -> np.ndarray:
+    x = np.asarray(x, dtype=float).reshape(-1)
+    if x.size != 4:
+        raise ValueError(f"state must have 4 entries (theta, psi0, dtheta, dpsi0), got {x.size}")
+    return x

@@ -12,14 +12,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ControllerSettings", "NSLQC", "NMPC", "RTI", "RECOMMENDED_SAMPLING_PERIOD",
+from .step_rules import DUMMY_WEIGHT_PAPER, DUMMY_WEIGHT_TERMINAL
+
+__all__ = ["ControllerSettings", "NSLQC", "NMPC", "RTI", "RTI_UPDATE", "RECOMMENDED_SAMPLING_PERIOD",
            "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE", "SETTING_RULES", "auto_dummy_weight"]
 
-# RTI (mode 2, beyond the paper): the same OCP as NMPC solved by one Gauss-Newton
-# SQP iteration per sample (controller/rti.py); same step logic and fallbacks.
+# The real-time iteration (beyond the paper: the same OCP as NMPC solved by one
+# Gauss-Newton SQP iteration per sample, controller/rti.py) is an NMPC update, named
+# as in the C core: mode 1 with derivative RTI_UPDATE.  The older spelling mode 2 /
+# "rti" (RTI) is accepted as an alias and normalised to it at construction.
 NSLQC, NMPC, RTI = 0, 1, 2
+RTI_UPDATE = "rti"
 _MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC, "rti": RTI}
-_MODE_TEXT = "0/'nslqc', 1/'nmpc' or 2/'rti'"
+_MODE_TEXT = "0/'nslqc', 1/'nmpc' or 2/'rti' (= 1 with derivative 'rti')"
 
 # Sampling period the defaults below are tuned for (and the bench's default).
 # Measured on the paper's NMPC scenario (python -m controller.bench and the
@@ -44,10 +49,9 @@ DEFAULT_S_H_START = 5 * 0.07
 DEFAULT_S_H_END = 2 * math.pi * 0.5 * math.sqrt(0.25 ** 2 + (0.2 / 2) ** 2)
 
 # dummy_weight = None (default): r_v follows the terminal cost (measured, see the
-# dummy_weight field below); the C core's rc_auto_dummy_weight is the same rule
-# (RC_DUMMY_WEIGHT_*), which the FMUs apply (dummy_weight is not an FMU parameter).
-DUMMY_WEIGHT_TERMINAL = 100.0  # terminal_weight > 0
-DUMMY_WEIGHT_PAPER = 1.0       # terminal_weight = 0, the paper's formulation
+# dummy_weight field below); the numbers are step_rules' (the C core's
+# rc_auto_dummy_weight gets them generated; the FMUs apply it, dummy_weight is
+# not an FMU parameter).
 
 
 def auto_dummy_weight(terminal_weight: float) -> float:
@@ -112,11 +116,9 @@ SETTING_RULES = (
 class ControllerSettings:
     """All settings of both controllers; defaults = the paper's NMPC scenario.
 
-    mode: 0 / "nslqc" (nonstationary LQ), 1 / "nmpc" (C/GMRES) or 2 / "rti"
-        (real-time iteration on the same OCP, beyond the paper: one
-        Gauss-Newton SQP step per sample by a Riccati recursion,
-        controller/rti.py; unbounded only, u_max = 0; kmax, zeta and
-        derivative do not apply to it).
+    mode: 0 / "nslqc" (nonstationary LQ) or 1 / "nmpc" (C/GMRES, or the
+        real-time iteration with derivative "rti"); 2 / "rti" is an alias of
+        mode 1 with derivative "rti" (normalised at construction).
     q_*, r: state weights Q = diag(q_theta, q_psi0, q_dtheta, q_dpsi0) on
         x - x_d and input weight r (cost x~'Q x~ + r u^2, paper eqs. 29, 33).
     t_start, t_end, s_h_start, s_h_end: the linear gait schedule s_h(t),
@@ -229,6 +231,12 @@ class ControllerSettings:
     # was also in the short-horizon phase.
     terminal_weight: float = 1.0
 
+    def __post_init__(self):
+        # the real-time iteration's old spelling (mode 2) -> its one name (RTI_UPDATE)
+        if not isinstance(self.mode, bool) and _is_rti_alias(self.mode):
+            object.__setattr__(self, "mode", NMPC)
+            object.__setattr__(self, "derivative", RTI_UPDATE)
+
     # -- constructors for the paper's scenarios ---------------------------------
     @classmethod
     def paper_nslqc(cls, q_theta: float = 1e7, **overrides) -> "ControllerSettings":
@@ -296,7 +304,7 @@ class ControllerSettings:
 
     def validate(self, s_h_range=None) -> None:
         """Raise ValueError naming the first bad parameter."""
-        mode = _mode_id(self.mode)
+        _mode_id(self.mode)  # 0/1 or a name (raises otherwise)
         for name, kind, bound, expectation in SETTING_RULES:
             value = getattr(self, name)
             if name == "dummy_weight" and value is None:
@@ -314,10 +322,10 @@ class ControllerSettings:
                 _require(name, value, lambda v: v > other, expectation.format(bound=f"{float(other):.16g}"))
             else:  # pragma: no cover - a typo in the table
                 raise AssertionError(f"unknown rule kind {kind!r}")
-        if mode == RTI and float(self.u_max) > 0:
-            raise ValueError(f"u_max must be 0 with mode 2 (rti: unbounded only), got {self.u_max!r}")
-        if self.derivative not in DERIVATIVES:
-            raise ValueError(f"derivative must be one of {DERIVATIVES}, got {self.derivative!r}")
+        if self.derivative == RTI_UPDATE and float(self.u_max) > 0:
+            raise ValueError(f"u_max must be 0 with derivative 'rti' (unbounded only), got {self.u_max!r}")
+        if self.derivative not in (*DERIVATIVES, RTI_UPDATE):
+            raise ValueError(f"derivative must be one of {(*DERIVATIVES, RTI_UPDATE)}, got {self.derivative!r}")
         if s_h_range is not None:
             lo, hi = (float(v) for v in s_h_range)
             for name in ("s_h_start", "s_h_end"):
@@ -338,6 +346,15 @@ class ControllerSettings:
         return np.array([float(values[n]) for n in RUNTIME_PARAMETER_NAMES])
 
 
+def _is_rti_alias(mode) -> bool:
+    if isinstance(mode, str):
+        return mode.strip().lower() in ("rti", "2", "2.0")
+    try:
+        return float(mode) == RTI
+    except (TypeError, ValueError):
+        return False
+
+
 def _mode_id(mode) -> int:
     if isinstance(mode, str):
         key = mode.strip().lower()
@@ -347,7 +364,7 @@ def _mode_id(mode) -> int:
             mode = float(key)
         except ValueError:
             raise ValueError(f"mode must be {_MODE_TEXT}, got {mode!r}") from None
-    if mode in (NSLQC, NMPC, RTI):
+    if mode in (NSLQC, NMPC):
         return int(mode)
     raise ValueError(f"mode must be {_MODE_TEXT}, got {mode!r}")
 

@@ -129,9 +129,9 @@ def test_resources_are_self_contained(fmu_path):
     assert f"resources/{VENDORED_PACKAGE}/rolling.py" in names
     assert not any(n.startswith(("resources/controller/", "resources/fmu_src/")) for n in names)
     assert not any(n.startswith(f"resources/{VENDORED_PACKAGE}/fmu/") for n in names)
-    # the compiled C/GMRES update for this platform, next to the serialised functions
-    assert any(n.startswith("resources/controller_bundle/native/cg_update_") and n.endswith(".so")
-               for n in names)
+    # the compiled C cores for this platform (NMPC and NSLQC), next to the serialised functions
+    assert sum(n.startswith("resources/controller_bundle/native/rolling_core_") and n.endswith(".so")
+               for n in names) == 2
     assert "resources/controller_bundle/model/dynamics.casadi" in names
     # the FMU's binary (controller/fmu/shim) and pythonfmu's beside it
     assert sorted(n for n in names if n.startswith("binaries/")) == [

@@ -13,7 +13,7 @@ from controller.cgmres_lean import (LeanCGMRESBuilder, computed_stages, count_fl
                                     geometry_table_error, interpolation_matrix)
 from controller.closed_loop import simulate
 from controller.model_functions import ModelFunctions
-from controller.rolling import RollingController
+from oracle.rolling_reference import ReferenceController
 from controller.settings import ControllerSettings
 from fmu_src.model import SnakeModel
 
@@ -143,13 +143,13 @@ def test_lean_update_is_cheaper(functions, builders):
                                                           ("lean", 2e-3, 3.0)])
 def test_lean_closed_loop_matches_exact(derivative, tolerance, u_max):
     """Paper scenario, N = 10, 10 ms, first 3 s (the short-horizon phase
-    where max|theta| is reached), in the virtual machine; unbounded and
-    with the input bound u_max = 3 (dummy input)."""
+    where max|theta| is reached); unbounded and
+    with the input bound u_max = 3 (dummy input); the C core's updates."""
     model = SnakeModel()
     runs = {}
     for name in ("exact", derivative):
         settings = ControllerSettings.paper_nmpc(n_horizon=10, derivative=name, u_max=u_max)
-        runs[name] = simulate(model, settings, dt=1e-2, t_end=3.0, backend="vm")
+        runs[name] = simulate(model, settings, dt=1e-2, t_end=3.0)
     exact, lean = runs["exact"], runs[derivative]
     assert not lean.fallback.any()
     assert abs(lean.max_abs_theta() / exact.max_abs_theta() - 1) < tolerance
@@ -200,7 +200,7 @@ def test_warm_residual_update_converges_to_the_exact_udot(functions):
     far-off random point of _point it diverges, as measured)."""
     n = 10
     model = SnakeModel()
-    ctrl = RollingController.from_model(model, ControllerSettings.paper_nmpc(n_horizon=n), backend="vm")
+    ctrl = ReferenceController.from_model(model, ControllerSettings.paper_nmpc(n_horizon=n))  # its inputs
     loop = simulate(model, controller=ctrl, dt=1e-2, t_end=0.3)
     t, x = float(loop.t[-1]), loop.x[-1]
     U, params, terminal, p = ctrl._U.copy(), ctrl._params.copy(), ctrl._terminal(t), functions.p
@@ -334,13 +334,14 @@ def test_interpolated_tangent_names_are_checked(functions):
 
 def test_interpolated_core_gives_the_python_controllers_u():
     """C core (native_codegen: the same graph, the run-time conditional of
-    the kink guard in generated C) against RollingController for "lean-fwc3"
+    the kink guard in generated C) against the oracle for "lean-fwc3"
     in lockstep, N = 15, 1 ms, on a 3 s schedule: the horizon crosses the
     geometry's kink (s_h = k l0 + pi r_c at t ~ 2.56 s) and the schedule's end,
     so the guarded stages run too.  Measured: 2.9e-10 relative (max|u| 19.7);
     over the 10 s schedule 4.7e-10 (N = 15), 6.9e-8 (N = 20, paper formulation:
     the difference step divides the two tables' round-off, as for lean-fw)."""
-    from controller.native_core import CoreLibrary, lockstep
+    from controller.native_core import CoreLibrary
+    from oracle.lockstep import lockstep
     model = SnakeModel()
     settings = ControllerSettings(derivative="lean-fwc3", t_end=3.0)
     library = CoreLibrary.build(model.k, settings.n_horizon, settings.kmax, False, derivative="lean-fwc3")

@@ -1,8 +1,9 @@
-"""Real-time iteration (controller/rti.py, mode 2) against independent solves.
+"""Real-time iteration (controller/rti.py: mode 1 with derivative "rti"; mode 2 is its
+old spelling) against independent solves.
 
-The step checks run in CasADi's virtual machine at N = 8 (fractions of a
-second); the closed loop compiles the N = 20 RTI update once (cached in
-~/.cache/snake_rolling) and runs 10 s at 10 ms beside the exact C/GMRES update."""
+The update checks run in CasADi's virtual machine at N = 8 (fractions of a
+second); the closed loops run the C core (compiled once per structure, cached
+in ~/.cache/snake_rolling), 10 s at 10 ms beside the exact C/GMRES update."""
 from __future__ import annotations
 
 import casadi as ca
@@ -14,8 +15,9 @@ from controller.closed_loop import simulate
 from controller.model_functions import ModelFunctions
 from controller.rolling import RollingController
 from controller.rti import WARM_STARTS, RTIBuilder
-from controller.settings import RTI, ControllerSettings
+from controller.settings import NMPC, RTI, ControllerSettings
 from fmu_src.model import SnakeModel
+from oracle.rolling_reference import ReferenceController
 
 N = 8
 
@@ -123,7 +125,8 @@ def test_bounded_settings_refused(functions):
         RTIBuilder(functions, N, bounded=True)
     with pytest.raises(ValueError, match="u_max"):
         ControllerSettings(mode=RTI, u_max=3.0).resolved(functions.s_h_range_values)
-    assert ControllerSettings(mode="rti").resolved(functions.s_h_range_values).mode_id == RTI == 2
+    rti = ControllerSettings(mode="rti").resolved(functions.s_h_range_values)
+    assert (rti.mode_id, rti.derivative) == (NMPC, "rti")  # the old spelling, normalised
 
 
 def test_fig13_closed_loop_at_10ms_matches_exact_cgmres():
@@ -165,29 +168,30 @@ def test_warm_starts_carry_the_plan_as_documented(functions):
 
 
 def test_step_logic_falls_back_and_restarts_as_nmpc(functions):
-    """Mode 2 goes through RollingController's NMPC step logic: a residual above
+    """The RTI update goes through the core's NMPC step logic: a residual above
     fallback_residual is rejected, the NSLQC law used, the plan restarted."""
     model = SnakeModel()
     settings = ControllerSettings(mode="rti", n_horizon=10, fallback_residual=1e-9)
-    ctrl = RollingController.from_model(model, settings, backend="vm")
+    ctrl = RollingController.from_model(model, settings)
     x = np.array([0.02, functions.psi0_ref(0.35), 0.0, 0.0])
     for k in range(1, 4):
         u, info = ctrl.step(0.01 * k, x)
         assert info.fallback and info.fallback_reason == "residual"
-        assert u == pytest.approx(ctrl.nslqc.law(0.01 * k, x)[0])
-    assert ctrl.fallback_count == 3 and ctrl.mode == RTI
-    accepted = RollingController.from_model(model, settings.replace(fallback_residual=1e6), backend="vm")
+        assert u == pytest.approx(ctrl.nslqc_law(0.01 * k, x))
+    assert ctrl.fallback_count == 3 and ctrl.mode == NMPC and ctrl.settings.derivative == "rti"
+    accepted = RollingController.from_model(model, settings.replace(fallback_residual=1e6))
     u, info = accepted.step(0.0, x)
     assert not info.fallback and np.isfinite(u) and info.residual > 0
 
 
 def test_native_core_rti_build_runs_the_same_loop_as_python():
     """The C core built with derivative "rti" (native_codegen; run under its mode 1,
-    geometry table built in C from the run-time p) against RollingController in
-    mode 2, each closing its own loop, with a disturbance (theta := 0.05 rad at
+    geometry table built in C from the run-time p) against the oracle's RTI step,
+    each closing its own loop, with a disturbance (theta := 0.05 rad at
     2 s: rejections and restarts in both).  Measured: max|du| 2.5e-11 with max|u| 100
     (14 fallback steps, "residual" and "input"); 7e-13 without the disturbance."""
-    from controller.native_core import CoreLibrary, lockstep
+    from controller.native_core import CoreLibrary
+    from oracle.lockstep import lockstep
     model = SnakeModel()
     library = CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False, derivative="rti")
 
@@ -206,7 +210,7 @@ def test_native_core_rti_build_runs_the_same_loop_as_python():
 
 def test_native_fmu_built_with_rti_runs_the_python_mode_2_loop(tmp_path):
     """build_fmu.py --only native-controller --derivative rti: the native FMU's
-    mode 1 runs the RTI update; against RollingController in mode 2, each closing
+    mode 1 runs the RTI update; against the oracle's RTI step, each closing
     its own loop, 2 s at 1 ms (measured over 3 s: max|du| 6.4e-13)."""
     import zipfile
 
@@ -223,7 +227,7 @@ def test_native_fmu_built_with_rti_runs_the_python_mode_2_loop(tmp_path):
     functions = ModelFunctions.from_model(SnakeModel())
     inst = native_fmu_tests.Instance(tmp_path / "unzipped", md)
     try:
-        python = RollingController(functions, ControllerSettings(mode=RTI))
+        python = ReferenceController(functions, ControllerSettings(mode=RTI))
         parameters = native_fmu_tests.fmu_parameters(python.settings)
         parameters["mode"] = 1  # the FMU's NMPC mode, with the update it was built with
         inst.initialize(0.0, **parameters)

@@ -50,7 +50,7 @@ def test_step_returns_input_and_info(nmpc):
     s_h, psi_ref = nmpc.reference(0.6)
     assert info.s_h == pytest.approx(s_h) and info.psi0_ref == pytest.approx(psi_ref)
     assert info.get("fallback") is False and info.get("missing", 3) == 3
-    assert nmpc.backend == "compiled" and nmpc.n_steps == 61
+    assert nmpc.backend == "C core" and nmpc.n_steps == 61
 
 
 def test_state_round_trip_reproduces_the_run(nmpc):
@@ -72,13 +72,12 @@ def test_bundle_reproduces_the_controller(model, nmpc, tmp_path):
     ref, _ = _drive(nmpc)
     nmpc.export_bundle(tmp_path / "bundle")
     meta = json.loads((tmp_path / "bundle" / "bundle.json").read_text())
-    assert meta["library"] and (tmp_path / "bundle" / "native" / meta["c_source"]).exists()
-    # the compiled Riccati sweep travels too (interval and rate functions)
-    assert len(meta["riccati_libraries"]) == 2
-    assert all((tmp_path / "bundle" / "native" / name).exists() for name in meta["riccati_libraries"])
+    # the compiled C cores travel: this controller's and mode 0's
+    assert len(meta["core_libraries"]) == 2
+    assert all((tmp_path / "bundle" / "native" / name).exists() for name in meta["core_libraries"])
     loaded = RollingController.from_bundle(tmp_path / "bundle")
     assert loaded.settings == nmpc.settings
-    assert Path(loaded._update.path).parent == tmp_path / "bundle" / "native"  # shipped library used
+    assert loaded.library_path.parent == tmp_path / "bundle" / "native"  # shipped library used
     got, _ = _drive(loaded)
     assert np.array_equal(got, ref)
     # NSLQC from a bundle, with settings given at load time
@@ -109,6 +108,7 @@ def test_vendored_copy_runs_without_the_project_packages(nmpc, tmp_path):
     vendored.mkdir(parents=True)
     for source in CONTROLLER_DIR.glob("*.py"):
         shutil.copy2(source, vendored / source.name)
+    shutil.copytree(CONTROLLER_DIR / "c", vendored / "c")  # the C core's sources (its key)
     script = textwrap.dedent(f"""
         import json, sys
         import numpy as np
@@ -128,7 +128,7 @@ def test_vendored_copy_runs_without_the_project_packages(nmpc, tmp_path):
                                "HOME": str(tmp_path)}, timeout=300)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["leaked"] == [] and out["backend"] == "compiled"
+    assert out["leaked"] == [] and out["backend"] == "C core"
     assert np.array_equal(np.array(out["u"]), ref)
 
 
@@ -145,20 +145,20 @@ def test_non_finite_solution_falls_back_to_nslqc(model, caplog):
         u, info = ctrl.step(t, x)
     assert info.fallback and info.fallback_reason == "non-finite"
     assert ctrl.fallback_count == 1 and ctrl.fallback_steps == 1
-    assert u == pytest.approx(ctrl.nslqc.law(t, x)[0], rel=1e-12)
+    assert u == pytest.approx(ctrl.nslqc_law(t, x), rel=1e-12)
     assert "non-finite" in caplog.text
     # NSLQC holds for fallback_hold with C/GMRES idle ...
     holds = [ctrl.step(t + 0.01 * k, x) for k in range(1, 5)]
     assert all(info.fallback_reason == "hold" and info.residual == 0.0 for _, info in holds)
     assert ctrl.fallback_count == 1
-    assert all(u == pytest.approx(ctrl.nslqc.law(t + 0.01 * k, x)[0]) for k, (u, _) in enumerate(holds, 1))
+    assert all(u == pytest.approx(ctrl.nslqc_law(t + 0.01 * k, x)) for k, (u, _) in enumerate(holds, 1))
     # ... then C/GMRES restarts from a zero horizon at the current time and
     # state: exact there (F = 0), and its command is the LQ law on the state
     t2 = t + 0.06
     u2, info2 = ctrl.step(t2, x)
     assert not info2.fallback and info2.fallback_reason is None and ctrl.fallback_steps == 5
     assert ctrl.get_state()["horizon_start"] == t2 and info2.residual < 1e-9
-    assert u2 == pytest.approx(ctrl.nslqc.law(t2, x)[0], rel=0.05)
+    assert u2 == pytest.approx(ctrl.nslqc_law(t2, x), rel=0.05)
 
 
 def test_residual_and_input_limits_trigger_fallback(model):
@@ -212,7 +212,7 @@ def test_first_step_after_t_start_is_a_zero_horizon_start(model, nmpc):
     # exact (F = 0) for the zero horizon; the command is the LQ law on the state
     assert info.residual < 1e-9 and not info.fallback and info.fallback_reason is None
     # (the input gain b is taken at the state, not at x_d: ~10 % apart at theta = 0.01)
-    assert u == pytest.approx(nmpc.nslqc.law(t, x)[0], rel=0.15) and abs(u) > 1.0
+    assert u == pytest.approx(nmpc.nslqc_law(t, x), rel=0.15) and abs(u) > 1.0
     assert nmpc.get_state()["horizon_start"] == t
     us, info = _drive(nmpc, t0=t + 0.01, n=30)
     assert info.residual > 0 and not info.fallback
@@ -250,7 +250,7 @@ def test_start_is_the_first_step_s_start_done_explicitly(model, nmpc):
         nmpc.start(0.0, [0, 0, 0])
     lq = RollingController.from_model(model, ControllerSettings(mode="nslqc"))
     lq.start(1.0, x0)  # the law has no state: accepted, nothing to do
-    assert lq.step(1.0, x0)[0] == pytest.approx(lq.nslqc.law(1.0, x0)[0])
+    assert lq.step(1.0, x0)[0] == pytest.approx(lq.nslqc_law(1.0, x0))
 
 
 def test_stepping_backwards_warns(nmpc):
@@ -260,21 +260,22 @@ def test_stepping_backwards_warns(nmpc):
         nmpc.step(0.4, [0, 0, 0, 0])
 
 
-def test_without_compiler_the_virtual_machine_gives_the_same_updates(model, nmpc, monkeypatch, tmp_path):
+def test_without_compiler_a_cached_core_loads_and_a_new_one_is_refused(model, nmpc, monkeypatch, tmp_path):
+    """The step is the C core: no virtual-machine fallback.  A core compiled before
+    (the cache, or a bundle) loads without a compiler; a new structure names it."""
     monkeypatch.setattr(native, "find_compiler", lambda: None)
-    with pytest.warns(RuntimeWarning, match="no C compiler"):
-        vm = RollingController.from_model(model, ControllerSettings(terminal_weight=1.0), cache_dir=tmp_path)
-    assert vm.backend == "virtual machine"
+    cached = RollingController.from_model(model, ControllerSettings(terminal_weight=1.0))
     nmpc.reset()
-    a, _ = _drive(nmpc, n=100)
-    b, _ = _drive(vm, n=100)
-    assert np.max(np.abs(a - b)) <= 1e-10 * max(1.0, np.max(np.abs(a)))
-    assert np.allclose(nmpc.get_state()["U"], vm.get_state()["U"], rtol=1e-10, atol=1e-10)
+    assert np.array_equal(_drive(nmpc, n=20)[0], _drive(cached, n=20)[0])
+    with pytest.raises(native.CompileError, match="no C compiler"):
+        RollingController.from_model(model, ControllerSettings(terminal_weight=1.0), cache_dir=tmp_path)
+    with pytest.raises(ValueError, match="virtual machine"):
+        RollingController.from_model(model, ControllerSettings(), backend="vm")
 
 
 def test_coarse_horizon_step_warns(model):
     with pytest.warns(RuntimeWarning, match="n_horizon >= 9"):
-        RollingController.from_model(model, ControllerSettings(n_horizon=5), backend="vm")
+        RollingController.from_model(model, ControllerSettings(n_horizon=5))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        RollingController.from_model(model, ControllerSettings(n_horizon=10), backend="vm")
+        RollingController.from_model(model, ControllerSettings(n_horizon=10))

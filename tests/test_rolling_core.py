@@ -1,9 +1,9 @@
-"""The C core (controller/c/rolling_core.c) against the Python RollingController.
+"""The C core (controller/c/rolling_core.c) against the oracle (tests/oracle/rolling_reference.py).
 
 The core is generated (controller/native_codegen.py), built with gcc -Wall
 -Wextra -Wpedantic -Werror into a shared library (cached by content) and
 called through ctypes (controller/native_core.py, signatures declared once).
-The Python controller is the oracle: it closes the loop on the reference
+The former Python step (ReferenceController) is the oracle: it closes the loop on the reference
 plant integration of controller.closed_loop; the C core sees the same
 measurements, and both must give the same u to 1e-9.
 """
@@ -15,12 +15,13 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_continuous_are
 
-from controller import ControllerSettings, RollingController
+from controller import ControllerSettings
 from controller.model_functions import ModelFunctions
 from controller.native import find_compiler
 from controller.native_core import CORE_SCENARIOS, core_scenarios
 from controller.nslqc import solve_riccati
 from fmu_src.model import SnakeModel
+from oracle.rolling_reference import ReferenceController, loss_indicator
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="needs a C compiler (gcc)")
 
@@ -74,7 +75,7 @@ FALLEN = 0.5 * math.pi
 def _compare(name, model, functions, lib, t_end):
     """(max|u_C - u_Python|, max(1, max|u_Python|), fallback steps, reasons seen, time compared
     up to: t_end, or when the robot had fallen over)."""
-    from controller.native_core import lockstep
+    from oracle.lockstep import lockstep
     settings, x0, events = _scenario(name, functions)
     run = lockstep(model, settings, lib, t_end, DT, x0=x0, events=events, stop_theta=FALLEN)
     assert not run["mismatch"], f"{name}: first mismatch of flags/reference at {run['mismatch'][0]}"
@@ -137,7 +138,7 @@ def test_bounded_core_gives_the_python_controllers_u(model, functions):
 def test_riccati_gains_match_cvodes(settings, model, functions, lib):
     core = _core(lib, settings, model)
     resolved = settings.resolved(functions.s_h_range_values)
-    py = RollingController(functions, settings)
+    py = ReferenceController(functions, settings)
     reference = solve_riccati(functions, py.schedule, resolved.Q, resolved.r, method="cvodes", use_cache=False)
     worst_cvodes = worst_python = 0.0
     for t in np.linspace(-0.5, 10.5, 1101):
@@ -194,16 +195,20 @@ def test_validation_names_the_same_setting_as_python(name, value, functions, lib
     setattr(c_settings, name, int(value) if name == "mode" else value)
     failure = lib.validate(c_settings)
     assert failure is not None and failure[0] == name
-    if name == "mode":  # Python also knows mode 2 (rti, controller/rti.py); the C core has 0 and 1 only
+    if name == "mode":  # Python also names mode 2, the alias of mode 1 with derivative "rti"
         assert "0/'nslqc' or 1/'nmpc'" in failure[1] and "2/'rti'" in str(python_error.value)
         return
     # the same text up to the number formatting of the value
     assert failure[1].split(", got")[0] == str(python_error.value).split(", got")[0]
 
 
-def test_core_refuses_mode_2_which_python_runs(functions, lib):
-    """The real-time iteration (mode 2) exists in Python only: the C core names mode."""
-    ControllerSettings(mode=2).resolved(functions.s_h_range_values)  # valid for RollingController
+def test_mode_2_is_the_rti_update_under_mode_1(functions, lib):
+    """One name for the real-time iteration: mode 1 with derivative "rti" in Python and
+    in C; mode 2 is accepted as the old spelling, and the C core itself has 0 and 1 only."""
+    for alias in (2, "rti", "2"):
+        settings = ControllerSettings(mode=alias)
+        assert (settings.mode_id, settings.derivative) == (1, "rti")
+    assert lib.settings(ControllerSettings(mode=2)).mode == 1
     c_settings = lib.settings(ControllerSettings())
     c_settings.mode = 2
     failure = lib.validate(c_settings)
@@ -236,7 +241,7 @@ def test_structure_check_names_the_built_value(model, lib):
 
 def test_reference_is_valid_from_the_settings_alone(model, functions, lib):
     settings = ControllerSettings(t_start=1.0, t_end=6.0, s_h_end=0.8459 + 5e-4)  # within the tolerance: clamped
-    py = RollingController(functions, settings)
+    py = ReferenceController(functions, settings)
     c_settings = lib.settings(settings, p=model.p)
     for t in (0.0, 1.0, 2.5, 6.0, 7.0):
         s_h, psi0_ref, rate = lib.reference(c_settings, t)
@@ -405,7 +410,7 @@ LEAN_RUNS = {"nmpc_fig13": 2.0, "terminal_weight_1": 2.0, "disturbance": 5.5}
 @pytest.mark.parametrize("name", sorted(LEAN_RUNS))
 def test_lean_core_gives_the_python_lean_controllers_u(name, model, functions, lean_lib):
     settings, x0, events = _scenario(name, functions)
-    from controller.native_core import lockstep
+    from oracle.lockstep import lockstep
     run = lockstep(model, settings.replace(derivative=LEAN), lean_lib, LEAN_RUNS[name], DT, x0=x0,
                    events=events, stop_theta=FALLEN)
     assert not run["mismatch"], f"{name}: first mismatch at {run['mismatch'][0]}"
@@ -421,7 +426,7 @@ def test_lean_core_gives_the_python_lean_controllers_u(name, model, functions, l
 def test_lean_core_takes_other_robot_parameters_at_run_time(lean_lib):
     """The same library with another p: its table is rebuilt from that p
     (Python's lean update is compiled for the other robot)."""
-    from controller.native_core import lockstep
+    from oracle.lockstep import lockstep
     other = SnakeModel(m0=0.2, h_c=0.27)  # another mass and gait (s_h interval, kinks)
     run = lockstep(other, ControllerSettings(derivative=LEAN), lean_lib, 1.0, DT)
     assert not run["mismatch"] and run["until"] == 1.0
@@ -431,11 +436,11 @@ def test_lean_core_takes_other_robot_parameters_at_run_time(lean_lib):
 
 
 def test_loss_rule_is_the_same_in_c_and_python(model, functions, lib):
-    """One rule: rc_loss_indicator equals rolling.loss_indicator, RC_LOSS_ANGLE the
-    Python LOSS_ANGLE (checked through the declaration), and the flag is latched
-    until reset or start, also across a state copy."""
+    """The C rule (rc_loss_indicator, RC_LOSS_ANGLE generated from step_rules) against
+    the oracle's, checked through the declaration, and the flag is latched until reset
+    or start, also across a state copy."""
     from controller.native_core import CoreController
-    from controller.rolling import LOSS_ANGLE, RollingController, loss_indicator
+    from controller.step_rules import LOSS_ANGLE
     core = CoreController(lib, ControllerSettings(), p=functions.p)
     rng = np.random.default_rng(3)
     for x in rng.normal(scale=[1.0, 1.0, 10.0, 1.0], size=(200, 4)):
@@ -448,7 +453,7 @@ def test_loss_rule_is_the_same_in_c_and_python(model, functions, lib):
             == auto_dummy_weight(weight)
     assert ControllerSettings.paper_nmpc().resolved(functions.s_h_range_values).dummy_weight == 1.0
     assert ControllerSettings().resolved(functions.s_h_range_values).dummy_weight == 100.0
-    py = RollingController(functions, ControllerSettings())
+    py = ReferenceController(functions, ControllerSettings())
     psi = functions.psi0_ref(ControllerSettings().s_h_start)
     below = np.array([LOSS_ANGLE - 0.1, psi, 0.999, 0.0])     # indicator just below pi/2
     above = np.array([LOSS_ANGLE - 0.1, psi, 1.001, 0.0])     # just above: moving out fast enough
@@ -467,7 +472,7 @@ def test_loss_rule_is_the_same_in_c_and_python(model, functions, lib):
         assert not ctrl.control_lost
     # NSLQC declares it by the same rule; a first step beyond it is declared too
     nslqc = CoreController(lib, ControllerSettings.paper_nslqc(1e7), p=functions.p)
-    for ctrl in (nslqc, RollingController(functions, ControllerSettings.paper_nslqc(1e7)),
+    for ctrl in (nslqc, ReferenceController(functions, ControllerSettings.paper_nslqc(1e7)),
                  CoreController(lib, ControllerSettings(), p=functions.p)):
         assert ctrl.step(0.0, np.array([-LOSS_ANGLE, psi, 0.0, 0.0]))[1].control_lost
 
@@ -480,7 +485,8 @@ def test_lean_core_at_n20_with_terminal_cost_starts_like_python(model):
     it gave U-dot = 1.8e47 in C (the table 1e-15 from Python's) against 346
     in Python: a non-finite update at t = 1 ms, one C fallback, the loops
     0.5 rad/s2 apart."""
-    from controller.native_core import CoreLibrary, lockstep
+    from controller.native_core import CoreLibrary
+    from oracle.lockstep import lockstep
     library = CoreLibrary.build(k=model.k, n_horizon=20, kmax=5, bounded=False, derivative=LEAN)
     settings = ControllerSettings(derivative=LEAN, n_horizon=20)
     assert settings.terminal_weight == 1.0
@@ -489,3 +495,36 @@ def test_lean_core_at_n20_with_terminal_cost_starts_like_python(model):
     assert run["until"] == 1.0 and run["fallbacks"] == (0, 0) and run["fallback_steps"] == 0
     # measured: 5.5e-12 relative over 1 s
     assert run["max_du"] <= LEAN_U_TOLERANCE * max(1.0, run["max_u"]), run["max_du"]
+
+
+# -- the facade ----------------------------------------------------------------------------------
+
+def test_facade_adds_no_rule_of_its_own(model, functions, lib, caplog):
+    """RollingController is the C core: on a loop with rejections, holds, a discarded
+    sample, a backwards step and the declared loss it gives the CoreController's u,
+    flags and state bit for bit (its own library, compiled from the same sources), and
+    logs each event once through the core's throttle."""
+    import warnings
+
+    from controller import RollingController
+    settings = ControllerSettings(terminal_weight=1.0, fallback_residual=50.0, fallback_hold=0.02)
+    facade = RollingController(functions, settings)
+    core = _core(lib, settings, model)
+    psi = functions.psi0_ref(ControllerSettings().s_h_start)
+    samples = [(0.001 * k, np.array([0.02 * math.sin(0.01 * k), psi + 0.01, 0.1, 0.0])) for k in range(400)]
+    samples[150] = (samples[150][0], np.array([math.nan, psi, 0.0, 0.0]))   # discarded
+    samples[200] = (0.1, samples[200][1])                                   # backwards in time
+    samples[300] = (samples[300][0], np.array([1.5, psi, 1.0, 0.0]))        # beyond the loss rule
+    with caplog.at_level("INFO", logger="controller.rolling"), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for t, x in samples:
+            u_f, info_f = facade.step(t, x)
+            u_c, info_c = core.step(t, x)
+            assert u_f == u_c and info_f._replace(solve_time=0.0) == info_c._replace(solve_time=0.0), t
+    assert facade.core.get_state() == core.get_state()  # the RcState bytes
+    assert facade.fallback_count == core.fallback_count > 3
+    assert sum("rejected" in r.message for r in caplog.records) == min(facade.fallback_count, 10)
+    assert sum("control lost" in r.message for r in caplog.records) == 1
+    assert any("backwards" in str(w.message) for w in caught)
+    state = facade.get_state()
+    assert state["lost_at"] == 0.3 and state["t_last"] == samples[-1][0] and len(state["U"]) == 15

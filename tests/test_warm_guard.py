@@ -128,7 +128,7 @@ def test_guard_fires_after_a_disturbance_in_c_and_python_alike(model, functions,
     1e-15 difference of the C and Python geometry tables (divided by the
     difference step, ~1e-9 at |Udot| ~ 1e4): measured max|u_C - u_Python| =
     0.10 (|u| up to 100) at the firing step, 2e-7 at 6.5 s."""
-    from controller.native_core import lockstep
+    from oracle.lockstep import lockstep
     logging.getLogger("controller.rolling").setLevel(logging.ERROR)  # the jump's rejections
     t_end = 6.5
     run = lockstep(model, ControllerSettings(derivative=WARM), warm_lib, t_end, DT,

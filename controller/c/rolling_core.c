@@ -1,9 +1,10 @@
 /* rolling_core.c -- see rolling_core.h.
  *
- * Hand-written here: the step bookkeeping of controller/rolling.py (held equal
- * to it by tests/test_rolling_core.py), the Riccati grid loop and its cubic
+ * Hand-written here: the step (the only implementation: controller/rolling.py
+ * is a facade; tests/oracle/rolling_reference.py, the former Python step, holds
+ * it equal in tests/test_rolling_core.py), the Riccati grid loop and its cubic
  * Hermite interpolation (scipy's CubicHermiteSpline formulas), the faded
- * terminal matrix (RollingController._terminal), the bounded zero-horizon
+ * terminal matrix (the terminal fade), the bounded zero-horizon
  * Newton (cgmres.zero_horizon_solution), and a small CARE solver (no LAPACK in
  * a dependency-free FMU).  Everything model-dependent is generated C
  * (rc_casadi.c) from the CasADi graphs the Python controller uses.
@@ -125,7 +126,7 @@ const char *rc_reason_name(int reason) {
     return (reason > 0 && reason < RC_NREASONS) ? rc_reason_names[reason] : NULL;
 }
 
-int rc_log_fallback(int64_t count) { return count <= 10 || count % 1000 == 0; }
+int rc_log_fallback(int64_t count) { return count <= RC_LOGGED_EVENTS || count % RC_LOG_EVENT_PERIOD == 0; }
 
 double rc_auto_dummy_weight(double terminal_weight) {
     return terminal_weight > 0 ? RC_DUMMY_WEIGHT_TERMINAL : RC_DUMMY_WEIGHT_PAPER;
@@ -664,7 +665,7 @@ static void initial_guess(const RcSolver *sv, double *U) {
     }
 }
 
-/* RollingController._restart: T = 0 at horizon_start; U exact at (t, x). x may be NULL. */
+/* The zero-horizon (re)start: T = 0 at horizon_start; U exact at (t, x). x may be NULL. */
 static void restart(RcSolver *sv, RcState *st, double horizon_start, const double *x, double t) {
     st->horizon_start = horizon_start;
     if (x == NULL || sv->s.terminal_weight == 0 || !all_finite(x, NX)) {
@@ -682,7 +683,7 @@ static void restart(RcSolver *sv, RcState *st, double horizon_start, const doubl
     st->warm_growing = 0;
 }
 
-/* RollingController._terminal: the faded (1 - T/T_f) S(t + T) and its rate into sv->terminal. */
+/* The terminal fade: the faded (1 - T/T_f) S(t + T) and its rate into sv->terminal. */
 static void terminal_input(RcSolver *sv, const RcState *st, double t) {
     const RcSettings *s = &sv->s;
     double T, T_rate, fade, a, b, h = 0, h2, w0[4], w1[4];
@@ -701,6 +702,11 @@ static void terminal_input(RcSolver *sv, const RcState *st, double t) {
     w0[0] = fade * h2 * h; w0[1] = fade * h2; w0[2] = fade * h; w0[3] = fade;
     w1[0] = 3.0 * a * h2 - b * h2 * h; w1[1] = 2.0 * a * h - b * h2; w1[2] = a - b * h; w1[3] = -b;
     riccati_weighted(sv, t + T, w0, w1, sv->terminal, sv->terminal + NXX, 1);
+}
+
+void rc_terminal_input(RcSolver *sv, const RcState *st, double t, double terminal[RC_NTERMINAL]) {
+    terminal_input(sv, st, t); /* sv->terminal is per-call scratch: rc_step rewrites it */
+    memcpy(terminal, sv->terminal, sizeof sv->terminal);
 }
 
 static double fallback_command(RcSolver *sv, double t, const double *x) {
@@ -743,7 +749,7 @@ int rc_start(RcSolver *sv, RcState *st, double t0, const double x0[NX], RcError 
     return RC_OK;
 }
 
-/* The warm guard's rule (rolling_core.h, RC_WARM_GUARD_*; RollingController._warm_guard)
+/* The warm guard's rule (rc_generated.h, RC_WARM_GUARD_*)
  * after an accepted update, before st->Udot (Udot_prev) is overwritten by Udot. */
 static void warm_guard(RcState *st, double t, const double *Udot, int guarded) {
     double change = 0.0;
@@ -767,7 +773,7 @@ static void warm_guard(RcState *st, double t, const double *Udot, int guarded) {
 }
 
 /* The declared loss of control (rolling_core.h), at the end of an accepted step
- * (after a first step's own start, which clears it), as RollingController.step. */
+ * (after a first step's own start, which clears it). */
 static void check_loss(RcState *st, double t, const double *x, RcStepOutput *out) {
     if (!st->lost && rc_loss_indicator(x) >= RC_LOSS_ANGLE) {
         st->lost = 1;
@@ -856,7 +862,7 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
     if (RC_LEAN) sv->arg[8] = sv->geometry; /* the table at the stage points */
     if (rc_lean_geometry_input(&sv->table, t, sv->par, sv->geometry) || call(rc_update, sv->arg, sv->res, sv->iw, sv->w))
         u = NAN;
-    /* RollingController._rejection */
+    /* rejection: why the NMPC solution must not reach the plant */
     if (!(isfinite(u) && isfinite(residual) && all_finite(U, RC_NU) && all_finite(Udot, RC_NU)))
         reason = RC_REASON_NON_FINITE;
     else if (residual > s->fallback_residual)

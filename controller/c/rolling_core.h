@@ -1,6 +1,7 @@
 /* rolling_core.h -- the roll controller's step (NSLQC and NMPC by C/GMRES) in plain C99.
  *
- * One implementation of the step logic of controller/rolling.py (RollingController):
+ * The one implementation of the controller step (controller/rolling.py's
+ * RollingController is a ctypes facade over it, as are both controller FMUs):
  * zero-horizon start, C/GMRES update, rejection of non-finite or diverging NMPC
  * solutions, NSLQC fallback limited to fallback_input, restart, hold, counters.
  * The numerics come from the CasADi graphs the Python controller uses, generated
@@ -27,15 +28,14 @@
  * - RcState: everything a step depends on besides its arguments; plain data of
  *   a fixed size for the built N, so an FMU snapshots/serialises it by memcpy.
  *
- * Rule for a non-finite measurement (the same in the Python RollingController):
+ * Rule for a non-finite measurement:
  * the sample is DISCARDED.  rc_step returns RC_DISCARD, leaves the state
  * untouched (no counter, no restart, U not advanced) and reports the previous
  * command held (out->u = state->u_last, 0 before any command) with
  * out->fallback = 1, out->reason = RC_REASON_NON_FINITE_STATE.  The next finite
  * sample continues from the last good one.
  *
- * Declared loss of control (the same rule as controller/rolling.py's
- * loss_indicator / LOSS_ANGLE / LOSS_LOOKAHEAD): on a finite measured sample,
+ * Declared loss of control (numbers: controller/step_rules.py): on a finite measured sample,
  * in either mode, once max(|theta|, |theta + RC_LOSS_LOOKAHEAD * dtheta|) >=
  * RC_LOSS_ANGLE (the head-fall angle pi/2; the lookahead is about one time
  * constant of the passive joint's unstable mode), state->lost is set and
@@ -61,6 +61,17 @@
  *   RC_RICCATI_SUBSTEPS  fixed RK4 steps per Riccati grid interval
  *   RC_RICCATI_GRID_STEP grid step of S(t) (s), RC_RICCATI_MAX_INTERVALS its bound
  *   RC_NSETTINGS_RULES, RC_NCONSTRAINTS  sizes of the validation tables
+ *   the step rules' numbers, written once in controller/step_rules.py (where
+ *   they are explained): RC_LOSS_ANGLE, RC_LOSS_LOOKAHEAD (the declared loss),
+ *   RC_WARM_GUARD_GROWTH / _COUNT / _HOLD (the warm guard of a "-warm" update:
+ *   once |Udot_k - Udot_(k-1)| of consecutive accepted updates grew by more than
+ *   RC_WARM_GUARD_GROWTH in RC_WARM_GUARD_COUNT updates in a row, the update runs
+ *   with omega = 0 (params RC_PAR_WARM_WEIGHT) for RC_WARM_GUARD_HOLD s; a restart
+ *   begins the count afresh), RC_LOGGED_EVENTS / RC_LOG_EVENT_PERIOD (the log
+ *   throttle, rc_log_fallback), RC_DUMMY_WEIGHT_TERMINAL / _PAPER
+ *   (rc_auto_dummy_weight), and the RC_REASON_* enum (why a step's output is not
+ *   the NMPC solution: RC_REASON_NONE, then step_rules.FALLBACK_REASONS in order,
+ *   e.g. RC_REASON_NON_FINITE_STATE = 1 for "non-finite-state")
  */
 
 #ifdef __cplusplus
@@ -69,34 +80,10 @@ extern "C" {
 
 #define RC_STATE_MAGIC 0x52435333u /* "RCS3": bump when RcState changes */
 
-/* The declared loss of control (see above; Python: rolling.LOSS_ANGLE, LOSS_LOOKAHEAD). */
-#define RC_LOSS_ANGLE 1.5707963267948966 /* rad, pi/2: the head-fall angle */
-#define RC_LOSS_LOOKAHEAD 0.1            /* s */
-
-/* The warm guard of a "-warm" lean update (RC_WARM; Python: rolling.WARM_GUARD_*, the
- * rule and why in controller/rolling.py): once |Udot_k - Udot_(k-1)| of consecutive
- * accepted updates grew by more than RC_WARM_GUARD_GROWTH in RC_WARM_GUARD_COUNT updates
- * in a row (the defect correction diverging), the update runs with omega = 0 (params
- * RC_PAR_WARM_WEIGHT: the plain Gauss-Newton correction, lean-fd's update) for
- * RC_WARM_GUARD_HOLD s, then with omega = 1 again.  A restart begins the count afresh. */
-#define RC_WARM_GUARD_GROWTH 1.5
-#define RC_WARM_GUARD_COUNT 4
-#define RC_WARM_GUARD_HOLD 1.0 /* s */
-
 enum { RC_NSLQC = 0, RC_NMPC = 1 };
 
 /* Return codes of rc_step / rc_start / rc_validate. */
 enum { RC_OK = 0, RC_DISCARD = 1, RC_ERROR = -1 };
-
-/* Why a step's output is not the NMPC solution (controller/rolling.py FALLBACK_REASONS). */
-enum {
-    RC_REASON_NONE = 0,
-    RC_REASON_NON_FINITE_STATE = 1, /* "non-finite-state": measurement NaN/inf (sample discarded) */
-    RC_REASON_NON_FINITE = 2,       /* "non-finite": U, U-dot, u or |F| not finite */
-    RC_REASON_RESIDUAL = 3,         /* "residual": |F| > fallback_residual */
-    RC_REASON_INPUT = 4,            /* "input": |u| > fallback_input */
-    RC_REASON_HOLD = 5              /* "hold": within fallback_hold after one of the above */
-};
 
 /* Warning bits of RcStepOutput.warnings. */
 enum { RC_WARN_BACKWARDS = 1 /* t < t_last: U not advanced (elapsed taken as 0) */ };
@@ -227,8 +214,6 @@ size_t rc_sizeof_state(void);
 /* The dummy weight r_v for a terminal weight (controller/settings.py, auto_dummy_weight):
  * RC_DUMMY_WEIGHT_TERMINAL if terminal_weight > 0, else RC_DUMMY_WEIGHT_PAPER.  The
  * FMU, where dummy_weight is no parameter, sets it so from its terminal_weight. */
-#define RC_DUMMY_WEIGHT_TERMINAL 100.0
-#define RC_DUMMY_WEIGHT_PAPER 1.0
 double rc_auto_dummy_weight(double terminal_weight);
 
 /* max(|theta|, |theta + RC_LOSS_LOOKAHEAD * dtheta|): the loss is declared once it reaches RC_LOSS_ANGLE. */
@@ -241,11 +226,16 @@ void rc_warm_guard_rule(double rule[3]);
 /* "non-finite-state", ... (NULL for RC_REASON_NONE or unknown). */
 const char *rc_reason_name(int reason);
 
-/* The fallback log rule of both front ends: log events 1..10, then every 1000th. */
+/* The one log throttle of fallback and warm-guard events (every front end): 1 for
+ * events 1..RC_LOGGED_EVENTS, then for every RC_LOG_EVENT_PERIOD-th; 0 otherwise. */
 int rc_log_fallback(int64_t count);
 
 /* -- pieces, exposed for tests and diagnostics -------------------------------- */
 
+/* The update's terminal input at t for this state (RollingController.terminal_input):
+ * vec of the faded (1 - T/T_f) S(t + T) and its rate (2 x 16, RC_NTERMINAL); zero
+ * without a terminal cost. */
+void rc_terminal_input(RcSolver *solver, const RcState *state, double t, double terminal[RC_NTERMINAL]);
 /* NSLQC Riccati solution S(t) and dS/dt (4x4 column-major; held outside the schedule). */
 void rc_riccati(const RcSolver *solver, double t, double S[RC_NX * RC_NX], double dS[RC_NX * RC_NX]);
 /* NSLQC law u = -B' S (x - x_d) / r at t (unlimited). */

@@ -53,8 +53,6 @@ BUILD_ID_ATTRIBUTE = "_rolling_controller_fmu_build_id"
 SETTINGS = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end", "s_h_start",
             "s_h_end", "horizon", "alpha", "n_horizon", "zeta", "kmax", "u_max", "terminal_weight")
 STATE_INPUTS = ("theta", "psi0", "dtheta", "dpsi0")
-# NMPC fallbacks reported in the FMU log: the first few, then every 1000th.
-LOGGED_FALLBACKS = 10
 # Largest NMPC structures accepted: the C/GMRES update for them is generated
 # and compiled at fmi2ExitInitializationMode when neither the bundle nor the
 # cache holds it.  Measured on a 2-core machine with
@@ -244,6 +242,17 @@ class _ControllerLibrary:
         return controller.fallback_count
 
     @staticmethod
+    def log_event(controller, count: int) -> bool:
+        """The library's one log throttle of fallback events."""
+        return controller.log_event(count)
+
+    def discarded_message(self, t: float, x, u_held: float) -> str:
+        return self.package.rolling.discarded_message(t, STATE_INPUTS, x, u_held)
+
+    def loss_message(self, t: float, x) -> str:
+        return self.package.rolling.loss_message(t, x)
+
+    @staticmethod
     def get_state(controller):
         return controller.get_state()
 
@@ -406,16 +415,17 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         except (ValueError, TypeError, ArithmeticError) as exc:
             self.log(f"fmi2ExitInitializationMode: {exc}", Fmi2Status.error)
             return
-        except OSError as exc:  # compiling the NMPC update into the cache
+        except (OSError, RuntimeError) as exc:  # compiling the C core into the cache (no compiler, ...)
             self.log(f"fmi2ExitInitializationMode: building the NMPC update failed ({exc}); the build "
                      f"directory is ${CACHE_ENVIRONMENT_VARIABLE} (default ~/.cache/snake_rolling)",
                      Fmi2Status.error)
             return
         x = [getattr(self, name) for name in STATE_INPUTS]
-        if all(math.isfinite(v) for v in x):
-            # the NMPC's zero-horizon start at the initial state, here rather
-            # than in the first step (a non-finite state is reported there)
+        try:
+            # the NMPC's zero-horizon start at the initial state, here rather than in the first step
             self._library.start(self._controller, self._start_time, x)
+        except ValueError:
+            pass  # a non-finite state: the library refuses the start; the first step reports it
         self.u = 0.0
         self.solve_time = 0.0
         self.residual = 0.0
@@ -464,12 +474,6 @@ class SnakeRollingControllerSlave(Fmi2Slave):
             self.log("doStep called before the controller was initialised", Fmi2Status.error)
             return False
         x = [getattr(self, name) for name in STATE_INPUTS]
-        bad = [name for name, value in zip(STATE_INPUTS, x) if not math.isfinite(value)]
-        if bad:
-            values = ", ".join(f"{name} = {getattr(self, name)}" for name in bad)
-            self.log(f"non-finite input ({values}) at t = {current_time}: step discarded, "
-                     f"u stays {self.u}", Fmi2Status.discard)
-            return False
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
@@ -479,12 +483,14 @@ class SnakeRollingControllerSlave(Fmi2Slave):
                 return False
         for warning in caught:  # numpy's RuntimeWarnings and the like: to the FMI logger, not stderr
             self.log(f"t = {current_time}: {warning.message}", Fmi2Status.warning)
+        if info.fallback_reason == "non-finite-state":  # the library's rule: the sample is discarded
+            self.log(self._library.discarded_message(current_time, x, self.u), Fmi2Status.discard)
+            return False
         lost = int(bool(getattr(info, "control_lost", False)))
         if lost and not self.control_lost:
             # declared at this step, whatever follows (latched in the library until a new initialisation)
-            self.log(f"control lost at t = {current_time:.6g} s: theta = {x[0]:.4g} rad, dtheta = {x[2]:.4g} "
-                     f"rad/s (|theta + 0.1 s * dtheta| or |theta| >= pi/2, the head-fall angle); output "
-                     f"control_lost = 1, the controller keeps stepping", Fmi2Status.warning)
+            self.log(f"{self._library.loss_message(current_time, x)}; output control_lost = 1, the controller "
+                     f"keeps stepping", Fmi2Status.warning)
         self.control_lost = lost
         outputs = {"u": u, "solve_time": info.solve_time, "residual": info.residual,
                    "s_h": info.s_h, "psi0_ref": info.psi0_ref}
@@ -497,7 +503,7 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         self.fallbacks = int(self._library.fallback_count(self._controller))
         if info.fallback:
             count = self.fallbacks
-            if count <= LOGGED_FALLBACKS or count % 1000 == 0:
+            if self._library.log_event(self._controller, count):
                 reason = getattr(info, "fallback_reason", None) or "rejected"
                 self.log(f"NMPC solution not used at t = {current_time} ({reason}; residual |F| = "
                          f"{info.residual:.3g}): NSLQC command used (event {count})",
