@@ -42,8 +42,9 @@ STRICT_FLAGS = ("-std=c99", "-O2", "-ffp-contract=off", "-fPIC", "-shared",
 RC_OK, RC_DISCARD, RC_ERROR = 0, 1, -1
 RC_WARN_BACKWARDS = 1  # RcStepOutput.warnings: t < t_last, U not advanced
 # Everything whose text defines a core library's C (its cache key in for_model).
+# (Of rolling.py only its table of lean updates enters the C: keyed by value.)
 _CORE_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py", "nslqc.py",
-                 "model_functions.py", "native_codegen.py", "native_core.py", "rolling.py", "step_rules.py",
+                 "model_functions.py", "native_codegen.py", "step_rules.py",
                  "c/rolling_core.c", "c/rolling_core.h", "c/rc_lean.c", "c/rc_lean.h")
 _INT_FIELDS = ("mode", "n_horizon", "kmax")
 
@@ -165,8 +166,10 @@ class CoreLibrary:
         digest = hashlib.sha256(model.graph_key().encode())
         if model.constraints is not None:
             digest.update(model.constraints.serialize().encode())
+        from .rolling import LEAN_TANGENTS
         digest.update(repr((tuple(model.constraint_messages), tuple(model.parameter_names), int(n_horizon),
-                            int(kmax), bool(bounded), derivative, casadi.__version__)).encode())
+                            int(kmax), bool(bounded), derivative, LEAN_TANGENTS.get(derivative),
+                            casadi.__version__)).encode())
         here = Path(__file__).resolve().parent
         for name in _CORE_SOURCES:
             digest.update(name.encode() + (here / name).read_bytes())
@@ -193,10 +196,13 @@ class CoreLibrary:
                 except OSError:  # another platform's library: build here
                     pass
         compiler = compiler or native.find_compiler()
-        if compiler is None:
+        cache = Path(cache_dir) if cache_dir is not None else native.default_cache_dir()
+        if compiler is None:  # a core some compiler built for this key will do
+            built = sorted(cache.glob(f"rolling_core_{key[:20]}_*.so"), key=lambda path: path.stat().st_mtime)
+            if built:
+                return cls(built[-1], **shape)
             raise native.CompileError("no C compiler found (set CC or install gcc): the controller step is "
                                       "the C core, compiled once per structure (docs/controller-core.md)")
-        cache = Path(cache_dir) if cache_dir is not None else native.default_cache_dir()
         compiler_id = hashlib.sha256(" ".join((native._compiler_id(compiler), *STRICT_FLAGS)).encode()).hexdigest()
         library = cache / f"rolling_core_{key[:20]}_{compiler_id[:8]}.so"
         if not library.exists():

@@ -134,9 +134,13 @@ class ControllerSettings:
         (keeps the dummy away from 0 where the bound's Jacobian is singular);
         None (default) = auto_dummy_weight(terminal_weight): 100 with the
         terminal cost, 1 without (resolved() fills it in).
-    derivative: "exact" (directional derivatives by CasADi AD, per-stage
-        linearisation), "difference" (Ohtsuka's forward differences, step
-        fd_step), "lean" (cgmres_lean.py: tabulated geometry, exact F,
+    derivative: the NMPC update (structural: one C core per update, see
+        docs/controller-core.md).  "exact" (directional derivatives by CasADi
+        AD, per-stage linearisation), "rti" (the real-time iteration,
+        controller/rti.py: one Gauss-Newton SQP step per sample by a Riccati
+        recursion; unbounded only, u_max = 0; kmax and zeta do not apply),
+        "difference" (Ohtsuka's forward differences, step fd_step: a graph of
+        CGMRESBuilder only, the C core has no such update), "lean" (cgmres_lean.py: tabulated geometry, exact F,
         Gauss-Newton F_U v, exact time tangent; 3.3x cheaper, closed loop
         equal to 4 digits), "lean-fd" (that tangent by a forward difference),
         "lean-fdh" (the forward difference at the first half of the stages,

@@ -1,6 +1,6 @@
 """RollingControllerNative.fmu: the C controller FMU on the shared strict wrapper.
 
-Agreement with the Python ``controller.RollingController`` (the oracle) in the
+Agreement with the former Python step (tests/oracle/rolling_reference.py, the oracle) in the
 six scenarios of issue 9, FMU state, reset, independence of instances, memory,
 the bad-input rules, and the C driver under valgrind and ASan.
 """
@@ -30,6 +30,7 @@ from controller.fmu.variables import SETTINGS, controller_variables
 from controller.model_functions import ModelFunctions
 from controller.native_fmu import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
 from controller.rolling import RollingController
+from oracle.rolling_reference import ReferenceController  # the former Python step: an independent oracle
 from controller.settings import ControllerSettings
 from fmu_src.model import SnakeModel
 
@@ -151,7 +152,7 @@ def closed_loop(inst, functions, settings, t_end, x0=None, disturbance=None, nan
     every sample (a replay: for comparing the FMU with the C core, which must
     agree bit for bit on the same inputs). Returns (t, u_python, u_native,
     statuses, x, python)."""
-    python = RollingController(functions, settings.replace(derivative=FMU_DERIVATIVE))  # the FMU's update
+    python = ReferenceController(functions, settings.replace(derivative=FMU_DERIVATIVE))  # the FMU's update
     settings = python.settings  # resolved (schedule ends filled in)
     inst.initialize(start_time=settings.t_start, **fmu_parameters(settings))
     plant = _plant(functions, python.schedule, DT, 2.5e-4, "continuous", {})
@@ -210,7 +211,7 @@ def lockstep(inst, functions, settings, t_end, x0=None, events=None, derivative=
     unstable and amplifies the two builds' round-off about 3x per update
     (1e-6 at 5.09 s, 1.6 at 5.116 s) while the guard's signal still decays."""
     events = events or {}
-    python = RollingController(functions, settings.replace(derivative=derivative))
+    python = ReferenceController(functions, settings.replace(derivative=derivative))
     inst.initialize(start_time=0.0, **fmu_parameters(python.settings))
     plant = _plant(functions, python.schedule, DT, 2.5e-4, "continuous", {})
     x_py = equilibrium_state(functions, python.schedule.s_h(0.0)) if x0 is None else np.array(x0, float)
