@@ -94,6 +94,7 @@ import time
 
 import numpy as np
 
+from . import updates
 from .closed_loop import simulate
 from .model_functions import ModelFunctions
 from .nslqc import solve_riccati
@@ -434,8 +435,8 @@ def _line(label, r):
 
 # Ten instants of the closed loop for the IPOPT optimality check (s).
 OPTIMALITY_INSTANTS = tuple(0.5 + k for k in range(10))
-LEAN = "lean"            # the lean update the targets are about (settings.derivative)
-LEAN_VARIANTS = ("lean", "lean-gn", "lean-fw")
+LEAN = updates.PYTHON_BENCH_VARIANTS[0]  # the lean update the targets are about (settings.derivative)
+LEAN_VARIANTS = updates.PYTHON_BENCH_VARIANTS
 SPEEDUP_TARGET = 5.0
 
 
@@ -631,7 +632,7 @@ def native_flops(model, settings: ControllerSettings, derivative: str) -> dict:
     functions = ModelFunctions.from_model(model)
     s = settings.resolved(functions.s_h_range_values)
     update = core_functions(functions, s.n_horizon, s.kmax, s.bounded, derivative)[0]
-    lookups = 0 if derivative == "exact" else (s.n_horizon + 1) * (13 * functions.n_geometry + 5)
+    lookups = (s.n_horizon + 1) * (13 * functions.n_geometry + 5) if updates.resolve(derivative).tabulated_geometry else 0
     graph = count_flops(update)
     return {"graph": graph, "lookups": lookups, "total": graph + lookups}
 
@@ -680,7 +681,7 @@ def native_run(model, settings: ControllerSettings, library, dt: float, instants
             "setup_s": core.setup_time, "table_s": core.table_build_time}
 
 
-NATIVE_VARIANTS = ("exact", "lean", "lean-fd", "lean-fdh", "lean-gn", "lean-fw", "lean-fwc3", "lean-fwc4", "rti")
+NATIVE_VARIANTS = updates.NATIVE_BENCH_VARIANTS
 
 
 def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIANTS, optimality=True) -> dict:
@@ -691,10 +692,12 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
     default.  JSON: the headline nmpc_* keys are the FMU default's."""
     from .native_core import CoreLibrary
     from .native_fmu import FMU_DERIVATIVE
-    from .rolling import is_warm
-    figures = {"native_fmu_derivative": FMU_DERIVATIVE}
+    fmu_default = updates.canonical(FMU_DERIVATIVE, "core")
+    # one run per update however it is spelled, labelled by its name; exact first (the reference)
+    variants = tuple(dict.fromkeys(["exact", fmu_default, *(updates.canonical(v, "core") for v in variants)]))
+    figures = {"native_fmu_derivative": fmu_default}
     print(f"\nNative C core (controller/c/rolling_core.c + rc_lean.c; the native FMU's update; FMU default "
-          f"{FMU_DERIVATIVE}), compiled with the FMU's flags, each update's thread CPU from rc_step:")
+          f"{fmu_default} = {FMU_DERIVATIVE}), compiled with the FMU's flags, each update's thread CPU from rc_step:")
     for label, settings, dt, tag in (("Fig. 13 (N=20, kmax=5, 1 ms)", defaults.replace(**REFERENCE), REFERENCE_DT,
                                       "fig13"),
                                      ("defaults (N=15, kmax=5, 10 ms)", defaults, RECOMMENDED_SAMPLING_PERIOD,
@@ -720,7 +723,7 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
                   f"{r['native_us_p99']:.1f} p99, {r['native_us_max']:.1f} max; total CPU {r['total_cpu_s']:.4f} s; "
                   f"{speedup:.2f}x cheaper than exact; max|theta| {r['max_abs_theta']:.6f} ({d_theta:+.3%}), "
                   f"max|psi0 - psi0_d| {r['max_abs_psi0_error']:.6f} ({d_psi:+.3%}); fallback steps {r['fallbacks']}"
-                  + (f"; warm guard events {r['warm_guard_events']}" if is_warm(name) else ""))
+                  + (f"; warm guard events {r['warm_guard_events']}" if updates.is_warm(name) else ""))
             for key, value in (("flops", flops[name]["total"]), ("update_us_median", r["native_us_median"]),
                                ("update_us_p99", r["native_us_p99"]), ("update_us_max", r["native_us_max"]),
                                ("total_s", r["total_cpu_s"]), ("speedup", speedup), ("theta_change", d_theta),
@@ -730,7 +733,7 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
                 figures[f"native_{tag}_{name}_{key}"] = value
         if tag == "fig13":
             fig13 = runs
-            lean = runs[FMU_DERIVATIVE]
+            lean = runs[fmu_default]
             figures["nmpc_update_us_median"] = lean["native_us_median"]
             figures["nmpc_update_us_exact_median"] = exact["native_us_median"]
             figures["nmpc_speedup"] = exact["native_us_median"] / lean["native_us_median"]
@@ -753,9 +756,9 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
                   f"{OPTIMALITY_INSTANTS[worst]:g} s (target <= 2); instants above 2: "
                   f"{[OPTIMALITY_INSTANTS[i] for i, r in enumerate(ratios) if r > 2]}")
             figures[f"native_{name}_max_excess_ratio"] = ratios[worst]
-        ratios = [le / max(ex, 1e-300) for le, ex in zip(excess[FMU_DERIVATIVE], excess["exact"])]
+        ratios = [le / max(ex, 1e-300) for le, ex in zip(excess[fmu_default], excess["exact"])]
         worst = int(np.argmax(ratios))
-        figures["nmpc_max_cost_excess"] = max(excess[FMU_DERIVATIVE])
+        figures["nmpc_max_cost_excess"] = max(excess[fmu_default])
         figures["nmpc_exact_max_cost_excess"] = max(excess["exact"])
         figures["nmpc_max_excess_ratio"] = ratios[worst]
     return figures
@@ -847,12 +850,11 @@ def main(argv=None):
     if args.native:
         variants = NATIVE_VARIANTS
         if args.variants:
-            from .native_codegen import DERIVATIVES as CORE_DERIVATIVES
-            from .native_fmu import FMU_DERIVATIVE
-            unknown = [v for v in args.variants if v not in CORE_DERIVATIVES]
+            unknown = [v for v in args.variants if v not in updates.accepted_names("core")]
             if unknown:
-                parser.exit(1, f"bench: unknown --variants {unknown}; known: {', '.join(CORE_DERIVATIVES)}\n")
-            variants = tuple(dict.fromkeys(["exact", FMU_DERIVATIVE, *args.variants]))
+                parser.exit(1, f"bench: unknown --variants {unknown}; known: "
+                               f"{', '.join(updates.accepted_names('core'))}\n")
+            variants = args.variants
         figures = native_comparison(model, defaults, variants=variants, optimality=not args.no_optimality)
         if args.json:
             print(json.dumps(figures))

@@ -38,8 +38,6 @@ setting derivative = "lean" and nothing else changes.
 """
 from __future__ import annotations
 
-import re
-
 import casadi as ca
 import numpy as np
 
@@ -61,25 +59,26 @@ __all__ = ["LeanCGMRESBuilder", "GEOMETRY_GRID_POINTS", "geometry_table", "geome
 # the exact update; linear with 8001 nodes: 2.3e-3, but its 2 MB table
 # cost ~3 us per update in cache misses.
 GEOMETRY_GRID_POINTS = 501
-# Time tangent F_x xdot + F_t: "exact" (forward over reverse along the stage's
-# time direction), "difference" (the same by a forward difference of a_z) or
-# "gauss-newton" (lam' f_zz dropped, as in F_U v).
-# "exact-half" / "difference-half": the exact / forward-difference tangent at
-# the first ceil(N / 2) stages only, Gauss-Newton at the others.  "state" /
-# "geometry": the exact tangent along dx only / dG only (measurements, README).
-TANGENTS = ("exact", "difference", "gauss-newton", "exact-half", "difference-half", "state", "geometry")
-# Suffix "-warm" on a tangent (derivative "lean-fdw" = "difference-half-warm"):
-# the tangent is taken along the warm start too, d/dt F(U + t Udot_prev, x +
-# t xdot, t), so GMRES's initial residual -zeta F - F_x xdot - F_t - F_U
-# Udot_prev carries the second-order term lam' f_zz Udot_prev (at the stages
-# where the tangent has it), and GMRES solves the Gauss-Newton M dUdot = that
-# residual for the correction dUdot = Udot - Udot_prev.  A defect correction
-# carried across updates by the warm start: its fixed point solves the exact
-# F_U Udot = b, the Gauss-Newton M only sets how fast it gets there.  Cost:
-# the tangent's, plus the du and dw terms of the linear parts.
-WARM_SUFFIX = "-warm"
-# Suffix "-every<m>[-linear|-cubic]" on "exact"/"difference"[-warm] (derivative
-# "lean-fwi2" = "difference-warm-every2"): the tangent's second-order term
+# Time tangent F_x xdot + F_t (LeanCGMRESBuilder tangent=): "exact" (forward
+# over reverse along the stage's time direction), "difference" (the same by a
+# forward difference of a_z) or "gauss-newton" (lam' f_zz dropped, as in F_U v);
+# "state" / "geometry": the exact tangent along dx only / dG only (measurements,
+# README).  The named update variants (controller/updates.py) choose among them.
+TANGENTS = ("exact", "difference", "gauss-newton", "state", "geometry")
+# half_horizon_tangent=True: the tangent's second-order term at the first
+# ceil(N / 2) stages only, Gauss-Newton at the others (tangent_stages sets any M).
+#
+# warm=True (variant "lean-warm"): the tangent is taken along the warm start
+# too, d/dt F(U + t Udot_prev, x + t xdot, t), so GMRES's initial residual
+# -zeta F - F_x xdot - F_t - F_U Udot_prev carries the second-order term lam'
+# f_zz Udot_prev (at the stages where the tangent has it), and GMRES solves the
+# Gauss-Newton M dUdot = that residual for the correction dUdot = Udot -
+# Udot_prev.  A defect correction carried across updates: its fixed point
+# solves the exact F_U Udot = b, the Gauss-Newton M only sets how fast it gets
+# there.  Cost: the tangent's, plus the du and dw terms of the linear parts.
+#
+# every=m, interpolation="linear" | "cubic" (tangent "exact" / "difference",
+# warm or not; variant "lean-warm-linear2"): the tangent's second-order term
 # (the stage data da_z after a_z, 5 numbers) is computed only at every m-th
 # stage and at the last (computed_stages), the Gauss-Newton stage function
 # runs at the others, and their da_z is interpolated along the horizon from
@@ -88,22 +87,10 @@ WARM_SUFFIX = "-warm"
 # can do: da_z = a_zz (dx, du, dG) varies smoothly along the horizon, and the
 # difference of a_z (~1570 flops per stage, the trig functions of a again)
 # is the expensive part of a full stage; the interpolation is 10-20 flops.
-EVERY_INFIX = "-every"
 INTERPOLATIONS = ("linear", "cubic")
-# The interpolation skips a kink of the direction (a stage whose window spans
-# one is computed in full, chosen at run time: _interpolation_kinks); the
-# suffix "-unguarded" drops that (measured, README).
-UNGUARDED_SUFFIX = "-unguarded"
-_EVERY_PATTERN = re.compile(r"^(?P<base>.+)" + EVERY_INFIX + r"(?P<every>[0-9]+)(?:-(?P<kind>[a-z]+))?"
-                            r"(?P<unguarded>" + UNGUARDED_SUFFIX + r")?$")
-
-
-def is_warm_tangent(tangent: str) -> bool:
-    """The tangent takes the warm start's direction (WARM_SUFFIX, also under an
-    "-every<m>" interpolation): the update is a warm defect correction."""
-    found = _EVERY_PATTERN.match(tangent)
-    base = found["base"] if found else tangent
-    return base.endswith(WARM_SUFFIX) and base[:-len(WARM_SUFFIX)] in TANGENTS
+# kink_guard=True (default): the interpolation skips a kink of the direction (a
+# stage whose window spans one is computed in full, chosen at run time:
+# _interpolation_kinks); False drops that (measured, README).
 
 
 # GMRES's relative breakdown test (gmres.gmres_fixed): at the zero-horizon
@@ -279,14 +266,13 @@ def count_flops(function: ca.Function) -> int:
 # FRICTION_SMOOTHING_VELOCITY <= 1e-2, so the series below are exact to
 # round-off (first dropped terms: e^7 / 5040 ~ 2e-39 relative to S; 1382 d^11
 # / 155925 ~ 1e-24 relative to T).  Saves 2 sincos and 1 tanh per stage
-# (callgrind, README "Where its time goes").  TRIG_CONTINUATION = False
-# re-evaluates them (the measurements' "before").
-TRIG_CONTINUATION = True
-# a's value and gradient with each division x / m by a non-constant m written
-# x * (1 / m), one reciprocal per divisor (most of a's 17 divisions per
-# gradient are by the mass coefficient m_c): fewer divisions, round-off of
-# 1 ulp more per quotient.
-RECIPROCALS = True
+# (callgrind, README "Where its time goes").  LeanCGMRESBuilder(...,
+# trig_continuation=False) re-evaluates them (the measurements' "before").
+#
+# reciprocals=True (default): a's value and gradient with each division x / m
+# by a non-constant m written x * (1 / m), one reciprocal per divisor (most of
+# a's 17 divisions per gradient are by the mass coefficient m_c): fewer
+# divisions, round-off of 1 ulp more per quotient.
 _SHIFT_SIN = (1.0, -1.0 / 6, 1.0 / 120)                   # S(e) = e (1 + e^2 (-1/6 + e^2/120))
 _SHIFT_COS = (1.0, -1.0 / 2, 1.0 / 24, -1.0 / 720)        # C(e) = 1 - e^2/2 + e^4/24 - e^6/720
 _SHIFT_TANH = (1.0, -1.0 / 3, 2.0 / 15, -17.0 / 315, 62.0 / 2835)  # T(d) = d - d^3/3 + ...
@@ -380,8 +366,16 @@ class LeanCGMRESBuilder(CGMRESBuilder):
     """C/GMRES update with tabulated geometry, exact F, Gauss-Newton F_U v."""
 
     def __init__(self, model: ModelFunctions, n_horizon: int, kmax: int, bounded: bool = False,
-                 grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact",
-                 runtime_p: bool = False, geometry_input: bool = False, tangent_stages: int | None = None):
+                 grid_points: int = GEOMETRY_GRID_POINTS, tangent: str = "exact", *,
+                 half_horizon_tangent: bool = False, warm: bool = False, every: int | None = None,
+                 interpolation: str | None = None, kink_guard: bool = True,
+                 runtime_p: bool = False, geometry_input: bool = False, tangent_stages: int | None = None,
+                 trig_continuation: bool = True, reciprocals: bool = True):
+        """tangent, half_horizon_tangent / tangent_stages, warm, every,
+        interpolation, kink_guard: the update's algorithm (the comments above
+        TANGENTS; a named variant's are updates.resolve(name).lean_options()).
+        trig_continuation, reciprocals: the speed levers of the difference
+        tangent (the comments above _SHIFT_SIN); both on in every variant."""
         # The parent's plain functions (residual, cost) keep the exact geometry:
         # the optimality checks measure against the untabulated problem.
         # geometry_input = False (RollingController): p is compiled in (the
@@ -401,27 +395,26 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             self.runtime_p = True
             self._p_mx = ca.MX.sym("p", self.NP)
         self.derivative = "lean"
-        # "-every<m>[-kind]": the second-order term at computed_stages only, interpolated between
-        self.every, self.interpolation, self.guard = None, None, False
-        found = _EVERY_PATTERN.match(tangent)
-        if found:
-            base, kind = found["base"], found["kind"] or "linear"
-            if base not in ("exact", "difference", "exact" + WARM_SUFFIX, "difference" + WARM_SUFFIX) \
-                    or kind not in INTERPOLATIONS or int(found["every"]) < 1:
-                raise ValueError(f"tangent {tangent!r}: {EVERY_INFIX}<m>[-{'|-'.join(INTERPOLATIONS)}] needs "
-                                 f"m >= 1 and exact/difference[{WARM_SUFFIX}] before it")
-            tangent, self.every, self.interpolation = base, int(found["every"]), kind
-            self.guard = not found["unguarded"]
-        self.warm_residual = tangent.endswith(WARM_SUFFIX) and tangent[:-len(WARM_SUFFIX)] in TANGENTS
-        if self.warm_residual:
-            tangent = tangent[:-len(WARM_SUFFIX)]
-            if tangent in ("state", "geometry"):
-                raise ValueError(f"tangent {tangent!r} has no {WARM_SUFFIX!r} form")
+        self.trig_continuation, self.reciprocals = bool(trig_continuation), bool(reciprocals)
         if tangent not in TANGENTS:
-            raise ValueError(f"tangent must be one of {TANGENTS} (or exact/difference/gauss-newton[-half]"
-                             f"{WARM_SUFFIX}), got {tangent!r}")
-        if tangent.endswith("-half"):
-            tangent, tangent_stages = tangent[:-5], (self.N + 1) // 2 if tangent_stages is None else tangent_stages
+            raise ValueError(f"tangent must be one of {TANGENTS}, got {tangent!r}")
+        # every=m: the second-order term at computed_stages only, interpolated between
+        self.every, self.interpolation, self.guard = None, None, False
+        if every is not None:
+            kind = "linear" if interpolation is None else interpolation
+            if tangent not in ("exact", "difference") or kind not in INTERPOLATIONS or int(every) < 1 \
+                    or half_horizon_tangent or tangent_stages is not None:
+                raise ValueError(f"every={every!r}, interpolation={interpolation!r} needs every >= 1, an "
+                                 f"interpolation of {INTERPOLATIONS} and tangent 'exact' or 'difference' at "
+                                 f"every stage, got tangent {tangent!r}")
+            self.every, self.interpolation, self.guard = int(every), kind, bool(kink_guard)
+        elif interpolation is not None:
+            raise ValueError(f"interpolation={interpolation!r} needs every=m")
+        self.warm_residual = bool(warm)
+        if self.warm_residual and tangent in ("state", "geometry"):
+            raise ValueError(f"tangent {tangent!r} has no warm form")
+        if half_horizon_tangent and tangent_stages is None:
+            tangent_stages = (self.N + 1) // 2
         self.tangent = tangent
         # tangent_stages M: the tangent's second-order term at the first M
         # stages only, Gauss-Newton at the others (None: all stages)
@@ -471,7 +464,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         return ca.Function("a_and_gradient", [xs, us, Gs, ps], [a, ca.gradient(a, wrt)])
 
     def _value_and_gradient(self, x, u, G):
-        """a and its gradient in (x, u, G) with reciprocals (RECIPROCALS)."""
+        """a and its gradient in (x, u, G) with reciprocals (the reciprocals option)."""
         (a, a_zG), _ = _replay_shifted(self._model_gradient_function(True), [x, u, G, ca.SX(self._p)], None,
                                        angles=set(), rates=set(), reciprocals=True)
         return a, a_zG
@@ -482,10 +475,10 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         p = ca.SX(self._p)
         (_, shifted), continued = _replay_shifted(
             self._model_gradient_function(False), [x, u, G, p], [ex, eu, eG, ca.SX.zeros(self.NP)],
-            angles={(0, 0), (0, 1)}, rates={(0, 2)}, reciprocals=RECIPROCALS)
+            angles={(0, 0), (0, 1)}, rates={(0, 2)}, reciprocals=self.reciprocals)
         if continued == 0:
             raise ValueError("the model's dynamics have no sin/cos of theta, psi0 or tanh of dtheta to continue; "
-                             "set cgmres_lean.TRIG_CONTINUATION = False")
+                             "pass trig_continuation=False")
         self.trig_continued = continued
         return shifted
 
@@ -508,7 +501,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         a = f[_ROW_A]
         z = ca.vertcat(x, u)
         a_zG = ca.gradient(a, ca.vertcat(z, G))  # one reverse sweep: a_z and a_G
-        if RECIPROCALS:
+        if self.reciprocals:
             a, a_zG = self._value_and_gradient(x, u, G)
             f = ca.vertcat(f[0], f[1], a, f[3])
         a_z, a_G = a_zG[:NX + 1], a_zG[NX + 1:]
@@ -536,7 +529,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
             moved, by = (ca.vertcat(x, u, G), ca.vertcat(dx, du, dG)) if self.warm_residual else \
                 (ca.vertcat(x, G), ca.vertcat(dx, dG))
             h = 1e-5 / ca.fmax(ca.norm_inf(by), 1)
-            if TRIG_CONTINUATION:
+            if self.trig_continuation:
                 shifted = self._shifted_gradient(x, u, G, h * dx, h * du, h * dG)
             else:
                 shifted = ca.substitute(ca.gradient(a, z), moved, moved + h * by)

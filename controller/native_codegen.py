@@ -42,25 +42,26 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
-from .cgmres_lean import GEOMETRY_GRID_POINTS, LeanCGMRESBuilder
-from .rti import RTIBuilder
+from . import updates
+from .cgmres import NPAR, NTERMINAL
+from .cgmres_lean import GEOMETRY_GRID_POINTS
 from .model_functions import ModelFunctions
 from .nslqc import RICCATI_GRID_STEP, RICCATI_MAX_INTERVALS, RICCATI_SUBSTEPS, riccati_functions
 from .settings import RUNTIME_PARAMETER_NAMES, S_H_TOLERANCE, SETTING_RULES, ControllerSettings, auto_dummy_weight
-from .rolling import FALLBACK_REASONS, LEAN_TANGENTS, is_warm
+from .rolling import FALLBACK_REASONS
 
 __all__ = ["write_controller_sources", "core_functions", "C_SETTING_FIELDS", "CORE_DIR", "DERIVATIVES",
            "DEFAULT_DERIVATIVE"]
 
 CORE_DIR = Path(__file__).resolve().parent / "c"
-# The C core's update (settings.derivative of the Python controller): "exact"
-# (cgmres.py) or a lean one (cgmres_lean.py, geometry table built in C from the
-# run-time p at rc_solver_create).
-# "rti": the real-time iteration of controller/rti.py (Python's mode 2) as the core's
-# update, run under the core's mode 1 (same step logic; geometry table as the lean ones).
+# The C core's update (settings.derivative of the Python controller): a name or
+# earlier code of controller/updates.py that the core builds: "exact"
+# (cgmres.py), a lean one (cgmres_lean.py, geometry table built in C from the
+# run-time p at rc_solver_create), or "rti", the real-time iteration of
+# controller/rti.py (Python's mode 2) as the core's update, run under the core's
+# mode 1 (same step logic; geometry table as the lean ones).
 RTI_DERIVATIVE = "rti"
-DERIVATIVES = ("exact", *LEAN_TANGENTS, RTI_DERIVATIVE)
+DERIVATIVES = updates.accepted_names("core")
 DEFAULT_DERIVATIVE = "exact"
 OPTIMIZE_GENERATED = True
 NX = 4
@@ -85,17 +86,10 @@ def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bo
     derivative adds rc_lean_stages and rc_geometry_slope (the table's pieces,
     controller/c/rc_lean.c) and its rc_update takes the "geometry" input."""
     NP = int(np.asarray(model.p).size)
-    if derivative not in DERIVATIVES:
-        raise ValueError(f"derivative must be one of {DERIVATIVES}, got {derivative!r}")
-    if derivative == "exact":
-        builder = CGMRESBuilder(model, n_horizon, kmax, bounded, "exact", runtime_p=True)
-    elif derivative == RTI_DERIVATIVE:
-        builder = RTIBuilder(model, n_horizon, bounded, geometry_input=True)
-    else:
-        builder = LeanCGMRESBuilder(model, n_horizon, kmax, bounded, tangent=LEAN_TANGENTS[derivative],
-                                    geometry_input=True)
+    variant = updates.resolve(derivative, "core")
+    builder = variant.builder(model, n_horizon, kmax, bounded, core=True)
     # the table's pieces (controller/c/rc_lean.c), for every update that takes the geometry
-    extra = [] if derivative == "exact" else [builder.stage_points_function(), builder.geometry_slope_function()]
+    extra = [builder.stage_points_function(), builder.geometry_slope_function()] if variant.tabulated_geometry else []
     update = builder.update_function()
     ins = update.mx_in()
     update = ca.Function("rc_update", ins, update(*ins), update.name_in(), update.name_out())
@@ -234,6 +228,7 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
         raise ValueError(f"n_horizon and kmax must be >= 1, got {n_horizon}, {kmax}")
     model = _default_model(k) if model is None else ModelFunctions.from_model(model)
     functions = core_functions(model, n_horizon, kmax, bool(bounded), derivative)
+    variant = updates.resolve(derivative, "core")
     generator = ca.CodeGenerator("rc_casadi.c", {"with_header": True, "with_export": False,
                                                 "casadi_real": "double", "casadi_int": "long long int"})
     for function in functions:
@@ -288,9 +283,9 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
          f"#define RC_BOUNDED {int(bool(bounded))}", f"#define RC_NW {nw}",
          f"#define RC_NU {nw * n_horizon}", f"#define RC_NPAR {NPAR}", f"#define RC_NTERMINAL {NTERMINAL}",
          f"#define RC_NG {model.n_geometry}",
-         f"#define RC_LEAN {int(derivative != 'exact')}  /* 1: lean update, geometry table (rc_lean.h) */",
+         f"#define RC_LEAN {int(variant.tabulated_geometry)}  /* 1: lean update, geometry table (rc_lean.h) */",
          f"#define RC_LEAN_GRID_POINTS {GEOMETRY_GRID_POINTS}",
-         f"#define RC_WARM {int(is_warm(derivative))}  /* 1: a warm defect correction: the warm guard applies */",
+         f"#define RC_WARM {int(variant.warm_guarded)}  /* 1: a warm defect correction: the warm guard applies */",
          f"#define RC_DERIVATIVE {_c_string(derivative)}",
          f"#define RC_RICCATI_SUBSTEPS {RICCATI_SUBSTEPS}",
          f"#define RC_RICCATI_GRID_STEP {RICCATI_GRID_STEP!r}",

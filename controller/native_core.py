@@ -369,6 +369,7 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
     from .closed_loop import _plant, equilibrium_state
     from .model_functions import ModelFunctions
     from .rolling import RollingController
+    from .updates import same_update
 
     functions = ModelFunctions.from_model(model)
     events = events or {}
@@ -377,8 +378,8 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
         if settings.mode_id != RTI or library.derivative != RTI_DERIVATIVE:
             raise ValueError(f"mode {settings.mode_id} but the core was built with {library.derivative!r} "
                              f"(mode 2 needs a core built with derivative {RTI_DERIVATIVE!r}, and back)")
-    elif settings.derivative != library.derivative and not (settings.derivative == "difference"
-                                                            and library.derivative == "exact"):
+    elif not (same_update(settings.derivative, library.derivative)  # a name and its earlier code alike
+              or (settings.derivative == "difference" and library.derivative == "exact")):
         raise ValueError(f"settings.derivative {settings.derivative!r} but the core was built with "
                          f"{library.derivative!r}")
     py = RollingController(functions, settings)

@@ -29,23 +29,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import native
+from . import native, updates
 from .cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
-from .cgmres_lean import LeanCGMRESBuilder, is_warm_tangent
 from .model_functions import ModelFunctions
 from .nslqc import NSLQC, sweep_functions, sweep_key
 from .schedule import GaitSchedule, horizon_length, horizon_rate
-from .rti import RTIBuilder
 from .settings import NMPC, RTI, RUNTIME_PARAMETER_NAMES, ControllerSettings
-
-# settings.derivative of the lean updates -> their time tangent
-LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton",
-                 "lean-h": "exact-half", "lean-fdh": "difference-half",
-                 "lean-fw": "difference-warm",
-                 # lean-fw with the second-order term at every m-th stage only, linear (i) or
-                 # cubic (c) interpolation between (cgmres_lean.EVERY_INFIX)
-                 **{f"lean-fw{letter}{m}": f"difference-warm-every{m}-{kind}"
-                    for letter, kind in (("i", "linear"), ("c", "cubic")) for m in (2, 3, 4)}}
 
 __all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "LOSS_ANGLE", "LOSS_LOOKAHEAD",
            "WARM_GUARD_GROWTH", "WARM_GUARD_COUNT", "WARM_GUARD_HOLD", "is_warm", "loss_indicator", "update_key"]
@@ -57,7 +46,8 @@ _BUNDLE_FILE = "bundle.json"
 _UPDATE_NAME = "cg_update"
 # Sources whose text defines the generated update: part of the cache key, so
 # editing them never reuses a stale library.
-_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py")
+_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py",
+                  "updates.py")
 # Modes with a compiled update (C/GMRES, or the real-time iteration of rti.py)
 _UPDATE_MODES = (NMPC, RTI)
 # Fallback events logged individually before switching to every 1000th.
@@ -124,7 +114,7 @@ WARM_GUARD_HOLD = 1.0
 def is_warm(derivative: str) -> bool:
     """The update of this settings.derivative is a warm defect correction (the
     warm guard applies, and its params "warm_weight" is omega)."""
-    return derivative in LEAN_TANGENTS and is_warm_tangent(LEAN_TANGENTS[derivative])
+    return updates.is_warm(derivative)
 
 
 def loss_indicator(x) -> float:
@@ -156,12 +146,8 @@ def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRE
     geometry table and ignores that input, see update_key).  Mode 2 (rti):
     the real-time iteration of rti.py (same OCP, signature and step logic)."""
     s = settings
-    if s.mode_id == RTI:
-        return RTIBuilder(model, s.n_horizon, s.bounded)
-    if s.derivative in LEAN_TANGENTS:
-        return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, tangent=LEAN_TANGENTS[s.derivative],
-                                 runtime_p=True)
-    return CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative, runtime_p=True)
+    variant = updates.resolve("rti" if s.mode_id == RTI else s.derivative)
+    return variant.builder(model, s.n_horizon, s.kmax, s.bounded)
 
 
 def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
@@ -170,13 +156,13 @@ def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
     the text of the code that builds the graph."""
     # the lean update tabulates the geometry of model.p at build: p is part of its key
     # (so does the RTI update, mode 2; kmax and derivative do not enter its graph)
-    compiled_p = settings.derivative in LEAN_TANGENTS or settings.mode_id == RTI
+    compiled_p = settings.mode_id == RTI or updates.resolve(settings.derivative).tabulated_geometry
     digest = hashlib.sha256((model.key() if compiled_p else model.graph_key()).encode())
     if settings.mode_id == RTI:
         digest.update(f"rti|N={settings.n_horizon}|bounded={settings.bounded}".encode())
     else:
         digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
-                      f"derivative={settings.derivative}".encode())
+                      f"derivative={updates.canonical(settings.derivative)}".encode())
     here = Path(__file__).resolve().parent
     for name in _GRAPH_SOURCES:
         digest.update((here / name).read_bytes())

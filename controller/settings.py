@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import updates
+
 __all__ = ["ControllerSettings", "NSLQC", "NMPC", "RTI", "RECOMMENDED_SAMPLING_PERIOD",
            "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE", "SETTING_RULES", "auto_dummy_weight"]
 
@@ -55,9 +57,9 @@ def auto_dummy_weight(terminal_weight: float) -> float:
     return DUMMY_WEIGHT_TERMINAL if float(terminal_weight) > 0 else DUMMY_WEIGHT_PAPER
 
 
-# Ways to get the C/GMRES update's directional derivatives (settings.derivative).
-DERIVATIVES = ("exact", "difference", "lean", "lean-fd", "lean-gn", "lean-h", "lean-fdh", "lean-fw",
-               "lean-fwi2", "lean-fwi3", "lean-fwi4", "lean-fwc2", "lean-fwc3", "lean-fwc4")
+# The NMPC update (settings.derivative): a name or earlier code of controller/updates.py
+# that runs in Python (mode 2 runs the real-time iteration whatever it says).
+DERIVATIVES = updates.accepted_names("python")
 
 # Numeric settings passed to the compiled update at run time, in this order.
 # Changing any of them needs no recompilation (structural ones are n_horizon,
@@ -132,25 +134,32 @@ class ControllerSettings:
         (keeps the dummy away from 0 where the bound's Jacobian is singular);
         None (default) = auto_dummy_weight(terminal_weight): 100 with the
         terminal cost, 1 without (resolved() fills it in).
-    derivative: "exact" (directional derivatives by CasADi AD, per-stage
+    derivative: the C/GMRES update, a name of controller/updates.py (its
+        table: docs/nmpc-updates-registry.md) or the earlier code it replaces:
+        "exact" (directional derivatives by CasADi AD, per-stage
         linearisation), "difference" (Ohtsuka's forward differences, step
-        fd_step), "lean" (cgmres_lean.py: tabulated geometry, exact F,
+        fd_step), "lean-ad" / "lean" (cgmres_lean.py: tabulated geometry, exact F,
         Gauss-Newton F_U v, exact time tangent; 3.3x cheaper, closed loop
-        equal to 4 digits), "lean-fd" (that tangent by a forward difference),
-        "lean-fdh" (the forward difference at the first half of the stages,
-        Gauss-Newton at the rest: the native FMU's default, ~5.8x cheaper in
-        C, closed loop within 0.1 %), "lean-gn" (also the time tangent
-        Gauss-Newton; 5x cheaper, closed loop within ~1.5 %) or "lean-fw"
-        (lean-fd's tangent taken along the warm start U-dot too, GMRES on the
-        Gauss-Newton F_U for the correction: converges to the exact update's
-        U-dot; 5.0x cheaper in C, optimality as exact; where that correction
-        diverges, after a large disturbance, the warm guard switches it to
-        lean-fd's update for a while: rolling.WARM_GUARD_*, controller/README.md),
-        "lean-fwi<m>" / "lean-fwc<m>" (m = 2, 3, 4: lean-fw with its
+        equal to 4 digits), "lean-difference" / "lean-fd" (that tangent by a
+        forward difference), "lean-difference-half" / "lean-fdh" (the forward
+        difference at the first half of the stages, Gauss-Newton at the rest:
+        ~5.8x cheaper in C, closed loop within 0.1 %, plans up to 2364x further
+        from the optimum), "lean-gauss-newton" / "lean-gn" (also the time
+        tangent Gauss-Newton; 5x cheaper, closed loop within ~1.5 %) or
+        "lean-warm" / "lean-fw" (lean-fd's tangent taken along the warm start
+        U-dot too, GMRES on the Gauss-Newton F_U for the correction: converges
+        to the exact update's U-dot; 5.0x cheaper in C, optimality as exact;
+        where that correction diverges, after a large disturbance, the warm
+        guard switches it to lean-fd's update for a while: rolling.WARM_GUARD_*,
+        controller/README.md), "lean-warm-linear<m>" / "lean-warm-cubic<m>" =
+        "lean-fwi<m>" / "lean-fwc<m>" (m = 2, 3, 4: lean-warm with its
         second-order term computed at every m-th stage only, linear / cubic
         interpolation between, full stages around the schedule's end and the
-        geometry's kink; lean-fwc3 / lean-fwc4: 5.8x / 6.0x cheaper in C,
-        optimality within 1.03x / 1.3x of exact, controller/README.md).
+        geometry's kink; lean-warm-cubic3 / lean-warm-cubic4: 5.8x / 6.0x
+        cheaper in C, optimality within 1.03x / 1.3x of exact,
+        controller/README.md).  lean-warm-cubic4 (lean-fwc4) is the native
+        FMU's default (controller/native_fmu.FMU_DERIVATIVE).  The name is kept
+        as given; compare updates with updates.same_update.
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.
     fallback_hold: after such a step C/GMRES restarts from a zero horizon at
@@ -316,8 +325,10 @@ class ControllerSettings:
                 raise AssertionError(f"unknown rule kind {kind!r}")
         if mode == RTI and float(self.u_max) > 0:
             raise ValueError(f"u_max must be 0 with mode 2 (rti: unbounded only), got {self.u_max!r}")
-        if self.derivative not in DERIVATIVES:
-            raise ValueError(f"derivative must be one of {DERIVATIVES}, got {self.derivative!r}")
+        try:
+            updates.resolve(self.derivative, "python")
+        except ValueError as error:
+            raise ValueError(f"derivative: {error}") from None
         if s_h_range is not None:
             lo, hi = (float(v) for v in s_h_range)
             for name in ("s_h_start", "s_h_end"):

@@ -95,11 +95,11 @@ def test_lean_time_tangent_is_the_derivative_of_f(functions, builders):
 
 
 def test_half_horizon_tangent_is_gauss_newton_on_the_second_half(functions, builders):
-    """"lean-fdh" (tangent "difference-half", the native FMU's default): the
-    tangent's second-order term at the first ceil(N/2) stages only.  dF_i
+    """"lean-difference-half" (lean-fdh; the native FMU's default before
+    lean-warm-cubic4): the tangent's second-order term at the first ceil(N/2) stages only.  dF_i
     collects the stages j >= i (backward sweep), so from stage ceil(N/2) on
     it is lean-gn's exactly, and at the first stage it is not."""
-    half = LeanCGMRESBuilder(functions, N, 5, tangent="difference-half")
+    half = LeanCGMRESBuilder(functions, N, 5, tangent="difference", half_horizon_tangent=True)
     M = half.tangent_stages
     assert M == (N + 1) // 2
     U, x, t, params, terminal = _point(functions, 1.0)
@@ -170,21 +170,21 @@ def _total_derivative(functions, U, Udot, x, xdot, t, params, terminal, h=1e-5):
 
 
 def test_warm_tangent_is_the_total_derivative_of_f(functions, builders):
-    """"lean-fw" (tangent "difference-warm"): the tangent along the warm
+    """"lean-warm" (lean-fw: tangent "difference", warm): the tangent along the warm
     start too, F_x xdot + F_t + F_U Udot, equals the central difference of
     the exact F along (U + h Udot, x + h xdot, t + h); without the second-order
-    term ("gauss-newton-warm") it does not (so the check can fail)."""
+    term (tangent "gauss-newton", warm) it does not (so the check can fail)."""
     U, x, t, params, terminal = _point(functions, 1.0)
     xdot = np.asarray(builders["lean"].lean_residual_function()(U, x, t, params, terminal)[2]).ravel()
     Udot = np.random.default_rng(5).standard_normal(N)
     central = _total_derivative(functions, U, Udot, x, xdot, t, params, terminal)
     scale = np.max(np.abs(central))
     assert scale > 1.0
-    for tangent, bound in (("difference-warm", 1e-5), ("exact-warm", 1e-6)):
-        _, dF = (np.asarray(v).ravel() for v in LeanCGMRESBuilder(functions, N, 5, tangent=tangent)
+    for tangent, bound in (("difference", 1e-5), ("exact", 1e-6)):
+        _, dF = (np.asarray(v).ravel() for v in LeanCGMRESBuilder(functions, N, 5, tangent=tangent, warm=True)
                  .warm_tangent_function()(U, Udot, x, t, params, terminal))
         assert np.max(np.abs(dF - central)) < bound * scale, tangent
-    _, dF_gn = (np.asarray(v).ravel() for v in LeanCGMRESBuilder(functions, N, 5, tangent="gauss-newton-warm")
+    _, dF_gn = (np.asarray(v).ravel() for v in LeanCGMRESBuilder(functions, N, 5, tangent="gauss-newton", warm=True)
                 .warm_tangent_function()(U, Udot, x, t, params, terminal))
     assert np.max(np.abs(dF_gn - central)) > 1e-2 * scale
 
@@ -216,8 +216,8 @@ def test_warm_residual_update_converges_to_the_exact_udot(functions):
     scale = np.max(np.abs(exact))
     assert scale > 1.0
     # measured: 2e-7 (exact-warm: the table's geometry), 4e-7 (difference-warm), 3e-2 (lean)
-    for tangent, bound in (("exact-warm", 2e-6), ("difference-warm", 2e-6)):
-        warm = fixed_point(LeanCGMRESBuilder(functions, n, 5, tangent=tangent, runtime_p=True))
+    for tangent, bound in (("exact", 2e-6), ("difference", 2e-6)):
+        warm = fixed_point(LeanCGMRESBuilder(functions, n, 5, tangent=tangent, warm=True, runtime_p=True))
         assert np.max(np.abs(warm - exact)) < bound * scale, tangent
     plain = fixed_point(LeanCGMRESBuilder(functions, n, 5, runtime_p=True))
     assert np.max(np.abs(plain - exact)) > 1e-2 * scale
@@ -234,7 +234,8 @@ def test_bench_native_variants_rejects_an_unknown_name(capsys):
     assert "no-such-update" in err and "lean-fw" in err and len(err.splitlines()) == 1
 
 
-# -- "lean-fwi<m>" / "lean-fwc<m>": the second-order term at every m-th stage, interpolated between
+# -- "lean-warm-linear<m>" / "lean-warm-cubic<m>" (lean-fwi<m> / lean-fwc<m>): the second-order
+#    term at every m-th stage, interpolated between
 
 @pytest.mark.parametrize("n_stages", [8, 15, 20])
 @pytest.mark.parametrize("every", [2, 3, 4])
@@ -258,10 +259,11 @@ def test_interpolation_matrix_keeps_computed_stages_and_reproduces_polynomials(n
     assert np.max(np.abs(quadratic @ interpolation_matrix(n_stages, every, "linear") - quadratic)) > 0.2
 
 
-def _stage_data(functions, tangent, U, Udot, x, t, params, terminal):
-    """The forward sweep's stage data D ([a_z; da_z] per stage, what the backward sweep gets)."""
+def _stage_data(functions, options, U, Udot, x, t, params, terminal):
+    """The forward sweep's stage data D ([a_z; da_z] per stage, what the backward sweep gets)
+    of the lean-warm update with further builder options (every, interpolation, kink_guard)."""
     import casadi as ca
-    b = LeanCGMRESBuilder(functions, N, 5, tangent=tangent)
+    b = LeanCGMRESBuilder(functions, N, 5, tangent="difference", warm=True, **options)
     symbols = b._plain_symbols()
     Ud = ca.MX.sym("Udot", b.nU)
     f = ca.Function("stage_data", [*symbols, Ud], [b._sweeps(*symbols, Udot=Ud)["D"]])
@@ -269,17 +271,18 @@ def _stage_data(functions, tangent, U, Udot, x, t, params, terminal):
 
 
 def test_interpolated_tangent_takes_the_computed_stages_of_the_full_one(functions):
-    """"difference-warm-every<m>" against "difference-warm" (lean-fw) at the
+    """every=m (lean-warm-linear<m> / -cubic<m>) against lean-warm at the
     same point: the forward sweep is the same (a_z at every stage), the
     second-order data of the computed stages is the full tangent's, and at
     the others (without the kink guard) the interpolation of it."""
     U, x, t, params, terminal = _point(functions, 1.0)
     Udot = np.random.default_rng(5).standard_normal(N)
-    full = _stage_data(functions, "difference-warm", U, Udot, x, t, params, terminal)
+    full = _stage_data(functions, {}, U, Udot, x, t, params, terminal)
     scale = np.abs(full).max()
     assert np.abs(full[5:]).max() > 1.0
     for every, kind in ((2, "cubic"), (3, "linear")):
-        D = _stage_data(functions, f"difference-warm-every{every}-{kind}-unguarded", U, Udot, x, t, params, terminal)
+        D = _stage_data(functions, dict(every=every, interpolation=kind, kink_guard=False),
+                        U, Udot, x, t, params, terminal)
         np.testing.assert_allclose(D[:5], full[:5], rtol=1e-13, atol=1e-13 * np.abs(full[:5]).max())
         nodes = computed_stages(N, every)
         np.testing.assert_allclose(D[5:, nodes], full[5:, nodes], rtol=1e-13, atol=1e-13 * scale)
@@ -304,8 +307,8 @@ def test_interpolation_guard_computes_the_stages_around_a_kink(functions):
     s_end = ControllerSettings().resolved(functions.s_h_range_values).s_h_end
     points = LeanCGMRESBuilder(functions, N, 5).stage_points_function()
     for t, expect_guard in ((8.2, True), (9.6, True), (2.3, False)):
-        full = _stage_data(functions, "difference-warm", U, Udot, x, t, params, terminal)
-        D = _stage_data(functions, "difference-warm-every3-linear", U, Udot, x, t, params, terminal)
+        full = _stage_data(functions, {}, U, Udot, x, t, params, terminal)
+        D = _stage_data(functions, dict(every=3, interpolation="linear"), U, Udot, x, t, params, terminal)
         s = np.asarray(points(t, params)).ravel()[:N]
         guarded, interpolated = [], []
         for i in (j for j in range(N) if j not in computed_stages(N, 3)):
@@ -323,18 +326,21 @@ def test_interpolation_guard_computes_the_stages_around_a_kink(functions):
     assert any(s[0] < p < s[-1] for p in geometry_breakpoints(functions))  # t = 2.3 s: a breakpoint inside
 
 
-def test_interpolated_tangent_names_are_checked(functions):
-    for tangent in ("gauss-newton-every2", "difference-half-every2", "difference-warm-every0",
-                    "difference-warm-every2-spline"):
+def test_interpolated_tangent_options_are_checked(functions):
+    for options in (dict(tangent="gauss-newton", every=2), dict(tangent="difference", half_horizon_tangent=True,
+                                                                 every=2),
+                    dict(tangent="difference", warm=True, every=0),
+                    dict(tangent="difference", warm=True, every=2, interpolation="spline"),
+                    dict(tangent="difference", interpolation="cubic")):
         with pytest.raises(ValueError, match="every"):
-            LeanCGMRESBuilder(functions, N, 5, tangent=tangent)
-    b = LeanCGMRESBuilder(functions, N, 5, tangent="difference-warm-every3")
-    assert (b.every, b.interpolation, b.tangent, b.warm_residual) == (3, "linear", "difference", True)
+            LeanCGMRESBuilder(functions, N, 5, **options)
+    b = LeanCGMRESBuilder(functions, N, 5, tangent="difference", warm=True, every=3)
+    assert (b.every, b.interpolation, b.tangent, b.warm_residual, b.guard) == (3, "linear", "difference", True, True)
 
 
 def test_interpolated_core_gives_the_python_controllers_u():
     """C core (native_codegen: the same graph, the run-time conditional of
-    the kink guard in generated C) against RollingController for "lean-fwc3"
+    the kink guard in generated C) against RollingController for "lean-warm-cubic3"
     in lockstep, N = 15, 1 ms, on a 3 s schedule: the horizon crosses the
     geometry's kink (s_h = k l0 + pi r_c at t ~ 2.56 s) and the schedule's end,
     so the guarded stages run too.  Measured: 2.9e-10 relative (max|u| 19.7);
@@ -342,7 +348,8 @@ def test_interpolated_core_gives_the_python_controllers_u():
     the difference step divides the two tables' round-off, as for lean-fw)."""
     from controller.native_core import CoreLibrary, lockstep
     model = SnakeModel()
-    settings = ControllerSettings(derivative="lean-fwc3", t_end=3.0)
+    # the Python side by the new name, the core by the earlier code: one update
+    settings = ControllerSettings(derivative="lean-warm-cubic3", t_end=3.0)
     library = CoreLibrary.build(model.k, settings.n_horizon, settings.kmax, False, derivative="lean-fwc3")
     run = lockstep(model, settings, library, 3.5, 1e-3)
     assert not run["mismatch"] and run["until"] == 3.5 and run["fallbacks"] == (0, 0)

@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from controller import cgmres_lean, native_codegen
+from controller import native_codegen
 from controller.cgmres_lean import LeanCGMRESBuilder, _replay_shifted
 from controller.model_functions import ModelFunctions
 from fmu_src.model import FRICTION_SMOOTHING_VELOCITY, SnakeModel
@@ -42,18 +42,17 @@ def test_replay_continues_trig_and_tanh_like_direct_evaluation():
         assert continued >= 5
 
 
-def _forward_stage(tangent, monkeypatch, trig):
-    monkeypatch.setattr(cgmres_lean, "TRIG_CONTINUATION", trig)
+def _forward_stage(warm, trig):
     model = ModelFunctions.from_model(SnakeModel(5))
-    builder = LeanCGMRESBuilder(model, 4, 2, tangent=tangent, geometry_input=True)
+    builder = LeanCGMRESBuilder(model, 4, 2, tangent="difference", warm=warm, geometry_input=True,
+                                trig_continuation=trig)
     return model, builder
 
 
-@pytest.mark.parametrize("tangent", ["difference-warm", "difference"])
-def test_lean_stage_with_trig_continuation_equals_the_re_evaluated_one(tangent, monkeypatch):
-    model, fast = _forward_stage(tangent, monkeypatch, True)
-    _, slow = _forward_stage(tangent, monkeypatch, False)
-    warm = tangent.endswith("-warm")
+@pytest.mark.parametrize("warm", [True, False], ids=["lean-warm", "lean-difference"])
+def test_lean_stage_with_trig_continuation_equals_the_re_evaluated_one(warm):
+    model, fast = _forward_stage(warm, True)
+    _, slow = _forward_stage(warm, False)
     stage_fast, stage_slow = fast.lean_forward.function, slow.lean_forward.function
     ops = {name: sum(1 for k in range(stage_fast.n_instructions()) if stage_fast.instruction_id(k) == op)
            for name, op in (("sin", ca.OP_SIN), ("cos", ca.OP_COS), ("tanh", ca.OP_TANH))}
@@ -124,7 +123,8 @@ def test_generated_update_dispatches_to_its_avx_copy(tmp_path):
 
 def test_reciprocal_replay_equals_the_model_value_and_gradient():
     """a and its gradient in (x, u, G) with x / m written x * (1 / m)
-    (cgmres_lean.RECIPROCALS) against the model's own graph, to round-off."""
+    (LeanCGMRESBuilder's reciprocals option) against the model's own graph, to round-off;
+    the builder with reciprocals=False keeps the model's divisions."""
     model = ModelFunctions.from_model(SnakeModel(5))
     builder = LeanCGMRESBuilder(model, 2, 1, tangent="difference", geometry_input=True)
     reference = builder._model_gradient_function(True)
@@ -141,3 +141,11 @@ def test_reciprocal_replay_equals_the_model_value_and_gradient():
         for got, want in zip(replayed(*args), reference(*args)):
             got, want = np.asarray(got, float), np.asarray(want, float)
             assert np.allclose(got, want, rtol=1e-13, atol=1e-13 * np.max(np.abs(want))), np.max(np.abs(got - want))
+    # the option reaches the update's stage: without it, the model's divisions stay
+    divisions = {}
+    for reciprocals in (True, False):
+        stage = LeanCGMRESBuilder(model, 2, 1, tangent="difference", geometry_input=True,
+                                  reciprocals=reciprocals).lean_forward.function
+        divisions[reciprocals] = sum(1 for k in range(stage.n_instructions())
+                                     if stage.instruction_id(k) == ca.OP_DIV)
+    assert divisions[True] + 10 < divisions[False], divisions
