@@ -1,43 +1,70 @@
-"""Benchmark of the controllers on the paper's scenarios (not a timed test).
+"""The benchmarks of the controllers and the FMUs: one command, a subcommand each.
 
-    python -m controller.bench [--json] [--no-difference] [--no-recovery] [--core] [--native]
-    python -m controller.bench --native [--variants DERIVATIVE ...] [--no-optimality]
-    python -m controller.bench --recovery [NAME ...] [--negative] [--derivative D] [--json]
-    python -m controller.bench --rti [--no-recovery] [--json]
+Not timed tests: they print figures, ratios measured within one run on one machine.
 
---rti: the real-time iteration (mode 2, controller/rti.py, beyond the paper)
+    python -m controller.bench updates [--json] [--no-difference] [--no-recovery]
+    python -m controller.bench native [--variants NAME ...] [--no-optimality] [--json]
+    python -m controller.bench recovery [SETTING ...] [--negative] [--derivative NAME] [--json]
+    python -m controller.bench rti [--no-recovery] [--json]
+    python -m controller.bench core [--json]
+    python -m controller.bench fmu [FMU] [--steps N]
+    python -m controller.bench native-fmu [BUILD_DIR]
+    python -m controller.bench cosim [python -m harness bench's options]
+
+Update names (--variants, --derivative) are those of controller/updates.py or
+their earlier codes (lean-fwc4 = lean-warm-cubic4).  The earlier spellings
+still work: ``python -m controller.bench [--native | --recovery [NAME ...] |
+--rti | --core] ...`` (no flag: updates), ``python -m controller.fmu.bench``
+(fmu), ``python -m fmu_src.native_bench`` (native-fmu), ``python -m harness
+bench`` (cosim).  The experiments the benchmarks run (closed loops, the
+recovery search, the IPOPT check) are controller/experiments.py.
+
+updates: for the paper's NMPC scenario, the library's compiled updates in
+Python (defaults, Fig. 13 setting, forward differences, the perturbed start
+with the terminal cost), then the lean updates beside exact (flops, timing,
+closed loop, IPOPT optimality, recovery), then `native`, then the NSLQC
+Riccati solve.  JSON: python_nmpc_* are the Python lean update's at the
+Fig. 13 setting; the defaults' exact figures are reference_* /
+defaults_exact_*; the headline nmpc_* keys are native (below).
+
+native: the native C core's updates (what RollingControllerNative.fmu runs;
+updates.NATIVE_BENCH_VARIANTS, or --variants, with exact and the FMU's default
+always in), compiled with the FMU's flags, one run: flops per update, median /
+p99 / max, total CPU, closed loop against exact, IPOPT check at ten instants
+of the Fig. 13 loop for each.  JSON: nmpc_update_us_median,
+nmpc_update_us_exact_median, nmpc_speedup, nmpc_total_s, nmpc_max_cost_excess
+are the FMU default's at the Fig. 13 setting; per update
+native_<fig13|defaults>_<name>_<figure>, by the update's name.
+
+recovery: the disturbance-recovery table: for each setting of
+experiments.RECOVERY_SETTINGS (or the names given), the Fig. 13 loop (N = 20,
+kmax = 5, 1 ms, exact update) with theta set to a value at t = 5 s; the
+largest value on a 0.01 rad grid (bisection, up to 1.5 rad) from which theta
+is back below 0.05 rad within 2 s and stays there with the head kept up
+(head_z above its value at theta = +-pi/2), the first failure, and for it when
+the loss of control was declared against when |theta| reached pi/2.
+--negative: theta set to minus the value.  --derivative: the update of every
+setting (default exact; e.g. lean-warm, whose warm guard's events are counted
+per loop).  About 8 loops of 3 s per setting (3-30 s each).
+
+rti: the real-time iteration (mode 2, controller/rti.py, beyond the paper)
 beside the compiled exact C/GMRES update in the same run, at the Fig. 13
 setting and the defaults: median / p99 update time, closed loop, every warm
 start of rti.WARM_STARTS, the IPOPT check at the ten instants, and the
 disturbance recovery (unless --no-recovery).
 
---native: the native C core's updates (what RollingControllerNative.fmu
-runs: exact, lean, lean-fd, lean-fdh, lean-gn, lean-fw, lean-fwc3, lean-fwc4 = the
-FMU's default, rti;
---variants picks some), same flags, one run: flops per update, median /
-p99 / max, total CPU, closed loop against exact, IPOPT check at ten
-instants for each.  The
-JSON's headline keys nmpc_update_us_median, nmpc_update_us_exact_median,
-nmpc_speedup, nmpc_total_s, nmpc_max_cost_excess are these native figures
-of the FMU's default at the Fig. 13 setting (the full run prints them too,
-after the Python/CasADi ones, which are python_nmpc_*).
-
---recovery: only the disturbance-recovery table (issue 11): for each setting
-of RECOVERY_SETTINGS (or the names given), the Fig. 13 loop (N = 20, kmax =
-5, 1 ms, exact update) with theta set to a value at t = 5 s; the largest
-value on a 0.01 rad grid (bisection, up to 1.5 rad) from which theta is back
-below 0.05 rad within 2 s and stays there with the head kept up (head_z above
-its value at theta = +-pi/2), the first failure, and for it when the loss of
-control was declared against when |theta| reached pi/2.  --negative: theta
-set to minus the value.  --derivative: the update of every setting (default
-exact; e.g. lean-fw, whose warm guard's events are counted per loop).  About
-8 loops of 3 s per setting (3-30 s each).
-
---core: the C core (controller/c/rolling_core.c, built and cached on first
+core: the C core (controller/c/rolling_core.c, built and cached on first
 use, ~20 s of gcc) against RollingController on every scenario of
 native_core.CORE_SCENARIOS, 10 s at 1 ms, each in its own closed loop
 (native_core.lockstep): max|u_C - u_Python|, the C and Python step times,
 and the C setup (Riccati) cost.
+
+fmu: what the pythonfmu controller FMU adds per doStep beyond its own
+solve_time (controller/fmu/bench.py), modes 0 and 1.  native-fmu: the native
+FMUs in BUILD_DIR (default build/): fmi2DoStep beyond rc_step, and the 10 s
+closed loop's wall time through fmpy and through ctypes (fmu_src/native_bench.py;
+JSON).  cosim: the harness's figures (harness/bench.py): controller timing,
+co-simulation wall time with both FMUs, FMU overheads, the multibody plant.
 
 For the paper's NMPC scenario (Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s,
 alpha = 1, 10 s schedule, start at equilibrium) it runs the reference closed
@@ -88,241 +115,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
+import sys
 import time
 
 import numpy as np
 
 from . import updates
-from .closed_loop import simulate
+from .experiments import (DISTURBANCE_GRID, DISTURBANCE_STEP, DISTURBANCE_TIME, OPTIMALITY_INSTANTS,  # noqa: F401
+                          PERTURBED_START, RECOVERY_SETTINGS, RECOVERY_THETA, RECOVERY_TIME, REFERENCE,
+                          REFERENCE_DT, disturbance_trial, head_kept_up, largest_recovered_disturbance,
+                          native_flops, native_run, optimality_check, recovered, riccati_time, rti_controller,
+                          run_nmpc, update_flops)
 from .model_functions import ModelFunctions
-from .nslqc import solve_riccati
-from .rolling import RollingController
-from .schedule import GaitSchedule
 from .settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings
 
-REFERENCE = dict(n_horizon=20, kmax=5)
-REFERENCE_DT = 1e-3
 THETA_TOLERANCE = 1.2   # max|theta| at the defaults may exceed the reference's by this factor
 PAPER_CPU_S = 0.53      # the paper's figure for the 10 s run
-
-
-class _TimedUpdate:
-    """Wraps the native update to time the call alone (thread CPU time, like
-    step()'s solve_time, so other processes on the machine do not count), and
-    keeps the inputs and the plan U of the first update at or after each of
-    ``instants`` (for the optimality check)."""
-
-    def __init__(self, update, instants=()):
-        self.update = update
-        self.durations = []
-        self.backend = update.backend
-        self.path = update.path
-        self.function = update.function
-        self.pending = sorted(instants)
-        self.records = []
-
-    def __call__(self, *args):
-        started = time.thread_time()
-        out = self.update(*args)
-        self.durations.append(time.thread_time() - started)
-        if self.pending and args[3] >= self.pending[0] - 1e-12:
-            self.pending.pop(0)
-            x, t, params, terminal = args[2], args[3], args[5], args[6]  # (args[7]: p)
-            self.records.append({"t": float(t), "x": np.array(x, float), "params": np.array(params, float),
-                                 "terminal": np.array(terminal, float), "U": np.array(out[0], float)})
-        return out
-
-
-# The start reported to diverge before the terminal cost (robustness figure).
-PERTURBED_START = (0.02, -0.05)  # theta(0), psi0(0) - psi0_d(s_h(0))
-
-
-def run_nmpc(model, settings: ControllerSettings, dt: float, x0=None, instants=(),
-             disturbance=None, ctrl=None) -> dict:
-    """One closed loop; disturbance = (t_d, theta_d): theta set to theta_d at t_d.
-    ctrl: a controller built for ``settings`` (default: built here)."""
-    ctrl = RollingController.from_model(model, settings) if ctrl is None else ctrl
-    timed = _TimedUpdate(ctrl._update, instants)
-    ctrl._update = timed
-    if disturbance is None:
-        result = simulate(model, controller=ctrl, dt=dt, x0=x0)
-    else:
-        result = _disturbed_loop(model, ctrl, dt, x0, *disturbance)
-    step_us = result.solve_time * 1e6
-    native_us = np.array(timed.durations) * 1e6
-    return {
-        "n_horizon": ctrl.settings.n_horizon, "kmax": ctrl.settings.kmax, "dt": dt,
-        "derivative": ctrl.settings.derivative, "backend": ctrl.backend,
-        "updates": int(result.t.size),
-        "step_us_median": float(np.median(step_us)), "step_us_max": float(np.max(step_us)),
-        "native_us_median": float(np.median(native_us)), "native_us_max": float(np.max(native_us)),
-        "native_us_p99": float(np.percentile(native_us, 99)), "native_total_s": float(np.sum(native_us) * 1e-6),
-        "total_cpu_s": result.controller_cpu(),
-        "max_abs_theta": result.max_abs_theta(), "max_abs_psi0_error": result.max_abs_psi0_error(),
-        "max_abs_u": result.max_abs_u(), "fallbacks": int(np.sum(result.fallback)),
-        "records": timed.records, "result": result,
-    }
-
-
-def _disturbed_loop(model, ctrl, dt, x0, t_disturb, theta_disturb, t_end=None):
-    """Closed loop to t_disturb, theta set to theta_disturb there, then on
-    (same controller: its next step sees the jump; t_end default settings')."""
-    first = simulate(model, controller=ctrl, dt=dt, x0=x0, t_end=t_disturb)
-    x = first.x[-1].copy()
-    x[0] = theta_disturb
-    second = simulate(model, controller=ctrl, dt=dt, x0=x, t0=t_disturb, t_end=t_end)
-    fields = ("t", "x", "u", "s_h", "psi0_ref", "solve_time", "residual", "fallback")
-    joined = {f: np.concatenate([getattr(first, f)[:-1], getattr(second, f)]) for f in fields}
-    return type(first)(*[joined[f] for f in fields], second.settings, dt, second.backend,
-                       first.wall_time + second.wall_time)
-
-
-def head_kept_up(model, result) -> bool:
-    """head_z(x(t)) above head_z with theta at +-pi/2 (same psi0, s_h) all along."""
-    p = model.p
-    for x, s in zip(result.x, result.s_h):
-        fallen = np.array(x, float)
-        fallen[0] = np.copysign(np.pi / 2, x[0])
-        if float(model.sym.head_z(x, s, p)) <= float(model.sym.head_z(fallen, s, p)):
-            return False
-    return True
-
-
-RECOVERY_THETA = 0.05     # rad: theta back below this ...
-RECOVERY_TIME = 2.0       # s:   ... within this time after the disturbance, and stays there
-DISTURBANCE_TIME = 5.0    # s
-# theta := k * 0.01 rad, k = 1 .. 150: the bisection's grid (0.01 rad resolution, up to 1.5 rad)
-DISTURBANCE_STEP = 0.01
-DISTURBANCE_GRID = tuple(round(DISTURBANCE_STEP * k, 10) for k in range(1, 151))
-# the settings the recovery search compares (name -> overrides of the Fig. 13
-# setting, N = 20, kmax = 5, 1 ms, exact update unless derivative is given)
-RECOVERY_SETTINGS = {
-    "paper (terminal_weight=0)": dict(terminal_weight=0.0),
-    "terminal_weight=0.5": dict(terminal_weight=0.5),
-    "terminal_weight=1": dict(terminal_weight=1.0),
-    "terminal_weight=2": dict(terminal_weight=2.0),
-    "terminal_weight=3": dict(terminal_weight=3.0),
-    "terminal_weight=10": dict(terminal_weight=10.0),
-    "terminal_weight=1, fallback_input=50": dict(terminal_weight=1.0, fallback_input=50.0),
-    "terminal_weight=1, fallback_input=200": dict(terminal_weight=1.0, fallback_input=200.0),
-    "terminal_weight=1, fallback_input=1000": dict(terminal_weight=1.0, fallback_input=1000.0),
-    "terminal_weight=1, fallback_hold=0.3": dict(terminal_weight=1.0, fallback_hold=0.3),
-    "terminal_weight=1, fallback_residual=1e4": dict(terminal_weight=1.0, fallback_residual=1e4),
-    "terminal_weight=1, horizon=0.5": dict(terminal_weight=1.0, horizon=0.5),
-    "terminal_weight=1, horizon=2": dict(terminal_weight=1.0, horizon=2.0),
-    "terminal_weight=1, zeta=10": dict(terminal_weight=1.0, zeta=10.0),
-    "terminal_weight=1, zeta=200": dict(terminal_weight=1.0, zeta=200.0),
-    "NSLQC, same Q and r": dict(mode="nslqc"),
-}
-
-
-def recovered(model, result, t_disturb=DISTURBANCE_TIME) -> bool:
-    late = result.t >= t_disturb + RECOVERY_TIME
-    after = result.t >= t_disturb
-    return (bool(np.all(np.abs(result.x[late, 0]) < RECOVERY_THETA))
-            and np.all(np.isfinite(result.x)) and head_kept_up(model, _subset(result, after)))
-
-
-def _subset(result, mask):
-    fields = ("t", "x", "u", "s_h", "psi0_ref", "solve_time", "residual", "fallback")
-    return type(result)(*[getattr(result, f)[mask] for f in fields], result.settings, result.dt,
-                        result.backend, result.wall_time)
-
-
-class _LossRecorder:
-    """Wraps a controller for closed_loop.simulate and notes the step at which
-    it declared the loss of control (StepInfo.control_lost)."""
-
-    def __init__(self, ctrl):
-        self.ctrl, self.settings, self.schedule = ctrl, ctrl.settings, ctrl.schedule
-        self.backend = ctrl.backend
-        self.lost_at = None
-
-    def step(self, t, x):
-        u, info = self.ctrl.step(t, x)
-        if info.control_lost and self.lost_at is None:
-            self.lost_at = (float(t), float(x[0]))
-        return u, info
-
-
-def disturbance_trial(model, ctrl, saved, x_disturb, theta_d, dt, t_end) -> dict:
-    """One disturbance from a saved controller state: theta := theta_d at
-    DISTURBANCE_TIME, the loop run to t_end; the verdict and its figures."""
-    import logging
-    ctrl.set_state(saved)
-    x = np.array(x_disturb, dtype=float)
-    x[0] = theta_d
-    recorder = _LossRecorder(ctrl)
-    quiet = logging.getLogger("controller.rolling")
-    level = quiet.level
-    quiet.setLevel(logging.ERROR)  # the runaways log their fallbacks
-    try:
-        result = simulate(model, controller=recorder, dt=dt, x0=x, t0=DISTURBANCE_TIME, t_end=t_end)
-    finally:
-        quiet.setLevel(level)
-    theta = result.x[:, 0]
-    fallen = np.nonzero(~(np.abs(theta) < np.pi / 2))[0]
-    return {"theta": theta_d, "recovered": bool(recovered(model, result)),
-            "warm_guard_events": ctrl.warm_guard_events - int(saved.get("warm_events", 0)),
-            "max_abs_theta": float(np.max(np.abs(theta))) if np.all(np.isfinite(theta)) else math.inf,
-            "fallback_steps": int(np.sum(result.fallback)),
-            "lost_at": None if recorder.lost_at is None else recorder.lost_at[0],
-            "theta_when_lost": None if recorder.lost_at is None else recorder.lost_at[1],
-            "fallen_at": float(result.t[fallen[0]]) if fallen.size else None}
-
-
-def largest_recovered_disturbance(model, settings, dt=REFERENCE_DT, grid=DISTURBANCE_GRID,
-                                  t_end=DISTURBANCE_TIME + RECOVERY_TIME + 1.0, sign=1.0,
-                                  make_controller=None) -> dict:
-    """Largest theta := sign * value at t = 5 s on ``grid`` from which theta is
-    below 0.05 rad from 2 s after on, with the head kept up, by bisection: the
-    grid's first point is tried, then the interval between the last recovered
-    and the first failed point is halved (assumes one boundary: every size
-    below a recovered one recovers; the ascending search it replaced saw no
-    exception on its coarser grid).  One loop to 5 s per setting, then each
-    trial from the controller state saved there; the loop runs to t_end (the
-    criterion's window + 1 s).  Also: at each failure, when the loss was
-    declared (StepInfo.control_lost) and when |theta| first reached pi/2.
-    make_controller(model, settings): the controller (default RollingController.from_model)."""
-    import logging
-    quiet = logging.getLogger("controller.rolling")
-    level = quiet.level
-    quiet.setLevel(logging.ERROR)  # fallbacks before the disturbance are not this figure's
-    try:
-        ctrl = (make_controller or RollingController.from_model)(model, settings)
-        before = simulate(model, controller=ctrl, dt=dt, t_end=DISTURBANCE_TIME)
-    finally:
-        quiet.setLevel(level)
-    saved, x_disturb = ctrl.get_state(), before.x[-1].copy()
-    ctrl.set_state(saved)
-    runs = {}
-
-    def trial(i):
-        if i not in runs:
-            runs[i] = disturbance_trial(model, ctrl, saved, x_disturb, sign * grid[i], dt, t_end)
-        return runs[i]["recovered"]
-
-    lo, hi = -1, len(grid)  # grid[lo] recovered (-1: none), grid[hi] failed (len: none)
-    if not trial(0):
-        hi = 0
-    else:
-        lo = 0
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if trial(mid):
-                lo = mid
-            else:
-                hi = mid
-    ordered = [runs[i] for i in sorted(runs)]
-    return {"largest": sign * grid[lo] if lo >= 0 else 0.0,
-            "first_failure": sign * grid[hi] if hi < len(grid) else None,
-            "runs": ordered,
-            "lost_in_recovered": [r["theta"] for r in ordered if r["recovered"] and r["lost_at"] is not None],
-            "failures_not_declared_before_fall": [
-                r["theta"] for r in ordered if not r["recovered"] and r["fallen_at"] is not None
-                and (r["lost_at"] is None or r["lost_at"] >= r["fallen_at"])]}
 
 
 def recovery_table(model, names=None, base=None, sign=1.0, echo=print, derivative=None) -> dict:
@@ -361,65 +170,13 @@ def recovery_table(model, names=None, base=None, sign=1.0, echo=print, derivativ
 
 def print_optimality(name: str, checks) -> None:
     """One update variant's rows of the IPOPT check (optimality_check's records)."""
-    print(f"  {name:<8s} t = " + " ".join(f"{c['t']:.1f}" for c in checks))
-    print(f"  {'':<8s} cost excess " + " ".join(f"{c['cost_excess']:.2e}" for c in checks))
-    print(f"  {'':<8s} |u - u*|    " + " ".join(f"{c['u_error']:.2e}" for c in checks))
+    print(f"  {name:<17s} t = " + " ".join(f"{c['t']:.1f}" for c in checks))
+    print(f"  {'':<17s} cost excess " + " ".join(f"{c['cost_excess']:.2e}" for c in checks))
+    print(f"  {'':<17s} |u - u*|    " + " ".join(f"{c['u_error']:.2e}" for c in checks))
     bad = [c for c in checks if c["status"] != "Solve_Succeeded"]
     if bad:
-        print(f"  {'':<8s} IPOPT not Solve_Succeeded at t = {[c['t'] for c in bad]}: "
+        print(f"  {'':<17s} IPOPT not Solve_Succeeded at t = {[c['t'] for c in bad]}: "
               f"{sorted({c['status'] for c in bad})}")
-
-
-def optimality_check(model, settings: ControllerSettings, records) -> list[dict]:
-    """The discretised OCP of the update (exact geometry, same N, horizon,
-    terminal cost) solved to convergence by IPOPT (tol 1e-10) from the same
-    (t, x) at each record, warm-started at the C/GMRES plan; per record the
-    relative cost excess (J(U) - J*)/J* of the plan and |u - u*| of its
-    first input.  Unbounded problems only (u_max = 0)."""
-    import casadi as ca
-    from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
-
-    functions = ModelFunctions.from_model(model)
-    s = settings.resolved(functions.s_h_range_values)
-    if s.bounded:
-        raise ValueError("optimality_check handles the unbounded problem only (u_max = 0)")
-    cost = CGMRESBuilder(functions, s.n_horizon, s.kmax, derivative="difference").cost_function()
-    U = ca.MX.sym("U", s.n_horizon)
-    data = ca.MX.sym("data", 4 + 1 + NPAR + NTERMINAL)
-    x, t, params, terminal = data[:4], data[4], data[5:5 + NPAR], data[5 + NPAR:]
-    solver = ca.nlpsol("ocp", "ipopt", {"x": U, "p": data, "f": cost(U, x, t, params, terminal)},
-                       {"ipopt.tol": 1e-10, "ipopt.print_level": 0, "print_time": False,
-                        "ipopt.sb": "yes", "ipopt.max_iter": 500})
-    out = []
-    for rec in records:
-        values = np.concatenate([rec["x"], [rec["t"]], rec["params"], rec["terminal"]])
-        solution = solver(x0=rec["U"], p=values)
-        J_opt = float(solution["f"])
-        J_plan = float(cost(rec["U"], rec["x"], rec["t"], rec["params"], rec["terminal"]))
-        U_opt = np.asarray(solution["x"]).reshape(-1)
-        out.append({"t": rec["t"], "J_plan": J_plan, "J_opt": J_opt,
-                    "cost_excess": (J_plan - J_opt) / abs(J_opt),
-                    "u_error": float(abs(rec["U"][0] - U_opt[0])),
-                    "status": solver.stats()["return_status"]})
-    return out
-
-
-def update_flops(model, settings: ControllerSettings) -> int:
-    """Flops of one compiled update, counted on its expanded CasADi graph."""
-    from .cgmres_lean import count_flops
-    from .rolling import update_builder
-    functions = ModelFunctions.from_model(model)
-    return count_flops(update_builder(functions, settings.resolved(functions.s_h_range_values))
-                       .update_function())
-
-
-def riccati_time(model, q_theta: float, repeats: int = 3) -> float:
-    functions = ModelFunctions.from_model(model)
-    settings = ControllerSettings.paper_nslqc(q_theta).resolved(functions.s_h_range_values)
-    schedule = GaitSchedule.from_settings(settings)
-    times = [solve_riccati(functions, schedule, settings.Q, settings.r, use_cache=False).solve_time
-             for _ in range(repeats)]
-    return statistics.median(times)
 
 
 def _line(label, r):
@@ -433,8 +190,6 @@ def _line(label, r):
             f"fallback steps = {r['fallbacks']}")
 
 
-# Ten instants of the closed loop for the IPOPT optimality check (s).
-OPTIMALITY_INSTANTS = tuple(0.5 + k for k in range(10))
 LEAN = updates.PYTHON_BENCH_VARIANTS[0]  # the lean update the targets are about (settings.derivative)
 LEAN_VARIANTS = updates.PYTHON_BENCH_VARIANTS
 SPEEDUP_TARGET = 5.0
@@ -449,7 +204,7 @@ def _against_exact(r, exact) -> tuple[float, float, float]:
 
 
 def _timing_line(label, r, flops):
-    return (f"  {label:<8s} {flops:>7d} flops/update; native update {r['native_us_median']:.2f} us median, "
+    return (f"  {label:<17s} {flops:>7d} flops/update; native update {r['native_us_median']:.2f} us median, "
             f"{r['native_us_p99']:.2f} p99, {r['native_us_max']:.2f} max; total CPU step() "
             f"{r['total_cpu_s']:.4f} s, native calls {r['native_total_s']:.4f} s; max|theta| "
             f"{r['max_abs_theta']:.6f}, max|psi0 - psi0_d| {r['max_abs_psi0_error']:.6f}, "
@@ -528,28 +283,10 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
             for name in ("exact", LEAN):
                 found = largest_recovered_disturbance(
                     model, defaults.replace(**REFERENCE, derivative=name, terminal_weight=weight))
-                print(f"  terminal_weight={weight:g} {name:<6s}: largest recovered {found['largest']:g} rad, "
+                print(f"  terminal_weight={weight:g} {name:<17s}: largest recovered {found['largest']:g} rad, "
                       f"first failure {found['first_failure']}")
                 figures[f"recovery_w{weight:g}_{name}"] = found["largest"]
     return figures
-
-
-# -- real-time iteration (mode 2, controller/rti.py), beside exact C/GMRES ---------------------------
-
-def rti_controller(model, settings: ControllerSettings, warm_start: str) -> RollingController:
-    """RollingController in mode 2 whose update carries the plan by ``warm_start``
-    (rti.WARM_STARTS; the default one is what mode 2 builds)."""
-    from . import native
-    from .rti import DEFAULT_WARM_START, RTIBuilder
-    from .rolling import update_key
-    ctrl = RollingController.from_model(model, settings)
-    if warm_start != DEFAULT_WARM_START:
-        functions = ModelFunctions.from_model(model)
-        s = ctrl.settings
-        ctrl._update = native.load_or_compile(
-            lambda: RTIBuilder(functions, s.n_horizon, warm_start=warm_start).update_function(),
-            "cg_update", update_key(functions, s) + f"|warm={warm_start}")
-    return ctrl
 
 
 def rti_comparison(model, defaults: ControllerSettings, recovery=True) -> dict:
@@ -622,65 +359,6 @@ def rti_comparison(model, defaults: ControllerSettings, recovery=True) -> dict:
 
 # -- the native C core (what the native controller FMU runs) -------------------------------------
 
-def native_flops(model, settings: ControllerSettings, derivative: str) -> dict:
-    """Flops of one native update: the generated rc_update (expanded CasADi
-    graph) plus, for a lean one, the hand-written table lookups of rc_lean.c
-    (per stage point: 2 NG Horner forms, 6 + 7 flops per entry, and the cell
-    index: ~5)."""
-    from .cgmres_lean import count_flops
-    from .native_codegen import core_functions
-    functions = ModelFunctions.from_model(model)
-    s = settings.resolved(functions.s_h_range_values)
-    update = core_functions(functions, s.n_horizon, s.kmax, s.bounded, derivative)[0]
-    lookups = (s.n_horizon + 1) * (13 * functions.n_geometry + 5) if updates.resolve(derivative).tabulated_geometry else 0
-    graph = count_flops(update)
-    return {"graph": graph, "lookups": lookups, "total": graph + lookups}
-
-
-def native_run(model, settings: ControllerSettings, library, dt: float, instants=(), t_end=None) -> dict:
-    """The C core (controller/native_core.py) in its own closed loop on the
-    reference plant integration (controller.closed_loop), as the native FMU
-    runs it: per step the core's own solve_time (thread CPU of rc_step), the
-    closed-loop figures, and at each of ``instants`` the inputs and plan U
-    of the update there (for optimality_check)."""
-    from .closed_loop import _plant, equilibrium_state
-    from .native_core import CoreController
-    from .settings import RUNTIME_PARAMETER_NAMES
-    functions = ModelFunctions.from_model(model)
-    core = CoreController(library, settings, p=functions.p)
-    python = RollingController(functions, settings.replace(derivative="exact"))  # terminal input only
-    s = python.settings
-    plant = _plant(functions, python.schedule, dt, 2.5e-4, "continuous", {})
-    t_end = s.t_end if t_end is None else t_end
-    n = int(round((t_end - s.t_start) / dt))
-    x = equilibrium_state(functions, python.schedule.s_h(s.t_start))
-    pending, records = sorted(instants), []
-    solve, theta, psi_error = [], 0.0, 0.0
-    horizon_start = RUNTIME_PARAMETER_NAMES.index("horizon_start")
-    for k in range(n + 1):
-        t = s.t_start + k * dt
-        u, info = core.step(t, x)
-        solve.append(info.solve_time)
-        theta, psi_error = max(theta, abs(x[0])), max(psi_error, abs(x[1] - info.psi0_ref))
-        if pending and t >= pending[0] - 1e-12:
-            pending.pop(0)
-            state = core.state
-            params = s.runtime_vector()
-            params[horizon_start] = state.horizon_start
-            python._horizon_start = state.horizon_start
-            records.append({"t": t, "x": np.array(x, float), "params": params,
-                            "terminal": np.array(python._terminal(t), float), "U": np.array(state.U[:], float)})
-        if k < n:
-            x = np.asarray(plant(x, u, t)[0]).reshape(4).copy()
-    us = np.array(solve) * 1e6
-    return {"updates": int(us.size), "native_us_median": float(np.median(us)),
-            "native_us_p99": float(np.percentile(us, 99)), "native_us_max": float(np.max(us)),
-            "total_cpu_s": float(np.sum(us) * 1e-6), "max_abs_theta": theta, "max_abs_psi0_error": psi_error,
-            "fallbacks": int(core.state.fallback_steps), "warm_guard_events": core.warm_guard_events,
-            "records": records,
-            "setup_s": core.setup_time, "table_s": core.table_build_time}
-
-
 NATIVE_VARIANTS = updates.NATIVE_BENCH_VARIANTS
 
 
@@ -719,7 +397,8 @@ def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIA
         print(f"{label}:")
         for name, r in runs.items():
             speedup, d_theta, d_psi = _against_exact(r, exact)
-            print(f"  {name:<8s} {flops[name]['total']:>7d} flops/update; update {r['native_us_median']:.2f} us median, "
+            print(f"  {name:<17s} {flops[name]['total']:>7d} flops/update; "
+                  f"update {r['native_us_median']:.2f} us median, "
                   f"{r['native_us_p99']:.1f} p99, {r['native_us_max']:.1f} max; total CPU {r['total_cpu_s']:.4f} s; "
                   f"{speedup:.2f}x cheaper than exact; max|theta| {r['max_abs_theta']:.6f} ({d_theta:+.3%}), "
                   f"max|psi0 - psi0_d| {r['max_abs_psi0_error']:.6f} ({d_psi:+.3%}); fallback steps {r['fallbacks']}"
@@ -786,79 +465,22 @@ def core_comparison(model, t_end: float = 10.0) -> dict:
     return figures
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", action="store_true", help="also print one JSON line of the figures")
-    parser.add_argument("--no-difference", action="store_true",
-                        help="skip the forward-difference comparison run")
-    parser.add_argument("--no-recovery", action="store_true",
-                        help="skip the disturbance-recovery search (about 30 closed loops)")
-    parser.add_argument("--recovery", nargs="*", metavar="NAME", default=None,
-                        help="only the disturbance-recovery table (every setting, or the names given)")
-    parser.add_argument("--negative", action="store_true", help="--recovery with theta set to -value")
-    parser.add_argument("--derivative", default=None, help="--recovery with this update (default exact)")
-    parser.add_argument("--core", action="store_true",
-                        help="only the C core against RollingController, every scenario, 10 s at 1 ms")
-    parser.add_argument("--native", action="store_true",
-                        help="only the native core's exact and lean updates side by side (and IPOPT check)")
-    parser.add_argument("--no-optimality", action="store_true", help="with --native: skip the IPOPT check")
-    parser.add_argument("--rti", action="store_true",
-                        help="only the real-time iteration (mode 2) beside exact C/GMRES (with --no-recovery: "
-                             "without the recovery search)")
-    parser.add_argument("--variants", nargs="+", metavar="DERIVATIVE", default=None,
-                        help=f"with --native: the updates to compare (default {' '.join(NATIVE_VARIANTS)}; "
-                             "exact and the FMU's default are always included)")
-    args = parser.parse_args(argv)
-    from fmu_src.model import SnakeModel  # the tool, not the run-time core, uses the project model
 
-    model = SnakeModel()
-    if args.recovery is not None:
-        unknown = [n for n in args.recovery if n not in RECOVERY_SETTINGS]
-        if unknown:
-            raise SystemExit(f"controller.bench: unknown recovery setting(s) {unknown}; known: "
-                             f"{list(RECOVERY_SETTINGS)}")
-        sign = -1.0 if args.negative else 1.0
-        from .settings import DERIVATIVES
-        if args.derivative is not None and args.derivative not in DERIVATIVES:
-            raise SystemExit(f"controller.bench: unknown --derivative {args.derivative!r}; known: {list(DERIVATIVES)}")
-        print(f"Disturbance recovery (Fig. 13 loop, N = 20, kmax = 5, 1 ms, {args.derivative or 'exact'} update; theta := "
-              f"{'-' if sign < 0 else ''}value at t = {DISTURBANCE_TIME:g} s; bisection on a "
-              f"{DISTURBANCE_STEP:g} rad grid up to {DISTURBANCE_GRID[-1]:g} rad; recovered = |theta| < "
-              f"{RECOVERY_THETA} rad from {RECOVERY_TIME:g} s after on, head kept up):")
-        table = recovery_table(model, args.recovery or None, sign=sign, derivative=args.derivative)
-        if args.json:
-            print(json.dumps({name: {"largest": f["largest"], "first_failure": f["first_failure"],
-                                     "runs": f["runs"]} for name, f in table.items()}))
-        return
-    if args.core:
-        figures = core_comparison(model)
-        for name, f in figures.items():
-            print(f"{name:<18s} max|u_C - u_Python| = {f['max_du']:.3g} (max|u| {f['max_u']:.3g}) "
-                  f"compared to t = {f['until']:.3f} s, flag mismatches {f['mismatches']}; step C "
-                  f"{f['c_step_us_median']:.1f} us, Python {f['python_step_us_median']:.1f} us (median); "
-                  f"C setup {f['c_setup_s'] * 1e3:.1f} ms, {f['c_heap_bytes'] / 1e6:.2f} MB")
-        if args.json:
-            print(json.dumps(figures))
-        return
+
+def _model():
+    from fmu_src.model import SnakeModel  # the tool, not the run-time core, uses the project model
+    return SnakeModel()
+
+
+def _print_json(args, figures) -> None:
+    if args.json:
+        print(json.dumps(figures))
+
+
+def _cmd_updates(args, parser) -> None:
+    model = _model()
     # the paper's formulation (the controllers' default is terminal_weight = 1)
     defaults = ControllerSettings.paper_nmpc()
-    if args.rti:
-        figures = rti_comparison(model, defaults, recovery=not args.no_recovery)
-        if args.json:
-            print(json.dumps(figures))
-        return
-    if args.native:
-        variants = NATIVE_VARIANTS
-        if args.variants:
-            unknown = [v for v in args.variants if v not in updates.accepted_names("core")]
-            if unknown:
-                parser.exit(1, f"bench: unknown --variants {unknown}; known: "
-                               f"{', '.join(updates.accepted_names('core'))}\n")
-            variants = args.variants
-        figures = native_comparison(model, defaults, variants=variants, optimality=not args.no_optimality)
-        if args.json:
-            print(json.dumps(figures))
-        return
     print("Paper NMPC scenario: Q = diag(1e5, 2e5, 5e3, 1), r = 1, T_f = 1 s, alpha = 1, 10 s, "
           "start at equilibrium (compiled updates cached; first run compiles)")
     ours = run_nmpc(model, defaults, RECOMMENDED_SAMPLING_PERIOD)
@@ -905,5 +527,144 @@ def main(argv=None):
         print(json.dumps(figures))
 
 
+def _cmd_native(args, parser) -> None:
+    variants = NATIVE_VARIANTS
+    if args.variants:
+        unknown = [v for v in args.variants if v not in updates.accepted_names("core")]
+        if unknown:
+            parser.exit(1, f"bench: unknown --variants {unknown}; known: "
+                           f"{', '.join(updates.accepted_names('core'))}\n")
+        variants = args.variants
+    figures = native_comparison(_model(), ControllerSettings.paper_nmpc(), variants=variants,
+                                optimality=not args.no_optimality)
+    _print_json(args, figures)
+
+
+def _cmd_recovery(args, parser) -> None:
+    unknown = [n for n in args.settings if n not in RECOVERY_SETTINGS]
+    if unknown:
+        parser.exit(1, f"bench: unknown recovery setting(s) {unknown}; known: {list(RECOVERY_SETTINGS)}\n")
+    if args.derivative is not None and args.derivative not in updates.accepted_names("python"):
+        parser.exit(1, f"bench: unknown --derivative {args.derivative!r}; known: "
+                       f"{', '.join(updates.accepted_names('python'))}\n")
+    sign = -1.0 if args.negative else 1.0
+    print(f"Disturbance recovery (Fig. 13 loop, N = 20, kmax = 5, 1 ms, {args.derivative or 'exact'} update; "
+          f"theta := {'-' if sign < 0 else ''}value at t = {DISTURBANCE_TIME:g} s; bisection on a "
+          f"{DISTURBANCE_STEP:g} rad grid up to {DISTURBANCE_GRID[-1]:g} rad; recovered = |theta| < "
+          f"{RECOVERY_THETA} rad from {RECOVERY_TIME:g} s after on, head kept up):")
+    table = recovery_table(_model(), args.settings or None, sign=sign, derivative=args.derivative)
+    _print_json(args, {name: {"largest": f["largest"], "first_failure": f["first_failure"], "runs": f["runs"]}
+                       for name, f in table.items()})
+
+
+def _cmd_rti(args, parser) -> None:
+    _print_json(args, rti_comparison(_model(), ControllerSettings.paper_nmpc(), recovery=not args.no_recovery))
+
+
+def _cmd_core(args, parser) -> None:
+    figures = core_comparison(_model())
+    for name, f in figures.items():
+        print(f"{name:<18s} max|u_C - u_Python| = {f['max_du']:.3g} (max|u| {f['max_u']:.3g}) "
+              f"compared to t = {f['until']:.3f} s, flag mismatches {f['mismatches']}; step C "
+              f"{f['c_step_us_median']:.1f} us, Python {f['python_step_us_median']:.1f} us (median); "
+              f"C setup {f['c_setup_s'] * 1e3:.1f} ms, {f['c_heap_bytes'] / 1e6:.2f} MB")
+    _print_json(args, figures)
+
+
+def _cmd_fmu(args, parser) -> None:
+    from .fmu.bench import format_overhead, measure_fmu_overhead
+    for mode in (0, 1):
+        print(format_overhead(measure_fmu_overhead(args.fmu, mode=mode, n_steps=args.steps)))
+
+
+def _cmd_native_fmu(args, parser) -> None:
+    from fmu_src.native_bench import bench
+    print(json.dumps(bench(args.build_dir), indent=2))
+
+
+def _cmd_cosim(args, parser) -> int:
+    from harness.cli import main as harness_main  # the harness's own options and error rules
+    return harness_main(["bench", *args.options])
+
+
+def _cosim_options(argv: list[str]) -> list[str] | None:
+    """What follows "cosim" (given to the harness as they are: argparse would
+    take a leading --option as its own), or None for another subcommand."""
+    return argv[1:] if argv[:1] == ["cosim"] else None
+
+
+# The earlier spelling: one mode flag (python -m controller.bench --native ...), none = updates.
+_LEGACY_FLAGS = {"--native": "native", "--recovery": "recovery", "--rti": "rti", "--core": "core"}
+
+
+def _subcommand_argv(argv: list[str]) -> list[str]:
+    """argv of the earlier flag spelling as a subcommand's (others unchanged)."""
+    if argv and not argv[0].startswith("-") or argv[:1] in (["-h"], ["--help"]):
+        return argv
+    flags = [a for a in argv if a in _LEGACY_FLAGS]
+    if len(flags) > 1:
+        raise SystemExit(f"controller.bench: one of {', '.join(_LEGACY_FLAGS)} at a time, got {flags}")
+    return [_LEGACY_FLAGS[flags[0]] if flags else "updates", *(a for a in argv if a not in _LEGACY_FLAGS)]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m controller.bench", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
+
+    def add(name, help_text, func):
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(func=func)
+        return p
+
+    def add_json(p):
+        p.add_argument("--json", action="store_true", help="also print one JSON line of the figures")
+
+    p = add("updates", "the paper's NMPC scenario: Python updates, lean beside exact, native core, Riccati",
+            _cmd_updates)
+    add_json(p)
+    p.add_argument("--no-difference", action="store_true", help="skip the forward-difference comparison run")
+    p.add_argument("--no-recovery", action="store_true",
+                   help="skip the disturbance-recovery search (about 30 closed loops)")
+    p = add("native", "the native C core's updates side by side (and the IPOPT check)", _cmd_native)
+    add_json(p)
+    p.add_argument("--variants", nargs="+", metavar="NAME", default=None,
+                   help=f"the updates to compare (default {' '.join(NATIVE_VARIANTS)}; exact and the FMU's "
+                        "default are always included; earlier codes such as lean-fwc4 accepted)")
+    p.add_argument("--no-optimality", action="store_true", help="skip the IPOPT check")
+    p = add("recovery", "the disturbance-recovery table (every setting, or the names given)", _cmd_recovery)
+    add_json(p)
+    p.add_argument("settings", nargs="*", metavar="SETTING", help="names of experiments.RECOVERY_SETTINGS")
+    p.add_argument("--negative", action="store_true", help="theta set to -value")
+    p.add_argument("--derivative", default=None, help="the update of every setting (default exact)")
+    p.add_argument("--no-recovery", action="store_true", help=argparse.SUPPRESS)  # earlier spelling, unused
+    p = add("rti", "the real-time iteration (mode 2) beside exact C/GMRES", _cmd_rti)
+    add_json(p)
+    p.add_argument("--no-recovery", action="store_true", help="without the recovery search")
+    p = add("core", "the C core against RollingController, every scenario, 10 s at 1 ms", _cmd_core)
+    add_json(p)
+    p = add("fmu", "the pythonfmu controller FMU's overhead per doStep (modes 0 and 1)", _cmd_fmu)
+    p.add_argument("fmu", nargs="?", default="build/RollingController.fmu")
+    p.add_argument("--steps", type=int, default=300)
+    p = add("native-fmu", "the native FMUs: fmi2DoStep beyond the update, closed-loop wall time (JSON)",
+            _cmd_native_fmu)
+    p.add_argument("build_dir", nargs="?", default="build",
+                   help="folder with SnakePassiveJoint.fmu and RollingControllerNative.fmu (default build/)")
+    p = add("cosim", "python -m harness bench: co-simulation wall time, FMU overheads, multibody plant",
+            _cmd_cosim)
+    p.add_argument("options", nargs=argparse.REMAINDER, help="python -m harness bench's options (cosim --help lists them)")
+    return parser
+
+
+def main(argv=None):
+    parser = build_parser()
+    argv = _subcommand_argv(list(sys.argv[1:] if argv is None else argv))
+    options = _cosim_options(argv)
+    args = parser.parse_args(argv) if options is None else argparse.Namespace(command="cosim", options=options,
+                                                                               func=_cmd_cosim)
+    status = args.func(args, parser)
+    return status or 0
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

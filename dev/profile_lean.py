@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
 """Instruction-level profile of one native lean update (valgrind's callgrind).
 
-    python dev/profile_lean.py                          # lean-fdh, Fig. 13 (N = 20, kmax 5, 1 ms)
-    python dev/profile_lean.py --derivative lean-fw --steps 500
+    python dev/profile_lean.py                          # lean-difference-half, Fig. 13 (N = 20, kmax 5, 1 ms)
+    python dev/profile_lean.py --derivative lean-warm-cubic4 --steps 500   # names: controller/updates.py
     python dev/profile_lean.py --no-callgrind           # only the operation census and the replay timing
 
 What it does:
 1. runs the C core (native_core.CoreController, the FMU's flags) in its own
-   closed loop on the reference plant (as bench.native_run) and records the
+   closed loop on the reference plant (as experiments.native_run) and records the
    (t, x) it was called with;
 2. writes the core's sources (native_codegen.write_controller_sources) and a
    small C driver that replays those (t, x) through rc_step; the plan U is
@@ -40,11 +40,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from controller.bench import REFERENCE, REFERENCE_DT  # noqa: E402
+from controller.experiments import REFERENCE, REFERENCE_DT  # noqa: E402
 from controller.cgmres_lean import count_flops  # noqa: E402
 from controller.closed_loop import _plant, equilibrium_state  # noqa: E402
 from controller.model_functions import ModelFunctions  # noqa: E402
 from controller.native_codegen import core_functions, write_controller_sources  # noqa: E402
+from controller import updates  # noqa: E402
 from controller.native_core import STRICT_FLAGS, CoreController, CoreLibrary  # noqa: E402
 from controller.rolling import RollingController  # noqa: E402
 from controller.settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings  # noqa: E402
@@ -101,7 +102,7 @@ int main(int argc, char **argv) {
 
 
 def record(model, settings, library, dt, steps):
-    """(t, x) rows of the core's own closed loop (bench.native_run's loop) and sum(u)."""
+    """(t, x) rows of the core's own closed loop (experiments.native_run's loop) and sum(u)."""
     functions = ModelFunctions.from_model(model)
     core = CoreController(library, settings, p=functions.p)
     s = RollingController(functions, settings.replace(derivative="exact")).settings
@@ -130,7 +131,8 @@ def census(function) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--derivative", default="lean-fdh")
+    ap.add_argument("--derivative", default="lean-difference-half", choices=updates.accepted_names("core"),
+                    help="the update (controller/updates.py name or earlier code; default lean-difference-half)")
     ap.add_argument("--defaults", action="store_true", help="defaults (N = 15, 10 ms) instead of Fig. 13")
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--flags", default=" ".join(STRICT_FLAGS), help="compiler flags (default: the FMU's)")

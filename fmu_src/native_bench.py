@@ -1,4 +1,5 @@
-"""Timing of the native FMUs (for ``python -m harness bench --json``).
+"""Timing of the native FMUs (for ``python -m harness bench --json``;
+``python -m controller.bench native-fmu [BUILD_DIR]`` prints both figures).
 
 :func:`native_dostep_overhead`: what RollingControllerNative's fmi2DoStep costs
 beyond the controller update itself, per call: the wall time of the call
@@ -177,7 +178,8 @@ def bench(build_dir: str | Path = "build") -> dict:
             "native_closed_loop_nmpc_ctypes": native_closed_loop_wall_time(plant, controller, calls="ctypes")}
 
 
-if __name__ == "__main__":
-    import json
+if __name__ == "__main__":  # the earlier spelling of python -m controller.bench native-fmu [BUILD_DIR]
     import sys
-    print(json.dumps(bench(sys.argv[1] if len(sys.argv) > 1 else "build"), indent=2))
+
+    from controller.bench import main
+    sys.exit(main(["native-fmu", *sys.argv[1:]]))

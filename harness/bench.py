@@ -1,6 +1,8 @@
-"""`python -m harness bench`: timing figures of the controllers and of the FMUs.
+"""`python -m harness bench` (= `python -m controller.bench cosim`, one
+subcommand of the benchmarks' command): timing figures of the controllers and
+of the FMUs.
 
-* the controllers' own figures (``controller.bench`` on the paper's NMPC
+* the controllers' own figures (``controller.experiments.run_nmpc`` on the paper's NMPC
   scenario, 10 s): microseconds per controller step and total controller CPU
   at the library's default N, kmax and sampling period, and at N = 20,
   kmax = 5, 1 ms; the NSLQC's Riccati solve time (median of 3);
@@ -40,8 +42,8 @@ NMPC_PAPER = CASES["nmpc_fig13"]
 
 
 def _library_figures() -> dict:
-    """The controllers' own benchmark (controller.bench), on the reference closed loop."""
-    from controller import bench as controller_bench
+    """The controllers' own benchmark (controller.experiments), on the reference closed loop."""
+    from controller import experiments
     from controller.settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings
     from fmu_src.model import SnakeModel
 
@@ -50,7 +52,7 @@ def _library_figures() -> dict:
     figures = {"source": "controller.bench"}
     for label, settings, dt in (("default", defaults, RECOMMENDED_SAMPLING_PERIOD),
                                 ("n20_k5_1ms", defaults.replace(n_horizon=20, kmax=5), 1e-3)):
-        run = controller_bench.run_nmpc(model, settings, dt)
+        run = experiments.run_nmpc(model, settings, dt)
         figures[f"nmpc_{label}"] = {
             "n_horizon": run["n_horizon"], "kmax": run["kmax"], "dt_s": run["dt"],
             "total_cpu_s": run["total_cpu_s"],
@@ -58,7 +60,7 @@ def _library_figures() -> dict:
             "native_update_us_median": run["native_us_median"],
             "max_abs_theta_rad": run["max_abs_theta"], "backend": run["backend"],
         }
-    figures["nslqc_riccati_s"] = controller_bench.riccati_time(model, 1e7)
+    figures["nslqc_riccati_s"] = experiments.riccati_time(model, 1e7)
     return figures
 
 

@@ -223,15 +223,18 @@ def test_warm_residual_update_converges_to_the_exact_udot(functions):
     assert np.max(np.abs(plain - exact)) > 1e-2 * scale
 
 
-def test_bench_native_variants_rejects_an_unknown_name(capsys):
-    """python -m controller.bench --native --variants NAME: an unknown update
+@pytest.mark.parametrize("argv", [["native", "--variants", "lean-warm", "no-such-update"],
+                                  ["--native", "--variants", "lean-fw", "no-such-update"]],  # earlier spelling
+                         ids=["subcommand", "flag"])
+def test_bench_native_variants_rejects_an_unknown_name(capsys, argv):
+    """python -m controller.bench native --variants NAME: an unknown update
     is one readable line and exit 1, before anything is built."""
     from controller import bench
     with pytest.raises(SystemExit) as stop:
-        bench.main(["--native", "--variants", "lean-fw", "no-such-update"])
+        bench.main(argv)
     assert stop.value.code == 1
     err = capsys.readouterr().err.strip()
-    assert "no-such-update" in err and "lean-fw" in err and len(err.splitlines()) == 1
+    assert "no-such-update" in err and "lean-warm-cubic4" in err and "lean-fw" in err and len(err.splitlines()) == 1
 
 
 # -- "lean-warm-linear<m>" / "lean-warm-cubic<m>" (lean-fwi<m> / lean-fwc<m>): the second-order

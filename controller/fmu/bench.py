@@ -3,12 +3,12 @@ beyond the controller's own ``solve_time``.
 
 The controller is fed the reference state it reports (psi0 = psi0_ref of the
 previous step, a small theta offset; no plant), so the figures are the FMU's
-and the controller's alone.  ``python -m
-controller.fmu.bench build/RollingController.fmu`` prints them.
+and the controller's alone.  ``python -m controller.bench fmu
+build/RollingController.fmu`` prints them (``python -m controller.fmu.bench``:
+the same, the earlier spelling).
 """
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
@@ -68,13 +68,12 @@ def format_overhead(result: dict) -> str:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("fmu", nargs="?", default="build/RollingController.fmu")
-    parser.add_argument("--steps", type=int, default=300)
-    args = parser.parse_args(argv)
-    for mode in (0, 1):
-        print(format_overhead(measure_fmu_overhead(args.fmu, mode=mode, n_steps=args.steps)))
+    """python -m controller.bench fmu [FMU] [--steps N]."""
+    import sys
+
+    from controller.bench import main as bench_main
+    return bench_main(["fmu", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
