@@ -78,13 +78,13 @@ of the exact ones, the defaults with the faded terminal cost
 psi0(0) = psi0_d - 0.05 rad, and the NSLQC Riccati solve time (paper Q =
 diag(1e7, 1, 1, 1)).
 
-Then the lean updates (controller/cgmres_lean.py, derivative "lean",
-"lean-gn" and "lean-fw") side by side with the exact one, at N = 20, kmax = 5, 1 ms (the
+Then the lean updates (controller/cgmres_lean.py; updates.PYTHON_BENCH_VARIANTS:
+lean-ad, lean-gauss-newton, lean-warm) side by side with the exact one, at N = 20, kmax = 5, 1 ms (the
 paper's Fig. 13) and at the defaults: flops per update, native update
 median / p99 / max, total CPU, closed-loop figures; the IPOPT optimality
 check at ten instants of the Fig. 13 loop (exact and those); and the
 disturbance-recovery search (theta := value at t = 5 s, terminal_weight 0
-and 1, exact and lean).  JSON: python_nmpc_* are the Python "lean"
+and 1, exact and lean-ad).  JSON: python_nmpc_* are the Python lean-ad
 update's at the Fig. 13 setting; the defaults' exact figures are
 reference_* / defaults_exact_*.
 

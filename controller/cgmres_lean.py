@@ -763,7 +763,7 @@ class LeanCGMRESBuilder(CGMRESBuilder):
         second-order term at the tangent's stages): the right-hand side of the
         update's GMRES is -zeta F - dF at Udot = Udot_prev."""
         if not self.warm_residual:
-            raise ValueError("warm_tangent_function needs a tangent with the '-warm' suffix")
+            raise ValueError("warm_tangent_function needs a warm builder (warm=True)")
         U, x, t, par, terminal = self._plain_symbols()
         Udot = ca.MX.sym("Udot", self.nU)
         geometry = self._geometry_symbol()

@@ -8,7 +8,7 @@ writes into ``directory``:
   robot parameter vector p as a RUN-TIME input (the FMU accepts other robot
   parameters without a compiler):
   - ``rc_update``: the C/GMRES update: derivative "exact" = controller/cgmres.py
-    (CGMRESBuilder(..., runtime_p=True)); a lean one ("lean", "lean-fdh", ...)
+    (CGMRESBuilder(..., runtime_p=True)); a lean one ("lean-ad", "lean-warm-cubic4", ...)
     = controller/cgmres_lean.py (LeanCGMRESBuilder(..., geometry_input=True)),
     with the tabulated geometry at the stage points as a last input, plus
     ``rc_lean_stages(t, params)`` (those stage points) and

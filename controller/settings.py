@@ -70,10 +70,10 @@ RUNTIME_PARAMETER_NAMES = (
     "t_start", "t_end", "s_h_start", "s_h_end",
     "u_max", "dummy_weight", "fd_step", "terminal_weight",
     "horizon_start",  # time at which T = 0: t_start, or a later (re)start of C/GMRES
-    # omega of a "-warm" lean update (cgmres_lean.WARM_SUFFIX), set per step by
-    # the step logic (RollingController.step, rc_step: the warm guard): 1 = the
-    # defect correction (lean-fw), 0 = the plain Gauss-Newton correction (lean-fd's
-    # update).  Every other update ignores it.
+    # omega of a warm lean update (updates.UpdateVariant.warm_guarded: lean-warm*),
+    # set per step by the step logic (RollingController.step, rc_step: the warm
+    # guard): 1 = the defect correction (lean-warm), 0 = the plain Gauss-Newton
+    # correction (lean-difference's update).  Every other update ignores it.
     "warm_weight",
 )
 
