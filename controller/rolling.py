@@ -34,23 +34,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .cgmres import CGMRESBuilder
-from .cgmres_lean import LeanCGMRESBuilder, is_warm_tangent
+from . import updates
 from .model_functions import ModelFunctions
 from .schedule import GaitSchedule
-from .rti import RTIBuilder
-from .settings import NMPC, RTI_UPDATE, ControllerSettings
+from .settings import NMPC, ControllerSettings
 from .step_rules import (FALLBACK_REASONS, LOSS_ANGLE, LOSS_LOOKAHEAD, WARM_GUARD_COUNT, WARM_GUARD_GROWTH,
                          WARM_GUARD_HOLD)
-
-# settings.derivative of the lean updates -> their time tangent
-LEAN_TANGENTS = {"lean": "exact", "lean-fd": "difference", "lean-gn": "gauss-newton",
-                 "lean-h": "exact-half", "lean-fdh": "difference-half",
-                 "lean-fw": "difference-warm",
-                 # lean-fw with the second-order term at every m-th stage only, linear (i) or
-                 # cubic (c) interpolation between (cgmres_lean.EVERY_INFIX)
-                 **{f"lean-fw{letter}{m}": f"difference-warm-every{m}-{kind}"
-                    for letter, kind in (("i", "linear"), ("c", "cubic")) for m in (2, 3, 4)}}
 
 __all__ = ["RollingController", "StepInfo", "FALLBACK_REASONS", "LOSS_ANGLE", "LOSS_LOOKAHEAD",
            "WARM_GUARD_GROWTH", "WARM_GUARD_COUNT", "WARM_GUARD_HOLD", "is_warm", "loss_message", "discarded_message",
@@ -67,7 +56,7 @@ _STATE_FIELDS = ("t_last", "horizon_start", "hold_until", "u_last", "steps", "fa
 def is_warm(derivative: str) -> bool:
     """The update of this settings.derivative is a warm defect correction (the
     warm guard applies, and its params "warm_weight" is omega)."""
-    return derivative in LEAN_TANGENTS and is_warm_tangent(LEAN_TANGENTS[derivative])
+    return updates.is_warm(derivative)
 
 
 def loss_message(t: float, x) -> str:
@@ -100,17 +89,12 @@ class StepInfo(NamedTuple):
         return getattr(self, name, default)
 
 
-def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRESBuilder:
+def update_builder(model: ModelFunctions, settings: ControllerSettings):
     """The CasADi builder of settings.derivative's update (the graph the C core's
     rc_update is generated from, controller/native_codegen.py; here for flop
     counts and the IPOPT check of the bench)."""
     s = settings
-    if s.derivative == RTI_UPDATE:
-        return RTIBuilder(model, s.n_horizon, s.bounded)
-    if s.derivative in LEAN_TANGENTS:
-        return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, tangent=LEAN_TANGENTS[s.derivative],
-                                 runtime_p=True)
-    return CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative, runtime_p=True)
+    return updates.resolve(s.derivative).builder(model, s.n_horizon, s.kmax, s.bounded)
 
 
 class RollingController:

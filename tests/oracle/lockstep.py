@@ -12,6 +12,7 @@ import numpy as np
 from controller.closed_loop import _plant, equilibrium_state
 from controller.model_functions import ModelFunctions
 from controller.native_core import CoreController, CoreLibrary
+from controller.updates import same_update
 
 from .rolling_reference import ReferenceController
 
@@ -34,8 +35,8 @@ def lockstep(model, settings: ControllerSettings, library: CoreLibrary, t_end: f
 
     functions = ModelFunctions.from_model(model)
     events = events or {}
-    if settings.derivative != library.derivative and not (settings.derivative == "difference"
-                                                            and library.derivative == "exact"):
+    if not (same_update(settings.derivative, library.derivative)  # a name and its earlier code alike
+            or (settings.derivative == "difference" and library.derivative == "exact")):
         raise ValueError(f"settings.derivative {settings.derivative!r} but the core was built with "
                          f"{library.derivative!r}")
     py = ReferenceController(functions, settings)
