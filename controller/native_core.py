@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import native
+from . import native, updates
 from .native_codegen import C_SETTING_FIELDS, DEFAULT_DERIVATIVE, DERIVATIVES, write_controller_sources
 from .rolling import StepInfo
 from .settings import ControllerSettings, auto_dummy_weight
@@ -44,7 +44,7 @@ RC_WARN_BACKWARDS = 1  # RcStepOutput.warnings: t < t_last, U not advanced
 # Everything whose text defines a core library's C (its cache key in for_model).
 # (Of rolling.py only its table of lean updates enters the C: keyed by value.)
 _CORE_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py", "nslqc.py",
-                 "model_functions.py", "native_codegen.py", "step_rules.py",
+                 "model_functions.py", "native_codegen.py", "step_rules.py", "updates.py",
                  "c/rolling_core.c", "c/rolling_core.h", "c/rc_lean.c", "c/rc_lean.h")
 _INT_FIELDS = ("mode", "n_horizon", "kmax")
 
@@ -166,9 +166,9 @@ class CoreLibrary:
         digest = hashlib.sha256(model.graph_key().encode())
         if model.constraints is not None:
             digest.update(model.constraints.serialize().encode())
-        from .rolling import LEAN_TANGENTS
+        # the update by its record: a name and its earlier code share one core
         digest.update(repr((tuple(model.constraint_messages), tuple(model.parameter_names), int(n_horizon),
-                            int(kmax), bool(bounded), derivative, LEAN_TANGENTS.get(derivative),
+                            int(kmax), bool(bounded), updates.resolve(derivative, "core"),
                             casadi.__version__)).encode())
         here = Path(__file__).resolve().parent
         for name in _CORE_SOURCES:

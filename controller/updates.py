@@ -71,7 +71,7 @@ class UpdateVariant:
     every: the second-order term at every m-th stage only (None: at every stage);
     interpolation: between those ("linear" between two, "cubic" through four);
     kink_guard: stages whose interpolation window spans a kink are computed in full.
-    python: accepted by ControllerSettings.derivative; core: built by the C core.
+    core: built by the C core, which RollingController runs (so also: runs in Python).
     summary: one line for tables and --help.
     """
 
@@ -86,7 +86,6 @@ class UpdateVariant:
     every: int | None = None
     interpolation: str | None = None
     kink_guard: bool = False
-    python: bool = True
     core: bool = True
 
     def __post_init__(self):
@@ -95,6 +94,11 @@ class UpdateVariant:
         assert self.correction in CORRECTIONS and self.tangent_stages in ("all", "first-half"), self
         assert (self.every is None) == (self.interpolation is None), self
         assert self.interpolation in (None, *INTERPOLATIONS), self
+
+    @property
+    def python(self) -> bool:
+        """RollingController runs it: a facade over the C core, so the same set as core."""
+        return self.core
 
     @property
     def warm_guarded(self) -> bool:

@@ -47,10 +47,11 @@ def test_names_say_what_the_update_does():
 
 
 def test_where_each_update_runs():
-    assert "difference" in updates.names("python") and "difference" not in updates.names("core")
-    assert "rti" in updates.names("core") and "rti" not in updates.names("python")
-    with pytest.raises(ValueError, match="unknown update 'rti'"):
-        updates.resolve("rti", "python")
+    # RollingController is a facade over the C core: what runs in Python is what the core builds
+    assert updates.names("python") == updates.names("core")
+    assert "rti" in updates.names("core") and "difference" not in updates.names("core")
+    with pytest.raises(ValueError, match="unknown update 'difference'"):
+        updates.resolve("difference", "core")
     with pytest.raises(ValueError) as error:
         updates.resolve("lean-newton")
     assert "lean-warm-cubic4" in str(error.value) and "lean-fwc4" in str(error.value)
@@ -58,17 +59,20 @@ def test_where_each_update_runs():
 
 def test_settings_accept_both_spellings_and_key_the_cache_by_the_update():
     from controller.model_functions import ModelFunctions
-    from controller.rolling import update_key
+    from controller.native_core import CoreLibrary
     from fmu_src.model import SnakeModel
 
     functions = ModelFunctions.from_model(SnakeModel())
     old, new = (ControllerSettings(derivative=d, n_horizon=4).resolved(functions.s_h_range_values)
                 for d in ("lean-fwc4", "lean-warm-cubic4"))
     assert old.derivative == "lean-fwc4"  # kept as given (files and FMUs report it)
-    assert update_key(functions, old) == update_key(functions, new)
-    assert update_key(functions, old) != update_key(functions, old.replace(derivative="lean-warm-cubic3"))
+
+    def key(s):
+        return CoreLibrary.structure_key(functions, s.n_horizon, s.kmax, s.bounded, s.derivative)
+    assert key(old) == key(new)
+    assert key(old) != key(old.replace(derivative="lean-warm-cubic3"))
     with pytest.raises(ValueError, match="derivative"):
-        ControllerSettings(derivative="rti").resolved(functions.s_h_range_values)
+        ControllerSettings(derivative="lean-newton").resolved(functions.s_h_range_values)
 
 
 def test_core_and_build_options_accept_both_spellings(capsys):
