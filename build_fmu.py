@@ -1,6 +1,6 @@
 """Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5] [--only WHICH] [structure options]``.
 
-Three FMUs, all unless --only names one:
+Four FMUs, all unless --only names one:
 - plant: SnakePassiveJoint.fmu (native C, ME + CS) with its FMI cross-check files;
 - controller: RollingController.fmu (pythonfmu: needs Python with numpy, scipy, casadi in the host);
 - native-controller: RollingControllerNative.fmu (native C, CS only, no Python at run time);

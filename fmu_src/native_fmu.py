@@ -1,10 +1,15 @@
-"""Generic build of a native FMI 2.0 FMU on the shared wrapper ``fmu_src/c/fmi2_wrapper.c``.
+"""Generic build of a native FMU on the shared FMI layer of ``fmu_src/c``.
+
+The C layer: ``fmi_core.{h,c}`` (call sequence, logging, time line),
+``fmu_instance.{h,c}`` (the generic instance over a model's ``MODEL_INFO``)
+and ``fmi2Functions.c`` (the FMI 2.0 API); a model implements
+``fmu_model.h``.
 
 An FMU is described by an :class:`FmuSpec` (identifier, interfaces, variables,
 model folder with ``model.c``, extra C files, a function that writes its
 generated C, the model structure). :func:`build_fmu` turns it into
 
-1. ``sources/``: the wrapper, the model's C files, the generated C, the FMI
+1. ``sources/``: the FMI layer, the model's C files, the generated C, the FMI
    headers, ``model_config.h`` (identity, value references, the variable
    table; written from the same variable list as the XML) and a unity
    ``all.c`` for importers that build all sources into one binary;
@@ -35,12 +40,15 @@ from xml.sax.saxutils import quoteattr
 from fmu_src.units import UNIT_EXPONENTS
 
 WRAPPER_DIR = Path(__file__).parent / "c"
-WRAPPER_FILES = ("fmi2_wrapper.c", "fmi2_wrapper.h")
+# the generic C layer: headers, and the C files compiled before the model's
+WRAPPER_HEADERS = ("fmi_core.h", "fmu_model.h", "fmu_instance.h")
+WRAPPER_C_FILES = ("fmi_core.c", "fmu_instance.c", "fmi2Functions.c")
+WRAPPER_FILES = WRAPPER_HEADERS + WRAPPER_C_FILES
 FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
 CONFIG_HEADER = "model_config.h"
 UNITY_FILE = "all.c"
 STRICT_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror")
-# in the order of LogCategory in fmi2_wrapper.h
+# in the order of LogCategory in fmu_model.h
 LOG_CATEGORIES = (
     ("logEvents", "mode changes, initialization, reset"),
     ("logStatusWarning", "warnings, e.g. a controller fallback"),
@@ -49,7 +57,7 @@ LOG_CATEGORIES = (
 )
 INTERFACES = ("ModelExchange", "CoSimulation")
 
-# kind -> (causality, variability, initial); kinds as VariableKind in fmi2_wrapper.h
+# kind -> (causality, variability, initial); kinds as VariableKind in fmu_model.h
 _FMI_ATTRIBUTES = {
     "state": ("output", "continuous", "exact"),
     "derivative": ("local", "continuous", "calculated"),
@@ -151,7 +159,7 @@ def config_header(spec: FmuSpec, guid: str) -> str:
 #ifndef MODEL_CONFIG_H
 #define MODEL_CONFIG_H
 
-#include "fmi2_wrapper.h"
+#include "fmu_model.h"
 
 #define MODEL_IDENTIFIER {spec.identifier}
 #define MODEL_IDENTIFIER_STRING {c_string(spec.identifier)}
@@ -301,10 +309,10 @@ def write_sources(spec: FmuSpec, sources_dir: Path) -> Sources:
         if (sources_dir / path.name).exists():
             raise ValueError(f"two source files named {path.name}")
         shutil.copy2(path, sources_dir / path.name)
-    c_files = ["fmi2_wrapper.c", *[p.name for p in model_files if p.suffix == ".c"],
+    c_files = [*WRAPPER_C_FILES, *[p.name for p in model_files if p.suffix == ".c"],
                *[p.name for p in spec.extra_files if p.suffix == ".c"], *generated]
     (sources_dir / UNITY_FILE).write_text(unity_source(c_files))
-    # The GUID identifies this exact model: variables, wrapper, model and generated code.
+    # The GUID identifies this exact model: variables, FMI layer, model and generated code.
     digest = hashlib.sha256()
     digest.update(config_header(spec, "").encode())
     for name in sorted(p.name for p in sources_dir.iterdir()):

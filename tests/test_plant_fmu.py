@@ -221,7 +221,7 @@ def test_fmu_contains_complete_sources(unzipdir, md):
     sources = {p.name for p in (unzipdir / "sources").iterdir()}
     listed = md.buildConfigurations[0].sourceFileSets[0].sourceFiles
     assert set(listed) <= sources
-    assert {"fmi2Functions.h", "fmi2_wrapper.h", "snake_generated.h", "model_config.h", "model.c", "all.c"} <= sources
+    assert {"fmi2Functions.h", "fmi_core.h", "fmu_model.h", "fmu_instance.h", "snake_generated.h", "model_config.h", "model.c", "all.c"} <= sources
     assert (unzipdir / "binaries" / "linux64" / "SnakePassiveJoint.so").is_file()
 
 
@@ -236,7 +236,8 @@ def test_only_the_fmi_api_is_exported(unzipdir):
 def test_wrapper_and_model_compile_without_warnings(unzipdir):
     sources = unzipdir / "sources"
     completed = subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-fsyntax-only",
-                                "-I", str(sources), str(sources / "fmi2_wrapper.c"), str(sources / "model.c")],
+                                "-I", str(sources), *[str(sources / name) for name in
+                                                      ("fmi_core.c", "fmu_instance.c", "fmi2Functions.c", "model.c")]],
                                capture_output=True, text=True)
     assert completed.returncode == 0, completed.stderr
 

@@ -16,10 +16,13 @@
  * This file is the FMU's binary (binaries/<platform>/<modelIdentifier>.so);
  * pythonfmu's binary sits beside it under another name and is called for
  * the work.  This layer owns, before anything reaches Python:
- *  - the call-sequence state machine (as fmu_src/c/fmi2_wrapper.c: a call out
- *    of sequence or with bad arguments is *rejected*: fmi2Error, a logged
- *    message, the instance unchanged; a failure while computing puts the
- *    instance in the error state, left by fmi2Reset or fmi2SetFMUstate);
+ *  - the call-sequence state machine: the project's one core
+ *    (fmu_src/c/fmi_core.{h,c}, compiled into this translation unit: the
+ *    states, the MASK_ table, messages, the doStep time line and stopTime
+ *    check, as in the native FMUs; a call out of sequence or with bad
+ *    arguments is *rejected*: fmi2Error, a logged message, the instance
+ *    unchanged; a failure while computing puts the instance in the error
+ *    state, left by fmi2Reset or fmi2SetFMUstate);
  *  - GUID, fmuType, value references, types, causality rules of the setters
  *    (an output with initial = "exact" takes a start value before
  *    initialisation, as FMI 2.0's table allows, and never after),
@@ -52,7 +55,12 @@
 #include <string.h>
 
 #include "fmi2Functions.h"
-#include "shim_config.h" /* generated: SHIM_GUID, SHIM_INNER_LIBRARY, SHIM_PYTHON_NEEDS, SHIM_VARIABLES, SHIM_CATEGORIES */
+#include "shim_config.h"
+
+/* The call-sequence core, in this translation unit: the shim's build
+ * compiles this one file, and the core's functions stay internal. */
+#define FMU_UNITY_BUILD
+#include "../c/fmi_core.c" /* generated: SHIM_GUID, SHIM_INNER_LIBRARY, SHIM_PYTHON_NEEDS, SHIM_VARIABLES, SHIM_CATEGORIES */
 
 /* ---------------------------------------------------------------------------
  * pythonfmu's binary, loaded once per process (a process-wide library
@@ -157,36 +165,8 @@ static void load_inner(void) {
 }
 
 /* ---------------------------------------------------------------------------
- * states, variables
+ * variables
  * ------------------------------------------------------------------------ */
-typedef enum {
-    STATE_INSTANTIATED = 1u << 0,
-    STATE_INITIALIZATION = 1u << 1,
-    STATE_STEP_COMPLETE = 1u << 2,
-    STATE_TERMINATED = 1u << 3,
-    STATE_ERROR = 1u << 4
-} ShimState;
-
-#define STATES_ANY 0x1Fu
-#define STATES_SETTABLE (STATE_INSTANTIATED | STATE_INITIALIZATION | STATE_STEP_COMPLETE)
-#define STATES_READABLE (STATE_INITIALIZATION | STATE_STEP_COMPLETE | STATE_TERMINATED | STATE_ERROR)
-#define STATES_BEFORE_RUNNING (STATE_INSTANTIATED | STATE_INITIALIZATION)
-
-static const char *state_name(unsigned state) {
-    switch (state) {
-    case STATE_INSTANTIATED: return "Instantiated";
-    case STATE_INITIALIZATION: return "Initialization Mode";
-    case STATE_STEP_COMPLETE: return "Step Complete";
-    case STATE_TERMINATED: return "Terminated";
-    case STATE_ERROR: return "Error";
-    default: return "?";
-    }
-}
-
-static int is_valid_state(uint32_t state) {
-    return state != 0 && (state & (state - 1)) == 0 && (state & STATES_ANY) == state;
-}
-
 typedef enum { TYPE_REAL, TYPE_INTEGER } VariableType;
 /* CAUSALITY_OUTPUT_START: an output with initial = "exact" (a state's start value) */
 typedef enum { CAUSALITY_INPUT, CAUSALITY_OUTPUT, CAUSALITY_OUTPUT_START, CAUSALITY_PARAMETER } Causality;
@@ -207,19 +187,10 @@ static const char *const CATEGORIES[] = {SHIM_CATEGORIES};
 typedef struct Snapshot Snapshot;
 
 typedef struct {
+    FmiCore core; /* states, logging, time line */
     fmi2Component inner;
-    fmi2CallbackFunctions callbacks;       /* the host's */
     fmi2CallbackFunctions inner_callbacks; /* ours, given to pythonfmu */
     char *name;
-    unsigned state;
-    double time;       /* communication point the next doStep must start at */
-    /* after fmi2Discard of [time, discarded_end] the importer may retry from time or go on from
-     * discarded_end (a fixed-step master that ignores the status does that) */
-    int discard_pending;
-    double discarded_end;
-    double start_time; /* from fmi2SetupExperiment */
-    int logging_on;
-    int category_on[N_CATEGORIES];
     fmi2Status worst_logged; /* worst status pythonfmu logged during the current call */
     Snapshot **snapshots;    /* live FMU states of this instance */
     size_t n_snapshots, snapshot_capacity;
@@ -238,48 +209,7 @@ struct Snapshot {
 /* ---------------------------------------------------------------------------
  * logging
  * ------------------------------------------------------------------------ */
-static int category_index(const char *category) {
-    for (size_t i = 0; category != NULL && i < N_CATEGORIES; i++)
-        if (strcmp(category, CATEGORIES[i]) == 0) return (int)i;
-    return -1;
-}
-
-/* The message is passed as the format with every '%' doubled: hosts that
- * format it (C) and hosts that cannot read variadic arguments (ctypes) both
- * show the text (as fmu_src/c/fmi2_wrapper.c does). */
-static void escape_percent(const char *text, char *escaped, size_t size) {
-    size_t j = 0;
-    for (size_t i = 0; text[i] != '\0' && j + 2 < size; i++) {
-        if (text[i] == '%') escaped[j++] = '%';
-        escaped[j++] = text[i];
-    }
-    escaped[j] = '\0';
-}
-
-static void emit_to(const fmi2CallbackFunctions *callbacks, const char *name, fmi2Status status,
-                    const char *category, const char *message) {
-    char escaped[8192];
-    if (callbacks == NULL || callbacks->logger == NULL) return;
-    escape_percent(message, escaped, sizeof escaped);
-    callbacks->logger(callbacks->componentEnvironment, name ? name : "", status, category, escaped);
-}
-
-static void emit(Shim *shim, fmi2Status status, const char *category, const char *message) {
-    int index = category_index(category);
-    /* why a call failed (discard, error) always reaches the host */
-    if (status < fmi2Discard && !(shim->logging_on && (index < 0 || shim->category_on[index]))) return;
-    emit_to(&shim->callbacks, shim->name, status, category, message);
-}
-
-static fmi2Status reject(Shim *shim, const char *format, ...) {
-    char message[1024];
-    va_list args;
-    va_start(args, format);
-    vsnprintf(message, sizeof message, format, args);
-    va_end(args);
-    emit(shim, fmi2Error, "logStatusError", message);
-    return fmi2Error;
-}
+#define reject(shim, ...) ((fmi2Status)fmi_reject(&(shim)->core, __VA_ARGS__))
 
 /* pythonfmu's logger: forward, remember the worst status.  A fatal message
  * is an exception in the slave: reported as an error (see the header). */
@@ -295,22 +225,14 @@ static void inner_logger(fmi2ComponentEnvironment environment, fmi2String instan
         category = "logStatusError";
     }
     if (status > shim->worst_logged && status <= fmi2Error) shim->worst_logged = status;
-    emit(shim, status, category && category[0] ? category : "logAll", text);
+    fmi_log_text(&shim->core, (FmiStatus)status, category, text);
 }
 
-/* Entry check of every instance function. */
-static int allowed(Shim *shim, const char *function, unsigned states) {
-    if (shim == NULL) return 0;
-    if (!(shim->state & states)) {
-        reject(shim, "%s: not allowed in state %s", function, state_name(shim->state));
-        return 0;
-    }
-    return 1;
-}
-
-#define ENTER(function, states)                                                \
-    Shim *shim = (Shim *)c;                                                    \
-    if (!allowed(shim, function, (states))) return fmi2Error
+/* Entry check of every instance function: the state against the core's MASK_fmi2<F>. */
+#define ENTER(F)                                                                                 \
+    const char *function = #F;                                                                   \
+    Shim *shim = (Shim *)c;                                                                      \
+    if (!fmi_call_allowed(shim ? &shim->core : NULL, function, FMI_ANY_TYPE, MASK_##F)) return fmi2Error
 
 #define REQUIRE_POINTER(function, pointer)                                     \
     if ((pointer) == NULL) return reject(shim, "%s: argument %s is NULL", function, #pointer)
@@ -326,7 +248,7 @@ static fmi2Status finish(Shim *shim, const char *function, fmi2Status returned, 
         status = fmi2Error;
     }
     if (shim->worst_logged > status) status = shim->worst_logged;
-    if (status == fmi2Error && failure_enters_error) shim->state = STATE_ERROR;
+    if (status == fmi2Error && failure_enters_error) shim->core.state = FMI_ERROR_STATE;
     return status;
 }
 
@@ -339,14 +261,9 @@ static fmi2Status finish(Shim *shim, const char *function, fmi2Status returned, 
 const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
 const char *fmi2GetVersion(void) { return fmi2Version; }
 
-static void host_log(const fmi2CallbackFunctions *functions, fmi2String name, const char *format, ...) {
-    char message[4096];
-    va_list args;
-    va_start(args, format);
-    vsnprintf(message, sizeof message, format, args);
-    va_end(args);
-    emit_to(functions, name, fmi2Error, "logStatusError", message);
-}
+#define host_log(functions, name, ...)                                                                          \
+    fmi_log_without_instance(2, (FmiLogger2)(functions)->logger, NULL, (functions)->componentEnvironment, name,   \
+                             __VA_ARGS__)
 
 static void free_shim(Shim *shim) {
     for (size_t i = 0; i < shim->n_snapshots; i++) {
@@ -391,13 +308,17 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     shim = calloc(1, sizeof *shim);
     if (shim == NULL) return NULL;
     shim->name = strdup(instanceName);
-    shim->callbacks = *functions;
+    if (shim->name == NULL) {
+        free(shim);
+        return NULL;
+    }
+    fmi_core_init(&shim->core, 2, FMI_CO_SIMULATION, shim->name, N_CATEGORIES, CATEGORIES, -1, loggingOn, calloc,
+                  free);
+    shim->core.logger2 = (FmiLogger2)functions->logger;
+    shim->core.logger_environment = functions->componentEnvironment;
     shim->inner_callbacks = *functions;
     shim->inner_callbacks.logger = inner_logger;
     shim->inner_callbacks.componentEnvironment = shim;
-    shim->logging_on = loggingOn ? 1 : 0;
-    for (size_t i = 0; i < N_CATEGORIES; i++) shim->category_on[i] = 1;
-    shim->state = STATE_INSTANTIATED;
     shim->worst_logged = fmi2OK;
     /* pythonfmu always logs; this layer filters */
     shim->inner = INNER.Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation, &shim->inner_callbacks,
@@ -416,15 +337,8 @@ void fmi2FreeInstance(fmi2Component c) {
 
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[]) {
-    ENTER("fmi2SetDebugLogging", STATES_ANY);
-    if (nCategories > 0 && categories == NULL) return reject(shim, "fmi2SetDebugLogging: categories is NULL");
-    for (size_t i = 0; i < nCategories; i++)
-        if (category_index(categories[i]) < 0)
-            return reject(shim, "fmi2SetDebugLogging: unknown log category %s", categories[i] ? categories[i] : "(null)");
-    shim->logging_on = loggingOn ? 1 : 0;
-    for (size_t i = 0; i < N_CATEGORIES; i++) shim->category_on[i] = nCategories == 0;
-    for (size_t i = 0; i < nCategories; i++) shim->category_on[category_index(categories[i])] = 1;
-    return fmi2OK;
+    ENTER(fmi2SetDebugLogging);
+    return (fmi2Status)fmi_set_debug_logging(&shim->core, function, loggingOn, nCategories, categories);
 }
 
 /* ---------------------------------------------------------------------------
@@ -432,60 +346,56 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
  * ------------------------------------------------------------------------ */
 fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance, fmi2Real startTime,
                                fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
-    const char *function = "fmi2SetupExperiment";
     fmi2Status status;
-    ENTER(function, STATE_INSTANTIATED);
-    if (!isfinite(startTime)) return reject(shim, "%s: startTime = %g is not finite", function, startTime);
-    if (stopTimeDefined && !(stopTime >= startTime))
-        return reject(shim, "%s: stopTime = %g is before startTime = %g", function, stopTime, startTime);
+    FmiCore before;
+    ENTER(fmi2SetupExperiment);
+    before = shim->core;
+    if (fmi_setup_experiment(&shim->core, function, startTime, stopTimeDefined, stopTime) != FMI_OK) return fmi2Error;
     status = INNER_CALL(function, 0,
                         INNER.SetupExperiment(shim->inner, toleranceDefined, tolerance, startTime, stopTimeDefined,
                                               stopTime));
-    if (status <= fmi2Warning) shim->start_time = shim->time = startTime, shim->discard_pending = 0;
+    if (status > fmi2Warning) shim->core = before; /* the slave refused: the time line as it was */
     return status;
 }
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
-    const char *function = "fmi2EnterInitializationMode";
     fmi2Status status;
-    ENTER(function, STATE_INSTANTIATED);
+    ENTER(fmi2EnterInitializationMode);
     status = INNER_CALL(function, 0, INNER.EnterInitializationMode(shim->inner));
-    if (status <= fmi2Warning) shim->state = STATE_INITIALIZATION;
+    if (status <= fmi2Warning) shim->core.state = FMI_INITIALIZATION_MODE;
     return status;
 }
 
 fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
-    const char *function = "fmi2ExitInitializationMode";
     fmi2Status status;
-    ENTER(function, STATE_INITIALIZATION);
+    ENTER(fmi2ExitInitializationMode);
     /* the slave validates the parameters here and logs an error naming the bad one */
     status = INNER_CALL(function, 1, INNER.ExitInitializationMode(shim->inner));
     if (status <= fmi2Warning) {
-        shim->state = STATE_STEP_COMPLETE;
-        shim->time = shim->start_time;
-        shim->discard_pending = 0;
+        shim->core.state = FMI_STEP_MODE;
+        shim->core.time = shim->core.start_time;
+        shim->core.discard_pending = 0;
     }
     return status;
 }
 
 fmi2Status fmi2Terminate(fmi2Component c) {
-    const char *function = "fmi2Terminate";
     fmi2Status status;
-    ENTER(function, STATE_STEP_COMPLETE);
+    ENTER(fmi2Terminate);
     status = INNER_CALL(function, 1, INNER.Terminate(shim->inner));
-    if (status <= fmi2Warning) shim->state = STATE_TERMINATED;
+    if (status <= fmi2Warning) shim->core.state = FMI_TERMINATED;
     return status;
 }
 
 fmi2Status fmi2Reset(fmi2Component c) {
-    const char *function = "fmi2Reset";
     fmi2Status status;
-    ENTER(function, STATES_ANY);
+    ENTER(fmi2Reset);
     status = INNER_CALL(function, 1, INNER.Reset(shim->inner));
     if (status <= fmi2Warning) {
-        shim->state = STATE_INSTANTIATED;
-        shim->time = shim->start_time = 0.0;
-        shim->discard_pending = 0;
+        shim->core.state = FMI_INSTANTIATED;
+        shim->core.time = shim->core.start_time = 0.0;
+        shim->core.stop_time_defined = 0;
+        shim->core.discard_pending = 0;
     }
     return status;
 }
@@ -508,20 +418,23 @@ static fmi2Status check_references(Shim *shim, const char *function, const fmi2V
         if (var->causality == CAUSALITY_OUTPUT)
             return reject(shim, "%s: %s (value reference %u) is an output and cannot be set", function, var->name,
                           (unsigned)vr[i]);
-        if (var->causality == CAUSALITY_OUTPUT_START && !(shim->state & STATES_BEFORE_RUNNING))
+        if (var->causality == CAUSALITY_OUTPUT_START && !(shim->core.state & FMI_BEFORE_RUNNING))
             return reject(shim, "%s: %s (value reference %u) is an output; its start value cannot be set in %s",
-                          function, var->name, (unsigned)vr[i], state_name(shim->state));
-        if (var->causality == CAUSALITY_PARAMETER && !(shim->state & STATES_BEFORE_RUNNING))
+                          function, var->name, (unsigned)vr[i], fmi_state_name(2, shim->core.state));
+        if (var->causality == CAUSALITY_PARAMETER && !(shim->core.state & FMI_BEFORE_RUNNING))
             return reject(shim, "%s: %s is a fixed parameter; it cannot be set in %s", function, var->name,
-                          state_name(shim->state));
+                          fmi_state_name(2, shim->core.state));
     }
     return fmi2OK;
 }
 
 /* No Boolean or String variables: any value reference is unknown. */
-static fmi2Status no_variables_of_type(fmi2Component c, const char *function, unsigned states, size_t nvr,
-                                       const fmi2ValueReference vr[]) {
-    ENTER(function, states);
+#define NO_VARIABLES_OF_TYPE(F)                                                                       \
+    ENTER(F);                                                                                         \
+    (void)value;                                                                                      \
+    return no_variables_of_type(shim, function, nvr, vr)
+
+static fmi2Status no_variables_of_type(Shim *shim, const char *function, size_t nvr, const fmi2ValueReference vr[]) {
     if (nvr == 0) return fmi2OK;
     REQUIRE_POINTER(function, vr);
     return reject(shim, "%s: unknown value reference %u (this FMU has no variable of that type)", function,
@@ -529,8 +442,7 @@ static fmi2Status no_variables_of_type(fmi2Component c, const char *function, un
 }
 
 fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]) {
-    const char *function = "fmi2GetReal";
-    ENTER(function, STATES_READABLE);
+    ENTER(fmi2GetReal);
     if (nvr == 0) return fmi2OK;
     REQUIRE_POINTER(function, vr);
     REQUIRE_POINTER(function, value);
@@ -539,8 +451,7 @@ fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 }
 
 fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]) {
-    const char *function = "fmi2GetInteger";
-    ENTER(function, STATES_READABLE);
+    ENTER(fmi2GetInteger);
     if (nvr == 0) return fmi2OK;
     REQUIRE_POINTER(function, vr);
     REQUIRE_POINTER(function, value);
@@ -549,8 +460,7 @@ fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
 }
 
 fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]) {
-    const char *function = "fmi2SetReal";
-    ENTER(function, STATES_SETTABLE);
+    ENTER(fmi2SetReal);
     if (nvr == 0) return fmi2OK;
     REQUIRE_POINTER(function, vr);
     REQUIRE_POINTER(function, value);
@@ -564,8 +474,7 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 }
 
 fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]) {
-    const char *function = "fmi2SetInteger";
-    ENTER(function, STATES_SETTABLE);
+    ENTER(fmi2SetInteger);
     if (nvr == 0) return fmi2OK;
     REQUIRE_POINTER(function, vr);
     REQUIRE_POINTER(function, value);
@@ -574,20 +483,16 @@ fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
 }
 
 fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]) {
-    (void)value;
-    return no_variables_of_type(c, "fmi2GetBoolean", STATES_READABLE, nvr, vr);
+    NO_VARIABLES_OF_TYPE(fmi2GetBoolean);
 }
 fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]) {
-    (void)value;
-    return no_variables_of_type(c, "fmi2GetString", STATES_READABLE, nvr, vr);
+    NO_VARIABLES_OF_TYPE(fmi2GetString);
 }
 fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]) {
-    (void)value;
-    return no_variables_of_type(c, "fmi2SetBoolean", STATES_SETTABLE, nvr, vr);
+    NO_VARIABLES_OF_TYPE(fmi2SetBoolean);
 }
 fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]) {
-    (void)value;
-    return no_variables_of_type(c, "fmi2SetString", STATES_SETTABLE, nvr, vr);
+    NO_VARIABLES_OF_TYPE(fmi2SetString);
 }
 
 /* ---------------------------------------------------------------------------
@@ -637,11 +542,10 @@ static void drop_snapshot(Shim *shim, Snapshot *snapshot) {
 }
 
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    const char *function = "fmi2GetFMUstate";
     Snapshot *snapshot;
     fmi2FMUstate inner = NULL;
     fmi2Status status;
-    ENTER(function, STATES_ANY & ~STATE_ERROR);
+    ENTER(fmi2GetFMUstate);
     REQUIRE_POINTER(function, FMUstate);
     if (*FMUstate != NULL && registered(shim, function, *FMUstate) == NULL) return fmi2Error;
     status = INNER_CALL(function, 0, INNER.GetFMUstate(shim->inner, &inner));
@@ -660,32 +564,30 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
         INNER.FreeFMUstate(shim->inner, &snapshot->inner);
     }
     snapshot->inner = inner;
-    snapshot->state = shim->state;
-    snapshot->time = shim->time;
-    snapshot->start_time = shim->start_time;
+    snapshot->state = shim->core.state;
+    snapshot->time = shim->core.time;
+    snapshot->start_time = shim->core.start_time;
     *FMUstate = snapshot;
     return status;
 }
 
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
-    const char *function = "fmi2SetFMUstate";
     Snapshot *snapshot;
     fmi2Status status;
-    ENTER(function, STATES_ANY);
+    ENTER(fmi2SetFMUstate);
     if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
     status = INNER_CALL(function, 0, INNER.SetFMUstate(shim->inner, snapshot->inner));
     if (status > fmi2Warning) return status;
-    shim->state = snapshot->state;
-    shim->time = snapshot->time;
-    shim->discard_pending = 0;
-    shim->start_time = snapshot->start_time;
+    shim->core.state = snapshot->state;
+    shim->core.time = snapshot->time;
+    shim->core.discard_pending = 0;
+    shim->core.start_time = snapshot->start_time;
     return status;
 }
 
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    const char *function = "fmi2FreeFMUstate";
     Snapshot *snapshot;
-    ENTER(function, STATES_ANY);
+    ENTER(fmi2FreeFMUstate);
     REQUIRE_POINTER(function, FMUstate);
     if (*FMUstate == NULL) return fmi2OK; /* nothing to free, e.g. a second free */
     if ((snapshot = registered(shim, function, *FMUstate)) == NULL) return fmi2Error;
@@ -738,11 +640,10 @@ static void take(Cursor *cursor, void *target, size_t n) {
 }
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
-    const char *function = "fmi2SerializedFMUstateSize";
     Snapshot *snapshot;
     size_t inner_size = 0;
     fmi2Status status;
-    ENTER(function, STATES_ANY);
+    ENTER(fmi2SerializedFMUstateSize);
     REQUIRE_POINTER(function, size);
     if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
     status = INNER_CALL(function, 0, INNER.SerializedFMUstateSize(shim->inner, snapshot->inner, &inner_size));
@@ -752,14 +653,13 @@ fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, si
 }
 
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
-    const char *function = "fmi2SerializeFMUstate";
     Snapshot *snapshot;
     size_t inner_size = 0;
     uint32_t guid_length = (uint32_t)strlen(SHIM_GUID);
     uint64_t length, checksum;
     Cursor cursor = {(unsigned char *)serializedState, size, 0, 0};
     fmi2Status status;
-    ENTER(function, STATES_ANY);
+    ENTER(fmi2SerializeFMUstate);
     REQUIRE_POINTER(function, serializedState);
     if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
     status = INNER_CALL(function, 0, INNER.SerializedFMUstateSize(shim->inner, snapshot->inner, &inner_size));
@@ -787,7 +687,6 @@ fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byt
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
                                    fmi2FMUstate *FMUstate) {
-    const char *function = "fmi2DeSerializeFMUstate";
     char magic[sizeof SERIAL_MAGIC];
     char guid[256];
     uint32_t guid_length = 0, state = 0;
@@ -797,7 +696,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     fmi2FMUstate inner = NULL;
     Snapshot *snapshot;
     fmi2Status status;
-    ENTER(function, STATES_ANY);
+    ENTER(fmi2DeSerializeFMUstate);
     REQUIRE_POINTER(function, serializedState);
     REQUIRE_POINTER(function, FMUstate);
     if (*FMUstate != NULL && registered(shim, function, *FMUstate) == NULL) return fmi2Error;
@@ -818,7 +717,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     take(&cursor, &checksum, sizeof checksum);
     if (cursor.overflow || length != size - cursor.position)
         return reject(shim, "%s: truncated or padded serialised state (%zu bytes)", function, size);
-    if (!is_valid_state(state) || !isfinite(time) || !isfinite(start_time) ||
+    if (!fmi_is_valid_state(state) || !isfinite(time) || !isfinite(start_time) ||
         fnv1a(cursor.data + cursor.position, (size_t)length) != checksum)
         return reject(shim, "%s: corrupt serialised state (checksum or fields)", function);
     status = INNER_CALL(function, 0,
@@ -849,58 +748,47 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
 /* ---------------------------------------------------------------------------
  * stepping
  * ------------------------------------------------------------------------ */
-static int same_time(double a, double b) { return fabs(a - b) <= 1e-9 * fmax(1.0, fabs(b)); }
-
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
-    const char *function = "fmi2DoStep";
     const double t = currentCommunicationPoint, h = communicationStepSize;
     fmi2Status status;
-    ENTER(function, STATE_STEP_COMPLETE);
-    if (!isfinite(h) || !(h > 0.0)) return reject(shim, "%s: communicationStepSize = %g must be > 0", function, h);
-    /* the importer's clock and ours agree up to rounding of t + h sums */
-    if (!isfinite(t) || !(same_time(t, shim->time) || (shim->discard_pending && same_time(t, shim->discarded_end))))
-        return reject(shim, "%s: currentCommunicationPoint = %.17g but the FMU is at t = %.17g", function, t,
-                      shim->time);
-    if (!isfinite(t + h)) return reject(shim, "%s: t + h = %g is not finite", function, t + h);
+    ENTER(fmi2DoStep);
+    if (fmi_check_step(&shim->core, function, t, h) != FMI_OK) return fmi2Error;
     /* the slave logs an error (step rejected, u held) or a discard (non-finite input) and returns false */
     status = INNER_CALL(function, 0, INNER.DoStep(shim->inner, t, h, noSetFMUStatePriorToCurrentPoint));
-    if (status <= fmi2Warning) shim->time = t + h;
-    /* fmi2Discard: the slave held u and kept its state; the last successful time stays t */
-    shim->discard_pending = status == fmi2Discard;
-    shim->discarded_end = t + h;
+    if (status <= fmi2Discard) fmi_step_done(&shim->core, t, h, (FmiStatus)status);
     return status;
 }
 
 fmi2Status fmi2CancelStep(fmi2Component c) {
-    ENTER("fmi2CancelStep", STATES_ANY);
+    ENTER(fmi2CancelStep);
     return reject(shim, "fmi2CancelStep: fmi2DoStep never runs asynchronously");
 }
 
 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
-    ENTER("fmi2GetStatus", STATES_READABLE);
+    ENTER(fmi2GetStatus);
     (void)s;
     (void)value;
     return reject(shim, "fmi2GetStatus: fmi2DoStep never runs asynchronously (no pending status)");
 }
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    ENTER("fmi2GetRealStatus", STATES_READABLE);
+    ENTER(fmi2GetRealStatus);
     REQUIRE_POINTER("fmi2GetRealStatus", value);
     if (s != fmi2LastSuccessfulTime) return reject(shim, "fmi2GetRealStatus: only fmi2LastSuccessfulTime");
-    *value = shim->time;
+    *value = shim->core.time;
     return fmi2OK;
 }
 
 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
-    ENTER("fmi2GetIntegerStatus", STATES_READABLE);
+    ENTER(fmi2GetIntegerStatus);
     (void)s;
     (void)value;
     return reject(shim, "fmi2GetIntegerStatus: no integer status");
 }
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    ENTER("fmi2GetBooleanStatus", STATES_READABLE);
+    ENTER(fmi2GetBooleanStatus);
     REQUIRE_POINTER("fmi2GetBooleanStatus", value);
     if (s != fmi2Terminated) return reject(shim, "fmi2GetBooleanStatus: only fmi2Terminated");
     *value = fmi2False; /* neither slave ever asks to end the simulation */
@@ -908,7 +796,7 @@ fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boo
 }
 
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
-    ENTER("fmi2GetStringStatus", STATES_READABLE);
+    ENTER(fmi2GetStringStatus);
     (void)s;
     (void)value;
     return reject(shim, "fmi2GetStringStatus: fmi2DoStep never runs asynchronously");
@@ -920,21 +808,21 @@ fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2Stri
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
                                         const fmi2ValueReference vKnown_ref[], size_t nKnown,
                                         const fmi2Real dvKnown[], fmi2Real dvUnknown[]) {
-    ENTER("fmi2GetDirectionalDerivative", STATES_ANY);
+    ENTER(fmi2GetDirectionalDerivative);
     (void)vUnknown_ref, (void)nUnknown, (void)vKnown_ref, (void)nKnown, (void)dvKnown, (void)dvUnknown;
     return reject(shim, "fmi2GetDirectionalDerivative: not provided (providesDirectionalDerivative = false)");
 }
 
 fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                        const fmi2Integer order[], const fmi2Real value[]) {
-    ENTER("fmi2SetRealInputDerivatives", STATES_ANY);
+    ENTER(fmi2SetRealInputDerivatives);
     (void)vr, (void)nvr, (void)order, (void)value;
     return reject(shim, "fmi2SetRealInputDerivatives: inputs are sampled, not interpolated (canInterpolateInputs = false)");
 }
 
 fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                                         const fmi2Integer order[], fmi2Real value[]) {
-    ENTER("fmi2GetRealOutputDerivatives", STATES_ANY);
+    ENTER(fmi2GetRealOutputDerivatives);
     (void)vr, (void)nvr, (void)order, (void)value;
     return reject(shim, "fmi2GetRealOutputDerivatives: not provided (maxOutputDerivativeOrder = 0)");
 }

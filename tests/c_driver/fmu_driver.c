@@ -25,7 +25,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "fmi2_wrapper.h"
+#include "fmi2Functions.h"
 #include "model_config.h"
 
 typedef struct {

@@ -1,7 +1,7 @@
 /*
  * Model-specific part of RollingControllerNative: the roll controller of
  * controller/c/rolling_core.h (NSLQC and NMPC by C/GMRES, step logic in C)
- * behind the generic FMI 2.0 layer (fmu_src/c/fmi2_wrapper.c), Co-Simulation
+ * behind the generic FMI layer (fmu_src/c/fmu_model.h, for FMI 2.0 and 3.0), Co-Simulation
  * only, no continuous states.
  *
  * model_config.h (written by fmu_src/native_fmu.py for the spec in
@@ -9,7 +9,7 @@
  * variable list controller/fmu/variables.py) holds the variable table and the
  * VR_ macros: inputs (measured state), outputs, settings, robot parameters.
  *
- * Sampling: fmi2DoStep(t, h) reads the inputs (plant state measured at t),
+ * Sampling: doStep(t, h) reads the inputs (plant state measured at t),
  * calls rc_step at t and holds the outputs over [t, t + h]; the NMPC advances
  * its solution by the time since its previous step. Before the first step (in
  * Initialization Mode too) u = 0 (no measurement taken yet) and s_h, psi0_ref
@@ -17,13 +17,13 @@
  *
  * Memory: `state` is the core's RcState (plain data: copied whole into FMU
  * states and their serialised bytes); `work` holds the RcSolver (the Riccati
- * solution for the parameters, from fmi2ExitInitializationMode) and the
+ * solution for the parameters, from ExitInitializationMode) and the
  * settings it was made from.
  */
 #include <math.h>
 #include <string.h>
 
-#include "fmi2_wrapper.h"
+#include "fmu_model.h"
 #include "model_config.h"
 #include "rolling_core.h"
 
@@ -65,7 +65,7 @@ static int same_settings(const RcSettings *a, const RcSettings *b) { return memc
 
 /* Structural settings (n_horizon, kmax, bounded or not by u_max) are fixed by
  * the build: another value is refused when it is set, naming the built one. */
-static int check_value(Instance *inst, const double *values, fmi2ValueReference vr, double value,
+static int check_value(Instance *inst, const double *values, FmuValueReference vr, double value,
                        int parameters_fixed, void *work) {
     RcSettings s;
     RcError err;
@@ -111,7 +111,6 @@ static int initial_outputs(Instance *inst, double time, double *values, void *st
 }
 
 static int make_solver(Instance *inst, const double *values, Work *w) {
-    const fmi2CallbackFunctions *callbacks = fmu_callbacks(inst);
     RcSettings s;
     RcError err;
     settings_from_values(values, &s);
@@ -122,20 +121,20 @@ static int make_solver(Instance *inst, const double *values, Work *w) {
     }
     if (w->solver != NULL && same_settings(&w->settings, &s)) return 0;
     if (w->solver != NULL) rc_solver_free(w->solver);
-    w->solver = rc_solver_create(&s, callbacks->allocateMemory, callbacks->freeMemory, &err);
+    w->solver = rc_solver_create(&s, fmu_allocator(inst), fmu_deallocator(inst), &err);
     if (w->solver == NULL) {
         fmu_log_error(inst, "the controller could not be set up: %s%s%s", err.name[0] ? err.name : "",
                       err.name[0] ? ": " : "", err.message);
         return 1;
     }
     w->settings = s;
-    fmu_log(inst, fmi2OK, LOG_EVENTS, "controller set up in %.3g ms (Riccati grid of %d intervals, %zu bytes)",
+    fmu_log(inst, FMI_OK, LOG_EVENTS, "controller set up in %.3g ms (Riccati grid of %d intervals, %zu bytes)",
             1e3 * rc_solver_setup_time(w->solver), rc_solver_grid_intervals(w->solver),
             rc_solver_heap_bytes(w->solver));
     return 0;
 }
 
-/* fmi2ExitInitializationMode: validate (naming the parameter), solve the Riccati equation, fresh state. */
+/* ExitInitializationMode: validate (naming the parameter), solve the Riccati equation, fresh state. */
 static int exit_initialization(Instance *inst, double time, double *values, void *state, void *work) {
     Work *w = (Work *)work;
     if (make_solver(inst, values, w) != 0) return 1;
@@ -156,11 +155,11 @@ static int reset(Instance *inst, double time, double *values, void *state, void 
     return 0;
 }
 
-/* After fmi2SetFMUstate: the solver must match the restored parameters. */
+/* After SetFMUstate: the solver must match the restored parameters. */
 static int state_restored(Instance *inst, double time, double *values, void *state, void *work, int initialized) {
     (void)time;
     (void)state;
-    if (!initialized) return 0; /* made at fmi2ExitInitializationMode */
+    if (!initialized) return 0; /* made at ExitInitializationMode */
     return make_solver(inst, values, (Work *)work);
 }
 
@@ -172,12 +171,12 @@ static int check_state(Instance *inst, const void *state) {
     return 0;
 }
 
-static fmi2Status do_step(Instance *inst, double t, double h, double *values, void *state, void *work) {
+static FmiStatus do_step(Instance *inst, double t, double h, double *values, void *state, void *work) {
     Work *w = (Work *)work;
     RcState *rc = (RcState *)state;
     RcStepOutput out;
     const double x[RC_NX] = {values[VR_THETA], values[VR_PSI0], values[VR_DTHETA], values[VR_DPSI0]};
-    fmi2Status status = fmi2OK;
+    FmiStatus status = FMI_OK;
     int result;
     const int64_t warm_events = rc->warm_events;
     (void)h;
@@ -185,25 +184,25 @@ static fmi2Status do_step(Instance *inst, double t, double h, double *values, vo
     result = rc_step(w->solver, rc, t, x, &out);
     if (result == RC_ERROR) {
         fmu_log_error(inst, "controller step at t = %.17g failed", t);
-        return fmi2Error;
+        return FMI_ERROR;
     }
     if (result == RC_DISCARD) {
         /* non-finite measurement: the sample is discarded, the command held */
-        fmu_log(inst, fmi2Discard, LOG_STATUS_WARNING,
+        fmu_log(inst, FMI_DISCARD, LOG_STATUS_WARNING,
                 "measured state (theta, psi0, dtheta, dpsi0) = (%g, %g, %g, %g) at t = %.17g is not finite: "
                 "sample discarded, u = %.17g held; the next finite sample continues",
                 x[0], x[1], x[2], x[3], t, values[VR_U]);
-        status = fmi2Discard;
+        status = FMI_DISCARD;
     } else if (out.fallback && out.reason != RC_REASON_HOLD) {
         if (rc_log_fallback(rc->fallbacks))
-            fmu_log(inst, fmi2Warning, LOG_STATUS_WARNING,
+            fmu_log(inst, FMI_WARNING, LOG_STATUS_WARNING,
                     "NMPC step at t = %.6g s rejected (%s, |F| = %g): NSLQC law used, C/GMRES restarted (event %lld)",
                     t, rc_reason_name(out.reason), out.residual, (long long)rc->fallbacks);
     }
     if (rc->warm_events > warm_events && rc_log_fallback(rc->warm_events))
         /* a warm build's defect correction diverged (rolling_core.h, RC_WARM_GUARD_*): the
          * same event as the Python controller's log, so an importer can tell the two apart */
-        fmu_log(inst, fmi2OK, LOG_EVENTS,
+        fmu_log(inst, FMI_OK, LOG_EVENTS,
                 "warm guard at t = %.6g s: the defect correction grew %d updates in a row; plain "
                 "Gauss-Newton update (omega = 0) for %g s (event %lld)",
                 t, RC_WARM_GUARD_COUNT, RC_WARM_GUARD_HOLD, (long long)rc->warm_events);
@@ -217,12 +216,12 @@ static fmi2Status do_step(Instance *inst, double t, double h, double *values, vo
     if (isfinite(out.residual)) values[VR_RESIDUAL] = out.residual;
     values[VR_FALLBACKS] = (double)rc->fallbacks;
     values[VR_CONTROL_LOST] = out.lost ? 1.0 : 0.0;
-    if (out.lost_now) { /* once: latched in the core until fmi2Reset / a new initialization */
-        fmu_log(inst, fmi2Warning, LOG_STATUS_WARNING,
+    if (out.lost_now) { /* once: latched in the core until Reset / a new initialization */
+        fmu_log(inst, FMI_WARNING, LOG_STATUS_WARNING,
                 "control lost at t = %.6g s: theta = %.4g rad, dtheta = %.4g rad/s (|theta + %g s * dtheta| or "
                 "|theta| >= %.4g rad, the head-fall angle); output control_lost = 1, the controller keeps stepping",
                 t, x[0], x[2], RC_LOSS_LOOKAHEAD, RC_LOSS_ANGLE);
-        if (status == fmi2OK) status = fmi2Warning;
+        if (status == FMI_OK) status = FMI_WARNING;
     }
     return status;
 }

@@ -1,6 +1,6 @@
 /*
  * Model-specific part of SnakePassiveJoint: connects the CasADi-generated
- * functions (snake_generated.c) to the generic FMI 2.0 layer (fmi2_wrapper.c).
+ * functions (snake_generated.c) to the generic FMI layer (fmu_model.h: the same file for FMI 2.0 and 3.0).
  *
  * model_config.h (written by fmu_src/native_fmu.py for the spec in
  * fmu_src/plant_fmu.py, together with modelDescription.xml) holds the
@@ -12,7 +12,7 @@
  */
 #include <math.h>
 
-#include "fmi2_wrapper.h"
+#include "fmu_model.h"
 #include "snake_generated.h"
 #include "model_config.h"
 
@@ -93,9 +93,9 @@ static int check_s_h(Instance *inst, const double *values, double s_h, Workspace
     return 0;
 }
 
-static int check_value(Instance *inst, const double *values, fmi2ValueReference vr, double value,
+static int check_value(Instance *inst, const double *values, FmuValueReference vr, double value,
                        int parameters_fixed, void *work) {
-    /* before initialization the range is checked at fmi2ExitInitializationMode,
+    /* before initialization the range is checked at ExitInitializationMode,
      * since the parameters that define it may still change */
     if (vr == VR_S_H && parameters_fixed) return check_s_h(inst, values, value, (Workspace *)work);
     return 0;
