@@ -25,16 +25,14 @@ import contextlib
 import json
 import logging
 import math
-import os
 import re
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from controller.settings import DEFAULT_S_H_END, DEFAULT_S_H_START
+from fmu_src.multibody.snake_multibody_core import DEFAULTS as MULTIBODY_DEFAULTS
 from harness.cosim import CosimError, RunConfig, _CSInstance, run_cosimulation
 from harness.interface import read_fmu
 from harness.paper import CASES
@@ -50,14 +48,11 @@ GROWTH_THETA0 = 0.01     # rad: perturbation whose growth gives the unstable mod
 HEAD_LOST_THETA = 1.0
 # Closed loops run here (names of harness.paper.CASES).
 CLOSED_LOOP_CASES = ("nslqc_q1e7", "nslqc_q1e8", "nmpc_fig13")
-# Multibody settings of the validation runs: half the FMU's default internal step, which
-# keeps MuJoCo stable up to roll rates of ~100 rad/s (the default diverges near 40 rad/s,
-# which a controller losing the head reaches).
-# The robot's roll limits (a real robot's; the controllers' designs have none): a controller that
-# has lost the head commands 1e5-1e6 rad/s2 and roll rates of hundreds of rad/s, where MuJoCo
-# diverges; bounded, the run goes on to its end.  The simplified plant's loops stay far below
-# (|u| <= 8 rad/s2); 100 rad/s2 is the NMPC's own fallback_input.
-MULTIBODY_PARAMS = {"timestep": 2.5e-4, "roll_acc_limit": 100.0, "roll_rate_limit": 10.0}
+# Multibody settings of the validation runs: the FMU's defaults, named in the report.  They keep
+# MuJoCo stable (0.25 ms internal step; the robot's roll limits 100 rad/s2 and 10 rad/s, a real
+# robot's; the controllers' designs have none): a controller that has lost the head commands
+# 1e5-1e6 rad/s2 and roll rates of hundreds of rad/s, where MuJoCo diverges at 0.5 ms unbounded.
+MULTIBODY_PARAMS = {name: MULTIBODY_DEFAULTS[name][0] for name in ("timestep", "roll_acc_limit", "roll_rate_limit")}
 # The gait's rate ds_h/dt of the paper's schedule (0.35 -> 2*pi*r_c in 10 s).  The closed loops
 # release the robot moving with it (gait_rate_start), as a robot whose gait is under way.
 GAIT_RATE = (DEFAULT_S_H_END - DEFAULT_S_H_START) / 10.0
@@ -584,19 +579,27 @@ def _head_lost_time(data) -> float | None:
 
 def replay_multibody(data, params: dict, frames_dir: Path | None = None) -> dict:
     """Run the multibody core with a run's recorded inputs (as the FMU got them): the tail's
-    motion, servo error, and a check that theta matches the FMU run."""
-    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
+    motion, servo error, and a check that theta matches the FMU run.  frames_dir: PNG frames at
+    FRAME_TIMES and an animation of the run there (harness.multibody_render)."""
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params, model_xml
+    from harness.multibody_render import ANIMATION_STEP, render_run
     snake = MultibodySnake(Params(**params), K)
     # the FMU's start values: theta, dtheta at their defaults (0; row 0 holds them after settling),
     # psi0, dpsi0 the commanded ones
     snake.reset(float(data["s_h"][0]), theta=0.0, psi0=float(data["psi0"][0]), dtheta=0.0,
                 dpsi0=float(data["dpsi0"][0]), t0=float(data["time"][0]))
     slip, drift, servo, diff = [0.0], [0.0], [snake.servo_error()], 0.0
-    states = {}
+    t0 = float(data["time"][0])
+    pictures = []   # (t, qpos, theta, s_h) every ANIMATION_STEP and at FRAME_TIMES
+
+    def keep(t, s_h):
+        on_grid = abs((t - t0) / ANIMATION_STEP - round((t - t0) / ANIMATION_STEP)) < 1e-6
+        if on_grid or any(abs(t - ft) < 1e-9 for ft in FRAME_TIMES):
+            pictures.append((t, snake.data.qpos.copy(), snake.theta, s_h))
+
     for i in range(len(data) - 1):
         t = float(data["time"][i])
-        if any(abs(t - ft) < 1e-9 for ft in FRAME_TIMES):
-            states[t] = (snake.data.qpos.copy(), snake.data.qvel.copy())
+        keep(t, float(data["s_h"][i]))
         try:
             snake.step(float(data["u"][i]), float(data["s_h"][i]), float(data["time"][i + 1] - t))
         except MultibodyError:
@@ -605,52 +608,17 @@ def replay_multibody(data, params: dict, frames_dir: Path | None = None) -> dict
         slip.append(snake.tail_slip())
         drift.append(snake.tail_shift()[1])
         servo.append(snake.servo_error())
-    t_end = float(data["time"][-1])
-    if any(abs(t_end - ft) < 1e-9 for ft in FRAME_TIMES):
-        states[t_end] = (snake.data.qpos.copy(), snake.data.qvel.copy())
+    else:
+        keep(float(data["time"][-1]), float(data["s_h"][-1]))
     result = {"max_abs_tail_slip_m": float(np.max(np.abs(slip))), "final_tail_drift_m": float(drift[-1]),
               "max_servo_error_rad": float(np.max(servo)), "replay_max_theta_diff_rad": float(diff)}
-    if frames_dir is not None:
-        result["frames"] = render_frames(snake, states, frames_dir)
+    if frames_dir is not None and pictures:
+        times, qpos, theta, s_h = (np.array(c) for c in zip(*pictures))
+        rendered = render_run(model_xml(snake.gait, visual=True), times, qpos, theta, s_h, frames_dir,
+                              still_times=FRAME_TIMES)
+        result["frames"] = rendered["message"]
+        result["animation"] = rendered["animation"]
     return result
-
-
-def render_frames(snake, states: dict, folder: Path) -> str:
-    """PNG frames of the saved states, rendered offscreen in a subprocess (MuJoCo picks its GL
-    backend at import: EGL, then OSMesa).  Returns what happened, in one line."""
-    folder.mkdir(parents=True, exist_ok=True)
-    blob = folder / "states.npz"
-    np.savez(blob, times=np.array(sorted(states)), qpos=np.array([states[t][0] for t in sorted(states)]),
-             xml=np.array(snake._xml))
-    errors = []
-    for backend in ("egl", "osmesa"):
-        env = dict(os.environ, MUJOCO_GL=backend)
-        proc = subprocess.run([sys.executable, "-c", "import sys; from harness.validate import _render_main; "
-                               "_render_main(sys.argv[1])", str(blob)], env=env, capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parents[1])
-        if proc.returncode == 0:
-            blob.unlink()
-            return f"{len(states)} frames rendered with MUJOCO_GL={backend} into {folder}"
-        errors.append(f"{backend}: {(proc.stderr.strip().splitlines() or ['failed'])[-1]}")
-    blob.unlink()
-    return "rendering skipped, no GL context (" + "; ".join(errors) + ")"
-
-
-def _render_main(blob_path: str) -> None:
-    import mujoco
-    from PIL import Image  # matplotlib's dependency
-    blob = np.load(blob_path)
-    model = mujoco.MjModel.from_xml_string(str(blob["xml"]))
-    data = mujoco.MjData(model)
-    renderer = mujoco.Renderer(model, 480, 640)
-    camera = mujoco.MjvCamera()
-    camera.distance, camera.elevation, camera.azimuth = 1.6, -25.0, 120.0
-    for t, qpos in zip(blob["times"], blob["qpos"]):
-        data.qpos[:] = qpos
-        mujoco.mj_forward(model, data)
-        camera.lookat[:] = data.qpos[0:3]
-        renderer.update_scene(data, camera)
-        Image.fromarray(renderer.render()).save(Path(blob_path).parent / f"frame_t{t:05.2f}.png")
 
 
 def _closed_loop_row(name, plant_label, data, extra=None, failed=None) -> dict:
@@ -802,6 +770,13 @@ def _f(x, digits=3):
     return f"{x:.{digits}g}"
 
 
+def _relative(file, folder: Path) -> str:
+    try:
+        return str(Path(file).resolve().relative_to(Path(folder).resolve()))
+    except ValueError:
+        return str(file)
+
+
 def write_report(path: Path, s: dict) -> None:
     lines = ["# Controller-in-the-loop validation on the multibody robot (MuJoCo)", "",
              f"Communication step {s['dt_s']:g} s, {s['t_end_s']:g} s runs; multibody parameters "
@@ -840,7 +815,9 @@ def write_report(path: Path, s: dict) -> None:
     for r in s["closed_loop"]:
         if r.get("frames"):
             lines.append(f"\nFrames ({r['case']}): {r['frames']}; replay through the core reproduces the FMU's "
-                         f"theta to {_f(r['replay_max_theta_diff_rad'])} rad.")
+                         f"theta to {_f(r['replay_max_theta_diff_rad'])} rad."
+                         + (f" Animation: [{_relative(r['animation'], path.parent)}]"
+                            f"({_relative(r['animation'], path.parent)})" if r.get("animation") else ""))
     if "open_loop" in s:
         lines += ["", "## Open loop: the simplified plant's NSLQC command on the multibody", "",
                   "| passive joint | max abs theta [rad] | min head_z [m] | max abs tail slip [m] | reached [s] | failure |",

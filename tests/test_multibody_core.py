@@ -227,13 +227,26 @@ def test_measured_equilibrium_settle_time_is_temporary(settled):
 def test_divergence_is_an_error_with_mujocos_reason_and_no_log_file(tmp_path, monkeypatch):
     import mujoco
     monkeypatch.chdir(tmp_path)
-    snake = MultibodySnake(Params(settle_time=0.05), K)
+    # the 0.5 ms step and no roll limits (the defaults keep MuJoCo stable against this)
+    snake = MultibodySnake(Params(settle_time=0.05, timestep=5e-4, roll_acc_limit=0.0, roll_rate_limit=0.0), K)
     snake.reset(0.35)
     with pytest.raises(MultibodyError, match="diverged.*QACC"):
         for i in range(2000):   # a roll command far beyond what the servos follow
             snake.step(1500.0 * math.sin(2 * math.pi * 3 * i * 1e-3), 0.35, 1e-3)
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
     assert mujoco.get_mju_user_warning() is None   # the host's (default) handler is back
+
+
+def test_defaults_keep_mujoco_stable_where_the_old_settings_diverge():
+    """The command that diverges the robot at a 0.5 ms step without roll limits (above), under the
+    defaults (0.25 ms, 100 rad/s2, 10 rad/s): the run goes on, the roll limits hold."""
+    snake = MultibodySnake(Params(settle_time=0.05), K)
+    assert (snake.p.timestep, snake.p.roll_acc_limit, snake.p.roll_rate_limit) == (2.5e-4, 100.0, 10.0)
+    snake.reset(0.35)
+    for i in range(2000):
+        snake.step(1500.0 * math.sin(2 * math.pi * 3 * i * 1e-3), 0.35, 1e-3)
+        assert abs(snake.dpsi0) <= 10.0 + 1e-9
+    assert np.all(np.isfinite(snake.data.qpos)) and abs(snake.dpsi0) > 5.0   # it did roll hard
 
 
 def test_input_gain_along_gait_at_the_start_of_the_lift():

@@ -250,7 +250,8 @@ def test_diverged_step_is_undone(multibody_fmu):
     """A roll command MuJoCo cannot follow makes it diverge within a few steps: fmi2Error naming
     it, the robot's state as before the failed step; the instance stays usable (an FMU state
     from before the command restores it and it steps on)."""
-    plant, inst = _instance(multibody_fmu, params={"settle_time": 0.05}, s_h=0.4)
+    plant, inst = _instance(multibody_fmu, params={"settle_time": 0.05, "roll_acc_limit": 0.0,
+                                                   "roll_rate_limit": 0.0}, s_h=0.4)
     try:
         inst.call("exitInitializationMode", inst.fmu.exitInitializationMode)
         vr = [plant.vr(n) for n in ("theta", "psi0", "dtheta", "dpsi0", "head_z")]

@@ -71,15 +71,20 @@ DEFAULTS = {  # name: (default, unit, description)
     "servo_kp": (2e4, "N.m/rad", "joint servo position gain"),
     "servo_kv": (20.0, "N.m.s/rad", "joint servo velocity gain"),
     "armature": (5e-3, "kg.m2", "servoed joint rotor inertia"),
-    "timestep": (5e-4, "s", "MuJoCo internal step (upper bound; a communication step is split evenly)"),
+    # The defaults of timestep and the roll limits keep MuJoCo stable under a controller that has
+    # lost the head (it commands 1e5 rad/s2 and roll rates of hundreds of rad/s): at 0.5 ms and
+    # unbounded, MuJoCo diverged near 40-80 rad/s of roll rate (harness run --mode nmpc at 2.46 s).
+    "timestep": (2.5e-4, "s", "MuJoCo internal step (upper bound; a communication step is split evenly)"),
     "settle_time": (0.5, "s", "settling at initialisation with the passive joint held"),
     "passive_locked": (0.0, "", "1 = passive joint held at its start angle for the whole run"),
     "gait_rate_start": (0.0, "m/s", "ds_h/dt of the gait at the start: the robot is released moving with "
                                     "the gait at this rate (0 = at rest)"),
-    "roll_acc_limit": (0.0, "rad/s2", "the robot's largest roll acceleration: |u| is clipped to it "
-                                      "(0 = unbounded)"),
-    "roll_rate_limit": (0.0, "rad/s", "the robot's largest roll rate: u is clipped so that |dpsi0| stays "
-                                      "within it over each step (0 = unbounded)"),
+    # 100 rad/s2 is the NMPC's own fallback_input; the simplified plant's closed loops stay far
+    # below them (|u| <= 8 rad/s2).
+    "roll_acc_limit": (100.0, "rad/s2", "the robot's largest roll acceleration: |u| is clipped to it "
+                                        "(0 = unbounded)"),
+    "roll_rate_limit": (10.0, "rad/s", "the robot's largest roll rate: u is clipped so that |dpsi0| stays "
+                                       "within it over each step (0 = unbounded)"),
 }
 # Probe of the gait in motion at the start (gait_rate_start): how long the robot is driven along
 # the gait, passive joint held, to take its velocities (s).
@@ -580,8 +585,9 @@ def stick_slip_torque(rate, coulomb, static, v_s):
     return -extra * math.exp(-(rate / v_s) ** 2) * math.tanh(rate / STICK_SLIP_EPS)
 
 
-def _body_xml(gait: Gait, link: int, side: str, p: Params) -> str:
-    """Nested <body> of ``link`` and everything further out on ``side`` ("head"/"tail")."""
+def _body_xml(gait: Gait, link: int, side: str, p: Params, visual: bool = False) -> str:
+    """Nested <body> of ``link`` and everything further out on ``side`` ("head"/"tail").
+    visual: the head part coloured apart and the passive joint marked (model_xml)."""
     l0, r0, m0 = p.l0, p.r0, p.m0
     Ia, It = 0.5 * m0 * r0 ** 2, m0 * (3 * r0 ** 2 + l0 ** 2) / 12
     sign = 1.0 if side == "head" else -1.0
@@ -599,27 +605,51 @@ def _body_xml(gait: Gait, link: int, side: str, p: Params) -> str:
                 f'frictionloss="{p.friction}"/>')
     else:
         jxml = f'<joint name="j{joint}" type="hinge" axis="{axis}" armature="{p.armature}"/>'
-    inner = _body_xml(gait, child, side, p) if child is not None else ""
+    inner = _body_xml(gait, child, side, p, visual) if child is not None else ""
+    look = ""
+    if visual:
+        look = ' rgba="0.2 0.45 0.85 1"' if side == "head" else ""
+        if joint == gait.k:   # a red ball on the passive joint and a rod along its axis
+            ax = [float(c) * 3.5 * r0 for c in axis.split()]
+            jxml += (f'<site name="passive_joint" type="sphere" size="{1.45 * r0}" rgba="0.9 0.1 0.1 1"/>'
+                     f'<site name="passive_axis" type="capsule" size="{0.25 * r0}" rgba="0.9 0.1 0.1 1" '
+                     f'fromto="{-ax[0]} {-ax[1]} {-ax[2]} {ax[0]} {ax[1]} {ax[2]}"/>')
     return (f'<body name="link{link}" pos="{pos}">{jxml}'
             f'<inertial pos="{sign * l0 / 2} 0 0" mass="{m0}" diaginertia="{Ia} {It} {It}"/>'
-            f'<geom type="capsule" fromto="0 0 0 {sign * l0} 0 0" size="{r0}"/>{inner}</body>')
+            f'<geom type="capsule" fromto="0 0 0 {sign * l0} 0 0" size="{r0}"{look}/>{inner}</body>')
 
 
-def model_xml(gait: Gait) -> str:
+# What model_xml(visual=True) adds for pictures (nothing that moves: the same qpos, the same
+# physics): a checker floor of 10 cm squares, a sun casting shadows, a sky, the head part blue,
+# the passive joint a red ball with its axis.
+VISUAL_XML = """<visual><headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0 0 0"/>
+    <quality shadowsize="4096"/><map znear="0.01" shadowclip="3"/></visual>
+  <asset><texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.95 0.95 1" width="256" height="256"/>
+    <texture name="checker" type="2d" builtin="checker" rgb1="0.78 0.78 0.74" rgb2="0.6 0.62 0.64" width="256" height="256" mark="edge" markrgb="0.35 0.35 0.35"/>
+    <material name="floor" texture="checker" texrepeat="5 5" texuniform="true" reflectance="0.05"/></asset>"""
+SUN_XML = '<light name="sun" directional="true" castshadow="true" pos="0 0 3" dir="0.35 0.45 -1" diffuse="0.75 0.75 0.72"/>'
+
+
+def model_xml(gait: Gait, visual: bool = False) -> str:
+    """The robot's MJCF.  visual: with VISUAL_XML's scenery, for rendering only."""
     p, k, n = gait.p, gait.k, gait.n
     l0, r0, m0 = p.l0, p.r0, p.m0
     Ia, It = 0.5 * m0 * r0 ** 2, m0 * (3 * r0 ** 2 + l0 ** 2) / 12
-    head = _body_xml(gait, k, "head", p)
-    tail = _body_xml(gait, k + 2, "tail", p)
+    head = _body_xml(gait, k, "head", p, visual)
+    tail = _body_xml(gait, k + 2, "tail", p, visual)
+    look = VISUAL_XML if visual else '<visual><headlight ambient="0.45 0.45 0.45" diffuse="0.6 0.6 0.6"/></visual>'
+    # rgba at MuJoCo's own default lets the material's colour show (the geom default is orange)
+    floor = 'material="floor" rgba="0.5 0.5 0.5 1"' if visual else 'rgba="0.5 0.6 0.7 1"'
+    sun = SUN_XML if visual else ""
     servos = "".join(f'<position name="a{j}" joint="j{j}" kp="{p.servo_kp}" kv="{p.servo_kv}"/>'
                      for j in range(1, n) if j != k)
     lock = f'<position name="lock" joint="j{k}" kp="{LOCK_KP}" kv="{LOCK_KV}"/>'
     return f"""<mujoco model="snake_multibody">
   <option timestep="{p.timestep}" gravity="0 0 {-p.g}" integrator="implicitfast"/>
-  <visual><headlight ambient="0.45 0.45 0.45" diffuse="0.6 0.6 0.6"/></visual>
+  {look}
   <default><geom contype="1" conaffinity="0" rgba="0.85 0.55 0.2 1" friction="{p.floor_friction} 0.005 0.0001" condim="3" solref="{p.contact_timeconst} 1"/></default>
   <worldbody>
-    <geom name="floor" type="plane" size="0 0 1" pos="0 0 {-r0}" contype="0" conaffinity="1" rgba="0.5 0.6 0.7 1"/>
+    <geom name="floor" type="plane" size="0 0 1" pos="0 0 {-r0}" contype="0" conaffinity="1" {floor}/>{sun}
     <body name="link{k + 1}"><freejoint name="root"/>
       <inertial pos="{-l0 / 2} 0 0" mass="{m0}" diaginertia="{Ia} {It} {It}"/>
       <geom type="capsule" fromto="0 0 0 {-l0} 0 0" size="{r0}"/>

@@ -18,7 +18,7 @@ returning normally; the front turns that into fmi2Error (an exception would
 reach pythonfmu, which can only answer fmi2Fatal).
 
 Co-Simulation: ``doStep(t, h)`` advances the robot over [t, t + h] with u and
-s_h held, in MuJoCo steps of at most ``timestep`` (0.5 ms; h is split
+s_h held, in MuJoCo steps of at most ``timestep`` (0.25 ms; h is split
 evenly).  Bad input (s_h outside [k*l0, 2*pi*r_c], non-finite u, a diverging
 step) gives fmi2Error with a logged message and leaves the robot as it was.
 """
