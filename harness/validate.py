@@ -286,14 +286,18 @@ def refit_goal_runs(gain, equilibrium, cases=("nmpc_fig13",), dt: float = 1e-3, 
     return rows
 
 
-def _goal_run(case, variant, model, dt, t_end, equilibrium, controller_model=None, settings=None) -> dict:
+def _goal_run(case, variant, model, dt, t_end, equilibrium, controller_model=None, settings=None,
+              trace: bool = False) -> dict:
     """One controller setting and variant of goal_runs.  controller_model: a re-fitted model
     (refit_model_functions) for the controller instead of ``model``: the run is then the variant
     "gait moving at the start" with the robot released at and regulated to that model's
     equilibrium (no shift of the measurement: the model carries any equilibrium re-fit).
-    settings: controller settings replacing those of GOAL_CASES[case] (e.g. a later s_h_start)."""
+    settings: controller settings replacing those of GOAL_CASES[case] (e.g. a later s_h_start).
+    trace: the row also has "trace": time, s_h, theta per step and the robot's qpos every
+    ANIMATION_STEP (for figures and the animation; not for the JSON summary)."""
     from controller import ControllerSettings, RollingController
-    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params
+    from fmu_src.multibody.snake_multibody_core import MultibodySnake, MultibodyError, Params, model_xml
+    from harness.multibody_render import ANIMATION_STEP
     if controller_model is None and variant not in GOAL_VARIANTS:
         raise ValueError(f"unknown goal variant {variant!r} (one of {GOAL_VARIANTS})")
     level = GOAL_VARIANTS.index("gait moving at the start") if controller_model is not None \
@@ -313,6 +317,8 @@ def _goal_run(case, variant, model, dt, t_end, equilibrium, controller_model=Non
     snake.reset(s_h0, psi0=simplified_eq(s_h0) - shift(s_h0))
     n = int(round(t_end / dt))
     theta, u_abs, head, residual = [snake.theta], [0.0], [snake.head_z()], []
+    s_hs, pictures = [ctrl.s_h(0.0)], [(0.0, snake.data.qpos.copy(), snake.theta, ctrl.s_h(0.0))]
+    picture_every = max(1, int(round(ANIMATION_STEP / dt)))
     failed = None
     ctrl.start(0.0, [snake.theta, snake.psi0 + shift(s_h0), snake.dtheta, snake.dpsi0])
     filtered = level >= 3
@@ -332,6 +338,9 @@ def _goal_run(case, variant, model, dt, t_end, equilibrium, controller_model=Non
         theta.append(snake.theta)
         u_abs.append(abs(u))
         head.append(snake.head_z())
+        s_hs.append(s_h)
+        if trace and (i + 1) % picture_every == 0:
+            pictures.append(((i + 1) * dt, snake.data.qpos.copy(), snake.theta, s_h))
         if abs(snake.theta) > GOAL_STOP_THETA:
             break
     theta = np.array(theta)
@@ -343,7 +352,221 @@ def _goal_run(case, variant, model, dt, t_end, equilibrium, controller_model=Non
             "reached_s": reached, "failed": failed,
             "median_residual": float(np.median(residual)) if residual else 0.0,
             "nmpc_fallbacks": int(ctrl.fallback_count),
-            "head_up": not len(lost) and failed is None and reached >= t_end - dt / 2}
+            "head_up": not len(lost) and failed is None and reached >= t_end - dt / 2,
+            **({"trace": {"time": dt * np.arange(len(theta)), "s_h": np.array(s_hs), "theta": theta,
+                          "pictures": pictures, "xml_visual": model_xml(snake.gait, visual=True)}}
+               if trace else {})}
+
+
+# Closed loops of both controllers with both models on both plants (model_loops).
+MODEL_CASES = ("nslqc_q1e8", "nmpc_fig13")
+MODELS = ("simplified", "identified")
+
+
+def _simplified_plant_run(case, plant_model, controller_model, dt, t_end) -> dict:
+    """The controller library on the simplified model as the plant (RK4, u and s_h held over each
+    step as in the harness), started at the plant's equilibrium; the rows' figures as _goal_run's."""
+    from controller import ControllerSettings, RollingController
+    ctrl = RollingController.from_model(controller_model, ControllerSettings(**GOAL_CASES[case]))
+    s_h = ctrl.s_h(0.0)
+    x = np.array([0.0, float(plant_model.psi0_ref(s_h)), 0.0, 0.0])
+    ctrl.start(0.0, list(x))
+    n = int(round(t_end / dt))
+    theta, s_hs, u_abs = [x[0]], [s_h], [0.0]
+    for i in range(n):
+        t = i * dt
+        s_h = ctrl.s_h(t)
+        u, _ = ctrl.step(t, list(x))
+        f = lambda z: np.asarray(plant_model.rhs(z, u=u, s_h=s_h), float).reshape(-1)  # noqa: E731
+        k1 = f(x); k2 = f(x + dt / 2 * k1); k3 = f(x + dt / 2 * k2); k4 = f(x + dt * k3)  # noqa: E702
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        theta.append(x[0]); s_hs.append(s_h); u_abs.append(abs(u))  # noqa: E702
+        if not np.all(np.isfinite(x)) or abs(x[0]) > GOAL_STOP_THETA:
+            break
+    theta = np.array(theta)
+    lost = np.nonzero(~(np.abs(theta) <= HEAD_LOST_THETA))[0]
+    reached = float((len(theta) - 1) * dt)
+    return {"case": case, "max_abs_theta_rad": float(np.nanmax(np.abs(theta))),
+            "rms_theta_rad": float(np.sqrt(np.nanmean(theta ** 2))), "max_abs_u_rad_s2": float(max(u_abs)),
+            "min_head_z_m": None, "head_lost_at_s": float(lost[0] * dt) if len(lost) else None, "reached_s": reached,
+            "failed": None, "nmpc_fallbacks": int(ctrl.fallback_count),
+            "head_up": not len(lost) and reached >= t_end - dt / 2,
+            "trace": {"time": dt * np.arange(len(theta)), "s_h": np.array(s_hs), "theta": theta}}
+
+
+def model_loops(gait_rows, cases=MODEL_CASES, dt: float = 1e-3, t_end: float = 10.0, out_dir: Path | None = None,
+                log=print) -> list[dict]:
+    """Both controllers (MODEL_CASES) with both models (the simplified one and the one identified
+    from the multibody, harness.multibody_identify) on both plants, in the controller library (the
+    controller FMUs carry the simplified model only).  Multibody: _goal_run's loop, the robot
+    released moving with the gait at the controller model's equilibrium.  out_dir: each
+    multibody run's animation under runs/model_<case>_<model>_multibody/.  The rows keep their
+    trace (pop it before JSON)."""
+    from controller.model_functions import ModelFunctions
+    from fmu_src.model import SnakeModel
+    from harness.multibody_identify import identified_model_functions
+    from harness.multibody_render import render_run
+    model = SnakeModel(k=K)
+    base = ModelFunctions.from_model(model)
+    models = {"simplified": base, "identified": identified_model_functions(base, gait_rows)}
+    rows = []
+    with _controller_log_quiet():
+        for case in cases:
+            for label in MODELS:
+                for plant in ("simplified", "multibody"):
+                    log(f"  {case}, {label} model, {plant} plant ...")
+                    if plant == "multibody":
+                        row = _goal_run(case, "gait moving at the start", model, dt, t_end, None,
+                                        controller_model=models[label], trace=True)
+                    else:
+                        row = _simplified_plant_run(case, model, models[label], dt, t_end)
+                    row = dict(row, model=label, plant=plant)
+                    row.pop("variant", None)
+                    pictures = row["trace"].pop("pictures", None)
+                    xml = row["trace"].pop("xml_visual", None)
+                    if out_dir is not None and pictures:
+                        times, qpos, theta, s_h = (np.array(c) for c in zip(*pictures))
+                        rendered = render_run(xml, times, qpos, theta, s_h,
+                                              Path(out_dir) / "runs" / f"model_{case}_{label}_multibody",
+                                              still_times=[t for t in FRAME_TIMES if t <= times[-1] + 1e-9])
+                        row["frames"], row["animation"] = rendered["message"], rendered["animation"]
+                    rows.append(row)
+    return rows
+
+
+def _plot_models(path: Path, rows) -> None:
+    """theta against s_h: a column per plant, a row per controller, a line per model."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    cases = list(dict.fromkeys(r["case"] for r in rows))
+    plants = ("simplified", "multibody")
+    fig, axes = plt.subplots(len(cases), 2, figsize=(11, 3.2 * len(cases)), sharex=True, sharey=True, squeeze=False)
+    for i, case in enumerate(cases):
+        for j, plant in enumerate(plants):
+            ax = axes[i, j]
+            for r in rows:
+                if r["case"] == case and r["plant"] == plant:
+                    tr = r["trace"]
+                    ax.plot(tr["s_h"], np.clip(tr["theta"], -1.6, 1.6), "--" if r["model"] == "simplified" else "-",
+                            label=f"{r['model']} model" + ("" if r["head_up"] else
+                                                           f" (head lost at s_h = {_lost_s_h(r):.3f} m)"))
+            ax.axhspan(-HEAD_LOST_THETA, HEAD_LOST_THETA, color="0.92", zorder=0)
+            ax.set_title(f"{case} on the {plant} plant")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8, loc="lower left")
+        axes[i, 0].set_ylabel("theta [rad] (clipped at 1.6)")
+    for ax in axes[-1]:
+        ax.set_xlabel("s_h [m]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _lost_s_h(row):
+    tr = row["trace"]
+    lost = np.nonzero(~(np.abs(tr["theta"]) <= HEAD_LOST_THETA))[0]
+    return float(tr["s_h"][lost[0]]) if len(lost) else float("nan")
+
+
+def _plot_gait_along(path: Path, rows) -> None:
+    """The gait against the paper's assumption along s_h (harness.multibody_identify.gait_along)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    ok = [r for r in rows if "identified" in r]
+    s = np.array([r["s_h"] for r in ok])
+    col = lambda key: np.array([r[key] if r.get(key) is not None else np.nan for r in ok], float)  # noqa: E731
+    sub = lambda m, key: np.array([r[m][key] if r[m].get(key) is not None else np.nan for r in ok], float)  # noqa: E731
+    fig, axes = plt.subplots(3, 2, figsize=(11, 9.5), sharex=True)
+    ax = axes[0, 0]
+    ax.plot(s, 1e3 * col("settled_tail_lift_m"), label="settled: highest grounded-link centre above z = 0")
+    ax.plot(s, 1e3 * col("moving_tail_lift_m"), ":", label="same, during the experiments")
+    ax.plot(s, 1e3 * col("gait_penetration_band_m"), "--", label=f"gait shape: deepest below ground, psi0_d +- {0.3:g} rad")
+    ax.plot(s, 1e3 * col("gait_line_error_band_m"), "-.", label="gait shape: largest grounded-point height error")
+    ax.set_ylabel("tail against the ground [mm]")
+    ax.legend(fontsize=7)
+    ax = axes[0, 1]
+    ax.plot(s, 1e3 * col("base_sideways_per_roll_m"), label="multibody base (link k+1)")
+    ax.plot(s, 1e3 * col("cart_sideways_per_roll_m"), "--", label="the paper's cart, -r0")
+    ax.set_ylabel("sideways motion per roll [mm/rad]")
+    ax2 = ax.twinx()
+    ax2.plot(s, col("base_rocking_per_roll"), "C3:", label="base rocking [rad/rad] (right)")
+    ax2.set_ylabel("base rocking [rad/rad]", color="C3")
+    ax.legend(fontsize=7, loc="upper left")
+    ax2.legend(fontsize=7, loc="upper right")
+    ax = axes[1, 0]
+    ax.plot(s, col("roll_step_ratio"), "o-", ms=3)
+    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    ax.set_ylabel("roll-step response ratio\nmultibody / simplified")
+    ax.set_ylim(-4, 4)
+    ax = axes[1, 1]
+    ax.plot(s, col("psi0_d_multibody"), label="multibody, settled")
+    ax.plot(s, col("psi0_d_simplified"), "--", label="simplified model")
+    ax.set_ylabel("equilibrium roll psi0_d [rad]")
+    ax.legend(fontsize=7)
+    ax = axes[2, 0]
+    ax.plot(s, sub("identified", "g"), "o-", ms=3, label="identified from the multibody")
+    ax.plot(s, sub("simplified", "g"), "--", label="simplified model")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_ylabel("input gain at the unstable pole\ng = b + a4/lambda + a2/lambda^2")
+    ax.set_ylim(-12, 4)
+    ax.legend(fontsize=7)
+    ax = axes[2, 1]
+    ax.plot(s, sub("identified", "unstable_pole"), "o-", ms=3, label="unstable pole lambda, identified [1/s]")
+    ax.plot(s, sub("simplified", "unstable_pole"), "--", label="unstable pole lambda, simplified [1/s]")
+    ax.plot(s, 10 * sub("identified", "explained"), ":", label="share of theta the fit explains (x10)")
+    ax.set_ylabel("[1/s]")
+    ax.legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("s_h [m]")
+    for ax in axes.ravel():
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+TAIL_SHAPE_S_H = (0.36, 0.44, 0.5, 0.6, 0.8)
+
+
+def _plot_tail_shape(path: Path, equilibrium) -> None:
+    """Where the gait shape leaves the ground lines: the height of the commanded shape's tail
+    (joint points behind the passive joint, z = 0 the centre line's rest height) along the body at
+    a few s_h, at the settled equilibrium roll, closed form (the FMU's gait) and least-squares fit
+    (Gait.fit_tail), with the reference curve's own height."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from fmu_src.multibody.snake_multibody_core import Gait, Params
+    gait = Gait(Params(), K)
+    grid, measured = equilibrium
+    fig, axes = plt.subplots(1, len(TAIL_SHAPE_S_H), figsize=(3.3 * len(TAIL_SHAPE_S_H), 3.2), sharey=True)
+    for ax, s_h in zip(axes, TAIL_SHAPE_S_H):
+        psi = float(np.interp(s_h, grid, measured))
+        S, P = np.array([s_h]), np.array([psi])
+        pts, grounded = gait.tail_points(S, P)
+        q = gait.joint_angles_batch(S, P)
+        q[:, K + 1:] = gait.fit_tail(S, P)[0]
+        fitted, _ = gait.tail_points(S, P, q)
+        behind = gait.p.l0 * np.arange(1, pts.shape[1] + 1)
+        ref = gait.points(s_h - K * gait.p.l0 - behind)
+        ax.plot(behind, 1e3 * ref[:, 2], "k:", label="reference curve")
+        ax.plot(behind, 1e3 * pts[0, :, 2], "o-", ms=2.5, label="closed form (FMU)")
+        ax.plot(behind, 1e3 * fitted[0, :, 2], "s-", ms=2, alpha=0.7, label="least-squares fit")
+        ax.fill_between(behind, -60, 0, where=grounded[0], color="C2", alpha=0.12, step="mid",
+                        label="reference on the ground")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_title(f"s_h = {s_h:g} m, psi0 = {psi:.2f} rad", fontsize=9)
+        ax.set_xlabel("behind the passive joint [m]")
+        ax.set_xlim(0, 1.0)
+        ax.set_ylim(-60, 260)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("tail height z [mm]")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def refit_model_functions(base, gain=None, equilibrium=None):
@@ -660,8 +883,22 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
     summary = {"dt_s": dt, "t_end_s": t_end, "multibody_params": MULTIBODY_PARAMS,
                "closed_loop_params": CLOSED_LOOP_PARAMS}
 
-    log("settled equilibrium of the multibody (41 s_h, ~75 s) ...")
-    grid, measured, residual = measured_equilibrium_table()
+    if goal:
+        from harness.multibody_identify import gait_along
+        log(f"the gait against the paper's assumption, the model identified from the multibody "
+            f"({MEASURED_EQ_POINTS} s_h; a few minutes on 2 cores, then cached) ...")
+        gait_rows = gait_along(MEASURED_EQ_POINTS, log=log)
+        summary["gait_along"] = gait_rows
+        _plot_gait_along(out_dir / "gait_assumption.png", gait_rows)
+        _plot_tail_shape(out_dir / "tail_shape.png", ([r["s_h"] for r in gait_rows],
+                                                      [r["psi0_d_multibody"] for r in gait_rows]))
+        # its settled equilibria are measured_equilibrium_table's (same grid, settling, iterations)
+        grid = np.array([r["s_h"] for r in gait_rows])
+        measured = np.array([r["psi0_d_multibody"] for r in gait_rows])
+        residual = float(np.max(np.abs([r["equilibrium_residual_nm"] for r in gait_rows])))
+    else:
+        log("settled equilibrium of the multibody (41 s_h, ~75 s) ...")
+        grid, measured, residual = measured_equilibrium_table()
     summary["goal_equilibrium"] = {"s_h": grid.tolist(), "psi0_d": measured.tolist()}
     summary["goal_equilibrium_residual_nm"] = residual
     summary["gait_ground_contact"] = gait_ground_contact((grid, measured))
@@ -729,6 +966,10 @@ def run_validate(out_dir: Path, mb_fmu, simple_fmu, controller_fmu, dt: float = 
         ol = open_loop(mb_fmu, reference, CLOSED_LOOP_PARAMS)
         summary["open_loop"] = {k: {kk: vv for kk, vv in v.items() if kk != "data"} for k, v in ol.items()}
     if goal:
+        log("both controllers with both models on both plants (controller library) ...")
+        loops = model_loops(gait_rows, dt=dt, t_end=t_end, out_dir=out_dir, log=log)
+        _plot_models(out_dir / "theta_vs_s_h_models.png", loops)
+        summary["model_loops"] = [{k: v for k, v in r.items() if k != "trace"} for r in loops]
         log("input gain along the gait (settled robot) ...")
         summary["input_gain"] = input_gain_along_gait((grid, measured))
         log("input gain along the gait with the tail fitted to the ground lines ...")
@@ -768,6 +1009,40 @@ def _f(x, digits=3):
     if isinstance(x, bool):
         return "yes" if x else "no"
     return f"{x:.{digits}g}"
+
+
+def _gait_along_report(rows) -> list[str]:
+    lines = ["", "## The gait against the paper's assumption, and the model identified from the multibody", "",
+             "Each s_h: the robot settled at its own equilibrium (zero holding torque at theta = 0, 1.5 s "
+             "settling). *Tail lift / penetration*: the centre line of the links the reference grounds, settled, "
+             "above / below its rest height z = 0; *gait shape*: the commanded shape's deepest point below the "
+             "ground over psi0_d +- 0.3 rad. *Base sideways*: link k+1's Y motion per radian of a 0.1 rad roll "
+             "step (the paper's cart: -r0 = -28 mm/rad); *rocking*: its rotation about the two axes across the "
+             "passive axis per radian. *Ratio*: theta's roll-step response multibody / simplified at 0.15 s. "
+             "*Identified*: theta'' = a1 theta + a2 (psi0 - psi0_d) + a3 dtheta + a4 dpsi0 + b u + c by output "
+             "error over six 0.2 s experiments from one snapshot (u = 0, dtheta kicks +-0.2 rad/s, roll steps "
+             "+-0.1 rad, a 10 Hz sine); *fit*: the share of theta's variation it explains; *check*: theta's "
+             "50 ms-ahead prediction error (RMS) on two runs the fit did not see (a roll ramp, a 4 Hz sine), "
+             "identified / simplified model. *g* = b + a4/lambda + a2/lambda^2 at the unstable pole lambda "
+             "(none: the fitted theta dynamics have no real unstable pole). Figure: "
+             "[gait_assumption.png](gait_assumption.png).", "",
+             "| s_h [m] | psi0_d multibody [rad] | psi0_d simplified [rad] | tail lift [mm] | tail penetration [mm] "
+             "| gait shape below ground [mm] | base sideways [mm/rad] | base rocking [rad/rad] | ratio | "
+             "lambda id / simpl [1/s] | g identified | g simplified | fit | check id / simpl [mrad] |",
+             "|" + "---|" * 14]
+    for r in rows:
+        if "identified" not in r:
+            lines.append(f"| {r['s_h']:.4g} | {_f(r['psi0_d_multibody'])} | failed: {r.get('failed', '')} |||||||||||")
+            continue
+        i, m = r["identified"], r["simplified"]
+        lines.append(f"| {r['s_h']:.4g} | {_f(r['psi0_d_multibody'])} | {_f(r['psi0_d_simplified'])} | "
+                     f"{r['settled_tail_lift_m'] * 1e3:.1f} | {r['settled_tail_penetration_m'] * 1e3:.1f} | "
+                     f"{r['gait_penetration_band_m'] * 1e3:.1f} | {r['base_sideways_per_roll_m'] * 1e3:.1f} | "
+                     f"{_f(r['base_rocking_per_roll'], 2)} | {_f(r['roll_step_ratio'], 2)} | "
+                     f"{_f(i['unstable_pole'])} / {_f(m['unstable_pole'])} | {_f(i['g'])} | {_f(m['g'])} | "
+                     f"{_f(i['explained'], 3)} | {i['check_ahead_theta_rms'] * 1e3:.2f} / "
+                     f"{m['check_ahead_theta_rms'] * 1e3:.2f} |")
+    return lines
 
 
 def _relative(file, folder: Path) -> str:
@@ -916,5 +1191,20 @@ def write_report(path: Path, s: dict) -> None:
                          f"{r['gait_penetration_m'] * 1e3:.1f} | "
                          f"{r['gait_ground_error_m'] * 1e3:.1f} | {_f(r.get('psi0_d_multibody'))} | "
                          f"{_f(r.get('psi0_d_simplified'))} |")
+    if s.get("gait_along"):
+        lines += _gait_along_report(s["gait_along"])
+    if s.get("model_loops"):
+        lines += ["", "## Both controllers, both models, both plants (controller library)", "",
+                  "The controller library in the harness's sampling (1 ms, u and s_h held) with the simplified "
+                  "model or the model identified from the multibody (table above); the multibody released moving "
+                  "with the gait at the controller model's equilibrium, the simplified plant at its own. "
+                  "theta against s_h: [theta_vs_s_h_models.png](theta_vs_s_h_models.png).", "",
+                  "| case | model | plant | max abs theta [rad] | max abs u [rad/s2] | head up | head lost at [s] | "
+                  "reached [s] | NMPC fallbacks | animation |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in s["model_loops"]:
+            anim = f"[gif]({_relative(r['animation'], path.parent)})" if r.get("animation") else ""
+            lines.append(f"| {r['case']} | {r['model']} | {r['plant']} | {_f(r['max_abs_theta_rad'])} | "
+                         f"{_f(r['max_abs_u_rad_s2'])} | {_f(r['head_up'])} | {_f(r['head_lost_at_s'])} | "
+                         f"{_f(r['reached_s'])} | {r.get('nmpc_fallbacks', '')} | {anim} |")
     lines += ["", f"Head up: |theta| stays below {HEAD_LOST_THETA:g} rad for the whole run.", ""]
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
