@@ -165,15 +165,28 @@ def _predict_errors(runs, psi_eq, coef):
 
 
 def input_gain_at_unstable_pole(a1, a2, a3, a4, b):
-    """(lambda, g): the unstable pole of theta'' = a1*theta + a3*dtheta (None if it is not
-    unstable) and the roll's input gain on that mode, g = b + a4/lambda + a2/lambda^2."""
-    disc = a3 * a3 + 4 * a1
-    if disc < 0:
+    """(lambda, g): the pole of theta'' = a1*theta + a3*dtheta with the largest real part, if that
+    is positive (else (None, None)), and the roll's input gain on that mode,
+    g = b + a4/lambda + a2/lambda^2.  Both are complex where the mode is a growing oscillation
+    (a1 < 0 with negative damping: the fit's answer where the robot rocks on its contacts)."""
+    lam = max(np.roots([1.0, -a3, -a1]), key=lambda r: r.real)
+    if not lam.real > 0:
         return None, None
-    lam = 0.5 * (a3 + math.sqrt(disc))
-    if lam <= 0:
-        return None, None
+    if abs(lam.imag) < 1e-12:
+        lam = float(lam.real)
     return lam, b + a4 / lam + a2 / lam ** 2
+
+
+def mode_gain(coef) -> dict:
+    """input_gain_at_unstable_pole as plain numbers: growth rate (Re lambda), frequency
+    (|Im lambda| / 2 pi, 0 for a real pole), g (real pole) or |g| and its phase (oscillation)."""
+    lam, g = input_gain_at_unstable_pole(*[coef[n] for n in ("a1", "a2", "a3", "a4", "b")])
+    if lam is None:
+        return {"growth": None, "frequency_hz": None, "g": None, "g_abs": None, "g_phase": None}
+    oscillating = isinstance(lam, complex)
+    return {"growth": float(lam.real), "frequency_hz": float(abs(lam.imag) / (2 * math.pi)) if oscillating else 0.0,
+            "g": None if oscillating else float(g), "g_abs": float(abs(g)),
+            "g_phase": float(np.angle(g)) if oscillating else (0.0 if g >= 0 else math.pi)}
 
 
 def _simplified(model, s_h):
@@ -250,9 +263,8 @@ def measure_point(s_h: float, params: dict | None = None) -> dict:
     row["identified"] = dict(zip(("a1", "a2", "a3", "a4", "b", "c"), map(float, coef)), explained=explained)
     row["simplified"] = dict(zip(("a1", "a2", "a3", "a4", "b"), map(float, sim[:5])))
     for label, c in (("identified", coef), ("simplified", sim)):
-        lam, g = input_gain_at_unstable_pole(*c[:5])
         one, ahead = _predict_errors(list(check.values()), psi_eq, c)
-        row[label].update(unstable_pole=lam, g=g, check_one_step_dtheta_rms=one, check_ahead_theta_rms=ahead)
+        row[label].update(check_one_step_dtheta_rms=one, check_ahead_theta_rms=ahead)
         # controllability of (A, B) for the four states (det of [B, AB, A^2B, A^3B])
         A, B, _ = _linear(c)
         row[label]["det_controllability"] = float(np.linalg.det(np.stack([B, A @ B, A @ A @ B, A @ A @ A @ B], 1)))
@@ -280,12 +292,19 @@ def gait_along(points: int = 41, params: dict | None = None, workers: int = 2, c
     cache = Path(cache_dir or default_cache_dir()) / f"multibody_gait_{_cache_key(grid, params)}.json"
     if cache.is_file():
         log(f"  (cached: {cache})")
-        return json.loads(cache.read_text())
-    import multiprocessing
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        rows = list(pool.map(measure_point, grid, [params] * len(grid)))
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps(rows, indent=1))
+        rows = json.loads(cache.read_text())
+    else:
+        import multiprocessing
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            rows = list(pool.map(measure_point, grid, [params] * len(grid)))
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps(rows, indent=1))
+    for row in rows:   # the unstable mode from the coefficients (not cached: derived)
+        for label in ("identified", "simplified"):
+            if label in row:
+                for stale in ("unstable_pole", "g"):
+                    row[label].pop(stale, None)
+                row[label].update(mode_gain(row[label]))
     return rows
 
 

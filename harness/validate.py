@@ -506,17 +506,23 @@ def _plot_gait_along(path: Path, rows) -> None:
     ax.set_ylabel("equilibrium roll psi0_d [rad]")
     ax.legend(fontsize=7)
     ax = axes[2, 0]
-    ax.plot(s, sub("identified", "g"), "o-", ms=3, label="identified from the multibody")
+    oscillating = sub("identified", "frequency_hz") > 0
+    ax.plot(s, sub("identified", "g"), "o-", ms=3, label="identified from the multibody (real pole)")
+    ax.plot(s[oscillating], -sub("identified", "g_abs")[oscillating], "x", color="C0",
+            label="identified, growing oscillation: -|g|")
     ax.plot(s, sub("simplified", "g"), "--", label="simplified model")
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_ylabel("input gain at the unstable pole\ng = b + a4/lambda + a2/lambda^2")
     ax.set_ylim(-12, 4)
     ax.legend(fontsize=7)
     ax = axes[2, 1]
-    ax.plot(s, sub("identified", "unstable_pole"), "o-", ms=3, label="unstable pole lambda, identified [1/s]")
-    ax.plot(s, sub("simplified", "unstable_pole"), "--", label="unstable pole lambda, simplified [1/s]")
-    ax.plot(s, 10 * sub("identified", "explained"), ":", label="share of theta the fit explains (x10)")
-    ax.set_ylabel("[1/s]")
+    ax.plot(s, sub("identified", "growth"), "o-", ms=3, label="unstable mode's growth Re(lambda), identified [1/s]")
+    ax.plot(s[oscillating], sub("identified", "growth")[oscillating], "x", color="C3", ms=7,
+            label="... a growing oscillation there")
+    ax.plot(s, sub("identified", "frequency_hz"), ":", color="C3", label="its frequency [Hz]")
+    ax.plot(s, sub("simplified", "growth"), "--", color="C1", label="unstable pole lambda, simplified [1/s]")
+    ax.plot(s, 10 * sub("identified", "explained"), ":", color="C2", label="share of theta the fit explains (x10)")
+    ax.set_ylabel("[1/s], [Hz]")
     ax.legend(fontsize=7)
     for ax in axes[-1]:
         ax.set_xlabel("s_h [m]")
@@ -1023,12 +1029,14 @@ def _gait_along_report(rows) -> list[str]:
              "error over six 0.2 s experiments from one snapshot (u = 0, dtheta kicks +-0.2 rad/s, roll steps "
              "+-0.1 rad, a 10 Hz sine); *fit*: the share of theta's variation it explains; *check*: theta's "
              "50 ms-ahead prediction error (RMS) on two runs the fit did not see (a roll ramp, a 4 Hz sine), "
-             "identified / simplified model. *g* = b + a4/lambda + a2/lambda^2 at the unstable pole lambda "
-             "(none: the fitted theta dynamics have no real unstable pole). Figure: "
+             "identified / simplified model. *Unstable mode*: the pole lambda of theta'' = a1 theta + a3 dtheta "
+             "with the largest real part (its growth rate; 'osc f Hz': a growing oscillation, complex "
+             "lambda; none: no unstable pole); *g* = b + a4/lambda + a2/lambda^2 there (|g| for an "
+             "oscillation). Figure: "
              "[gait_assumption.png](gait_assumption.png).", "",
              "| s_h [m] | psi0_d multibody [rad] | psi0_d simplified [rad] | tail lift [mm] | tail penetration [mm] "
              "| gait shape below ground [mm] | base sideways [mm/rad] | base rocking [rad/rad] | ratio | "
-             "lambda id / simpl [1/s] | g identified | g simplified | fit | check id / simpl [mrad] |",
+             "unstable mode id / simpl [1/s] | g identified | g simplified | fit | check id / simpl [mrad] |",
              "|" + "---|" * 14]
     for r in rows:
         if "identified" not in r:
@@ -1039,10 +1047,22 @@ def _gait_along_report(rows) -> list[str]:
                      f"{r['settled_tail_lift_m'] * 1e3:.1f} | {r['settled_tail_penetration_m'] * 1e3:.1f} | "
                      f"{r['gait_penetration_band_m'] * 1e3:.1f} | {r['base_sideways_per_roll_m'] * 1e3:.1f} | "
                      f"{_f(r['base_rocking_per_roll'], 2)} | {_f(r['roll_step_ratio'], 2)} | "
-                     f"{_f(i['unstable_pole'])} / {_f(m['unstable_pole'])} | {_f(i['g'])} | {_f(m['g'])} | "
+                     f"{_mode(i)} / {_mode(m)} | {_gain(i)} | {_gain(m)} | "
                      f"{_f(i['explained'], 3)} | {i['check_ahead_theta_rms'] * 1e3:.2f} / "
                      f"{m['check_ahead_theta_rms'] * 1e3:.2f} |")
     return lines
+
+
+def _mode(m) -> str:
+    if m.get("growth") is None:
+        return "none"
+    return _f(m["growth"]) + (f" osc {m['frequency_hz']:.2g} Hz" if m["frequency_hz"] else "")
+
+
+def _gain(m) -> str:
+    if m.get("growth") is None:
+        return "–"
+    return _f(m["g"]) if m["frequency_hz"] == 0 else f"abs {_f(m['g_abs'])}"
 
 
 def _relative(file, folder: Path) -> str:

@@ -16,6 +16,11 @@ def test_input_gain_at_the_unstable_pole():
     assert lam == pytest.approx(8.0) and g == pytest.approx(-1.0)
     lam, g = mi.input_gain_at_unstable_pole(0.0, 1.0, 0.0, 4.0, 1.0)   # no unstable pole
     assert lam is None and g is None
+    # a growing oscillation: poles 5 +- 8.66j; g = b + a2/lambda^2 = 1 - 100/lambda^2
+    mode = mi.mode_gain({"a1": -100.0, "a2": -100.0, "a3": 10.0, "a4": 0.0, "b": 1.0})
+    lam = complex(5.0, math.sqrt(75.0))
+    assert mode["growth"] == pytest.approx(5.0) and mode["frequency_hz"] == pytest.approx(math.sqrt(75) / (2 * math.pi))
+    assert mode["g"] is None and mode["g_abs"] == pytest.approx(abs(1 - 100 / lam ** 2))
 
 
 def test_output_error_fit_recovers_the_coefficients():
