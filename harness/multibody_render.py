@@ -23,9 +23,10 @@ import numpy as np
 # Debian packages that provide each backend (for the message when none works)
 GL_BACKENDS = (("egl", "libegl1 libegl-mesa0"), ("osmesa", "libosmesa6"))
 FRAME_HEIGHT, FRAME_WIDTH = 360, 480
-# Animation: one picture every ANIMATION_STEP s of the run, played in real time.  A 10 s run is
-# 200 pictures; at 480x360 the GIF is ~2-4 MB.
-ANIMATION_STEP = 0.05
+# Animation: one picture every ANIMATION_STEP s of the run, played in real time (10 fps).  A 10 s
+# run is 100 pictures, ~1-2 MB.  Rendering is software OpenGL here (Mesa): ~0.2 s CPU per
+# picture with the 1024-pixel shadow map of model_xml(visual=True) (0.24 s with 4096).
+ANIMATION_STEP = 0.1
 # From the side (world -Y towards +Y at azimuth 90): the head, the passive joint and the tail's
 # hump behind it in one picture; aimed a little behind the passive joint, at the hump's middle
 # height, so the head stays in the picture as it falls.

@@ -623,7 +623,7 @@ def _body_xml(gait: Gait, link: int, side: str, p: Params, visual: bool = False)
 # physics): a checker floor of 10 cm squares, a sun casting shadows, a sky, the head part blue,
 # the passive joint a red ball with its axis.
 VISUAL_XML = """<visual><headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0 0 0"/>
-    <quality shadowsize="4096"/><map znear="0.01" shadowclip="3"/></visual>
+    <quality shadowsize="1024"/><map znear="0.01" shadowclip="3"/></visual>
   <asset><texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.9" rgb2="0.95 0.95 1" width="256" height="256"/>
     <texture name="checker" type="2d" builtin="checker" rgb1="0.78 0.78 0.74" rgb2="0.6 0.62 0.64" width="256" height="256" mark="edge" markrgb="0.35 0.35 0.35"/>
     <material name="floor" texture="checker" texrepeat="5 5" texuniform="true" reflectance="0.05"/></asset>"""
