@@ -24,9 +24,10 @@ import numpy as np
 GL_BACKENDS = (("egl", "libegl1 libegl-mesa0"), ("osmesa", "libosmesa6"))
 FRAME_HEIGHT, FRAME_WIDTH = 360, 480
 # Animation: one picture every ANIMATION_STEP s of the run, played in real time (10 fps).  A 10 s
-# run is 100 pictures, ~1-2 MB.  Rendering is software OpenGL here (Mesa): ~0.2 s CPU per
+# run is 100 pictures, ~2 MB.  Rendering is software OpenGL here (Mesa): ~0.2 s CPU per
 # picture with the 1024-pixel shadow map of model_xml(visual=True) (0.24 s with 4096).
 ANIMATION_STEP = 0.1
+ANIMATION_SIZE = (360, 270)   # width, height
 # From the side (world -Y towards +Y at azimuth 90): the head, the passive joint and the tail's
 # hump behind it in one picture; aimed a little behind the passive joint, at the hump's middle
 # height, so the head stays in the picture as it falls.
@@ -113,8 +114,8 @@ def _render_main(blob_path: str) -> None:
         img = _overlay(renderer.render(), float(t), float(blob["theta"][i]), float(blob["s_h"][i]))
         if np.any(np.abs(stills - t) < 1e-9):
             img.save(folder / f"frame_t{t:05.2f}.png")
-        if animation:
-            pictures.append(img.quantize(colors=128, dither=0))
+        if animation:   # smaller and 64 colours: ~20 kB a picture (the floor's detail costs most)
+            pictures.append(img.resize(ANIMATION_SIZE).quantize(colors=64, dither=0))
     if animation and pictures:
         import imageio.v3 as iio
         step = float(np.median(np.diff(times))) if len(times) > 1 else ANIMATION_STEP

@@ -1,4 +1,6 @@
 """Pictures of the multibody robot (harness/multibody_render.py): frames and the animation."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -32,7 +34,8 @@ def test_frames_and_animation_are_written(rendered):
     import imageio.v3 as iio
     assert [p.rsplit("/", 1)[-1] for p in rendered["frames"]] == ["frame_t00.05.png"]
     gif = iio.imread(rendered["animation"], index=None)
-    assert gif.shape[0] == 4 and gif.shape[1:3] == (360, 480)
+    assert gif.shape[0] == 4 and gif.shape[1:3] == (270, 360)
+    assert Path(rendered["animation"]).stat().st_size < 4 * 60e3   # ~20 kB a picture
 
 
 def test_frame_shows_the_floor_the_head_and_the_passive_joint(rendered):
