@@ -68,3 +68,29 @@ def test_measure_point_where_the_tail_rolls_like_the_cart():
     assert row["identified"]["explained"] > 0.9
     assert row["identified"]["check_ahead_theta_rms"] <= 1.2 * row["simplified"]["check_ahead_theta_rms"]
     assert math.isfinite(row["psi0_d_multibody"]) and abs(row["equilibrium_residual_nm"]) < 1e-3
+
+
+def test_report_has_the_gait_table_and_both_models_with_head_up(tmp_path):
+    """validate's report: the gait-against-assumption rows (a real and an oscillating mode) and the
+    model loops' table with its head-up column and the animation linked relative to the report."""
+    from harness.validate import write_report
+    coef = {"a1": 64.0, "a2": -32.0, "a3": 0.0, "a4": 0.0, "b": -0.5, "c": 0.0, "explained": 0.99,
+            "check_ahead_theta_rms": 1e-3, "check_one_step_dtheta_rms": 1e-2}
+    osc = dict(coef, a1=-100.0, a3=10.0)
+    row = {"s_h": 0.4, "psi0_d_multibody": 0.5, "psi0_d_simplified": 0.4, "settled_tail_lift_m": 0.03,
+           "settled_tail_penetration_m": 0.0, "gait_penetration_band_m": 0.02, "base_sideways_per_roll_m": -0.028,
+           "base_rocking_per_roll": 0.05, "roll_step_ratio": 0.5}
+    rows = [dict(row, identified=dict(coef, **mi.mode_gain(coef)), simplified=dict(coef, **mi.mode_gain(coef))),
+            dict(row, s_h=0.45, identified=dict(osc, **mi.mode_gain(osc)), simplified=dict(coef, **mi.mode_gain(coef)))]
+    anim = tmp_path / "runs" / "model_x" / "animation.gif"
+    loops = [{"case": "nmpc_fig13", "model": "identified", "plant": "multibody", "max_abs_theta_rad": 1.5,
+              "max_abs_u_rad_s2": 100.0, "head_up": False, "head_lost_at_s": 1.9, "reached_s": 2.0,
+              "nmpc_fallbacks": 2, "animation": str(anim)}]
+    write_report(tmp_path / "report.md", {"dt_s": 1e-3, "t_end_s": 10.0, "multibody_params": {}, "roll_step": [],
+                                          "closed_loop": [], "gait_along": rows, "model_loops": loops})
+    text = (tmp_path / "report.md").read_text()
+    assert "| 0.4 | 0.5 | 0.4 | 30.0 | 0.0 | 20.0 | -28.0 |" in text
+    assert "| 8 / 8 | -1 | -1 |" in text                      # lambda = 8, g = -0.5 - 32/64
+    assert "5 osc 1.4 Hz / 8 | abs " in text                  # the growing oscillation
+    assert "| head up |" in text and "| nmpc_fig13 | identified | multibody | 1.5 | 100 | no | 1.9 |" in text
+    assert "[gif](runs/model_x/animation.gif)" in text
