@@ -7,7 +7,8 @@ it) from the side; each picture carries t, theta, s_h and, once
 |theta| > 1 rad, "head lost".
 
 MuJoCo picks its OpenGL backend when it is imported (MUJOCO_GL), so the rendering runs in a
-subprocess per backend tried: EGL (Debian's libegl1 with a Mesa driver, libegl-mesa0), then
+subprocess per backend tried: EGL (Debian's libegl1, libegl-mesa0 and Mesa's software renderer in
+libgl1-mesa-dri), then
 OSMesa (libosmesa6).  Without either, the run goes on and says why in one line.
 """
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 # Debian packages that provide each backend (for the message when none works)
-GL_BACKENDS = (("egl", "libegl1 libegl-mesa0"), ("osmesa", "libosmesa6"))
+GL_BACKENDS = (("egl", "libegl1 libegl-mesa0 libgl1-mesa-dri"), ("osmesa", "libosmesa6"))
 FRAME_HEIGHT, FRAME_WIDTH = 360, 480
 # Animation: one picture every ANIMATION_STEP s of the run, played in real time (10 fps).  A 10 s
 # run is 100 pictures, ~2 MB.  Rendering is software OpenGL here (Mesa): ~0.2 s CPU per

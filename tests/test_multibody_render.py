@@ -26,7 +26,7 @@ def rendered(tmp_path_factory):
     folder = tmp_path_factory.mktemp("render")
     result = render_run(model_xml(snake.gait, visual=True), times, qpos, theta, s_h, folder, still_times=(0.05,))
     if result["backend"] is None:
-        missing(f"offscreen rendering ({result['message']})", "libegl1 libegl-mesa0 (or libosmesa6)")
+        missing(f"offscreen rendering ({result['message']})", "libegl1 libegl-mesa0 libgl1-mesa-dri (or libosmesa6)")
     return result
 
 
