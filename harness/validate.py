@@ -16,8 +16,14 @@ What it measures (issue 14), written to ``--out``:
    replayed through the same deterministic core, which gives the tail's
    motion and checks that the replay reproduces the FMU's theta).
 4. ``validate_theta.png`` (theta of both plants under each controller), PNG
-   frames of the multibody runs rendered offscreen (skipped with a message
-   without a GL context), and ``report.md`` with the numbers.
+   frames and an animated GIF of each multibody run rendered offscreen
+   (harness.multibody_render; skipped with a message without a GL context),
+   and ``report.md`` with the numbers.
+5. Unless ``goal`` is off: the gait against the paper's assumption and the
+   controller's model identified from the multibody at 41 s_h
+   (harness.multibody_identify, cached; ``gait_assumption.png``,
+   ``tail_shape.png``), both controllers with both models on both plants
+   (``theta_vs_s_h_models.png``, animations), and the goal experiments.
 """
 from __future__ import annotations
 
