@@ -272,8 +272,16 @@ def measure_point(s_h: float, params: dict | None = None) -> dict:
 
 
 def _cache_key(grid, params) -> str:
-    from fmu_src.multibody import snake_multibody_core
-    h = hashlib.sha256(Path(snake_multibody_core.__file__).read_bytes())
+    """What the measurement depends on: the robot's physics model (its MJCF without the scenery of
+    pictures), the code that generates the gait and steps the robot, this module's
+    MEASUREMENT_VERSION, the parameters and the grid."""
+    import inspect
+
+    from fmu_src.multibody import snake_multibody_core as core
+    p = core.Params(**dict(params or {}, settle_time=SETTLE))
+    h = hashlib.sha256(core.model_xml(core.Gait(p, K)).encode())
+    for part in (core.Gait, core.GaitTable, core.MultibodySnake, core.stick_slip_torque):
+        h.update(inspect.getsource(part).encode())
     h.update(MEASUREMENT_VERSION.encode())
     h.update(json.dumps({"grid": [round(float(s), 9) for s in grid], "params": params or {}}, sort_keys=True).encode())
     return h.hexdigest()[:16]

@@ -94,3 +94,13 @@ def test_report_has_the_gait_table_and_both_models_with_head_up(tmp_path):
     assert "5 osc 1.4 Hz / 8 | abs " in text                  # the growing oscillation
     assert "| head up |" in text and "| nmpc_fig13 | identified | multibody | 1.5 | 100 | no | 1.9 |" in text
     assert "[gif](runs/model_x/animation.gif)" in text
+
+
+def test_cache_key_follows_the_physics_not_the_pictures(monkeypatch):
+    from fmu_src.multibody import snake_multibody_core as core
+    grid = np.linspace(0.35, 0.8, 5)
+    key = mi._cache_key(grid, None)
+    monkeypatch.setattr(core, "VISUAL_XML", core.VISUAL_XML.replace("1024", "2048"))
+    assert mi._cache_key(grid, None) == key
+    assert mi._cache_key(grid, {"floor_friction": 0.5}) != key
+    assert mi._cache_key(grid[:4], None) != key
