@@ -64,6 +64,7 @@ CHECK_AMPLITUDE = 15.0          # rad/s2 of their random input
 ORDER_CUTOFFS = (15.0, 30.0, 60.0, 120.0, 250.0, 500.0, 1000.0)
 ORDER_VAF_TARGET = 0.95
 FOUR_STATE_FITS = 0.9           # below this VAF the four-state model is flagged as not fitting
+EQ_RESIDUAL_OK = 1e-2           # N.m: a larger holding torque left means the equilibrium was not found
 # Prediction checks on the nonlinear core (fresh runs): length, random input, kick, stop level.
 CHECK_RUN_TIME = 0.25           # s
 CHECK_RUN_SEEDS = (101, 102)
@@ -392,9 +393,12 @@ def four_state_figures(A, B) -> dict:
 
 
 def modal_gain(A, B, c_theta) -> float:
-    """w.B / w.v of the most unstable mode (right eigenvector v with c_theta.v = 1, left w)."""
+    """w.B / w.v of the most unstable mode (right eigenvector v with c_theta.v = 1, left w); nan
+    without an unstable mode (the roll's double integrator at 0 is a Jordan block, w.v = 0)."""
     ev, V = np.linalg.eig(A)
     i = int(np.argmax(ev.real))
+    if ev[i].real <= 1e-9 or abs(c_theta @ V[:, i]) < 1e-12:
+        return float("nan")
     v = V[:, i] / (c_theta @ V[:, i])
     evl, W = np.linalg.eig(A.T)
     w = W[:, int(np.argmin(np.abs(evl - ev[i])))]
@@ -579,13 +583,14 @@ def write_table(table: dict, path) -> None:
         fh.write(f"# {TABLE_FORMAT} source_hash={table['source_hash']} "
                  f"params={json.dumps(table['params'], sort_keys=True)}\n")
         w = csv.writer(fh)
-        head = (["s_h", "psi0_d"] + [f"A{i}{j}" for i in range(1, 5) for j in range(1, 5)]
+        head = (["s_h", "psi0_d", "equilibrium_residual_nm"] + [f"A{i}{j}" for i in range(1, 5) for j in range(1, 5)]
                 + [f"B{i}" for i in range(1, 5)] + ["vaf_fit", "vaf_check", "lambda", "g", "det_QC",
                                                     "high_order", "high_order_vaf"])
         w.writerow(head)
         for r in table["rows"]:
             A, B = np.asarray(r["A"]), np.asarray(r["B"])
-            w.writerow([f"{v:.10g}" for v in [r["s_h"], r["psi0_d"], *A.ravel(), *B, r["vaf_fit"], r["vaf_check"],
+            w.writerow([f"{v:.10g}" for v in [r["s_h"], r["psi0_d"], r["equilibrium_residual_nm"], *A.ravel(), *B,
+                                               r["vaf_fit"], r["vaf_check"],
                                                r["lambda"], r["g"], r["det_QC"]]]
                        + [r["high_order"]["order"], f"{r['high_order']['vaf_check']:.6g}"])
 
@@ -779,10 +784,14 @@ def _plot(path: Path, rows, simple) -> None:
         a.grid(True, alpha=0.3)
     ax[1].plot(s, [r["lambda_full"] for r in rows], ":", label="full linearisation")
     ax[2].axhline(0, color="k", lw=0.5)
+    ax[2].set_yscale("symlog", linthresh=1.0)
     ax[3].set_yscale("symlog", linthresh=1e-3)
-    ax[4].plot(s, [r["vaf_check"] for r in rows], "o-", ms=3, label="four-state VAF (check)")
-    ax[4].plot(s, [r["high_order"]["vaf_check"] for r in rows], "^-", ms=3, label="higher-order VAF (check)")
-    ax[4].set_ylabel("VAF of theta")
+    ax[4].plot(s, [r["vaf_check"] for r in rows], "o-", ms=3, label="identified four-state vs the multibody")
+    ax[4].plot(s, [r["fd"]["vaf_check"] for r in rows], "s:", ms=3, label="fd four-state vs the full linearisation")
+    ax[4].plot(s, [r["high_order"]["vaf_check"] for r in rows], "^-", ms=3,
+               label="higher-order vs the full linearisation")
+    ax[4].set_ylabel("VAF of theta (unseen runs)")
+    ax[4].set_ylim(-0.5, 1.05)
     ax[4].set_xlabel("s_h (m)")
     for a in ax:
         a.legend(fontsize=7)
@@ -801,18 +810,24 @@ def _fmt(x, d=3):
 def write_summary(path: Path, table, simple, checks) -> None:
     rows = table["rows"]
     s = [r["s_h"] for r in rows]
-    lines = [f"# Identified model of the multibody along the gait", "",
+    unsettled = ", ".join(f"{r['s_h']:.3f}" for r in rows if abs(r["equilibrium_residual_nm"]) > EQ_RESIDUAL_OK)
+    lines = ["# Identified model of the multibody along the gait", "",
              f"{len(rows)} points, s_h {s[0]:.3f}-{s[-1]:.3f} m; source hash {table['source_hash'][:12]}; "
              f"identification {table.get('wall_seconds', float('nan')):.0f} s wall with {table.get('jobs', 1)} job(s).",
              "", f"g changes sign (identified) at s_h = {', '.join(f'{x:.3f}' for x in sign_changes(s, [r['g'] for r in rows])) or 'nowhere'} m; "
              f"(simplified) at {', '.join(f'{x:.3f}' for x in sign_changes(s, [r['g'] for r in simple])) or 'nowhere'} m.",
              f"det Q_C changes sign (identified) at {', '.join(f'{x:.3f}' for x in sign_changes(s, [r['det_QC'] for r in rows])) or 'nowhere'} m.",
-             "", "| s_h | psi0_d mb | psi0_d sm | lambda mb | lambda sm | g mb | g sm | det Q_C mb | det Q_C sm | "
-             "VAF fit | VAF check | order | VAF order |", "|" + "---|" * 13]
+             f"Equilibrium not converged (|holding torque| > {EQ_RESIDUAL_OK} N.m) at s_h = "
+             f"{unsettled or 'none'} m.",
+             "", "| s_h | residual N.m | psi0_d mb | psi0_d sm | lambda mb | lambda sm | g mb | g sm | det Q_C mb | det Q_C sm | "
+             "VAF fit | VAF check | fd: lambda | fd: g | fd: VAF check | order | VAF order |", "|" + "---|" * 17]
     for r, m in zip(rows, simple):
-        lines.append("| " + " | ".join([f"{r['s_h']:.3f}", _fmt(r["psi0_d"]), _fmt(m["psi0_d"]), _fmt(r["lambda"]),
+        f = r["fd"]
+        lines.append("| " + " | ".join([f"{r['s_h']:.3f}", _fmt(r["equilibrium_residual_nm"], 2), _fmt(r["psi0_d"]),
+                                         _fmt(m["psi0_d"]), _fmt(r["lambda"]),
                                          _fmt(m["lambda"]), _fmt(r["g"]), _fmt(m["g"]), _fmt(r["det_QC"]),
                                          _fmt(m["det_QC"]), _fmt(r["vaf_fit"]), _fmt(r["vaf_check"]),
+                                         _fmt(f["lambda"]), _fmt(f["g"]), _fmt(f["vaf_check"]),
                                          str(r["high_order"]["order"]), _fmt(r["high_order"]["vaf_check"])]) + " |")
     if checks:
         lines += ["", "## Prediction errors on fresh runs of the multibody (rms; rel = / rms change over the horizon)", "",
