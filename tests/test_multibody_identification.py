@@ -69,6 +69,8 @@ def test_higher_order_model_keeps_a_slow_extra_mode_and_drops_a_fast_one(simplif
     true = np.sort_complex(np.linalg.eigvals(A))
     true = true[np.abs(true) < high["cutoff"]]
     assert np.allclose(kept, true, atol=1e-6 * np.abs(true).max())
+    # the projection on the kept modes commutes with the dynamics (the fast modes are decoupled)
+    assert np.allclose(high["P"] @ lin.Ad, high["Ad"] @ high["P"], atol=1e-9 * np.abs(lin.Ad).max())
     x = idf.simulate(high["Ad"], high["Bd"], high["P"] @ np.r_[0.01, 0, 0, 0, np.zeros(4)], np.zeros(40))
     z = idf.simulate(lin.Ad, lin.Bd, np.r_[0.01, 0, 0, 0, np.zeros(4)], np.zeros(40))
     assert np.allclose(x[:, :4], z[:, :4], atol=1e-4 * 0.01)
@@ -102,8 +104,11 @@ def test_table_file_round_trip_and_interpolation(tmp_path):
     psi, A, B = idf.interpolate(back, 0.425)
     assert psi == pytest.approx(0.15) and np.allclose(A, 0.75 * A0 + 0.25 * A1) and np.allclose(B, 0.75 * B0 + 0.25 * B1)
     header = path.with_suffix(".csv").read_text().splitlines()
-    assert header[0].startswith(f"# {idf.TABLE_FORMAT} source_hash=x") and header[1].startswith("s_h,psi0_d,A11")
-    assert len(header) == 4
+    assert header[0].startswith(f"# {idf.TABLE_FORMAT} source_hash=x")
+    columns = header[1].split(",")
+    assert len(header) == 4 and columns[:4] == ["s_h", "psi0_d", "equilibrium_residual_nm", "A11"]
+    last = dict(zip(columns, header[3].split(",")))
+    assert float(last["A31"]) == A1[2, 0] and float(last["B3"]) == B1[2] and float(last["s_h"]) == 0.5
     bad = json.loads(path.read_text())
     bad["format"] = "other/1"
     path.write_text(json.dumps(bad))
