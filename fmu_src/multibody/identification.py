@@ -537,6 +537,13 @@ def _chunks(values, jobs):
     return [values[i::jobs] for i in range(jobs)] if jobs > 1 else [values]
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process and its finished workers (the machine may be shared: wall time alone
+    does not say what the identification costs)."""
+    import resource
+    return time.process_time() + resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+
+
 def identify_gait(params: core.Params | None = None, points: int = IDENT_POINTS, jobs: int = 1,
                   use_cache: bool = True, s_values=None) -> dict:
     """The identified model along the gait (a table: see write_table); cached on disk unless
@@ -546,14 +553,15 @@ def identify_gait(params: core.Params | None = None, points: int = IDENT_POINTS,
     if use_cache and s_values is None and path.exists():
         return read_table(path)
     grid = np.asarray(s_values, float) if s_values is not None else gait_points(params, points)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), _cpu_seconds()
     rows = [r for part in _parallel(_identify_chunk, [(params, c) for c in _chunks(list(grid), jobs)], jobs)
             for r in part]
     rows.sort(key=lambda r: r["s_h"])
     table = {"format": TABLE_FORMAT, "source_hash": source_hash(), "params": asdict(params), "k": K,
              "points": len(rows), "comm_step": COMM_STEP, "mujoco_step": float(params.timestep),
              "state": ["theta", "psi0", "dtheta", "dpsi0"], "input": "u (roll acceleration, rad/s2)",
-             "wall_seconds": time.perf_counter() - t0, "jobs": jobs, "rows": rows}
+             "wall_seconds": time.perf_counter() - t0, "cpu_seconds": _cpu_seconds() - cpu0, "jobs": jobs,
+             "rows": rows}
     if use_cache and s_values is None:
         write_table(table, path)
     return table
@@ -807,16 +815,23 @@ def _fmt(x, d=3):
     return f"{x:.{d}g}"
 
 
+def _places(s, values) -> str:
+    found = sign_changes(s, values)
+    return ", ".join(f"{x:.3f} m" for x in found) if found else "nowhere"
+
+
 def write_summary(path: Path, table, simple, checks) -> None:
     rows = table["rows"]
     s = [r["s_h"] for r in rows]
     unsettled = ", ".join(f"{r['s_h']:.3f}" for r in rows if abs(r["equilibrium_residual_nm"]) > EQ_RESIDUAL_OK)
     lines = ["# Identified model of the multibody along the gait", "",
              f"{len(rows)} points, s_h {s[0]:.3f}-{s[-1]:.3f} m; source hash {table['source_hash'][:12]}; "
-             f"identification {table.get('wall_seconds', float('nan')):.0f} s wall with {table.get('jobs', 1)} job(s).",
-             "", f"g changes sign (identified) at s_h = {', '.join(f'{x:.3f}' for x in sign_changes(s, [r['g'] for r in rows])) or 'nowhere'} m; "
-             f"(simplified) at {', '.join(f'{x:.3f}' for x in sign_changes(s, [r['g'] for r in simple])) or 'nowhere'} m.",
-             f"det Q_C changes sign (identified) at {', '.join(f'{x:.3f}' for x in sign_changes(s, [r['det_QC'] for r in rows])) or 'nowhere'} m.",
+             f"identification {table.get('wall_seconds', float('nan')):.0f} s wall, "
+             f"{table.get('cpu_seconds', float('nan')):.0f} s CPU, with {table.get('jobs', 1)} job(s).",
+             "", f"g changes sign (identified) at s_h = {_places(s, [r['g'] for r in rows])}; "
+             f"(simplified) at {_places(s, [r['g'] for r in simple])}.",
+             f"det Q_C changes sign (identified) at {_places(s, [r['det_QC'] for r in rows])}; "
+             f"(simplified) at {_places(s, [r['det_QC'] for r in simple])}.",
              f"Equilibrium not converged (|holding torque| > {EQ_RESIDUAL_OK} N.m) at s_h = "
              f"{unsettled or 'none'} m.",
              "", "| s_h | residual N.m | psi0_d mb | psi0_d sm | lambda mb | lambda sm | g mb | g sm | det Q_C mb | det Q_C sm | "
@@ -832,14 +847,15 @@ def write_summary(path: Path, table, simple, checks) -> None:
     if checks:
         lines += ["", "## Prediction errors on fresh runs of the multibody (rms; rel = / rms change over the horizon)", "",
                   "| s_h | steps | id 1 dtheta | sm 1 dtheta | ho 1 dtheta | id 50 theta | sm 50 theta | ho 50 theta | "
-                  "id 50 rel | sm 50 rel | ho 50 rel |", "|" + "---|" * 11]
+                  "id 50 rel | fd 50 rel | sm 50 rel | ho 50 rel |", "|" + "---|" * 12]
         for c in checks:
             g = lambda k: c.get(k)
             lines.append("| " + " | ".join([f"{c['s_h']:.3f}", str(sum(c["run_steps"])),
                                              _fmt(g("identified_1_dtheta")), _fmt(g("simplified_1_dtheta")),
                                              _fmt(g("high_order_1_dtheta")), _fmt(g("identified_50_theta")),
                                              _fmt(g("simplified_50_theta")), _fmt(g("high_order_50_theta")),
-                                             _fmt(g("identified_50_theta_rel")), _fmt(g("simplified_50_theta_rel")),
+                                             _fmt(g("identified_50_theta_rel")), _fmt(g("fd_50_theta_rel")),
+                                             _fmt(g("simplified_50_theta_rel")),
                                              _fmt(g("high_order_50_theta_rel"))]) + " |")
     path.write_text("\n".join(lines) + "\n")
 
