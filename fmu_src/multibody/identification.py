@@ -877,9 +877,15 @@ def main(argv=None) -> int:
         name, _, value = item.partition("=")
         if name not in core.DEFAULTS:
             ap.error(f"unknown multibody parameter {name!r}")
-        overrides[name] = float(value)
+        try:
+            overrides[name] = float(value)
+        except ValueError:
+            ap.error(f"--param {item!r}: the value is not a number")
     params = core.Params(**overrides)
-    params.check(K)
+    try:
+        params.check(K)
+    except core.MultibodyError as e:
+        ap.error(str(e))
     t0 = time.perf_counter()
     table = identify_gait(params, a.points, jobs=a.jobs, use_cache=not a.no_cache)
     t1 = time.perf_counter()
