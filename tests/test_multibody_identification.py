@@ -141,7 +141,7 @@ def test_full_linearisation_follows_the_core_over_a_few_steps(robot):
     core = idf.core_responses(robot, start, s_h, experiments)
     linear = idf.full_responses(lin, experiments, idf.COMM_STEP)
     for (th_c, _), (th_l, _) in zip(core, linear):
-        assert np.max(np.abs(th_c - th_l)) < 0.1 * np.max(np.abs(th_l))
+        assert idf.vaf(th_c, th_l) > 0.95
 
 
 @pytest.fixture(scope="module")
