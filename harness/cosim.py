@@ -42,13 +42,10 @@ right after fmi2ExitInitializationMode fails here as it would there.
 from __future__ import annotations
 
 import atexit
-import collections
 import ctypes
 import functools
 import math
 import os
-import re
-import shutil
 import sys
 import time as wallclock
 from ctypes import c_double, c_int, c_void_p
@@ -56,18 +53,10 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from fmpy import extract
-from fmpy.fmi1 import FMICallException
-from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
-from fmpy import calloc, free
 
-from harness.interface import (CONTROLLER_OPTIONAL_OUTPUTS, PLANT_OPTIONAL_OUTPUTS, STATE_NAMES,
+from harness.fmu_instance import CosimError, FmuInstance
+from harness.interface import (CONTROLLER_OPTIONAL_OUTPUTS, FLOAT_TYPES, PLANT_OPTIONAL_OUTPUTS, STATE_NAMES,
                                FmuInterface, InterfaceError)
-
-
-class CosimError(Exception):
-    """An FMU failed during the run (its status and last log message, one line)."""
 
 
 @dataclass
@@ -166,103 +155,34 @@ def _guard_pythonfmu_exit(binary: str) -> None:
     _EXIT_GUARDED.add(binary)
 
 
-class _Instance:
-    """An fmpy FMI 2.0 instance with its own extraction folder and log buffer."""
+class _Instance(FmuInstance):
+    """The harness's policy over the one FMU driver (harness.fmu_instance): which log
+    categories are switched on, the experiment at instantiation, the pythonfmu exit guard."""
 
-    def __init__(self, fmu: FmuInterface, fmu_class, model_identifier: str, instance_name: str,
-                 unzipdir: str | None = None):
+    def __init__(self, fmu: FmuInterface, interface: str, instance_name: str, unzipdir: str | None = None,
+                 fmi_call_logger=None):
+        super().__init__(fmu.path, interface, fmu.role, instance_name, description=fmu.description,
+                         unzipdir=unzipdir, fmi_call_logger=fmi_call_logger, keep_log=FmuInstance.RECENT)
         self.fmu_if = fmu
-        self.role = fmu.role
-        self.owns_unzipdir = unzipdir is None
-        self.unzipdir = unzipdir or extract(str(fmu.path))
-        self.messages = collections.deque(maxlen=20)
-        self.logged = 0  # messages received in all (the deque keeps the last 20)
-        self.callbacks = fmi2CallbackFunctions()
-        self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
-        self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        # No fmpy.logging.addLoggerProxy (it formats printf arguments): it keeps
-        # one target per process, so one instance's messages would reach another
-        # instance's logger, possibly after that one was freed.  Our plant and
-        # pythonfmu pass finished text.
-        self.fmu = fmu_class(guid=fmu.description.guid, unzipDirectory=self.unzipdir,
-                             modelIdentifier=model_identifier, instanceName=instance_name)
-        self.pythonfmu = (fmu.description.generationTool or "").startswith("PythonFMU")
         if self.pythonfmu:
             _guard_pythonfmu_exit(self.fmu.dll._name)
-        self.instantiated = False
-
-    def _log(self, env, instance_name, status, category, message):
-        # the message is a format string without arguments: %% stands for %
-        text = " ".join((message.decode("utf-8", "replace") if message else "").split()).replace("%%", "%")
-        # pythonfmu wraps a slave's exception in C-API detail; keep the exception
-        text = re.sub(r"^Fatal py exception encountered: \[\w+\] PyObject_CallMethod ", "", text)
-        self.messages.append(text)
-        self.logged += 1
-
-    def explain(self, since: int = 0) -> str:
-        """': messages' logged since message number ``since`` (the last one when none)."""
-        logged = list(self.messages)[since:] or list(self.messages)[-1:]
-        return (": " + "; ".join(dict.fromkeys(logged))) if logged else ""
-
-    def call(self, what: str, fn, *args, t: float | None = None):
-        before = self.logged
-        try:
-            return fn(*args)
-        except FMICallException as exc:
-            at = f" at t = {t:.6g} s" if t is not None else ""
-            since = len(self.messages) - (self.logged - before)
-            raise CosimError(f"{self.role} FMU {self.fmu_if.path.name}: {what} failed{at} ({exc})"
-                             f"{self.explain(max(0, since))}") from None
-
-    def fail(self, what: str, function: str, status: int, t: float | None, logged_before: int):
-        """The CosimError of a raw FMI call that returned ``status`` (as call() words it)."""
-        exc = FMICallException(function=function, status=status)
-        at = f" at t = {t:.6g} s" if t is not None else ""
-        since = len(self.messages) - (self.logged - logged_before)
-        raise CosimError(f"{self.role} FMU {self.fmu_if.path.name}: {what} failed{at} ({exc})"
-                         f"{self.explain(max(0, since))}")
 
     def instantiate(self, start_time: float, stop_time: float, tolerance: float | None = None):
+        """Instantiate for the experiment [start_time, stop_time]."""
         # pythonfmu FMUs log nothing unless logging is on, and report a Python
         # exception under no category, so they get everything; other FMUs get
         # their problem categories only (all of them could mean per-call tracing).
-        self.call("instantiate", lambda: self.fmu.instantiate(callbacks=self.callbacks, loggingOn=self.pythonfmu))
-        self.instantiated = True
-        problems = [c.name for c in self.fmu_if.description.logCategories
+        problems = [c.name for c in self.description.logCategories
                     if any(word in c.name.lower() for word in ("warning", "discard", "error", "fatal"))]
-        if problems and not self.pythonfmu:
-            self.call("setDebugLogging", self.fmu.setDebugLogging, True, problems)
-        self.call("setupExperiment", self.fmu.setupExperiment, tolerance, start_time, stop_time)
+        super().instantiate(logging_on=self.pythonfmu, debug_categories=None if self.pythonfmu else problems)
+        self.setup_experiment(start_time, stop_time, tolerance)
 
-    def set_values(self, values: dict[str, float]) -> None:
-        """Set variables by FMU name, by their declared type."""
-        for name, value in values.items():
-            var = self.fmu_if.variables[name]
-            if var.type == "Real":
-                self.call(f"setting {name}", self.fmu.setReal, [var.valueReference], [float(value)])
-            elif var.type in ("Integer", "Enumeration"):
-                if float(value) != int(value):
-                    raise InterfaceError(f"{name} is an Integer parameter; got {value:g}")
-                self.call(f"setting {name}", self.fmu.setInteger, [var.valueReference], [int(value)])
-            elif var.type == "Boolean":
-                self.call(f"setting {name}", self.fmu.setBoolean, [var.valueReference], [bool(value)])
-            else:
-                raise InterfaceError(f"{name} has type {var.type}, which --param cannot set")
-
-    def close(self) -> None:
-        if self.instantiated:
-            try:
-                self.fmu.terminate()
-            except Exception:
-                pass
-            try:
-                self.fmu.freeInstance()
-            except Exception:
-                pass
-            self.instantiated = False
-        if self.owns_unzipdir:
-            shutil.rmtree(self.unzipdir, ignore_errors=True)
+    def begin(self, start_time, stop_time, params, inputs, tolerance=None):
+        """Instantiate, set parameters, enter Initialization Mode and set the inputs."""
+        self.instantiate(start_time, stop_time, tolerance)
+        self.set_values(params)
+        self.enter_initialization()
+        self.set_values(inputs)
 
 
 @functools.lru_cache(maxsize=None)
@@ -335,39 +255,36 @@ def _guarded_cvode_class():
 class _MEPlant(_Instance):
     """Model Exchange plant integrated with fmpy's CVode between communication points."""
 
-    interface = "me"
-
-    def __init__(self, fmu: FmuInterface, rtol: float, unzipdir: str | None = None):
-        super().__init__(fmu, FMU2Model, fmu.description.modelExchange.modelIdentifier, "plant", unzipdir)
+    def __init__(self, fmu: FmuInterface, rtol: float, unzipdir: str | None = None, fmi_call_logger=None):
+        super().__init__(fmu, "me", "plant", unzipdir, fmi_call_logger)
         self.rtol = rtol
         self.nx = fmu.description.numberOfContinuousStates
         self.solver = None
         self.ramp: SHRamp | None = None
 
     def _set_time(self, t):
+        # fmpy's own calls: inside CVode's right-hand side a failure is kept as the cause
         self.fmu.setTime(t)
         if self.ramp is not None:
-            self.fmu.setReal([self.ramp.vr], [self.ramp.at(t)])
+            (self.fmu.setReal if self.version == 2 else self.fmu.setFloat64)([self.ramp.vr], [self.ramp.at(t)])
 
     def initialize(self, start_time, stop_time, params, inputs):
-        self.instantiate(start_time, stop_time, self.rtol)
-        self.set_values(params)
-        self.call("enterInitializationMode", self.fmu.enterInitializationMode)
-        self.set_values(inputs)
-        self.call("exitInitializationMode", self.fmu.exitInitializationMode)
+        self.begin(start_time, stop_time, params, inputs, self.rtol)
+        self.exit_initialization()
         while True:
-            needed, terminate, *_ = self.call("newDiscreteStates", self.fmu.newDiscreteStates)
+            needed, terminate = self.update_discrete_states()
             if terminate:
-                raise CosimError("plant FMU requested termination during initialisation")
+                raise CosimError("plant FMU requested termination during initialisation", role=self.role,
+                                 fmu=self.path.name, t=start_time)
             if not needed:
                 break
-        self.call("enterContinuousTimeMode", self.fmu.enterContinuousTimeMode)
+        self.call("enterContinuousTimeMode")
         if self.nx == 0:
             return
         self.solver = _guarded_cvode_class()(
             nx=self.nx, nz=0,
             get_x=self.fmu.getContinuousStates, set_x=self.fmu.setContinuousStates,
-            get_dx=self.fmu.getDerivatives, get_z=self.fmu.getEventIndicators,
+            get_dx=self.get_derivatives, get_z=self.fmu.getEventIndicators,
             get_nominals=self.fmu.getNominalsOfContinuousStates, set_time=self._set_time,
             input=_NoInput(), startTime=start_time, relativeTolerance=self.rtol, maxNumSteps=100_000)
         self._set_stop_time = _cvode_set_stop_time()
@@ -385,19 +302,21 @@ class _MEPlant(_Instance):
                 self.solver.step(t, t_next)
             except RuntimeError as exc:
                 cause = self.solver.failure
-                last = self.explain(max(0, len(self.messages) - (self.logged - before)))
                 info = getattr(self.solver, "error_info", None)
                 detail = info[-1].strip().rstrip(".") if info else str(exc)
+                recent = self.recent(before)
                 what = (f"model evaluation failed ({cause})" if cause is not None
                         else f"CVode failed ({detail}; is the closed loop diverging?)")
-                raise CosimError(f"plant FMU {self.fmu_if.path.name}: {what} between t = {t:.6g} "
-                                 f"and {t_next:.6g} s{last}") from None
+                raise CosimError(f"plant FMU {self.path.name}: {what} between t = {t:.6g} "
+                                 f"and {t_next:.6g} s" + ((": " + "; ".join(recent)) if recent else ""),
+                                 role=self.role, fmu=self.path.name, function=getattr(cause, "function", None),
+                                 status=getattr(cause, "status", None), t=t, log=tuple(recent)) from None
         self.call("setTime", self._set_time, t_next, t=t_next)
-        if self.fmu_if.description.modelExchange.needsCompletedIntegratorStep:
-            step_event, terminate = self.call("completedIntegratorStep", self.fmu.completedIntegratorStep,
-                                              t=t_next)
+        if self.description.modelExchange.needsCompletedIntegratorStep:
+            step_event, terminate = self.call("completedIntegratorStep", t=t_next)
             if terminate:
-                raise CosimError(f"plant FMU requested termination at t = {t_next:.6g} s")
+                raise CosimError(f"plant FMU requested termination at t = {t_next:.6g} s", role=self.role,
+                                 fmu=self.path.name, t=t_next)
 
     def close(self):
         self.solver = None  # frees CVode memory before the FMU goes
@@ -407,86 +326,25 @@ class _MEPlant(_Instance):
 class _CSInstance(_Instance):
     """A Co-Simulation instance (the controller, or the plant by option)."""
 
-    def __init__(self, fmu: FmuInterface, instance_name: str, unzipdir: str | None = None):
-        super().__init__(fmu, FMU2Slave, fmu.description.coSimulation.modelIdentifier, instance_name, unzipdir)
+    def __init__(self, fmu: FmuInterface, instance_name: str, unzipdir: str | None = None, fmi_call_logger=None):
+        super().__init__(fmu, "cs", instance_name, unzipdir, fmi_call_logger)
 
     def initialize(self, start_time, stop_time, params, inputs):
-        self.enter_initialization(start_time, stop_time, params, inputs)
+        self.begin(start_time, stop_time, params, inputs)
         self.exit_initialization()
 
-    def enter_initialization(self, start_time, stop_time, params, inputs):
-        """Instantiate, set parameters, enter Initialization Mode and set the inputs."""
-        self.instantiate(start_time, stop_time)
-        self.set_values(params)
-        self.call("enterInitializationMode", self.fmu.enterInitializationMode)
-        self.set_values(inputs)
-
-    def exit_initialization(self):
-        self.call("exitInitializationMode", self.fmu.exitInitializationMode)
-
     def advance(self, t: float, t_next: float) -> None:
-        # fmpy's doStep without its Python wrapper layers (one call per step)
-        before = self.logged
-        status = self.fmu._functions["fmi2DoStep"](self.fmu.component, t, t_next - t, 1)
-        if status > 1:  # discard, error, fatal: what fmpy raises for
-            self.fail("doStep", "fmi2DoStep", status, t, before)
-
-
-class _RealPort:
-    """Real variables read or written at every communication point, by the FMU's own
-    fmi2GetReal / fmi2SetReal with buffers allocated once (fmpy's getReal and
-    setReal build new ctypes arrays and lists on every call, which is most of
-    a co-simulation step's cost with native FMUs)."""
-
-    def __init__(self, inst: _Instance, vrs: list[int]):
-        self.inst = inst
-        self.n = len(vrs)
-        self.vr = (ctypes.c_uint * self.n)(*vrs)
-        self.buffer = (c_double * self.n)()
-        self.values = np.ctypeslib.as_array(self.buffer)  # a view, no copy
-        self._get = inst.fmu._functions["fmi2GetReal"]
-        self._set = inst.fmu._functions["fmi2SetReal"]
-
-    def get(self, t: float) -> None:
-        before = self.inst.logged
-        status = self._get(self.inst.fmu.component, self.vr, self.n, self.buffer)
-        if status > 1:
-            self.inst.fail("getReal", "fmi2GetReal", status, t, before)
-
-    def set(self, source, t: float) -> None:
-        """Set the variables from the first n values of a ctypes double array."""
-        before = self.inst.logged
-        status = self._set(self.inst.fmu.component, self.vr, self.n, source)
-        if status > 1:
-            self.inst.fail("setReal", "fmi2SetReal", status, t, before)
-
-
-class _IntegerPort:
-    """Integer variables read at every communication point (fmi2GetInteger, buffers allocated once)."""
-
-    def __init__(self, inst: _Instance, vrs: list[int]):
-        self.inst = inst
-        self.n = len(vrs)
-        self.vr = (ctypes.c_uint * self.n)(*vrs)
-        self.buffer = (ctypes.c_int * self.n)()
-        self._get = inst.fmu._functions["fmi2GetInteger"]
-
-    def get(self, t: float) -> None:
-        before = self.inst.logged
-        status = self._get(self.inst.fmu.component, self.vr, self.n, self.buffer)
-        if status > 1:
-            self.inst.fail("getInteger", "fmi2GetInteger", status, t, before)
+        self.do_step(t, t_next - t)
 
 
 class _CSPlant(_CSInstance):
-    interface = "cs"
-    # A CS plant cannot take a ramp input (FMI 2.0 canInterpolateInputs is rare):
-    # the interval is split into substeps of at most this length, each holding
+    # A CS plant cannot take a ramp input (canInterpolateInputs is rare): the
+    # interval is split into substeps of at most this length, each holding
     # s_h at its midpoint value (error ~ substep squared).
     RAMP_SUBSTEP = 2.5e-4
 
-    def __init__(self, fmu: FmuInterface, unzipdir: str | None = None):
-        super().__init__(fmu, "plant", unzipdir)
+    def __init__(self, fmu: FmuInterface, unzipdir: str | None = None, fmi_call_logger=None):
+        super().__init__(fmu, "plant", unzipdir, fmi_call_logger)
 
     def advance(self, t: float, t_next: float, ramp: SHRamp | None = None) -> None:
         if ramp is None or ramp.rate == 0.0:
@@ -494,8 +352,8 @@ class _CSPlant(_CSInstance):
         n_sub = max(1, math.ceil((t_next - t) / self.RAMP_SUBSTEP - 1e-9))
         edges = np.linspace(t, t_next, n_sub + 1)
         for a, b in zip(edges[:-1], edges[1:]):
-            self.call("setReal", self.fmu.setReal, [ramp.vr], [ramp.at(0.5 * (a + b))], t=a)
-            self.call("doStep", self.fmu.doStep, a, b - a, t=a)
+            self.set_float([ramp.vr], [ramp.at(0.5 * (a + b))], t=a)
+            self.do_step(a, b - a)
 
 
 SCHEDULE_PARAMETERS = ("t_start", "t_end", "s_h_start", "s_h_end")
@@ -506,7 +364,7 @@ def _s_h_rate_source(controller: FmuInterface, ctrl_inst: _Instance):
     if controller.has("s_h_rate", "output"):
         return lambda t, held: held["s_h_rate"]
     if all(controller.has(n, "parameter") for n in SCHEDULE_PARAMETERS):
-        t_start, t_end, s_start, s_end = ctrl_inst.fmu.getReal([controller.vr(n) for n in SCHEDULE_PARAMETERS])
+        t_start, t_end, s_start, s_end = ctrl_inst.get_float([controller.vr(n) for n in SCHEDULE_PARAMETERS])
         slope = (s_end - s_start) / (t_end - t_start)
         # right derivative: the rate over the interval that starts at t
         return lambda t, held: slope if t_start <= t < t_end else 0.0
@@ -557,11 +415,11 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     # third-party controller reading psi0_ref), plant inputs the controller provides.
     to_controller = [n for n in STATE_NAMES]
     to_controller += [v.name for v in controller.description.modelVariables
-                      if v.causality == "input" and v.type == "Real" and v.name not in
+                      if v.causality == "input" and v.type in FLOAT_TYPES and v.name not in
                       {controller.fmu_name(s) for s in STATE_NAMES} and plant.has(v.name, "output")]
     to_plant = ["u", "s_h"]
     to_plant += [v.name for v in plant.description.modelVariables
-                 if v.causality == "input" and v.type == "Real" and v.name not in
+                 if v.causality == "input" and v.type in FLOAT_TYPES and v.name not in
                  {plant.fmu_name("u"), plant.fmu_name("s_h")} and controller.has(v.name, "output")]
     controller_in_vr = [controller.vr(n) for n in to_controller]
     controller_out_vr = [controller.vr(n) for n in to_plant]
@@ -605,12 +463,12 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
         # SSP runners pass through the connection before anyone exits it.
         x0 = {controller.fmu_name(n): _start_value(plant, n, plant_params) for n in STATE_NAMES}
         tic = wallclock.perf_counter()
-        ctrl_inst.enter_initialization(config.t_start, config.t_end, controller_params, x0)
-        in_init = dict(zip(ctrl_out_names, ctrl_inst.call("getReal in Initialization Mode", ctrl_inst.fmu.getReal,
+        ctrl_inst.begin(config.t_start, config.t_end, controller_params, x0)
+        in_init = dict(zip(ctrl_out_names, ctrl_inst.call("getReal in Initialization Mode", ctrl_inst.get_float,
                                                           ctrl_read_vr)))
         ctrl_inst.exit_initialization()
         ctrl_init_wall = wallclock.perf_counter() - tic
-        held = dict(zip(ctrl_out_names, ctrl_inst.fmu.getReal(ctrl_read_vr)))
+        held = dict(zip(ctrl_out_names, ctrl_inst.get_float(ctrl_read_vr)))
         plant_inputs = {plant.fmu_name(n): in_init[n] for n in to_plant}
         try:
             plant_inst.initialize(config.t_start, config.t_end, plant_params, plant_inputs)
@@ -621,7 +479,8 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
                 raise
             raise CosimError(f"{exc}; the controller FMU {controller.path.name} gives {', '.join(changed)}: "
                              f"its outputs are not valid in Initialization Mode, where every "
-                             f"co-simulation master reads them") from None
+                             f"co-simulation master reads them", role=exc.role, fmu=exc.fmu, function=exc.function,
+                             status=exc.status, t=exc.t, log=exc.log) from None
         rate_of = (_s_h_rate_source(controller, ctrl_inst)
                    if config.s_h_hold == "auto" and config.coupling == "gauss-seidel" else None)
         s_h_vr = plant.vr("s_h")
@@ -630,12 +489,12 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
 
         # plant_read_names starts with to_controller and ctrl_out_names with
         # to_plant (u, s_h first), so each buffer's head is the other FMU's input vector
-        plant_out = _RealPort(plant_inst, plant_read_vr)
-        ctrl_in = _RealPort(ctrl_inst, controller_in_vr)
-        ctrl_out = _RealPort(ctrl_inst, ctrl_read_vr)
-        lost_port = _IntegerPort(ctrl_inst, [controller.vr(lost_port_name)]) if lost_port_name else None
+        plant_out = plant_inst.port(plant_read_vr)
+        ctrl_in = ctrl_inst.port(controller_in_vr)
+        ctrl_out = ctrl_inst.port(ctrl_read_vr)
+        lost_port = ctrl_inst.port([controller.vr(lost_port_name)], "int") if lost_port_name else None
         lost_rows = np.zeros(n_steps + 1)
-        plant_in = _RealPort(plant_inst, plant_in_vr)
+        plant_in = plant_inst.port(plant_in_vr)
         # what the plant holds: the controller's outputs after initialisation
         # first, then (jacobi) the command of the step before
         applied = (c_double * len(to_plant))(*[held[k] for k in to_plant])
@@ -697,8 +556,7 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
             control_lost_at = float(times[lost[0]]) if lost.size else None
         fallbacks = None
         if controller.has("fallbacks", "output"):
-            fallbacks = int(ctrl_inst.call("getInteger", ctrl_inst.fmu.getInteger,
-                                           [controller.vr("fallbacks")], t=config.t_end)[0])
+            fallbacks = int(ctrl_inst.get_values([controller.fmu_name("fallbacks")], t=config.t_end)[0])
     finally:
         ctrl_inst.close()
         plant_inst.close()
@@ -717,7 +575,7 @@ def _check_finite(values: dict[str, float], controller: FmuInterface, t: float) 
     for name in ("u", "s_h"):
         if not math.isfinite(values[name]):
             raise CosimError(f"controller FMU {controller.path.name} returned {name} = {values[name]} "
-                             f"at t = {t:.6g} s")
+                             f"at t = {t:.6g} s", role="controller", fmu=controller.path.name, t=t)
 
 
 def _table(columns, times, plant_names, plant_rows, ctrl_names, ctrl_rows, s_h_rate, psi0_ref_source):

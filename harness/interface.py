@@ -13,6 +13,9 @@ from pathlib import Path
 from fmpy import read_model_description
 from fmpy.model_description import ModelDescription, ScalarVariable
 
+# Types of the interface's real-valued variables: FMI 2.0 Real, FMI 3.0 Float64
+FLOAT_TYPES = ("Real", "Float64")
+
 STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
 
 # (role, interface name) -> causality the FMU must give it
@@ -41,7 +44,16 @@ def default_controller_fmu(build_dir: Path | None = None) -> Path:
 
 
 class InterfaceError(Exception):
-    """An FMU that cannot take its role (missing file, not an FMU, missing variables)."""
+    """An FMU that cannot take its role (missing file, not an FMU, missing variables), or an option
+    that does not fit the FMUs.
+
+    Attributes: ``role`` ("plant", "controller" or None), ``fmu`` (the file, or None), ``problems``
+    (one line per problem, e.g. ``"u (mapped to roll_acc): missing"``; empty when the message is one).
+    """
+
+    def __init__(self, message: str, *, role: str | None = None, fmu: str | None = None, problems=()):
+        super().__init__(message)
+        self.role, self.fmu, self.problems = role, fmu, list(problems)
 
 
 @dataclass
@@ -63,6 +75,11 @@ class FmuInterface:
 
     def vr(self, interface_name: str) -> int:
         return self.variables[self.fmu_name(interface_name)].valueReference
+
+    @property
+    def fmi_version(self) -> str:
+        """"2.0" or "3.0" (as the model description says)."""
+        return self.description.fmiVersion
 
     @property
     def supports_me(self) -> bool:
@@ -93,33 +110,37 @@ def parse_mapping(items: list[str] | None, role: str) -> dict[str, str]:
         name, sep, fmu_name = item.partition("=")
         name, fmu_name = name.strip(), fmu_name.strip()
         if not sep or not name or not fmu_name:
-            raise InterfaceError(f"--{role}-map expects NAME=FMU_VARIABLE, got {item!r}")
+            raise InterfaceError(f"--{role}-map expects NAME=FMU_VARIABLE, got {item!r}", role=role)
         if name not in known:
             raise InterfaceError(f"--{role}-map: {name!r} is not an interface variable; "
-                                 f"known: {', '.join(sorted(known))}")
+                                 f"known: {', '.join(sorted(known))}", role=role)
         mapping[name] = fmu_name
     return mapping
 
 
 def read_fmu(path, role: str, mapping: dict[str, str] | None = None) -> FmuInterface:
-    """Read an FMU's model description and check it has every variable its role needs."""
+    """Read an FMU's model description (FMI 2.0 or 3.0) and check it has every variable its role needs."""
     path = Path(path)
     if not path.is_file():
         hint = " (build it with `python build_fmu.py`)" if path.name in (
             DEFAULT_PLANT_FMU.name, NATIVE_CONTROLLER_FMU.name, PYTHONFMU_CONTROLLER_FMU.name) else ""
-        raise InterfaceError(f"{role} FMU not found: {path}{hint}")
+        raise InterfaceError(f"{role} FMU not found: {path}{hint}", role=role, fmu=str(path))
     if not zipfile.is_zipfile(path):
-        raise InterfaceError(f"{role} FMU {path} is not an FMU (not a zip archive)")
+        raise InterfaceError(f"{role} FMU {path} is not an FMU (not a zip archive)", role=role, fmu=str(path))
     try:
         description = read_model_description(str(path), validate=False)
     except Exception as exc:  # fmpy raises plain Exception / KeyError / XML errors
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InterfaceError(f"{role} FMU {path} has no readable modelDescription.xml: {first_line}")
-    if description.fmiVersion != "2.0":
-        raise InterfaceError(f"{role} FMU {path} is FMI {description.fmiVersion}; the harness runs FMI 2.0")
+        raise InterfaceError(f"{role} FMU {path} has no readable modelDescription.xml: {first_line}",
+                             role=role, fmu=str(path))
+    version = str(description.fmiVersion)
+    if version != "2.0" and not version.startswith("3."):
+        raise InterfaceError(f"{role} FMU {path} is FMI {description.fmiVersion}; the harness runs FMI 2.0 and 3.0",
+                             role=role, fmu=str(path))
     fmu = FmuInterface(role=role, path=path, description=description, mapping=dict(mapping or {}),
                        variables={v.name: v for v in description.modelVariables})
     required = PLANT_REQUIRED if role == "plant" else CONTROLLER_REQUIRED
+    float_type = "Real" if version == "2.0" else "Float64"
     problems = []
     for name, causality in required.items():
         fmu_name = fmu.fmu_name(name)
@@ -127,14 +148,23 @@ def read_fmu(path, role: str, mapping: dict[str, str] | None = None) -> FmuInter
         shown = name if fmu_name == name else f"{name} (mapped to {fmu_name})"
         if var is None:
             problems.append(f"{shown}: missing")
-        elif var.type != "Real":
-            problems.append(f"{shown}: is {var.type}, needs Real")
+        elif var.type != float_type:
+            problems.append(f"{shown}: is {var.type}, needs {float_type}")
         elif var.causality != causality:
             problems.append(f"{shown}: is {var.causality}, needs {causality}")
+    if version != "2.0":
+        # FMI 3.0 value references are unique across types: the harness addresses variables by them
+        owners = {}
+        for var in description.modelVariables:
+            owners.setdefault(var.valueReference, []).append(var.name)
+        problems += [f"value reference {vr} is shared by {', '.join(names)}"
+                     for vr, names in owners.items() if len(names) > 1]
     if problems:
-        raise InterfaceError(f"{role} FMU {path.name} lacks the {role} interface: " + "; ".join(problems))
+        raise InterfaceError(f"{role} FMU {path.name} lacks the {role} interface: " + "; ".join(problems),
+                             role=role, fmu=path.name, problems=problems)
     if role == "controller" and not fmu.supports_cs:
-        raise InterfaceError(f"controller FMU {path.name} has no Co-Simulation interface")
+        raise InterfaceError(f"controller FMU {path.name} has no Co-Simulation interface", role=role, fmu=path.name)
     if role == "plant" and not (fmu.supports_me or fmu.supports_cs):
-        raise InterfaceError(f"plant FMU {path.name} has neither Model Exchange nor Co-Simulation")
+        raise InterfaceError(f"plant FMU {path.name} has neither Model Exchange nor Co-Simulation",
+                             role=role, fmu=path.name)
     return fmu
