@@ -55,9 +55,18 @@ class CosimError(Exception):
     def __init__(self, message: str, *, role: str | None = None, fmu: str | None = None,
                  function: str | None = None, status: int | None = None, t: float | None = None,
                  log: tuple[str, ...] = ()):
-        super().__init__(message)
+        Exception.__init__(self, message)  # not FMICallException's (a subclass is one too)
         self.role, self.fmu, self.function, self.status, self.t = role, fmu, function, status, t
         self.log = tuple(log)
+
+
+class FmuCallError(CosimError, FMICallException):
+    """An FMI function returned Discard, Error or Fatal (``function`` and ``status`` set).
+
+    Also an fmpy ``FMICallException``: code written against fmpy catches it as one."""
+
+    def __init__(self, message: str, **attributes):
+        CosimError.__init__(self, message, **attributes)
 
 
 class LogRecord(NamedTuple):
@@ -179,8 +188,9 @@ class FmuInstance:
         recent = self.recent(since)
         text = (f"{self.role} FMU {self.path.name}: {what} failed{at}" + (f" ({detail})" if detail else "")
                 + ((": " + "; ".join(recent)) if recent else ""))
-        return CosimError(text, role=self.role, fmu=self.path.name, function=function, status=status, t=t,
-                          log=tuple(recent))
+        kind = FmuCallError if status is not None else CosimError
+        return kind(text, role=self.role, fmu=self.path.name, function=function, status=status, t=t,
+                    log=tuple(recent))
 
     def call(self, function: str, *args, t: float | None = None, what: str | None = None):
         """``self.fmu.<function>(*args)`` (fmpy's method of that name); an FMU status of
@@ -370,7 +380,7 @@ class FmuInstance:
         if status not in accept:
             self.fail("doStep", f"fmi{self.version}DoStep", status, t, before)
         if terminate:
-            raise self.error("doStep", f"fmi{self.version}DoStep", status, t, before,
+            raise self.error("doStep", f"fmi{self.version}DoStep", None, t, before,
                              detail="the FMU asked to terminate the simulation")
         return int(status)
 
