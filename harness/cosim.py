@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import atexit
 import ctypes
+import dataclasses
 import functools
 import math
 import os
@@ -61,8 +62,14 @@ from harness.interface import (CONTROLLER_OPTIONAL_OUTPUTS, FLOAT_TYPES, PLANT_O
 
 @dataclass
 class RunConfig:
-    dt: float = 1e-3
-    t_end: float = 10.0
+    """Options of one closed-loop run (``harness.simulate_closed_loop`` documents each).
+
+    ``dt`` and ``t_end`` None: from the FMUs' DefaultExperiment (stepSize and
+    stopTime, the controller's first, then the plant's); see :func:`resolve_experiment`.
+    """
+
+    dt: float | None = None              # communication step, s
+    t_end: float | None = None           # end of the run, s
     t_start: float = 0.0
     params: dict[str, float] = field(default_factory=dict)
     plant_interface: str | None = None   # "me", "cs" or None = ME when the FMU has it
@@ -83,11 +90,14 @@ class RunConfig:
     # FMU path -> a folder it is already extracted in: used as is and left in
     # place, so many runs in one process share one extraction and one loaded binary.
     extracted: dict[str, str] = field(default_factory=dict)
+    # fmpy's fmiCallLogger: called with one line per FMI call of both FMUs (a trace; slow)
+    fmi_call_logger: Callable[[str], None] | None = None
 
     def validate(self) -> None:
-        if not (math.isfinite(self.dt) and self.dt > 0):
+        """Check the options (dt and t_end only when given: None is resolved from the FMUs)."""
+        if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
             raise InterfaceError(f"--dt must be a positive number of seconds, got {self.dt:g}")
-        if not (math.isfinite(self.t_end) and self.t_end > self.t_start):
+        if self.t_end is not None and not (math.isfinite(self.t_end) and self.t_end > self.t_start):
             raise InterfaceError(f"--t-end must be after the start time {self.t_start:g} s, got {self.t_end:g}")
         if self.plant_interface not in (None, "me", "cs"):
             raise InterfaceError(f"plant interface must be 'me' or 'cs', got {self.plant_interface!r}")
@@ -112,6 +122,26 @@ class RunResult:
     param_targets: dict = field(default_factory=dict)  # --param name -> the FMUs it was given to
     fallbacks: int | None = None         # the controller's ``fallbacks`` output at t_end, when it has one
     control_lost_at: float | None = None  # first communication point with the controller's control_lost = 1
+    config: RunConfig | None = None      # the options of the run, dt and t_end resolved
+
+
+def resolve_experiment(config: RunConfig, plant: FmuInterface, controller: FmuInterface) -> RunConfig:
+    """A copy of ``config`` with dt and t_end filled in from the DefaultExperiment where None:
+    the controller's stepSize (its sampling period) and stopTime first, then the plant's."""
+    found = {}
+    for option, attribute in (("dt", "stepSize"), ("t_end", "stopTime")):
+        if getattr(config, option) is not None:
+            continue
+        for fmu in (controller, plant):
+            experiment = fmu.description.defaultExperiment
+            value = getattr(experiment, attribute, None) if experiment is not None else None
+            if value is not None:
+                found[option] = float(value)
+                break
+        else:
+            raise InterfaceError(f"no {option} given and neither {controller.path.name} nor {plant.path.name} "
+                                 f"has a DefaultExperiment {attribute}", problems=[f"{option}: not given"])
+    return dataclasses.replace(config, **found) if found else config
 
 
 def route_parameters(params: dict[str, float], plant: FmuInterface, controller: FmuInterface):
@@ -396,7 +426,12 @@ def _progress_bar(total: int, config: RunConfig):
 
 
 def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunConfig) -> RunResult:
-    """Run the closed loop; see the module docstring for the sampling convention."""
+    """Run the closed loop; see the module docstring for the sampling convention.
+
+    The low-level entry (FMUs already read); ``harness.simulate_closed_loop`` is the documented one.
+    """
+    config.validate()
+    config = resolve_experiment(config, plant, controller)
     config.validate()
     if config.plant_interface == "me" and not plant.supports_me:
         raise InterfaceError(f"plant FMU {plant.path.name} has no Model Exchange interface; use --plant-interface cs")
@@ -449,8 +484,14 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
 
     wall_start = wallclock.perf_counter()
     plant_dir, ctrl_dir = config.extracted.get(str(plant.path)), config.extracted.get(str(controller.path))
-    plant_inst = _MEPlant(plant, config.rtol, plant_dir) if interface == "me" else _CSPlant(plant, plant_dir)
-    ctrl_inst = _CSInstance(controller, "controller", ctrl_dir)
+    trace = config.fmi_call_logger
+    plant_inst = (_MEPlant(plant, config.rtol, plant_dir, trace) if interface == "me"
+                  else _CSPlant(plant, plant_dir, trace))
+    try:
+        ctrl_inst = _CSInstance(controller, "controller", ctrl_dir, trace)
+    except BaseException:
+        plant_inst.close()
+        raise
     ctrl_out_names = to_plant + controller_extra
     ctrl_read_vr = controller_out_vr + [controller.vr(n) for n in controller_extra]
     plant_read_names = to_controller + [n for n in plant_extra if n not in to_controller]
@@ -565,7 +606,7 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
                      controller_step_wall_s=ctrl_wall, plant_step_wall_s=plant_wall,
                      log=list(plant_inst.messages) + list(ctrl_inst.messages),
                      controller_init_wall_s=ctrl_init_wall, s_h_ramp=rate_of is not None, fallbacks=fallbacks,
-                     control_lost_at=control_lost_at,
+                     control_lost_at=control_lost_at, config=config,
                      param_targets={name: [role for role, given in (("plant", plant_params),
                                                                     ("controller", controller_params))
                                            if name in given] for name in config.params})

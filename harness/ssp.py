@@ -9,8 +9,11 @@ parameter values inline, bound to each component as a parameter set named
 "scenario")``; it reads parameter sets only from components), fmpy through
 :func:`scenario_parameters`.
 
-Running it with ``fmpy.ssp.simulation.simulate_ssp`` (fixed step, Co-Simulation
-only) needs two things the SSD cannot express to fmpy 0.3.32:
+The FMUs may be FMI 2.0 or 3.0 in any mix (each component's description says
+which; SSP 1.0 has one MIME type for both, and Real/Integer connectors for
+Float64/Int32 variables).  Running it with ``fmpy.ssp.simulation.simulate_ssp``
+(fixed step, Co-Simulation only; FMI 1.0 and 2.0 only, so FMI 3.0 components are
+instantiated here) needs two things the SSD cannot express to fmpy 0.3.32:
 
 * simulate_ssp applies only the parameter set given as an argument, not the
   SSD's bindings: :func:`scenario_parameters` reads them back from the file;
@@ -37,11 +40,17 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from harness.fmu_instance import FLOAT_TYPES, INTEGER_TYPES
 from harness.interface import STATE_NAMES, FmuInterface
 
 SSP_NAME = "SnakeRollingSystem"
 CONNECTIONS = [("controller", "u", "plant", "u"), ("controller", "s_h", "plant", "s_h")] + \
     [("plant", name, "controller", name) for name in STATE_NAMES]
+
+
+def _ssp_type(var_type: str) -> str:
+    """The SSP 1.0 type of an FMI 2.0 or 3.0 variable type (SSP 1.0 knows Real, Integer, Boolean)."""
+    return "Integer" if var_type in INTEGER_TYPES else "Boolean" if var_type == "Boolean" else "Real"
 
 
 def _connectors(fmu: FmuInterface, names: list[str]) -> str:
@@ -50,8 +59,13 @@ def _connectors(fmu: FmuInterface, names: list[str]) -> str:
         var = fmu.variables[fmu.fmu_name(name)]
         unit = f" unit={quoteattr(var.unit)}" if getattr(var, "unit", None) else ""
         lines.append(f'          <ssd:Connector name={quoteattr(var.name)} kind="{var.causality}">'
-                     f'<ssc:Real{unit}/></ssd:Connector>')
+                     f'<ssc:{_ssp_type(var.type)}{unit if _ssp_type(var.type) == "Real" else ""}/></ssd:Connector>')
     return "\n".join(lines)
+
+
+def _component_description(fmu: FmuInterface) -> str:
+    """What the component is, FMI version included (SSP 1.0 gives every FMU the same MIME type)."""
+    return f"FMI {fmu.fmi_version} Co-Simulation FMU ({fmu.role})"
 
 
 SCENARIO_SET = "scenario"   # name of the parameter set the SSD carries (``ecos --parameterSet scenario``)
@@ -68,8 +82,9 @@ def _parameter_bindings(params: dict[str, tuple[str, float]], indent: str) -> st
         return ""
     lines = []
     for name, (var_type, value) in params.items():
-        tag = "Integer" if var_type in ("Integer", "Enumeration") else "Real"
-        text = str(int(value)) if tag == "Integer" else repr(float(value))
+        tag = _ssp_type(var_type)
+        text = (str(int(value)) if tag == "Integer" else str(bool(value)).lower() if tag == "Boolean"
+                else repr(float(value)))
         lines.append(f'{indent}      <ssv:Parameter name={quoteattr(name)}><ssv:{tag} value="{text}"/></ssv:Parameter>')
     body = "\n".join(lines)
     return (f'{indent}<ssd:ParameterBindings>\n{indent}  <ssd:ParameterBinding>\n{indent}   <ssd:ParameterValues>\n'
@@ -100,12 +115,14 @@ def system_structure(plant: FmuInterface, controller: FmuInterface, parameters: 
     xmlns:ssv="http://ssp-standard.org/SSP1/SystemStructureParameterValues">
   <ssd:System name="{SSP_NAME}" description="passive-joint snake robot controlled by rolling, sampled every {dt:g} s">
     <ssd:Elements>
-      <ssd:Component name="controller" type="application/x-fmu-sharedlibrary" source="resources/{controller.path.name}">
+      <ssd:Component name="controller" type="application/x-fmu-sharedlibrary" source="resources/{controller.path.name}"
+          description={quoteattr(_component_description(controller))}>
         <ssd:Connectors>
 {_connectors(controller, controller_names)}
         </ssd:Connectors>
 {bindings["controller"]}      </ssd:Component>
-      <ssd:Component name="plant" type="application/x-fmu-sharedlibrary" source="resources/{plant.path.name}">
+      <ssd:Component name="plant" type="application/x-fmu-sharedlibrary" source="resources/{plant.path.name}"
+          description={quoteattr(_component_description(plant))}>
         <ssd:Connectors>
 {_connectors(plant, plant_names)}
         </ssd:Connectors>
@@ -139,7 +156,7 @@ def write_ssp(out_dir: Path, plant: FmuInterface, controller: FmuInterface,
     for state in STATE_NAMES:
         if plant.fmu_name(state) in plant_params:
             name = controller.fmu_name(state)
-            parameters[f"controller.{name}"] = ("Real", plant_params[plant.fmu_name(state)])
+            parameters[f"controller.{name}"] = (controller.variables[name].type, plant_params[plant.fmu_name(state)])
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{SSP_NAME}.ssp"
@@ -167,19 +184,68 @@ def scenario_parameters(ssp_path: Path):
     return merged
 
 
+def _fmi3_instantiate(component, ssp_unzipdir, start_time, stop_time=None, parameter_set=None):
+    """fmpy.ssp.simulation.instantiate_fmu for an FMI 3.0 component (fmpy 0.3.32 has FMI 1.0 and 2.0 only)."""
+    import os
+
+    import fmpy.ssp.simulation as ssp_simulation
+    from fmpy import extract, read_model_description
+    from fmpy.fmi3 import FMU3Slave
+
+    fmu_filename = os.path.join(ssp_unzipdir, component.source)
+    component.unzipdir = extract(fmu_filename)
+    description = read_model_description(fmu_filename, validate=False)
+    component.variables = {v.name: v for v in description.modelVariables}
+    component.fmu = FMU3Slave(guid=description.guid, unzipDirectory=component.unzipdir,
+                              modelIdentifier=description.coSimulation.modelIdentifier, instanceName=component.name)
+    component.fmu.instantiate()
+    if parameter_set is not None:
+        ssp_simulation.set_parameters(component, parameter_set)
+    component.fmu.enterInitializationMode(startTime=start_time)
+    component.fmu.exitInitializationMode()
+
+
+def _accessor(component, name: str, prefix: str):
+    """fmpy's get/set method of an FMI 3.0 variable's type, and its value reference."""
+    var = component.variables[name]
+    kind = ("Float64" if var.type in FLOAT_TYPES else "Boolean" if var.type == "Boolean"
+            else "Int64" if var.type == "Enumeration" else var.type)
+    return getattr(component.fmu, prefix + kind), [var.valueReference], var.type
+
+
 @contextlib.contextmanager
 def _connectors_seeded_from_initial_values():
-    """Wrap fmpy.ssp.simulation.instantiate_fmu: once every component of a
-    system is initialised, give each input connector the current value of the
-    output it is connected to (instead of fmpy's 0.0)."""
+    """Wrap fmpy.ssp.simulation: once every component of a system is
+    initialised, give each input connector the current value of the output it
+    is connected to (instead of fmpy's 0.0); run FMI 3.0 components too."""
     import fmpy.ssp.simulation as ssp_simulation
+    from fmpy import read_model_description
+    from fmpy.fmi3 import FMU3Slave
     from fmpy.ssp.ssd import Component
 
-    original = ssp_simulation.instantiate_fmu
+    originals = {name: getattr(ssp_simulation, name) for name in ("instantiate_fmu", "get_value", "set_value")}
     ready = []
 
-    def instantiate_and_seed(component, *args, **kwargs):
-        original(component, *args, **kwargs)
+    def get_value(component, name):
+        if not isinstance(component.fmu, FMU3Slave):
+            return originals["get_value"](component, name)
+        get, vr, var_type = _accessor(component, name, "get")
+        return get(vr)[0]
+
+    def set_value(component, name, value):
+        if not isinstance(component.fmu, FMU3Slave):
+            return originals["set_value"](component, name, value)
+        set_, vr, var_type = _accessor(component, name, "set")
+        set_(vr, [float(value) if var_type in FLOAT_TYPES else bool(value) if var_type == "Boolean"
+                  else int(value)])
+
+    def instantiate_and_seed(component, ssp_unzipdir, *args, **kwargs):
+        import os
+        source = os.path.join(ssp_unzipdir, component.source)
+        if str(read_model_description(source, validate=False).fmiVersion).startswith("3."):
+            _fmi3_instantiate(component, ssp_unzipdir, *args, **kwargs)
+        else:
+            originals["instantiate_fmu"](component, ssp_unzipdir, *args, **kwargs)
         for connector in component.connectors:
             if connector.kind == "output":
                 connector.value = ssp_simulation.get_value(component, connector.name)
@@ -196,10 +262,12 @@ def _connectors_seeded_from_initial_values():
                 end.value = start.value
 
     ssp_simulation.instantiate_fmu = instantiate_and_seed
+    ssp_simulation.get_value, ssp_simulation.set_value = get_value, set_value
     try:
         yield
     finally:
-        ssp_simulation.instantiate_fmu = original
+        for name, original in originals.items():
+            setattr(ssp_simulation, name, original)
 
 
 def simulate_ssp_file(ssp_path: Path, dt: float, t_end: float) -> np.ndarray:

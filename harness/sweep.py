@@ -121,7 +121,8 @@ def _loaded_fmu(path: str, role: str):
     freeInstance unloads the library, and a fresh extraction per run would load
     a new copy of pythonfmu's library each time (memory that never comes back).
     """
-    from fmpy import extract, platform, sharedLibraryExtension
+    from fmpy import extract
+    from harness.fmu_instance import shared_library
     from harness.interface import read_fmu
 
     stat = os.stat(path)
@@ -133,7 +134,7 @@ def _loaded_fmu(path: str, role: str):
         handles = []
         for interface in (fmu.description.modelExchange, fmu.description.coSimulation):
             if interface is not None:
-                binary = Path(folder) / "binaries" / platform / (interface.modelIdentifier + sharedLibraryExtension)
+                binary = shared_library(folder, fmu.description, interface.modelIdentifier)
                 if binary.is_file() and not any(h._name == str(binary) for h in handles):
                     handles.append(ctypes.CDLL(str(binary)))
         hit = _FMU_CACHE[key] = {"fmu": fmu, "folder": folder, "handles": handles}

@@ -296,3 +296,167 @@ def renamed_toy_plant_fmu(base_dir: Path) -> Path:
             "class HarnessToyPlant", "class HarnessRenamedToyPlant")
         _BUILT[key] = _build_pythonfmu(source, "harness_test_renamed_toy_plant", base_dir / "renamed_toy_plant")
     return _BUILT[key]
+
+
+# ---------------------------------------------------------------------------
+# FMI 3.0 editions of the toys, built from C (tests/fmi3_toys/toy_fmi3.c)
+# ---------------------------------------------------------------------------
+# (name, value reference, type, causality, variability, initial, start); FMI 3.0
+# value references are unique across types.  Same names, defaults and laws as
+# the pythonfmu toys above.
+FMI3_TOY_VARIABLES = {
+    "HarnessToyPlant3": [
+        ("u", 1, "Float64", "input", "continuous", None, 0.0),
+        ("s_h", 2, "Float64", "input", "continuous", None, 0.35),
+        ("theta", 3, "Float64", "output", "continuous", "exact", 0.0),
+        ("psi0", 4, "Float64", "output", "continuous", "exact", 0.0),
+        ("dtheta", 5, "Float64", "output", "continuous", "exact", 0.0),
+        ("dpsi0", 6, "Float64", "output", "continuous", "exact", 0.0),
+        ("psi0_ref", 7, "Float64", "output", "continuous", "calculated", None),
+        ("g", 8, "Float64", "parameter", "tunable", "exact", 9.81),
+        ("length", 9, "Float64", "parameter", "tunable", "exact", 0.5),
+        ("coupling", 10, "Float64", "parameter", "tunable", "exact", 2.0),
+        ("max_step", 11, "Float64", "parameter", "tunable", "exact", 1e-3),
+        ("der(theta)", 12, "Float64", "local", "continuous", "calculated", None),
+        ("der(psi0)", 13, "Float64", "local", "continuous", "calculated", None),
+        ("der(dtheta)", 14, "Float64", "local", "continuous", "calculated", None),
+        ("der(dpsi0)", 15, "Float64", "local", "continuous", "calculated", None),
+    ],
+    "HarnessPdController3": [
+        ("theta", 1, "Float64", "input", "continuous", None, 0.0),
+        ("psi0", 2, "Float64", "input", "continuous", None, 0.0),
+        ("dtheta", 3, "Float64", "input", "continuous", None, 0.0),
+        ("dpsi0", 4, "Float64", "input", "continuous", None, 0.0),
+        ("psi0_ref", 5, "Float64", "input", "continuous", None, 0.0),
+        ("u", 6, "Float64", "output", "continuous", "calculated", None),
+        ("s_h", 7, "Float64", "output", "continuous", "calculated", None),
+        ("k_theta", 8, "Float64", "parameter", "tunable", "exact", -20.0),
+        ("k_dtheta", 9, "Float64", "parameter", "tunable", "exact", -4.0),
+        ("k_psi0", 10, "Float64", "parameter", "tunable", "exact", 0.0),
+        ("k_dpsi0", 11, "Float64", "parameter", "tunable", "exact", 0.0),
+        ("s_h_start", 12, "Float64", "parameter", "tunable", "exact", 0.35),
+        ("s_h_end", 13, "Float64", "parameter", "tunable", "exact", 0.6),
+        ("t_ramp", 14, "Float64", "parameter", "tunable", "exact", 10.0),
+        ("fallbacks", 15, "Int32", "output", "discrete", "calculated", None),
+    ],
+}
+FMI3_TOY_SOURCE = Path(__file__).parent / "fmi3_toys" / "toy_fmi3.c"
+
+
+def _fmi3_header(name: str, token: str) -> str:
+    variables = FMI3_TOY_VARIABLES[name]
+    n_vr = max(v[1] for v in variables) + 1
+    starts = ["0.0"] * n_vr
+    names = ['"?"'] * n_vr
+    lines = [f'#define INSTANTIATION_TOKEN "{token}"', f"#define N_VR {n_vr}"]
+    for var_name, vr, _, _, _, _, start in variables:
+        if not var_name.startswith("der("):
+            lines.append(f"#define VR_{var_name} {vr}")
+        names[vr] = f'"{var_name}"'
+        if start is not None:
+            starts[vr] = repr(float(start))
+    if not any(v[0] == "fallbacks" for v in variables):
+        lines.append("#define VR_fallbacks 0")
+    lines.append("#define START_VALUES {" + ", ".join(starts) + "}")
+    lines.append("static const char *const VARIABLE_NAMES[N_VR] = {" + ", ".join(names) + "};")
+    return "\n".join(lines) + "\n"
+
+
+def _fmi3_model_description(name: str, token: str, model_exchange: bool) -> str:
+    variables = FMI3_TOY_VARIABLES[name]
+    by_name = {v[0]: v[1] for v in variables}
+    rows = ['    <Float64 name="time" valueReference="0" causality="independent" variability="continuous"/>']
+    for var_name, vr, var_type, causality, variability, initial, start in variables:
+        attrs = f'name="{var_name}" valueReference="{vr}" causality="{causality}" variability="{variability}"'
+        if initial is not None and causality != "input":
+            attrs += f' initial="{initial}"'
+        if var_name.startswith("der("):
+            attrs += f' derivative="{by_name[var_name[4:-1]]}"'
+        if start is not None:
+            attrs += f' start="{start!r}"'
+        rows.append(f"    <{var_type} {attrs}/>")
+    outputs = [v[1] for v in variables if v[3] == "output"]
+    derivatives = [v[1] for v in variables if v[0].startswith("der(")]
+    initial_unknowns = [v[1] for v in variables
+                        if v[5] == "calculated" and (v[3] == "output" or v[0].startswith("der("))]
+    structure = ([f'    <Output valueReference="{vr}"/>' for vr in outputs]
+                 + [f'    <ContinuousStateDerivative valueReference="{vr}"/>' for vr in derivatives]
+                 + [f'    <InitialUnknown valueReference="{vr}"/>' for vr in initial_unknowns])
+    me = f'  <ModelExchange modelIdentifier="{name}"/>\n' if model_exchange else ""
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="3.0" modelName="{name}" instantiationToken="{token}"
+  description="FMI 3.0 toy of the harness tests" generationTool="tests/test_harness_support.py">
+{me}  <CoSimulation modelIdentifier="{name}" canHandleVariableCommunicationStepSize="true"/>
+  <LogCategories>
+    <Category name="logEvents"/>
+    <Category name="logStatusError"/>
+  </LogCategories>
+  <DefaultExperiment startTime="0" stopTime="2" stepSize="0.01"/>
+  <ModelVariables>
+{chr(10).join(rows)}
+  </ModelVariables>
+  <ModelStructure>
+{chr(10).join(structure)}
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def _build_fmi3_toy(name: str, out_dir: Path) -> Path:
+    """Compile the toy's C for this platform and zip it with its model description."""
+    import hashlib
+    import re
+    import subprocess
+    import zipfile
+
+    import fmpy
+    from fmpy import platform_tuple, sharedLibraryExtension
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    headers = Path(fmpy.__file__).parent / "c-code"
+    model_exchange = name == "HarnessToyPlant3"
+    define = "TOY_PLANT" if model_exchange else "TOY_CONTROLLER"
+    token = "{" + hashlib.sha1((FMI3_TOY_SOURCE.read_text() + repr(FMI3_TOY_VARIABLES[name])).encode())\
+        .hexdigest()[:32] + "}"
+    (out_dir / "toy_vrs.h").write_text(_fmi3_header(name, token))
+    flags = ["-O2", "-fPIC", "-Wall", f"-D{define}", f"-I{headers}", f"-I{out_dir}"]
+    obj = out_dir / "toy.o"
+    subprocess.run(["gcc", *flags, "-c", str(FMI3_TOY_SOURCE), "-o", str(obj)], check=True)
+    # fmpy looks up every function of fmi3Functions.h: the ones the toy has no use
+    # for return fmi3Error (or NULL), as FMI 3.0.1 asks
+    declared = re.findall(r"typedef\s+[^;(]*?\b(fmi3\w+)TYPE\s*\(", (headers / "fmi3FunctionTypes.h").read_text())
+    defined = set(re.findall(r"\bT\s+(fmi3\w+)$", subprocess.run(["nm", str(obj)], capture_output=True, text=True,
+                                                                  check=True).stdout, re.M))
+    stubs = []
+    for function in sorted(set(declared) - defined):
+        if "Instantiate" in function:
+            stubs.append(f"void *{function}(void) {{ return 0; }}")
+        elif function == "fmi3FreeInstance":
+            stubs.append(f"void {function}(void) {{ }}")
+        else:
+            stubs.append(f"int {function}(void) {{ return 3; /* fmi3Error */ }}")
+    (out_dir / "stubs.c").write_text("\n".join(stubs) + "\n")
+    binary = out_dir / (name + sharedLibraryExtension)
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", str(obj), str(out_dir / "stubs.c"), "-o", str(binary), "-lm"],
+                   check=True)
+    fmu = out_dir / f"{name}.fmu"
+    with zipfile.ZipFile(fmu, "w") as zf:
+        zf.writestr("modelDescription.xml", _fmi3_model_description(name, token, model_exchange))
+        zf.write(binary, f"binaries/{platform_tuple}/{binary.name}")
+    return fmu
+
+
+def fmi3_toy_plant_fmu(base_dir: Path) -> Path:
+    """The toy plant as an FMI 3.0 FMU (Co-Simulation and Model Exchange)."""
+    key = ("fmi3_toy_plant",)
+    if key not in _BUILT:
+        _BUILT[key] = _build_fmi3_toy("HarnessToyPlant3", base_dir / "fmi3_toy_plant")
+    return _BUILT[key]
+
+
+def fmi3_pd_controller_fmu(base_dir: Path) -> Path:
+    """The PD controller as an FMI 3.0 Co-Simulation FMU."""
+    key = ("fmi3_pd_controller",)
+    if key not in _BUILT:
+        _BUILT[key] = _build_fmi3_toy("HarnessPdController3", base_dir / "fmi3_pd_controller")
+    return _BUILT[key]

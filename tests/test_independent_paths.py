@@ -91,10 +91,10 @@ class _Recorder:
     def __init__(self):
         self.calls = []
 
-    def setReal(self, vrs, values):
+    def set_float(self, vrs, values, t=None):
         self.calls.append(("set", tuple(vrs), tuple(values)))
 
-    def doStep(self, t, h):
+    def do_step(self, t, h):
         self.calls.append(("step", t, h))
 
 
@@ -103,13 +103,13 @@ def test_cs_plant_substeps_hold_the_ramp_midpoint():
     from harness.cosim import SHRamp, _CSPlant
 
     plant = object.__new__(_CSPlant)  # only the stepping logic; no FMU behind it
-    plant.fmu = _Recorder()
-    plant.call = lambda what, fn, *args, t=None: fn(*args)
+    recorder = _Recorder()
+    plant.set_float, plant.do_step = recorder.set_float, recorder.do_step
     ramp = SHRamp(vr=9, t0=1.0, s_h=0.5, rate=0.05)
     t, t_next = 1.0, 1.0 + 1e-3
     plant.advance(t, t_next, ramp)
-    sets = [c for c in plant.fmu.calls if c[0] == "set"]
-    steps = [c for c in plant.fmu.calls if c[0] == "step"]
+    sets = [c for c in recorder.calls if c[0] == "set"]
+    steps = [c for c in recorder.calls if c[0] == "step"]
     assert len(steps) >= 4 and len(sets) == len(steps)
     assert steps[0][1] == t and math.isclose(steps[-1][1] + steps[-1][2], t_next, abs_tol=1e-15)
     for (_, vrs, (value,)), (_, a, h) in zip(sets, steps):
