@@ -12,14 +12,8 @@ from controller import ControllerSettings, RECOMMENDED_SAMPLING_PERIOD
 from controller.closed_loop import equilibrium_state, plant_interval_function, simulate
 from controller.model_functions import ModelFunctions
 from controller.schedule import GaitSchedule
-from fmu_src.model import SnakeModel
 
 NMPC_Q = dict(q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return SnakeModel()
 
 
 @pytest.fixture(scope="module")

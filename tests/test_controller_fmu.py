@@ -47,11 +47,6 @@ def fmu_path(tmp_path_factory):
     return build_controller_fmu(tmp_path_factory.mktemp("controller_fmu"), k=5)
 
 
-@pytest.fixture(scope="module")
-def model():
-    return SnakeModel(k=5)
-
-
 def fmu_parameters(settings: ControllerSettings) -> dict:
     return {name: getattr(settings, name) for name in SETTINGS_NAMES}
 

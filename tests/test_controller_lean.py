@@ -12,17 +12,11 @@ from controller.cgmres import CGMRESBuilder, terminal_vector
 from controller.cgmres_lean import (LeanCGMRESBuilder, computed_stages, count_flops, geometry_breakpoints,
                                     geometry_table_error, interpolation_matrix)
 from controller.closed_loop import simulate
-from controller.model_functions import ModelFunctions
 from controller.rolling import RollingController
 from controller.settings import ControllerSettings
 from fmu_src.model import SnakeModel
 
 N = 8
-
-
-@pytest.fixture(scope="module")
-def functions():
-    return ModelFunctions.from_model(SnakeModel())
 
 
 @pytest.fixture(scope="module")

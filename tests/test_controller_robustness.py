@@ -20,11 +20,6 @@ PSI_OFFSET = -0.05
 THETA0 = 0.02
 
 
-@pytest.fixture(scope="module")
-def model():
-    return SnakeModel()
-
-
 def _perturbed(model, t0=0.0, theta=THETA0, psi_error=PSI_OFFSET, settings=None):
     s_h = 0.35 if settings is None else RollingController.from_model(model, settings).s_h(t0)
     return np.array([theta, model.psi0_ref(s_h) + psi_error, 0.0, 0.0])

@@ -20,11 +20,6 @@ from fmu_src.model import SnakeModel
 N = 8
 
 
-@pytest.fixture(scope="module")
-def functions():
-    return ModelFunctions.from_model(SnakeModel())
-
-
 def _point(functions, seed=3):
     settings = ControllerSettings(terminal_weight=1.0).resolved(functions.s_h_range_values)
     rng = np.random.default_rng(seed)

@@ -18,11 +18,6 @@ CONTROLLER_DIR = Path(__file__).resolve().parents[1] / "controller"
 
 
 @pytest.fixture(scope="module")
-def model():
-    return SnakeModel()
-
-
-@pytest.fixture(scope="module")
 def nmpc(model):
     # with the terminal cost: its LQ start and restart behaviour are checked below
     return RollingController.from_model(model, ControllerSettings(terminal_weight=1.0))

@@ -21,11 +21,6 @@ PAPER_NMPC = dict(mode=1, q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0, r=
 
 
 @pytest.fixture(scope="session")
-def fmus(tmp_path_factory):
-    return project_fmus(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
-
-
-@pytest.fixture(scope="session")
 def native_controller(tmp_path_factory):
     fmu = native_controller_fmu(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
     if fmu is None:

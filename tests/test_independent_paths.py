@@ -20,12 +20,6 @@ import pytest
 
 from controller import ControllerSettings, RollingController
 from fmu_src.model import SnakeModel
-from test_harness_support import project_fmus
-
-
-@pytest.fixture(scope="module")
-def model():
-    return SnakeModel()
 
 
 def _drive(ctrl, t0: float, n: int, dt: float = 0.01) -> np.ndarray:
@@ -117,11 +111,6 @@ def test_cs_plant_substeps_hold_the_ramp_midpoint():
         assert value == pytest.approx(0.5 + 0.05 * (a + h / 2 - 1.0), abs=1e-15)
     for (_, a, h), (_, b, _) in zip(steps[:-1], steps[1:]):
         assert math.isclose(a + h, b, abs_tol=1e-15)
-
-
-@pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    return project_fmus(tmp_path_factory.getbasetemp() / "independent_paths", k=5)
 
 
 def test_cs_plant_with_the_ramp_follows_the_moving_reference(fmus):

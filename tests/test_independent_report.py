@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 
 from paper_check import EXPECTED_CRITERIA
-from test_harness_support import project_fmus
 
 
 def test_paper_criteria_are_the_documented_ones():
@@ -71,11 +70,6 @@ def test_bench_figures_of_a_hand_made_run():
     assert fig["controller_do_step_us_median"] == pytest.approx(400.0)
     assert fig["plant_step_us_median"] == pytest.approx(20.0)
     assert fig["max_abs_theta_rad"] == 0.2 and fig["wall_s"] == 1.5 and fig["controller_init_s"] == 0.25
-
-
-@pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    return project_fmus(tmp_path_factory.getbasetemp() / "independent_report", k=5)
 
 
 def test_bench_figures_are_relations_of_the_measured_run(fmus):

@@ -8,11 +8,6 @@ from scipy.integrate import solve_ivp
 from fmu_src.model import SnakeModel, parameter_vector, symbolic_model, PARAMETER_NAMES
 
 
-@pytest.fixture(scope="module")
-def model():
-    return SnakeModel()
-
-
 def s_grid(model, n=200):
     return np.linspace(*model.s_h_range, n)
 

@@ -12,18 +12,12 @@ pytest.importorskip("mujoco")
 
 from harness.cosim import CosimError, _CSInstance  # noqa: E402
 from harness.interface import read_fmu  # noqa: E402
-from test_harness_support import project_fmus  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def multibody_fmu(tmp_path_factory):
     from fmu_src.multibody.build import build_multibody_fmu
     return build_multibody_fmu(tmp_path_factory.getbasetemp() / "multibody_fmu")
-
-
-@pytest.fixture(scope="session")
-def fmus(tmp_path_factory):
-    return project_fmus(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
 
 
 def test_interface_of_the_plant(multibody_fmu):

@@ -27,11 +27,9 @@ from fmpy.validation import validate_fmu
 from controller.closed_loop import _plant, equilibrium_state
 from controller.rolling import is_warm
 from controller.fmu.variables import SETTINGS, controller_variables
-from controller.model_functions import ModelFunctions
 from controller.native_fmu import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
 from controller.rolling import RollingController
 from controller.settings import ControllerSettings
-from fmu_src.model import SnakeModel
 
 STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
 DT = 1e-3
@@ -50,11 +48,6 @@ def unzipdir(fmu_path, tmp_path_factory):
 @pytest.fixture(scope="session")
 def md(unzipdir):
     return read_model_description(unzipdir)
-
-
-@pytest.fixture(scope="session")
-def functions():
-    return ModelFunctions.from_model(SnakeModel())
 
 
 class Instance:

@@ -16,7 +16,6 @@ import pytest
 from scipy.linalg import solve_continuous_are
 
 from controller import ControllerSettings, RollingController
-from controller.model_functions import ModelFunctions
 from controller.native import find_compiler
 from controller.native_core import CORE_SCENARIOS, core_scenarios
 from controller.nslqc import solve_riccati
@@ -26,16 +25,6 @@ pytestmark = pytest.mark.skipif(find_compiler() is None, reason="needs a C compi
 
 DT = 1e-3
 U_TOLERANCE = 1e-9
-
-
-@pytest.fixture(scope="module")
-def model():
-    return SnakeModel()
-
-
-@pytest.fixture(scope="module")
-def functions(model):
-    return ModelFunctions.from_model(model)
 
 
 @pytest.fixture(scope="module")

@@ -17,14 +17,8 @@ import pytest
 
 from harness.campaign import CampaignError, load_campaign
 from harness.sweep import Measurement, ResultStore, execute_run, judge, read_results
-from test_harness_support import project_fmus
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    return project_fmus(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="module")

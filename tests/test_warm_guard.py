@@ -21,11 +21,9 @@ import pytest
 
 from controller import ControllerSettings, RollingController
 from controller.closed_loop import simulate
-from controller.model_functions import ModelFunctions
 from controller.native import find_compiler
 from controller.rolling import WARM_GUARD_COUNT, WARM_GUARD_GROWTH, WARM_GUARD_HOLD, is_warm, update_builder
 from controller.settings import RUNTIME_PARAMETER_NAMES
-from fmu_src.model import SnakeModel
 
 WARM = "lean-fw"
 DT = 1e-3
@@ -34,16 +32,6 @@ DT = 1e-3
 DISTURBANCE, DISTURBANCE_STEP = 0.3, 5000
 
 needs_gcc = pytest.mark.skipif(find_compiler() is None, reason="needs a C compiler (gcc)")
-
-
-@pytest.fixture(scope="module")
-def model():
-    return SnakeModel()
-
-
-@pytest.fixture(scope="module")
-def functions(model):
-    return ModelFunctions.from_model(model)
 
 
 @pytest.fixture(scope="module")
