@@ -85,9 +85,16 @@ def _cmd_run(args) -> None:
 
     plant, controller, params = _open_fmus(args)
     config = _run_config(args, params)
-    result = run_cosimulation(plant, controller, config)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    trace = open(args.trace_fmi, "w") if args.trace_fmi else None
+    if trace is not None:
+        config.fmi_call_logger = lambda line: trace.write(line + "\n")
+    try:
+        result = run_cosimulation(plant, controller, config)
+    finally:
+        if trace is not None:
+            trace.close()
     write_csv(out / "result.csv", result.data)
     summary = run_summary(result, config, plant.path, controller.path)
     summary["mode"] = args.mode
@@ -219,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "default: the FMU's own default")
     _add_run_options(p)
     p.add_argument("--out", required=True, help="output folder: result.csv, metrics.json, result.png")
+    p.add_argument("--trace-fmi", type=Path, metavar="FILE",
+                   help="write every FMI call of both FMUs to FILE, one line each (fmpy's fmiCallLogger; slow)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("ssp", help="write SnakeRollingSystem.ssp (both FMUs, connections, parameters) "

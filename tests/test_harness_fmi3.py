@@ -157,3 +157,23 @@ def test_a_campaign_runs_an_fmi3_controller(toys, tmp_path):
     rows = [execute_run(run, {}) for run in load_campaign(path).runs]
     assert [row["status"] for row in rows] == ["ok", "ok"], [row["reason"] for row in rows]
     assert rows[0]["rms_theta"] != rows[1]["rms_theta"]   # the varied gain reached the FMI 3.0 FMU
+
+
+def test_the_command_line_runs_and_traces_a_mixed_loop_and_writes_its_ssp(toys, tmp_path):
+    import subprocess
+    import sys
+
+    common = ["--plant", toys["plant", "3.0"], "--controller", toys["controller", "2.0"], "--dt", "0.01",
+              "--t-end", "0.1", "--param", "theta=0.1"]
+    trace = tmp_path / "trace.txt"
+    run = subprocess.run([sys.executable, "-m", "harness", "run", *map(str, common), "--out", str(tmp_path / "run"),
+                          "--trace-fmi", str(trace)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    calls = trace.read_text().splitlines()
+    assert sum(line.startswith("fmi3GetContinuousStateDerivatives(") for line in calls) > 10  # ME plant, CVode
+    assert sum(line.startswith("fmi2DoStep(") for line in calls) == 10                          # the controller
+    ssp = subprocess.run([sys.executable, "-m", "harness", "ssp", *map(str, common), "--out", str(tmp_path / "ssp")],
+                         capture_output=True, text=True, timeout=300)
+    assert ssp.returncode == 0, ssp.stderr
+    import json
+    assert json.loads((tmp_path / "ssp" / "ssp_check.json").read_text())["matches"]
