@@ -1,48 +1,28 @@
 """Testing a controller FMU against the snake plant with pytest and ``harness.simulate_closed_loop``.
 
-Copy this file next to your own tests.  It tests the controller FMU named by
-the environment variable CONTROLLER_FMU on the plant FMU PLANT_FMU; without
-them (as in this repository's CI) it builds the project's plant and native
-controller once per session into a temporary folder.
+Copy this file next to your own tests, with fixtures ``plant_fmu`` and
+``controller_fmu`` that give the FMU paths (examples/conftest.py here: the
+environment variables PLANT_FMU and CONTROLLER_FMU, else this repository's
+plant and native controller).
 
     CONTROLLER_FMU=my/Controller.fmu PLANT_FMU=build/SnakePassiveJoint.fmu pytest examples/test_my_controller.py
 """
 import math
-import os
-from pathlib import Path
 
 import pytest
 
 import harness
-
-
-@pytest.fixture(scope="session")
-def fmus(tmp_path_factory):
-    """(plant, controller) FMU paths: from the environment, else built once for the session."""
-    plant, controller = os.environ.get("PLANT_FMU"), os.environ.get("CONTROLLER_FMU")
-    if plant is None or controller is None:
-        import build_fmu
-
-        out = tmp_path_factory.mktemp("example_fmus")
-        if plant is None:
-            build_fmu.main(["--out", str(out), "--only", "plant"])
-            plant = out / "SnakePassiveJoint.fmu"
-        if controller is None:
-            build_fmu.main(["--out", str(out), "--only", "native-controller"])
-            controller = out / "RollingControllerNative.fmu"
-    return Path(plant), Path(controller)
-
 
 # what each law must achieve in 1 s from theta = 0.05 rad: max |theta| (rad), |theta| at the end (rad)
 REQUIRED = {"nslqc": (0.1, 0.1), "nmpc": (0.1, 0.01)}
 
 
 @pytest.mark.parametrize("mode", sorted(REQUIRED))
-def test_the_controller_keeps_the_passive_joint_small(fmus, mode):
-    plant, controller = fmus
+def test_the_controller_keeps_the_passive_joint_small(plant_fmu, controller_fmu, mode):
     # 1 s of the paper's gait at the controller's own sampling period (its DefaultExperiment),
     # from a passive joint deflected by 0.05 rad
-    result = harness.simulate_closed_loop(plant, controller, mode=mode, t_end=1.0, parameters={"theta": 0.05})
+    result = harness.simulate_closed_loop(plant_fmu, controller_fmu, mode=mode, t_end=1.0,
+                                          parameters={"theta": 0.05})
     max_theta, final_theta = REQUIRED[mode]
     assert result.data["time"][-1] == 1.0
     assert all(math.isfinite(v) for v in result.data["theta"])
@@ -52,7 +32,6 @@ def test_the_controller_keeps_the_passive_joint_small(fmus, mode):
     assert not result.metrics.get("control_lost", False)
 
 
-def test_a_parameter_the_fmus_do_not_have_is_refused(fmus):
-    plant, controller = fmus
+def test_a_parameter_the_fmus_do_not_have_is_refused(plant_fmu, controller_fmu):
     with pytest.raises(harness.InterfaceError, match="no_such_gain"):
-        harness.simulate_closed_loop(plant, controller, t_end=0.1, parameters={"no_such_gain": 1.0})
+        harness.simulate_closed_loop(plant_fmu, controller_fmu, t_end=0.1, parameters={"no_such_gain": 1.0})
