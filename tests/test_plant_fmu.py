@@ -21,13 +21,14 @@ import c_driver_support
 import system_deps
 from fmpy import extract, read_model_description, simulate_fmu
 from fmpy.fmi1 import FMICallException
-from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Error, fmi2LastSuccessfulTime)
 from fmpy.util import read_csv, read_ref_opt_file, validate_result
 from fmpy.validation import validate_fmu
 
 import build_fmu
 from fmu_src import model, plant_fmu
+from harness.fmu_instance import FmuInstance
 
 STATES = model.STATE_NAMES
 
@@ -74,27 +75,19 @@ def reference(scenario):
 
 
 class Instance:
-    """fmpy low-level FMU instance whose log messages are collected in ``messages``."""
+    """The plant through the project's FMU driver (harness.fmu_instance): its own logger (no fmpy
+    proxy: messages are not cut), log messages in ``messages`` as (status, category, text)."""
 
-    def __init__(self, unzipdir, md, kind="CoSimulation", name="instance", logging_on=False, proxy=True):
-        from fmpy import calloc, free
-        from fmpy.logging import addLoggerProxy
-
-        fmu_class = FMU2Slave if kind == "CoSimulation" else FMU2Model
-        self.fmu = fmu_class(guid=md.guid, unzipDirectory=str(unzipdir),
-                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+    def __init__(self, unzipdir, md, kind="CoSimulation", name="instance", logging_on=False):
+        self.driver = FmuInstance(unzipdir, "cs" if kind == "CoSimulation" else "me", "plant", name,
+                                  description=md, unzipdir=unzipdir)
+        self.fmu = self.driver.fmu
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.messages: list[tuple[int, str, str]] = []
-        self.callbacks = fmi2CallbackFunctions()  # kept alive as long as the instance
-        self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
-        self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        if proxy:  # fmpy's C proxy formats the message, into a buffer of fixed size
-            addLoggerProxy(ctypes.byref(self.callbacks))
-        self.fmu.instantiate(callbacks=self.callbacks, loggingOn=logging_on)
+        self.driver.instantiate(logging_on=logging_on)
 
-    def _log(self, env, name, status, category, message):
-        self.messages.append((status, category.decode(), message.decode()))
+    @property
+    def messages(self) -> list[tuple[int, str, str]]:
+        return list(self.driver.records)
 
     def errors(self):
         return [text for status, _, text in self.messages if status >= fmi2Error]
@@ -118,8 +111,8 @@ def instance(unzipdir, md):
     """Factory of instances that are all freed after the test."""
     created = []
 
-    def make(kind="CoSimulation", name="instance", logging_on=False, proxy=True):
-        created.append(Instance(unzipdir, md, kind, name, logging_on, proxy))
+    def make(kind="CoSimulation", name="instance", logging_on=False):
+        created.append(Instance(unzipdir, md, kind, name, logging_on))
         return created[-1]
 
     yield make
@@ -853,8 +846,9 @@ def test_a_step_needing_too_many_substeps_is_refused_naming_the_limit(instance):
 
 
 def test_long_messages_are_not_cut(instance):
-    """The wrapper sizes its messages (no 1024-byte cut) and escapes '%', so a
-    logger that does not format (here: no fmpy proxy) gets the full text."""
-    inst = instance(proxy=False)
+    """The wrapper sizes its messages (no 1024-byte cut) and escapes '%' (the printf
+    format of FMI 2.0's logger), so a logger that does not format, here the
+    driver's (%% read as %), gets the full text."""
+    inst = instance()
     name = "x" * 5000 + "%_end"
-    expect_error(inst, inst.fmu.setDebugLogging, True, [name], match=name.replace("%", "%%") + '"')
+    expect_error(inst, inst.fmu.setDebugLogging, True, [name], match=name + '"')
