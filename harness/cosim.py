@@ -8,7 +8,7 @@ At every communication point t_n the master
 3. holds the controller's ``u`` constant over [t_n, t_n + dt] (zero-order
    hold) and advances the plant to t_n + dt: a Model Exchange plant with
    fmpy's CVode, restarted at every communication point because the held
-   inputs jump there; a Co-Simulation plant with its own ``fmi2DoStep``.
+   inputs jump there; a Co-Simulation plant with its own ``fmiDoStep``.
 
 ``s_h`` is held like u by default (``s_h_hold="zoh"``): that is what any FMI
 importer does with a connection, so a run here is what a user's own tool
@@ -33,11 +33,14 @@ still the controller's outputs at t_n.  ``harness.interop`` checks that those
 masters give the same run.
 
 Initialisation is the masters' too: the controller enters Initialization Mode
-with the plant's start state, its outputs are read there (FMI 2.0 lets an
+with the plant's start state, its outputs are read there (FMI 2.0 and 3.0 let an
 importer read outputs with initial="calculated" in that mode, and libcosim and
 Ecos pass them through the connections before anyone exits it), and the
 plant is initialised with that s_h.  A controller whose outputs are only
-right after fmi2ExitInitializationMode fails here as it would there.
+right after exitInitializationMode fails here as it would there.
+
+Either FMU may be FMI 2.0 or FMI 3.0 (any mix): each instance is the one FMU
+driver of ``harness.fmu_instance``, which hides the version.
 """
 from __future__ import annotations
 
@@ -114,7 +117,7 @@ class RunResult:
     data: np.ndarray            # structured array, one row per communication point
     plant_interface: str
     wall_s: float               # whole run, initialisation included
-    controller_step_wall_s: np.ndarray   # per step: wall time inside the controller's fmi2DoStep
+    controller_step_wall_s: np.ndarray   # per step: wall time inside the controller's doStep
     plant_step_wall_s: np.ndarray        # per step: wall time advancing the plant
     log: list[str]
     controller_init_wall_s: float = 0.0  # instantiate to exitInitializationMode (NSLQC: the Riccati solve)

@@ -30,6 +30,7 @@ from controller.fmu.variables import SETTINGS, controller_variables
 from controller.native_fmu import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
 from controller.rolling import RollingController
 from controller.settings import ControllerSettings
+from harness.fmu_instance import FmuInstance
 
 STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
 DT = 1e-3
@@ -51,27 +52,20 @@ def md(unzipdir):
 
 
 class Instance:
-    """fmpy FMU2Slave of the native controller; log messages in ``messages``; values by name."""
+    """The native controller through the project's FMU driver (harness.fmu_instance); log messages
+    in ``messages`` as (status, category, text); values by name."""
 
     def __init__(self, unzipdir, md, name="controller", logging_on=True, kind="CoSimulation"):
-        from fmpy import calloc, free
-        from fmpy.logging import addLoggerProxy
-
-        cls = FMU2Slave if kind == "CoSimulation" else FMU2Model
-        self.fmu = cls(guid=md.guid, unzipDirectory=str(unzipdir), modelIdentifier=MODEL_IDENTIFIER,
-                       instanceName=name)
+        self.driver = FmuInstance(unzipdir, "cs" if kind == "CoSimulation" else "me", "controller", name,
+                                  description=md, unzipdir=unzipdir)
+        self.fmu = self.driver.fmu
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         self.type = {v.name: v.type for v in md.modelVariables}
-        self.messages: list[tuple[int, str, str]] = []
-        self.callbacks = fmi2CallbackFunctions()
-        self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
-        self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        addLoggerProxy(ctypes.byref(self.callbacks))
-        self.fmu.instantiate(callbacks=self.callbacks, loggingOn=logging_on)
+        self.driver.instantiate(logging_on=logging_on)
 
-    def _log(self, env, name, status, category, message):
-        self.messages.append((status, category.decode(), message.decode()))
+    @property
+    def messages(self) -> list[tuple[int, str, str]]:
+        return list(self.driver.records)
 
     def errors(self):
         return [text for status, _, text in self.messages if status >= fmi2Error]
