@@ -126,6 +126,7 @@ class RunResult:
     fallbacks: int | None = None         # the controller's ``fallbacks`` output at t_end, when it has one
     control_lost_at: float | None = None  # first communication point with the controller's control_lost = 1
     config: RunConfig | None = None      # the options of the run, dt and t_end resolved
+    fmi_versions: dict = field(default_factory=dict)  # role -> "2.0" / "3.0"
 
 
 def resolve_experiment(config: RunConfig, plant: FmuInterface, controller: FmuInterface) -> RunConfig:
@@ -164,7 +165,7 @@ def route_parameters(params: dict[str, float], plant: FmuInterface, controller: 
     if unknown:
         known = sorted(set(plant_tunable) | set(controller_tunable))
         raise InterfaceError(f"unknown --param {', '.join(unknown)}: neither FMU has it "
-                             f"(known: {', '.join(known)})")
+                             f"(known: {', '.join(known)})", problems=[f"{name}: no such parameter" for name in unknown])
     return to_plant, to_controller
 
 
@@ -434,20 +435,23 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
     The low-level entry (FMUs already read); ``harness.simulate_closed_loop`` is the documented one.
     """
     config.validate()
-    config = resolve_experiment(config, plant, controller)
-    config.validate()
     if config.plant_interface == "me" and not plant.supports_me:
-        raise InterfaceError(f"plant FMU {plant.path.name} has no Model Exchange interface; use --plant-interface cs")
+        raise InterfaceError(f"plant FMU {plant.path.name} has no Model Exchange interface; use --plant-interface cs",
+                             role="plant", fmu=plant.path.name)
     if config.plant_interface == "cs" and not plant.supports_cs:
-        raise InterfaceError(f"plant FMU {plant.path.name} has no Co-Simulation interface; use --plant-interface me")
+        raise InterfaceError(f"plant FMU {plant.path.name} has no Co-Simulation interface; use --plant-interface me",
+                             role="plant", fmu=plant.path.name)
     interface = config.plant_interface or ("me" if plant.supports_me else "cs")
     plant_params, controller_params = route_parameters(config.params, plant, controller)
     for role, fmu, given, routed in (("plant", plant, config.plant_params, plant_params),
                                      ("controller", controller, config.controller_params, controller_params)):
         unknown = sorted(set(given) - set(fmu.tunable()))
         if unknown:
-            raise InterfaceError(f"{role} FMU {fmu.path.name} has no parameter {', '.join(unknown)}")
+            raise InterfaceError(f"{role} FMU {fmu.path.name} has no parameter {', '.join(unknown)}", role=role,
+                                 fmu=fmu.path.name, problems=[f"{name}: no such parameter" for name in unknown])
         routed.update(given)
+    config = resolve_experiment(config, plant, controller)
+    config.validate()
 
     # Extra connections by name: controller inputs the plant provides (e.g. a
     # third-party controller reading psi0_ref), plant inputs the controller provides.
@@ -610,6 +614,7 @@ def run_cosimulation(plant: FmuInterface, controller: FmuInterface, config: RunC
                      log=list(plant_inst.messages) + list(ctrl_inst.messages),
                      controller_init_wall_s=ctrl_init_wall, s_h_ramp=rate_of is not None, fallbacks=fallbacks,
                      control_lost_at=control_lost_at, config=config,
+                     fmi_versions={"plant": plant.fmi_version, "controller": controller.fmi_version},
                      param_targets={name: [role for role, given in (("plant", plant_params),
                                                                     ("controller", controller_params))
                                            if name in given] for name in config.params})

@@ -63,6 +63,7 @@ def metrics(data: np.ndarray) -> dict:
 def run_summary(result, config, plant_path, controller_path) -> dict:
     """metrics() plus how the run was made and where the time went."""
     summary = metrics(result.data)
+    config = getattr(result, "config", None) or config   # dt and t_end as resolved from the FMUs
     ctrl_us = result.controller_step_wall_s * 1e6
     summary.update({
         "wall_s": result.wall_s,
@@ -76,6 +77,8 @@ def run_summary(result, config, plant_path, controller_path) -> dict:
         "controller_init_wall_s": result.controller_init_wall_s,
         "plant_fmu": str(plant_path),
         "controller_fmu": str(controller_path),
+        "plant_fmi_version": getattr(result, "fmi_versions", {}).get("plant"),
+        "controller_fmi_version": getattr(result, "fmi_versions", {}).get("controller"),
         "params": dict(config.params),
         "param_targets": dict(result.param_targets),
         "controller_step_us_median": float(np.median(ctrl_us)),

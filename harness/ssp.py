@@ -57,9 +57,10 @@ def _connectors(fmu: FmuInterface, names: list[str]) -> str:
     lines = []
     for name in names:
         var = fmu.variables[fmu.fmu_name(name)]
-        unit = f" unit={quoteattr(var.unit)}" if getattr(var, "unit", None) else ""
+        tag = _ssp_type(var.type)
+        unit = f" unit={quoteattr(var.unit)}" if tag == "Real" and getattr(var, "unit", None) else ""
         lines.append(f'          <ssd:Connector name={quoteattr(var.name)} kind="{var.causality}">'
-                     f'<ssc:{_ssp_type(var.type)}{unit if _ssp_type(var.type) == "Real" else ""}/></ssd:Connector>')
+                     f'<ssc:{tag}{unit}/></ssd:Connector>')
     return "\n".join(lines)
 
 

@@ -60,15 +60,17 @@ def test_parameters_reach_the_fmu_that_has_them(toy_fmus):
     result = run_cosimulation(plant, controller, RunConfig(dt=1e-3, t_end=0.5, params=params))
     expected = toy_closed_loop(1e-3, 0.5, theta0=0.1, coupling=3.0, k=(-30.0, -4.0, 0.0, 0.0), s_h_end=0.5)
     np.testing.assert_allclose(result.data["theta"], expected[:, 1], atol=1e-12)
-    with pytest.raises(InterfaceError, match="unknown --param no_such"):
+    with pytest.raises(InterfaceError, match="unknown --param no_such") as info:
         run_cosimulation(plant, controller, RunConfig(t_end=0.1, params={"no_such": 1.0}))
+    assert info.value.problems == ["no_such: no such parameter"]
 
 
 def test_mapping_lets_a_differently_named_fmu_take_the_role(toy_fmus, tmp_path):
     from harness.interface import parse_mapping
     # the PD controller's output u, looked up under another name, is missing ...
-    with pytest.raises(InterfaceError, match=r"u \(mapped to roll_acc\): missing"):
+    with pytest.raises(InterfaceError) as info:
         read_fmu(toy_fmus[1], "controller", parse_mapping(["u=roll_acc"], "controller"))
+    assert info.value.problems == ["u (mapped to roll_acc): missing"] and info.value.role == "controller"
     # ... and a mapping to its real name is accepted
     fmu = read_fmu(toy_fmus[1], "controller", parse_mapping(["u=u", "s_h=s_h"], "controller"))
     assert fmu.has("u", "output")

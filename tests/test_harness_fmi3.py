@@ -169,11 +169,13 @@ def test_the_command_line_runs_and_traces_a_mixed_loop_and_writes_its_ssp(toys, 
     run = subprocess.run([sys.executable, "-m", "harness", "run", *map(str, common), "--out", str(tmp_path / "run"),
                           "--trace-fmi", str(trace)], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
+    import json
+    summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert (summary["plant_fmi_version"], summary["controller_fmi_version"]) == ("3.0", "2.0")
     calls = trace.read_text().splitlines()
     assert sum(line.startswith("fmi3GetContinuousStateDerivatives(") for line in calls) > 10  # ME plant, CVode
     assert sum(line.startswith("fmi2DoStep(") for line in calls) == 10                          # the controller
     ssp = subprocess.run([sys.executable, "-m", "harness", "ssp", *map(str, common), "--out", str(tmp_path / "ssp")],
                          capture_output=True, text=True, timeout=300)
     assert ssp.returncode == 0, ssp.stderr
-    import json
     assert json.loads((tmp_path / "ssp" / "ssp_check.json").read_text())["matches"]
