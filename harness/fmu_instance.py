@@ -268,8 +268,8 @@ class FmuInstance:
     def exit_initialization(self) -> None:
         self.call("exitInitializationMode")
 
-    def initialize(self, start_time: float = 0.0, stop_time: float | None = None, tolerance: float | None = None,
-                   parameters: dict | None = None, inputs: dict | None = None) -> None:
+    def initialize(self, start_time: float = 0.0, stop_time: float | None = None, parameters: dict | None = None,
+                   inputs: dict | None = None, tolerance: float | None = None) -> None:
         """Experiment, ``parameters`` before Initialization Mode, ``inputs`` in it, exit."""
         self.setup_experiment(start_time, stop_time, tolerance)
         self.set_values(parameters or {})
