@@ -29,10 +29,9 @@ from controller import native
 from controller.cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
 from controller.model_functions import ModelFunctions
 from controller.nslqc import NSLQC
-from controller.rolling import LEAN_TANGENTS, StepInfo, is_warm
+from controller import updates
+from controller.rolling import StepInfo, is_warm
 from controller.schedule import GaitSchedule, horizon_length, horizon_rate
-from controller.cgmres_lean import LeanCGMRESBuilder
-from controller.rti import RTIBuilder
 from controller.settings import NMPC, RTI_UPDATE, RUNTIME_PARAMETER_NAMES, ControllerSettings
 from controller.step_rules import (FALLBACK_REASONS, LOGGED_EVENTS, LOG_EVENT_PERIOD, LOSS_ANGLE, LOSS_LOOKAHEAD,
                                    WARM_GUARD_COUNT, WARM_GUARD_GROWTH, WARM_GUARD_HOLD)
@@ -43,7 +42,7 @@ log = logging.getLogger("tests.oracle")
 
 _UPDATE_NAME = "cg_update"
 # Sources whose text defines the generated update: part of the cache key.
-_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py")
+_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py", "updates.py")
 
 
 def loss_indicator(x) -> float:
@@ -55,18 +54,13 @@ def _logged(count: int) -> bool:
     return count <= LOGGED_EVENTS or count % LOG_EVENT_PERIOD == 0
 
 
-def update_builder(model: ModelFunctions, settings: ControllerSettings) -> CGMRESBuilder:
+def update_builder(model: ModelFunctions, settings: ControllerSettings):
     """The builder of the compiled update for settings.derivative (every
     update takes p as its last input; the lean one has p compiled into its
     geometry table and ignores that input, see update_key).  Mode 2 (rti):
     the real-time iteration of rti.py (same OCP, signature and step logic)."""
-    s = settings
-    if s.derivative == RTI_UPDATE:
-        return RTIBuilder(model, s.n_horizon, s.bounded)
-    if s.derivative in LEAN_TANGENTS:
-        return LeanCGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, tangent=LEAN_TANGENTS[s.derivative],
-                                 runtime_p=True)
-    return CGMRESBuilder(model, s.n_horizon, s.kmax, s.bounded, s.derivative, runtime_p=True)
+    s = settings  # the graph comes from the registry: the oracle re-implements the step, not the update
+    return updates.resolve(s.derivative).builder(model, s.n_horizon, s.kmax, s.bounded)
 
 
 def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
@@ -75,13 +69,13 @@ def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
     the text of the code that builds the graph."""
     # the lean update tabulates the geometry of model.p at build: p is part of its key
     # (so does the RTI update, mode 2; kmax and derivative do not enter its graph)
-    compiled_p = settings.derivative in LEAN_TANGENTS or settings.derivative == RTI_UPDATE
+    compiled_p = updates.resolve(settings.derivative).tabulated_geometry
     digest = hashlib.sha256((model.key() if compiled_p else model.graph_key()).encode())
     if settings.derivative == RTI_UPDATE:
         digest.update(f"rti|N={settings.n_horizon}|bounded={settings.bounded}".encode())
     else:
         digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
-                      f"derivative={settings.derivative}".encode())
+                      f"derivative={updates.canonical(settings.derivative)}".encode())
     here = Path(native.__file__).resolve().parent
     for name in _GRAPH_SOURCES:
         digest.update((here / name).read_bytes())
