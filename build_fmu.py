@@ -6,6 +6,11 @@ Three FMUs, all unless --only names one:
 - native-controller: RollingControllerNative.fmu (native C, CS only, no Python at run time);
 - multibody: SnakeMultibodyPlant.fmu (pythonfmu + MuJoCo, CS: the whole robot, for validation).
 
+--platforms linux64,win64,aarch64-linux: binaries of the two native FMUs
+(plant, native-controller) for these platforms, cross-compiled from each
+FMU's sources/all.c (default: every platform whose compiler is installed;
+linux64 always). The pythonfmu FMUs run in the importer's Python: linux64 only.
+
 The native controller's structure is fixed at build time (--n-horizon, --kmax,
 --u-max; default: the controller's defaults; --derivative: the C/GMRES update,
 default lean); a parameter set to another value gets fmi2Error naming the
@@ -18,6 +23,7 @@ from pathlib import Path
 from controller.fmu.build import build_controller_fmu
 from controller.native_codegen import DERIVATIVES
 from controller.native_fmu import FMU_DERIVATIVE, build_native_controller_fmu
+from fmu_src import platforms
 from fmu_src.model import DEFAULT_K
 from fmu_src.plant_fmu import build_plant_fmu
 
@@ -30,6 +36,10 @@ def main(argv=None):
     parser.add_argument("--k", type=int, default=DEFAULT_K,
                         help=f"index of the passive joint, counted from the head (default: {DEFAULT_K})")
     parser.add_argument("--only", choices=FMUS, help="build just this FMU")
+    parser.add_argument("--platforms", metavar="LIST",
+                        help="comma-separated platforms of the native FMUs' binaries: "
+                             f"{', '.join(platforms.PLATFORMS)} (default: every one whose compiler is installed; "
+                             f"{platforms.HOST_PLATFORM} always); the pythonfmu FMUs are linux64 only")
     native = parser.add_argument_group("structure of the native controller (fixed in the binary)")
     native.add_argument("--n-horizon", type=int, help="NMPC horizon steps N (default: the controller's, 15)")
     native.add_argument("--kmax", type=int, help="GMRES iterations per update (default: the controller's, 5)")
@@ -42,6 +52,15 @@ def main(argv=None):
     if args.n_horizon is not None and args.n_horizon < 1 or args.kmax is not None and args.kmax < 1 \
             or args.u_max is not None and not args.u_max >= 0:
         parser.exit(2, "build_fmu.py: error: --n-horizon and --kmax must be >= 1, --u-max >= 0\n")
+    try:
+        chosen = platforms.parse_platforms(args.platforms)
+    except ValueError as exc:
+        parser.exit(2, f"build_fmu.py: error: --platforms: {exc}\n")
+    with platforms.targets(chosen):
+        build(args)
+
+
+def build(args):
     if args.only in (None, "plant"):
         print(build_plant_fmu(args.out, k=args.k))
     if args.only in (None, "controller"):

@@ -42,6 +42,9 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from fmu_src.codegen import quiet_unused_parameters
+from fmu_src.platforms import PLATFORM_HEADER
+
 from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
 from .cgmres_lean import GEOMETRY_GRID_POINTS, LeanCGMRESBuilder
 from .rti import RTIBuilder
@@ -138,6 +141,15 @@ def core_functions(model: ModelFunctions, n_horizon: int, kmax: int, bounded: bo
 #   calls them (rc_update and the other entry points are still exported).
 GENERATED_PRAGMAS = ('#if defined(__GNUC__) && !defined(__clang__)\n'
                      '#pragma GCC optimize("O3", "no-math-errno", "no-semantic-interposition")\n#endif\n')
+_OPTIMIZE_GUARD = "defined(__GNUC__) && !defined(__clang__)"
+
+
+def _scoped_optimize(text: str) -> str:
+    """text under GENERATED_PRAGMAS, restored at its end (push_options / pop_options)."""
+    return (f"#if {_OPTIMIZE_GUARD}\n#pragma GCC push_options\n#endif\n" + GENERATED_PRAGMAS + text
+            + f"\n#if {_OPTIMIZE_GUARD}\n#pragma GCC pop_options\n#endif\n")
+
+
 # CasADi's casadi_fmax / casadi_fmin call libm's fmax / fmin, which gcc does
 # not inline on x86-64 without -ffinite-math-only (maxsd's NaN rule differs):
 # 462 calls per lean-fw update at N = 20 (the difference step's norm_inf), and
@@ -239,14 +251,14 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     for function in functions:
         generator.add(function)
     generator.generate(str(directory) + "/")
-    # CasADi's generated functions all take (arg, res, iw, w, mem) and many do
-    # not use every one: silence only that warning, only in the generated file,
-    # so the whole core still builds with -Wall -Wextra -Wpedantic -Werror.
+    # -Wunused-parameter off, and the optimize pragmas on, in the generated
+    # file only: in a unity build (the FMU's sources/all.c) neither reaches the
+    # files after it
     source = directory / "rc_casadi.c"
-    quiet = '#if defined(__GNUC__)\n#pragma GCC diagnostic ignored "-Wunused-parameter"\n#endif\n'
     text = _inline_min_max(source.read_text()) if OPTIMIZE_GENERATED else source.read_text()
     dispatched = _dispatch_update(text) if OPTIMIZE_GENERATED and DISPATCH_AVX else None
-    source.write_text(quiet + (GENERATED_PRAGMAS if OPTIMIZE_GENERATED else '') + (dispatched or text))
+    source.write_text(quiet_unused_parameters(
+        (_scoped_optimize(dispatched or text) if OPTIMIZE_GENERATED else (dispatched or text))))
     extra_c = []
     if dispatched is not None:
         update = functions[0]
@@ -264,10 +276,11 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
         # in a unity build (the FMU's sources/all.c) this file follows
         # rc_casadi.c in one translation unit: its own helper prefix
         # (rc_casadi_avx_), and the target pragma popped at its end
-        avx_source.write_text(quiet + "#undef CASADI_PREFIX\n#ifdef CODEGEN_PREFIX\n#undef CODEGEN_PREFIX\n#endif\n"
-                              + f"#if {_AVX_GUARD}\n#pragma GCC push_options\n#pragma GCC target(\"avx\")\n#endif\n"
-                              + GENERATED_PRAGMAS + _inline_min_max(avx_source.read_text())
-                              + f"\n#if {_AVX_GUARD}\n#pragma GCC pop_options\n#endif\n")
+        avx_source.write_text(quiet_unused_parameters(
+            "#undef CASADI_PREFIX\n#ifdef CODEGEN_PREFIX\n#undef CODEGEN_PREFIX\n#endif\n"
+            + f"#if {_AVX_GUARD}\n#pragma GCC push_options\n#pragma GCC target(\"avx\")\n#endif\n"
+            + GENERATED_PRAGMAS + _inline_min_max(avx_source.read_text())
+            + f"\n#if {_AVX_GUARD}\n#pragma GCC pop_options\n#endif\n"))
         extra_c = [avx_source]
 
     NP = int(np.asarray(model.p).size)
@@ -386,5 +399,6 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
 
     for name in ("rolling_core.c", "rolling_core.h", "rc_lean.c", "rc_lean.h"):
         shutil.copyfile(CORE_DIR / name, directory / name)
+    shutil.copyfile(PLATFORM_HEADER, directory / PLATFORM_HEADER.name)  # rolling_core.c's timer
     return [directory / "rc_casadi.c", directory / "rc_generated.c", directory / "rolling_core.c",
             directory / "rc_lean.c", *extra_c]

@@ -31,6 +31,22 @@ GENERATED_BASENAME = "snake_generated"
 INPUT_NAMES = ("x", "u", "s_h", "p")
 
 
+# CasADi's generated functions all take (arg, res, iw, w, mem) and many leave
+# some unused.  That one warning is switched off inside each generated file
+# only (push ... pop), so a unity build (sources/all.c) of the wrapper, the
+# model and the generated code holds to -Wall -Wextra -Wpedantic -Werror.
+_QUIET_BEGIN = ('#if defined(__GNUC__)\n#pragma GCC diagnostic push\n'
+                '#pragma GCC diagnostic ignored "-Wunused-parameter"\n'
+                '#elif defined(_MSC_VER)\n#pragma warning(push)\n#pragma warning(disable: 4100)\n#endif\n')
+_QUIET_END = ('\n#if defined(__GNUC__)\n#pragma GCC diagnostic pop\n'
+              '#elif defined(_MSC_VER)\n#pragma warning(pop)\n#endif\n')
+
+
+def quiet_unused_parameters(c_text: str) -> str:
+    """Generated C with -Wunused-parameter off from its first line to its last, and only there."""
+    return _QUIET_BEGIN + c_text + _QUIET_END
+
+
 @dataclass(frozen=True)
 class GeneratedModel:
     """What the rest of the build needs to know about the generated C."""
@@ -109,6 +125,8 @@ def generate_c(out_dir: str | Path, k: int = model.DEFAULT_K) -> GeneratedModel:
     for function in functions:
         generator.add(function)
     generator.generate(str(out_dir) + "/")
+    c_file = out_dir / (GENERATED_BASENAME + ".c")
+    c_file.write_text(quiet_unused_parameters(c_file.read_text()))
     messages = tuple(sym.CONSTRAINT_MESSAGES)
     n_constraints = functions[4].numel_out(0)
     if len(messages) != n_constraints:

@@ -32,10 +32,11 @@ from pathlib import Path
 from typing import Callable, Sequence
 from xml.sax.saxutils import quoteattr
 
+from fmu_src import platforms
 from fmu_src.units import UNIT_EXPONENTS
 
 WRAPPER_DIR = Path(__file__).parent / "c"
-WRAPPER_FILES = ("fmi2_wrapper.c", "fmi2_wrapper.h")
+WRAPPER_FILES = ("fmi2_wrapper.c", "fmi2_wrapper.h", "fmu_platform.h")
 FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
 CONFIG_HEADER = "model_config.h"
 UNITY_FILE = "all.c"
@@ -362,6 +363,7 @@ def build_fmu(spec: FmuSpec, out_dir: str | Path, validate: bool = True) -> Path
         compile_binary(sources.directory, sources.c_files,
                        staging / "binaries" / "linux64" / f"{spec.identifier}.so", what=spec.identifier,
                        generated=sources.generated)
+        platforms.add_binaries(staging, spec.identifier, sources.directory)  # win64, aarch64-linux if chosen
         tmp_fmu = out_dir / f".{spec.identifier}.fmu.tmp"
         with zipfile.ZipFile(tmp_fmu, "w", zipfile.ZIP_DEFLATED) as archive:
             for path in sorted(staging.rglob("*")):

@@ -8,9 +8,7 @@
  * a dependency-free FMU).  Everything model-dependent is generated C
  * (rc_casadi.c) from the CasADi graphs the Python controller uses.
  */
-#if !defined(_POSIX_C_SOURCE) && !defined(_WIN32)
-#define _POSIX_C_SOURCE 199309L /* clock_gettime(CLOCK_THREAD_CPUTIME_ID) */
-#endif
+#include "fmu_platform.h" /* first (feature-test macros): fmu_thread_cpu_time */
 
 #include "rolling_core.h"
 #include "rc_lean.h"
@@ -55,13 +53,7 @@ struct RcSolver {
 
 /* -- small helpers ---------------------------------------------------------- */
 
-static double thread_cpu_time(void) {
-#if defined(CLOCK_THREAD_CPUTIME_ID)
-    struct timespec ts;
-    if (clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts) == 0) return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
-#endif
-    return (double)clock() / (double)CLOCKS_PER_SEC;
-}
+static double thread_cpu_time(void) { return fmu_thread_cpu_time(); } /* per platform: fmu_platform.h */
 
 static void set_error(RcError *err, const char *name, const char *fmt, double a, double b) {
     if (err == NULL) return;

@@ -21,6 +21,8 @@
  *
  * No mutable globals: everything lives in the heap-allocated Instance.
  */
+#include "fmu_platform.h" /* first: its feature-test macro precedes every system header */
+
 #include <float.h>
 #include <math.h>
 #include <stdarg.h>
@@ -191,9 +193,7 @@ static int category_active(const Instance *inst, LogCategory category) {
 }
 
 static void log_event(Instance *inst, const char *format, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 2, 3)))
-#endif
+    FMU_PRINTF_FORMAT(2, 3)
     ;
 static void log_event(Instance *inst, const char *format, ...) {
     va_list args;
@@ -220,14 +220,10 @@ FMU_LINKAGE void fmu_log_error(Instance *inst, const char *format, ...) {
 }
 
 static fmi2Status reject(Instance *inst, const char *format, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 2, 3)))
-#endif
+    FMU_PRINTF_FORMAT(2, 3)
     ;
 static fmi2Status fail(Instance *inst, const char *format, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 2, 3)))
-#endif
+    FMU_PRINTF_FORMAT(2, 3)
     ;
 
 /* Rejected call: log, leave the instance untouched. */
@@ -460,9 +456,7 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
  * creation and destruction
  * ------------------------------------------------------------------------ */
 static void log_without_instance(const fmi2CallbackFunctions *callbacks, const char *name, const char *format, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 3, 4)))
-#endif
+    FMU_PRINTF_FORMAT(3, 4)
     ;
 static void log_without_instance(const fmi2CallbackFunctions *callbacks, const char *name, const char *format, ...) {
     va_list args;

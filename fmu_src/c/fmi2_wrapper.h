@@ -24,6 +24,8 @@
 #ifndef FMI2_WRAPPER_H
 #define FMI2_WRAPPER_H
 
+#include "fmu_platform.h"
+
 #include <stddef.h>
 
 #include "fmi2Functions.h"
@@ -86,16 +88,12 @@ typedef struct Instance Instance;
  * and discards (status >= fmi2Discard) are always passed on; the others when
  * their category is enabled. */
 FMU_LINKAGE void fmu_log(Instance *instance, fmi2Status status, LogCategory category, const char *format, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 4, 5)))
-#endif
+    FMU_PRINTF_FORMAT(4, 5)
     ;
 
 /* fmu_log(instance, fmi2Error, LOG_STATUS_ERROR, ...) */
 FMU_LINKAGE void fmu_log_error(Instance *instance, const char *format, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 2, 3)))
-#endif
+    FMU_PRINTF_FORMAT(2, 3)
     ;
 
 /* Memory from the importer's allocator (zero-initialised); for model data
