@@ -140,6 +140,21 @@ def compile_command(name: str, sources_dir: Path, output: Path) -> list[str]:
             str(sources_dir / UNITY_FILE), "-o", str(output), *p.link_flags]
 
 
+# Apple's cc builds both Mac architectures into one file; FMI 2.0 has one folder for them
+_MACOS_ARCHES = ("-arch", "x86_64", "-arch", "arm64")
+
+
+def macos_command(identifier: str) -> str:
+    """The one shell command that builds the FMI 2.0 macOS binary of an FMU,
+    run in its unzipped folder (docs/platforms.md): the flags of the other
+    platforms' builds, on the same sources/all.c."""
+    from fmu_src.native_fmu import STRICT_FLAGS, UNITY_FILE
+    folder = f"binaries/{binary_folder('x86_64', 'darwin', 2)}"
+    return " ".join([f"mkdir -p {folder} &&", "cc", "-shared", *_MACOS_ARCHES, *CROSS_FLAGS, *STRICT_FLAGS,
+                     *PLATFORMS[HOST_PLATFORM].compile_flags, "-I", "sources", f"sources/{UNITY_FILE}",
+                     "-o", f"{folder}/{identifier}.dylib", "-lm"])
+
+
 def dependencies(name: str, binary: Path) -> list[str]:
     """The shared libraries (ELF NEEDED) or DLLs (PE imports) ``binary`` of platform ``name`` loads."""
     p = PLATFORMS[name]
