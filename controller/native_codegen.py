@@ -279,7 +279,7 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
         avx_source.write_text(quiet_unused_parameters(
             "#undef CASADI_PREFIX\n#ifdef CODEGEN_PREFIX\n#undef CODEGEN_PREFIX\n#endif\n"
             + f"#if {_AVX_GUARD}\n#pragma GCC push_options\n#pragma GCC target(\"avx\")\n#endif\n"
-            + GENERATED_PRAGMAS + _inline_min_max(avx_source.read_text())
+            + _scoped_optimize(_inline_min_max(avx_source.read_text()))
             + f"\n#if {_AVX_GUARD}\n#pragma GCC pop_options\n#endif\n"))
         extra_c = [avx_source]
 
