@@ -37,11 +37,12 @@ from pathlib import Path
 from typing import Callable, Sequence
 from xml.sax.saxutils import quoteattr
 
+from fmu_src import platforms
 from fmu_src.units import UNIT_EXPONENTS
 
 WRAPPER_DIR = Path(__file__).parent / "c"
 # the generic C layer: headers, and the C files compiled before the model's
-WRAPPER_HEADERS = ("fmi_core.h", "fmu_model.h", "fmu_instance.h")
+WRAPPER_HEADERS = ("fmu_platform.h", "fmi_core.h", "fmu_model.h", "fmu_instance.h")
 WRAPPER_C_FILES = ("fmi_core.c", "fmu_instance.c", "fmi2Functions.c")
 WRAPPER_FILES = WRAPPER_HEADERS + WRAPPER_C_FILES
 FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
@@ -370,6 +371,7 @@ def build_fmu(spec: FmuSpec, out_dir: str | Path, validate: bool = True) -> Path
         compile_binary(sources.directory, sources.c_files,
                        staging / "binaries" / "linux64" / f"{spec.identifier}.so", what=spec.identifier,
                        generated=sources.generated)
+        platforms.add_binaries(staging, spec.identifier, sources.directory)  # win64, aarch64-linux if chosen
         tmp_fmu = out_dir / f".{spec.identifier}.fmu.tmp"
         with zipfile.ZipFile(tmp_fmu, "w", zipfile.ZIP_DEFLATED) as archive:
             for path in sorted(staging.rglob("*")):

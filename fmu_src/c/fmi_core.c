@@ -1,4 +1,6 @@
 /* The FMI call-sequence core: see fmi_core.h. */
+#include "fmu_platform.h" /* first: its feature-test macro precedes every system header */
+
 #include <math.h>
 #include <stdio.h>
 #include <string.h>

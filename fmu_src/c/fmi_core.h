@@ -21,15 +21,10 @@
 #ifndef FMI_CORE_H
 #define FMI_CORE_H
 
+#include "fmu_platform.h" /* first: FMU_PRINTF_FORMAT, and its feature-test macro precedes every system header */
+
 #include <stdarg.h>
 #include <stddef.h>
-
-/* printf-format checking of the variadic logging functions (the one place it is spelled). */
-#if defined(__GNUC__)
-#define FMU_PRINTF_FORMAT(format_index, first_argument) __attribute__((format(printf, format_index, first_argument)))
-#else
-#define FMU_PRINTF_FORMAT(format_index, first_argument)
-#endif
 
 /* A unity build (all.c: every C file of an FMU in one translation unit,
  * FMU_UNITY_BUILD defined) keeps the internal functions static, so the

@@ -26,6 +26,8 @@
 #ifndef FMU_MODEL_H
 #define FMU_MODEL_H
 
+#include "fmu_platform.h"
+
 #include <stddef.h>
 
 #include "fmi_core.h"
