@@ -1,10 +1,14 @@
-"""Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5] [--only WHICH] [structure options]``.
+"""Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5] [--only WHICH] [--fmi-version 2,3] [structure options]``.
 
 Four FMUs, all unless --only names one:
 - plant: SnakePassiveJoint.fmu (native C, ME + CS) with its FMI cross-check files;
 - controller: RollingController.fmu (pythonfmu: needs Python with numpy, scipy, casadi in the host);
 - native-controller: RollingControllerNative.fmu (native C, CS only, no Python at run time);
 - multibody: SnakeMultibodyPlant.fmu (pythonfmu + MuJoCo, CS: the whole robot, for validation).
+
+The native ones (plant, native-controller) come in two editions from the
+same sources: FMI 2.0 into --out, FMI 3.0 into --out/fmi3 (--fmi-version
+picks them, default both); the pythonfmu ones are FMI 2.0 only.
 
 The native controller's structure is fixed at build time (--n-horizon, --kmax,
 --u-max; default: the controller's defaults; --derivative: the C/GMRES update,
@@ -22,6 +26,19 @@ from fmu_src.model import DEFAULT_K
 from fmu_src.plant_fmu import build_plant_fmu
 
 FMUS = ("plant", "controller", "native-controller", "multibody")
+FMI3_SUBFOLDER = "fmi3"
+
+
+def edition_folder(out: Path, fmi_version: int) -> Path:
+    """Where the FMI ``fmi_version`` edition of a native FMU goes."""
+    return out if fmi_version == 2 else out / FMI3_SUBFOLDER
+
+
+def fmi_versions(text: str) -> tuple[int, ...]:
+    versions = tuple(sorted({int(v) for v in text.split(",") if v.strip()}))
+    if not versions or any(v not in (2, 3) for v in versions):
+        raise argparse.ArgumentTypeError(f"expected 2, 3 or 2,3, got {text!r}")
+    return versions
 
 
 def main(argv=None):
@@ -30,6 +47,9 @@ def main(argv=None):
     parser.add_argument("--k", type=int, default=DEFAULT_K,
                         help=f"index of the passive joint, counted from the head (default: {DEFAULT_K})")
     parser.add_argument("--only", choices=FMUS, help="build just this FMU")
+    parser.add_argument("--fmi-version", type=fmi_versions, default=(2, 3), metavar="2,3",
+                        help="editions of the native FMUs: 2 (into --out), 3 (into --out/fmi3) or 2,3 (default); "
+                             "the pythonfmu FMUs are built when 2 is among them")
     native = parser.add_argument_group("structure of the native controller (fixed in the binary)")
     native.add_argument("--n-horizon", type=int, help="NMPC horizon steps N (default: the controller's, 15)")
     native.add_argument("--kmax", type=int, help="GMRES iterations per update (default: the controller's, 5)")
@@ -42,13 +62,17 @@ def main(argv=None):
     if args.n_horizon is not None and args.n_horizon < 1 or args.kmax is not None and args.kmax < 1 \
             or args.u_max is not None and not args.u_max >= 0:
         parser.exit(2, "build_fmu.py: error: --n-horizon and --kmax must be >= 1, --u-max >= 0\n")
-    if args.only in (None, "plant"):
-        print(build_plant_fmu(args.out, k=args.k))
+    for version in args.fmi_version:
+        if args.only in (None, "plant"):
+            print(build_plant_fmu(edition_folder(args.out, version), k=args.k, fmi_version=version))
+        if args.only in (None, "native-controller"):
+            print(build_native_controller_fmu(edition_folder(args.out, version), k=args.k, n_horizon=args.n_horizon,
+                                              kmax=args.kmax, u_max=args.u_max, derivative=args.derivative,
+                                              fmi_version=version))
+    if 2 not in args.fmi_version:
+        return
     if args.only in (None, "controller"):
         print(build_controller_fmu(args.out, k=args.k))
-    if args.only in (None, "native-controller"):
-        print(build_native_controller_fmu(args.out, k=args.k, n_horizon=args.n_horizon, kmax=args.kmax,
-                                          u_max=args.u_max, derivative=args.derivative))
     if args.only in (None, "multibody"):
         from fmu_src.multibody.build import build_multibody_fmu  # needs mujoco at build time only here
         print(build_multibody_fmu(args.out, k=args.k))

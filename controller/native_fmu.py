@@ -1,4 +1,4 @@
-"""Build RollingControllerNative.fmu: the roll controller in native C, FMI 2.0 Co-Simulation.
+"""Build RollingControllerNative.fmu: the roll controller in native C, FMI 2.0 or 3.0 Co-Simulation.
 
 The controller's step is the C core ``controller/c/rolling_core.{h,c}`` with
 the CasADi-generated numerics of ``controller/native_codegen.py``, glued to the
@@ -121,6 +121,8 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
 
 def build_native_controller_fmu(out_dir: str | Path = "build", k: int = 5, n_horizon: int | None = None,
                                 kmax: int | None = None, u_max: float | None = None,
-                                derivative: str | None = None) -> Path:
-    """Build ``<out_dir>/RollingControllerNative.fmu``; returns its path."""
-    return native_fmu.build_fmu(controller_spec(k, n_horizon, kmax, u_max, derivative), out_dir)
+                                derivative: str | None = None, fmi_version: int = 2) -> Path:
+    """Build ``<out_dir>/RollingControllerNative.fmu`` (the FMI ``fmi_version`` edition:
+    2.0, or 3.0 plain fixed-step Co-Simulation); returns its path."""
+    return native_fmu.build_fmu(controller_spec(k, n_horizon, kmax, u_max, derivative), out_dir,
+                                fmi_version=fmi_version)

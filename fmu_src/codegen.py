@@ -9,6 +9,13 @@ column vectors, for the passive joint index ``k``:
 * ``snake_outputs_fwd(x, u, s_h, p, dx, du, ds_h, dp) -> dy[2]``
   forward-mode directional derivatives (one seed per call), used by
   ``fmi2GetDirectionalDerivative``
+* ``snake_adj(x, u, s_h, p, w_xdot, w_y) -> (a_x, a_u, a_s_h, a_p)``
+  reverse mode: the weighted sum ``J_xdot^T w_xdot + J_y^T w_y`` split by
+  input, used by ``fmi3GetAdjointDerivative``
+* ``snake_stiffness(x, s_h, p) -> (k_damping, k_friction)``: the two terms of
+  ``|d der(dtheta) / d dtheta|`` at its largest (``dtheta = 0``, where the
+  smoothed Coulomb friction is steepest): damping / m and friction / (w_s m);
+  they set the largest stable RK4 step of the Co-Simulation interface
 * ``snake_constraints(p) -> c[NC]``                  robot valid iff all c_i > 0
 * ``snake_s_h_range(p) -> [lo, hi]``
 
@@ -75,6 +82,19 @@ def build_functions(k: int = model.DEFAULT_K):
 
     xdot = sym.ode(x, u, s_h, p)
     y = sym.outputs(x, u, s_h, p)
+    w_xdot = ca.SX.sym("w_xdot", model.NX)
+    w_y = ca.SX.sym("w_y", y.numel())
+    # reverse mode (jtimes with tr=True): one vector-Jacobian product per call
+    adjoint = ca.jtimes(xdot, all_inputs, w_xdot, True) + ca.jtimes(y, all_inputs, w_y, True)
+    offsets = [0]
+    for sym_in in inputs:
+        offsets.append(offsets[-1] + sym_in.numel())
+    adjoint_parts = [adjoint[offsets[i]:offsets[i + 1]] for i in range(len(inputs))]
+    # stiffness of the passive joint's friction and damping (model.py: tau_f), with the mass term at x
+    m_c = sym.eom(x, s_h, p)[0]
+    par = {name: p[i] for i, name in enumerate(model.PARAMETER_NAMES)}
+    stiffness = ca.vertcat(par["damping"] / ca.fabs(m_c),
+                           par["friction"] / (model.FRICTION_SMOOTHING_VELOCITY * ca.fabs(m_c)))
     # jtimes on SX is forward-mode AD: one directional derivative per call,
     # without forming the Jacobian.
     dxdot = ca.jtimes(xdot, all_inputs, all_seeds)
@@ -87,6 +107,9 @@ def build_functions(k: int = model.DEFAULT_K):
                         INPUT_NAMES + tuple("d" + n for n in INPUT_NAMES), dxdot, "dxdot"),
         _dense_function("snake_outputs_fwd", inputs + seeds,
                         INPUT_NAMES + tuple("d" + n for n in INPUT_NAMES), dy, "dy"),
+        ca.Function("snake_adj", inputs + [w_xdot, w_y], [ca.densify(a) for a in adjoint_parts],
+                    list(INPUT_NAMES) + ["w_xdot", "w_y"], ["a_" + n for n in INPUT_NAMES]),
+        _dense_function("snake_stiffness", [x, s_h, p], ["x", "s_h", "p"], stiffness, "k"),
         _dense_function("snake_constraints", [p], ["p"], sym.constraints(p), "c"),
         _dense_function("snake_s_h_range", [p], ["p"], sym.s_h_range(p), "range"),
     ]
@@ -110,7 +133,7 @@ def generate_c(out_dir: str | Path, k: int = model.DEFAULT_K) -> GeneratedModel:
         generator.add(function)
     generator.generate(str(out_dir) + "/")
     messages = tuple(sym.CONSTRAINT_MESSAGES)
-    n_constraints = functions[4].numel_out(0)
+    n_constraints = next(f for f in functions if f.name() == "snake_constraints").numel_out(0)
     if len(messages) != n_constraints:
         raise RuntimeError(f"{n_constraints} constraints but {len(messages)} messages")
     return GeneratedModel(

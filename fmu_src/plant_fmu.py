@@ -1,10 +1,11 @@
-"""Build SnakePassiveJoint.fmu: FMI 2.0 Model Exchange + Co-Simulation in one C binary.
+"""Build SnakePassiveJoint.fmu: Model Exchange + Co-Simulation in one C binary, FMI 2.0 or 3.0.
 
 The plant is one spec (:func:`plant_spec`) of the generic native build
 :mod:`fmu_src.native_fmu`: the variables (one list, written into both
 ``model_config.h`` and ``modelDescription.xml``), the model glue
 ``fmu_src/c/SnakePassiveJoint/model.c``, the C generated from the CasADi model
-(:mod:`fmu_src.codegen`) and the model structure from its Jacobian sparsity.
+(:mod:`fmu_src.codegen`) and the model structure from its Jacobian sparsity;
+the FMI 3.0 edition (``fmi_version=3``) is built from the same spec.
 :func:`build_plant_fmu` builds it (strict gcc, zip with ``sources/``,
 ``validate_fmu``) and writes the FMI Cross-Check files next to the FMU:
 ``SnakePassiveJoint_in.csv`` (prescribed inputs), ``_ref.csv`` (the Python
@@ -119,8 +120,9 @@ def plant_spec(k: int = model.DEFAULT_K) -> native_fmu.FmuSpec:
     layout = variable_layout(k)
     sym, functions, ode_deps, out_deps = codegen.build_functions(k)
     messages = tuple(sym.CONSTRAINT_MESSAGES)
-    if len(messages) != functions[4].numel_out(0):
-        raise RuntimeError(f"{functions[4].numel_out(0)} constraints but {len(messages)} messages")
+    n_constraints = next(f for f in functions if f.name() == "snake_constraints").numel_out(0)
+    if len(messages) != n_constraints:
+        raise RuntimeError(f"{n_constraints} constraints but {len(messages)} messages")
     defines = _config_defines(layout, sym.k, messages)
     states = [vr for vr, v in enumerate(layout.variables) if v.kind == "state"]
     outputs = [vr for vr, v in enumerate(layout.variables) if v.kind == "output"]
@@ -156,9 +158,10 @@ def compile_binary(sources_dir: Path, c_files, output: Path, extra_flags=(), gen
     native_fmu.compile_binary(sources_dir, c_files, output, extra_flags, what="the plant FMU", generated=generated)
 
 
-def build_plant_fmu(out_dir: str | Path = "build", k: int = model.DEFAULT_K) -> Path:
-    """Build ``<out_dir>/SnakePassiveJoint.fmu`` plus the cross-check files; returns the FMU path."""
-    fmu_path = native_fmu.build_fmu(plant_spec(k), out_dir)
+def build_plant_fmu(out_dir: str | Path = "build", k: int = model.DEFAULT_K, fmi_version: int = 2) -> Path:
+    """Build ``<out_dir>/SnakePassiveJoint.fmu`` (the FMI ``fmi_version`` edition) plus the
+    cross-check files; returns the FMU path."""
+    fmu_path = native_fmu.build_fmu(plant_spec(k), out_dir, fmi_version=fmi_version)
     write_cross_check_files(out_dir, k)
     return fmu_path
 

@@ -1,4 +1,4 @@
-"""One FMI 2.0 conformance suite for every FMU of the project (issues 10 and 12).
+"""One FMI conformance suite for every FMU of the project: FMI 2.0 and the FMI 3.0 editions.
 
 The same abuse cases (tests/conformance/fmi_cases.py: the full call-sequence
 table, non-finite and huge inputs, bad parameters, bad steps, bad FMU states
@@ -11,7 +11,12 @@ process, so a crash is a failed test, not a dead suite.  A crash when the
 worker exits (after its last case) fails test_worker_process_exits_cleanly.
 
 Adding an FMU is one line in FMUS (a profile in fmi_cases.PROFILES says what
-its inputs, bad parameters and error recipe are).
+its inputs, bad parameters and error recipe are).  The FMI 3.0 editions of
+the native FMUs have their profiles ("fmi3-...") and cases in
+tests/conformance/fmi3_cases.py (the FMI 3.0 call-sequence tables for ME and
+CS, bad inputs, parameters, steps, value-reference and type boundaries,
+instantiation, serialised states, a leak check over 1000 cycles, two threads),
+run by the same worker machinery.
 """
 from __future__ import annotations
 
@@ -27,7 +32,18 @@ from typing import Callable
 import pytest
 from fmpy import extract
 
-from tests.conformance.fmi_cases import PROFILES, case_ids
+from tests.conformance import fmi3_cases, fmi_cases
+
+FMI3_PREFIX = "fmi3-"
+
+
+def _cases_module(profile: str):
+    return fmi3_cases if profile.startswith(FMI3_PREFIX) else fmi_cases
+
+
+def case_ids(profile: str) -> list[str]:
+    module = _cases_module(profile)
+    return module.case_ids(module.PROFILES[profile])
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BATCH_TIMEOUT_S = 400
@@ -35,6 +51,16 @@ BATCH_TIMEOUT_S = 400
 
 class NotAvailable(Exception):
     """The FMU cannot be built here (its builder is missing): its cases are skipped with the reason."""
+
+
+def _plant3(out: Path) -> Path:
+    from fmu_src.plant_fmu import build_plant_fmu
+    return Path(build_plant_fmu(out, k=5, fmi_version=3))
+
+
+def _native_controller3(out: Path) -> Path:
+    from controller.native_fmu import build_native_controller_fmu
+    return Path(build_native_controller_fmu(out, k=5, fmi_version=3))
 
 
 def _plant(out: Path) -> Path:
@@ -81,6 +107,9 @@ FMUS = [
     FmuUnderTest("pythonfmu-controller", _pythonfmu_controller),
     FmuUnderTest("native-controller", _native_controller),
     FmuUnderTest("multibody-plant", _multibody_plant),
+    FmuUnderTest("fmi3-plant-cs", _plant3),
+    FmuUnderTest("fmi3-plant-me", _plant3),
+    FmuUnderTest("fmi3-native-controller", _native_controller3),
 ]
 
 # (profile, case) -> reason: known failures, strict (a fix makes them fail as XPASS).
@@ -89,7 +118,7 @@ KNOWN_FAILURES: dict = {}
 
 def _params():
     for fmu in FMUS:
-        for case in case_ids(PROFILES[fmu.profile]):
+        for case in case_ids(fmu.profile):
             marks = []
             if (fmu.profile, case) in KNOWN_FAILURES:
                 marks.append(pytest.mark.xfail(strict=True, reason=KNOWN_FAILURES[(fmu.profile, case)]))
@@ -121,7 +150,7 @@ def _run_worker(profile: str, unzip_dir: str, cases: list[str]):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
     try:
-        proc = subprocess.run([sys.executable, "-m", "tests.conformance.fmi_cases", profile, unzip_dir, *cases],
+        proc = subprocess.run([sys.executable, "-m", _cases_module(profile).__name__, profile, unzip_dir, *cases],
                               cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=BATCH_TIMEOUT_S)
         stdout, stderr, code = proc.stdout, proc.stderr, proc.returncode
     except subprocess.TimeoutExpired as exc:
@@ -139,7 +168,7 @@ def _run_worker(profile: str, unzip_dir: str, cases: list[str]):
 def _results_for(profile: str, unzip_dir: str) -> dict:
     if profile in _RESULTS:
         return _RESULTS[profile]
-    pending = case_ids(PROFILES[profile])
+    pending = case_ids(profile)
     results, exit_problems, stray_output = {}, [], []
     while pending:
         got, code, finished, full_stderr = _run_worker(profile, unzip_dir, pending)
@@ -199,8 +228,12 @@ def test_fmu_writes_nothing_to_stderr(profile, tmp_path_factory):
 def test_every_profile_has_cases():
     """The table-driven part really is the full table, and each category is present."""
     for fmu in FMUS:
-        ids = case_ids(PROFILES[fmu.profile])
+        ids = case_ids(fmu.profile)
         kinds = {case.partition(":")[0] for case in ids}
-        assert {"sequence", "bad-input", "bad-parameter", "bad-serialized-state", "state-pointer",
-                "value-reference", "instantiate", "lifecycle-leak", "two-threads"} <= kinds, fmu.profile
+        if fmu.profile.startswith(FMI3_PREFIX):
+            assert {"sequence", "bad-input", "bad-parameter", "serialized-state", "value-reference",
+                    "instantiate", "lifecycle-leak", "two-threads"} <= kinds, fmu.profile
+        else:
+            assert {"sequence", "bad-input", "bad-parameter", "bad-serialized-state", "state-pointer",
+                    "value-reference", "instantiate", "lifecycle-leak", "two-threads"} <= kinds, fmu.profile
         assert sum(case.startswith("sequence:") for case in ids) >= 60, fmu.profile

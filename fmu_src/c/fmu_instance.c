@@ -138,6 +138,7 @@ static FmiStatus refresh_for_reading(Instance *inst, const char *function, FmuVa
     case VAR_DERIVATIVE: return refresh_derivatives(inst, function);
     case VAR_OUTPUT: return refresh_outputs(inst, function);
     case VAR_DISCRETE_OUTPUT: return refresh_initial_outputs(inst, function);
+    case VAR_TIME: inst->values[vr] = inst->core.time; return FMI_OK;
     default: return FMI_OK;
     }
 }
@@ -160,6 +161,8 @@ static const char *not_settable_reason(const Instance *inst, VariableKind kind) 
     case VAR_OUTPUT:
     case VAR_DISCRETE_OUTPUT:
         return "computed variables cannot be set";
+    case VAR_TIME:
+        return "the independent variable follows the importer's calls (start time, steps, SetTime)";
     }
     return "unknown variable kind";
 }

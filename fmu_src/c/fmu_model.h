@@ -39,7 +39,8 @@ typedef enum {
     VAR_OUTPUT,          /* continuous output, a function of the current values (initial = calculated) */
     VAR_DISCRETE_OUTPUT, /* discrete output: set only by do_step and exit_initialization; before that
                             by initial_outputs from the values set so far (initial = calculated) */
-    VAR_PARAMETER        /* fixed parameter, settable before ExitInitializationMode */
+    VAR_PARAMETER,       /* fixed parameter, settable before ExitInitializationMode */
+    VAR_TIME             /* the independent variable (FMI 3.0 lists it): reads the instance's time */
 } VariableKind;
 
 typedef enum { TYPE_REAL, TYPE_INTEGER } VariableType;

@@ -18,7 +18,8 @@
 
 #define MAX2(a, b) ((a) > (b) ? (a) : (b))
 #define MAX_OVER_FUNCTIONS(SZ)                                                                                  \
-    MAX2(MAX2(MAX2(snake_ode_##SZ, snake_outputs_##SZ), MAX2(snake_ode_fwd_##SZ, snake_outputs_fwd_##SZ)),     \
+    MAX2(MAX2(MAX2(MAX2(snake_ode_##SZ, snake_outputs_##SZ), MAX2(snake_ode_fwd_##SZ, snake_outputs_fwd_##SZ)),  \
+              MAX2(snake_adj_##SZ, snake_stiffness_##SZ)),                                                       \
          MAX2(snake_constraints_##SZ, snake_s_h_range_##SZ))
 
 /* CasADi work vectors, sized for the largest generated function. */
@@ -75,6 +76,39 @@ static int compute_sensitivities(Instance *inst, const double *values, const dou
     if (call_generated(inst, snake_ode_fwd, "snake_ode_fwd", ws) != 0) return 1;
     ws->res[0] = sensitivity + VR_FIRST_OUTPUT;
     return call_generated(inst, snake_outputs_fwd, "snake_outputs_fwd", ws);
+}
+
+/* Reverse mode: the weights on der(x) and y (same layout as the values) give
+ * the adjoints of x, u, s_h and p. */
+static int compute_adjoints(Instance *inst, const double *values, const double *weight, double *adjoint, void *work) {
+    Workspace *ws = (Workspace *)work;
+    point_to_inputs(ws, values);
+    ws->arg[4] = weight + VR_FIRST_DERIVATIVE;
+    ws->arg[5] = weight + VR_FIRST_OUTPUT;
+    ws->res[0] = adjoint + VR_FIRST_STATE;
+    ws->res[1] = adjoint + VR_U;
+    ws->res[2] = adjoint + VR_S_H;
+    ws->res[3] = adjoint + VR_FIRST_PARAMETER;
+    return call_generated(inst, snake_adj, "snake_adj", ws);
+}
+
+/* RK4 is stable on a decay rate k for k dt up to about 2.785 (its real
+ * stability boundary); the margin keeps the non-linear step well inside. */
+#define RK4_STABLE_RATE_STEP 2.0
+
+/* Largest stable RK4 step from the passive joint's friction and damping:
+ * the smoothed Coulomb friction acts as a viscous damping of friction / w_s
+ * near dtheta = 0, which a large friction makes stiff. */
+static double stable_step(Instance *inst, const double *values, void *work, FmuValueReference *limiting_parameter) {
+    Workspace *ws = (Workspace *)work;
+    double k[2];
+    ws->arg[0] = values + VR_FIRST_STATE;
+    ws->arg[1] = values + VR_S_H;
+    ws->arg[2] = values + VR_FIRST_PARAMETER;
+    ws->res[0] = k;
+    if (call_generated(inst, snake_stiffness, "snake_stiffness", ws) != 0 || !isfinite(k[0] + k[1])) return 0.0;
+    *limiting_parameter = k[1] >= k[0] ? VR_FRICTION : VR_DAMPING;
+    return k[0] + k[1] > 0.0 ? RK4_STABLE_RATE_STEP / (k[0] + k[1]) : HUGE_VAL;
 }
 
 /* s_h must keep the passive joint in the lifted part: [k*l0, 2*pi*r_c]. */
@@ -137,6 +171,8 @@ FMU_LINKAGE const ModelInfo MODEL_INFO = {
     .compute_derivatives = compute_derivatives,
     .compute_outputs = compute_outputs,
     .compute_sensitivities = compute_sensitivities,
+    .compute_adjoints = compute_adjoints,
+    .stable_step = stable_step,
     .check_value = check_value,
     .check_initialization = check_initialization,
 };
