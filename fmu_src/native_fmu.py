@@ -56,12 +56,10 @@ def wrapper_c_files(fmi_version: int = 2) -> tuple[str, ...]:
     return ("fmi_core.c", "fmu_instance.c", f"fmi{fmi_version}Functions.c")
 
 
-WRAPPER_C_FILES = wrapper_c_files(2)
 FMI_HEADERS_OF_VERSION = {
     2: ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h"),
     3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
 }
-FMI_HEADERS = FMI_HEADERS_OF_VERSION[2]
 BUILD_DESCRIPTION = "buildDescription.xml"
 CONFIG_HEADER = "model_config.h"
 UNITY_FILE = "all.c"

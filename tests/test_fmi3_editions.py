@@ -147,7 +147,7 @@ def test_directional_and_adjoint_derivatives_agree(plants, tmp_path):
     and J v matches the FMI 2.0 edition's fmi2GetDirectionalDerivative."""
     inst = plant_instance(plants, tmp_path)
     inst.initialize(0.0, None)
-    inst.set(u=0.3, theta=0.0)
+    inst.set(u=0.3)
     v = inst.variables
     unknowns = [v[n].valueReference for n in ("der(theta)", "der(psi0)", "der(dtheta)", "der(dpsi0)",
                                               "psi0_ref", "head_z")]
@@ -163,7 +163,7 @@ def test_directional_and_adjoint_derivatives_agree(plants, tmp_path):
     np.testing.assert_allclose(adjoint, jac.T @ weight, rtol=1e-12, atol=1e-12)
     two = plant_instance(plants, tmp_path, version=2)
     two.initialize(0.0, None)
-    two.set(u=0.3, theta=0.0)
+    two.set(u=0.3)
     np.testing.assert_array_equal(np.array(two.fmu.getDirectionalDerivative(unknowns, knowns, list(seed))), forward)
     inst.free()
     two.free()
@@ -184,7 +184,7 @@ def test_fmu_state_round_trip_through_bytes(plants, tmp_path):
     assert inst.get("theta", "psi0", "dtheta", "dpsi0") == end
     with pytest.raises(FMICallException):  # bound to the token: bytes of another build are refused
         inst.fmu.deserializeFMUState(state.replace(read_model_description(str(plants[3])).guid.encode(),
-                                                   b"{" + b"0" * 34 + b"}"))
+                                                   b"{" + b"0" * 36 + b"}"))
     assert "not a serialised state of this model build" in inst.log_text()
     inst.free()
 
@@ -206,7 +206,7 @@ def test_bad_input_answers_fmi3_error_with_a_message(plants, tmp_path):
         ("wrong type", lambda: fmu.fmi3SetInt32(instance, vr, 1, (ctypes.c_int32 * 1)(0), 1), "not Int32"),
         ("NaN", lambda: fmu.fmi3SetFloat64(instance, vr, 1, (ctypes.c_double * 1)(float("nan")), 1),
          "rejected (values must be finite)"),
-        ("Boolean", lambda: fmu.fmi3GetBoolean(instance, vr, 1, (ctypes.c_bool * 1)(), 1), "no variables"),
+        ("Boolean", lambda: fmu.fmi3SetBoolean(instance, vr, 1, (ctypes.c_bool * 1)(), 1), "no variables"),
         ("clocks", lambda: fmu.fmi3GetClock(instance, vr, 1, (ctypes.c_bool * 1)()), "no clocks"),
         ("configuration", lambda: fmu.fmi3EnterConfigurationMode(instance), "no structural parameters"),
         ("ME function on CS", lambda: fmu.fmi3GetNumberOfContinuousStates(instance, ctypes.byref(ctypes.c_size_t())),
