@@ -1,4 +1,4 @@
-"""Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5] [--only WHICH] [structure options]``.
+"""Build the project's FMUs: ``python build_fmu.py [--out build/] [--k 5] [--only WHICH] [--fmi-version 2,3] [structure options]``.
 
 Four FMUs, all unless --only names one:
 - plant: SnakePassiveJoint.fmu (native C, ME + CS) with its FMI cross-check files;
@@ -10,6 +10,9 @@ Four FMUs, all unless --only names one:
 (plant, native-controller) for these platforms, cross-compiled from each
 FMU's sources/all.c (default: every platform whose compiler is installed;
 linux64 always). The pythonfmu FMUs run in the importer's Python: linux64 only.
+The native ones (plant, native-controller) come in two editions from the
+same sources: FMI 2.0 into --out, FMI 3.0 into --out/fmi3 (--fmi-version
+picks them, default both); the pythonfmu ones are FMI 2.0 only.
 
 The native controller's structure is fixed at build time (--n-horizon, --kmax,
 --u-max; default: the controller's defaults; --derivative: the C/GMRES update,
@@ -28,6 +31,19 @@ from fmu_src.model import DEFAULT_K
 from fmu_src.plant_fmu import build_plant_fmu
 
 FMUS = ("plant", "controller", "native-controller", "multibody")
+FMI3_SUBFOLDER = "fmi3"
+
+
+def edition_folder(out: Path, fmi_version: int) -> Path:
+    """Where the FMI ``fmi_version`` edition of a native FMU goes."""
+    return out if fmi_version == 2 else out / FMI3_SUBFOLDER
+
+
+def fmi_versions(text: str) -> tuple[int, ...]:
+    versions = tuple(sorted({int(v) for v in text.split(",") if v.strip()}))
+    if not versions or any(v not in (2, 3) for v in versions):
+        raise argparse.ArgumentTypeError(f"expected 2, 3 or 2,3, got {text!r}")
+    return versions
 
 
 def main(argv=None):
@@ -40,6 +56,9 @@ def main(argv=None):
                         help="comma-separated platforms of the native FMUs' binaries: "
                              f"{', '.join(platforms.PLATFORMS)} (default: every one whose compiler is installed; "
                              f"{platforms.HOST_PLATFORM} always); the pythonfmu FMUs are linux64 only")
+    parser.add_argument("--fmi-version", type=fmi_versions, default=(2, 3), metavar="2,3",
+                        help="editions of the native FMUs: 2 (into --out), 3 (into --out/fmi3) or 2,3 (default); "
+                             "the pythonfmu FMUs are built when 2 is among them")
     native = parser.add_argument_group("structure of the native controller (fixed in the binary)")
     native.add_argument("--n-horizon", type=int, help="NMPC horizon steps N (default: the controller's, 15)")
     native.add_argument("--kmax", type=int, help="GMRES iterations per update (default: the controller's, 5)")
@@ -61,13 +80,17 @@ def main(argv=None):
 
 
 def build(args):
-    if args.only in (None, "plant"):
-        print(build_plant_fmu(args.out, k=args.k))
+    for version in args.fmi_version:
+        if args.only in (None, "plant"):
+            print(build_plant_fmu(edition_folder(args.out, version), k=args.k, fmi_version=version))
+        if args.only in (None, "native-controller"):
+            print(build_native_controller_fmu(edition_folder(args.out, version), k=args.k, n_horizon=args.n_horizon,
+                                              kmax=args.kmax, u_max=args.u_max, derivative=args.derivative,
+                                              fmi_version=version))
+    if 2 not in args.fmi_version:
+        return
     if args.only in (None, "controller"):
         print(build_controller_fmu(args.out, k=args.k))
-    if args.only in (None, "native-controller"):
-        print(build_native_controller_fmu(args.out, k=args.k, n_horizon=args.n_horizon, kmax=args.kmax,
-                                          u_max=args.u_max, derivative=args.derivative))
     if args.only in (None, "multibody"):
         from fmu_src.multibody.build import build_multibody_fmu  # needs mujoco at build time only here
         print(build_multibody_fmu(args.out, k=args.k))
