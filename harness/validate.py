@@ -410,11 +410,13 @@ def model_loops(gait_rows, cases=MODEL_CASES, dt: float = 1e-3, t_end: float = 1
     trace (pop it before JSON)."""
     from controller.model_functions import ModelFunctions
     from fmu_src.model import SnakeModel
-    from harness.multibody_identify import identified_model_functions
+    from fmu_src.multibody.identification import identified_model_functions
+    from harness.multibody_identify import identified_table
     from harness.multibody_render import render_run
     model = SnakeModel(k=K)
     base = ModelFunctions.from_model(model)
-    models = {"simplified": base, "identified": identified_model_functions(base, gait_rows)}
+    # the table gait_rows were joined with (the identification's cache)
+    models = {"simplified": base, "identified": identified_model_functions(base, identified_table(len(gait_rows)))}
     rows = []
     with _controller_log_quiet():
         for case in cases:
@@ -527,7 +529,8 @@ def _plot_gait_along(path: Path, rows) -> None:
             label="... a growing oscillation there")
     ax.plot(s, sub("identified", "frequency_hz"), ":", color="C3", label="its frequency [Hz]")
     ax.plot(s, sub("simplified", "growth"), "--", color="C1", label="unstable pole lambda, simplified [1/s]")
-    ax.plot(s, 10 * sub("identified", "explained"), ":", color="C2", label="share of theta the fit explains (x10)")
+    ax.plot(s, 10 * sub("identified", "vaf_check"), ":", color="C2",
+            label="VAF of theta on unseen responses, identified (x10)")
     ax.set_ylabel("[1/s], [Hz]")
     ax.legend(fontsize=7)
     for ax in axes[-1]:
@@ -1031,22 +1034,21 @@ def _gait_along_report(rows) -> list[str]:
              "ground over psi0_d +- 0.3 rad. *Base sideways*: link k+1's Y motion per radian of a 0.1 rad roll "
              "step (the paper's cart: -r0 = -28 mm/rad); *rocking*: its rotation about the two axes across the "
              "passive axis per radian. *Ratio*: theta's roll-step response multibody / simplified at 0.15 s. "
-             "*Identified*: theta'' = a1 theta + a2 (psi0 - psi0_d) + a3 dtheta + a4 dpsi0 + b u + c by output "
-             "error over six 0.2 s experiments from one snapshot (u = 0, dtheta kicks +-0.2 rad/s, roll steps "
-             "+-0.1 rad, a 10 Hz sine); *fit*: the share of theta's variation it explains; *check*: theta's "
-             "50 ms-ahead prediction error (RMS) on two runs the fit did not see (a roll ramp, a 4 Hz sine), "
-             "identified / simplified model. *Unstable mode*: the pole lambda of theta'' = a1 theta + a3 dtheta "
+             "*Identified*: theta'' = a1 theta + a2 (psi0 - psi0_d) + a3 dtheta + a4 dpsi0 + b u fitted by "
+             "output error to the robot's responses from its settled state "
+             "(fmu_src.multibody.identification, docs/identified-model.md); *VAF fit / check*: the variance "
+             "of theta it explains on the fit's responses / on responses it did not see. *Unstable mode*: the pole lambda of theta'' = a1 theta + a3 dtheta "
              "with the largest real part (its growth rate; 'osc f Hz': a growing oscillation, complex "
              "lambda; none: no unstable pole); *g* = b + a4/lambda + a2/lambda^2 there (|g| for an "
              "oscillation). Figure: "
              "[gait_assumption.png](gait_assumption.png).", "",
              "| s_h [m] | psi0_d multibody [rad] | psi0_d simplified [rad] | tail lift [mm] | tail penetration [mm] "
              "| gait shape below ground [mm] | base sideways [mm/rad] | base rocking [rad/rad] | ratio | "
-             "unstable mode id / simpl [1/s] | g identified | g simplified | fit | check id / simpl [mrad] |",
-             "|" + "---|" * 14]
+             "unstable mode id / simpl [1/s] | g identified | g simplified | VAF fit / check |",
+             "|" + "---|" * 13]
     for r in rows:
         if "identified" not in r:
-            lines.append(f"| {r['s_h']:.4g} | {_f(r['psi0_d_multibody'])} | failed: {r.get('failed', '')} |||||||||||")
+            lines.append(f"| {r['s_h']:.4g} | {_f(r['psi0_d_multibody'])} | failed: {r.get('failed', '')} ||||||||||")
             continue
         i, m = r["identified"], r["simplified"]
         lines.append(f"| {r['s_h']:.4g} | {_f(r['psi0_d_multibody'])} | {_f(r['psi0_d_simplified'])} | "
@@ -1054,8 +1056,7 @@ def _gait_along_report(rows) -> list[str]:
                      f"{r['gait_penetration_band_m'] * 1e3:.1f} | {r['base_sideways_per_roll_m'] * 1e3:.1f} | "
                      f"{_f(r['base_rocking_per_roll'], 2)} | {_f(r['roll_step_ratio'], 2)} | "
                      f"{_mode(i)} / {_mode(m)} | {_gain(i)} | {_gain(m)} | "
-                     f"{_f(i['explained'], 3)} | {i['check_ahead_theta_rms'] * 1e3:.2f} / "
-                     f"{m['check_ahead_theta_rms'] * 1e3:.2f} |")
+                     f"{_f(i['vaf_fit'], 3)} / {_f(i['vaf_check'], 3)} |")
     return lines
 
 

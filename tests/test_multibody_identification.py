@@ -89,6 +89,33 @@ def test_input_gain_and_controllability_of_the_four_state_structure():
     assert f["modal_gain"] == pytest.approx(f["g"] * lam / (a1 + lam ** 2), rel=1e-9)
 
 
+def test_unstable_mode_gain_real_none_and_oscillating():
+    lam, g = idf.input_gain_at_unstable_pole(64.0, -32.0, 0.0, 0.0, -0.5)   # lambda = 8, g = -0.5 - 32/64
+    assert lam == pytest.approx(8.0) and g == pytest.approx(-1.0)
+    assert idf.input_gain_at_unstable_pole(0.0, 1.0, 0.0, 4.0, 1.0) == (None, None)
+    # a growing oscillation: poles 5 +- 8.66j; g = b + a2/lambda^2 = 1 - 100/lambda^2
+    mode = idf.mode_gain(*idf.four_state_matrices(np.array([-100.0, -100.0, 10.0, 0.0]), 1.0))
+    lam = complex(5.0, math.sqrt(75.0))
+    assert mode["growth"] == pytest.approx(5.0) and mode["frequency_hz"] == pytest.approx(math.sqrt(75) / (2 * math.pi))
+    assert mode["g"] is None and mode["g_abs"] == pytest.approx(abs(1 - 100 / lam ** 2))
+
+
+def test_identified_model_functions_are_the_table():
+    from controller.model_functions import ModelFunctions
+    base = ModelFunctions.from_model(SnakeModel(k=5))
+    rows = []
+    for s in (0.35, 0.6, 0.846):
+        A, B = idf.four_state_matrices(np.array([50 + 10 * s, -40.0, -0.5, 2.0]), -0.1 * s)
+        rows.append({"s_h": s, "psi0_d": 1.0 + s, "A": A, "B": B})
+    model = idf.identified_model_functions(base, {"rows": rows})
+    A, B = (np.asarray(m, float) for m in model.linearize(0.6, model.p))
+    assert A[2].tolist() == pytest.approx([56.0, -40.0, -0.5, 2.0]) and B.ravel()[2] == pytest.approx(-0.06)
+    G = np.asarray(model.geometry(0.6, model.p)).ravel()
+    assert G[model.g_psi0_ref] == pytest.approx(1.6)
+    x_eq = [0.0, G[model.g_psi0_ref], 0.0, 0.0]
+    assert np.allclose(np.asarray(model.ode(x_eq, 0.0, 0.6, model.p), float), 0.0)
+
+
 def test_table_file_round_trip_and_interpolation(tmp_path):
     A0, B0 = idf.four_state_matrices(np.array([10.0, -5.0, 0.0, 1.0]), -0.5)
     A1, B1 = idf.four_state_matrices(np.array([20.0, -7.0, 0.0, 3.0]), 0.5)

@@ -382,14 +382,40 @@ def fit_four_state_core(snake, s_h: float, psi0_d: float, pole_guess: float, sta
 def four_state_figures(A, B) -> dict:
     """Unstable pole lambda, input gain g = b + a4/lambda + a2/lambda^2, modal gain (the unstable
     mode's growth of theta per unit u: w.B / w.v with C_theta v = 1), det Q_C = det[B AB A^2B A^3B]."""
-    ev, V = np.linalg.eig(A)
-    i = int(np.argmax(ev.real))
-    lam = float(ev[i].real)
-    a, b = A[2], B[2]
-    g = b + a[3] / lam + a[1] / lam ** 2 if lam > 0 else float("nan")
+    ev = np.linalg.eigvals(A)
+    lam = float(ev.real.max())
+    pole, g = input_gain_at_unstable_pole(*A[2], B[2])
+    # g of a real unstable pole; nan without one or for a growing oscillation (mode_gain has |g| there)
+    g = g if pole is not None and not isinstance(pole, complex) else float("nan")
     Q = np.column_stack([np.linalg.matrix_power(A, j) @ B for j in range(4)])
     return {"lambda": lam, "g": float(g), "modal_gain": modal_gain(A, B, np.eye(4)[0]),
             "det_QC": float(np.linalg.det(Q))}
+
+
+def input_gain_at_unstable_pole(a1, a2, a3, a4, b):
+    """(lambda, g): the pole of theta'' = a1*theta + a3*dtheta with the largest real part, if that
+    is positive (else (None, None)), and the roll's input gain on that mode,
+    g = b + a4/lambda + a2/lambda^2.  Both are complex where the mode is a growing oscillation
+    (a1 < 0 with negative damping: the fit's answer where the robot rocks on its contacts)."""
+    lam = max(np.roots([1.0, -a3, -a1]), key=lambda r: r.real)
+    if not lam.real > 0:
+        return None, None
+    if abs(lam.imag) < 1e-12:
+        lam = float(lam.real)
+    return lam, b + a4 / lam + a2 / lam ** 2
+
+
+def mode_gain(A, B) -> dict:
+    """input_gain_at_unstable_pole of the four-state (A, B) as plain numbers: growth rate
+    (Re lambda), frequency (|Im lambda| / 2 pi, 0 for a real pole), g (real pole) or |g| and its
+    phase (oscillation); all None without an unstable pole."""
+    lam, g = input_gain_at_unstable_pole(*np.asarray(A, float)[2], float(np.asarray(B, float)[2]))
+    if lam is None:
+        return {"growth": None, "frequency_hz": None, "g": None, "g_abs": None, "g_phase": None}
+    oscillating = isinstance(lam, complex)
+    return {"growth": float(lam.real), "frequency_hz": float(abs(lam.imag) / (2 * math.pi)) if oscillating else 0.0,
+            "g": None if oscillating else float(g), "g_abs": float(abs(g)),
+            "g_phase": float(np.angle(g)) if oscillating else (0.0 if g >= 0 else math.pi)}
 
 
 def modal_gain(A, B, c_theta) -> float:
@@ -624,6 +650,55 @@ def interpolate(table: dict, s_h: float):
     r0, r1 = table["rows"][i], table["rows"][i + 1]
     mix = lambda k: (1 - a) * np.asarray(r0[k]) + a * np.asarray(r1[k])
     return float(mix("psi0_d")), mix("A"), mix("B")
+
+
+# -- the controller's model from the table ------------------------------------------------------
+def identified_tables(table: dict):
+    """(s_h grid, {name: values}) of the table's four-state model: a1..a4 (A's theta'' row), b and
+    psi0_d (the settled equilibrium the model is identified about)."""
+    rows = table["rows"]
+    s = np.array([r["s_h"] for r in rows], float)
+    A = np.array([np.asarray(r["A"], float)[2] for r in rows])
+    tables = {f"a{i + 1}": A[:, i] for i in range(4)}
+    tables["b"] = np.array([np.asarray(r["B"], float)[2] for r in rows])
+    tables["psi0_d"] = np.array([r["psi0_d"] for r in rows], float)
+    return s, tables
+
+
+def identified_model_functions(base, table: dict):
+    """The controller's model (controller.ModelFunctions) identified from the multibody:
+    theta'' = a1*theta + a2*(psi0 - psi0_d) + a3*dtheta + a4*dpsi0 + b*u, psi0'' = u, every
+    coefficient and psi0_d piecewise linear in s_h over the table's points (held at the ends).
+    G is [base G with psi0_d replaced, a1, a2, a3, a4, b], so every controller builder (exact,
+    lean, Riccati sweep) takes it as it takes the simplified model."""
+    import casadi as ca
+
+    from controller.model_functions import ModelFunctions
+    lo, hi = base.s_h_range_values
+    idx, ng = base.g_psi0_ref, base.n_geometry
+    grid, tables = identified_tables(table)
+    padded = np.concatenate(([min(lo, grid[0]) - 1.0], grid, [max(hi, grid[-1]) + 1.0]))
+
+    def piecewise(s, values):
+        return ca.pw_lin(s, ca.DM(padded), ca.DM(np.concatenate(([values[0]], values, [values[-1]]))))
+
+    s, p = ca.SX.sym("s_h"), ca.SX.sym("p", base.p.size)
+    G = base.geometry(s, p)
+    names = ("a1", "a2", "a3", "a4", "b")
+    G_id = ca.vertcat(G[:idx], piecewise(s, tables["psi0_d"]), G[idx + 1:], *[piecewise(s, tables[n]) for n in names])
+    geometry = ca.Function("geometry", [s, p], [G_id], ["s_h", "p"], ["G"])
+    x, u, Gs = ca.SX.sym("x", 4), ca.SX.sym("u"), ca.SX.sym("G", ng + len(names))
+    a1, a2, a3, a4, b = (Gs[ng + i] for i in range(len(names)))
+    xdot = ca.vertcat(x[2], x[3], a1 * x[0] + a2 * (x[1] - Gs[idx]) + a3 * x[2] + a4 * x[3] + b * u, u)
+    dynamics = ca.Function("dynamics", [x, u, Gs, p], [xdot], ["x", "u", "G", "p"], ["xdot"])
+    ode_expr = dynamics(x, u, geometry(s, p), p)
+    ode = ca.Function("ode", [x, u, s, p], [ode_expr], ["x", "u", "s_h", "p"], ["xdot"])
+    at_eq = ca.vertcat(0, G_id[idx], 0, 0, 0)
+    A = ca.substitute(ca.jacobian(ode_expr, x), ca.vertcat(x, u), at_eq)
+    B = ca.substitute(ca.jacobian(ode_expr, u), ca.vertcat(x, u), at_eq)
+    linearize = ca.Function("linearize", [s, p], [A, B], ["s_h", "p"], ["A", "B"])
+    return ModelFunctions(geometry, dynamics, ode, linearize, base.s_h_range, base.p, base.k, idx,
+                          base.parameter_names, base.constraints, base.constraint_messages)._checked()
 
 
 # -- prediction checks on the nonlinear multibody ---------------------------------------------------
