@@ -1,5 +1,9 @@
 """Build-time helpers shared by the project's pythonfmu FMUs (controller, multibody plant).
 
+* ``build_pythonfmu_fmu`` is the end of both builds: the slave script
+  (``pythonfmu_slave_script.py``), the slave and the run-time support
+  (``pythonfmu_support.py``) under one per-build name, pythonfmu's builder,
+  this platform only, the shim, fmpy's validation (docs/pythonfmu.md).
 * pythonfmu 0.7 packs binaries for every platform it ships, though the FMU's
   resources (compiled update, vendored code) were made for this one only: the
   builds keep just this platform's binary folder (``keep_only_platform``).
@@ -13,6 +17,7 @@
 """
 from __future__ import annotations
 
+import hashlib
 import platform
 import shutil
 import subprocess
@@ -20,8 +25,11 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+HERE = Path(__file__).resolve().parent
 PYTHONFMU_PLATFORMS = {"Linux": "linux64", "Windows": "win64"}
-SHIM_SOURCE = Path(__file__).resolve().parent / "pythonfmu_shim" / "fmi2_shim.c"
+SHIM_SOURCE = HERE / "pythonfmu_shim" / "fmi2_shim.c"
+SLAVE_SCRIPT = HERE / "pythonfmu_slave_script.py"      # pythonfmu's script in every FMU: the binder
+SUPPORT_MODULE = HERE / "pythonfmu_support.py"         # the slaves' run-time support
 
 
 def this_platform(error=RuntimeError) -> str:
@@ -123,3 +131,45 @@ def install_shim(fmu_path: Path, inner_library: str, python_needs: str, generato
                 else:
                     target.writestr(item, data)
         rebuilt.replace(fmu_path)
+
+
+def slave_stem(prefix: str, implementation: Path, build_id: str) -> str:
+    """The slave script's module name for one build: ``prefix`` and a digest of the
+    glue, the slave and ``build_id``.  pythonfmu runs every FMU's script in the module
+    of that name already in the host's sys.modules, so two builds (e.g. an older one)
+    in one process must not share a name."""
+    digest = hashlib.sha256(SLAVE_SCRIPT.read_bytes() + SUPPORT_MODULE.read_bytes()
+                            + Path(implementation).read_bytes() + build_id.encode())
+    return f"{prefix}_{digest.hexdigest()[:12]}"
+
+
+def build_pythonfmu_fmu(fmu_path: Path, staging: Path, stem: str, implementation: Path, project_files,
+                        inner_library: str, python_needs: str, generator: str, error=RuntimeError) -> Path:
+    """The end of a pythonfmu FMU's build, from its staging folder.
+
+    Copies the slave script as ``<stem>.py``, ``implementation`` (the slave, naming
+    its class SLAVE_CLASS) as ``<stem>_impl.py`` and the support module as
+    ``<stem>_support.py`` into ``staging``, runs pythonfmu's builder with
+    ``project_files`` (Co-Simulation, FMU state get/set/serialise, variable step
+    size, no external tool), keeps only this platform's binaries, installs the
+    shim in front of pythonfmu's binary (``inner_library``) and checks the FMU
+    with fmpy.  Raises ``error`` on a problem."""
+    from fmpy.validation import validate_fmu
+    from pythonfmu import FmuBuilder
+
+    fmu_path, staging = Path(fmu_path), Path(staging)
+    script = staging / f"{stem}.py"
+    glue = [staging / f"{stem}_impl.py", staging / f"{stem}_support.py"]  # the script loads <its name>_impl
+    shutil.copy2(SLAVE_SCRIPT, script)
+    shutil.copy2(implementation, glue[0])
+    shutil.copy2(SUPPORT_MODULE, glue[1])
+    FmuBuilder.build_FMU(script, dest=fmu_path, project_files=[*project_files, *glue],
+                         needsExecutionTool=False,           # --no-external-tool
+                         canGetAndSetFMUstate=True, canSerializeFMUstate=True,
+                         canHandleVariableCommunicationStepSize=True)
+    keep_only_platform(fmu_path, this_platform(error))
+    install_shim(fmu_path, inner_library, python_needs, generator, error)
+    problems = validate_fmu(str(fmu_path))
+    if problems:
+        raise error(f"{fmu_path} fails fmpy validation:\n" + "\n".join(problems))
+    return fmu_path

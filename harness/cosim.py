@@ -41,7 +41,6 @@ right after fmi2ExitInitializationMode fails here as it would there.
 """
 from __future__ import annotations
 
-import atexit
 import collections
 import ctypes
 import functools
@@ -146,24 +145,11 @@ def route_parameters(params: dict[str, float], plant: FmuInterface, controller: 
     return to_plant, to_controller
 
 
-_EXIT_GUARDED = set()
-
-
 def _guard_pythonfmu_exit(binary: str) -> None:
-    """Reset a pythonfmu 0.7 binary's interpreter state from an atexit hook.
-
-    Its library destructor otherwise writes into a static the C++ static
-    destructors have already freed, which aborts the process at exit
-    ("corrupted double-linked list") in a fair share of runs.  Holding our own
-    handle also keeps fmpy's freeInstance from unloading the library.
-    """
-    if binary in _EXIT_GUARDED:
-        return
-    finalize = getattr(ctypes.CDLL(binary), "finalizePythonInterpreter", None)
-    if finalize is not None:
-        finalize.argtypes, finalize.restype = [], None
-        atexit.register(finalize)
-    _EXIT_GUARDED.add(binary)
+    """Reset a pythonfmu 0.7 binary's interpreter state from an atexit hook and keep it loaded
+    (fmu_src/pythonfmu_support.guard_pythonfmu_exit, the one implementation)."""
+    from fmu_src.pythonfmu_support import guard_pythonfmu_exit
+    guard_pythonfmu_exit(binary)
 
 
 class _Instance:

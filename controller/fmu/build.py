@@ -3,11 +3,11 @@
 The FMU's ``resources/`` folder is self-contained apart from numpy, scipy and
 casadi in the host interpreter:
 
-* the slave script ``snake_rolling_controller_slave_<digest>.py`` and the
-  slave itself, ``snake_rolling_controller_slave_<digest>_impl.py`` (from
-  this folder's ``snake_rolling_controller_slave.py`` and
-  ``snake_rolling_controller_fmu_slave_impl.py``; the digest keeps builds
-  apart in one host process);
+* the slave script ``snake_rolling_controller_slave_<digest>.py``, the
+  slave itself as ``..._impl.py`` (this folder's
+  ``snake_rolling_controller_fmu_slave_impl.py``) and its support module as
+  ``..._support.py`` (fmu_src/pythonfmu_build.build_pythonfmu_fmu; the
+  digest keeps builds apart in one host process);
 * a copy of the controller package under ``VENDORED_PACKAGE`` (its imports are
   relative, so it works under another name, and the host's own ``controller``
   package, if any, is never touched);
@@ -43,7 +43,7 @@ from fmu_src.units import UNIT_EXPONENTS
 HERE = Path(__file__).resolve().parent
 REPO_ROOT = HERE.parents[1]
 DEFAULT_CONTROLLER_PACKAGE = HERE.parent
-SLAVE_SCRIPT = HERE / "snake_rolling_controller_slave.py"
+SLAVE_STEM = "snake_rolling_controller_slave"
 SLAVE_IMPLEMENTATION = HERE / "snake_rolling_controller_fmu_slave_impl.py"
 FMU_FILE_NAME = "RollingController.fmu"
 VENDORED_PACKAGE = "snake_rolling_controller_fmu_lib"
@@ -125,30 +125,12 @@ def _tree_digest(*folders: Path) -> str:
     return digest.hexdigest()[:16]
 
 
-def _slave_module_name(build_id: str) -> str:
-    digest = hashlib.sha256(SLAVE_SCRIPT.read_bytes() + SLAVE_IMPLEMENTATION.read_bytes() + build_id.encode())
-    return f"{SLAVE_SCRIPT.stem}_{digest.hexdigest()[:12]}"
-
-
 def _this_platform() -> str:
     return pythonfmu_build.this_platform(ControllerFmuBuildError)
 
 
-def _keep_only_this_platform(fmu_path: Path):
-    pythonfmu_build.keep_only_platform(fmu_path, _this_platform())
-
-
-def _install_shim(fmu_path: Path):
-    """The strict C front (fmu_src/pythonfmu_shim/fmi2_shim.c, shared with the multibody
-    plant) becomes the FMU's binary; pythonfmu's binary moves beside it as PYTHONFMU_BINARY."""
-    pythonfmu_build.install_shim(fmu_path, PYTHONFMU_BINARY, "numpy, scipy, casadi", "controller/fmu/build.py",
-                                 ControllerFmuBuildError)
-
-
 def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> Path:
     import casadi
-    from fmpy.validation import validate_fmu
-    from pythonfmu import FmuBuilder
 
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu_path = out_dir / FMU_FILE_NAME
@@ -171,27 +153,12 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
             "platform": f"{platform.system()}-{platform.machine()}",
         }
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
-        # Module names per build: pythonfmu runs every FMU's script in the
-        # module of that name already in the host's sys.modules, so two
-        # builds (e.g. an older one) in one process must not share a name.
-        stem = _slave_module_name(manifest["build_id"])
-        script = staging / f"{stem}.py"
-        shutil.copy2(SLAVE_SCRIPT, script)
-        shutil.copy2(SLAVE_IMPLEMENTATION, staging / f"{stem}_impl.py")  # the script loads <its name>_impl
-        FmuBuilder.build_FMU(
-            script, dest=fmu_path,
-            project_files=[staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME,
-                           staging / f"{stem}_impl.py"],
-            needsExecutionTool=False,              # --no-external-tool
-            canGetAndSetFMUstate=True,             # the slave saves the whole controller
-            canSerializeFMUstate=True,
-            canHandleVariableCommunicationStepSize=True,
-        )
-    _keep_only_this_platform(fmu_path)
-    _install_shim(fmu_path)
-    problems = validate_fmu(str(fmu_path))
-    if problems:
-        raise ControllerFmuBuildError(f"{fmu_path} fails fmpy validation:\n" + "\n".join(problems))
+        # the shim (fmu_src/pythonfmu_shim/fmi2_shim.c, shared with the multibody plant) becomes the
+        # FMU's binary, pythonfmu's binary moves beside it as PYTHONFMU_BINARY
+        pythonfmu_build.build_pythonfmu_fmu(
+            fmu_path, staging, pythonfmu_build.slave_stem(SLAVE_STEM, SLAVE_IMPLEMENTATION, manifest["build_id"]),
+            SLAVE_IMPLEMENTATION, [staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME],
+            PYTHONFMU_BINARY, "numpy, scipy, casadi", "controller/fmu/build.py", ControllerFmuBuildError)
     return fmu_path
 
 

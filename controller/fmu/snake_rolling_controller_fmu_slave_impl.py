@@ -1,4 +1,4 @@
-"""pythonfmu slave of ``RollingController.fmu`` (the implementation; see snake_rolling_controller_slave.py): the NSLQC / NMPC roll controllers.
+"""pythonfmu slave of ``RollingController.fmu``: the NSLQC / NMPC roll controllers.
 
 The FMU's ``resources/`` folder holds this script, a copy of the controller
 package under a name nothing else uses, the exported controller bundle
@@ -6,13 +6,14 @@ package under a name nothing else uses, the exported controller bundle
 by ``controller/fmu/build.py``.  The project's own packages are never
 imported, so the FMU runs in any Python host with numpy, scipy and casadi.
 
-How pythonfmu 0.7 runs this file shapes the code: every ``fmi2Instantiate``
-executes the script's source again inside the module object imported by the
-first instance of the process (so ``__file__`` and module globals belong to
-whichever instance came first).  Hence no file access at module level, and
-everything an instance needs (its resources folder, the library module, the
-controller) lives on ``self``.  The long module and class names keep apart
-from other pythonfmu FMUs sharing the host's ``sys.modules``.
+This file is the FMU's ``<slave script>_impl.py``, loaded once per process
+by the slave script (fmu_src/pythonfmu_slave_script.py) and served by the
+support module beside it (fmu_src/pythonfmu_support.py; docs/pythonfmu.md).
+The first build loaded in a process provides the module, so nothing here
+reads files at module level, and everything an instance needs (its
+resources folder, the library module, the controller) lives on ``self``.
+The long module and class names keep apart from other pythonfmu FMUs sharing
+the host's ``sys.modules``.
 
 Sampling: ``doStep(t, h)`` reads the inputs (the plant state measured at t),
 computes the command and holds it on the outputs over [t, t + h]; the NMPC
@@ -22,25 +23,23 @@ a zero-order-hold loop without extra delay.
 """
 from __future__ import annotations
 
-import atexit
 import copy
-import ctypes
-import functools
+import importlib
 import importlib.util
 import json
 import logging
 import math
-import os
 import sys
 import threading
 import warnings
 from pathlib import Path
-from xml.etree.ElementTree import Element, SubElement
 
 import casadi
-from pythonfmu import (DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability,
-                       Integer, Real)
+from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer
 from pythonfmu.enums import Fmi2Status
+
+# this FMU's copy of fmu_src/pythonfmu_support.py, beside this file (fmu_src/pythonfmu_build.py names both)
+pythonfmu_support = importlib.import_module(__name__.removesuffix("_impl") + "_support")
 
 MANIFEST_NAME = "rolling_controller_manifest.json"
 # Attribute stamped on the loaded library package, to tell builds apart.
@@ -76,27 +75,6 @@ FMI_ENTRY_POINTS = (
 )
 
 
-def _balance_pythonfmu_exception_cleanup(method):
-    """Let an exception reach pythonfmu without corrupting reference counts.
-
-    pythonfmu 0.7 (PySlaveInstance::handle_py_exception) releases its
-    references to the slave class, the instance and its log queue when a
-    call raises, and its destructor releases them again: the host then
-    crashes at the next garbage collection.  One extra reference per escaping
-    exception makes the count come out exact when the instance is freed.
-    """
-    @functools.wraps(method)
-    def guarded(self, *args, **kwargs):
-        try:
-            with _LIBRARY_LOCK:
-                return method(self, *args, **kwargs)
-        except BaseException:
-            for obj in (self, type(self), self.log_queue):
-                ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
-            raise
-    return guarded
-
-
 # One lock for every call into the slaves of this process: CasADi's symbolic
 # core is not thread-safe and its Python binding releases the GIL, so two
 # instances initialising in two threads crashed the host (measured: segfault
@@ -105,59 +83,6 @@ def _balance_pythonfmu_exception_cleanup(method):
 # turns here.  Kept on the casadi module, so that every build of this FMU
 # loaded in the process shares it.
 _LIBRARY_LOCK = casadi.__dict__.setdefault("_snake_rolling_controller_fmu_lock", threading.RLock())
-
-
-def _undo_pythonfmu_import_side_effects(resources: Path):
-    """Leave the host's import system as it was before this FMU.
-
-    pythonfmu puts the resources folder first on sys.path for good, so the
-    copy of pythonfmu in it becomes the process's ``pythonfmu`` (its builder
-    then looks for binaries in a folder fmpy deletes).  This module keeps its
-    own references to what it imported, so both can go.
-    """
-    folder = os.path.normpath(str(resources))
-    sys.path[:] = [p for p in sys.path if os.path.normpath(p) != folder]
-    embedded = sys.modules.get("pythonfmu")
-    origin = getattr(embedded, "__file__", None)
-    if origin and os.path.normpath(origin).startswith(folder + os.sep):
-        for name in [n for n in sys.modules if n == "pythonfmu" or n.startswith("pythonfmu.")]:
-            del sys.modules[name]
-
-
-def _guard_pythonfmu_exit(binary: Path):
-    """Release pythonfmu's global interpreter state before the process exits.
-
-    pythonfmu 0.7 keeps a static std::shared_ptr<PyState> and resets it from
-    a library destructor that runs after the C++ static destructors freed it:
-    a write into freed memory at exit ("corrupted double-linked list" in
-    about half of our NMPC co-simulations).  Its exported
-    finalizePythonInterpreter() resets the pointer early; from a Python
-    atexit hook (before the C exit handlers) the destructors then find it
-    empty.  In a Python host PyState's worker thread has already ended
-    (Python was initialised), so this neither finalises nor blocks.
-    """
-    guarded = globals().setdefault("_EXIT_GUARDED_BINARIES", set())  # survives pythonfmu's re-runs
-    if str(binary) in guarded:
-        return
-    finalize = getattr(ctypes.CDLL(str(binary)), "finalizePythonInterpreter", None)
-    if finalize is not None:
-        finalize.argtypes, finalize.restype = [], None
-        atexit.register(finalize)
-    guarded.add(str(binary))
-
-
-class _RealWithUnit(Real):
-    """pythonfmu's Real has no unit attribute; add it to the <Real> element."""
-
-    def __init__(self, name: str, unit: str = "", **kwargs):
-        super().__init__(name, **kwargs)
-        self.unit = unit
-
-    def to_xml(self) -> Element:
-        node = super().to_xml()
-        if self.unit:
-            node.find("Real").set("unit", self.unit)
-        return node
 
 
 def _load_vendored_library(resources: Path, manifest: dict):
@@ -252,7 +177,7 @@ class _ControllerLibrary:
         controller.set_state(state)
 
 
-class SnakeRollingControllerSlave(Fmi2Slave):
+class SnakeRollingControllerSlave(pythonfmu_support.PythonFmuSlave):
     """Co-Simulation slave around the vendored controller library (see module docstring).
 
     Failures are reported by logging them with Fmi2Status.error (or discard)
@@ -273,12 +198,7 @@ class SnakeRollingControllerSlave(Fmi2Slave):
         with open(self._resources / MANIFEST_NAME, encoding="utf-8") as f:
             self._manifest = json.load(f)
         self.modelName = "RollingController"
-        # pythonfmu's own binary (beside the FMU's binary); absent when pythonfmu's builder instantiates
-        binary = (self._resources.parent / "binaries" / self._manifest["binary_platform"]
-                  / self._manifest["pythonfmu_binary"])
-        if binary.is_file():
-            _undo_pythonfmu_import_side_effects(self._resources)
-            _guard_pythonfmu_exit(binary)
+        self._settle_into_host()
         self.description = (
             f"Roll controller of the passive-joint snake robot (passive joint k = {self._manifest['k']}): "
             "nonstationary LQ (mode 0) or NMPC by C/GMRES (mode 1) along a linear crawler-gait "
@@ -312,53 +232,18 @@ class SnakeRollingControllerSlave(Fmi2Slave):
                           initial=Fmi2Initial.calculated)
         else:
             common.update(causality=Fmi2Causality.parameter, variability=Fmi2Variability.fixed,
-                          initial=Fmi2Initial.exact, setter=self._parameter_setter(name))
-        if integer:
-            self.register_variable(Integer(name, **common))
-        else:
-            self.register_variable(_RealWithUnit(name, unit=var["unit"], **common))
+                          initial=Fmi2Initial.exact)
+        setter = (lambda slave, value: slave._set_parameter(name, value)) if causality == "parameter" else None
+        self.register_attribute(Integer(name, **common) if integer
+                                else pythonfmu_support.RealWithUnit(name, unit=var["unit"], **common), setter=setter)
 
-    def _parameter_setter(self, name):
-        def set_parameter(value):
-            if self._controller is not None:
-                # the FMU's binary rejects this before Python; kept for other front ends
-                self.log(f"parameter {name} is fixed after initialisation", Fmi2Status.error)
-                return
-            setattr(self, name, value)
-            self._reference_stale = True
-        return set_parameter
-
-    # -- model description: what pythonfmu 0.7 leaves out ---------------------
-    def to_xml(self, model_options=dict()) -> Element:
-        root = super().to_xml(model_options)
-        self._add_unit_definitions(root)
-        self._complete_model_structure(root)
-        return root
-
-    def _add_unit_definitions(self, root: Element):
-        used = sorted({var.unit for var in self.vars.values()
-                       if isinstance(var, _RealWithUnit) and var.unit})
-        units = Element("UnitDefinitions")
-        for name in used:
-            unit = SubElement(units, "Unit", {"name": name})
-            SubElement(unit, "BaseUnit", {k: str(v) for k, v in self._manifest["unit_exponents"][name].items()})
-        # schema order: CoSimulation, UnitDefinitions, TypeDefinitions, LogCategories, ...
-        position = list(root).index(root.find("CoSimulation")) + 1
-        root.insert(position, units)
-
-    def _complete_model_structure(self, root: Element):
-        structure = root.find("ModelStructure")
-        for child in list(structure):
-            structure.remove(child)
-        outputs = SubElement(structure, "Outputs")
-        initial_unknowns = SubElement(structure, "InitialUnknowns")
-        for index, var in enumerate(self.vars.values(), start=1):
-            if var.causality != Fmi2Causality.output:
-                continue
-            # Outputs change only in doStep: no direct feedthrough from the inputs.
-            SubElement(outputs, "Unknown", {"index": str(index), "dependencies": ""})
-            # At initialisation they follow from the parameters (no list = all knowns).
-            SubElement(initial_unknowns, "Unknown", {"index": str(index)})
+    def _set_parameter(self, name, value):
+        if self._controller is not None:
+            # the FMU's binary rejects this before Python; kept for other front ends
+            self.log(f"parameter {name} is fixed after initialisation", Fmi2Status.error)
+            return
+        setattr(self, name, value)
+        self._reference_stale = True
 
     # -- FMI life cycle --------------------------------------------------------
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
@@ -524,18 +409,12 @@ class SnakeRollingControllerSlave(Fmi2Slave):
                            else copy.deepcopy(self._library.get_state(self._controller))),
         }
 
-    def _set_fmu_state(self, state):
+    def _fmu_state_problem(self, state):
         names = {var.name for var in self.vars.values()}
         if (not isinstance(state, dict) or set(state) != self._STATE_KEYS
                 or not isinstance(state["variables"], dict) or set(state["variables"]) != names):
-            self.log("fmi2SetFMUstate: not an FMU state of this controller", Fmi2Status.error)
-            return
-        previous = self._get_fmu_state()
-        try:
-            self._restore(state)
-        except (ValueError, TypeError, KeyError, ArithmeticError) as exc:
-            self._restore(previous)
-            self.log(f"fmi2SetFMUstate: state rejected ({exc})", Fmi2Status.error)
+            return "not an FMU state of this controller"
+        return None
 
     def _restore(self, state):
         for name, value in state["variables"].items():
@@ -556,7 +435,5 @@ class SnakeRollingControllerSlave(Fmi2Slave):
     # serialisation (_fmu_state_to_bytes / _from_bytes) round-trips it exactly.
 
 
-for _name in FMI_ENTRY_POINTS:
-    setattr(SnakeRollingControllerSlave, _name,
-            _balance_pythonfmu_exception_cleanup(getattr(SnakeRollingControllerSlave, _name)))
-del _name
+pythonfmu_support.serialize_entry_points(SnakeRollingControllerSlave, FMI_ENTRY_POINTS, _LIBRARY_LOCK)
+SLAVE_CLASS = SnakeRollingControllerSlave  # what the slave script binds

@@ -2,11 +2,12 @@
 
     python -m fmu_src.multibody.build --out build/ [--k 5]
 
-The FMU's resources hold the slave script ``snake_multibody_plant_slave_<digest>.py``
-(from ``snake_multibody_plant_slave_script.py``) and the slave itself beside it
-(``..._impl.py``, from ``snake_multibody_plant_slave.py``; the digest keeps
-builds apart in one host process), a copy of ``snake_multibody_core.py`` and a
-manifest (k, the variable tables of ``variables.py``, parameter table, units).
+The FMU's resources hold the slave script ``snake_multibody_plant_slave_<digest>.py``,
+the slave itself beside it (``..._impl.py``, from ``snake_multibody_plant_slave.py``)
+and its support module (``..._support.py``; fmu_src/pythonfmu_build.build_pythonfmu_fmu;
+the digest keeps builds apart in one host process), a copy of
+``snake_multibody_core.py`` and a manifest (k, the variable tables of ``variables.py``,
+parameter table, units).
 The FMU's binary is the strict C front ``fmu_src/pythonfmu_shim/fmi2_shim.c``
 (compiled here for this FMU), pythonfmu's binary beside it.  It runs in Python
 hosts (fmpy) whose interpreter has numpy and mujoco, and in C hosts that
@@ -30,7 +31,6 @@ from fmu_src import pythonfmu_build
 HERE = Path(__file__).resolve().parent
 REPO_ROOT = HERE.parents[1]
 FMU_FILE_NAME = "SnakeMultibodyPlant.fmu"
-SLAVE_SCRIPT = HERE / "snake_multibody_plant_slave_script.py"
 SLAVE_IMPLEMENTATION = HERE / "snake_multibody_plant_slave.py"
 SLAVE_STEM = "snake_multibody_plant_slave"
 CORE_SCRIPT = HERE / "snake_multibody_core.py"
@@ -60,9 +60,6 @@ def build_multibody_fmu(out_dir, k: int = 5) -> Path:
 
 
 def _build_in_this_process(out_dir: Path, k: int) -> Path:
-    from fmpy.validation import validate_fmu
-    from pythonfmu import FmuBuilder
-
     from fmu_src.multibody.snake_multibody_core import DEFAULTS
     from fmu_src.units import UNIT_EXPONENTS
 
@@ -73,11 +70,10 @@ def _build_in_this_process(out_dir: Path, k: int) -> Path:
     fmu_path = out_dir / FMU_FILE_NAME
     from fmu_src.multibody import variables
 
-    sources = (CORE_SCRIPT, SLAVE_SCRIPT, SLAVE_IMPLEMENTATION, VARIABLES_SCRIPT)
+    sources = (CORE_SCRIPT, pythonfmu_build.SLAVE_SCRIPT, pythonfmu_build.SUPPORT_MODULE, SLAVE_IMPLEMENTATION,
+               VARIABLES_SCRIPT)
     build_id = hashlib.sha256(b"".join(p.read_bytes() for p in sources) + str(k).encode()).hexdigest()[:16]
-    # Module names per build: pythonfmu runs every FMU's script in the module of that name
-    # already in the host's sys.modules, so two builds in one process must not share one.
-    stem = f"{SLAVE_STEM}_{build_id[:12]}"
+    stem = pythonfmu_build.slave_stem(SLAVE_STEM, SLAVE_IMPLEMENTATION, build_id)
     with tempfile.TemporaryDirectory(prefix="snake_multibody_fmu_") as tmp:
         staging = Path(tmp)
         shutil.copy2(CORE_SCRIPT, staging / CORE_SCRIPT.name)
@@ -92,20 +88,9 @@ def _build_in_this_process(out_dir: Path, k: int) -> Path:
             "unit_exponents": {**UNIT_EXPONENTS, **EXTRA_UNITS},
         }
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
-        script = staging / f"{stem}.py"
-        shutil.copy2(SLAVE_SCRIPT, script)
-        shutil.copy2(SLAVE_IMPLEMENTATION, staging / f"{stem}_impl.py")  # the script loads <its name>_impl
-        FmuBuilder.build_FMU(script, dest=fmu_path,
-                             project_files=[staging / CORE_SCRIPT.name, staging / MANIFEST_NAME,
-                                            staging / f"{stem}_impl.py"],
-                             needsExecutionTool=False, canGetAndSetFMUstate=True, canSerializeFMUstate=True,
-                             canHandleVariableCommunicationStepSize=True)
-    pythonfmu_build.keep_only_platform(fmu_path, this_platform)
-    pythonfmu_build.install_shim(fmu_path, PYTHONFMU_BINARY, "numpy, mujoco", "fmu_src/multibody/build.py",
-                                 MultibodyFmuBuildError)
-    problems = validate_fmu(str(fmu_path))
-    if problems:
-        raise MultibodyFmuBuildError(f"{fmu_path} fails fmpy validation:\n" + "\n".join(problems))
+        pythonfmu_build.build_pythonfmu_fmu(
+            fmu_path, staging, stem, SLAVE_IMPLEMENTATION, [staging / CORE_SCRIPT.name, staging / MANIFEST_NAME],
+            PYTHONFMU_BINARY, "numpy, mujoco", "fmu_src/multibody/build.py", MultibodyFmuBuildError)
     return fmu_path
 
 

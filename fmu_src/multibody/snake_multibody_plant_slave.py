@@ -1,14 +1,13 @@
-"""pythonfmu slave of ``SnakeMultibodyPlant.fmu`` (the implementation; see
-snake_multibody_plant_slave_script.py): the whole snake robot in MuJoCo.
+"""pythonfmu slave of ``SnakeMultibodyPlant.fmu``: the whole snake robot in MuJoCo.
 
-The FMU's ``resources/`` hold the slave script, this file (as
-``<script>_impl.py``), a copy of ``snake_multibody_core.py`` (numpy + mujoco
-only) and a manifest (k, the variable tables of ``variables.py``, the
-parameter table).  The host's Python needs numpy and mujoco.  pythonfmu 0.7
-executes the script again at every fmi2Instantiate, so nothing here reads
-files at module level and everything an instance needs lives on ``self``;
-the long module and class names keep apart from other pythonfmu FMUs in the
-same process (PITFALLS.md).
+The FMU's ``resources/`` hold the slave script (fmu_src/pythonfmu_slave_script.py),
+this file (as ``<script>_impl.py``), its support module (fmu_src/pythonfmu_support.py,
+as ``<script>_support.py``; docs/pythonfmu.md), a copy of ``snake_multibody_core.py``
+(numpy + mujoco only) and a manifest (k, the variable tables of ``variables.py``, the
+parameter table).  The host's Python needs numpy and mujoco.  The first build loaded
+in a process provides this module, so nothing here reads files at module level and
+everything an instance needs lives on ``self``; the long module and class names keep
+apart from other pythonfmu FMUs in the same process (PITFALLS.md).
 
 The FMU's binary is the strict C front fmu_src/pythonfmu_shim/fmi2_shim.c: it
 checks the call sequence, value references, causalities, finite parameters
@@ -24,20 +23,20 @@ step) gives fmi2Error with a logged message and leaves the robot as it was.
 """
 from __future__ import annotations
 
-import atexit
-import ctypes
-import functools
+import importlib
 import importlib.util
 import json
-import os
 import sys
 import threading
 from pathlib import Path
-from xml.etree.ElementTree import Element, SubElement
 
 import mujoco
-from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Real
+from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Variability
 from pythonfmu.enums import Fmi2Status
+
+# this FMU's copy of fmu_src/pythonfmu_support.py, beside this file (fmu_src/pythonfmu_build.py names both)
+pythonfmu_support = importlib.import_module(__name__.removesuffix("_impl") + "_support")
+RealWithUnit = pythonfmu_support.RealWithUnit
 
 MANIFEST_NAME = "snake_multibody_plant_manifest.json"
 CORE_MODULE = "snake_multibody_plant_fmu_core"   # the copy of snake_multibody_core.py in resources/
@@ -51,49 +50,6 @@ FMI_ENTRY_POINTS = ("setup_experiment", "enter_initialization_mode", "exit_initi
 # back) is process-wide, so two instances stepping in two threads would
 # restore each other's.  Kept on the mujoco module, shared by every build.
 _LOCK = mujoco.__dict__.setdefault("_snake_multibody_plant_fmu_lock", threading.RLock())
-
-
-def _entry_point(method):
-    """Serialise calls (_LOCK) and let an exception reach pythonfmu without corrupting
-    reference counts: pythonfmu 0.7 drops references to the slave, its class and log queue
-    once per escaping exception and again at free; one extra reference each keeps the count
-    right (see the controller FMU's slave for the full story)."""
-    @functools.wraps(method)
-    def guarded(self, *args, **kwargs):
-        try:
-            with _LOCK:
-                return method(self, *args, **kwargs)
-        except BaseException:
-            for obj in (self, type(self), self.log_queue):
-                ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
-            raise
-    return guarded
-
-
-def _undo_pythonfmu_import_side_effects(resources: Path):
-    """pythonfmu puts the resources folder first on sys.path for good, so the copy of
-    pythonfmu there becomes the process's ``pythonfmu``; this module keeps its own
-    references to what it imported, so both can go (as the controller FMU does)."""
-    folder = os.path.normpath(str(resources))
-    sys.path[:] = [p for p in sys.path if os.path.normpath(p) != folder]
-    embedded = sys.modules.get("pythonfmu")
-    origin = getattr(embedded, "__file__", None)
-    if origin and os.path.normpath(origin).startswith(folder + os.sep):
-        for name in [n for n in sys.modules if n == "pythonfmu" or n.startswith("pythonfmu.")]:
-            del sys.modules[name]
-
-
-def _guard_pythonfmu_exit(binary: Path):
-    """Reset pythonfmu's interpreter state from an atexit hook (its library destructor writes
-    into freed memory at exit otherwise; see the controller FMU's slave)."""
-    guarded = globals().setdefault("_EXIT_GUARDED_BINARIES", set())
-    if str(binary) in guarded:
-        return
-    finalize = getattr(ctypes.CDLL(str(binary)), "finalizePythonInterpreter", None)
-    if finalize is not None:
-        finalize.argtypes, finalize.restype = [], None
-        atexit.register(finalize)
-    guarded.add(str(binary))
 
 
 def _load_core(resources: Path, build_id: str):
@@ -139,19 +95,51 @@ def _restore_robot(snake, snapshot):
         warning.lastinfo = 0
 
 
-class _RealWithUnit(Real):
-    def __init__(self, name: str, unit: str = "", **kwargs):
-        super().__init__(name, **kwargs)
-        self.unit = unit
+# Accessors of the slave's variables: functions of the slave, which register_attribute
+# holds weakly (a freed instance must not wait for Python's cyclic collector).
+def _state_getter(name, source):
+    start = "_start_" + name
 
-    def to_xml(self) -> Element:
-        node = super().to_xml()
-        if self.unit:
-            node.find("Real").set("unit", self.unit)
-        return node
+    def get(slave):
+        s = slave._snake
+        return getattr(slave, start) if s is None else getattr(s, source)
+    return get
 
 
-class SnakeMultibodyPlantSlave(Fmi2Slave):
+def _state_setter(name):
+    def put(slave, value):
+        if slave._snake is not None:
+            # the FMU's binary rejects this before Python; kept for other front ends
+            slave.log(f"{name} is a state output; its start value cannot be set after initialisation",
+                      Fmi2Status.error)
+            return
+        setattr(slave, "_start_" + name, float(value))
+    return put
+
+
+def _parameter_setter(name):
+    def put(slave, value):
+        if slave._snake is not None:
+            slave.log(f"parameter {name} is fixed after initialisation", Fmi2Status.error)
+            return
+        setattr(slave, name, float(value))
+    return put
+
+
+def _calculated_getter(name, compute):
+    def get(slave):
+        s = slave._snake
+        if s is None:  # Initialization Mode: from the parameters and inputs set so far
+            return slave._initial_value(name)
+        # computed once per robot state: an importer may read an output more than once per step
+        value = slave._calculated.get(name)
+        if value is None:
+            value = slave._calculated[name] = compute(s)
+        return value
+    return get
+
+
+class SnakeMultibodyPlantSlave(pythonfmu_support.PythonFmuSlave):
     """Co-Simulation slave around MultibodySnake (see module docstring)."""
 
     author = "snake-rolling-fmu"
@@ -165,12 +153,7 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
             self._manifest = json.load(f)
         self.modelName = "SnakeMultibodyPlant"
         self._k = int(self._manifest["k"])
-        # pythonfmu's own binary (beside the FMU's binary); absent when pythonfmu's builder instantiates
-        binary = (self._resources.parent / "binaries" / self._manifest["binary_platform"]
-                  / self._manifest["pythonfmu_binary"])
-        if binary.is_file():
-            _undo_pythonfmu_import_side_effects(self._resources)
-            _guard_pythonfmu_exit(binary)
+        self._settle_into_host()
         self.description = (
             f"Multibody snake robot (MuJoCo) with passive joint k = {self._k}: the plant of the "
             "simplified passive-joint model's interface on a full robot (servoed yaw/pitch joints, "
@@ -190,27 +173,27 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
         initial_inputs = {"u": 0.0, "s_h": self._k * defaults["l0"]}
         for row in self._manifest["inputs"]:
             setattr(self, row["name"], float(initial_inputs.get(row["name"], 0.0)))
-            self.register_variable(_RealWithUnit(row["name"], unit=row["unit"], description=row["description"],
+            self.register_attribute(RealWithUnit(row["name"], unit=row["unit"], description=row["description"],
                                                  causality=Fmi2Causality.input,
                                                  variability=Fmi2Variability.continuous))
         for row in self._manifest["state_outputs"]:
             setattr(self, "_start_" + row["name"], 0.0)
-            self.register_variable(_RealWithUnit(
+            self.register_attribute(RealWithUnit(
                 row["name"], unit=row["unit"], description=row["description"], causality=Fmi2Causality.output,
-                variability=Fmi2Variability.continuous, initial=Fmi2Initial.exact,
-                getter=self._state_getter(row["name"], row["source"]), setter=self._state_setter(row["name"])))
+                variability=Fmi2Variability.continuous, initial=Fmi2Initial.exact),
+                getter=_state_getter(row["name"], row["source"]), setter=_state_setter(row["name"]))
         self._calculators = {row["name"]: _source_function(row["source"]) for row in self._manifest["calculated_outputs"]}
         for row in self._manifest["calculated_outputs"]:
-            self.register_variable(_RealWithUnit(
+            self.register_attribute(RealWithUnit(
                 row["name"], unit=row["unit"], description=row["description"], causality=Fmi2Causality.output,
-                variability=Fmi2Variability.continuous, initial=Fmi2Initial.calculated,
-                getter=self._calculated_getter(row["name"], self._calculators[row["name"]])))
+                variability=Fmi2Variability.continuous, initial=Fmi2Initial.calculated),
+                getter=_calculated_getter(row["name"], self._calculators[row["name"]]))
         for name, (default, unit, description) in self._manifest["parameters"].items():
             setattr(self, name, float(default))
-            self.register_variable(_RealWithUnit(
+            self.register_attribute(RealWithUnit(
                 name, unit=unit, description=description, causality=Fmi2Causality.parameter,
-                variability=Fmi2Variability.fixed, initial=Fmi2Initial.exact,
-                setter=self._parameter_setter(name)))
+                variability=Fmi2Variability.fixed, initial=Fmi2Initial.exact),
+                setter=_parameter_setter(name))
         self._vr_of = {var.name: vr for vr, var in self.vars.items()}
         # by value reference, for get_real / set_real
         self._getters = [self.vars[vr].getter for vr in range(len(self.vars))]
@@ -228,44 +211,6 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
         setters = self._setters
         for vr, value in zip(vrs, values):
             setters[vr](value)
-
-    def _state_getter(self, name, source):
-        start = "_start_" + name
-
-        def get():
-            s = self._snake
-            return getattr(self, start) if s is None else getattr(s, source)
-        return get
-
-    def _state_setter(self, name):
-        def put(value):
-            if self._snake is not None:
-                # the FMU's binary rejects this before Python; kept for other front ends
-                self.log(f"{name} is a state output; its start value cannot be set after initialisation",
-                         Fmi2Status.error)
-                return
-            setattr(self, "_start_" + name, float(value))
-        return put
-
-    def _parameter_setter(self, name):
-        def put(value):
-            if self._snake is not None:
-                self.log(f"parameter {name} is fixed after initialisation", Fmi2Status.error)
-                return
-            setattr(self, name, float(value))
-        return put
-
-    def _calculated_getter(self, name, compute):
-        def get():
-            s = self._snake
-            if s is None:  # Initialization Mode: from the parameters and inputs set so far
-                return self._initial_value(name)
-            # computed once per robot state: an importer may read an output more than once per step
-            value = self._calculated.get(name)
-            if value is None:
-                value = self._calculated[name] = compute(s)
-            return value
-        return get
 
     def _initial_value(self, name):
         """Before the robot exists: psi0_ref and head_z of the reference shape (the robot settles
@@ -299,28 +244,6 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
 
     def _params(self, core):
         return core.Params(**self._parameter_values())
-
-    # -- model description: what pythonfmu 0.7 leaves out ------------------------
-    def to_xml(self, model_options=dict()) -> Element:
-        root = super().to_xml(model_options)
-        used = sorted({v.unit for v in self.vars.values() if isinstance(v, _RealWithUnit) and v.unit})
-        units = Element("UnitDefinitions")
-        for name in used:
-            unit = SubElement(units, "Unit", {"name": name})
-            SubElement(unit, "BaseUnit", {k: str(v) for k, v in self._manifest["unit_exponents"][name].items()})
-        root.insert(list(root).index(root.find("CoSimulation")) + 1, units)
-        structure = root.find("ModelStructure")
-        for child in list(structure):
-            structure.remove(child)
-        outputs = SubElement(structure, "Outputs")
-        initial = SubElement(structure, "InitialUnknowns")
-        for index, var in enumerate(self.vars.values(), start=1):
-            if var.causality != Fmi2Causality.output:
-                continue
-            SubElement(outputs, "Unknown", {"index": str(index), "dependencies": ""})
-            if var.initial == Fmi2Initial.calculated:
-                SubElement(initial, "Unknown", {"index": str(index)})
-        return root
 
     # -- life cycle ----------------------------------------------------------------
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
@@ -387,17 +310,11 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
                         "parameters": dict(self._snake_parameters)}
         return {"variables": variables, "start_time": self._start, "snapshot": snapshot}
 
-    def _set_fmu_state(self, state):
+    def _fmu_state_problem(self, state):
         if (not isinstance(state, dict) or set(state) != self._STATE_KEYS
                 or not isinstance(state["variables"], dict)):
-            self.log("fmi2SetFMUstate: not an FMU state of this plant", Fmi2Status.error)
-            return
-        previous = self._get_fmu_state()
-        try:
-            self._restore(state)
-        except (ValueError, TypeError, KeyError, ArithmeticError) as exc:
-            self._restore(previous)
-            self.log(f"fmi2SetFMUstate: state rejected ({exc})", Fmi2Status.error)
+            return "not an FMU state of this plant"
+        return None
 
     def _restore(self, state):
         import numpy as np
@@ -429,6 +346,5 @@ class SnakeMultibodyPlantSlave(Fmi2Slave):
         self._calculated = {name: float(value) for name, value in saved["calculated"].items()}
 
 
-for _name in FMI_ENTRY_POINTS:
-    setattr(SnakeMultibodyPlantSlave, _name, _entry_point(getattr(SnakeMultibodyPlantSlave, _name)))
-del _name
+pythonfmu_support.serialize_entry_points(SnakeMultibodyPlantSlave, FMI_ENTRY_POINTS, _LOCK)
+SLAVE_CLASS = SnakeMultibodyPlantSlave  # what the slave script binds

@@ -1,4 +1,4 @@
-"""pythonfmu slave script of ``RollingController.fmu``: binds the slave class, defined once per process.
+"""pythonfmu slave script of the project's pythonfmu FMUs: binds the slave class, defined once per process.
 
 pythonfmu 0.7's binary (PySlaveInstance.cpp, findClass) runs this file's
 source again at every fmi2Instantiate, with the module's dict as globals and
@@ -10,9 +10,9 @@ the bytes of the name found); and it releases one reference to the module's
 dict it never took.
 With the whole slave defined here, every instantiate/free cycle left a new
 class, a new import of the FMU's copy of pythonfmu and their code behind:
-about 200 KiB per cycle.  So the slave lives in
-``<this module>_impl.py`` (beside this file in the FMU), imported
-once per process, and the class is defined here only when the module is
+about 200 KiB per cycle.  So the slave lives in ``<this module>_impl.py``
+(beside this file in the FMU; it names its class ``SLAVE_CLASS``), imported
+once per process, and the class is bound here only when the module is
 imported (pythonfmu's builder and the first fmi2Instantiate of the process).
 pythonfmu's re-run defines nothing but gives back the dict reference: with no
 class in its locals, the scan finds no name and takes the module's attribute
@@ -22,7 +22,7 @@ cost per cycle.  (Left: the string of the resources folder pythonfmu's
 constructor puts on sys.path and never releases, about 100 B per instance;
 it cannot be told safely from an equal string the host owns, so it is not
 compensated.)  The first build loaded in a process provides the class;
-everything build-specific (manifest, bundle, vendored library) is read per
+everything build-specific (manifest, bundle, vendored code) is read per
 instance from its own resources folder.
 """
 import ctypes
@@ -36,8 +36,8 @@ if locals() is not globals():
     # would be scanned (and leaked) by pythonfmu.
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(globals()))
 else:
-    # The build names this script <stem>_<digest>.py and the implementation
-    # <stem>_<digest>_impl.py beside it (controller/fmu/build.py).
+    # The build names this script <stem>_<digest>.py, the slave <stem>_<digest>_impl.py
+    # and its support module <stem>_<digest>_support.py (fmu_src/pythonfmu_build.py).
     _IMPLEMENTATION = __name__ + "_impl"
     _implementation = sys.modules.get(_IMPLEMENTATION)
     if _implementation is None:
@@ -49,11 +49,10 @@ else:
         sys.modules[_IMPLEMENTATION] = _implementation
         _spec.loader.exec_module(_implementation)
 
-    Fmi2Slave = _implementation.SnakeRollingControllerSlave
-
-    class SnakeRollingControllerSlave(Fmi2Slave):
-        """RollingController.fmu's slave (the implementation is the base class)."""
-
-    del Fmi2Slave  # one class for pythonfmu's builder to find
+    # the one class for pythonfmu's builder to find (it takes the longest MRO), named as the slave
+    _slave = type(_implementation.SLAVE_CLASS.__name__, (_implementation.SLAVE_CLASS,),
+                  {"__doc__": "The FMU's slave (the implementation is the base class).", "__module__": __name__})
+    globals()[_slave.__name__] = _slave
     # what pythonfmu's findClass takes when its scan of the re-run finds no class
-    globals()[""] = SnakeRollingControllerSlave
+    globals()[""] = _slave
+    del _slave
