@@ -1,7 +1,9 @@
-"""RollingController.fmu (issue 5): description, closed loop against the
-library's reference, several instances, FMU state, bad input, self-containment."""
+"""RollingController.fmu (pythonfmu): the closed loop against the library's reference,
+several instances, its structure limits, freed instances, self-containment, fallbacks.
+The contract both controller builds meet is tests/test_controller_fmu_contract.py."""
 from __future__ import annotations
 
+import gc
 import json
 import math
 import subprocess
@@ -11,9 +13,7 @@ import zipfile
 
 import numpy as np
 import pytest
-from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
-from fmpy.validation import validate_fmu
 
 from controller import ControllerSettings, ModelFunctions, RollingController, StepInfo
 from controller.closed_loop import plant_interval_function, simulate
@@ -21,27 +21,13 @@ from controller.fmu.bench import measure_fmu_overhead
 from controller.fmu.build import (FMU_FILE_NAME, PYTHONFMU_BINARY, REPO_ROOT, SETTINGS_NAMES, VENDORED_PACKAGE,
                                   build_controller_fmu)
 from controller.fmu.runner import ControllerFmu
-from fmu_src.model import PARAMETERS, SnakeModel
+from fmu_src.model import SnakeModel
 
 DT = 0.01
 T_END = 1.0
-FMI_DISCARD, FMI_ERROR = 2, 3
+FMI_ERROR = 3
 
 # INTERFACES.md, controller table: name -> (causality, unit)
-INTERFACE = {
-    "theta": ("input", "rad"), "psi0": ("input", "rad"),
-    "dtheta": ("input", "rad/s"), "dpsi0": ("input", "rad/s"),
-    "u": ("output", "rad/s2"), "s_h": ("output", "m"), "psi0_ref": ("output", "rad"),
-    "solve_time": ("output", "s"), "residual": ("output", None),
-    "fallbacks": ("output", None),  # beyond INTERFACES.md: count of NMPC fallbacks (Integer)
-    "control_lost": ("output", None),  # beyond INTERFACES.md: the declared loss of control (Integer)
-    "t_start": ("parameter", "s"), "t_end": ("parameter", "s"),
-    "s_h_start": ("parameter", "m"), "s_h_end": ("parameter", "m"),
-    "horizon": ("parameter", "s"), "alpha": ("parameter", "1/s"), "zeta": ("parameter", "1/s"),
-    "u_max": ("parameter", "rad/s2"),
-}
-
-
 @pytest.fixture(scope="module")
 def fmu_path(tmp_path_factory):
     return build_controller_fmu(tmp_path_factory.mktemp("controller_fmu"), k=5)
@@ -86,41 +72,6 @@ def perturbed_start(model):
 
 
 # -- model description --------------------------------------------------------
-
-def test_validate_fmu_reports_no_problem(fmu_path):
-    assert validate_fmu(str(fmu_path)) == []
-
-
-def test_variables_units_and_capabilities_follow_interfaces(fmu_path):
-    md = read_model_description(str(fmu_path))
-    cs = md.coSimulation
-    assert md.fmiVersion == "2.0" and md.modelExchange is None
-    assert cs.modelIdentifier == "RollingController" and fmu_path.name == FMU_FILE_NAME
-    assert cs.needsExecutionTool is False
-    assert cs.canGetAndSetFMUstate is True and cs.canSerializeFMUstate is True
-    assert "samples at the communication step" in md.description
-    variables = {v.name: v for v in md.modelVariables}
-    robot = {p.name: p for p in PARAMETERS}
-    assert set(variables) == {*INTERFACE, *SETTINGS_NAMES, *robot}
-    for name, (causality, unit) in INTERFACE.items():
-        assert (variables[name].causality, variables[name].unit) == (causality, unit), name
-    for name in SETTINGS_NAMES:
-        assert variables[name].causality == "parameter" and variables[name].variability == "fixed"
-    for name in ("mode", "n_horizon", "kmax", "fallbacks", "control_lost"):
-        assert variables[name].type == "Integer"
-    for name, par in robot.items():  # same names, defaults and units as the plant's
-        var = variables[name]
-        assert var.causality == "parameter" and float(var.start) == par.default, name
-        assert var.unit == (par.unit or None), name
-    assert all(v.description for v in md.modelVariables)
-    defaults = RollingController.from_model(SnakeModel(k=5)).settings
-    for name in SETTINGS_NAMES:
-        assert float(variables[name].start) == pytest.approx(float(getattr(defaults, name)), rel=1e-15), name
-    outputs = {v.name for v in md.modelVariables if v.causality == "output"}
-    assert {u.variable.name for u in md.outputs} == outputs
-    assert {u.variable.name for u in md.initialUnknowns} == outputs
-    assert {u.name for u in md.unitDefinitions} >= {"rad", "rad/s", "rad/s2", "m", "s", "kg"}
-
 
 def test_resources_are_self_contained(fmu_path):
     with zipfile.ZipFile(fmu_path) as zf:
@@ -209,98 +160,41 @@ def test_two_instances_side_by_side_keep_their_own_results(fmu_path, model):
     np.testing.assert_allclose(u_nmpc, references[1], rtol=0, atol=1e-8)
 
 
-# -- FMU state ---------------------------------------------------------------------
+# -- bad input, freed instances ---------------------------------------------------------
 
-def _continue(fmu, x, t0, n, plant):
-    us = []
-    for k in range(n):
-        t = t0 + k * DT
-        u = fmu.step(t, DT, x)["u"]
-        us.append(u)
-        x = np.asarray(plant(x, u, t)).reshape(-1)
-    return np.array(us)
-
-
-def test_fmu_state_round_trip_restores_the_whole_controller(fmu_path, model):
-    x0 = perturbed_start(model)
-    functions = ModelFunctions.from_model(model)
-    plant = plant_interval_function(functions, RollingController(functions, NMPC_SETTINGS).schedule, DT)
-    with initialised(fmu_path, NMPC_SETTINGS, x0, name="original") as fmu:
-        x = x0
-        for k in range(30):
-            u = fmu.step(k * DT, DT, x)["u"]
-            x = np.asarray(plant(x, u, k * DT)).reshape(-1)
-        t_saved, x_saved = 30 * DT, x.copy()
-        saved = fmu.slave.getFMUstate()
-        first = _continue(fmu, x_saved, t_saved, 20, plant)
-        fmu.slave.setFMUstate(saved)
-        again = _continue(fmu, x_saved, t_saved, 20, plant)
-        np.testing.assert_array_equal(again, first)
-
-        # serialised, into another instance that was set up as NSLQC
-        fmu.slave.setFMUstate(saved)
-        data = fmu.slave.serializeFMUstate(saved)
-        fmu.slave.freeFMUstate(saved)
-        with initialised(fmu_path, NSLQC_SETTINGS, x0, name="receiver") as other:
-            restored = other.slave.deSerializeFMUstate(data)
-            other.slave.setFMUstate(restored)
-            other.slave.freeFMUstate(restored)
-            np.testing.assert_array_equal(_continue(other, x_saved, t_saved, 20, plant), first)
-
-    # U, U-dot and the step counter matter: a controller started afresh at the
-    # saved point (zero-horizon start) gives another command sequence.
-    fresh = RollingController.from_model(model, NMPC_SETTINGS)
-    assert abs(fresh.step(t_saved, x_saved)[0] - first[0]) > 1e-6
-
-
-# -- bad input -------------------------------------------------------------------------
-
-@pytest.mark.parametrize("name, value", [
-    ("q_theta", -1.0), ("r", 0.0), ("n_horizon", 0), ("kmax", 0), ("zeta", 0.0), ("horizon", -1.0),
-    ("t_end", -1.0), ("s_h_end", 2.0), ("mode", 2), ("q_psi0", math.nan), ("l0", -0.07),
-])
-def test_bad_parameter_fails_exit_initialization_naming_it(fmu_path, name, value):
+@pytest.mark.parametrize("name", ["n_horizon", "kmax"])
+def test_a_structure_of_zero_fails_exit_initialization_naming_it(fmu_path, name):
+    """This build compiles any structure up to its maxima at initialisation; 0 is none."""
     with ControllerFmu(fmu_path, instance_name=f"bad_{name}") as fmu:
         fmu.slave.setupExperiment(startTime=0.0)
         fmu.slave.enterInitializationMode()
-        try:
-            fmu.set_parameters({name: value})
-        except FMICallException as rejected:  # NaN is rejected by fmi2SetReal already
-            assert rejected.status == FMI_ERROR
-        else:
-            with pytest.raises(FMICallException) as failure:
-                fmu.slave.exitInitializationMode()
-            assert failure.value.status == FMI_ERROR  # not fmi2Fatal: the instance is still usable
+        fmu.set_parameters({name: 0})
+        with pytest.raises(FMICallException) as failure:
+            fmu.slave.exitInitializationMode()
+        assert failure.value.status == FMI_ERROR  # not fmi2Fatal: the instance is still usable
         assert name in fmu.log_text(), fmu.log_text()
 
 
-def test_parameters_are_fixed_after_initialisation(fmu_path, model):
-    x0 = perturbed_start(model)
-    with initialised(fmu_path, NSLQC_SETTINGS, x0, name="changed") as changed, \
-            initialised(fmu_path, NSLQC_SETTINGS, x0, name="unchanged") as unchanged:
-        for name, value in (("q_theta", 1.0), ("mode", 1)):
-            with pytest.raises(FMICallException) as failure:
-                changed.set_parameters({name: value})
-            assert failure.value.status == FMI_ERROR
-            assert f"{name} is a fixed parameter" in changed.log_text()
-        for k in range(5):
-            assert changed.step(k * DT, DT, x0)["u"] == unchanged.step(k * DT, DT, x0)["u"]
+def _live_slaves() -> int:
+    return sum(type(obj).__name__ == "SnakeRollingControllerSlave" for obj in gc.get_objects())
 
 
-@pytest.mark.parametrize("bad", [math.nan, math.inf])
-def test_non_finite_input_discards_the_step_and_keeps_u(fmu_path, model, bad):
-    x0 = [0.0, model.psi0_ref(0.35), 0.0, 0.0]
-    with initialised(fmu_path, NMPC_SETTINGS, x0, name="nan_input") as fmu:
-        before = fmu.step(0.0, DT, x0)
-        with pytest.raises(FMICallException) as failure:
-            fmu.step(DT, DT, [0.0, bad, 0.0, 0.0])
-        assert failure.value.status == FMI_DISCARD
-        assert "psi0" in fmu.messages[-1][1] and fmu.messages[-1][0] == "DISCARD"
-        after = fmu.outputs()
-        assert math.isfinite(after["u"]) and after["u"] == before["u"]
-        # the discarded step left the controller untouched: it goes on normally
-        recovered = fmu.step(DT, DT, x0)
-        assert all(math.isfinite(v) for v in recovered.values())
+def test_a_freed_instance_leaves_no_slave_behind(fmu_path, model):
+    """pythonfmu frees an instance by dropping its reference to the slave: a reference
+    cycle through the slave (its variables' accessors) kept every freed instance and
+    its controller until Python's cyclic collector ran, and an importer freeing and
+    instantiating again grew by tens of kB per cycle (fmu_src/pythonfmu_support.held_weakly)."""
+    gc.collect()
+    gc.disable()  # what is left must be freed by reference counting alone
+    try:
+        before = _live_slaves()
+        with initialised(fmu_path, NMPC_SETTINGS, perturbed_start(model), name="freed") as fmu:
+            fmu.step(0.0, DT, perturbed_start(model))
+            fmu.slave.freeFMUstate(fmu.slave.getFMUstate())
+            assert _live_slaves() == before + 1
+        assert _live_slaves() == before
+    finally:
+        gc.enable()
 
 
 # -- self-contained, and a good guest in the host's interpreter ----------------------
@@ -364,27 +258,6 @@ def test_overhead_benchmark_reports_microseconds(fmu_path):
 
 # -- issue 10: Initialization Mode outputs, fallbacks ----------------------------------
 
-def test_outputs_in_initialization_mode_follow_the_parameters_set_so_far(fmu_path, model):
-    """Importers (libcosim, Ecos) read s_h and psi0_ref in Initialization Mode
-    and pass s_h on to the plant: they must be the schedule's values for the
-    parameters set so far, at the start time; u is 0 until the first doStep."""
-    with ControllerFmu(fmu_path, instance_name="init_outputs") as fmu:
-        fmu.slave.setupExperiment(startTime=2.0)
-        fmu.slave.enterInitializationMode()
-        settings = ControllerSettings().resolved(ModelFunctions.from_model(model).s_h_range_values)
-        expected_s_h = settings.s_h_start + (settings.s_h_end - settings.s_h_start) * 2.0 / settings.t_end
-        first = fmu.outputs()
-        assert first["u"] == 0.0
-        assert first["s_h"] == pytest.approx(expected_s_h, rel=1e-12)
-        assert first["psi0_ref"] == pytest.approx(model.psi0_ref(expected_s_h), rel=1e-9)
-        fmu.set_parameters({"s_h_start": 0.4, "s_h_end": 0.6, "t_end": 4.0})
-        second = fmu.outputs()
-        assert second["s_h"] == pytest.approx(0.5, rel=1e-12)
-        assert second["psi0_ref"] == pytest.approx(model.psi0_ref(0.5), rel=1e-9)
-        fmu.slave.exitInitializationMode()
-        assert fmu.outputs()["s_h"] == pytest.approx(0.5, rel=1e-12)
-
-
 def test_fallbacks_output_counts_what_the_library_counts_and_the_log_says_so(fmu_path, model):
     """A disturbed sample under the NMPC (dtheta = 1e3 once) costs a rejection; the
     Integer output fallbacks equals the library's count, each is logged
@@ -406,29 +279,6 @@ def test_fallbacks_output_counts_what_the_library_counts_and_the_log_says_so(fmu
         assert count == reference.fallback_count >= 1
         logged = [text for _, text in fmu.messages if "NMPC solution not used" in text]
         assert len(logged) == count
-
-
-def test_control_lost_is_declared_once_with_a_warning_and_latched_until_reset(fmu_path, model):
-    """The declared loss (controller/rolling.py, LOSS_ANGLE): a measured state
-    beyond the rule gives fmi2Warning with one logStatusWarning message at that
-    step, the Integer output control_lost 1 from there on (0 before), and 0
-    again after fmi2Reset and a new initialisation."""
-    psi = model.psi0_ref(0.35)
-    up, falling = [0.0, psi, 0.0, 0.0], [1.5, psi, 1.0, 0.0]   # 1.5 + 0.1 * 1.0 >= pi/2
-    with initialised(fmu_path, NMPC_SETTINGS, up, name="lost") as fmu:
-        lost_ref = fmu.variables["control_lost"].valueReference
-        statuses, lost = [], []
-        for k, x in enumerate((up, up, falling, up, up)):
-            statuses.append(fmu.step_status(k * DT, DT, x))
-            lost.append(fmu.slave.getInteger([lost_ref])[0])
-        assert statuses == [0, 0, 1, 0, 0] and lost == [0, 0, 1, 1, 1]
-        declared = [r for r in fmu.records if "control lost" in r[2]]
-        assert len(declared) == 1 and declared[0][:2] == ("WARNING", "logStatusWarning"), declared
-        assert f"t = {2 * DT:g} s" in declared[0][2]
-        fmu.slave.reset()
-        fmu.initialize(0.0, up, fmu_parameters(NMPC_SETTINGS))
-        assert fmu.slave.getInteger([lost_ref])[0] == 0
-        assert fmu.step_status(0.0, DT, up) == 0 and fmu.slave.getInteger([lost_ref])[0] == 0
 
 
 def test_nmpc_update_is_built_in_the_cache_directory_the_importer_sets(fmu_path, tmp_path, monkeypatch):

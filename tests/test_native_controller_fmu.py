@@ -359,35 +359,6 @@ def test_the_fmu_is_the_c_core_bit_for_bit(instance, functions, core_library, na
         assert inst.get("fallbacks")[0] > 0 and any("rejected" in w for w in warnings), warnings[:3]
 
 
-def test_control_lost_is_declared_once_with_a_warning_and_latched_until_reset(instance, functions):
-    """The declared loss (rolling_core.h, RC_LOSS_ANGLE): fmi2Warning with one
-    logStatusWarning message at the step, the Integer output control_lost 1 from
-    there on (0 before, also in Initialization Mode), 0 after fmi2Reset."""
-    inst = instance()
-    psi = functions.psi0_ref(0.35)
-    up, falling = [0.0, psi, 0.0, 0.0], [1.5, psi, 1.0, 0.0]   # 1.5 + 0.1 * 1.0 >= pi/2
-
-    def step(k, x):
-        inst.fmu.setReal([inst.vr[n] for n in STATE_NAMES], x)
-        return inst.fmu.fmi2DoStep(inst.fmu.component, k * DT, DT, 1)
-
-    inst.fmu.setupExperiment(startTime=0.0)
-    inst.fmu.enterInitializationMode()
-    assert inst.get("control_lost") == [0]
-    inst.fmu.exitInitializationMode()
-    statuses, lost = [], []
-    for k, x in enumerate((up, up, falling, up, up)):
-        statuses.append(step(k, x))
-        lost.append(inst.get("control_lost")[0])
-    assert statuses == [0, 0, 1, 0, 0] and lost == [0, 0, 1, 1, 1]
-    declared = [m for m in inst.messages if "control lost" in m[2]]
-    assert len(declared) == 1 and declared[0][:2] == (1, "logStatusWarning"), declared
-    assert f"t = {2 * DT:g} s" in declared[0][2]
-    inst.fmu.reset()
-    inst.initialize(0.0)
-    assert inst.get("control_lost") == [0] and step(0, up) == 0 and inst.get("control_lost") == [0]
-
-
 # ---------------------------------------------------------------------------
 # interface
 # ---------------------------------------------------------------------------
@@ -405,26 +376,6 @@ def test_build_refuses_an_unknown_derivative(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         build_fmu.main(["--out", str(tmp_path), "--only", "native-controller", "--derivative", "newton"])
     assert stop.value.code != 0 and "--derivative" in capsys.readouterr().err
-
-
-def test_validate_fmu_reports_no_problem(fmu_path):
-    assert validate_fmu(str(fmu_path)) == []
-
-
-def test_variables_are_the_shared_controller_list(md):
-    """Same names, causalities, types, units, descriptions and defaults as the
-    pythonfmu controller (both read controller/fmu/variables.py)."""
-    expected = controller_variables()
-    assert [v.name for v in md.modelVariables] == [v.name for v in expected]
-    for var, ref in zip(md.modelVariables, expected):
-        assert (var.causality, var.type, var.description) == (ref.causality, ref.type, ref.description), var.name
-        assert (var.unit or "") == ref.unit, var.name
-        if ref.causality == "output":
-            assert (var.variability, var.initial) == ("discrete", "calculated"), var.name
-        else:
-            assert float(var.start) == pytest.approx(ref.start, rel=0, abs=0), var.name
-    assert md.modelExchange is None and md.coSimulation.modelIdentifier == MODEL_IDENTIFIER
-    assert {c.name for c in md.logCategories} >= {"logStatusWarning", "logStatusError"}
 
 
 def test_only_the_fmi_api_is_exported(unzipdir):
@@ -452,26 +403,6 @@ def test_model_exchange_and_wrong_guid_are_refused_with_a_message(unzipdir, md):
         fmu.freeLibrary()
 
 
-def test_outputs_are_valid_in_initialization_mode(instance, functions):
-    """u, s_h, psi0_ref readable before fmi2ExitInitializationMode, from the
-    parameters set so far (third-party masters pass them on there)."""
-    inst = instance()
-    inst.fmu.setupExperiment(startTime=2.0)
-    inst.fmu.enterInitializationMode()
-    python = RollingController(functions, ControllerSettings())
-    u, s_h, psi0_ref = inst.get("u", "s_h", "psi0_ref")
-    assert u == 0.0
-    assert s_h == pytest.approx(python.s_h(2.0), abs=1e-15)
-    assert psi0_ref == pytest.approx(python.psi0_ref(2.0), abs=1e-15)
-    assert s_h > functions.s_h_range_values[0]  # not the 0 that made the plant reject it
-    inst.set(t_start=1.0, t_end=5.0)
-    other = RollingController(functions, ControllerSettings(t_start=1.0, t_end=5.0))
-    assert inst.get("s_h", "psi0_ref") == pytest.approx([other.s_h(2.0), other.psi0_ref(2.0)], abs=1e-15)
-    assert inst.get("fallbacks") == [0]
-    inst.fmu.exitInitializationMode()
-    assert inst.get("s_h") == pytest.approx([other.s_h(2.0)], abs=1e-15)
-
-
 # ---------------------------------------------------------------------------
 # bad input
 # ---------------------------------------------------------------------------
@@ -483,23 +414,6 @@ def test_structural_settings_other_than_built_are_refused_naming_the_built_value
     inst.fmu.enterInitializationMode()
     expect_error(inst, inst.set, **{name: value}, match=built)
     inst.fmu.exitInitializationMode()  # the built value stayed
-
-
-@pytest.mark.parametrize("parameters, name", [
-    ({"q_theta": -1.0}, "q_theta"), ({"r": 0.0}, "r"), ({"t_end": -1.0}, "t_end"), ({"mode": 2}, "mode"),
-    ({"zeta": 0.0}, "zeta"), ({"l0": -0.07}, "l0"), ({"s_h_start": 5.0}, "s_h_start"),
-])
-def test_parameters_out_of_range_fail_at_exit_initialization_naming_the_parameter(instance, parameters, name):
-    inst = instance()
-    inst.fmu.setupExperiment()
-    inst.fmu.enterInitializationMode()
-    inst.set(**parameters)
-    messages = expect_error(inst, inst.fmu.exitInitializationMode)
-    assert any(name in text for text in messages), messages
-    expect_error(inst, inst.fmu.doStep, 0.0, DT, match="not allowed in state Error")
-    inst.fmu.reset()  # and usable again
-    inst.initialize()
-    assert inst.step(0.0, [0.0, 0.0, 0.0, 0.0]) == 0
 
 
 def test_bad_steps_and_sets_after_initialization_are_refused(instance):
@@ -520,137 +434,6 @@ def test_bad_steps_and_sets_after_initialization_are_refused(instance):
                  match="providesDirectionalDerivative = false")
     assert inst.step(DT, x) == 0  # still usable
     assert inst.fmu.getRealStatus(fmi2LastSuccessfulTime) == pytest.approx(2 * DT)
-
-
-@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
-def test_a_non_finite_measurement_is_discarded_with_u_held_then_recovers(instance, functions, bad):
-    inst = instance()
-    inst.initialize(t_start=0.0)
-    x = list(equilibrium_state(functions, functions.s_h_range_values[0]) + [0.01, 0.0, 0.0, 0.0])
-    for k in range(5):
-        assert inst.step(k * DT, x) == 0
-    held = inst.get("u")[0]
-    before = len(inst.messages)
-    assert inst.step(5 * DT, [bad, *x[1:]]) == fmi2Discard
-    assert inst.get("u")[0] == held
-    assert any(status == fmi2Discard and "not finite" in text for status, _, text in inst.messages[before:])
-    assert all(math.isfinite(v) for v in inst.get("u", "s_h", "psi0_ref", "residual", "solve_time"))
-    assert inst.step(6 * DT, x) == 0  # the next finite sample continues
-    assert math.isfinite(inst.get("u")[0])
-
-
-# ---------------------------------------------------------------------------
-# FMU state, reset, instances, memory
-# ---------------------------------------------------------------------------
-
-def _run(inst, functions, t0, t1, x0=None):
-    """Open-loop sequence of measurements (a slow drift) from t0 to t1; u at each step."""
-    out = []
-    for k in range(int(round((t1 - t0) / DT))):
-        t = t0 + k * DT
-        x = [0.02 * math.sin(3 * t), 0.1 * t, 0.06 * math.cos(3 * t), 0.1]
-        inst.step(t, x)
-        out.append(inst.get("u", "s_h", "residual")[0:3] + inst.get("fallbacks"))
-    return np.array(out)
-
-
-def test_fmu_state_round_trip_and_serialisation_restore_the_whole_controller(instance, functions):
-    source = instance("source")
-    source.initialize(q_theta=2e5)
-    _run(source, functions, 0.0, 0.5)
-    state = source.fmu.getFMUstate()
-    data = source.fmu.serializeFMUstate(state)
-    expected = _run(source, functions, 0.5, 1.0)
-    # in place
-    source.fmu.setFMUstate(state)
-    np.testing.assert_array_equal(_run(source, functions, 0.5, 1.0), expected)
-    source.fmu.freeFMUstate(state)
-    # into a fresh instance initialised with other parameters: the restored
-    # parameters (and the Riccati solution for them) come with the state
-    target = instance("target")
-    target.initialize()
-    restored = target.fmu.deSerializeFMUstate(data)
-    target.fmu.setFMUstate(restored)
-    target.fmu.freeFMUstate(restored)
-    assert target.get("q_theta") == [2e5]
-    np.testing.assert_array_equal(_run(target, functions, 0.5, 1.0), expected)
-    corrupt = bytearray(data)
-    corrupt[0] ^= 0xFF
-    expect_error(target, target.fmu.deSerializeFMUstate, bytes(corrupt), match="not a serialised state")
-    expect_error(target, target.fmu.deSerializeFMUstate, data[:-1], match="bytes given")
-
-
-def test_reset_repeats_the_run(instance, functions):
-    inst = instance()
-    inst.initialize(q_theta=2e5)
-    first = _run(inst, functions, 0.0, 0.3)
-    inst.fmu.reset()
-    inst.fmu.setupExperiment()
-    inst.fmu.enterInitializationMode()
-    assert inst.get("q_theta", "u", "fallbacks") == [1e5, 0.0, 0]  # start values again
-    inst.set(q_theta=2e5)
-    inst.fmu.exitInitializationMode()
-    np.testing.assert_array_equal(_run(inst, functions, 0.0, 0.3), first)
-
-
-def test_two_instances_are_independent(instance, functions):
-    alone = {}
-    for q in (1e5, 3e5):
-        inst = instance(f"alone{q}")
-        inst.initialize(q_theta=q)
-        alone[q] = _run(inst, functions, 0.0, 0.2)
-    a, b = instance("a"), instance("b")
-    a.initialize(q_theta=1e5)
-    b.initialize(q_theta=3e5)
-    rows = {1e5: [], 3e5: []}
-    for k in range(200):  # interleaved
-        for q, inst in ((1e5, a), (3e5, b)):
-            t = k * DT
-            inst.step(t, [0.02 * math.sin(3 * t), 0.1 * t, 0.06 * math.cos(3 * t), 0.1])
-            rows[q].append(inst.get("u", "s_h", "residual") + inst.get("fallbacks"))
-    for q in rows:
-        np.testing.assert_array_equal(np.array(rows[q]), alone[q])
-
-
-def test_instantiate_init_step_free_cycles_do_not_grow_memory(unzipdir, md):
-    from fmpy import calloc, free
-    from test_plant_fmu import _heap_bytes_in_use, _resident_bytes
-
-    fmu = FMU2Slave(guid=md.guid, unzipDirectory=str(unzipdir), modelIdentifier=MODEL_IDENTIFIER,
-                    instanceName="cycle")
-    callbacks = fmi2CallbackFunctions()
-    callbacks.logger = fmi2CallbackLoggerTYPE(lambda *args: None)
-    callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-    callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-    vr = {v.name: v.valueReference for v in md.modelVariables}
-
-    def cycle():
-        fmu.instantiate(callbacks=callbacks)
-        fmu.setupExperiment()
-        fmu.enterInitializationMode()
-        fmu.setReal([vr["t_end"]], [0.2])  # a short schedule: a small Riccati sweep per cycle
-        fmu.exitInitializationMode()
-        fmu.doStep(0.0, DT)
-        state = fmu.getFMUstate()
-        fmu.serializeFMUstate(state)
-        fmu.freeFMUstate(state)
-        fmu.terminate()
-        fmu.fmi2FreeInstance(fmu.component)  # not freeInstance(): keep the library loaded
-
-    for _ in range(100):
-        cycle()
-    gc.collect()
-    rss_before, heap_before = _resident_bytes(), _heap_bytes_in_use()
-    for _ in range(1000):
-        cycle()
-    gc.collect()
-    rss_growth, heap_after = _resident_bytes() - rss_before, _heap_bytes_in_use()
-    fmu.freeLibrary()
-    # an instance holds the Riccati grid (kB) and its state ~1 kB: a leak of
-    # either would add far more than these bounds over 1000 cycles
-    assert rss_growth < 256 * 1024, f"RSS grew by {rss_growth} bytes over 1000 cycles"
-    if heap_before is not None:
-        assert heap_after - heap_before < 16 * 1024, f"heap grew by {heap_after - heap_before} bytes"
 
 
 # ---------------------------------------------------------------------------
