@@ -67,7 +67,7 @@ def test_result_arrays(runs, model):
     assert np.allclose(r.x[0], equilibrium_state(ModelFunctions.from_model(model), 0.35))
     assert r.s_h[0] == pytest.approx(0.35) and r.s_h[-1] == pytest.approx(model.s_h_range[1])
     assert np.allclose(r.psi0_ref, model.psi0_ref(r.s_h), atol=1e-12)
-    assert r.backend == "compiled" and not r.fallback.any()
+    assert r.backend == "C core" and not r.fallback.any()
 
 
 def test_static_schedule_keeps_the_equilibrium(model):
