@@ -1,7 +1,8 @@
 /* rolling_core.h -- the roll controller's step (NSLQC and NMPC by C/GMRES) in plain C99.
  *
  * The one implementation of the controller step (controller/rolling.py's
- * RollingController is a ctypes facade over it, as are both controller FMUs):
+ * RollingController, and through it the pythonfmu controller FMU, is a ctypes
+ * facade over it; the native controller FMU calls it directly):
  * zero-horizon start, C/GMRES update, rejection of non-finite or diverging NMPC
  * solutions, NSLQC fallback limited to fallback_input, restart, hold, counters.
  * The numerics come from the CasADi graphs the Python controller uses, generated
