@@ -42,9 +42,6 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from fmu_src.codegen import quiet_unused_parameters
-from fmu_src.platforms import PLATFORM_HEADER
-
 from . import updates
 from .cgmres import NPAR, NTERMINAL
 from .cgmres_lean import GEOMETRY_GRID_POINTS
@@ -233,6 +230,9 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     defaults: the settings rc_settings_default writes, default ControllerSettings()
     (n_horizon and kmax are always the built ones; a bounded build needs
     defaults with u_max > 0 for them to pass rc_validate)."""
+    # build time only: the vendored run-time package (pythonfmu FMU) has no fmu_src
+    from fmu_src.codegen import quiet_unused_parameters
+    from fmu_src.platforms import PLATFORM_HEADER
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     n_horizon, kmax, k = int(n_horizon), int(kmax), int(k)
