@@ -1,13 +1,15 @@
 """The native FMUs on Windows and 64-bit ARM Linux: binaries of three platforms in one zip.
 
-Both native FMUs are built with every cross compiler present
-(fmu_src/platforms.py); the C host tests/c_host/native_loop_host.c, compiled
-for each platform, loads them from the unzipped FMUs and runs Fig. 13 (NMPC)
+Both native FMUs, in their FMI 2.0 and FMI 3.0 editions, are built with every
+cross compiler present (fmu_src/platforms.py); the C host
+tests/c_host/native_loop_host.c, compiled for each platform and FMI version
+(-DFMI_VERSION), loads them from the unzipped FMUs and runs Fig. 13 (NMPC)
 and Fig. 12 (NSLQC, q_theta = 1e8): natively, under wine (win64) and under
-qemu-user (aarch64-linux).  Each platform's loop must match linux64's: theta
-within 1e-10 rad, u within 1e-7 of its peak over the run, the same fallbacks
-and control_lost.  The default suite runs 1 s of each loop; ``-m slow`` the
-paper's 10 s (.ci/run).
+qemu-user (aarch64-linux).  Each platform's loop must match the same
+edition's x86-64 Linux loop: theta within 1e-10 rad, u within 1e-7 of its
+peak over the run, the same fallbacks and control_lost; the FMI 3.0 x86-64
+Linux loop must match the FMI 2.0 one within 1e-12 rad (same numerics).  The
+default suite runs 1 s of each loop; ``-m slow`` the paper's 10 s (.ci/run).
 """
 from __future__ import annotations
 
@@ -45,7 +47,23 @@ U_RELATIVE_TOLERANCE = 1e-7
 CROSS = ("win64", "aarch64-linux")
 # what runs a program of each platform here: (programs, Debian package)
 RUNNERS = {"win64": (("wine64", "wine"), "wine64"), "aarch64-linux": (("qemu-aarch64",), "qemu-user")}
-FMI2_FUNCTIONS = 44  # fmi2Functions.h: every FMI 2.0 function, ME and CS
+FMI_VERSIONS = (2, 3)
+FMI3_THETA_TOLERANCE = 1e-12  # rad: the 3.0 edition runs the 2.0 edition's numerics
+FMPY_HEADERS = Path(fmpy.__file__).parent / "c-code"  # the standard's headers
+
+
+def standard_functions(fmi_version: int) -> set[str]:
+    """Every function fmi<N>Functions.h declares (ME, CS and, for 3.0, Scheduled Execution)."""
+    header = (FMPY_HEADERS / f"fmi{fmi_version}Functions.h").read_text()
+    functions = set(re.findall(rf"^\s*FMI{fmi_version}_Export\s+\w+TYPE\s+(fmi{fmi_version}\w+);", header, re.M))
+    assert len(functions) == {2: 44, 3: 75}[fmi_version], len(functions)  # the header was parsed
+    return functions
+
+
+def folder(name: str, fmi_version: int) -> str:
+    """The binaries/ folder of platform ``name`` (a PLATFORMS key) in an edition."""
+    p = platforms.PLATFORMS[name]
+    return platforms.binary_folder(p.arch, p.system, fmi_version)
 
 
 def runner(name: str) -> str:
@@ -62,28 +80,42 @@ def require_platform(name: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    """{identifier: FMU path} built with every platform whose compiler is present."""
+def editions(tmp_path_factory):
+    """{FMI version: {identifier: FMU path}}, built with every platform whose compiler is present."""
     out = tmp_path_factory.mktemp("platform_fmus")
-    for which in ("plant", "native-controller"):
-        build_fmu.main(["--out", str(out), "--only", which])  # default --platforms: all present
-    return {PLANT: out / f"{PLANT}.fmu", CONTROLLER: out / f"{CONTROLLER}.fmu"}
+    for which in ("plant", "native-controller"):  # default --platforms: all present; --fmi-version 2,3
+        build_fmu.main(["--out", str(out), "--only", which, "--fmi-version", ",".join(map(str, FMI_VERSIONS))])
+    return {version: {identifier: build_fmu.edition_folder(out, version) / f"{identifier}.fmu"
+                      for identifier in (PLANT, CONTROLLER)} for version in FMI_VERSIONS}
 
 
 @pytest.fixture(scope="module")
-def unzipped(fmus, tmp_path_factory):
+def fmus(editions):
+    """{identifier: FMU path} of the FMI 2.0 edition."""
+    return editions[2]
+
+
+@pytest.fixture(scope="module")
+def unzipped_editions(editions, tmp_path_factory):
+    """{FMI version: {identifier: unzipped FMU folder}}."""
     root = tmp_path_factory.mktemp("platform_unzipped")
     dirs = {}
-    for identifier, path in fmus.items():
-        with zipfile.ZipFile(path) as archive:
-            archive.extractall(root / identifier)
-        dirs[identifier] = root / identifier
+    for version, paths in editions.items():
+        for identifier, path in paths.items():
+            with zipfile.ZipFile(path) as archive:
+                archive.extractall(root / f"fmi{version}" / identifier)
+            dirs.setdefault(version, {})[identifier] = root / f"fmi{version}" / identifier
     return dirs
 
 
-def _binary(unzipdir: Path, name: str, identifier: str) -> Path:
-    p = platforms.PLATFORMS[name]
-    return unzipdir / "binaries" / platforms.binary_folder(p.arch, p.system, 2) / (identifier + p.suffix)
+@pytest.fixture(scope="module")
+def unzipped(unzipped_editions):
+    """{identifier: unzipped FMU folder} of the FMI 2.0 edition."""
+    return unzipped_editions[2]
+
+
+def _binary(unzipdir: Path, name: str, identifier: str, fmi_version: int = 2) -> Path:
+    return unzipdir / "binaries" / folder(name, fmi_version) / (identifier + platforms.PLATFORMS[name].suffix)
 
 
 # ---------------------------------------------------------------------------
@@ -101,12 +133,13 @@ def test_binary_folders_follow_the_fmi_versions():
         platforms.parse_platforms("win32")
 
 
+@pytest.mark.parametrize("fmi_version", FMI_VERSIONS)
 @pytest.mark.parametrize("identifier", [PLANT, CONTROLLER])
 @pytest.mark.parametrize("name", platforms.PLATFORMS)
-def test_binary_needs_only_the_c_runtime_and_libm(unzipped, identifier, name):
+def test_binary_needs_only_the_c_runtime_and_libm(unzipped_editions, identifier, name, fmi_version):
     require_platform(name)
-    binary = _binary(unzipped[identifier], name, identifier)
-    assert binary.is_file(), f"{binary.name} missing from binaries/ of {identifier}.fmu"
+    binary = _binary(unzipped_editions[fmi_version][identifier], name, identifier, fmi_version)
+    assert binary.is_file(), f"{binary} missing from the FMI {fmi_version} {identifier}.fmu"
     p = platforms.PLATFORMS[name]
     require_program(p.dependency_tool[0], "binutils" if name == "linux64" else p.package)
     assert set(platforms.dependencies(name, binary)) == p.allowed_dependencies
@@ -124,15 +157,16 @@ def _exports(name: str, binary: Path) -> set[str]:
     return {line.split()[-1] for line in listing.splitlines() if line.strip()}
 
 
+@pytest.mark.parametrize("fmi_version", FMI_VERSIONS)
 @pytest.mark.parametrize("identifier", [PLANT, CONTROLLER])
 @pytest.mark.parametrize("name", platforms.PLATFORMS)
-def test_binary_exports_exactly_the_fmi2_functions(unzipped, identifier, name):
+def test_binary_exports_exactly_the_standards_functions(unzipped_editions, identifier, name, fmi_version):
     require_platform(name)
-    exported = _exports(name, _binary(unzipped[identifier], name, identifier))
-    fmi2 = {s for s in exported if s.startswith("fmi2")}
-    assert len(fmi2) == FMI2_FUNCTIONS
+    exported = _exports(name, _binary(unzipped_editions[fmi_version][identifier], name, identifier, fmi_version))
+    functions = {s for s in exported if s.startswith("fmi")}
+    assert functions == standard_functions(fmi_version)
     # ELF lists the C library's version symbols too; nothing of the model
-    assert not [s for s in exported - fmi2 if not s.startswith(("GLIBC", "_"))], exported - fmi2
+    assert not [s for s in exported - functions if not s.startswith(("GLIBC", "_"))], exported - functions
 
 
 # GCC cannot align the Win64 stack to 32 bytes (GCC bug 54412): an aligned AVX
@@ -142,11 +176,12 @@ _ALIGNED_YMM_STACK = re.compile(r"vmov(?:apd|aps|dqa)\s+(?:%ymm\d+,\s*-?(?:0x[0-
                                 r"-?(?:0x[0-9a-f]+)?\(%r[sb]p\),\s*%ymm\d+)")
 
 
+@pytest.mark.parametrize("fmi_version", FMI_VERSIONS)
 @pytest.mark.parametrize("identifier", [PLANT, CONTROLLER])
-def test_win64_binary_has_no_aligned_avx_stack_access(unzipped, identifier):
+def test_win64_binary_has_no_aligned_avx_stack_access(unzipped_editions, identifier, fmi_version):
     require_platform("win64")
-    listing = subprocess.run(["x86_64-w64-mingw32-objdump", "-d", str(_binary(unzipped[identifier], "win64",
-                                                                               identifier))],
+    binary = _binary(unzipped_editions[fmi_version][identifier], "win64", identifier, fmi_version)
+    listing = subprocess.run(["x86_64-w64-mingw32-objdump", "-d", str(binary)],
                              capture_output=True, text=True, check=True).stdout
     assert "%ymm" in listing or identifier == PLANT  # the controller has its AVX copy: the check looks at it
     assert _ALIGNED_YMM_STACK.findall(listing) == []
@@ -193,18 +228,19 @@ def test_os_specific_code_only_in_the_platform_header(unzipped, identifier):
 
 @pytest.fixture(scope="module")
 def hosts(tmp_path_factory):
-    """{platform: the C host compiled for it}, for the platforms whose compiler is present."""
+    """{(FMI version, platform): the C host compiled for it}, for the platforms whose compiler is present."""
     out = tmp_path_factory.mktemp("platform_hosts")
     built = {}
     for name, p in platforms.PLATFORMS.items():
         if platforms.missing_compiler(name) is not None:
             continue
-        binary = out / f"native_loop_host_{name}{'.exe' if p.system == 'windows' else ''}"
         link = ["-lm"] if p.system == "windows" else ["-ldl", "-lm"]
-        subprocess.run([p.compiler, "-O2", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror",
-                        "-I", str(Path(fmpy.__file__).parent / "c-code"), str(HOST_SOURCE), "-o", str(binary),
-                        *link], check=True, capture_output=True, text=True)
-        built[name] = binary
+        for version in FMI_VERSIONS:
+            binary = out / f"native_loop_host_fmi{version}_{name}{'.exe' if p.system == 'windows' else ''}"
+            subprocess.run([p.compiler, "-O2", "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror",
+                            f"-DFMI_VERSION={version}", "-I", str(FMPY_HEADERS), str(HOST_SOURCE), "-o", str(binary),
+                            *link], check=True, capture_output=True, text=True)
+            built[version, name] = binary
     return built
 
 
@@ -220,18 +256,20 @@ def _host_path(name: str, path: Path) -> str:
 
 
 def run_loop(name, hosts, unzipped, scenario, t_end, out_dir, wine_prefix=None, plant_dir=None,
-             controller_dir=None) -> dict[str, np.ndarray]:
-    """Run the C host of platform ``name`` on one scenario; the CSV columns."""
+             controller_dir=None, fmi_version=2) -> dict[str, np.ndarray]:
+    """Run the C host of platform ``name`` and FMI version ``fmi_version`` on
+    one scenario (``unzipped``: that edition's folders); the CSV columns."""
     plant_dir = plant_dir or unzipped[PLANT]
     controller_dir = controller_dir or unzipped[CONTROLLER]
     plant_md, controller_md = read_model_description(str(plant_dir)), read_model_description(str(controller_dir))
     plant_refs = {v.name: v.valueReference for v in plant_md.modelVariables}
     controller_vars = {v.name: v for v in controller_md.modelVariables}
-    parameters = [f"{'i' if controller_vars[k].type == 'Integer' else 'r'}:{controller_vars[k].valueReference}={v!r}"
-                  for k, v in SCENARIOS[scenario].items()]
-    csv_path = out_dir / f"{scenario}_{name}_{t_end:g}s.csv"
-    command = [str(hosts[name]), _host_path(name, plant_dir), plant_md.guid, _host_path(name, controller_dir),
-               controller_md.guid, repr(t_end), repr(DT), _host_path(name, csv_path),
+    assert plant_md.fmiVersion.startswith(str(fmi_version)) and controller_md.fmiVersion.startswith(str(fmi_version))
+    parameters = [f"{'i' if controller_vars[k].type in ('Integer', 'Int32') else 'r'}:"
+                  f"{controller_vars[k].valueReference}={v!r}" for k, v in SCENARIOS[scenario].items()]
+    csv_path = out_dir / f"{scenario}_fmi{fmi_version}_{name}_{t_end:g}s.csv"
+    command = [str(hosts[fmi_version, name]), _host_path(name, plant_dir), plant_md.guid,
+               _host_path(name, controller_dir), controller_md.guid, repr(t_end), repr(DT), _host_path(name, csv_path),
                ",".join(str(plant_refs[n]) for n in PLANT_VRS),
                ",".join(str(controller_vars[n].valueReference) for n in CONTROLLER_VRS), *parameters]
     env = dict(os.environ)
@@ -242,7 +280,7 @@ def run_loop(name, hosts, unzipped, scenario, t_end, out_dir, wine_prefix=None, 
         command = [runner(name), "-L", "/usr/aarch64-linux-gnu", *command]
     run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=1800)
     assert run.returncode == 0, f"{name} {scenario}: exit {run.returncode}\n{run.stdout}\n{run.stderr[-3000:]}"
-    assert f"platform={name} " in run.stdout, run.stdout
+    assert f"platform={folder(name, fmi_version)} " in run.stdout, run.stdout
     with open(csv_path, newline="") as handle:
         rows = list(csv.DictReader(handle))
     return {key: np.array([float(row[key]) for row in rows]) for key in rows[0]}
@@ -265,14 +303,16 @@ def compare(reference: dict, other: dict) -> Difference:
                       float(np.max(np.abs(other["u"] - reference["u"])) / u_scale))
 
 
-def _check_platform(name, hosts, unzipped, wine_prefix, tmp_path, t_end):
+def _check_platform(name, hosts, unzipped_editions, wine_prefix, tmp_path, t_end, fmi_version):
     require_platform(name)
     runner(name)
+    unzipped = unzipped_editions[fmi_version]
     for scenario in SCENARIOS:
-        reference = run_loop("linux64", hosts, unzipped, scenario, t_end, tmp_path)
-        other = run_loop(name, hosts, unzipped, scenario, t_end, tmp_path, wine_prefix)
+        reference = run_loop("linux64", hosts, unzipped, scenario, t_end, tmp_path, fmi_version=fmi_version)
+        other = run_loop(name, hosts, unzipped, scenario, t_end, tmp_path, wine_prefix, fmi_version=fmi_version)
         gap = compare(reference, other)
-        print(f"{name} {scenario} {t_end:g} s: max |dtheta| = {gap.max_abs_theta:.3g} rad, "
+        print(f"FMI {fmi_version} {folder(name, fmi_version)} {scenario} {t_end:g} s: "
+              f"max |dtheta| = {gap.max_abs_theta:.3g} rad, "
               f"max relative du = {gap.max_rel_u:.3g}, fallbacks {int(other['fallbacks'][-1])}, "
               f"control_lost {int(other['control_lost'][-1])}")
         assert gap.max_abs_theta <= THETA_TOLERANCE and gap.max_rel_u <= U_RELATIVE_TOLERANCE, (scenario, gap)
@@ -282,15 +322,37 @@ def _check_platform(name, hosts, unzipped, wine_prefix, tmp_path, t_end):
             assert zero_share < 0.01 and np.all(other["solve_time"] >= 0.0), zero_share
 
 
+@pytest.mark.parametrize("fmi_version", FMI_VERSIONS)
 @pytest.mark.parametrize("name", CROSS)
-def test_closed_loop_matches_linux64(name, hosts, unzipped, wine_prefix, tmp_path):
-    _check_platform(name, hosts, unzipped, wine_prefix, tmp_path, T_SHORT)
+def test_closed_loop_matches_x86_64_linux(name, fmi_version, hosts, unzipped_editions, wine_prefix, tmp_path):
+    _check_platform(name, hosts, unzipped_editions, wine_prefix, tmp_path, T_SHORT, fmi_version)
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("fmi_version", FMI_VERSIONS)
 @pytest.mark.parametrize("name", CROSS)
-def test_closed_loop_matches_linux64_over_the_papers_10_s(name, hosts, unzipped, wine_prefix, tmp_path):
-    _check_platform(name, hosts, unzipped, wine_prefix, tmp_path, T_PAPER)
+def test_closed_loop_matches_x86_64_linux_over_the_papers_10_s(name, fmi_version, hosts, unzipped_editions,
+                                                                wine_prefix, tmp_path):
+    _check_platform(name, hosts, unzipped_editions, wine_prefix, tmp_path, T_PAPER, fmi_version)
+
+
+def _check_fmi3_against_fmi2(hosts, unzipped_editions, tmp_path, t_end):
+    for scenario in SCENARIOS:
+        fmi2 = run_loop("linux64", hosts, unzipped_editions[2], scenario, t_end, tmp_path, fmi_version=2)
+        fmi3 = run_loop("linux64", hosts, unzipped_editions[3], scenario, t_end, tmp_path, fmi_version=3)
+        gap = compare(fmi2, fmi3)
+        print(f"FMI 3.0 x86_64-linux vs FMI 2.0 linux64 {scenario} {t_end:g} s: "
+              f"max |dtheta| = {gap.max_abs_theta:.3g} rad, max relative du = {gap.max_rel_u:.3g}")
+        assert gap.max_abs_theta <= FMI3_THETA_TOLERANCE and gap.max_rel_u <= U_RELATIVE_TOLERANCE, (scenario, gap)
+
+
+def test_fmi3_closed_loop_matches_fmi2(hosts, unzipped_editions, tmp_path):
+    _check_fmi3_against_fmi2(hosts, unzipped_editions, tmp_path, T_SHORT)
+
+
+@pytest.mark.slow
+def test_fmi3_closed_loop_matches_fmi2_over_the_papers_10_s(hosts, unzipped_editions, tmp_path):
+    _check_fmi3_against_fmi2(hosts, unzipped_editions, tmp_path, T_PAPER)
 
 
 # ---------------------------------------------------------------------------

@@ -17,8 +17,13 @@
  * command to the plant, the plant's step (as the project's harness).  Row k:
  * t_k, the state at t_k, the command held over [t_k, t_k + DT], solve_time,
  * fallbacks and control_lost after that step.  Exit 0 when every call
- * returned fmi2OK (the controller's step: fmi2Warning allowed, the declared
- * loss of control) and nothing was logged as an error.
+ * returned OK (the controller's step: Warning allowed, the declared loss of
+ * control) and nothing was logged as an error.
+ *
+ * One source for both FMI versions: -DFMI_VERSION=3 builds the FMI 3.0 host
+ * (GUID: the instantiation token; Real/Integer: Float64/Int32; the 3.0
+ * platform folder), the default FMI 2.0.  Only the version layer below
+ * differs; the loop is the same code.
  */
 #include <math.h>
 #include <stdarg.h>
@@ -33,9 +38,29 @@
 #include <dlfcn.h>
 #endif
 
-#include "fmi2Functions.h"
+#ifndef FMI_VERSION
+#define FMI_VERSION 2
+#endif
 
-#if defined(_WIN64)
+#if FMI_VERSION == 3
+#include "fmi3Functions.h"
+#else
+#include "fmi2Functions.h"
+#endif
+
+#if FMI_VERSION == 3 && defined(_WIN64)
+#define PLATFORM_FOLDER "x86_64-windows"
+#define LIBRARY_SUFFIX ".dll"
+#elif FMI_VERSION == 3 && defined(__APPLE__) && defined(__aarch64__)
+#define PLATFORM_FOLDER "aarch64-darwin"
+#define LIBRARY_SUFFIX ".dylib"
+#elif FMI_VERSION == 3 && defined(__APPLE__)
+#define PLATFORM_FOLDER "x86_64-darwin"
+#define LIBRARY_SUFFIX ".dylib"
+#elif FMI_VERSION == 3 && defined(__linux__) && defined(__x86_64__)
+#define PLATFORM_FOLDER "x86_64-linux"
+#define LIBRARY_SUFFIX ".so"
+#elif defined(_WIN64)
 #define PLATFORM_FOLDER "win64"
 #define LIBRARY_SUFFIX ".dll"
 #elif defined(__APPLE__)
@@ -53,6 +78,26 @@
 
 static int errors_logged = 0;
 
+/* ---- the version layer: types, logger, the functions the loop calls ---- */
+#if FMI_VERSION == 3
+typedef fmi3Status Status;
+typedef fmi3ValueReference ValueReference;
+typedef fmi3Int32 Integer;
+#define STATUS_OK fmi3OK
+#define STATUS_WARNING fmi3Warning
+
+static void log_message(fmi3InstanceEnvironment env, fmi3Status status, fmi3String category, fmi3String message) {
+    if (status >= fmi3Error) errors_logged++;
+    fprintf(stderr, "[%s %d %s] %s\n", env ? (const char *)env : "?", (int)status, category ? category : "",
+            message ? message : "");
+}
+#else
+typedef fmi2Status Status;
+typedef fmi2ValueReference ValueReference;
+typedef fmi2Integer Integer;
+#define STATUS_OK fmi2OK
+#define STATUS_WARNING fmi2Warning
+
 static void log_message(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status, fmi2String category,
                         fmi2String message, ...) {
     va_list args;
@@ -64,6 +109,7 @@ static void log_message(fmi2ComponentEnvironment env, fmi2String name, fmi2Statu
     va_end(args);
     fputc('\n', stderr);
 }
+#endif
 
 typedef void (*Function)(void);
 
@@ -73,6 +119,19 @@ typedef struct {
 #else
     void *library;
 #endif
+#if FMI_VERSION == 3
+    fmi3Instance c;
+    fmi3InstantiateCoSimulationTYPE *instantiate;
+    fmi3FreeInstanceTYPE *free_instance;
+    fmi3EnterInitializationModeTYPE *enter_init;
+    fmi3ExitInitializationModeTYPE *exit_init;
+    fmi3TerminateTYPE *terminate;
+    fmi3GetFloat64TYPE *get_real;
+    fmi3SetFloat64TYPE *set_real;
+    fmi3GetInt32TYPE *get_integer;
+    fmi3SetInt32TYPE *set_integer;
+    fmi3DoStepTYPE *do_step;
+#else
     fmi2Component c;
     fmi2InstantiateTYPE *instantiate;
     fmi2FreeInstanceTYPE *free_instance;
@@ -85,6 +144,7 @@ typedef struct {
     fmi2GetIntegerTYPE *get_integer;
     fmi2SetIntegerTYPE *set_integer;
     fmi2DoStepTYPE *do_step;
+#endif
 } Fmu;
 
 /* a function pointer from the library (ISO C has no object-to-function pointer cast) */
@@ -123,12 +183,95 @@ static int load(Fmu *fmu, const char *dir, const char *identifier) {
         return 0;                                                                                         \
     }                                                                                                     \
     memcpy(&fmu->field, &f, sizeof f);
+#if FMI_VERSION == 3
+    GET(instantiate, "fmi3InstantiateCoSimulation") GET(free_instance, "fmi3FreeInstance")
+    GET(enter_init, "fmi3EnterInitializationMode") GET(exit_init, "fmi3ExitInitializationMode")
+    GET(terminate, "fmi3Terminate") GET(get_real, "fmi3GetFloat64") GET(set_real, "fmi3SetFloat64")
+    GET(get_integer, "fmi3GetInt32") GET(set_integer, "fmi3SetInt32") GET(do_step, "fmi3DoStep")
+#else
     GET(instantiate, "fmi2Instantiate") GET(free_instance, "fmi2FreeInstance") GET(setup, "fmi2SetupExperiment")
     GET(enter_init, "fmi2EnterInitializationMode") GET(exit_init, "fmi2ExitInitializationMode")
     GET(terminate, "fmi2Terminate") GET(get_real, "fmi2GetReal") GET(set_real, "fmi2SetReal")
     GET(get_integer, "fmi2GetInteger") GET(set_integer, "fmi2SetInteger") GET(do_step, "fmi2DoStep")
+#endif
 #undef GET
     return 1;
+}
+
+/* a Co-Simulation instance; neither FMU has resources, the location is passed as an importer would */
+static int instantiate(Fmu *fmu, const char *name, const char *dir, const char *token) {
+#if FMI_VERSION == 3
+    char resources[4096];
+    snprintf(resources, sizeof resources, "%s/resources/", dir);
+    /* the instance name is the logger's environment: FMI 3.0's logger is not told the instance */
+    fmu->c = fmu->instantiate(name, token, resources, fmi3False, fmi3False, fmi3False, fmi3False, NULL, 0,
+                              (fmi3InstanceEnvironment)name, log_message, NULL);
+#else
+    static const fmi2CallbackFunctions callbacks = {log_message, calloc, free, NULL, NULL};
+    (void)dir;
+    fmu->c = fmu->instantiate(name, fmi2CoSimulation, token, "file:///resources", &callbacks, fmi2False, fmi2False);
+#endif
+    if (fmu->c == NULL) fprintf(stderr, "instantiating %s failed\n", name);
+    return fmu->c != NULL;
+}
+
+/* into Initialization Mode over [0, t_end], no tolerance */
+static Status enter_initialization(Fmu *fmu, double t_end) {
+#if FMI_VERSION == 3
+    return fmu->enter_init(fmu->c, fmi3False, 0.0, 0.0, fmi3True, t_end);
+#else
+    Status status = fmu->setup(fmu->c, fmi2False, 0.0, 0.0, fmi2True, t_end);
+    return status > fmi2OK ? status : fmu->enter_init(fmu->c);
+#endif
+}
+
+static Status get_real(Fmu *fmu, const ValueReference *vr, size_t n, double *values) {
+#if FMI_VERSION == 3
+    return fmu->get_real(fmu->c, vr, n, values, n);
+#else
+    return fmu->get_real(fmu->c, vr, n, values);
+#endif
+}
+
+static Status set_real(Fmu *fmu, const ValueReference *vr, size_t n, const double *values) {
+#if FMI_VERSION == 3
+    return fmu->set_real(fmu->c, vr, n, values, n);
+#else
+    return fmu->set_real(fmu->c, vr, n, values);
+#endif
+}
+
+static Status get_integer(Fmu *fmu, const ValueReference *vr, size_t n, Integer *values) {
+#if FMI_VERSION == 3
+    return fmu->get_integer(fmu->c, vr, n, values, n);
+#else
+    return fmu->get_integer(fmu->c, vr, n, values);
+#endif
+}
+
+static Status set_integer(Fmu *fmu, const ValueReference *vr, size_t n, const Integer *values) {
+#if FMI_VERSION == 3
+    return fmu->set_integer(fmu->c, vr, n, values, n);
+#else
+    return fmu->set_integer(fmu->c, vr, n, values);
+#endif
+}
+
+/* one communication step [t, t + dt]; FMI 3.0: a full step, no early return, no termination, no event */
+static Status do_step(Fmu *fmu, double t, double dt) {
+#if FMI_VERSION == 3
+    fmi3Boolean event_needed = fmi3True, terminate = fmi3True, early_return = fmi3True;
+    fmi3Float64 reached = -1.0;
+    Status status = fmu->do_step(fmu->c, t, dt, fmi3True, &event_needed, &terminate, &early_return, &reached);
+    if (status <= fmi3Warning && (event_needed || terminate || early_return || reached != t + dt)) {
+        fprintf(stderr, "fmi3DoStep at t=%.17g: eventHandlingNeeded=%d terminateSimulation=%d earlyReturn=%d "
+                        "lastSuccessfulTime=%.17g\n", t, (int)event_needed, (int)terminate, (int)early_return, reached);
+        return fmi3Error;
+    }
+    return status;
+#else
+    return fmu->do_step(fmu->c, t, dt, fmi2True);
+#endif
 }
 
 static void unload(Fmu *fmu) {
@@ -141,21 +284,21 @@ static void unload(Fmu *fmu) {
 
 #define CHECK_AT_MOST(worst, call)                                                                         \
     do {                                                                                                   \
-        fmi2Status status_ = (call);                                                                       \
+        Status status_ = (call);                                                                       \
         if (status_ > (worst)) {                                                                           \
             fprintf(stderr, "%s:%d: %s returned %d\n", __FILE__, __LINE__, #call, (int)status_);         \
             return 1;                                                                                      \
         }                                                                                                  \
     } while (0)
-#define CHECK(call) CHECK_AT_MOST(fmi2OK, call)
+#define CHECK(call) CHECK_AT_MOST(STATUS_OK, call)
 
 /* "a,b,c" -> n value references; 0 if the list does not have exactly n */
-static int parse_refs(const char *text, fmi2ValueReference *refs, int n) {
+static int parse_refs(const char *text, ValueReference *refs, int n) {
     int count = 0;
     const char *p = text;
     char *end;
     while (*p && count < n) {
-        refs[count++] = (fmi2ValueReference)strtoul(p, &end, 10);
+        refs[count++] = (ValueReference)strtoul(p, &end, 10);
         if (end == p || (*end != ',' && *end != '\0')) return 0;
         p = *end == ',' ? end + 1 : end;
     }
@@ -163,11 +306,10 @@ static int parse_refs(const char *text, fmi2ValueReference *refs, int n) {
 }
 
 int main(int argc, char **argv) {
-    static const fmi2CallbackFunctions callbacks = {log_message, calloc, free, NULL, NULL};
     Fmu plant, controller;
-    fmi2ValueReference plant_vr[6], controller_vr[9];
+    ValueReference plant_vr[6], controller_vr[9];
     double x[4], command[3], t_end, dt;
-    fmi2Integer counters[2] = {0, 0};
+    Integer counters[2] = {0, 0};
     long n_steps, k;
     FILE *csv;
     int i;
@@ -186,19 +328,10 @@ int main(int argc, char **argv) {
     memset(&controller, 0, sizeof controller);
     if (!load(&plant, argv[1], "SnakePassiveJoint") || !load(&controller, argv[3], "RollingControllerNative"))
         return 2;
-    /* neither FMU has resources; the location is passed as an importer would */
-    plant.c = plant.instantiate("plant", fmi2CoSimulation, argv[2], "file:///resources", &callbacks, fmi2False,
-                                fmi2False);
-    controller.c = controller.instantiate("controller", fmi2CoSimulation, argv[4], "file:///resources", &callbacks,
-                                          fmi2False, fmi2False);
-    if (plant.c == NULL || controller.c == NULL) {
-        fprintf(stderr, "fmi2Instantiate failed\n");
+    if (!instantiate(&plant, "plant", argv[1], argv[2]) || !instantiate(&controller, "controller", argv[3], argv[4]))
         return 1;
-    }
-    CHECK(controller.setup(controller.c, fmi2False, 0.0, 0.0, fmi2True, t_end));
-    CHECK(controller.enter_init(controller.c));
-    CHECK(plant.setup(plant.c, fmi2False, 0.0, 0.0, fmi2True, t_end));
-    CHECK(plant.enter_init(plant.c));
+    CHECK(enter_initialization(&controller, t_end));
+    CHECK(enter_initialization(&plant, t_end));
     for (i = 10; i < argc; i++) {
         unsigned long vr;
         double value;
@@ -207,19 +340,19 @@ int main(int argc, char **argv) {
             fprintf(stderr, "bad parameter argument %s\n", argv[i]);
             return 2;
         }
-        fmi2ValueReference ref = (fmi2ValueReference)vr;
+        ValueReference ref = (ValueReference)vr;
         if (kind == 'r') {
-            CHECK(controller.set_real(controller.c, &ref, 1, &value));
+            CHECK(set_real(&controller, &ref, 1, &value));
         } else {
-            fmi2Integer integer = (fmi2Integer)value;
-            CHECK(controller.set_integer(controller.c, &ref, 1, &integer));
+            Integer integer = (Integer)value;
+            CHECK(set_integer(&controller, &ref, 1, &integer));
         }
     }
     /* the plant's start state to the controller, the controller's s_h (valid in Initialization Mode) back */
-    CHECK(plant.get_real(plant.c, plant_vr, 4, x));
-    CHECK(controller.set_real(controller.c, controller_vr, 4, x));
-    CHECK(controller.get_real(controller.c, controller_vr + 4, 2, command));
-    CHECK(plant.set_real(plant.c, plant_vr + 4, 2, command));
+    CHECK(get_real(&plant, plant_vr, 4, x));
+    CHECK(set_real(&controller, controller_vr, 4, x));
+    CHECK(get_real(&controller, controller_vr + 4, 2, command));
+    CHECK(set_real(&plant, plant_vr + 4, 2, command));
     CHECK(controller.exit_init(controller.c));
     CHECK(plant.exit_init(plant.c));
     csv = fopen(argv[7], "w");
@@ -231,18 +364,18 @@ int main(int argc, char **argv) {
     n_steps = lround(t_end / dt);
     for (k = 0; k < n_steps; k++) {
         double t = (double)k * dt;
-        CHECK(plant.get_real(plant.c, plant_vr, 4, x));
-        CHECK(controller.set_real(controller.c, controller_vr, 4, x));
-        CHECK_AT_MOST(fmi2Warning, controller.do_step(controller.c, t, dt, fmi2True));
-        CHECK(controller.get_real(controller.c, controller_vr + 4, 3, command));
-        CHECK(controller.get_integer(controller.c, controller_vr + 7, 2, counters));
-        CHECK(plant.set_real(plant.c, plant_vr + 4, 2, command));
-        CHECK(plant.do_step(plant.c, t, dt, fmi2True));
+        CHECK(get_real(&plant, plant_vr, 4, x));
+        CHECK(set_real(&controller, controller_vr, 4, x));
+        CHECK_AT_MOST(STATUS_WARNING, do_step(&controller, t, dt));
+        CHECK(get_real(&controller, controller_vr + 4, 3, command));
+        CHECK(get_integer(&controller, controller_vr + 7, 2, counters));
+        CHECK(set_real(&plant, plant_vr + 4, 2, command));
+        CHECK(do_step(&plant, t, dt));
         fprintf(csv, "%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%.17g,%d,%d\n", t, x[0], x[1], x[2], x[3],
                 command[0], command[1], command[2], (int)counters[0], (int)counters[1]);
     }
     fclose(csv);
-    CHECK(plant.get_real(plant.c, plant_vr, 4, x));
+    CHECK(get_real(&plant, plant_vr, 4, x));
     CHECK(controller.terminate(controller.c));
     CHECK(plant.terminate(plant.c));
     controller.free_instance(controller.c);
