@@ -279,7 +279,7 @@ def run_loop(name, hosts, unzipped, scenario, t_end, out_dir, wine_prefix=None, 
     elif name == "aarch64-linux":
         command = [runner(name), "-L", "/usr/aarch64-linux-gnu", *command]
     run = subprocess.run(command, env=env, capture_output=True, text=True, timeout=1800)
-    assert run.returncode == 0, f"{name} {scenario}: exit {run.returncode}\n{run.stdout}\n{run.stderr[-3000:]}"
+    assert run.returncode == 0, f"FMI {fmi_version} {folder(name, fmi_version)} {scenario}: exit {run.returncode}\n{run.stdout}\n{run.stderr[-3000:]}"
     assert f"platform={folder(name, fmi_version)} " in run.stdout, run.stdout
     with open(csv_path, newline="") as handle:
         rows = list(csv.DictReader(handle))
