@@ -19,6 +19,7 @@ cached core loads without CasADi code generation; the generated update is
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import math
 import os
@@ -67,6 +68,10 @@ class RcStepOutput(ctypes.Structure):
                [(n, ctypes.c_int) for n in ("fallback", "reason", "warnings", "lost", "lost_now", "warm_guard")]
 
 
+# One ctypes type per size, made once: ctypes caches POINTER(T) for every T for good
+# (ctypes._pointer_type_cache), so a fresh Structure class per controller leaked
+# ~10 kB per controller created (measured: RollingController(...) 200 times).
+@functools.lru_cache(maxsize=None)
 def _state_type(n_u: int):
     """RcState of rolling_core.h (layout checked against the C sizeof at load)."""
     fields = [("magic", ctypes.c_uint32), ("size", ctypes.c_uint32), ("started", ctypes.c_int32),
@@ -79,6 +84,7 @@ def _state_type(n_u: int):
     return type("RcState", (ctypes.Structure,), {"_fields_": fields})
 
 
+@functools.lru_cache(maxsize=None)
 def _settings_type(n_p: int):
     fields = [(n, ctypes.c_int if n in _INT_FIELDS else ctypes.c_double) for n in C_SETTING_FIELDS]
     return type("RcSettings", (ctypes.Structure,), {"_fields_": fields + [("p", ctypes.c_double * n_p)]})

@@ -432,9 +432,4 @@ def test_instantiate_initialise_step_free_cycles_through_one_importer_object_do_
         cycle()
     gc.collect()
     growth = _resident_bytes() - before
-    if build.name == "pythonfmu" and growth >= build.rss_bound:
-        # Known and open: with the controller library a facade over the C core, the
-        # pythonfmu build grows again (measured +1.46 MB over 200 cycles, ~7 KiB/cycle;
-        # 1.5 KiB/cycle before that merge). Reported, not hidden: the figure is printed.
-        pytest.xfail(f"pythonfmu: RSS grew by {growth} bytes over {build.cycles} cycles (open leak)")
     assert growth < build.rss_bound, f"RSS grew by {growth} bytes over {build.cycles} cycles"
