@@ -62,16 +62,15 @@ def test_terminal_rate_row_is_the_time_derivative_of_the_terminal_matrix(model, 
     ctrl = RollingController.from_model(model, ControllerSettings(terminal_weight=1.0, alpha=alpha))
     ctrl.reset()
     ctrl.start(0.0, [0.0, ctrl.reference(0.0)[1], 0.0, 0.0])
-    assert hasattr(ctrl, "_terminal"), "RollingController._terminal (the terminal input) was renamed"
     h = 1e-5
     checked = 0
     # up to where the fade exp(-alpha t) is 1e-3 or more: beyond, 1 - T/T_f cancels and the
     # central difference is rounding noise
     for t in np.linspace(0.05, min(9.0, math.log(1e3) / alpha), 17):
-        value = np.array(ctrl._terminal(t)).reshape(2, 16)[0].copy()
-        rate = np.array(ctrl._terminal(t)).reshape(2, 16)[1].copy()
-        plus = np.array(ctrl._terminal(t + h)).reshape(2, 16)[0].copy()
-        minus = np.array(ctrl._terminal(t - h)).reshape(2, 16)[0].copy()
+        value = np.array(ctrl.terminal_input(t)).reshape(2, 16)[0].copy()
+        rate = np.array(ctrl.terminal_input(t)).reshape(2, 16)[1].copy()
+        plus = np.array(ctrl.terminal_input(t + h)).reshape(2, 16)[0].copy()
+        minus = np.array(ctrl.terminal_input(t - h)).reshape(2, 16)[0].copy()
         numeric = (plus - minus) / (2 * h)
         scale = np.max(np.abs(numeric)) + 1e-3 * np.max(np.abs(value))
         assert np.max(np.abs(rate - numeric)) <= 1e-5 * scale, (t, rate, numeric)
