@@ -1,4 +1,4 @@
-"""`python -m harness paper --beyond-paper`: the real-time iteration (mode 2)
+"""`python -m harness paper --beyond-paper`: the real-time iteration (mode 1, update "rti")
 beside C/GMRES on Fig. 13 as a section of report.md (issue 11's optional
 mode, compared side by side in the paper report)."""
 from __future__ import annotations
@@ -13,7 +13,8 @@ def test_beyond_paper_section_compares_rti_with_cgmres(tmp_path):
     runs = beyond_paper_runs(dt=1e-2, t_end=3.0)
     (cgmres, cg), (rti, rt) = runs.items()
     assert cgmres.startswith("C/GMRES") and rti.startswith("real-time iteration")
-    assert (cg["mode"], rt["mode"]) == (1, 2)  # the settings the loops ran with
+    # the settings the loops ran with: both NMPC (mode 1), the RTI by its update's one name
+    assert (cg["mode"], rt["mode"]) == (1, 1) and rt["derivative"] == "rti"
     assert cg["derivative"] == FMU_DERIVATIVE  # the native FMU's C/GMRES update
     for m in (cg, rt):
         assert m["steps"] == 301 and m["fallbacks"] == 0
