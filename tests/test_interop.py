@@ -119,14 +119,15 @@ def test_multibody_plant_in_the_ecos_program_matches_the_harness(fmus, tmp_path)
     """SnakeMultibodyPlant.fmu (pythonfmu + MuJoCo behind the strict C front) with the native
     controller in the ecos program, a C++ host with libpython preloaded: it runs, exits 0 (no
     crash at exit) and agrees with the harness (Jacobi) to the CSV's six decimals.  2 s of
-    NSLQC (q = 1e7) at MuJoCo steps of 0.25 ms, before the head is lost (README); 2 s because
-    the ecos program drops the last step at some stop times (0.5, 1 and 5 s: 499 of 500 rows)."""
+    NSLQC (q = 1e7) at the FMU's default MuJoCo step (0.25 ms) and roll limits, 1.5 s: before the
+    head is lost (at 2.08 s with these defaults, docs/multibody-validation.md); the ecos program
+    drops the last step at some stop times (0.5, 1 and 5 s: 499 of 500 rows), not at 1.5 s."""
     pytest.importorskip("mujoco")
     if fmus["native"] is None:
         pytest.skip("no native controller FMU builder (controller.native_fmu) in this tree")
     from fmu_src.multibody.build import build_multibody_fmu
     multibody = build_multibody_fmu(tmp_path / "fmu", k=5)
-    params, t_end = {**CASES["nslqc_q1e7"], "timestep": 2.5e-4}, 2.0
+    params, t_end = dict(CASES["nslqc_q1e7"]), 1.5
     result = subprocess.run([sys.executable, "-m", "harness.interop", "ecos-cli", "--plant", str(multibody),
                              "--controller", str(fmus["native"]), "--dt", repr(DT), "--t-end", repr(t_end),
                              "--param", *(f"{k}={v!r}" for k, v in params.items()), "--out", str(tmp_path)],
@@ -141,7 +142,7 @@ def test_multibody_plant_in_the_ecos_program_matches_the_harness(fmus, tmp_path)
     print(f"ecos-cli + multibody plant + native controller, nslqc q1e7, {t_end:g} s: max |theta - harness| "
           f"{diff['max_abs_diff_theta']:.3g} rad, max |theta| {diff['max_abs_theta_rad']:.3g} rad, "
           f"wall {summary['wall_s']:.2f} s")
-    assert len(data) == 2000
+    assert len(data) == 1500
     # as the cases above, u not compared: the NSLQC gain (~3e3 rad/s2 per rad) turns state
     # differences below the CSV's 1e-6 resolution into up to 4e-5 rad/s2 (measured)
     for name in ("theta", "psi0", "dtheta", "s_h"):
