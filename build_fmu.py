@@ -23,12 +23,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from controller.fmu.build import build_controller_fmu
-from controller.native_codegen import DERIVATIVES
-from controller.native_fmu import FMU_DERIVATIVE, build_native_controller_fmu
-from fmu_src import platforms
-from fmu_src.model import DEFAULT_K
-from fmu_src.plant_fmu import build_plant_fmu
+from controller.fmu.pythonfmu_build import build_controller_fmu
+from controller.core.codegen import DERIVATIVES
+from controller.fmu.native_build import FMU_DERIVATIVE, build_native_controller_fmu
+from fmu_src.fmi import platforms
+from fmu_src.model.snake_model import DEFAULT_K
+from fmu_src.plant.build import build_plant_fmu
 
 FMUS = ("plant", "controller", "native-controller", "multibody")
 FMI3_SUBFOLDER = "fmi3"

@@ -15,7 +15,7 @@ Update names (--variants, --derivative) are those of controller/updates.py or
 their earlier codes (lean-fwc4 = lean-warm-cubic4).  The earlier spellings
 still work: ``python -m controller.bench [--native | --recovery [NAME ...] |
 --rti | --core] ...`` (no flag: updates), ``python -m controller.fmu.bench``
-(fmu), ``python -m fmu_src.native_bench`` (native-fmu), ``python -m harness
+(fmu), ``python -m fmu_src.fmi.bench`` (native-fmu), ``python -m harness
 bench`` (cosim).  The experiments the benchmarks run (closed loops, the
 recovery search, the IPOPT check) are controller/experiments.py.
 
@@ -47,22 +47,22 @@ the loss of control was declared against when |theta| reached pi/2.
 setting (default exact; e.g. lean-warm, whose warm guard's events are counted
 per loop).  About 8 loops of 3 s per setting (3-30 s each).
 
-rti: the real-time iteration (mode 2, controller/rti.py, beyond the paper)
+rti: the real-time iteration (mode 2, controller/nmpc/rti.py, beyond the paper)
 beside the compiled exact C/GMRES update in the same run, at the Fig. 13
 setting and the defaults: median / p99 update time, closed loop, every warm
 start of rti.WARM_STARTS, the IPOPT check at the ten instants, and the
 disturbance recovery (unless --no-recovery).
 
-core: the C core (controller/c/rolling_core.c, built and cached on first
+core: the C core (controller/core/c/rolling_core.c, built and cached on first
 use, ~20 s of gcc) against RollingController on every scenario of
-native_core.CORE_SCENARIOS, 10 s at 1 ms, each in its own closed loop
-(native_core.lockstep): max|u_C - u_Python|, the C and Python step times,
+core.binding.CORE_SCENARIOS, 10 s at 1 ms, each in its own closed loop
+(core.binding.lockstep): max|u_C - u_Python|, the C and Python step times,
 and the C setup (Riccati) cost.
 
 fmu: what the pythonfmu controller FMU adds per doStep beyond its own
 solve_time (controller/fmu/bench.py), modes 0 and 1.  native-fmu: the native
 FMUs in BUILD_DIR (default build/): fmi2DoStep beyond rc_step, and the 10 s
-closed loop's wall time through fmpy and through ctypes (fmu_src/native_bench.py;
+closed loop's wall time through fmpy and through ctypes (fmu_src/fmi/bench.py;
 JSON).  cosim: the harness's figures (harness/bench.py): controller timing,
 co-simulation wall time with both FMUs, FMU overheads, the multibody plant.
 
@@ -78,7 +78,7 @@ of the exact ones, the defaults with the faded terminal cost
 psi0(0) = psi0_d - 0.05 rad, and the NSLQC Riccati solve time (paper Q =
 diag(1e7, 1, 1, 1)).
 
-Then the lean updates (controller/cgmres_lean.py; updates.PYTHON_BENCH_VARIANTS:
+Then the lean updates (controller/nmpc/lean.py; updates.PYTHON_BENCH_VARIANTS:
 lean-ad, lean-gauss-newton, lean-warm) side by side with the exact one, at N = 20, kmax = 5, 1 ms (the
 paper's Fig. 13) and at the defaults: flops per update, native update
 median / p99 / max, total CPU, closed-loop figures; the IPOPT optimality
@@ -215,10 +215,10 @@ def lean_comparison(model, defaults, exact_defaults, exact_reference, recovery=T
     """Exact versus lean updates side by side (same run of this command):
     timing, flops, closed loop, IPOPT optimality, disturbance recovery.
     Returns the JSON figures."""
-    from .cgmres_lean import geometry_table_error
+    from .nmpc.lean import geometry_table_error
     figures = {}
     table = geometry_table_error(ModelFunctions.from_model(model))
-    print(f"\nLean C/GMRES (controller/cgmres_lean.py). Geometry table: {table['n_points']} nodes "
+    print(f"\nLean C/GMRES (controller/nmpc/lean.py). Geometry table: {table['n_points']} nodes "
           f"(spacing {table['spacing'] * 1e3:.3f} mm, breakpoints at the kinks): max|G error| "
           f"{table['G_abs']:.2e} (relative {table['G_rel']:.2e}), max|dG/ds_h error| {table['dG_abs']:.2e} "
           f"(relative {table['dG_rel']:.2e}), psi0_d {table['psi0_ref_abs']:.2e} rad")
@@ -295,12 +295,12 @@ def rti_comparison(model, defaults: ControllerSettings, recovery=True) -> dict:
     median / p99 update time, closed-loop figures, every warm start of
     rti.WARM_STARTS; IPOPT cost excess at the ten instants of the Fig. 13 loop;
     the disturbance recovery (terminal weight 0 and 1).  Returns the JSON figures."""
-    from .cgmres_lean import count_flops
-    from .rti import DEFAULT_WARM_START, WARM_STARTS, RTIBuilder
+    from .nmpc.lean import count_flops
+    from .nmpc.rti import DEFAULT_WARM_START, WARM_STARTS, RTIBuilder
     from .settings import RTI
     figures = {}
     functions = ModelFunctions.from_model(model)
-    print(f"\nReal-time iteration (mode 2, controller/rti.py: one Gauss-Newton SQP step per sample by a "
+    print(f"\nReal-time iteration (mode 2, controller/nmpc/rti.py: one Gauss-Newton SQP step per sample by a "
           f"Riccati recursion, same OCP and tabulated geometry as the lean update; default warm start "
           f"{DEFAULT_WARM_START!r}) against exact C/GMRES, compiled, same run:")
     scenarios = (("Fig. 13 (N=20, kmax=5, 1 ms)", defaults.replace(**REFERENCE), REFERENCE_DT, "fig13"),
@@ -364,17 +364,17 @@ NATIVE_VARIANTS = updates.NATIVE_BENCH_VARIANTS
 
 def native_comparison(model, defaults: ControllerSettings, variants=NATIVE_VARIANTS, optimality=True) -> dict:
     """The native core's exact and lean updates side by side, same flags
-    (native_core.STRICT_FLAGS, the FMU's), same machine, one run: flops,
+    (core.binding.STRICT_FLAGS, the FMU's), same machine, one run: flops,
     update median / p99 / max, total CPU, closed loop against exact, and the
     IPOPT check at ten instants of the Fig. 13 loop for exact and the FMU's
     default.  JSON: the headline nmpc_* keys are the FMU default's."""
-    from .native_core import CoreLibrary
-    from .native_fmu import FMU_DERIVATIVE
+    from .core.binding import CoreLibrary
+    from .fmu.native_build import FMU_DERIVATIVE
     fmu_default = updates.canonical(FMU_DERIVATIVE, "core")
     # one run per update however it is spelled, labelled by its name; exact first (the reference)
     variants = tuple(dict.fromkeys(["exact", fmu_default, *(updates.canonical(v, "core") for v in variants)]))
     figures = {"native_fmu_derivative": fmu_default}
-    print(f"\nNative C core (controller/c/rolling_core.c + rc_lean.c; the native FMU's update; FMU default "
+    print(f"\nNative C core (controller/core/c/rolling_core.c + rc_lean.c; the native FMU's update; FMU default "
           f"{fmu_default} = {FMU_DERIVATIVE}), compiled with the FMU's flags, each update's thread CPU from rc_step:")
     for label, settings, dt, tag in (("Fig. 13 (N=20, kmax=5, 1 ms)", defaults.replace(**REFERENCE), REFERENCE_DT,
                                       "fig13"),
@@ -447,7 +447,7 @@ def core_comparison(model, t_end: float = 10.0) -> dict:
     """Figures of the C core against RollingController (see --core)."""
     import logging
     from tests.oracle.lockstep import lockstep  # the C core against the former Python step
-    from .native_core import CORE_SCENARIOS, CoreLibrary, core_scenarios
+    from .core.binding import CORE_SCENARIOS, CoreLibrary, core_scenarios
     functions = ModelFunctions.from_model(model)
     libraries = {}
     figures = {}
@@ -469,7 +469,7 @@ def core_comparison(model, t_end: float = 10.0) -> dict:
 
 
 def _model():
-    from fmu_src.model import SnakeModel  # the tool, not the run-time core, uses the project model
+    from fmu_src.model.snake_model import SnakeModel  # the tool, not the run-time core, uses the project model
     return SnakeModel()
 
 
@@ -579,7 +579,7 @@ def _cmd_fmu(args, parser) -> None:
 
 
 def _cmd_native_fmu(args, parser) -> None:
-    from fmu_src.native_bench import bench
+    from fmu_src.fmi.bench import bench
     print(json.dumps(bench(args.build_dir), indent=2))
 
 

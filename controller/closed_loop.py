@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from . import native
+from .core import compiled as native
 from .model_functions import ModelFunctions
 from .rolling import RollingController
 from .schedule import GaitSchedule, symbolic_s_h

@@ -251,7 +251,7 @@ def optimality_check(model, settings: ControllerSettings, records) -> list[dict]
     relative cost excess (J(U) - J*)/J* of the plan and |u - u*| of its
     first input.  Unbounded problems only (u_max = 0)."""
     import casadi as ca
-    from .cgmres import NPAR, NTERMINAL, CGMRESBuilder
+    from .nmpc.cgmres import NPAR, NTERMINAL, CGMRESBuilder
 
     functions = ModelFunctions.from_model(model)
     s = settings.resolved(functions.s_h_range_values)
@@ -280,7 +280,7 @@ def optimality_check(model, settings: ControllerSettings, records) -> list[dict]
 
 def update_flops(model, settings: ControllerSettings) -> int:
     """Flops of one compiled update, counted on its expanded CasADi graph."""
-    from .cgmres_lean import count_flops
+    from .nmpc.lean import count_flops
     from .rolling import update_builder
     functions = ModelFunctions.from_model(model)
     return count_flops(update_builder(functions, settings.resolved(functions.s_h_range_values))
@@ -300,13 +300,13 @@ def riccati_time(model, q_theta: float, repeats: int = 3) -> float:
 OPTIMALITY_INSTANTS = tuple(0.5 + k for k in range(10))
 
 
-# -- real-time iteration (mode 2, controller/rti.py) with another warm start -----------------------
+# -- real-time iteration (mode 2, controller/nmpc/rti.py) with another warm start -----------------------
 
 def rti_controller(model, settings: ControllerSettings, warm_start: str) -> RollingController:
     """RollingController in mode 2 whose update carries the plan by ``warm_start``
     (rti.WARM_STARTS; the default one is what mode 2 builds)."""
-    from . import native
-    from .rti import DEFAULT_WARM_START, RTIBuilder
+    from .core import compiled as native
+    from .nmpc.rti import DEFAULT_WARM_START, RTIBuilder
     ctrl = RollingController.from_model(model, settings)
     if warm_start != DEFAULT_WARM_START:  # the C core has the default one: the oracle's Python step
         from tests.oracle.rolling_reference import ReferenceController, update_key
@@ -326,8 +326,8 @@ def native_flops(model, settings: ControllerSettings, derivative: str) -> dict:
     graph) plus, for a lean one, the hand-written table lookups of rc_lean.c
     (per stage point: 2 NG Horner forms, 6 + 7 flops per entry, and the cell
     index: ~5)."""
-    from .cgmres_lean import count_flops
-    from .native_codegen import core_functions
+    from .nmpc.lean import count_flops
+    from .core.codegen import core_functions
     functions = ModelFunctions.from_model(model)
     s = settings.resolved(functions.s_h_range_values)
     update = core_functions(functions, s.n_horizon, s.kmax, s.bounded, derivative)[0]
@@ -338,13 +338,13 @@ def native_flops(model, settings: ControllerSettings, derivative: str) -> dict:
 
 
 def native_run(model, settings: ControllerSettings, library, dt: float, instants=(), t_end=None) -> dict:
-    """The C core (controller/native_core.py) in its own closed loop on the
+    """The C core (controller/core/binding.py) in its own closed loop on the
     reference plant integration (controller.closed_loop), as the native FMU
     runs it: per step the core's own solve_time (thread CPU of rc_step), the
     closed-loop figures, and at each of ``instants`` the inputs and plan U
     of the update there (for optimality_check)."""
     from .closed_loop import _plant, equilibrium_state
-    from .native_core import CoreController
+    from .core.binding import CoreController
     functions = ModelFunctions.from_model(model)
     core = CoreController(library, settings, p=functions.p)
     s = settings.resolved(functions.s_h_range_values)

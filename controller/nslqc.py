@@ -11,7 +11,7 @@ memory).  Default ("fixed"): classical RK4 with RICCATI_SUBSTEPS fixed steps
 per grid interval of RICCATI_GRID_STEP, as ONE CasADi function per interval
 (riccati_functions: robot parameters, weights and schedule are inputs) that
 is compiled here and generated into the native controller FMU's C
-(controller/native_codegen.py), so both solve the same sweep with the same
+(controller/core/codegen.py), so both solve the same sweep with the same
 arithmetic; its gains match the CVODES solution to ~1e-10 relative on the
 paper's scenarios (tests/test_rolling_core.py asserts 1e-8).  References:
 CasADi's CVODES (BDF, rtol 1e-12; "cvodes") and scipy's Radau IIA
@@ -122,7 +122,7 @@ def sweep_key(model: ModelFunctions) -> str:
 def sweep_functions(model: ModelFunctions, search_dirs=()):
     """(interval, rate) compiled (cached on disk and per process; looked up in
     search_dirs first, e.g. a bundle's native/; the VM without a compiler)."""
-    from . import native
+    from .core import compiled as native
     key = sweep_key(model)
     if key not in _SWEEP_CACHE:
         functions = riccati_functions(model)

@@ -13,8 +13,8 @@ Use:
 
 The step (zero-horizon start, acceptance and rejection, the NSLQC fallback,
 restart and hold, the warm guard, the terminal fade, the declared loss, the
-non-finite-input rule) is controller/c/rolling_core.c, the one implementation,
-called through ctypes (controller/native_core.py); its numbers are
+non-finite-input rule) is controller/core/c/rolling_core.c, the one implementation,
+called through ctypes (controller/core/binding.py); its numbers are
 controller/step_rules.py.  This module only converts, logs and keeps the
 public API.  A C compiler is needed once per structure (n_horizon, kmax,
 bounded, derivative): the core is compiled into the cache, or shipped in a
@@ -91,7 +91,7 @@ class StepInfo(NamedTuple):
 
 def update_builder(model: ModelFunctions, settings: ControllerSettings):
     """The CasADi builder of settings.derivative's update (the graph the C core's
-    rc_update is generated from, controller/native_codegen.py; here for flop
+    rc_update is generated from, controller/core/codegen.py; here for flop
     counts and the IPOPT check of the bench)."""
     s = settings
     return updates.resolve(s.derivative).builder(model, s.n_horizon, s.kmax, s.bounded)
@@ -103,7 +103,7 @@ class RollingController:
 
     def __init__(self, model: ModelFunctions, settings: ControllerSettings | None = None, *,
                  backend: str = "auto", cache_dir=None, search_dirs=()):
-        from .native_core import CoreController  # (native_core imports this module)
+        from .core.binding import CoreController  # (core.binding imports this module)
         if backend not in ("auto", "compiled"):
             raise ValueError(f"backend must be 'auto' or 'compiled' (the C core), got {backend!r}; the CasADi "
                              "virtual machine is not offered (docs/controller-core.md)")
@@ -260,7 +260,7 @@ class RollingController:
 
     @property
     def core(self):
-        """The CoreController underneath (native_core), for diagnostics."""
+        """The CoreController underneath (core.binding), for diagnostics."""
         return self._core
 
     # -- state ------------------------------------------------------------------------
@@ -369,7 +369,7 @@ _NSLQC_STRUCTURE = dict(n_horizon=1, kmax=1, u_max=0.0, derivative="exact")
 
 
 def _core_library(model, settings, cache_dir=None, search_dirs=()):
-    from .native_core import CoreLibrary
+    from .core.binding import CoreLibrary
     return CoreLibrary.for_model(model, settings.n_horizon, settings.kmax, settings.bounded, settings.derivative,
                                  cache_dir=cache_dir, search_dirs=search_dirs)
 

@@ -19,7 +19,7 @@ __all__ = ["ControllerSettings", "NSLQC", "NMPC", "RTI", "RTI_UPDATE", "RECOMMEN
            "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE", "SETTING_RULES", "auto_dummy_weight"]
 
 # The real-time iteration (beyond the paper: the same OCP as NMPC solved by one
-# Gauss-Newton SQP iteration per sample, controller/rti.py) is an NMPC update, named
+# Gauss-Newton SQP iteration per sample, controller/nmpc/rti.py) is an NMPC update, named
 # as in the C core: mode 1 with derivative RTI_UPDATE.  The older spelling mode 2 /
 # "rti" (RTI) is accepted as an alias and normalised to it at construction.
 NSLQC, NMPC, RTI = 0, 1, 2
@@ -82,7 +82,7 @@ RUNTIME_PARAMETER_NAMES = (
 
 # The numeric settings' rules, in checking order: ONE table read by
 # ControllerSettings.validate and written into the C core's generated
-# rc_generated.c (controller/native_codegen.py), so both give the same
+# rc_generated.c (controller/core/codegen.py), so both give the same
 # verdict and name the same setting.  (name, kind, bound, expectation):
 #   ">=" / ">"  value compared with the number bound
 #   "finite"    any finite number
@@ -139,11 +139,11 @@ class ControllerSettings:
         docs/controller-core.md), a name of controller/updates.py (its table:
         docs/nmpc-updates-registry.md) or the earlier code it replaces:
         "exact" (directional derivatives by CasADi AD, per-stage
-        linearisation), "rti" (the real-time iteration, controller/rti.py: one
+        linearisation), "rti" (the real-time iteration, controller/nmpc/rti.py: one
         Gauss-Newton SQP step per sample by a Riccati recursion; unbounded
         only, u_max = 0; kmax and zeta do not apply), "difference" (Ohtsuka's
         forward differences, step fd_step: a graph of CGMRESBuilder only, the
-        C core has no such update), "lean-ad" / "lean" (cgmres_lean.py: tabulated geometry, exact F,
+        C core has no such update), "lean-ad" / "lean" (nmpc/lean.py: tabulated geometry, exact F,
         Gauss-Newton F_U v, exact time tangent; 3.3x cheaper, closed loop
         equal to 4 digits), "lean-difference" / "lean-fd" (that tangent by a
         forward difference), "lean-difference-half" / "lean-fdh" (the forward
@@ -163,7 +163,7 @@ class ControllerSettings:
         geometry's kink; lean-warm-cubic3 / lean-warm-cubic4: 5.8x / 6.0x
         cheaper in C, optimality within 1.03x / 1.3x of exact,
         controller/README.md).  lean-warm-cubic4 (lean-fwc4) is the native
-        FMU's default (controller/native_fmu.FMU_DERIVATIVE).  The name is kept
+        FMU's default (controller/fmu/native_build.FMU_DERIVATIVE).  The name is kept
         as given; compare updates with updates.same_update.
     fallback_residual, fallback_input: an NMPC step whose residual |F| or
         |u| exceeds these (or is not finite) is replaced by the NSLQC law.

@@ -1,8 +1,8 @@
 """The numbers of the controller step's rules, written once.
 
-The step itself is controller/c/rolling_core.c (rc_step); its generated header
+The step itself is controller/core/c/rolling_core.c (rc_step); its generated header
 rc_generated.h gets every number below as an RC_* macro
-(controller/native_codegen.py), and the Python side (controller/rolling.py,
+(controller/core/codegen.py), and the Python side (controller/rolling.py,
 the FMUs' messages) reads them here.  Nothing else writes them.
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The NMPC update variants: one record per variant, the one list of them.
 
 settings.derivative (ControllerSettings), build_fmu.py --derivative, the C
-core's build (native_codegen), the bench's --variants and the native FMU's
+core's build (core.codegen), the bench's --variants and the native FMU's
 modelDescription all name an update; every one of them resolves the name
 here (resolve), so a variant is described once, by what it computes.
 
@@ -9,7 +9,7 @@ Names.  A name says what the update does, left to right:
 
     exact, difference         C/GMRES of cgmres.py: F_U v by CasADi AD (exact)
                               or by Ohtsuka's forward differences (Python only)
-    lean-<tangent>[-half]     the lean C/GMRES of cgmres_lean.py (tabulated
+    lean-<tangent>[-half]     the lean C/GMRES of nmpc/lean.py (tabulated
                               geometry, exact F, Gauss-Newton F_U v) whose time
                               tangent F_x xdot + F_t has its second-order term
                               by AD ("ad", exact), by a forward difference
@@ -45,7 +45,7 @@ __all__ = ["UpdateVariant", "VARIANTS", "resolve", "canonical", "names", "accept
            "same_update", "NATIVE_BENCH_VARIANTS", "PYTHON_BENCH_VARIANTS"]
 
 ALGORITHMS = ("cgmres", "lean", "rti")
-# the time tangent's second-order term (lean; cgmres_lean.TANGENTS' words):
+# the time tangent's second-order term (lean; nmpc.lean.TANGENTS' words):
 # "exact" (by AD, forward over reverse), "difference" (a forward difference of
 # a_z), "gauss-newton" (dropped); the measurement tangents "state" / "geometry"
 # (AD along dx only / dG only) are builder options, not variants
@@ -60,7 +60,7 @@ class UpdateVariant:
 
     name: the canonical name (module docstring); aliases: earlier codes.
     algorithm: "cgmres" (cgmres.CGMRESBuilder), "lean"
-        (cgmres_lean.LeanCGMRESBuilder) or "rti" (rti.RTIBuilder).
+        (nmpc.lean.LeanCGMRESBuilder) or "rti" (rti.RTIBuilder).
     jacobian: how F_U v is formed: "ad", "difference" (cgmres), "gauss-newton" (lean, rti).
     tangent: lean only, the time tangent's second-order term (TANGENTS).
     tangent_stages: "all", or "first-half" (the first ceil(N / 2) stages; Gauss-Newton after).
@@ -130,13 +130,13 @@ class UpdateVariant:
         if core and not self.core:
             raise ValueError(f"the C core has no update {self.name!r}; known: {', '.join(names('core'))}")
         if self.algorithm == "cgmres":
-            from .cgmres import CGMRESBuilder
+            from .nmpc.cgmres import CGMRESBuilder
             return CGMRESBuilder(model, n_horizon, kmax, bounded, "exact" if self.jacobian == "ad" else "difference",
                                  runtime_p=True)
         if self.algorithm == "rti":
-            from .rti import RTIBuilder
+            from .nmpc.rti import RTIBuilder
             return RTIBuilder(model, n_horizon, bounded, geometry_input=core)
-        from .cgmres_lean import LeanCGMRESBuilder
+        from .nmpc.lean import LeanCGMRESBuilder
         return LeanCGMRESBuilder(model, n_horizon, kmax, bounded, **self.lean_options(),
                                  **({"geometry_input": True} if core else {"runtime_p": True}))
 

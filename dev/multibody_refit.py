@@ -6,7 +6,7 @@
 
 The NMPC / NSLQC of the controller library on a model whose input coupling (the u-term of the
 theta'' row, scaled by the measured ratio multibody/simplified along the gait) and/or equilibrium
-(the multibody's settled psi0_d) are fitted to the multibody (harness.validate.refit_model_functions),
+(the multibody's settled psi0_d) are fitted to the multibody (harness.validate.report.refit_model_functions),
 the loop closed directly on the multibody core as validate's goal variants do (settled robot, gait
 moving at the start, roll limits).  Prints one row per case and variant: max|theta|, time of loss
 (|theta| > 1 rad), NMPC fallbacks, median residual.
@@ -57,7 +57,7 @@ def matched_gain(rows) -> tuple:
     R1 the model's response (validate's dtheta_simplified_rad) and R0 the roll path alone; solved for
     R(r) = the multibody's response.  Returns (s_h grid, r, R0 per s_h)."""
     from controller.model_functions import ModelFunctions
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
     base = ModelFunctions.from_model(SnakeModel(k=validate.K))
     grid = np.array([r["s_h"] for r in rows])
     roll_path_model = validate.refit_model_functions(base, gain=(grid, np.zeros(len(grid))))

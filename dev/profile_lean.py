@@ -6,10 +6,10 @@
     python dev/profile_lean.py --no-callgrind           # only the operation census and the replay timing
 
 What it does:
-1. runs the C core (native_core.CoreController, the FMU's flags) in its own
+1. runs the C core (core.binding.CoreController, the FMU's flags) in its own
    closed loop on the reference plant (as experiments.native_run) and records the
    (t, x) it was called with;
-2. writes the core's sources (native_codegen.write_controller_sources) and a
+2. writes the core's sources (core.codegen.write_controller_sources) and a
    small C driver that replays those (t, x) through rc_step; the plan U is
    the controller's own state, so the replay makes the same updates as the loop;
 3. compiles it with the core's flags plus -g, runs it under callgrind, and
@@ -41,12 +41,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from controller.experiments import REFERENCE, REFERENCE_DT  # noqa: E402
-from controller.cgmres_lean import count_flops  # noqa: E402
+from controller.nmpc.lean import count_flops  # noqa: E402
 from controller.closed_loop import _plant, equilibrium_state  # noqa: E402
 from controller.model_functions import ModelFunctions  # noqa: E402
-from controller.native_codegen import core_functions, write_controller_sources  # noqa: E402
+from controller.core.codegen import core_functions, write_controller_sources  # noqa: E402
 from controller import updates  # noqa: E402
-from controller.native_core import STRICT_FLAGS, CoreController, CoreLibrary  # noqa: E402
+from controller.core.binding import STRICT_FLAGS, CoreController, CoreLibrary  # noqa: E402
 from controller.rolling import RollingController  # noqa: E402
 from controller.settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings  # noqa: E402
 
@@ -139,7 +139,7 @@ def main(argv=None):
     ap.add_argument("--no-callgrind", action="store_true")
     ap.add_argument("--keep", default=None, help="folder to keep the sources and callgrind output in")
     args = ap.parse_args(argv)
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
     model = SnakeModel(5)
     settings = ControllerSettings() if args.defaults else ControllerSettings().replace(**REFERENCE)
     dt = RECOMMENDED_SAMPLING_PERIOD if args.defaults else REFERENCE_DT

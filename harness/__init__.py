@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Callable
 if TYPE_CHECKING:  # pragma: no cover
     import numpy as np
 
-    from harness.cosim import RunResult
+    from harness.master.cosim import RunResult
 
 __all__ = ["simulate_closed_loop", "ClosedLoopResult", "CosimError", "InterfaceError", "FmuInstance", "RunConfig"]
 
@@ -36,12 +36,12 @@ class ClosedLoopResult:
     ``s_h_rate``, and what the FMUs have of ``psi0_ref``, ``solve_time``,
     ``residual``, ``control_lost``, ``head_z``); row n holds the plant state at
     t_n and the command applied on [t_n, t_n+1].  ``metrics``: the figures of
-    ``harness.results.metrics`` (``max_abs_theta_rad``, ``rms_theta_rad``,
+    ``harness.master.results.metrics`` (``max_abs_theta_rad``, ``rms_theta_rad``,
     ``max_abs_psi0_error_rad``, ``max_abs_u_rad_s2``, ``rms_u_rad_s2``,
     ``controller_cpu_s``, ...).  ``dt``, ``t_end``: as resolved.
     ``fallbacks``: the controller's ``fallbacks`` output at the end (None
     without one).  ``log``: the FMUs' last messages.  ``run``: the master's
-    full record (``harness.cosim.RunResult``: wall times per step, ...).
+    full record (``harness.master.cosim.RunResult``: wall times per step, ...).
     """
 
     data: "np.ndarray"
@@ -95,9 +95,9 @@ def simulate_closed_loop(plant, controller, *, mode: str | int | None = None, dt
     option; ``.problems`` lists them) and ``CosimError`` (an FMU failed during the run; ``.role``,
     ``.function``, ``.status``, ``.t``, ``.log`` say what failed).
     """
-    from harness.cosim import RunConfig, run_cosimulation
-    from harness.interface import InterfaceError, read_fmu
-    from harness.results import metrics
+    from harness.master.cosim import RunConfig, run_cosimulation
+    from harness.master.interface import InterfaceError, read_fmu
+    from harness.master.results import metrics
 
     plant_fmu = read_fmu(plant, "plant", plant_map)
     controller_fmu = read_fmu(controller, "controller", controller_map)
@@ -124,12 +124,12 @@ def simulate_closed_loop(plant, controller, *, mode: str | int | None = None, dt
 def __getattr__(name):
     # the error types and building blocks, imported on first use
     if name in ("CosimError", "FmuInstance"):
-        from harness import fmu_instance
+        from harness.master import fmu_instance
         return getattr(fmu_instance, name)
     if name == "InterfaceError":
-        from harness.interface import InterfaceError
+        from harness.master.interface import InterfaceError
         return InterfaceError
     if name == "RunConfig":
-        from harness.cosim import RunConfig
+        from harness.master.cosim import RunConfig
         return RunConfig
     raise AttributeError(f"module 'harness' has no attribute {name!r}")

@@ -14,7 +14,7 @@ of the FMUs.
   controller's own solve_time (as the harness calls it, through fmpy's ctypes
   functions), per plant step the time to advance it, and for the native
   controller its fmi2DoStep cost beyond the update with the Python call cost
-  taken out (``fmu_src.native_bench``);
+  taken out (``fmu_src.fmi.bench``);
 * the multibody plant (``SnakeMultibodyPlant.fmu``, beside the plant FMU or
   given as ``multibody_path``; skipped with a message when absent): its cost
   per 1 ms communication step, split into fmi2SetReal (u, s_h), fmi2DoStep
@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.cosim import RunConfig, run_cosimulation
-from harness.interface import read_fmu
-from harness.paper import CASES
+from harness.master.cosim import RunConfig, run_cosimulation
+from harness.master.interface import read_fmu
+from harness.paper.report import CASES
 
 NMPC_PAPER = CASES["nmpc_fig13"]
 
@@ -45,7 +45,7 @@ def _library_figures() -> dict:
     """The controllers' own benchmark (controller.experiments), on the reference closed loop."""
     from controller import experiments
     from controller.settings import RECOMMENDED_SAMPLING_PERIOD, ControllerSettings
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     model = SnakeModel()
     defaults = ControllerSettings()
@@ -100,7 +100,7 @@ def _cosim_figures(plant_path, controller_paths, dt: float, t_end: float) -> dic
 
 
 def cosim_figures(result) -> dict:
-    """The timing figures of one co-simulation run (a harness.cosim.RunResult).
+    """The timing figures of one co-simulation run (a harness.master.cosim.RunResult).
 
     Per step n the master measured the wall time around the controller's
     fmi2DoStep; the controller reported its own CPU time as solve_time in row
@@ -125,10 +125,10 @@ def cosim_figures(result) -> dict:
 def _native_step_figures(controller_path) -> dict | None:
     """The native controller FMU's doStep cost beyond its update: each fmi2DoStep
     call's wall time minus the update's own time (solve_time) minus the cost of a
-    trivial call into the library (fmu_src.native_bench, the native build's
+    trivial call into the library (fmu_src.fmi.bench, the native build's
     measurement), or None without that module."""
     try:
-        from fmu_src.native_bench import native_dostep_overhead
+        from fmu_src.fmi.bench import native_dostep_overhead
     except ImportError:
         return None
     return native_dostep_overhead(controller_path)
@@ -236,7 +236,7 @@ def multibody_figures(multibody_path, controller_path, dt: float = 1e-3, t_end: 
                       log=print, n_steps: int = MULTIBODY_COST_STEPS) -> dict:
     """The multibody plant's figures (module docstring): per-step costs at each of
     MULTIBODY_TIMESTEPS and the NMPC closed loop over t_end at MULTIBODY_LOOP_TIMESTEP."""
-    from harness.cosim import CosimError
+    from harness.master.cosim import CosimError
 
     out = {"fmu": str(multibody_path), "dt_s": dt, "steps": {}}
     for timestep in MULTIBODY_TIMESTEPS:

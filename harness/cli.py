@@ -29,8 +29,8 @@ MODES = {"nslqc": 0, "nmpc": 1}
 
 
 def _cmd_controllability(args) -> None:
-    from fmu_src.model import SnakeModel
-    from harness.controllability import write_controllability
+    from fmu_src.model.snake_model import SnakeModel
+    from harness.paper.controllability import write_controllability
 
     model = SnakeModel(k=args.k)
     summary = write_controllability(Path(args.out), model, n_points=args.points)
@@ -56,7 +56,7 @@ def parse_params(items: list[str] | None) -> dict[str, float]:
 
 
 def _run_config(args, params):
-    from harness.cosim import RunConfig
+    from harness.master.cosim import RunConfig
     return RunConfig(dt=args.dt, t_end=args.t_end, params=params,
                      plant_interface=args.plant_interface, rtol=args.rtol,
                      s_h_hold=args.s_h_hold, coupling=args.coupling,
@@ -65,7 +65,7 @@ def _run_config(args, params):
 
 def _open_fmus(args):
     """(plant, controller, params) from the common options; option errors before any FMU is opened."""
-    from harness.interface import parse_mapping, read_fmu
+    from harness.master.interface import parse_mapping, read_fmu
 
     params = parse_params(args.param)
     _run_config(args, params).validate()
@@ -80,8 +80,8 @@ def _open_fmus(args):
 
 
 def _cmd_run(args) -> None:
-    from harness.cosim import run_cosimulation
-    from harness.results import plot_runs, run_summary, write_csv, write_metrics
+    from harness.master.cosim import run_cosimulation
+    from harness.master.results import plot_runs, run_summary, write_csv, write_metrics
 
     plant, controller, params = _open_fmus(args)
     config = _run_config(args, params)
@@ -106,8 +106,8 @@ def _cmd_run(args) -> None:
 
 
 def _cmd_ssp(args) -> None:
-    from harness.cosim import route_parameters
-    from harness.ssp import check_ssp, write_ssp
+    from harness.master.cosim import route_parameters
+    from harness.interop.ssp import check_ssp, write_ssp
 
     plant, controller, params = _open_fmus(args)
     plant_params, controller_params = route_parameters(params, plant, controller)
@@ -131,7 +131,7 @@ def _cmd_ssp(args) -> None:
 
 
 def _cmd_paper(args) -> None:
-    from harness.paper import run_paper
+    from harness.paper.report import run_paper
 
     if not (args.dt > 0):
         raise UserError(f"--dt must be a positive number of seconds, got {args.dt:g}")
@@ -161,13 +161,13 @@ def _cmd_bench(args) -> None:
 
 
 def _cmd_validate(args) -> None:
-    from harness.validate import command
+    from harness.validate.report import command
     command(args)
 
 
 def _other_build(controller: Path) -> Path | None:
     """The other controller build (native <-> pythonfmu) beside ``controller``, if it is there."""
-    from harness.interface import NATIVE_CONTROLLER_FMU, PYTHONFMU_CONTROLLER_FMU
+    from harness.master.interface import NATIVE_CONTROLLER_FMU, PYTHONFMU_CONTROLLER_FMU
     names = {NATIVE_CONTROLLER_FMU.name: PYTHONFMU_CONTROLLER_FMU.name,
              PYTHONFMU_CONTROLLER_FMU.name: NATIVE_CONTROLLER_FMU.name}
     other = Path(controller).with_name(names[Path(controller).name]) if Path(controller).name in names else None
@@ -176,7 +176,7 @@ def _other_build(controller: Path) -> Path | None:
 
 def _add_fmu_and_time_options(p, t_end_help: str = "stop time in s (default 10, the paper's)") -> None:
     """--plant, --controller, --dt, --t-end: common to every closed-loop command."""
-    from harness.interface import (DEFAULT_PLANT_FMU, NATIVE_CONTROLLER_FMU, PYTHONFMU_CONTROLLER_FMU,
+    from harness.master.interface import (DEFAULT_PLANT_FMU, NATIVE_CONTROLLER_FMU, PYTHONFMU_CONTROLLER_FMU,
                                    default_controller_fmu)
     p.add_argument("--plant", type=Path, default=DEFAULT_PLANT_FMU,
                    help=f"plant FMU (default {DEFAULT_PLANT_FMU})")
@@ -271,14 +271,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave out the goal experiments (controller library on the multibody, re-fitted variants)")
     p.set_defaults(func=_cmd_validate)
 
-    from harness.sweep_cli import add_sweep_parser  # robustness campaigns on Dask (harness/sweep.py)
+    from harness.sweep.cli import add_sweep_parser  # robustness campaigns on Dask (harness/sweep/runner.py)
     add_sweep_parser(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    from harness.cosim import CosimError
-    from harness.interface import InterfaceError
+    from harness.master.cosim import CosimError
+    from harness.master.interface import InterfaceError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -7,7 +7,7 @@ other FMUs define a fixture of their own name, or override this one locally).
 """
 import pytest
 
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 
 @pytest.fixture(scope="session")

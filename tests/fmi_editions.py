@@ -20,8 +20,8 @@ PLANT_STATES = ("theta", "psi0", "dtheta", "dpsi0")
 
 def build_editions(out: Path, which: str, versions=(2, 3)) -> dict[int, Path]:
     """``which`` = "plant" or "controller": {fmi_version: FMU path} built into out/fmi<v>/."""
-    from controller.native_fmu import build_native_controller_fmu
-    from fmu_src.plant_fmu import build_plant_fmu
+    from controller.fmu.native_build import build_native_controller_fmu
+    from fmu_src.plant.build import build_plant_fmu
     build = build_plant_fmu if which == "plant" else build_native_controller_fmu
     return {v: Path(build(out / f"fmi{v}", k=5, fmi_version=v)) for v in versions}
 

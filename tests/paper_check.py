@@ -15,7 +15,7 @@ from pathlib import Path
 
 # The criteria as the paper states them (§5.2 Fig. 10: "close to 0 around s_h = 0.44 m";
 # §5.4: "0.53 s") and as the project documents its readings of the others (README,
-# harness/paper.py).  harness.paper.CRITERIA must equal these.
+# harness/paper/report.py).  harness.paper.report.CRITERIA must equal these.
 EXPECTED_CRITERIA = {
     "det_min_s_h_m": 0.44,
     "det_min_s_h_tolerance_m": 0.02,

@@ -2,7 +2,7 @@
 
 The reduced system of the paper's Fig. 6 is built as an MJCF model from the
 geometry of MODEL.md alone (the crawler-gait backbone is re-derived here with
-numpy/scipy, not taken from fmu_src.model):
+numpy/scipy, not taken from fmu_src.model.snake_model):
 
     world -> cart (slide along world Y) -> p1 (hinge about the local X of L(s_p))
           -> passive joint (hinge about Z) -> p2 (hinge about X) -> head

@@ -3,11 +3,11 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from controller import native
-from controller.cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
+from controller.core import compiled as native
+from controller.nmpc.cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
 from controller.model_functions import ModelFunctions
 from controller.settings import ControllerSettings
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 N_SMALL = 6
 

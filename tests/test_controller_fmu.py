@@ -18,10 +18,10 @@ from fmpy.fmi1 import FMICallException
 from controller import ControllerSettings, ModelFunctions, RollingController, StepInfo
 from controller.closed_loop import plant_interval_function, simulate
 from controller.fmu.bench import measure_fmu_overhead
-from controller.fmu.build import (FMU_FILE_NAME, PYTHONFMU_BINARY, REPO_ROOT, SETTINGS_NAMES, VENDORED_PACKAGE,
+from controller.fmu.pythonfmu_build import (FMU_FILE_NAME, PYTHONFMU_BINARY, REPO_ROOT, SETTINGS_NAMES, VENDORED_PACKAGE,
                                   build_controller_fmu)
 from controller.fmu.runner import ControllerFmu
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 DT = 0.01
 T_END = 1.0

@@ -1,6 +1,6 @@
 """The controller FMU contract, checked on both builds: RollingController.fmu
-(pythonfmu, controller/fmu/build.py) and RollingControllerNative.fmu (C,
-controller/native_fmu.py).
+(pythonfmu, controller/fmu/pythonfmu_build.py) and RollingControllerNative.fmu (C,
+controller/fmu/native_build.py).
 
 What an importer may rely on whichever build it loads (INTERFACES.md,
 "Controller"): the variables, Initialization Mode outputs, bad input answered
@@ -29,7 +29,7 @@ from controller.fmu.variables import controller_variables
 from controller.model_functions import ModelFunctions
 from controller.rolling import RollingController
 from controller.settings import ControllerSettings
-from fmu_src.model import PARAMETERS, SnakeModel
+from fmu_src.model.snake_model import PARAMETERS, SnakeModel
 
 K = 5
 DT = 0.01
@@ -66,10 +66,10 @@ class Build:
 def build(request, tmp_path_factory) -> Build:
     out = tmp_path_factory.mktemp(f"controller_{request.param}")
     if request.param == "pythonfmu":
-        from controller.fmu.build import build_controller_fmu
+        from controller.fmu.pythonfmu_build import build_controller_fmu
         # an instance holds a controller of tens of kB: 200 leaked ones exceed the bound many times
         return Build("pythonfmu", build_controller_fmu(out, k=K), "RollingController", 200, 1024 * 1024)
-    from controller.native_fmu import MODEL_IDENTIFIER, build_native_controller_fmu
+    from controller.fmu.native_build import MODEL_IDENTIFIER, build_native_controller_fmu
     # an instance holds the Riccati grid (kB) and its state ~1 kB
     return Build("native", build_native_controller_fmu(out, k=K), MODEL_IDENTIFIER, 1000, 256 * 1024)
 
@@ -309,7 +309,7 @@ def test_an_fmu_state_of_an_nmpc_instance_restores_into_an_nslqc_instance(build,
     instance of the same loaded FMU initialised in the other mode: it carries the
     parameters, so that instance continues as the source."""
     if build.name == "pythonfmu":
-        # the shim (fmu_src/pythonfmu_shim/fmi2_shim.c, registered()) keeps a registry of FMU
+        # the shim (fmu_src/pythonfmu/shim/fmi2_shim.c, registered()) keeps a registry of FMU
         # states per instance and refuses another instance's ("foreign"); the slave itself
         # restores such a state (the serialised test above)
         request.applymarker(pytest.mark.xfail(strict=True, reason="the shim refuses another instance's FMU state"))

@@ -3,7 +3,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from controller.gmres import CASADI_OPS, NUMPY_OPS, gmres_fixed
+from controller.nmpc.gmres import CASADI_OPS, NUMPY_OPS, gmres_fixed
 
 
 def _well_posed(n, seed):
@@ -69,7 +69,7 @@ def test_kmax_below_one_is_rejected():
 
 
 def test_relative_breakdown_test_drops_a_round_off_arnoldi_vector():
-    """The lean update's zero-horizon start (cgmres_lean.GMRES_BREAKDOWN_RTOL):
+    """The lean update's zero-horizon start (nmpc.lean.GMRES_BREAKDOWN_RTOL):
     A = 2 I and b equal in every entry.  Unrolled in CasADi, the second Arnoldi
     vector is round-off parallel to the first; kept (breakdown_rtol = 0) the
     back substitution divides round-off by round-off (measured: x = 0 here,

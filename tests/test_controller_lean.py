@@ -1,4 +1,4 @@
-"""Lean C/GMRES update (controller/cgmres_lean.py) against the exact one.
+"""Lean C/GMRES update (controller/nmpc/lean.py) against the exact one.
 
 Everything here runs in CasADi's virtual machine (no compilation), so the
 file stays within a few seconds; `python -m controller.bench` measures the
@@ -8,13 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.cgmres import CGMRESBuilder, terminal_vector
-from controller.cgmres_lean import (LeanCGMRESBuilder, computed_stages, count_flops, geometry_breakpoints,
+from controller.nmpc.cgmres import CGMRESBuilder, terminal_vector
+from controller.nmpc.lean import (LeanCGMRESBuilder, computed_stages, count_flops, geometry_breakpoints,
                                     geometry_table_error, interpolation_matrix)
 from controller.closed_loop import simulate
 from oracle.rolling_reference import ReferenceController
 from controller.settings import ControllerSettings
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 N = 8
 
@@ -237,7 +237,7 @@ def test_bench_native_variants_rejects_an_unknown_name(capsys, argv):
 @pytest.mark.parametrize("n_stages", [8, 15, 20])
 @pytest.mark.parametrize("every", [2, 3, 4])
 def test_interpolation_matrix_keeps_computed_stages_and_reproduces_polynomials(n_stages, every):
-    """cgmres_lean.interpolation_matrix: a computed stage keeps its own data
+    """nmpc.lean.interpolation_matrix: a computed stage keeps its own data
     (unit column), the others take nothing from a stage that was not
     computed; linear reproduces a linear profile along the stages, cubic a
     cubic one (so a quadratic too), and linear does not reproduce a quadratic."""
@@ -343,7 +343,7 @@ def test_interpolated_core_gives_the_python_controllers_u():
     so the guarded stages run too.  Measured: 2.9e-10 relative (max|u| 19.7);
     over the 10 s schedule 4.7e-10 (N = 15), 6.9e-8 (N = 20, paper formulation:
     the difference step divides the two tables' round-off, as for lean-fw)."""
-    from controller.native_core import CoreLibrary
+    from controller.core.binding import CoreLibrary
     from oracle.lockstep import lockstep
     model = SnakeModel()
     # the Python side by the new name, the core by the earlier code: one update

@@ -6,7 +6,7 @@ from controller.model_functions import ModelFunctions
 from controller.nslqc import NSLQC, solve_riccati
 from controller.schedule import GaitSchedule
 from controller.settings import ControllerSettings
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import pytest
 
 from controller import ControllerSettings, RollingController
 from controller.closed_loop import simulate
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 PSI_OFFSET = -0.05
 THETA0 = 0.02

@@ -1,4 +1,4 @@
-"""Real-time iteration (controller/rti.py: mode 1 with derivative "rti"; mode 2 is its
+"""Real-time iteration (controller/nmpc/rti.py: mode 1 with derivative "rti"; mode 2 is its
 old spelling) against independent solves.
 
 The update checks run in CasADi's virtual machine at N = 8 (fractions of a
@@ -10,13 +10,13 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from controller.cgmres import CGMRESBuilder, terminal_vector, zero_horizon_solution
+from controller.nmpc.cgmres import CGMRESBuilder, terminal_vector, zero_horizon_solution
 from controller.closed_loop import simulate
 from controller.model_functions import ModelFunctions
 from controller.rolling import RollingController
-from controller.rti import WARM_STARTS, RTIBuilder
+from controller.nmpc.rti import WARM_STARTS, RTIBuilder
 from controller.settings import NMPC, RTI, ControllerSettings
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 from oracle.rolling_reference import ReferenceController
 
 N = 8
@@ -185,7 +185,7 @@ def test_native_core_rti_build_runs_the_same_loop_as_python():
     each closing its own loop, with a disturbance (theta := 0.05 rad at
     2 s: rejections and restarts in both).  Measured: max|du| 2.5e-11 with max|u| 100
     (14 fallback steps, "residual" and "input"); 7e-13 without the disturbance."""
-    from controller.native_core import CoreLibrary
+    from controller.core.binding import CoreLibrary
     from oracle.lockstep import lockstep
     model = SnakeModel()
     library = CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False, derivative="rti")
@@ -213,7 +213,7 @@ def test_native_fmu_built_with_rti_runs_the_python_mode_2_loop(tmp_path):
 
     import test_native_controller_fmu as native_fmu_tests  # its fmpy Instance wrapper
     from controller.closed_loop import _plant, equilibrium_state
-    from controller.native_fmu import build_native_controller_fmu
+    from controller.fmu.native_build import build_native_controller_fmu
 
     path = build_native_controller_fmu(tmp_path, derivative="rti")
     zipfile.ZipFile(path).extractall(tmp_path / "unzipped")

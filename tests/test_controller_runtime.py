@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller import ControllerSettings, RollingController, StepInfo, native
+from controller import ControllerSettings, RollingController, StepInfo
+from controller.core import compiled as native
 from controller.closed_loop import equilibrium_state
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 CONTROLLER_DIR = Path(__file__).resolve().parents[1] / "controller"
 

@@ -6,7 +6,7 @@ import pytest
 
 from controller import ControllerSettings, RollingController
 from controller.schedule import GaitSchedule, horizon_length, horizon_rate
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 RANGE = (0.35, 2 * math.pi * 0.5 * math.sqrt(0.25 ** 2 + 0.1 ** 2))
 

@@ -1,7 +1,7 @@
 """The FMI 3.0 editions of SnakePassiveJoint (ME + CS) and RollingControllerNative (CS).
 
-Built by fmu_src/native_fmu.py from the same model files and generated
-numerics as the FMI 2.0 editions, through fmu_src/c/fmi3Functions.c on the
+Built by fmu_src/fmi/build.py from the same model files and generated
+numerics as the FMI 2.0 editions, through fmu_src/fmi/c/fmi3Functions.c on the
 shared core.  Checked here: fmpy's validate_fmu, the model description
 against the 2.0 one (names, units, starts, value references, structure), the
 exported API, the closed loop and the plant's ME/CS results against the 2.0
@@ -22,7 +22,7 @@ from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
 from fmi_editions import Edition, build_editions, closed_loop, exported_fmi3_functions, fmusim_path, unzip
-from harness.paper import CASES
+from harness.paper.report import CASES
 from system_deps import missing
 
 SCENARIOS = {"nslqc_fig12": CASES["nslqc_q1e7"], "nmpc_fig13": CASES["nmpc_fig13"]}
@@ -131,7 +131,7 @@ def test_closed_loop_reproduces_the_fmi2_editions_over_10_s(fmus, scenario, tmp_
 @pytest.mark.parametrize("fmi_type, options", [("ModelExchange", {"solver": "CVode", "relative_tolerance": 1e-8}),
                                                ("CoSimulation", {})])
 def test_plant_reproduces_the_fmi2_edition(plants, fmi_type, options):
-    from fmu_src.plant_fmu import cross_check_scenario
+    from fmu_src.plant.build import cross_check_scenario
     table = cross_check_scenario().fmpy_input()
     table = table[table["time"] <= 2.0]
     results = {v: simulate_fmu(str(plants[v]), fmi_type=fmi_type, stop_time=2.0, output_interval=0.01,

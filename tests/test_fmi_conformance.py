@@ -54,35 +54,35 @@ class NotAvailable(Exception):
 
 
 def _plant3(out: Path) -> Path:
-    from fmu_src.plant_fmu import build_plant_fmu
+    from fmu_src.plant.build import build_plant_fmu
     return Path(build_plant_fmu(out, k=5, fmi_version=3))
 
 
 def _native_controller3(out: Path) -> Path:
-    from controller.native_fmu import build_native_controller_fmu
+    from controller.fmu.native_build import build_native_controller_fmu
     return Path(build_native_controller_fmu(out, k=5, fmi_version=3))
 
 
 def _plant(out: Path) -> Path:
-    from fmu_src.plant_fmu import build_plant_fmu
+    from fmu_src.plant.build import build_plant_fmu
     return Path(build_plant_fmu(out, k=5))
 
 
 def _pythonfmu_controller(out: Path) -> Path:
-    from controller.fmu.build import build_controller_fmu
+    from controller.fmu.pythonfmu_build import build_controller_fmu
     return Path(build_controller_fmu(out, k=5))
 
 
 def _native_controller(out: Path) -> Path:
     # branch native-fmu (issue 9) brings the builder; until it is merged the cases skip
     try:
-        module = importlib.import_module("controller.native_fmu")
+        module = importlib.import_module("controller.fmu.native_build")
     except ImportError as exc:
-        raise NotAvailable(f"the native controller FMU's builder (controller.native_fmu) does not exist "
+        raise NotAvailable(f"the native controller FMU's builder (controller.fmu.native_build) does not exist "
                            f"on this branch yet ({exc})") from None
     build = getattr(module, "build_native_controller_fmu", None)
     if build is None:
-        raise NotAvailable("controller.native_fmu has no build_native_controller_fmu(out_dir, k)")
+        raise NotAvailable("controller.fmu.native_build has no build_native_controller_fmu(out_dir, k)")
     return Path(build(out, k=5))
 
 

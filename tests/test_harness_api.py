@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 import harness
-from harness.cosim import RunConfig, run_cosimulation
-from harness.interface import read_fmu
-from harness.results import metrics
+from harness.master.cosim import RunConfig, run_cosimulation
+from harness.master.interface import read_fmu
+from harness.master.results import metrics
 from test_harness_support import fmi3_pd_controller_fmu, pd_controller_fmu, toy_plant_fmu
 
 

@@ -65,7 +65,7 @@ def test_cosim_subcommand_is_the_harness_bench(monkeypatch):
 def test_native_bench_labels_each_update_once_by_its_name(monkeypatch, capsys):
     """native --variants lean-fwc4 lean-warm-cubic4: one run of that update (the
     FMU's default), keyed by its name, beside exact."""
-    import controller.native_core as native_core
+    import controller.core.binding as native_core
 
     built = []
     monkeypatch.setattr(native_core.CoreLibrary, "build", classmethod(

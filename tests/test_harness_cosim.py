@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from harness.cosim import RunConfig, run_cosimulation
-from harness.interface import InterfaceError, read_fmu
-from harness.results import metrics, read_csv
+from harness.master.cosim import RunConfig, run_cosimulation
+from harness.master.interface import InterfaceError, read_fmu
+from harness.master.results import metrics, read_csv
 from test_harness_support import pd_controller_fmu, renamed_toy_plant_fmu, toy_closed_loop, toy_plant_fmu
 
 
@@ -66,7 +66,7 @@ def test_parameters_reach_the_fmu_that_has_them(toy_fmus):
 
 
 def test_mapping_lets_a_differently_named_fmu_take_the_role(toy_fmus, tmp_path):
-    from harness.interface import parse_mapping
+    from harness.master.interface import parse_mapping
     # the PD controller's output u, looked up under another name, is missing ...
     with pytest.raises(InterfaceError) as info:
         read_fmu(toy_fmus[1], "controller", parse_mapping(["u=roll_acc"], "controller"))
@@ -190,7 +190,7 @@ def test_progress_bar_on_a_terminal_for_runs_longer_than_a_second(toy_fmus, tmp_
 
 
 def test_default_controller_is_the_native_build_when_it_is_there(tmp_path):
-    from harness.interface import default_controller_fmu
+    from harness.master.interface import default_controller_fmu
     native, python = tmp_path / "RollingControllerNative.fmu", tmp_path / "RollingController.fmu"
     assert default_controller_fmu(tmp_path) == native  # nothing built: the native one is named
     python.write_bytes(b"")

@@ -14,9 +14,9 @@ import pytest
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
-from harness.cosim import CosimError, RunConfig, route_parameters, run_cosimulation
-from harness.fmu_instance import FmuCallError, FmuInstance
-from harness.interface import InterfaceError, read_fmu
+from harness.master.cosim import CosimError, RunConfig, route_parameters, run_cosimulation
+from harness.master.fmu_instance import FmuCallError, FmuInstance
+from harness.master.interface import InterfaceError, read_fmu
 from test_harness_support import fmi3_pd_controller_fmu, fmi3_toy_plant_fmu, pd_controller_fmu, toy_plant_fmu
 
 PARAMS = {"theta": 0.1, "k_psi0": -3.0}   # k_psi0 != 0: the controller's psi0_ref input (from the plant) matters
@@ -132,7 +132,7 @@ def test_fmi3_interface_problems_are_listed(toys, tmp_path):
 
 
 def test_ssp_of_mixed_editions_names_them_and_runs_in_fmpy(toys, tmp_path):
-    from harness.ssp import check_ssp, write_ssp
+    from harness.interop.ssp import check_ssp, write_ssp
 
     plant, controller = read_fmu(toys["plant", "2.0"], "plant"), read_fmu(toys["controller", "3.0"], "controller")
     params = {"theta": 0.1}   # k_psi0 = 0: the SSP connects the interface only (no psi0_ref)
@@ -146,8 +146,8 @@ def test_ssp_of_mixed_editions_names_them_and_runs_in_fmpy(toys, tmp_path):
 
 
 def test_a_campaign_runs_an_fmi3_controller(toys, tmp_path):
-    from harness.campaign import load_campaign
-    from harness.sweep import execute_run
+    from harness.sweep.campaign import load_campaign
+    from harness.sweep.runner import execute_run
 
     plant, controller = (shutil.copy(toys[role, version], tmp_path) for role, version in
                          (("plant", "2.0"), ("controller", "3.0")))

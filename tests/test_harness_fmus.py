@@ -12,7 +12,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from harness.results import read_csv
+from harness.master.results import read_csv
 from test_harness_support import (PD_ON_SNAKE, native_controller_fmu, pd_controller_fmu, pd_on_snake_model,
                                   project_fmus, stale_init_pd_controller_fmu)
 
@@ -24,7 +24,7 @@ PAPER_NMPC = dict(mode=1, q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0, r=
 def native_controller(tmp_path_factory):
     fmu = native_controller_fmu(tmp_path_factory.getbasetemp() / "harness_fmus", k=5)
     if fmu is None:
-        pytest.skip("no native controller FMU builder (controller.native_fmu) in this tree")
+        pytest.skip("no native controller FMU builder (controller.fmu.native_build) in this tree")
     return fmu
 
 
@@ -54,7 +54,7 @@ def _reference(settings_overrides: dict, t_end: float, dt: float = 1e-3, k: int 
     (s_h held over each step by default, like the harness's default)."""
     from controller.closed_loop import simulate
     from controller.settings import ControllerSettings
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     return simulate(SnakeModel(k=k, **model_params), ControllerSettings(**settings_overrides), dt=dt, t_end=t_end,
                     s_h_input=s_h_input)
@@ -136,7 +136,7 @@ def test_s_h_ramp_matches_the_moving_reference_and_not_the_held_one(fmus, tmp_pa
 
 def test_our_plant_under_a_different_controller_fmu(fmus, pd_fmu, tmp_path):
     """Swap: a fixed-gain PD law built with pythonfmu drives our plant FMU (--controller)."""
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     model = SnakeModel()
     x0 = [0.02, model.psi0_ref(PD_ON_SNAKE["s_h_start"]), 0.0, 0.0]
@@ -157,7 +157,7 @@ def test_our_plant_under_a_different_controller_fmu(fmus, pd_fmu, tmp_path):
 
 def test_our_controller_on_a_plant_fmu_built_for_another_k(fmus_k4, tmp_path):
     """Swap: plant and controller FMUs built for passive joint k = 4 (--plant, --controller)."""
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     plant, controller = fmus_k4
     psi0_start = SnakeModel(k=4).psi0_ref(0.35)  # the schedule starts at 0.35 m, inside k=4's [0.28, 0.846]
@@ -173,7 +173,7 @@ def test_our_controller_on_a_plant_fmu_built_for_another_k(fmus_k4, tmp_path):
 
 def test_gait_parameter_reaches_both_fmus(fmus, tmp_path):
     """Swap: a plant with another gait height; --param h_c goes to the plant and the controller."""
-    from harness.interface import read_fmu
+    from harness.master.interface import read_fmu
 
     # the controller's schedule end is a parameter (2*pi*r_c of the default gait), not re-derived from h_c
     s_h_end = float(read_fmu(fmus[1], "controller").variables["s_h_end"].start)

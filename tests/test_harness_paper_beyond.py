@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import math
 
-from controller.native_fmu import FMU_DERIVATIVE
-from harness.paper import beyond_paper_runs, write_report
+from controller.fmu.native_build import FMU_DERIVATIVE
+from harness.paper.report import beyond_paper_runs, write_report
 
 
 def test_beyond_paper_section_compares_rti_with_cgmres(tmp_path):

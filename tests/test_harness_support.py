@@ -262,8 +262,8 @@ def project_fmus(base_dir: Path, k: int = 5) -> tuple[Path, Path]:
     """Our plant and controller FMUs for passive joint k, built once per session."""
     key = ("project", k)
     if key not in _BUILT:
-        from controller.fmu.build import build_controller_fmu
-        from fmu_src.plant_fmu import build_plant_fmu
+        from controller.fmu.pythonfmu_build import build_controller_fmu
+        from fmu_src.plant.build import build_plant_fmu
 
         out = base_dir / f"project_k{k}"
         _BUILT[key] = (Path(build_plant_fmu(out, k=k)), Path(build_controller_fmu(out, k=k)))
@@ -276,7 +276,7 @@ def native_controller_fmu(base_dir: Path, k: int = 5) -> Path | None:
     key = ("native_controller", k)
     if key not in _BUILT:
         try:
-            from controller.native_fmu import build_native_controller_fmu
+            from controller.fmu.native_build import build_native_controller_fmu
         except ImportError:
             return None
         # the exact update: these tests hold it equal to the Python and pythonfmu

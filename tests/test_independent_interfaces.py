@@ -57,7 +57,7 @@ ALLOWED_EXTRAS = {"plant": {"cs_max_step": ("parameter", "Real")},
 # The FMUs to check: (id, role, builder).  A builder returns the FMU path or None
 # when that FMU is not in this tree.  The native controller FMU (branch native-fmu)
 # is one line: put its build function's "module:function" here when it lands.
-NATIVE_CONTROLLER_BUILDER = "controller.native_fmu:build_native_controller_fmu"
+NATIVE_CONTROLLER_BUILDER = "controller.fmu.native_build:build_native_controller_fmu"
 
 
 def _project(role):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from controller import ControllerSettings, RollingController
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 
 
 def _drive(ctrl, t0: float, n: int, dt: float = 0.01) -> np.ndarray:
@@ -93,7 +93,7 @@ class _Recorder:
 
 def test_cs_plant_substeps_hold_the_ramp_midpoint():
     """Each substep of a communication interval holds s_h at its midpoint and the substeps tile it."""
-    from harness.cosim import SHRamp, _CSPlant
+    from harness.master.cosim import SHRamp, _CSPlant
 
     plant = object.__new__(_CSPlant)  # only the stepping logic; no FMU behind it
     recorder = _Recorder()
@@ -116,8 +116,8 @@ def test_cs_plant_with_the_ramp_follows_the_moving_reference(fmus):
     """CS plant, s_h as a ramp (midpoint substeps): theta within 1e-6 rad of the closed loop on the
     continuously moving gait (the held gait differs by more than 1e-5 rad)."""
     from controller.closed_loop import simulate
-    from harness.cosim import RunConfig, run_cosimulation
-    from harness.interface import read_fmu
+    from harness.master.cosim import RunConfig, run_cosimulation
+    from harness.master.interface import read_fmu
 
     params = dict(mode=0, q_theta=1e7, q_psi0=1.0, q_dtheta=1.0, q_dpsi0=1.0, r=1.0)
     plant, controller = read_fmu(fmus[0], "plant"), read_fmu(fmus[1], "controller")
@@ -138,9 +138,9 @@ def test_cs_plant_with_the_ramp_follows_the_moving_reference(fmus):
 def test_cpu_total_is_the_sum_of_the_step_solve_times(fmus):
     """Row n holds the solve_time of the step from t_n; the last row (t_end) has no step: 0.
     metrics()' controller CPU is then exactly the sum of the per-step times."""
-    from harness.cosim import RunConfig, run_cosimulation
-    from harness.interface import read_fmu
-    from harness.results import metrics
+    from harness.master.cosim import RunConfig, run_cosimulation
+    from harness.master.interface import read_fmu
+    from harness.master.results import metrics
 
     plant, controller = read_fmu(fmus[0], "plant"), read_fmu(fmus[1], "controller")
     config = RunConfig(dt=1e-2, t_end=0.5, params=dict(mode=1), plant_interface="cs", progress=False)
@@ -156,7 +156,7 @@ def test_cpu_total_is_the_sum_of_the_step_solve_times(fmus):
 
 def test_metrics_cpu_total_on_a_hand_made_run():
     """metrics() on a synthetic run whose numbers are known: max, RMS and CPU sum recomputed here."""
-    from harness.results import metrics
+    from harness.master.results import metrics
 
     n = 6
     data = np.zeros(n, dtype=[(c, float) for c in ("time", "theta", "psi0", "dtheta", "dpsi0", "u", "s_h",

@@ -1,6 +1,6 @@
 """The paper report's criteria and the bench's figures, checked by relations that can fail.
 
-* harness.paper.CRITERIA holds every constant the verdicts use and equals the
+* harness.paper.report.CRITERIA holds every constant the verdicts use and equals the
   paper's numbers and the project's documented readings (seeded: loosened
   tenfold); the full recomputation of the verdicts from the run CSVs runs after
   the paper run in tests/test_harness_fmus.py (tests/paper_check.py);
@@ -20,7 +20,7 @@ from paper_check import EXPECTED_CRITERIA
 
 
 def test_paper_criteria_are_the_documented_ones():
-    from harness import paper
+    from harness.paper import report as paper
 
     assert paper.CRITERIA == EXPECTED_CRITERIA
     assert paper.PAPER_NMPC_CPU_S == 0.53 and paper.THETA_CLOSE_RAD == 0.05
@@ -28,7 +28,7 @@ def test_paper_criteria_are_the_documented_ones():
 
 def test_paper_rows_use_the_criteria(monkeypatch):
     """The verdicts follow CRITERIA (a criterion written a second time in a row would not)."""
-    from harness import paper
+    from harness.paper import report as paper
 
     run = dict(max_abs_theta_rad=0.04, rms_theta_rad=0.01, max_abs_psi0_error_rad=0.1, max_abs_u_rad_s2=3.0,
                controller_cpu_s=0.4, max_abs_dpsi0=1.0, max_abs_dtheta=0.1, max_solve_time_s=1e-4)
@@ -75,8 +75,8 @@ def test_bench_figures_of_a_hand_made_run():
 def test_bench_figures_are_relations_of_the_measured_run(fmus):
     """On a real run: CPU total = sum of the per-step solve times; overhead = doStep wall - solve time."""
     from harness.bench import NMPC_PAPER, cosim_figures
-    from harness.cosim import RunConfig, run_cosimulation
-    from harness.interface import read_fmu
+    from harness.master.cosim import RunConfig, run_cosimulation
+    from harness.master.interface import read_fmu
 
     plant, controller = read_fmu(fmus[0], "plant"), read_fmu(fmus[1], "controller")
     result = run_cosimulation(plant, controller, RunConfig(dt=1e-2, t_end=0.5, params=dict(NMPC_PAPER),

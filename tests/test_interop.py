@@ -10,7 +10,7 @@ coupling: both masters step every FMU from the values exchanged at t
 (Jacobi), which the harness does with ``coupling="jacobi"`` and a
 Co-Simulation plant.
 
-Every master run is its own process (``python -m harness.interop``): libcosim
+Every master run is its own process (``python -m harness.interop.masters``): libcosim
 ends the whole process on an FMU error, so an in-process run could take the
 suite down with it.  The master still hosts the FMUs in a Python process, so
 the pythonfmu controller uses that interpreter, as in any Python host.
@@ -22,10 +22,10 @@ import sys
 import numpy as np
 import pytest
 
-from harness.interface import read_fmu
-from harness.interop import compare_with_harness, harness_jacobi
-from harness.paper import CASES
-from harness.results import read_csv
+from harness.master.interface import read_fmu
+from harness.interop.masters import compare_with_harness, harness_jacobi
+from harness.paper.report import CASES
+from harness.master.results import read_csv
 from system_deps import import_or_skip
 from test_harness_support import native_controller_fmu, project_fmus
 
@@ -62,7 +62,7 @@ def harness_reference(fmus):
 
 
 def _interop(tool, plant, controller, params, out, timeout=300):
-    return subprocess.run([sys.executable, "-m", "harness.interop", tool, "--plant", str(plant),
+    return subprocess.run([sys.executable, "-m", "harness.interop.masters", tool, "--plant", str(plant),
                            "--controller", str(controller), "--dt", repr(DT), "--t-end", repr(T_END),
                            "--param", *(f"{k}={v!r}" for k, v in params.items()), "--out", str(out)],
                           capture_output=True, text=True, timeout=timeout)
@@ -82,7 +82,7 @@ def _interop(tool, plant, controller, params, out, timeout=300):
 def test_closed_loop_in_a_third_party_master_matches_the_harness(fmus, harness_reference, tmp_path,
                                                                   tool, controller, scenario):
     if fmus[controller] is None:
-        pytest.skip("no native controller FMU builder (controller.native_fmu) in this tree")
+        pytest.skip("no native controller FMU builder (controller.fmu.native_build) in this tree")
     result = _interop(tool, fmus["plant"], fmus[controller], SCENARIOS[scenario], tmp_path)
     assert result.returncode == 0, result.stderr.strip()
     summary = json.loads(result.stdout.strip().splitlines()[-1])
@@ -107,7 +107,7 @@ def test_closed_loop_in_a_third_party_master_matches_the_harness(fmus, harness_r
 ])
 def test_interop_bad_input_is_one_line(fmus, tmp_path, args, message):
     args = [a.format(plant=fmus["plant"]) for a in args]
-    result = subprocess.run([sys.executable, "-m", "harness.interop", "ecos", "--plant", str(fmus["plant"]),
+    result = subprocess.run([sys.executable, "-m", "harness.interop.masters", "ecos", "--plant", str(fmus["plant"]),
                              "--controller", str(fmus["pythonfmu"]), "--t-end", "0.01", *args, "--out", str(tmp_path)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
@@ -124,11 +124,11 @@ def test_multibody_plant_in_the_ecos_program_matches_the_harness(fmus, tmp_path)
     drops the last step at some stop times (0.5, 1 and 5 s: 499 of 500 rows), not at 1.5 s."""
     pytest.importorskip("mujoco")
     if fmus["native"] is None:
-        pytest.skip("no native controller FMU builder (controller.native_fmu) in this tree")
+        pytest.skip("no native controller FMU builder (controller.fmu.native_build) in this tree")
     from fmu_src.multibody.build import build_multibody_fmu
     multibody = build_multibody_fmu(tmp_path / "fmu", k=5)
     params, t_end = dict(CASES["nslqc_q1e7"]), 1.5
-    result = subprocess.run([sys.executable, "-m", "harness.interop", "ecos-cli", "--plant", str(multibody),
+    result = subprocess.run([sys.executable, "-m", "harness.interop.masters", "ecos-cli", "--plant", str(multibody),
                              "--controller", str(fmus["native"]), "--dt", repr(DT), "--t-end", repr(t_end),
                              "--param", *(f"{k}={v!r}" for k, v in params.items()), "--out", str(tmp_path)],
                             capture_output=True, text=True, timeout=300)

@@ -10,10 +10,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from controller import native_codegen
-from controller.cgmres_lean import LeanCGMRESBuilder, _replay_shifted
+from controller.core import codegen as native_codegen
+from controller.nmpc.lean import LeanCGMRESBuilder, _replay_shifted
 from controller.model_functions import ModelFunctions
-from fmu_src.model import FRICTION_SMOOTHING_VELOCITY, SnakeModel
+from fmu_src.model.snake_model import FRICTION_SMOOTHING_VELOCITY, SnakeModel
 
 
 def test_replay_continues_trig_and_tanh_like_direct_evaluation():

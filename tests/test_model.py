@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from fmu_src.model import SnakeModel, parameter_vector, symbolic_model, PARAMETER_NAMES
+from fmu_src.model.snake_model import SnakeModel, parameter_vector, symbolic_model, PARAMETER_NAMES
 
 
 def s_grid(model, n=200):

@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from fmu_src.model import SnakeModel  # noqa: E402
+from fmu_src.model.snake_model import SnakeModel  # noqa: E402
 from fmu_src.multibody.snake_multibody_core import (  # noqa: E402
     Gait, GaitTable, MultibodyError, MultibodySnake, Params, stick_slip_torque)
 
@@ -160,7 +160,7 @@ def test_locked_passive_joint_holds_and_free_one_moves(settled):
 
 
 def test_sweep_row_has_the_figures():
-    from harness.validate import friction_servo_sweep
+    from harness.validate.report import friction_servo_sweep
     (row,) = friction_servo_sweep(frictions=(1.0,), servo_kps=(2e4,))
     assert "failed" not in row
     assert row["ratio_s0.36"] == pytest.approx(1.0, abs=0.3)   # the input gain near s_h = k*l0
@@ -180,7 +180,7 @@ def test_measured_equilibrium_needs_no_holding_torque(settled):
 
 
 def test_goal_runs_rows():
-    from harness.validate import GOAL_VARIANTS, goal_runs
+    from harness.validate.report import GOAL_VARIANTS, goal_runs
     # a flat made-up equilibrium table: the rows' plumbing, not the calibration (~75 s)
     table = (np.array([0.35, 0.85]), np.array([0.1, 0.1]))
     rows = goal_runs(cases=("nslqc_q1e8",), t_end=0.05, variants=GOAL_VARIANTS, equilibrium=table)
@@ -252,7 +252,7 @@ def test_defaults_keep_mujoco_stable_where_the_old_settings_diverge():
 def test_input_gain_along_gait_at_the_start_of_the_lift():
     """At s_h = 0.36 the base follows the commanded roll and theta answers a roll step with the
     simplified model's sign (measured ratio 0.62)."""
-    from harness.validate import input_gain_along_gait
+    from harness.validate.report import input_gain_along_gait
     table = (np.array([0.35, 0.85]), np.array([0.12, 0.12]))   # ~ the settled equilibrium at 0.36 m
     (row,) = input_gain_along_gait(table, s_values=(0.36,))
     assert row["dtheta_simplified_rad"] < 0 and 0.3 < row["ratio"] < 1.5
@@ -308,7 +308,7 @@ def test_fitted_tail_grounds_the_base_but_does_not_carry_it_like_the_cart():
     follows the roll, but at s_h = 0.52 it moves sideways +81 mm per radian of roll, the opposite
     of the simplified model's cart (-r0 = -28 mm/rad), and theta answers a roll step with the
     opposite sign (measured ratio -0.56): the open problem README describes."""
-    from harness.validate import input_gain_along_gait
+    from harness.validate.report import input_gain_along_gait
     table = (np.array([0.35, 0.85]), np.array([2.05, 2.05]))
     (row,) = input_gain_along_gait(table, s_values=(0.52,), fitted_tail=True)
     assert abs(row["equilibrium_residual_nm"]) < 1e-3
@@ -320,7 +320,7 @@ def test_fitted_tail_grounds_the_base_but_does_not_carry_it_like_the_cart():
 
 
 def test_roll_step_starts_at_the_given_settled_equilibrium():
-    from harness.validate import MULTIBODY_PARAMS, gait_ground_contact, roll_step_response
+    from harness.validate.report import MULTIBODY_PARAMS, gait_ground_contact, roll_step_response
     table = (np.array([0.35, 0.85]), np.array([0.12, 0.12]))
     resp = roll_step_response(s_values=(0.36,), params=MULTIBODY_PARAMS, equilibrium=table)
     row = resp["rows"][0.36]

@@ -10,8 +10,8 @@ from fmpy.fmi1 import FMICallException
 
 pytest.importorskip("mujoco")
 
-from harness.cosim import CosimError, _CSInstance  # noqa: E402
-from harness.interface import read_fmu  # noqa: E402
+from harness.master.cosim import CosimError, _CSInstance  # noqa: E402
+from harness.master.interface import read_fmu  # noqa: E402
 
 
 @pytest.fixture(scope="session")

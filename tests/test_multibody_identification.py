@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from fmu_src.model import SnakeModel  # noqa: E402
+from fmu_src.model.snake_model import SnakeModel  # noqa: E402
 from fmu_src.multibody import identification as idf  # noqa: E402
 from fmu_src.multibody.snake_multibody_core import Params  # noqa: E402
 

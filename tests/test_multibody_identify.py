@@ -1,4 +1,4 @@
-"""The multibody against the paper's assumption (harness/multibody_identify.py; the model identified
+"""The multibody against the paper's assumption (harness/validate/gait.py; the model identified
 from it is fmu_src/multibody/identification.py's, tested in test_multibody_identification.py)."""
 import math
 
@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from harness import multibody_identify as mi  # noqa: E402
+from harness.validate import gait as mi  # noqa: E402
 
 
 def test_measure_point_where_the_tail_rolls_like_the_cart():
@@ -21,7 +21,7 @@ def test_measure_point_where_the_tail_rolls_like_the_cart():
 def test_report_has_the_gait_table_and_both_models_with_head_up(tmp_path):
     """validate's report: the gait-against-assumption rows (a real and an oscillating mode) and the
     model loops' table with its head-up column and the animation linked relative to the report."""
-    from harness.validate import write_report
+    from harness.validate.report import write_report
     from fmu_src.multibody.identification import four_state_matrices
     real = mi._model_figures(*four_state_matrices(np.array([64.0, -32.0, 0.0, 0.0]), -0.5), vaf_fit=0.99,
                              vaf_check=0.97)

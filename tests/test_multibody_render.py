@@ -1,4 +1,4 @@
-"""Pictures of the multibody robot (harness/multibody_render.py): frames and the animation."""
+"""Pictures of the multibody robot (harness/validate/render.py): frames and the animation."""
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +12,7 @@ from system_deps import missing  # noqa: E402
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
     from fmu_src.multibody.snake_multibody_core import MultibodySnake, Params, model_xml
-    from harness.multibody_render import render_run
+    from harness.validate.render import render_run
     snake = MultibodySnake(Params(settle_time=0.2), 5)
     snake.reset(0.45, psi0=snake.psi0_ref(0.45))
     times, qpos, theta, s_h = [], [], [], []

@@ -1,11 +1,11 @@
-"""harness.validate.refit_model_functions: the controller's model re-fitted to the multibody
+"""harness.validate.report.refit_model_functions: the controller's model re-fitted to the multibody
 (input-gain ratio and settled equilibrium), checked against the base model by hand."""
 import numpy as np
 import pytest
 
 from controller.model_functions import ModelFunctions
-from fmu_src.model import SnakeModel
-from harness.validate import refit_model_functions
+from fmu_src.model.snake_model import SnakeModel
+from harness.validate.report import refit_model_functions
 
 GAIN = ([0.4, 0.5, 0.6], [2.0, -1.0, 0.5])
 EQUILIBRIUM = ([0.4, 0.6], [1.0, 1.4])
@@ -58,7 +58,7 @@ def test_bad_tables_are_refused(base):
 def test_equilibrium_fit_in_the_model_is_the_measured_equilibrium_shift():
     """NSLQC's gain depends on A and B only, which the equilibrium fit leaves as they are, so the
     fit inside the model must give the very loop of round 1's measurement shift (same table)."""
-    from harness import validate
+    from harness.validate import report as validate
     model = SnakeModel(k=5)
     grid = np.linspace(0.35, 0.84, 12)
     table = (grid, np.array([float(model.psi0_ref(s)) for s in grid]) - 0.1)

@@ -27,11 +27,11 @@ from fmpy.validation import validate_fmu
 from controller.closed_loop import _plant, equilibrium_state
 from controller.rolling import is_warm
 from controller.fmu.variables import SETTINGS, controller_variables
-from controller.native_fmu import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
+from controller.fmu.native_build import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
 from controller.rolling import RollingController
 from oracle.rolling_reference import ReferenceController  # the former Python step: an independent oracle
 from controller.settings import ControllerSettings
-from harness.fmu_instance import FmuInstance
+from harness.master.fmu_instance import FmuInstance
 
 STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
 DT = 1e-3
@@ -53,7 +53,7 @@ def md(unzipdir):
 
 
 class Instance:
-    """The native controller through the project's FMU driver (harness.fmu_instance); log messages
+    """The native controller through the project's FMU driver (harness.master.fmu_instance); log messages
     in ``messages`` as (status, category, text); values by name."""
 
     def __init__(self, unzipdir, md, name="controller", logging_on=True, kind="CoSimulation"):
@@ -165,7 +165,7 @@ def closed_loop(inst, functions, settings, t_end, x0=None, disturbance=None, nan
 
 
 # The scenarios of issue 9 as the C core's tests define them
-# (controller.native_core.core_scenarios): settings, start, events by step.
+# (controller.core.binding.core_scenarios): settings, start, events by step.
 FMU_SCENARIOS = ("nslqc_fig12", "nmpc_fig13", "perturbed_start", "disturbance", "disturbance_fall",
                  "nan_measurement", "terminal_weight_1")
 FALLEN = 0.5 * math.pi  # |theta| beyond which the robot has fallen over (compared up to there)
@@ -239,7 +239,7 @@ def lockstep(inst, functions, settings, t_end, x0=None, events=None, derivative=
 
 
 def _check_same_u_as_python(instance, functions, name, t_end):
-    from controller.native_core import core_scenarios
+    from controller.core.binding import core_scenarios
     settings, x0, events = core_scenarios(functions)[name]
     inst = instance()
     warm_fall = name == "disturbance_fall" and is_warm(FMU_DERIVATIVE)
@@ -321,7 +321,7 @@ def _scenario_loop(instance, functions, name, t_end):
 
 @pytest.fixture(scope="session")
 def core_library():
-    from controller.native_core import CoreLibrary
+    from controller.core.binding import CoreLibrary
     return CoreLibrary.build(k=5, n_horizon=15, kmax=5, bounded=False, derivative=FMU_DERIVATIVE)
 
 
@@ -329,8 +329,8 @@ def core_library():
 def test_the_fmu_is_the_c_core_bit_for_bit(instance, functions, core_library, name):
     """The FMU glue adds nothing to the numbers: over a closed loop with
     fallbacks (the disturbance) and a discarded sample, every u equals the C
-    core's (controller/native_core.py) exactly."""
-    from controller.native_core import CoreController
+    core's (controller/core/binding.py) exactly."""
+    from controller.core.binding import CoreController
     inst, nan_at, t, u_py, u_native, statuses, xs, python = _scenario_loop(instance, functions, name, 4.0)
     core = CoreController(core_library, python.settings, p=functions.p)
     u_core = []
@@ -434,8 +434,8 @@ def test_c_driver_under_valgrind(unzipdir, tmp_path):
 
 
 def test_c_driver_with_address_sanitizer(unzipdir, tmp_path):
-    from fmu_src import native_fmu
-    c_driver_support.run_with_address_sanitizer(unzipdir, tmp_path, MODEL_IDENTIFIER, native_fmu.compile_binary,
+    from fmu_src.fmi import build as fmi_build
+    c_driver_support.run_with_address_sanitizer(unzipdir, tmp_path, MODEL_IDENTIFIER, fmi_build.compile_binary,
                                                 generated=["rc_casadi.c"])
 
 
@@ -443,12 +443,13 @@ def test_both_native_fmus_sources_link_into_one_binary(unzipdir, tmp_path):
     """STYLE.md section 6 item 10: each FMU's sources/all.c, compiled with
     FMI2_FUNCTION_PREFIX=<modelIdentifier>_, keeps its internals static, so an
     importer links the plant and the controller into one binary."""
-    from fmu_src import native_fmu, plant_fmu
-    plant_sources = native_fmu.write_sources(plant_fmu.plant_spec(), tmp_path / "plant_sources").directory
+    from fmu_src.fmi import build as fmi_build
+    from fmu_src.plant import build as plant_fmu
+    plant_sources = fmi_build.write_sources(plant_fmu.plant_spec(), tmp_path / "plant_sources").directory
     objects = []
     for identifier, sources in (("SnakePassiveJoint", plant_sources), (MODEL_IDENTIFIER, unzipdir / "sources")):
         obj = tmp_path / f"{identifier}.o"
-        subprocess.run(["gcc", "-O0", "-fPIC", *native_fmu.STRICT_FLAGS, *native_fmu.GENERATED_C_FLAGS,
+        subprocess.run(["gcc", "-O0", "-fPIC", *fmi_build.STRICT_FLAGS, *fmi_build.GENERATED_C_FLAGS,
                         f"-DFMI2_FUNCTION_PREFIX={identifier}_", "-I", str(sources), "-c", str(sources / "all.c"),
                         "-o", str(obj)], check=True, capture_output=True, text=True)
         objects.append(str(obj))

@@ -27,8 +27,9 @@ from fmpy.util import read_csv, read_ref_opt_file, validate_result
 from fmpy.validation import validate_fmu
 
 import build_fmu
-from fmu_src import model, plant_fmu
-from harness.fmu_instance import FmuInstance
+from fmu_src.model import snake_model as model
+from fmu_src.plant import build as plant_fmu
+from harness.master.fmu_instance import FmuInstance
 
 STATES = model.STATE_NAMES
 
@@ -75,7 +76,7 @@ def reference(scenario):
 
 
 class Instance:
-    """The plant through the project's FMU driver (harness.fmu_instance): its own logger (no fmpy
+    """The plant through the project's FMU driver (harness.master.fmu_instance): its own logger (no fmpy
     proxy: messages are not cut), log messages in ``messages`` as (status, category, text)."""
 
     def __init__(self, unzipdir, md, kind="CoSimulation", name="instance", logging_on=False):

@@ -1,7 +1,7 @@
 """The native FMUs on Windows and 64-bit ARM Linux: binaries of three platforms in one zip.
 
 Both native FMUs, in their FMI 2.0 and FMI 3.0 editions, are built with every
-cross compiler present (fmu_src/platforms.py); the C host
+cross compiler present (fmu_src/fmi/platforms.py); the C host
 tests/c_host/native_loop_host.c, compiled for each platform and FMI version
 (-DFMI_VERSION), loads them from the unzipped FMUs and runs Fig. 13 (NMPC)
 and Fig. 12 (NSLQC, q_theta = 1e8): natively, under wine (win64) and under
@@ -28,14 +28,14 @@ import pytest
 from fmpy import read_model_description
 
 import build_fmu
-from fmu_src import platforms
+from fmu_src.fmi import platforms
 from tests.system_deps import require_program
 
 HOST_SOURCE = Path(__file__).resolve().parent / "c_host" / "native_loop_host.c"
 PLANT, CONTROLLER = "SnakePassiveJoint", "RollingControllerNative"
 PLANT_VRS = ("theta", "psi0", "dtheta", "dpsi0", "u", "s_h")
 CONTROLLER_VRS = ("theta", "psi0", "dtheta", "dpsi0", "u", "s_h", "solve_time", "fallbacks", "control_lost")
-SCENARIOS = {  # harness/paper.py CASES: Fig. 13's NMPC, Fig. 12's NSLQC with q_theta = 1e8
+SCENARIOS = {  # harness/paper/report.py CASES: Fig. 13's NMPC, Fig. 12's NSLQC with q_theta = 1e8
     "nmpc_fig13": dict(mode=1, horizon=1.0, alpha=1.0, terminal_weight=0.0,
                        q_theta=1e5, q_psi0=2e5, q_dtheta=5e3, q_dpsi0=1.0, r=1.0),
     "nslqc_q1e8": dict(mode=0, q_theta=1e8, q_psi0=1.0, q_dtheta=1.0, q_dpsi0=1.0, r=1.0),
@@ -171,7 +171,7 @@ def test_binary_exports_exactly_the_standards_functions(unzipped_editions, ident
 
 # GCC cannot align the Win64 stack to 32 bytes (GCC bug 54412): an aligned AVX
 # (ymm) load or store on a stack slot faults there at random.  The AVX copy of
-# the controller's update (native_codegen.DISPATCH_AVX) must use none.
+# the controller's update (core.codegen.DISPATCH_AVX) must use none.
 _ALIGNED_YMM_STACK = re.compile(r"vmov(?:apd|aps|dqa)\s+(?:%ymm\d+,\s*-?(?:0x[0-9a-f]+)?\(%r[sb]p\)|"
                                 r"-?(?:0x[0-9a-f]+)?\(%r[sb]p\),\s*%ymm\d+)")
 

@@ -4,7 +4,7 @@ Every other physics test compares the CasADi model with something derived
 from it; here MuJoCo builds the reduced system of the paper's Fig. 6 from
 MODEL.md's geometry (tests/reference_mujoco.py) and computes theta_ddot from
 its own mass matrix and bias forces.  The seeded-error tests load a mutated
-copy of fmu_src/model.py and show the comparison rejects each mutant.
+copy of fmu_src/model/snake_model.py and show the comparison rejects each mutant.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ pytest.importorskip("mujoco", reason="MuJoCo is the test extra's multibody refer
 
 from reference_mujoco import Backbone, MujocoReference  # noqa: E402
 
-MODEL_PY = Path(__file__).resolve().parents[1] / "fmu_src" / "model.py"
+MODEL_PY = Path(__file__).resolve().parents[1] / "fmu_src" / "model" / "snake_model.py"
 REL_TOL = 1e-8
 W_S = 1e-3  # rad/s, the friction smoothing velocity of MODEL.md's model
 
@@ -37,7 +37,7 @@ PARAMETER_SETS = [
 
 
 def _load_model_module(source: str, name: str, folder: Path):
-    """Import a (possibly mutated) copy of fmu_src/model.py as its own module."""
+    """Import a (possibly mutated) copy of fmu_src/model/snake_model.py as its own module."""
     import sys
 
     path = folder / f"{name}.py"
@@ -76,7 +76,7 @@ def max_relative_error(model, k: int, seed: int, n_s_h: int = 6, n_states: int =
 @pytest.mark.parametrize("k, params", PARAMETER_SETS,
                          ids=[f"k{k}-" + ("-".join(sorted(p)) or "paper") for k, p in PARAMETER_SETS])
 def test_theta_acceleration_matches_mujoco(k, params):
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     model = SnakeModel(k=k, **params)
     error = max_relative_error(model, k, seed=k * 100 + len(params))
@@ -85,7 +85,7 @@ def test_theta_acceleration_matches_mujoco(k, params):
 
 def test_backbone_matches_the_independent_construction():
     """The re-derived MODEL.md backbone agrees with the model's (so MuJoCo gets the same gait)."""
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     for params in (dict(), dict(h_c=0.3, w_c=0.15)):
         model = SnakeModel(**params)
@@ -103,7 +103,7 @@ def test_head_inertia_matches_mujoco_composite_body():
     """MuJoCo's composite of the k link geoms is the model's head mass, COM and inertia."""
     from scipy.spatial.transform import Rotation
 
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     model = SnakeModel(k=6, h_c=0.22, w_c=0.25, l0=0.06)
     for s_h in np.linspace(*model.s_h_range, 5):
@@ -116,7 +116,7 @@ def test_head_inertia_matches_mujoco_composite_body():
         np.testing.assert_allclose(I_L, [I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]], atol=1e-15)
 
 
-# Seeded single errors of the issue: (pattern in fmu_src/model.py, replacement, parameters
+# Seeded single errors of the issue: (pattern in fmu_src/model/snake_model.py, replacement, parameters
 # that make the error visible).  A pattern that is no longer found fails the test loudly.
 SEEDED_ERRORS = {
     "friction_off": ('- par["friction"] * ca.tanh(', '- 0.0 * par["friction"] * ca.tanh(',
@@ -159,7 +159,7 @@ LOSSES = {"friction": dict(friction=0.004), "damping": dict(damping=0.003),
 @pytest.mark.parametrize("losses", sorted(LOSSES))
 def test_energy_falls_at_the_rate_of_the_loss_torque(losses):
     """With psi0 at rest and u = 0 the only power is the passive joint's: dE/dt = tau_f * dtheta."""
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     model = SnakeModel(**LOSSES[losses])
     F, c = model.params["friction"], model.params["damping"]
@@ -178,7 +178,7 @@ def test_energy_lost_equals_the_integrated_loss_work(losses):
     """E(t) - E(0) = integral of tau_f * dtheta dt along a free swing (integrated alongside)."""
     from scipy.integrate import solve_ivp
 
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
 
     model = SnakeModel(**LOSSES[losses])
     F, c = model.params["friction"], model.params["damping"]

@@ -1,8 +1,8 @@
-"""The C core (controller/c/rolling_core.c) against the oracle (tests/oracle/rolling_reference.py).
+"""The C core (controller/core/c/rolling_core.c) against the oracle (tests/oracle/rolling_reference.py).
 
-The core is generated (controller/native_codegen.py), built with gcc -Wall
+The core is generated (controller/core/codegen.py), built with gcc -Wall
 -Wextra -Wpedantic -Werror into a shared library (cached by content) and
-called through ctypes (controller/native_core.py, signatures declared once).
+called through ctypes (controller/core/binding.py, signatures declared once).
 The former Python step (ReferenceController) is the oracle: it closes the loop on the reference
 plant integration of controller.closed_loop; the C core sees the same
 measurements, and both must give the same u to 1e-9.
@@ -16,10 +16,10 @@ import pytest
 from scipy.linalg import solve_continuous_are
 
 from controller import ControllerSettings
-from controller.native import find_compiler
-from controller.native_core import CORE_SCENARIOS, core_scenarios
+from controller.core.compiled import find_compiler
+from controller.core.binding import CORE_SCENARIOS, core_scenarios
 from controller.nslqc import solve_riccati
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 from oracle.rolling_reference import ReferenceController, loss_indicator
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="needs a C compiler (gcc)")
@@ -30,12 +30,12 @@ U_TOLERANCE = 1e-9
 
 @pytest.fixture(scope="module")
 def lib(model):
-    from controller.native_core import CoreLibrary
+    from controller.core.binding import CoreLibrary
     return CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False)
 
 
 def _core(lib, settings, model):
-    from controller.native_core import CoreController
+    from controller.core.binding import CoreController
     return CoreController(lib, settings, p=model.p)
 
 
@@ -107,7 +107,7 @@ def test_core_gives_the_python_controllers_u_10s(name, model, functions, lib):
 
 @pytest.mark.slow
 def test_bounded_core_gives_the_python_controllers_u(model, functions):
-    from controller.native_core import CoreLibrary
+    from controller.core.binding import CoreLibrary
     bounded = CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=True)
     worst, scale, _, _, until = _compare("bounded", model, functions, bounded, 10.0)
     assert until == 10.0 and worst <= U_TOLERANCE * scale, (worst, scale)  # measured: 0 (same arithmetic)
@@ -218,7 +218,7 @@ def test_validation_of_robot_parameters_uses_the_models_constraints(parameter, v
 
 
 def test_structure_check_names_the_built_value(model, lib):
-    from controller.native_core import CoreError
+    from controller.core.binding import CoreError
     for name, value, built in (("n_horizon", 20, "15"), ("kmax", 3, "5")):
         with pytest.raises(CoreError) as failure:
             _core(lib, ControllerSettings().replace(**{name: value}), model)
@@ -335,7 +335,7 @@ int main(void) {
 def test_core_is_clean_under_address_sanitizer(tmp_path, derivative):
     """~90 s of gcc (exact; lean ~30 s): the generated update compiled with -fsanitize."""
     import subprocess
-    from controller.native_codegen import write_controller_sources
+    from controller.core.codegen import write_controller_sources
     files = write_controller_sources(tmp_path, 5, 15, 5, False, derivative=derivative)
     (tmp_path / "driver.c").write_text(ASAN_DRIVER)
     exe = tmp_path / "driver"
@@ -349,14 +349,14 @@ def test_core_is_clean_under_address_sanitizer(tmp_path, derivative):
 
 # -- the lean update (the native FMU's, FMU_DERIVATIVE): geometry table built in C from the run-time p
 #
-# The C core's lean update is cgmres_lean.py's graph with the tabulated
+# The C core's lean update is nmpc/lean.py's graph with the tabulated
 # geometry as an input; rc_lean.c builds the cubic Hermite table from the
 # run-time p at rc_solver_create (same nodes and formulas as
 # geometry_table).  Python's RollingController(derivative=LEAN) has the
 # table of model.p compiled in: same p, same u to round-off.  (The lean
 # variants differ only in the generated graph; the FMU's one is tested, and
 # the same library serves tests/test_native_controller_fmu.py from the cache.)
-from controller.native_fmu import FMU_DERIVATIVE as LEAN  # noqa: E402
+from controller.fmu.native_build import FMU_DERIVATIVE as LEAN  # noqa: E402
 from controller.rolling import is_warm  # noqa: E402
 
 # A warm defect correction (lean-fw*, the FMU's lean-fwc4) carries the two
@@ -368,13 +368,13 @@ LEAN_U_TOLERANCE = 1e-6 if is_warm(LEAN) else U_TOLERANCE
 
 @pytest.fixture(scope="module")
 def lean_lib(model):
-    from controller.native_core import CoreLibrary
+    from controller.core.binding import CoreLibrary
     return CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False, derivative=LEAN)
 
 
 def test_lean_core_table_matches_the_exact_geometry(model, functions, lean_lib):
     import casadi as ca
-    from controller.cgmres_lean import _geometry_samples, geometry_table
+    from controller.nmpc.lean import _geometry_samples, geometry_table
     core = _core(lean_lib, ControllerSettings(derivative=LEAN), model)
     lo, hi = functions.s_h_range_values
     s = lo + (hi - lo) * (np.arange(4000) + 0.37) / 4000
@@ -428,7 +428,7 @@ def test_loss_rule_is_the_same_in_c_and_python(model, functions, lib):
     """The C rule (rc_loss_indicator, RC_LOSS_ANGLE generated from step_rules) against
     the oracle's, checked through the declaration, and the flag is latched until reset
     or start, also across a state copy."""
-    from controller.native_core import CoreController
+    from controller.core.binding import CoreController
     from controller.step_rules import LOSS_ANGLE
     core = CoreController(lib, ControllerSettings(), p=functions.p)
     rng = np.random.default_rng(3)
@@ -474,7 +474,7 @@ def test_lean_core_at_n20_with_terminal_cost_starts_like_python(model):
     it gave U-dot = 1.8e47 in C (the table 1e-15 from Python's) against 346
     in Python: a non-finite update at t = 1 ms, one C fallback, the loops
     0.5 rad/s2 apart."""
-    from controller.native_core import CoreLibrary
+    from controller.core.binding import CoreLibrary
     from oracle.lockstep import lockstep
     library = CoreLibrary.build(k=model.k, n_horizon=20, kmax=5, bounded=False, derivative=LEAN)
     settings = ControllerSettings(derivative=LEAN, n_horizon=20)

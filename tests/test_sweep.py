@@ -1,4 +1,4 @@
-"""Robustness campaigns (harness/campaign.py, harness/sweep.py): expansion, hooks, Dask runs, failures, resume.
+"""Robustness campaigns (harness/sweep/campaign.py, harness/sweep/runner.py): expansion, hooks, Dask runs, failures, resume.
 
 The Dask tests share one LocalCluster of two single-threaded worker processes
 (what ``python -m harness sweep`` starts by default on this machine) and
@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.campaign import CampaignError, load_campaign
-from harness.sweep import Measurement, ResultStore, execute_run, judge, read_results
+from harness.sweep.campaign import CampaignError, load_campaign
+from harness.sweep.runner import Measurement, ResultStore, execute_run, judge, read_results
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def cluster():
     distributed = pytest.importorskip("distributed")
-    from harness.sweep import local_cluster
+    from harness.sweep.runner import local_cluster
     cluster = local_cluster(2)
     client = distributed.Client(cluster)
     yield cluster.scheduler_address, client
@@ -180,7 +180,7 @@ def test_result_store_keeps_rows_through_a_torn_last_line(tmp_path):
     assert sorted(again.rows) == ["k0", "k1", "k2"]
     assert [r["key"] for r in read_results(tmp_path / "results.parquet")] == ["k0", "k1", "k2"]
     # a quantity whose values mix text and numbers is stored as text
-    from harness.sweep import write_results
+    from harness.sweep.runner import write_results
     write_results(tmp_path / "mixed.parquet", [{"index": 0, "q": "a"}, {"index": 1, "q": 2}, {"index": 2, "q": None}])
     assert [r["q"] for r in read_results(tmp_path / "mixed.parquet")] == ["a", "2", None]
 

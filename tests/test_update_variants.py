@@ -59,8 +59,8 @@ def test_where_each_update_runs():
 
 def test_settings_accept_both_spellings_and_key_the_cache_by_the_update():
     from controller.model_functions import ModelFunctions
-    from controller.native_core import CoreLibrary
-    from fmu_src.model import SnakeModel
+    from controller.core.binding import CoreLibrary
+    from fmu_src.model.snake_model import SnakeModel
 
     functions = ModelFunctions.from_model(SnakeModel())
     old, new = (ControllerSettings(derivative=d, n_horizon=4).resolved(functions.s_h_range_values)
@@ -77,7 +77,7 @@ def test_settings_accept_both_spellings_and_key_the_cache_by_the_update():
 
 def test_core_and_build_options_accept_both_spellings(capsys):
     import build_fmu
-    from controller.native_codegen import DERIVATIVES
+    from controller.core.codegen import DERIVATIVES
 
     assert {"lean-fwc4", "lean-warm-cubic4", "rti", "exact"} <= set(DERIVATIVES)
     assert "difference" not in DERIVATIVES

@@ -1,5 +1,5 @@
 """The warm guard of the "-warm" lean updates (derivative "lean-fw"; controller/rolling.py
-WARM_GUARD_*, controller/c/rolling_core.c RC_WARM_GUARD_*).
+WARM_GUARD_*, controller/core/c/rolling_core.c RC_WARM_GUARD_*).
 
 lean-fw's update is a defect correction carried across updates; it diverges
 after a large disturbance.  One generated graph has both corrections, switched
@@ -21,7 +21,7 @@ import pytest
 
 from controller import ControllerSettings, RollingController
 from controller.closed_loop import simulate
-from controller.native import find_compiler
+from controller.core.compiled import find_compiler
 from controller.rolling import WARM_GUARD_COUNT, WARM_GUARD_GROWTH, WARM_GUARD_HOLD, is_warm, update_builder
 from controller.settings import RUNTIME_PARAMETER_NAMES
 
@@ -36,7 +36,7 @@ needs_gcc = pytest.mark.skipif(find_compiler() is None, reason="needs a C compil
 
 @pytest.fixture(scope="module")
 def warm_lib(model):
-    from controller.native_core import CoreLibrary
+    from controller.core.binding import CoreLibrary
     return CoreLibrary.build(k=model.k, n_horizon=15, kmax=5, bounded=False, derivative=WARM)
 
 
@@ -158,7 +158,7 @@ def test_guard_state_is_saved_restored_and_cleared(functions, warm_lib, model):
     """With the guard active: a saved state continues identically (Python
     dict, C RcState bytes: what the FMU's get/set/serialise FMU state copy);
     start() and reset() clear the hold."""
-    from controller.native_core import CoreController
+    from controller.core.binding import CoreController
     logging.getLogger("controller.rolling").setLevel(logging.ERROR)
     py = RollingController(functions, ControllerSettings(derivative=WARM))
     core = CoreController(warm_lib, ControllerSettings(derivative=WARM), p=model.p)

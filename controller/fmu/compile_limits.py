@@ -19,7 +19,7 @@ import time
 
 _CHILD = """
 import sys, warnings
-from fmu_src.model import SnakeModel
+from fmu_src.model.snake_model import SnakeModel
 from controller import ControllerSettings, RollingController
 warnings.simplefilter("ignore")
 n, kmax, cache = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]

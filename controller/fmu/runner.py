@@ -5,7 +5,7 @@ controller is ``harness.simulate_closed_loop``.
 """
 from __future__ import annotations
 
-from harness.fmu_instance import FmuInstance
+from harness.master.fmu_instance import FmuInstance
 
 STATE_INPUTS = ("theta", "psi0", "dtheta", "dpsi0")
 OUTPUT_NAMES = ("u", "s_h", "psi0_ref", "solve_time", "residual")
@@ -14,12 +14,12 @@ OUTPUT_NAMES = ("u", "s_h", "psi0_ref", "solve_time", "residual")
 class ControllerFmu:
     """One instance of the controller FMU (FMI 2.0 or 3.0), extracted into its own folder.
 
-    A thin layer over the project's FMU driver (``harness.fmu_instance``);
+    A thin layer over the project's FMU driver (``harness.master.fmu_instance``);
     ``driver`` is that instance, ``slave`` its fmpy object.  ``messages``
     holds (status name, text) of everything the FMU logs, ``records`` the same
     with the category: (status name, category, text); names upper case
     ("OK", "WARNING", "DISCARD", "ERROR", "FATAL").  Failed calls raise
-    ``harness.fmu_instance.FmuCallError``, an fmpy ``FMICallException``.
+    ``harness.master.fmu_instance.FmuCallError``, an fmpy ``FMICallException``.
     """
 
     def __init__(self, fmu_path, instance_name: str = "controller", unzip_dir=None, fmi_call_logger=None):

@@ -3,12 +3,12 @@
 The FMU's ``resources/`` folder holds this script, a copy of the controller
 package under a name nothing else uses, the exported controller bundle
 (serialised CasADi functions, compiled C/GMRES update) and a manifest written
-by ``controller/fmu/build.py``.  The project's own packages are never
+by ``controller/fmu/pythonfmu_build.py``.  The project's own packages are never
 imported, so the FMU runs in any Python host with numpy, scipy and casadi.
 
 This file is the FMU's ``<slave script>_impl.py``, loaded once per process
-by the slave script (fmu_src/pythonfmu_slave_script.py) and served by the
-support module beside it (fmu_src/pythonfmu_support.py; docs/pythonfmu.md).
+by the slave script (fmu_src/pythonfmu/slave_script.py) and served by the
+support module beside it (fmu_src/pythonfmu/support.py; docs/pythonfmu.md).
 The first build loaded in a process provides the module, so nothing here
 reads files at module level, and everything an instance needs (its
 resources folder, the library module, the controller) lives on ``self``.
@@ -38,7 +38,7 @@ import casadi
 from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer
 from pythonfmu.enums import Fmi2Status
 
-# this FMU's copy of fmu_src/pythonfmu_support.py, beside this file (fmu_src/pythonfmu_build.py names both)
+# this FMU's copy of fmu_src/pythonfmu/support.py, beside this file (fmu_src/pythonfmu/build.py names both)
 pythonfmu_support = importlib.import_module(__name__.removesuffix("_impl") + "_support")
 
 MANIFEST_NAME = "rolling_controller_manifest.json"
@@ -190,7 +190,7 @@ class SnakeRollingControllerSlave(pythonfmu_support.PythonFmuSlave):
     """Co-Simulation slave around the vendored controller library (see module docstring).
 
     Failures are reported by logging them with Fmi2Status.error (or discard)
-    and returning normally: the FMU's binary (fmu_src/pythonfmu_shim/fmi2_shim.c)
+    and returning normally: the FMU's binary (fmu_src/pythonfmu/shim/fmi2_shim.c)
     turns that into the call's status.  An exception would reach pythonfmu,
     which can only answer fmi2Fatal.
     """

@@ -23,7 +23,7 @@ class ControllerVariable:
     name: str
     causality: str          # "input", "output" or "parameter"
     type: str               # "Real" or "Integer"
-    unit: str               # FMI unit name ("" = none); see fmu_src/units.py
+    unit: str               # FMI unit name ("" = none); see fmu_src/model/units.py
     description: str
     start: float | int      # start value (inputs, parameters); outputs start at it too
 
@@ -75,9 +75,9 @@ INTEGER_NAMES = frozenset({"mode", "n_horizon", "kmax", "fallbacks", "control_lo
 def controller_variables(k: int = 5) -> tuple[ControllerVariable, ...]:
     """Every variable of a controller FMU for passive joint k, in
     value-reference order: inputs, outputs, settings, robot parameters."""
-    from fmu_src.model import PARAMETERS
+    from fmu_src.model.snake_model import PARAMETERS
     from controller.settings import ControllerSettings
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
     from controller.model_functions import ModelFunctions
 
     settings = ControllerSettings().resolved(ModelFunctions.from_model(SnakeModel(k=k)).s_h_range_values)

@@ -8,7 +8,7 @@ and its support module (``..._support.py``; fmu_src/pythonfmu_build.build_python
 the digest keeps builds apart in one host process), a copy of
 ``snake_multibody_core.py`` and a manifest (k, the variable tables of ``variables.py``,
 parameter table, units).
-The FMU's binary is the strict C front ``fmu_src/pythonfmu_shim/fmi2_shim.c``
+The FMU's binary is the strict C front ``fmu_src/pythonfmu/shim/fmi2_shim.c``
 (compiled here for this FMU), pythonfmu's binary beside it.  It runs in Python
 hosts (fmpy) whose interpreter has numpy and mujoco, and in C hosts that
 preload libpython.  The pythonfmu step runs in a fresh interpreter so the
@@ -26,7 +26,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from fmu_src import pythonfmu_build
+from fmu_src.pythonfmu import build as pythonfmu_build
 
 HERE = Path(__file__).resolve().parent
 REPO_ROOT = HERE.parents[1]
@@ -38,7 +38,7 @@ VARIABLES_SCRIPT = HERE / "variables.py"
 MANIFEST_NAME = "snake_multibody_plant_manifest.json"
 # pythonfmu's binary is kept beside the FMU's own (the shim) under this name.
 PYTHONFMU_BINARY = "SnakeMultibodyPlant_pythonfmu.so"
-# units of the multibody parameters beyond the project's table (fmu_src/units.py)
+# units of the multibody parameters beyond the project's table (fmu_src/model/units.py)
 EXTRA_UNITS = {"N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1}, "kg.m2": {"kg": 1, "m": 2}}
 
 
@@ -61,7 +61,7 @@ def build_multibody_fmu(out_dir, k: int = 5) -> Path:
 
 def _build_in_this_process(out_dir: Path, k: int) -> Path:
     from fmu_src.multibody.snake_multibody_core import DEFAULTS
-    from fmu_src.units import UNIT_EXPONENTS
+    from fmu_src.model.units import UNIT_EXPONENTS
 
     this_platform = pythonfmu_build.this_platform(MultibodyFmuBuildError)
     if k < 2:

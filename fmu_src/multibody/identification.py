@@ -16,7 +16,7 @@ reductions of it:
 
 Then checks on runs the fits did not see (fresh perturbation runs of the nonlinear core, other
 seeds and amplitudes): one-step and 50-ms-ahead prediction errors of the identified models and of
-the simplified model (``fmu_src.model.SnakeModel.linearize``) on the same data, and along the gait
+the simplified model (``fmu_src.model.snake_model.SnakeModel.linearize``) on the same data, and along the gait
 the unstable pole lambda, the input gain g = b + a4/lambda + a2/lambda^2 and det Q_C of both
 four-state models.
 
@@ -49,7 +49,7 @@ K = 5
 TABLE_FORMAT = "snake-identified-model/1"
 # The gait's s_h points (the settled equilibrium moves ~0.7 rad within 2.5 cm near 0.49 m: 1.2 cm).
 IDENT_POINTS = 41
-# Settled equilibrium: harness.validate's settings (1.5 s of settling, secant to 1e-4 N.m).
+# Settled equilibrium: harness.validate.report's settings (1.5 s of settling, secant to 1e-4 N.m).
 EQ_SETTLE = 1.5
 EQ_ITERATIONS = 10
 EQ_TOL = 1e-4
@@ -818,7 +818,7 @@ def prediction_check(snake, row: dict, simplified: dict, lin=None, high=None, **
 
 def _check_chunk(args):
     params, rows = args
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
     snake = settled_robot(params)
     model = SnakeModel(k=K)
     out = []
@@ -838,7 +838,7 @@ def check_gait(table: dict, params: core.Params | None = None, jobs: int = 1, ev
 
 
 def simplified_along(s_values) -> list[dict]:
-    from fmu_src.model import SnakeModel
+    from fmu_src.model.snake_model import SnakeModel
     model = SnakeModel(k=K)
     return [dict(s_h=float(s), **simplified_point(model, s)) for s in s_values]
 

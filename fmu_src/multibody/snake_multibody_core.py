@@ -538,7 +538,7 @@ class LocalTailFitTable:
     Why only locally: over the whole (s_h, psi0) grid the fit has many local minima, and
     neighbouring grid points land on different ones (joint jumps up to 3.5 rad, measured), so a
     table for the FMU's whole range is not smooth.  At one s_h near one roll it is, which is
-    enough to measure what a grounded tail changes (equilibrium, input gain): harness.validate's
+    enough to measure what a grounded tail changes (equilibrium, input gain): harness.validate.report's
     input gain with the fitted tail.  Same interface as GaitTable for MultibodySnake (set
     ``snake.table``); outside the band the targets are those of the band's edge."""
 

@@ -1,7 +1,7 @@
 """pythonfmu slave of ``SnakeMultibodyPlant.fmu``: the whole snake robot in MuJoCo.
 
-The FMU's ``resources/`` hold the slave script (fmu_src/pythonfmu_slave_script.py),
-this file (as ``<script>_impl.py``), its support module (fmu_src/pythonfmu_support.py,
+The FMU's ``resources/`` hold the slave script (fmu_src/pythonfmu/slave_script.py),
+this file (as ``<script>_impl.py``), its support module (fmu_src/pythonfmu/support.py,
 as ``<script>_support.py``; docs/pythonfmu.md), a copy of ``snake_multibody_core.py``
 (numpy + mujoco only) and a manifest (k, the variable tables of ``variables.py``, the
 parameter table).  The host's Python needs numpy and mujoco.  The first build loaded
@@ -9,7 +9,7 @@ in a process provides this module, so nothing here reads files at module level a
 everything an instance needs lives on ``self``; the long module and class names keep
 apart from other pythonfmu FMUs in the same process (PITFALLS.md).
 
-The FMU's binary is the strict C front fmu_src/pythonfmu_shim/fmi2_shim.c: it
+The FMU's binary is the strict C front fmu_src/pythonfmu/shim/fmi2_shim.c: it
 checks the call sequence, value references, causalities, finite parameters
 and the doStep time line before anything reaches Python, and keeps the FMU
 states.  This slave reports a failure by logging it with Fmi2Status.error and
@@ -34,7 +34,7 @@ import mujoco
 from pythonfmu import DefaultExperiment, Fmi2Causality, Fmi2Initial, Fmi2Variability
 from pythonfmu.enums import Fmi2Status
 
-# this FMU's copy of fmu_src/pythonfmu_support.py, beside this file (fmu_src/pythonfmu_build.py names both)
+# this FMU's copy of fmu_src/pythonfmu/support.py, beside this file (fmu_src/pythonfmu/build.py names both)
 pythonfmu_support = importlib.import_module(__name__.removesuffix("_impl") + "_support")
 RealWithUnit = pythonfmu_support.RealWithUnit
 

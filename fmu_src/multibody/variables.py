@@ -6,7 +6,7 @@ order (value references 0 .. n-1): INPUTS, STATE_OUTPUTS, CALCULATED_OUTPUTS,
 then the parameters of ``snake_multibody_core.DEFAULTS``.  To add an output,
 add a row here (and, if needed, the method on ``MultibodySnake``); to add a
 parameter, add it to ``DEFAULTS`` and ``Params``.  Nothing else lists them:
-the FMU's C front (fmu_src/pythonfmu_shim/) reads its table back from
+the FMU's C front (fmu_src/pythonfmu/shim/) reads its table back from
 modelDescription.xml.
 """
 

@@ -34,8 +34,8 @@ def _libpython() -> Path:
 
 @pytest.fixture(scope="module")
 def fmus(tmp_path_factory):
-    from controller.fmu.build import build_controller_fmu
-    from fmu_src.plant_fmu import build_plant_fmu
+    from controller.fmu.pythonfmu_build import build_controller_fmu
+    from fmu_src.plant.build import build_plant_fmu
     out = tmp_path_factory.mktemp("c_host_fmus")
     plant = extract(str(build_plant_fmu(out, k=5)), str(out / "plant"))
     controller = extract(str(build_controller_fmu(out, k=5)), str(out / "controller"))

@@ -11,7 +11,7 @@ import numpy as np
 
 from controller.closed_loop import _plant, equilibrium_state
 from controller.model_functions import ModelFunctions
-from controller.native_core import CoreController, CoreLibrary
+from controller.core.binding import CoreController, CoreLibrary
 from controller.updates import same_update
 
 from .rolling_reference import ReferenceController

@@ -1,10 +1,10 @@
 """The former Python controller step, kept as an independent oracle of the C core.
 
-controller/c/rolling_core.c (rc_step) is the one implementation of the step at
+controller/core/c/rolling_core.c (rc_step) is the one implementation of the step at
 run time; this is the Python step it replaced (zero-horizon start, acceptance
 and rejection, the NSLQC fallback clamp, restart and hold, the warm guard, the
 terminal fade, the declared loss, the non-finite-input rule), over the same
-CasADi graphs compiled by controller/native.py, with the NSLQC of
+CasADi graphs compiled by controller/core/compiled.py, with the NSLQC of
 controller/nslqc.py (scipy's CARE).  The lockstep tests (tests/oracle/lockstep.py,
 tests/test_rolling_core.py) hold the C core equal to it.  Only the numbers are
 shared (controller/step_rules.py).
@@ -25,8 +25,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from controller import native
-from controller.cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
+from controller.core import compiled as native
+from controller.nmpc.cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
 from controller.model_functions import ModelFunctions
 from controller.nslqc import NSLQC
 from controller import updates
@@ -42,7 +42,8 @@ log = logging.getLogger("tests.oracle")
 
 _UPDATE_NAME = "cg_update"
 # Sources whose text defines the generated update: part of the cache key.
-_GRAPH_SOURCES = ("cgmres.py", "cgmres_lean.py", "gmres.py", "rti.py", "schedule.py", "settings.py", "updates.py")
+_GRAPH_SOURCES = ("nmpc/cgmres.py", "nmpc/lean.py", "nmpc/gmres.py", "nmpc/rti.py", "schedule.py", "settings.py",
+                  "updates.py")  # relative to the controller package
 
 
 def loss_indicator(x) -> float:
@@ -76,7 +77,7 @@ def update_key(model: ModelFunctions, settings: ControllerSettings) -> str:
     else:
         digest.update(f"N={settings.n_horizon}|kmax={settings.kmax}|bounded={settings.bounded}|"
                       f"derivative={updates.canonical(settings.derivative)}".encode())
-    here = Path(native.__file__).resolve().parent
+    here = Path(native.__file__).resolve().parents[1]
     for name in _GRAPH_SOURCES:
         digest.update((here / name).read_bytes())
     return digest.hexdigest()
@@ -93,7 +94,7 @@ class ReferenceController:
         self.schedule = GaitSchedule.from_settings(self.settings)
         self._params = self.settings.runtime_vector()
         # the robot parameters: a run-time input of the update (as in the C core,
-        # controller/c/rolling_core.c), so both run the same generated arithmetic
+        # controller/core/c/rolling_core.c), so both run the same generated arithmetic
         self._p = np.asarray(model.p, dtype=float).copy()
         # NSLQC is the law in mode 0 and the fallback of NMPC.
         self.nslqc = NSLQC(model, self.settings, search_dirs=search_dirs)
