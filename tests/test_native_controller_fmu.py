@@ -7,7 +7,6 @@ the bad-input rules, and the C driver under valgrind and ASan.
 from __future__ import annotations
 
 import ctypes
-import gc
 import math
 import subprocess
 from pathlib import Path
@@ -20,18 +19,16 @@ import system_deps
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Discard, fmi2Error,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Discard,
                        fmi2LastSuccessfulTime)
-from fmpy.validation import validate_fmu
 
 from controller.closed_loop import _plant, equilibrium_state
 from controller.rolling import is_warm
-from controller.fmu.variables import SETTINGS, controller_variables
+from controller.fmu.variables import SETTINGS
 from controller.fmu.native_build import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
-from controller.rolling import RollingController
 from oracle.rolling_reference import ReferenceController  # the former Python step: an independent oracle
 from controller.settings import ControllerSettings
-from harness.master.fmu_instance import FmuInstance
+from fmi2_instance import Fmi2Instance, expect_error
 
 STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
 DT = 1e-3
@@ -52,41 +49,11 @@ def md(unzipdir):
     return read_model_description(unzipdir)
 
 
-class Instance:
-    """The native controller through the project's FMU driver (harness.master.fmu_instance); log messages
-    in ``messages`` as (status, category, text); values by name."""
+class Instance(Fmi2Instance):
+    """The native controller, one instance (tests/fmi2_instance.py)."""
 
     def __init__(self, unzipdir, md, name="controller", logging_on=True, kind="CoSimulation"):
-        self.driver = FmuInstance(unzipdir, "cs" if kind == "CoSimulation" else "me", "controller", name,
-                                  description=md, unzipdir=unzipdir)
-        self.fmu = self.driver.fmu
-        self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.type = {v.name: v.type for v in md.modelVariables}
-        self.driver.instantiate(logging_on=logging_on)
-
-    @property
-    def messages(self) -> list[tuple[int, str, str]]:
-        return list(self.driver.records)
-
-    def errors(self):
-        return [text for status, _, text in self.messages if status >= fmi2Error]
-
-    def set(self, **values):
-        for name, value in values.items():
-            if self.type[name] == "Integer":
-                self.fmu.setInteger([self.vr[name]], [int(value)])
-            else:
-                self.fmu.setReal([self.vr[name]], [float(value)])
-
-    def get(self, *names):
-        return [self.fmu.getInteger([self.vr[n]])[0] if self.type[n] == "Integer"
-                else self.fmu.getReal([self.vr[n]])[0] for n in names]
-
-    def initialize(self, start_time=0.0, **values):
-        self.fmu.setupExperiment(startTime=start_time)
-        self.fmu.enterInitializationMode()
-        self.set(**values)
-        self.fmu.exitInitializationMode()
+        super().__init__(unzipdir, md, "controller", name, logging_on, kind)
 
     def step(self, t, x, h=DT) -> int:
         """Measurement x at t, fmi2DoStep(t, h); returns the status (OK, Warning or Discard)."""
@@ -110,18 +77,6 @@ def instance(unzipdir, md):
     yield make
     for inst in created:
         inst.fmu.freeInstance()
-
-
-def expect_error(inst, call, *args, match=None, **kwargs):
-    before = len(inst.errors())
-    with pytest.raises(FMICallException) as info:
-        call(*args, **kwargs)
-    assert info.value.status == fmi2Error
-    new = inst.errors()[before:]
-    assert new, "fmi2Error without a log message"
-    if match is not None:
-        assert any(match in text for text in new), new
-    return new
 
 
 def fmu_parameters(settings: ControllerSettings) -> dict:

@@ -20,7 +20,6 @@ import pytest
 import c_driver_support
 import system_deps
 from fmpy import extract, read_model_description, simulate_fmu
-from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Error, fmi2LastSuccessfulTime)
 from fmpy.util import read_csv, read_ref_opt_file, validate_result
@@ -29,7 +28,7 @@ from fmpy.validation import validate_fmu
 import build_fmu
 from fmu_src.model import snake_model as model
 from fmu_src.plant import build as plant_fmu
-from harness.master.fmu_instance import FmuInstance
+from fmi2_instance import Fmi2Instance, expect_error
 
 STATES = model.STATE_NAMES
 
@@ -75,36 +74,11 @@ def reference(scenario):
     return plant_fmu.reference_solution(scenario)
 
 
-class Instance:
-    """The plant through the project's FMU driver (harness.master.fmu_instance): its own logger (no fmpy
-    proxy: messages are not cut), log messages in ``messages`` as (status, category, text)."""
+class Instance(Fmi2Instance):
+    """The plant, one instance (tests/fmi2_instance.py)."""
 
     def __init__(self, unzipdir, md, kind="CoSimulation", name="instance", logging_on=False):
-        self.driver = FmuInstance(unzipdir, "cs" if kind == "CoSimulation" else "me", "plant", name,
-                                  description=md, unzipdir=unzipdir)
-        self.fmu = self.driver.fmu
-        self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.driver.instantiate(logging_on=logging_on)
-
-    @property
-    def messages(self) -> list[tuple[int, str, str]]:
-        return list(self.driver.records)
-
-    def errors(self):
-        return [text for status, _, text in self.messages if status >= fmi2Error]
-
-    def set(self, **values):
-        self.fmu.setReal([self.vr[n] for n in values], list(values.values()))
-
-    def get(self, *names):
-        return self.fmu.getReal([self.vr[n] for n in names])
-
-    def initialize(self, start_time=0.0, **values):
-        self.fmu.setupExperiment(startTime=start_time)
-        self.fmu.enterInitializationMode()
-        if values:
-            self.set(**values)
-        self.fmu.exitInitializationMode()
+        super().__init__(unzipdir, md, "plant", name, logging_on, kind)
 
 
 @pytest.fixture
@@ -119,19 +93,6 @@ def instance(unzipdir, md):
     yield make
     for inst in created:
         inst.fmu.freeInstance()
-
-
-def expect_error(inst: Instance, call, *args, match: str | None = None, **kwargs):
-    """``call(*args, **kwargs)`` returns fmi2Error and logs a message (containing ``match``)."""
-    before = len(inst.errors())
-    with pytest.raises(FMICallException) as info:
-        call(*args, **kwargs)
-    assert info.value.status == fmi2Error
-    new = inst.errors()[before:]
-    assert new, "fmi2Error without a log message"
-    if match is not None:
-        assert any(match in text for text in new), new
-    return new
 
 
 def raw_call(inst: Instance, function: str, *args) -> int:

@@ -21,19 +21,18 @@ import math
 import time
 import warnings
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
 from controller.core import compiled as native
-from controller.nmpc.cgmres import CGMRESBuilder, initial_guess, terminal_vector, zero_horizon_solution
+from controller.nmpc.cgmres import initial_guess, terminal_vector, zero_horizon_solution
 from controller.model_functions import ModelFunctions
 from controller.nslqc import NSLQC
 from controller import updates
 from controller.rolling import StepInfo, is_warm
 from controller.schedule import GaitSchedule, horizon_length, horizon_rate
 from controller.settings import NMPC, RTI_UPDATE, RUNTIME_PARAMETER_NAMES, ControllerSettings
-from controller.step_rules import (FALLBACK_REASONS, LOGGED_EVENTS, LOG_EVENT_PERIOD, LOSS_ANGLE, LOSS_LOOKAHEAD,
+from controller.step_rules import (LOGGED_EVENTS, LOG_EVENT_PERIOD, LOSS_ANGLE, LOSS_LOOKAHEAD,
                                    WARM_GUARD_COUNT, WARM_GUARD_GROWTH, WARM_GUARD_HOLD)
 
 __all__ = ["ReferenceController"]
@@ -266,28 +265,9 @@ class ReferenceController:
 
     # -- stepping ------------------------------------------------------------------------
     def step(self, t: float, x) -> tuple[float, StepInfo]:
-        """Control input u = d2 psi0/dt2 for the measured state x at time t.
-
-        NMPC: U is first advanced from the previous call by (t - t_previous)
-        times the previous U-dot (so the caller's sampling is the continuation
-        step), then U-dot is solved for; u = first element of U.  The horizon
-        is zero at t_start, or at the first step if that comes later.  A
-        rejected solution (non-finite, |F| > fallback_residual or
-        |u| > fallback_input) is replaced by the NSLQC law (limited to
-        +-fallback_input), logged, counted, and C/GMRES restarts from a zero
-        horizon at the current state, whose first command is the LQ law on
-        it (the terminal cost); with fallback_hold > 0 the NSLQC law stays in
-        charge that long, C/GMRES idle, and the restart happens when it ends.
-        info.fallback_reason says why (None, or one of FALLBACK_REASONS).
-        info.control_lost: the loss of control is declared (loss_indicator(x)
-        >= LOSS_ANGLE at this or an earlier step; logged once, latched until
-        reset() or start(); the controller keeps stepping as before).
-        info.warm_guard: this step's update ran with omega = 0 ("-warm" updates
-        only, e.g. lean-fw: the warm guard, WARM_GUARD_*).
-        A non-finite x is a discarded sample: the previous command is returned
-        (0 before any) with fallback_reason "non-finite-state" and the
-        controller's state is left as it was (see FALLBACK_REASONS).
-        """
+        """What ``controller.rolling.RollingController.step`` does (its docstring
+        is the contract), written independently in Python: the oracle the C core
+        is checked against in lockstep."""
         started = time.thread_time()
         t = float(t)
         x = np.asarray(x, dtype=float).reshape(-1)
