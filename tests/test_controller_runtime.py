@@ -1,6 +1,5 @@
 """RollingController as a run-time object: step API, state, bundles, fallbacks."""
 import json
-import shutil
 import subprocess
 import sys
 import textwrap
@@ -12,7 +11,7 @@ import pytest
 
 from controller import ControllerSettings, RollingController, StepInfo
 from controller.core import compiled as native
-from controller.closed_loop import equilibrium_state
+from controller.fmu.pythonfmu_build import _vendor_package
 from fmu_src.model.snake_model import SnakeModel
 
 CONTROLLER_DIR = Path(__file__).resolve().parents[1] / "controller"
@@ -101,10 +100,8 @@ def test_vendored_copy_runs_without_the_project_packages(nmpc, tmp_path):
     ref, _ = _drive(nmpc, n=10)
     nmpc.export_bundle(tmp_path / "bundle")
     vendored = tmp_path / "site" / "some_other_name"
-    vendored.mkdir(parents=True)
-    for source in CONTROLLER_DIR.glob("*.py"):
-        shutil.copy2(source, vendored / source.name)
-    shutil.copytree(CONTROLLER_DIR / "c", vendored / "c")  # the C core's sources (its key)
+    # vendored as the pythonfmu FMU's build does it (its sub-packages, the C core's sources)
+    _vendor_package(CONTROLLER_DIR, vendored)
     script = textwrap.dedent(f"""
         import json, sys
         import numpy as np
