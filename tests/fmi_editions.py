@@ -18,12 +18,19 @@ from fmpy import instantiate_fmu, read_model_description
 PLANT_STATES = ("theta", "psi0", "dtheta", "dpsi0")
 
 
+_BUILT: dict[tuple[str, int], Path] = {}
+
+
 def build_editions(out: Path, which: str, versions=(2, 3)) -> dict[int, Path]:
-    """``which`` = "plant" or "controller": {fmi_version: FMU path} built into out/fmi<v>/."""
+    """``which`` = "plant" or "controller": {fmi_version: FMU path} built into out/fmi<v>/,
+    once per test session (the native controller takes minutes; the first caller's out/ holds it)."""
     from controller.fmu.native_build import build_native_controller_fmu
     from fmu_src.plant.build import build_plant_fmu
     build = build_plant_fmu if which == "plant" else build_native_controller_fmu
-    return {v: Path(build(out / f"fmi{v}", k=5, fmi_version=v)) for v in versions}
+    for v in versions:
+        if (which, v) not in _BUILT:
+            _BUILT[which, v] = Path(build(out / f"fmi{v}", k=5, fmi_version=v))
+    return {v: _BUILT[which, v] for v in versions}
 
 
 def unzip(fmu: Path, target: Path) -> Path:

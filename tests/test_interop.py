@@ -10,6 +10,11 @@ coupling: both masters step every FMU from the values exchanged at t
 (Jacobi), which the harness does with ``coupling="jacobi"`` and a
 Co-Simulation plant.
 
+The FMI 3.0 editions of the plant and the native controller
+(docs/fmi3.md) run the same loops in Ecos (Python API, SSP import, the
+``ecos`` program: Ecos imports FMI 3.0 Co-Simulation) over a short stretch
+of both scenarios; libcosim has no FMI 3.0 import and refuses them.
+
 Every master run is its own process (``python -m harness.interop.masters``): libcosim
 ends the whole process on an FMU error, so an in-process run could take the
 suite down with it.  The master still hosts the FMUs in a Python process, so
@@ -26,6 +31,7 @@ from harness.master.interface import read_fmu
 from harness.interop.masters import compare_with_harness, harness_jacobi
 from harness.paper.report import CASES
 from harness.master.results import read_csv
+from fmi_editions import build_editions
 from system_deps import import_or_skip
 from test_harness_support import native_controller_fmu, project_fmus
 
@@ -61,9 +67,9 @@ def harness_reference(fmus):
     return reference
 
 
-def _interop(tool, plant, controller, params, out, timeout=300):
+def _interop(tool, plant, controller, params, out, timeout=300, t_end=T_END):
     return subprocess.run([sys.executable, "-m", "harness.interop.masters", tool, "--plant", str(plant),
-                           "--controller", str(controller), "--dt", repr(DT), "--t-end", repr(T_END),
+                           "--controller", str(controller), "--dt", repr(DT), "--t-end", repr(t_end),
                            "--param", *(f"{k}={v!r}" for k, v in params.items()), "--out", str(out)],
                           capture_output=True, text=True, timeout=timeout)
 
@@ -98,6 +104,52 @@ def test_closed_loop_in_a_third_party_master_matches_the_harness(fmus, harness_r
     assert diff["max_abs_diff_s_h"] <= THETA_TOLERANCE
     # a closed loop that really ran the gait: s_h from k*l0 to 2*pi*r_c, theta stirred and held
     assert data["s_h"][-1] > 0.84 and 1e-3 < diff["max_abs_theta_rad"] < 0.1
+
+
+# FMI 3.0: a short stretch, the same comparison.  1.5 s: the ecos program drops the last
+# step at some stop times (1 s among them), see the multibody test below.
+FMI3_T_END = 1.5
+# The Python API and the SSP import hand the values over unrounded: the same FMI calls with
+# the same values as the harness, so rounding is all that may differ (measured over 1 s:
+# 8e-17 rad NSLQC, 1.5e-13 rad NMPC).  The ecos program's CSV: its six decimals.
+FMI3_THETA_TOLERANCE = {"ecos": 1e-12, "ecos-ssp": 1e-12, "ecos-cli": THETA_TOLERANCE}
+
+
+@pytest.fixture(scope="session")
+def fmi3_fmus(tmp_path_factory):
+    base = tmp_path_factory.getbasetemp() / "fmi3_editions"
+    return {which: build_editions(base, which, versions=(3,))[3] for which in ("plant", "controller")}
+
+
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+@pytest.mark.parametrize("tool", sorted(FMI3_THETA_TOLERANCE))
+def test_fmi3_closed_loop_in_ecos_matches_the_harness(fmi3_fmus, tmp_path, tool, scenario):
+    steps = int(round(FMI3_T_END / DT))
+    result = _interop(tool, fmi3_fmus["plant"], fmi3_fmus["controller"], SCENARIOS[scenario], tmp_path,
+                      t_end=FMI3_T_END)
+    assert result.returncode == 0, result.stderr.strip()
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    data = read_csv(tmp_path / "interop.csv")
+    assert len(data) == steps and summary["steps"] == steps
+    plant, controller = read_fmu(fmi3_fmus["plant"], "plant"), read_fmu(fmi3_fmus["controller"], "controller")
+    assert plant.fmi_version == controller.fmi_version == "3.0"
+    diff = compare_with_harness(data, harness_jacobi(plant, controller, SCENARIOS[scenario], DT, FMI3_T_END).data)
+    print(f"FMI 3.0 {tool}, {scenario}, {FMI3_T_END:g} s: max |theta - harness jacobi| "
+          f"{diff['max_abs_diff_theta']:.3g} rad, u {diff['max_abs_diff_u']:.3g} rad/s2, "
+          f"max |theta| {diff['max_abs_theta_rad']:.4g} rad, wall {summary['wall_s']:.2f} s")
+    for name in ("theta", "psi0", "s_h"):
+        assert diff[f"max_abs_diff_{name}"] <= FMI3_THETA_TOLERANCE[tool], name
+    # the loop ran the gait: s_h moved off its start, the passive joint was stirred
+    assert np.ptp(data["s_h"]) > 0 and np.ptp(data["u"]) > 0 and diff["max_abs_theta_rad"] > 1e-3
+
+
+def test_libcosim_refuses_fmi3_fmus_in_one_line(fmi3_fmus, tmp_path):
+    result = _interop("libcosim", fmi3_fmus["plant"], fmi3_fmus["controller"], SCENARIOS["nslqc_fig12"], tmp_path,
+                     t_end=0.01)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "libcosim runs FMI 1.0 and 2.0 FMUs only" in lines[0], result.stderr
+    assert "plant SnakePassiveJoint.fmu and controller RollingControllerNative.fmu are FMI 3.0" in lines[0]
 
 
 @pytest.mark.parametrize("args, message", [

@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from harness.master.fmu_instance import FLOAT_TYPES, INTEGER_TYPES
 from harness.master.interface import STATE_NAMES, FmuInterface, InterfaceError, read_fmu
 
 TOOLS = ("libcosim", "ecos", "ecos-ssp", "ecos-cli")
@@ -77,16 +78,21 @@ def _empty(n: int, dt: float) -> np.ndarray:
     return data
 
 
-def _typed_parameters(fmu: FmuInterface, params: dict[str, float]) -> dict[str, int | float]:
-    """Parameter values as the FMU declares them (Integer settings must reach setInteger)."""
+def _typed_parameters(fmu: FmuInterface, params: dict[str, float]) -> dict[str, bool | int | float]:
+    """Parameter values as the FMU declares them, FMI 2.0 or 3.0 (Integer/Int32 settings must reach
+    set(Integer|Int32), Boolean ones set(Boolean): the masters pick the call by the Python type)."""
     typed = {}
     for name, value in params.items():
         var_type = fmu.variables[name].type
-        if var_type in ("Integer", "Enumeration"):
+        if var_type in INTEGER_TYPES:
             if float(value) != int(value):
-                raise InterfaceError(f"{name} is an Integer parameter; got {value:g}")
+                raise InterfaceError(f"{name} is an {var_type} parameter; got {value:g}")
             typed[name] = int(value)
-        elif var_type == "Real":
+        elif var_type == "Boolean":
+            if float(value) not in (0.0, 1.0):
+                raise InterfaceError(f"{name} is a Boolean parameter (0 or 1); got {value:g}")
+            typed[name] = bool(value)
+        elif var_type in FLOAT_TYPES:
             typed[name] = float(value)
         else:
             raise InterfaceError(f"{name} has type {var_type}, which the interop runs cannot set")
@@ -122,6 +128,12 @@ def run_libcosim(plant: FmuInterface, controller: FmuInterface, params: dict[str
     from libcosimpy.CosimSlave import CosimLocalSlave
 
     n = _n_steps(dt, t_end)
+    newer = [f"{f.role} {f.path.name}" for f in (plant, controller) if not f.fmi_version.startswith(("1.", "2."))]
+    if newer:
+        # libcosim loads FMUs through FMI Library's FMI 1.0/2.0 API; handed an FMI 3.0 FMU,
+        # libcosimpy 0.0.6 ends the process with a segmentation fault (measured)
+        raise InteropError(f"libcosim runs FMI 1.0 and 2.0 FMUs only; {' and '.join(newer)} {'is' if len(newer) == 1 else 'are'} "
+                           f"FMI 3.0 (use ecos, ecos-ssp or ecos-cli)")
     step_ns = int(round(dt * 1e9))
     plant_params, controller_params = _routed(plant, controller, params)
     log_output_level(CosimLogLevel.WARNING)
@@ -140,7 +152,8 @@ def run_libcosim(plant: FmuInterface, controller: FmuInterface, params: dict[str
     for fmu, values in ((plant, plant_params), (controller, controller_params)):
         for name, value in values.items():
             vr = fmu.variables[name].valueReference
-            ok = (execution.integer_initial_value(index[fmu.role], vr, value) if isinstance(value, int)
+            ok = (execution.boolean_initial_value(index[fmu.role], vr, value) if isinstance(value, bool)
+                  else execution.integer_initial_value(index[fmu.role], vr, value) if isinstance(value, int)
                   else execution.real_initial_value(index[fmu.role], vr, value))
             if not ok:
                 raise InteropError(f"libcosim refused the initial value {fmu.role}.{name} = {value}")
