@@ -11,7 +11,9 @@ stiffness guard of the Co-Simulation RK4, and Reference-FMUs fmusim.
 from __future__ import annotations
 
 import ctypes
+import json
 import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -23,6 +25,7 @@ from fmpy.validation import validate_fmu
 
 from fmi_editions import Edition, build_editions, closed_loop, exported_fmi3_functions, fmusim_path, unzip
 from harness.paper.report import CASES
+from paper_check import check_report
 from system_deps import missing
 
 SCENARIOS = {"nslqc_fig12": CASES["nslqc_q1e7"], "nmpc_fig13": CASES["nmpc_fig13"]}
@@ -309,3 +312,20 @@ def test_reference_fmusim_runs_each_fmi3_fmu(fmus, which, options, tmp_path):
     assert completed.returncode == 0, completed.stdout + completed.stderr
     rows = np.genfromtxt(out, delimiter=",", names=True)
     assert len(rows) == 101 and np.all(np.isfinite(rows.view((float, len(rows.dtype.names)))))
+
+
+def test_paper_command_runs_the_fmi3_editions(fmus, tmp_path):
+    """`python -m harness paper` with both FMI 3.0 FMUs: 1 s of each scenario with the CS plant (the
+    full 10 s, ME plant: 12 of 12 claims, docs/fmi3.md); the report names the editions it ran and
+    its every verdict is recomputed from the run files."""
+    result = subprocess.run([sys.executable, "-m", "harness", "paper", "--plant", str(fmus["plant"][3]),
+                             "--controller", str(fmus["controller"][3]), "--plant-interface", "cs",
+                             "--t-end", "1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((tmp_path / "paper_summary.json").read_text())
+    assert summary["claims_total"] == 12
+    assert (summary["settings"]["plant_fmi_version"], summary["settings"]["controller_fmi_version"]) == ("3.0", "3.0")
+    assert {(m["plant_fmi_version"], m["controller_fmi_version"]) for m in summary["runs"].values()} == {("3.0", "3.0")}
+    assert "`SnakePassiveJoint.fmu` (FMI 3.0) and controller `RollingControllerNative.fmu` (FMI 3.0)" in \
+        (tmp_path / "report.md").read_text()
+    assert check_report(tmp_path) == []

@@ -132,8 +132,9 @@ def run_libcosim(plant: FmuInterface, controller: FmuInterface, params: dict[str
     if newer:
         # libcosim loads FMUs through FMI Library's FMI 1.0/2.0 API; handed an FMI 3.0 FMU,
         # libcosimpy 0.0.6 ends the process with a segmentation fault (measured)
-        raise InteropError(f"libcosim runs FMI 1.0 and 2.0 FMUs only; {' and '.join(newer)} {'is' if len(newer) == 1 else 'are'} "
-                           f"FMI 3.0 (use ecos, ecos-ssp or ecos-cli)")
+        verb = "is" if len(newer) == 1 else "are"
+        raise InteropError(f"libcosim runs FMI 1.0 and 2.0 FMUs only; {' and '.join(newer)} {verb} FMI 3.0 "
+                           f"(use ecos, ecos-ssp or ecos-cli)")
     step_ns = int(round(dt * 1e9))
     plant_params, controller_params = _routed(plant, controller, params)
     log_output_level(CosimLogLevel.WARNING)

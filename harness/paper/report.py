@@ -256,11 +256,17 @@ def beyond_paper_runs(dt: float, t_end: float) -> dict:
 
 def write_report(path: Path, rows: list[dict], runs: dict, settings: dict, beyond: dict | None = None) -> None:
     held = sum(r["holds"] for r in rows)
+
+    def edition(role: str) -> str:  # both editions have the same file names
+        version = settings.get(f"{role}_fmi_version")
+        return f" (FMI {version})" if version else ""
+
     lines = [
         "# Reproduction of Sections 5.2-5.4 with the FMUs",
         "",
         f"Ariizumi et al., *Passive Joint Control of a Snake Robot by Rolling Motion*. Plant "
-        f"`{settings['plant']}` and controller `{settings['controller']}` co-simulated by the harness "
+        f"`{settings['plant']}`{edition('plant')} and controller `{settings['controller']}`{edition('controller')} "
+        f"co-simulated by the harness "
         f"(`python -m harness paper`): communication step {settings['dt']:g} s, plant as "
         f"{settings['plant_interface'].upper()}"
         + (f" (CVode, rtol {settings['rtol']:g})" if settings["plant_interface"] == "me" else "")
@@ -365,7 +371,8 @@ def run_paper(out_dir: Path, plant_path, controller_path, dt: float = 1e-3, t_en
     riccati_s = riccati_solve_time(CASES["nslqc_fig13"])
     rows += closed_loop_claims(summaries, fast, fast_dt, dt, riccati_s, t_end)
     first = summaries["nmpc_fig13"]
-    settings = dict(plant=plant.path.name, controller=controller.path.name, dt=dt, t_end=t_end,
+    settings = dict(plant=plant.path.name, controller=controller.path.name, plant_fmi_version=plant.fmi_version,
+                    controller_fmi_version=controller.fmi_version, dt=dt, t_end=t_end,
                     plant_interface=first["plant_interface"], rtol=rtol, s_h_input=first["s_h_input"])
     beyond = beyond_paper_runs(dt, t_end) if beyond_paper else None
     write_report(out_dir / "report.md", rows, summaries, settings, beyond)
