@@ -128,7 +128,12 @@ def test_closed_loop_reproduces_the_fmi2_editions(fmus, scenario, tmp_path):
 def test_closed_loop_reproduces_the_fmi2_editions_over_10_s(fmus, scenario, tmp_path):
     runs = {v: closed_loop(fmus["plant"][v], fmus["controller"][v], tmp_path, SCENARIOS[scenario], DT, 10.0)
             for v in (2, 3)}
-    assert np.max(np.abs(runs[3][:, 1] - runs[2][:, 1])) <= THETA_TOLERANCE
+    theta_diff = np.max(np.abs(runs[3][:, 1] - runs[2][:, 1]))
+    print(f"{scenario}, 10 s at 1 ms, FMI 3.0 vs 2.0: max |theta difference| {theta_diff:.3g} rad, "
+          f"max |u difference| {np.max(np.abs(runs[3][:, 5] - runs[2][:, 5])):.3g} rad/s2, "
+          f"max |theta| {np.max(np.abs(runs[3][:, 1])):.4g} rad")
+    assert theta_diff <= THETA_TOLERANCE
+    assert np.max(np.abs(runs[3][:, 1])) > 1e-3  # the loop ran the gait
 
 
 @pytest.mark.parametrize("fmi_type, options", [("ModelExchange", {"solver": "CVode", "relative_tolerance": 1e-8}),
