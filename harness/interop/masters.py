@@ -9,6 +9,9 @@
   ships in the same wheel, a C++ host run as a subprocess
   (:func:`run_ecos_cli`; it must exit 0).
 
+Ecos imports FMI 2.0 and 3.0 Co-Simulation FMUs, in any mix; libcosim only
+FMI 1.0/2.0, so :func:`run_libcosim` refuses FMI 3.0 ones.
+
 Both masters use a fixed-step Jacobi scheme: at each communication point t_n
 every FMU steps over [t_n, t_n+1] from the values exchanged at t_n, so the
 plant applies the command the controller computed at t_n-1 (its initial
