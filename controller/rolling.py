@@ -102,7 +102,11 @@ class RollingController:
     derivative "rti") for the passive joint, per ``settings``: the C core's step."""
 
     def __init__(self, model: ModelFunctions, settings: ControllerSettings | None = None, *,
-                 backend: str = "auto", cache_dir=None, search_dirs=()):
+                 backend: str = "auto", cache_dir=None, search_dirs=(), identified_table=None):
+        """identified_table: with settings.model = identified, the identified model's
+        table: the path of its CSV (identified_model.csv of
+        fmu_src/multibody/identification.py) or that CSV's text.  The C core parses
+        and checks it (CoreError naming "model_table" if refused)."""
         from .core.binding import CoreController  # (core.binding imports this module)
         if backend not in ("auto", "compiled"):
             raise ValueError(f"backend must be 'auto' or 'compiled' (the C core), got {backend!r}; the CasADi "
@@ -116,7 +120,10 @@ class RollingController:
         # NSLQC runs no update: the smallest core serves every mode-0 controller
         core_settings = s if s.mode_id == NMPC else s.replace(**_NSLQC_STRUCTURE)
         self._library = _core_library(model, core_settings, cache_dir, search_dirs)
-        self._core = CoreController(self._library, core_settings, p=model.p)
+        # the core decides (NMPC refused, a missing or bad table refused); Python only reads the file
+        table = (self._library.parse_model_table(_table_text(identified_table))
+                 if s.model_id != 0 and identified_table is not None else None)
+        self._core = CoreController(self._library, core_settings, p=model.p, model_table=table)
 
     def _warn_if_horizon_step_is_coarse(self):
         """Forward Euler over tau steps T_f/N mispredicts an unstable mode of
@@ -231,7 +238,7 @@ class RollingController:
 
     def reference(self, t: float) -> tuple[float, float]:
         """(s_h(t), psi0_d(s_h(t))) of the schedule."""
-        s_h, psi0_ref, _ = self._library.reference(self._core.c_settings, float(t))
+        s_h, psi0_ref, _ = self._library.reference(self._core.c_settings, float(t), self._core.model_table)
         return s_h, psi0_ref
 
     def s_h(self, t: float) -> float:
@@ -377,6 +384,13 @@ def _core_library(model, settings, cache_dir=None, search_dirs=()):
 # what the log says of a rejection (the reasons are the C core's, RC_REASON_*)
 _REJECTIONS = {"non-finite": "non-finite NMPC solution", "residual": "residual |F| > fallback_residual",
                "input": "|u| > fallback_input"}
+
+
+def _table_text(table) -> str:
+    """The CSV text of an identified table given as a path or as its text."""
+    if isinstance(table, Path) or (isinstance(table, str) and "\n" not in table):
+        return Path(table).read_text()
+    return str(table)
 
 
 def _state_vector(x) -> np.ndarray:

@@ -15,7 +15,7 @@ import numpy as np
 from . import updates
 from .step_rules import DUMMY_WEIGHT_PAPER, DUMMY_WEIGHT_TERMINAL
 
-__all__ = ["ControllerSettings", "NSLQC", "NMPC", "RTI", "RTI_UPDATE", "RECOMMENDED_SAMPLING_PERIOD",
+__all__ = ["ControllerSettings", "NSLQC", "NMPC", "RTI", "SIMPLIFIED", "IDENTIFIED", "RTI_UPDATE", "RECOMMENDED_SAMPLING_PERIOD",
            "RUNTIME_PARAMETER_NAMES", "S_H_TOLERANCE", "SETTING_RULES", "auto_dummy_weight"]
 
 # The real-time iteration (beyond the paper: the same OCP as NMPC solved by one
@@ -26,6 +26,13 @@ NSLQC, NMPC, RTI = 0, 1, 2
 RTI_UPDATE = "rti"
 _MODE_NAMES = {"nslqc": NSLQC, "lq": NSLQC, "nmpc": NMPC, "cgmres": NMPC, "rti": RTI}
 _MODE_TEXT = "0/'nslqc', 1/'nmpc' or 2/'rti' (= 1 with derivative 'rti')"
+
+# The model the NSLQC law uses (settings.model; the C core's RC_MODEL_*): the
+# paper's simplified model, or the table identified from the multibody robot
+# (fmu_src/multibody/identification.py), which the C core takes as data.
+SIMPLIFIED, IDENTIFIED = 0, 1
+_MODEL_NAMES = {"simplified": SIMPLIFIED, "identified": IDENTIFIED}
+_MODEL_TEXT = "0/'simplified' or 1/'identified'"
 
 # Sampling period the defaults below are tuned for (and the bench's default).
 # Measured on the paper's NMPC scenario (python -m controller.bench and the
@@ -120,6 +127,9 @@ class ControllerSettings:
     mode: 0 / "nslqc" (nonstationary LQ) or 1 / "nmpc" (C/GMRES, or the
         real-time iteration with derivative "rti"); 2 / "rti" is an alias of
         mode 1 with derivative "rti" (normalised at construction).
+    model: 0 / "simplified" (the paper's model, default) or 1 / "identified"
+        (a table identified from the multibody robot, docs/identified-model.md;
+        NSLQC only: the C core refuses it with NMPC).
     q_*, r: state weights Q = diag(q_theta, q_psi0, q_dtheta, q_dpsi0) on
         x - x_d and input weight r (cost x~'Q x~ + r u^2, paper eqs. 29, 33).
     t_start, t_end, s_h_start, s_h_end: the linear gait schedule s_h(t),
@@ -183,6 +193,7 @@ class ControllerSettings:
     """
 
     mode: int | str = NMPC
+    model: int | str = SIMPLIFIED
     q_theta: float = 1e5
     q_psi0: float = 2e5
     q_dtheta: float = 5e3
@@ -286,6 +297,10 @@ class ControllerSettings:
         return _mode_id(self.mode)
 
     @property
+    def model_id(self) -> int:
+        return _model_id(self.model)
+
+    @property
     def bounded(self) -> bool:
         return self.u_max > 0
 
@@ -308,7 +323,7 @@ class ControllerSettings:
         if dummy is None:
             _require("terminal_weight", self.terminal_weight, lambda v: v >= 0, ">= 0 (0 = no terminal cost)")
             dummy = auto_dummy_weight(self.terminal_weight)
-        out = self.replace(s_h_start=s_start, s_h_end=s_end, mode=self.mode_id,
+        out = self.replace(s_h_start=s_start, s_h_end=s_end, mode=self.mode_id, model=self.model_id,
                            n_horizon=_as_int(self.n_horizon, "n_horizon"),
                            kmax=_as_int(self.kmax, "kmax"), dummy_weight=dummy)
         out.validate(s_h_range)
@@ -317,6 +332,7 @@ class ControllerSettings:
     def validate(self, s_h_range=None) -> None:
         """Raise ValueError naming the first bad parameter."""
         _mode_id(self.mode)  # 0/1 or a name (raises otherwise)
+        _model_id(self.model)
         for name, kind, bound, expectation in SETTING_RULES:
             value = getattr(self, name)
             if name == "dummy_weight" and value is None:
@@ -381,6 +397,20 @@ def _mode_id(mode) -> int:
     if mode in (NSLQC, NMPC):
         return int(mode)
     raise ValueError(f"mode must be {_MODE_TEXT}, got {mode!r}")
+
+
+def _model_id(model) -> int:
+    if isinstance(model, str):
+        key = model.strip().lower()
+        if key in _MODEL_NAMES:
+            return _MODEL_NAMES[key]
+        try:
+            model = float(key)
+        except ValueError:
+            raise ValueError(f"model must be {_MODEL_TEXT}, got {model!r}") from None
+    if not isinstance(model, bool) and model in (SIMPLIFIED, IDENTIFIED):
+        return int(model)
+    raise ValueError(f"model must be {_MODEL_TEXT}, got {model!r}")
 
 
 def _as_int(value, name) -> int:

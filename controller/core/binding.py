@@ -49,7 +49,7 @@ RC_WARN_BACKWARDS = 1  # RcStepOutput.warnings: t < t_last, U not advanced
 _CORE_SOURCES = ("nmpc/cgmres.py", "nmpc/lean.py", "nmpc/gmres.py", "nmpc/rti.py", "schedule.py", "settings.py",
                  "nslqc.py", "model_functions.py", "core/codegen.py", "step_rules.py", "updates.py",
                  "core/c/rolling_core.c", "core/c/rolling_core.h", "core/c/rc_lean.c", "core/c/rc_lean.h")
-_INT_FIELDS = ("mode", "n_horizon", "kmax")
+_INT_FIELDS = ("mode", "model", "n_horizon", "kmax")
 
 
 class CoreError(ValueError):
@@ -84,6 +84,17 @@ def _state_type(n_u: int):
     fields += [("warm_until", ctypes.c_double), ("warm_last", ctypes.c_double), ("warm_events", ctypes.c_int64),
                ("warm_growing", ctypes.c_int32), ("warm_reserved", ctypes.c_int32)]
     return type("RcState", (ctypes.Structure,), {"_fields_": fields})
+
+
+MODEL_TABLE_MAX_POINTS = 256  # RC_MODEL_TABLE_MAX_POINTS (the layout is checked against C at load)
+
+
+class RcModelTable(ctypes.Structure):
+    """RcModelTable of rolling_core.h: the identified model as data (A column-major)."""
+    _fields_ = [("n", ctypes.c_int32), ("reserved", ctypes.c_int32),
+                ("s_h", ctypes.c_double * MODEL_TABLE_MAX_POINTS), ("psi0_d", ctypes.c_double * MODEL_TABLE_MAX_POINTS),
+                ("A", (ctypes.c_double * 16) * MODEL_TABLE_MAX_POINTS),
+                ("B", (ctypes.c_double * 4) * MODEL_TABLE_MAX_POINTS)]
 
 
 @functools.lru_cache(maxsize=None)
@@ -126,6 +137,12 @@ class CoreLibrary:
             "rc_check_structure": (ctypes.c_int, [S, E]),
             "rc_reference": (ctypes.c_int, [S, ctypes.c_double, D, D, D]),
             "rc_solver_create": (vp, [S, vp, vp, E]),
+            "rc_solver_create_model": (vp, [S, vp, vp, vp, E]),
+            "rc_reference_model": (ctypes.c_int, [S, vp, ctypes.c_double, D, D, D]),
+            "rc_model_table_parse": (ctypes.c_int, [ctypes.c_char_p, vp, E]),
+            "rc_model_table_check": (ctypes.c_int, [vp, E]),
+            "rc_model_table_eval": (None, [vp, ctypes.c_double, D, D, D]),
+            "rc_sizeof_model_table": (ctypes.c_size_t, []),
             "rc_solver_free": (None, [vp]),
             "rc_solver_setup_time": (ctypes.c_double, [vp]),
             "rc_solver_heap_bytes": (ctypes.c_size_t, [vp]),
@@ -160,6 +177,9 @@ class CoreLibrary:
         if lib.rc_derivative().decode() != derivative:
             raise RuntimeError(f"{self.path} was built with derivative {lib.rc_derivative().decode()!r}, "
                                f"not {derivative!r}")
+        if lib.rc_sizeof_model_table() != ctypes.sizeof(RcModelTable):
+            raise RuntimeError(f"RcModelTable layout mismatch: C {lib.rc_sizeof_model_table()} bytes, "
+                               f"ctypes {ctypes.sizeof(RcModelTable)}")
         self.State = _state_type(n_u)
         self.state_size = int(lib.rc_sizeof_state())
         if self.state_size != ctypes.sizeof(self.State):
@@ -271,7 +291,8 @@ class CoreLibrary:
         self.lib.rc_settings_default(ctypes.byref(out))
         if settings is not None:
             for name in C_SETTING_FIELDS:
-                value = settings.mode_id if name == "mode" else getattr(settings, name)
+                value = (settings.mode_id if name == "mode" else settings.model_id if name == "model"
+                         else getattr(settings, name))
                 if name == "dummy_weight" and value is None:
                     value = auto_dummy_weight(settings.terminal_weight)
                 if value is None:
@@ -291,12 +312,29 @@ class CoreLibrary:
             return None
         return err.name.decode(), err.message.decode()
 
-    def reference(self, c_settings, t: float):
+    def reference(self, c_settings, t: float, model_table: RcModelTable | None = None):
         out = [ctypes.c_double() for _ in range(3)]
-        status = self.lib.rc_reference(ctypes.byref(c_settings), t, *[ctypes.byref(v) for v in out])
+        table = ctypes.byref(model_table) if model_table is not None else None
+        status = self.lib.rc_reference_model(ctypes.byref(c_settings), table, t, *[ctypes.byref(v) for v in out])
         if status != RC_OK:
-            raise ValueError("reference needs finite schedule settings and time")
+            raise ValueError("reference needs finite schedule settings and time (and the table with "
+                             "model = identified)")
         return tuple(v.value for v in out)
+
+    def parse_model_table(self, text: str | bytes) -> RcModelTable:
+        """The identified table from its CSV text (the core's parser and checks);
+        CoreError(name "model_table") with the core's message if it is refused."""
+        table, err = RcModelTable(), RcError()
+        data = text.encode() if isinstance(text, str) else bytes(text)
+        if self.lib.rc_model_table_parse(data, ctypes.byref(table), ctypes.byref(err)) != RC_OK:
+            raise CoreError(err.name.decode(), err.message.decode())
+        return table
+
+    def model_table_eval(self, table: RcModelTable, s_h: float):
+        """(psi0_d, A, B) of the table at s_h (the core's interpolation)."""
+        A, B, psi = (ctypes.c_double * 16)(), (ctypes.c_double * 4)(), ctypes.c_double()
+        self.lib.rc_model_table_eval(ctypes.byref(table), float(s_h), A, B, ctypes.byref(psi))
+        return psi.value, np.array(A[:]).reshape(4, 4, order="F"), np.array(B[:])
 
     def care(self, A, B, Q, r):
         """(S, iterations) of the C CARE solver."""
@@ -310,12 +348,18 @@ class CoreLibrary:
 class CoreController:
     """RollingController's step, computed by the C core (same call shape)."""
 
-    def __init__(self, library: CoreLibrary, settings: ControllerSettings | None = None, p=None):
+    def __init__(self, library: CoreLibrary, settings: ControllerSettings | None = None, p=None,
+                 model_table: RcModelTable | None = None):
+        """model_table: the identified table (CoreLibrary.parse_model_table), read by
+        the core when settings.model is identified."""
         self.library = lib = library
         self.c_settings = lib.settings(settings, p)
+        self.model_table = model_table
         err = RcError()
-        handle = lib.lib.rc_solver_create(ctypes.byref(self.c_settings), ctypes.cast(lib.allocate, ctypes.c_void_p),
-                                          ctypes.cast(lib.release, ctypes.c_void_p), ctypes.byref(err))
+        table = ctypes.byref(model_table) if model_table is not None else None
+        handle = lib.lib.rc_solver_create_model(ctypes.byref(self.c_settings), table,
+                                                ctypes.cast(lib.allocate, ctypes.c_void_p),
+                                                ctypes.cast(lib.release, ctypes.c_void_p), ctypes.byref(err))
         if not handle:
             raise CoreError(err.name.decode(), err.message.decode())
         self._solver = ctypes.c_void_p(handle)

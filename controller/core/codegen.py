@@ -66,11 +66,11 @@ DEFAULT_DERIVATIVE = "exact"
 OPTIMIZE_GENERATED = True
 NX = 4
 # RcSettings fields (rolling_core.h) in ControllerSettings terms; int fields.
-C_SETTING_FIELDS = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end",
+C_SETTING_FIELDS = ("mode", "model", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end",
                     "s_h_start", "s_h_end", "horizon", "alpha", "zeta", "u_max", "terminal_weight",
                     "n_horizon", "kmax", "dummy_weight", "fallback_residual", "fallback_input",
                     "fallback_hold")
-_INT_FIELDS = ("mode", "n_horizon", "kmax")
+_INT_FIELDS = ("mode", "model", "n_horizon", "kmax")
 _RULE_KINDS = {">=": "RC_RULE_GE", ">": "RC_RULE_GT", "finite": "RC_RULE_FINITE",
                ">setting": "RC_RULE_GT_SETTING", "int>=": "RC_RULE_INT_GE"}
 
@@ -368,6 +368,7 @@ def write_controller_sources(directory, k: int = 5, n_horizon: int = 15, kmax: i
     c += ["", "void rc_settings_default(RcSettings *s) {", "    int i;"]
     values = dataclasses.asdict(defaults)
     values["mode"] = defaults.mode_id
+    values["model"] = defaults.model_id
     values["n_horizon"], values["kmax"] = n_horizon, kmax  # the built structure
     for name in C_SETTING_FIELDS:
         value = values[name]

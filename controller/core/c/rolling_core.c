@@ -17,6 +17,7 @@
 #include <float.h>
 #include <math.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 #include <time.h>
 
@@ -42,6 +43,8 @@ struct RcSolver {
     double setup_time;
     size_t heap_bytes;
     double terminal[RC_NTERMINAL];
+    /* s.model = identified: the table the NSLQC law and its sweep use (a copy) */
+    RcModelTable model_table;
     /* lean update (RC_LEAN): geometry table for p, the update's geometry input */
     RcLeanTable table;
     double geometry[RC_LEAN ? 2 * RC_NG * (RC_N_HORIZON + 1) : 1];
@@ -162,6 +165,16 @@ int rc_validate(const RcSettings *s, RcError *err) {
         set_error(err, "mode", "mode must be 0/'nslqc' or 1/'nmpc', got %.0f%.0s", (double)s->mode, 0.0);
         return RC_ERROR;
     }
+    if (s->model != RC_MODEL_SIMPLIFIED && s->model != RC_MODEL_IDENTIFIED) {
+        set_error(err, "model", "model must be 0/'simplified' or 1/'identified', got %.0f%.0s", (double)s->model, 0.0);
+        return RC_ERROR;
+    }
+    if (s->model == RC_MODEL_IDENTIFIED && s->mode == RC_NMPC) {
+        /* the NMPC update is generated C of the simplified model's graph (rc_update) */
+        set_error(err, "model", "model = 1 (identified) works with mode = 0 (NSLQC) only: NMPC (mode = %.0f) "
+                  "needs the simplified model (model = 0), its update is generated from it%.0s", (double)s->mode, 0.0);
+        return RC_ERROR;
+    }
     for (i = 0; i < RC_NSETTINGS_RULES; ++i) {
         const RcSettingRule *rule = &rc_setting_rules[i];
         const char *field = (const char *)s + rule->offset;
@@ -235,15 +248,28 @@ static void clamp_schedule(RcSettings *s) {
 }
 
 int rc_reference(const RcSettings *settings, double t, double *s_h, double *psi0_ref, double *s_h_rate) {
+    return rc_reference_model(settings, NULL, t, s_h, psi0_ref, s_h_rate);
+}
+
+int rc_reference_model(const RcSettings *settings, const RcModelTable *table, double t, double *s_h,
+                       double *psi0_ref, double *s_h_rate) {
     RcSettings s = *settings;
     double sh;
     if (!(isfinite(t) && isfinite(s.t_start) && isfinite(s.t_end) && s.t_end > s.t_start &&
           isfinite(s.s_h_start) && isfinite(s.s_h_end)))
         return RC_ERROR;
+    if (s.model == RC_MODEL_IDENTIFIED && table == NULL) return RC_ERROR;
     clamp_schedule(&s);
     sh = schedule_s_h(&s, t);
     if (s_h) *s_h = sh;
-    if (psi0_ref) *psi0_ref = psi0_ref_of(sh, s.p);
+    if (psi0_ref) {
+        if (s.model == RC_MODEL_IDENTIFIED) {
+            double A[NXX], B[NX];
+            rc_model_table_eval(table, sh, A, B, psi0_ref);
+        } else {
+            *psi0_ref = psi0_ref_of(sh, s.p);
+        }
+    }
     if (s_h_rate) *s_h_rate = schedule_rate(&s, t);
     return (psi0_ref && !isfinite(*psi0_ref)) ? RC_ERROR : RC_OK;
 }
@@ -417,12 +443,68 @@ int rc_care(const double A[NXX], const double B[NX], const double Q[NXX], double
 /* -- Riccati solution ----------------------------------------------------------- */
 
 static int lq_terms(RcSolver *sv, double s_h, double A[NXX], double B[NX], double *psi) {
+    if (sv->s.model == RC_MODEL_IDENTIFIED) {
+        rc_model_table_eval(&sv->model_table, s_h, A, B, psi);
+        return 0;
+    }
     sv->arg[0] = &s_h;
     sv->arg[1] = sv->s.p;
     sv->res[0] = A;
     sv->res[1] = B;
     sv->res[2] = psi;
     return call(rc_lq_terms, sv->arg, sv->res, sv->iw, sv->w);
+}
+
+/* dS/dt = -(S A + A' S - S B B' S / r + Q), symmetrised (nslqc.riccati_functions' rate). */
+static void riccati_rate_of(const double A[NXX], const double B[NX], const double S[NXX], const double q[NX],
+                            double r, double rate[NXX]) {
+    double SB[NX], raw[NXX];
+    int i, j, k;
+    for (i = 0; i < NX; ++i) {
+        SB[i] = 0;
+        for (k = 0; k < NX; ++k) SB[i] += S[i + k * NX] * B[k];
+    }
+    for (i = 0; i < NX; ++i)
+        for (j = 0; j < NX; ++j) {
+            double v = SB[i] * SB[j] / r - (i == j ? q[i] : 0.0);
+            for (k = 0; k < NX; ++k) v -= S[i + k * NX] * A[k + j * NX] + A[k + i * NX] * S[k + j * NX];
+            raw[i + j * NX] = v;
+        }
+    for (i = 0; i < NX; ++i)
+        for (j = 0; j < NX; ++j) rate[i + j * NX] = 0.5 * (raw[i + j * NX] + raw[j + i * NX]);
+}
+
+static void identified_rate(const RcSolver *sv, double t, const double S[NXX], const double q[NX], double rate[NXX]) {
+    double A[NXX], B[NX], psi;
+    rc_model_table_eval(&sv->model_table, schedule_s_h(&sv->s, t), A, B, &psi);
+    riccati_rate_of(A, B, S, q, sv->s.r, rate);
+}
+
+/* One grid interval of the sweep on the identified table, S(t0) -> S(t0 - h):
+ * RC_RICCATI_SUBSTEPS classical RK4 steps backward, as rc_riccati_interval does for
+ * the simplified model.  Hand-written because the table is run-time data (a file
+ * read at initialisation): the generated sweep is the simplified model's CasADi
+ * graph, fixed when the C is generated; the table's A, B are cheap to interpolate,
+ * so the sweep needs no generated code. */
+static void identified_interval(const RcSolver *sv, const double S0[NXX], double t0, double h, const double q[NX],
+                                double S1[NXX], double rate1[NXX]) {
+    double y[NXX], k1[NXX], k2[NXX], k3[NXX], k4[NXX], tmp[NXX], k = h / RC_RICCATI_SUBSTEPS;
+    int j, e;
+    memcpy(y, S0, sizeof y);
+    for (j = 0; j < RC_RICCATI_SUBSTEPS; ++j) {
+        double ta = t0 - j * k, tm = t0 - (j + 0.5) * k, tb = t0 - (j + 1) * k;
+        /* d/dtau S = -dS/dt in reversed time tau = t0 - t */
+        identified_rate(sv, ta, y, q, k1);
+        for (e = 0; e < NXX; ++e) tmp[e] = y[e] - 0.5 * k * k1[e];
+        identified_rate(sv, tm, tmp, q, k2);
+        for (e = 0; e < NXX; ++e) tmp[e] = y[e] - 0.5 * k * k2[e];
+        identified_rate(sv, tm, tmp, q, k3);
+        for (e = 0; e < NXX; ++e) tmp[e] = y[e] - k * k3[e];
+        identified_rate(sv, tb, tmp, q, k4);
+        for (e = 0; e < NXX; ++e) y[e] -= (k / 6) * (k1[e] + 2 * k2[e] + 2 * k3[e] + k4[e]);
+    }
+    memcpy(S1, y, sizeof y);
+    identified_rate(sv, t0 - h, y, q, rate1);
 }
 
 static int solve_riccati(RcSolver *sv, RcError *err) {
@@ -456,10 +538,14 @@ static int solve_riccati(RcSolver *sv, RcError *err) {
     /* reversed time tau_i = i * (duration / n) (numpy.linspace), knot n - i = t_end - tau_i */
     step = duration / n;
     memcpy(cur, sv->S_f, sizeof cur);
-    sv->arg[0] = &sv->s.t_end; sv->arg[1] = cur; sv->arg[2] = sched; sv->arg[3] = q; sv->arg[4] = &sv->s.r;
-    sv->arg[5] = s->p;
-    sv->res[0] = rate;
-    if (call(rc_riccati_rate, sv->arg, sv->res, sv->iw, sv->w)) return RC_ERROR;
+    if (s->model == RC_MODEL_IDENTIFIED) {
+        identified_rate(sv, s->t_end, cur, q, rate);
+    } else {
+        sv->arg[0] = &sv->s.t_end; sv->arg[1] = cur; sv->arg[2] = sched; sv->arg[3] = q; sv->arg[4] = &sv->s.r;
+        sv->arg[5] = s->p;
+        sv->res[0] = rate;
+        if (call(rc_riccati_rate, sv->arg, sv->res, sv->iw, sv->w)) return RC_ERROR;
+    }
     sv->knot[n] = s->t_end;
     memcpy(sv->S + (size_t)n * NXX, cur, sizeof cur);
     memcpy(sv->dS + (size_t)n * NXX, rate, sizeof rate);
@@ -467,10 +553,16 @@ static int solve_riccati(RcSolver *sv, RcError *err) {
         double tau_next = i + 1 == n ? duration : (double)(i + 1) * step;
         double t0 = s->t_end - (double)i * step, t1 = s->t_end - tau_next, h = t0 - t1;
         double *S_next = sv->S + (size_t)(n - i - 1) * NXX, *dS_next = sv->dS + (size_t)(n - i - 1) * NXX;
-        sv->arg[0] = sv->S + (size_t)(n - i) * NXX; sv->arg[1] = &t0; sv->arg[2] = &h; sv->arg[3] = sched;
-        sv->arg[4] = q; sv->arg[5] = &sv->s.r; sv->arg[6] = s->p;
-        sv->res[0] = S_next; sv->res[1] = dS_next;
-        if (call(rc_riccati_interval, sv->arg, sv->res, sv->iw, sv->w) || !all_finite(S_next, NXX)) {
+        int failed = 0;
+        if (s->model == RC_MODEL_IDENTIFIED) {
+            identified_interval(sv, sv->S + (size_t)(n - i) * NXX, t0, h, q, S_next, dS_next);
+        } else {
+            sv->arg[0] = sv->S + (size_t)(n - i) * NXX; sv->arg[1] = &t0; sv->arg[2] = &h; sv->arg[3] = sched;
+            sv->arg[4] = q; sv->arg[5] = &sv->s.r; sv->arg[6] = s->p;
+            sv->res[0] = S_next; sv->res[1] = dS_next;
+            failed = call(rc_riccati_interval, sv->arg, sv->res, sv->iw, sv->w);
+        }
+        if (failed || !all_finite(S_next, NXX)) {
             set_error(err, "", "the Riccati sweep diverged at t = %.6g s%.0s", t1, 0.0);
             return RC_ERROR;
         }
@@ -562,6 +654,11 @@ double rc_nslqc_law(RcSolver *sv, double t, const double x[NX]) {
 /* -- solver ----------------------------------------------------------------------- */
 
 RcSolver *rc_solver_create(const RcSettings *settings, RcAllocate allocate, RcFree release, RcError *err) {
+    return rc_solver_create_model(settings, NULL, allocate, release, err);
+}
+
+RcSolver *rc_solver_create_model(const RcSettings *settings, const RcModelTable *table, RcAllocate allocate,
+                                 RcFree release, RcError *err) {
     RcSolver *sv;
     double started = thread_cpu_time();
     if (err) { err->name[0] = 0; err->message[0] = 0; }
@@ -570,6 +667,13 @@ RcSolver *rc_solver_create(const RcSettings *settings, RcAllocate allocate, RcFr
         return NULL;
     }
     if (rc_validate(settings, err) != RC_OK) return NULL;
+    if (settings->model == RC_MODEL_IDENTIFIED) {
+        if (table == NULL) {
+            set_error(err, "model", "model = 1 (identified) needs the identified table%.0s%.0s", 0.0, 0.0);
+            return NULL;
+        }
+        if (rc_model_table_check(table, err) != RC_OK) return NULL;
+    }
     sv = (RcSolver *)allocate(1, sizeof(RcSolver));
     if (sv == NULL) {
         set_error(err, "", "out of memory (%.0f bytes)%.0s", (double)sizeof(RcSolver), 0.0);
@@ -579,6 +683,7 @@ RcSolver *rc_solver_create(const RcSettings *settings, RcAllocate allocate, RcFr
     sv->allocate = allocate;
     sv->release = release;
     sv->s = *settings;
+    if (settings->model == RC_MODEL_IDENTIFIED) sv->model_table = *table;
     clamp_schedule(&sv->s);
     sv->heap_bytes = sizeof(RcSolver);
     rc_runtime_vector(&sv->s, sv->s.t_start, sv->par);
@@ -777,7 +882,12 @@ static void check_loss(RcState *st, double t, const double *x, RcStepOutput *out
 
 static void fill_reference(RcSolver *sv, double t, RcStepOutput *out) {
     out->s_h = schedule_s_h(&sv->s, t);
-    out->psi0_ref = psi0_ref_of(out->s_h, sv->s.p);
+    if (sv->s.model == RC_MODEL_IDENTIFIED) {
+        double A[NXX], B[NX];
+        rc_model_table_eval(&sv->model_table, out->s_h, A, B, &out->psi0_ref);
+    } else {
+        out->psi0_ref = psi0_ref_of(out->s_h, sv->s.p);
+    }
 }
 
 int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutput *out) {
@@ -890,4 +1000,182 @@ int rc_step(RcSolver *sv, RcState *st, double t, const double x[NX], RcStepOutpu
     check_loss(st, t, x, out);
     out->solve_time = thread_cpu_time() - started;
     return RC_OK;
+}
+
+/* -- the identified model's table ---------------------------------------------------- */
+
+size_t rc_sizeof_model_table(void) { return sizeof(RcModelTable); }
+
+static void table_error(RcError *err, const char *message) {
+    if (err == NULL) return;
+    snprintf(err->name, sizeof err->name, "%s", "model_table");
+    snprintf(err->message, sizeof err->message, "identified table: %s", message);
+}
+
+int rc_model_table_check(const RcModelTable *tb, RcError *err) {
+    char message[200];
+    int i, e;
+    if (tb == NULL || tb->n < 2 || tb->n > RC_MODEL_TABLE_MAX_POINTS) {
+        snprintf(message, sizeof message, "needs 2 to %d points in s_h, has %d", RC_MODEL_TABLE_MAX_POINTS,
+                 tb == NULL ? 0 : (int)tb->n);
+        table_error(err, message);
+        return RC_ERROR;
+    }
+    for (i = 0; i < tb->n; ++i) {
+        int finite = isfinite(tb->s_h[i]) && isfinite(tb->psi0_d[i]);
+        for (e = 0; e < NXX; ++e) finite = finite && isfinite(tb->A[i][e]);
+        for (e = 0; e < NX; ++e) finite = finite && isfinite(tb->B[i][e]);
+        if (!finite) {
+            snprintf(message, sizeof message, "point %d (s_h = %g) has a value that is not finite", i + 1, tb->s_h[i]);
+            table_error(err, message);
+            return RC_ERROR;
+        }
+        if (i > 0 && !(tb->s_h[i] > tb->s_h[i - 1])) {
+            snprintf(message, sizeof message, "s_h must be strictly ascending: point %d has %.10g after %.10g",
+                     i + 1, tb->s_h[i], tb->s_h[i - 1]);
+            table_error(err, message);
+            return RC_ERROR;
+        }
+    }
+    return RC_OK;
+}
+
+void rc_model_table_eval(const RcModelTable *tb, double s_h, double A[NXX], double B[NX], double *psi0_d) {
+    /* identification.interpolate: i = clip(searchsorted(s, s_h) - 1, 0, n - 2), a clipped to [0, 1] */
+    int lo = 0, hi = tb->n, i, e;
+    double a;
+    while (lo < hi) { /* first index with s[i] >= s_h */
+        int mid = (lo + hi) / 2;
+        if (tb->s_h[mid] < s_h) lo = mid + 1; else hi = mid;
+    }
+    i = lo - 1;
+    if (i < 0) i = 0;
+    if (i > tb->n - 2) i = tb->n - 2;
+    a = clamp((s_h - tb->s_h[i]) / (tb->s_h[i + 1] - tb->s_h[i]), 0.0, 1.0);
+    for (e = 0; e < NXX; ++e) A[e] = (1 - a) * tb->A[i][e] + a * tb->A[i + 1][e];
+    for (e = 0; e < NX; ++e) B[e] = (1 - a) * tb->B[i][e] + a * tb->B[i + 1][e];
+    *psi0_d = (1 - a) * tb->psi0_d[i] + a * tb->psi0_d[i + 1];
+}
+
+/* The columns read: s_h, psi0_d, A11..A44 (row-major in the file), B1..B4. */
+enum { COL_S_H = 0, COL_PSI0_D = 1, COL_A = 2, COL_B = COL_A + NXX, COL_READ = COL_B + NX, MAX_COLUMNS = 64 };
+
+static const char *line_end(const char *p) {
+    while (*p && *p != '\n') ++p;
+    return p;
+}
+
+/* Column index of the header's field [a, b) (spaces and a CR trimmed), -1 if not read. */
+static int column_of(const char *a, const char *b) {
+    char name[16];
+    size_t n;
+    int i, j;
+    while (a < b && (*a == ' ' || *a == '\t')) ++a;
+    while (b > a && (b[-1] == ' ' || b[-1] == '\t' || b[-1] == '\r')) --b;
+    n = (size_t)(b - a);
+    if (n == 0 || n >= sizeof name) return -1;
+    memcpy(name, a, n);
+    name[n] = 0;
+    if (strcmp(name, "s_h") == 0) return COL_S_H;
+    if (strcmp(name, "psi0_d") == 0) return COL_PSI0_D;
+    if (n == 3 && name[0] == 'A' && name[1] >= '1' && name[1] <= '4' && name[2] >= '1' && name[2] <= '4') {
+        i = name[1] - '1'; j = name[2] - '1';
+        return COL_A + i + j * NX; /* A_ij at column-major index i + 4 j */
+    }
+    if (n == 2 && name[0] == 'B' && name[1] >= '1' && name[1] <= '4') return COL_B + (name[1] - '1');
+    return -1;
+}
+
+int rc_model_table_parse(const char *text, RcModelTable *tb, RcError *err) {
+    const char *p = text, *end;
+    int where[MAX_COLUMNS], n_columns = 0, found[COL_READ], c, line = 2;
+    char message[220];
+    size_t format_length = strlen(RC_MODEL_TABLE_FORMAT);
+    if (tb == NULL) return RC_ERROR;
+    memset(tb, 0, sizeof *tb);
+    if (text == NULL) {
+        table_error(err, "no text");
+        return RC_ERROR;
+    }
+    /* 1. the format line: "# snake-identified-model/1" then a space or the end of the line */
+    end = line_end(p);
+    if (!(strncmp(p, "# ", 2) == 0 && (size_t)(end - p) >= 2 + format_length &&
+          strncmp(p + 2, RC_MODEL_TABLE_FORMAT, format_length) == 0 &&
+          (p[2 + format_length] == ' ' || p[2 + format_length] == '\n' || p[2 + format_length] == '\r' ||
+           p[2 + format_length] == 0))) {
+        snprintf(message, sizeof message, "not a %s table (its first line must be \"# %s ...\", got \"%.40s\")",
+                 RC_MODEL_TABLE_FORMAT, RC_MODEL_TABLE_FORMAT, p);
+        for (c = 0; message[c]; ++c)
+            if (message[c] == '\n' || message[c] == '\r') message[c] = ' ';
+        table_error(err, message);
+        return RC_ERROR;
+    }
+    p = *end ? end + 1 : end;
+    /* 2. the header */
+    end = line_end(p);
+    for (c = 0; c < COL_READ; ++c) found[c] = 0;
+    while (p <= end && n_columns < MAX_COLUMNS) {
+        const char *comma = p;
+        while (comma < end && *comma != ',') ++comma;
+        where[n_columns] = column_of(p, comma);
+        if (where[n_columns] >= 0) found[where[n_columns]] += 1;
+        ++n_columns;
+        p = comma + 1;
+    }
+    for (c = 0; c < COL_READ; ++c)
+        if (found[c] != 1) {
+            snprintf(message, sizeof message, "the header (line 2) must name each of s_h, psi0_d, A11..A44, "
+                     "B1..B4 once (column %d %s)", c + 1, found[c] ? "named twice" : "missing");
+            table_error(err, message);
+            return RC_ERROR;
+        }
+    p = *end ? end + 1 : end;
+    /* 3. one line per point */
+    while (*p) {
+        double values[COL_READ];
+        int column = 0;
+        end = line_end(p);
+        ++line;
+        {
+            const char *q = p;
+            while (q < end && (*q == ' ' || *q == '\t' || *q == '\r')) ++q;
+            if (q == end) { p = *end ? end + 1 : end; continue; } /* blank line */
+        }
+        if (tb->n >= RC_MODEL_TABLE_MAX_POINTS) {
+            snprintf(message, sizeof message, "more than %d points", RC_MODEL_TABLE_MAX_POINTS);
+            table_error(err, message);
+            return RC_ERROR;
+        }
+        for (c = 0; c < COL_READ; ++c) values[c] = NAN;
+        while (p <= end && column < n_columns) {
+            const char *comma = p;
+            while (comma < end && *comma != ',') ++comma;
+            if (where[column] >= 0) {
+                char *stop = NULL;
+                double v = strtod(p, &stop);
+                while (stop < comma && (*stop == ' ' || *stop == '\t' || *stop == '\r')) ++stop;
+                if (stop == p || stop != comma) {
+                    snprintf(message, sizeof message, "line %d, column %d: not a number", line, column + 1);
+                    table_error(err, message);
+                    return RC_ERROR;
+                }
+                values[where[column]] = v;
+            }
+            ++column;
+            p = comma + 1;
+        }
+        if (column != n_columns || p <= end) {
+            snprintf(message, sizeof message, "line %d has %s fields than the header's %d", line,
+                     column < n_columns ? "fewer" : "more", n_columns);
+            table_error(err, message);
+            return RC_ERROR;
+        }
+        tb->s_h[tb->n] = values[COL_S_H];
+        tb->psi0_d[tb->n] = values[COL_PSI0_D];
+        for (c = 0; c < NXX; ++c) tb->A[tb->n][c] = values[COL_A + c];
+        for (c = 0; c < NX; ++c) tb->B[tb->n][c] = values[COL_B + c];
+        tb->n += 1;
+        p = *end ? end + 1 : end;
+    }
+    return rc_model_table_check(tb, err);
 }

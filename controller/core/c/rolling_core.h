@@ -83,6 +83,14 @@ extern "C" {
 
 enum { RC_NSLQC = 0, RC_NMPC = 1 };
 
+/* RcSettings.model: the model the NSLQC law and its Riccati sweep use.
+ * RC_MODEL_SIMPLIFIED: the paper's model (the generated functions of rc_casadi.c);
+ * RC_MODEL_IDENTIFIED: a table identified from the multibody robot
+ * (fmu_src/multibody/identification.py, RcModelTable below), given to
+ * rc_solver_create_model.  NMPC needs the simplified model (its update is
+ * generated from it): rc_validate refuses mode = NMPC with model = identified. */
+enum { RC_MODEL_SIMPLIFIED = 0, RC_MODEL_IDENTIFIED = 1 };
+
 /* Return codes of rc_step / rc_start / rc_validate. */
 enum { RC_OK = 0, RC_DISCARD = 1, RC_ERROR = -1 };
 
@@ -92,6 +100,7 @@ enum { RC_WARN_BACKWARDS = 1 /* t < t_last: U not advanced (elapsed taken as 0) 
 /* Run-time settings (names = the controller FMU's parameters, controller/settings.py). */
 typedef struct {
     int mode;                 /* RC_NSLQC or RC_NMPC */
+    int model;                /* RC_MODEL_SIMPLIFIED or RC_MODEL_IDENTIFIED (NSLQC only) */
     double q_theta, q_psi0, q_dtheta, q_dpsi0; /* Q = diag(...) >= 0 */
     double r;                 /* input weight > 0 */
     double t_start, t_end;    /* schedule interval, t_end > t_start */
@@ -152,6 +161,36 @@ typedef struct {
 
 typedef struct RcSolver RcSolver;
 
+/* The identified model as data: per s_h (strictly ascending) the settled
+ * equilibrium roll psi0_d and the continuous-time linearisation about it,
+ * dx/dt = A (x - [0, psi0_d, 0, 0]) + B u.  Between points A, B and psi0_d are
+ * interpolated linearly in s_h, held at the ends (the rule of
+ * fmu_src/multibody/identification.py's interpolate).  Plain data. */
+#define RC_MODEL_TABLE_FORMAT "snake-identified-model/1"
+#define RC_MODEL_TABLE_MAX_POINTS 256
+typedef struct {
+    int32_t n;                /* points, 2 .. RC_MODEL_TABLE_MAX_POINTS */
+    int32_t reserved;         /* 0 (padding) */
+    double s_h[RC_MODEL_TABLE_MAX_POINTS];
+    double psi0_d[RC_MODEL_TABLE_MAX_POINTS];
+    double A[RC_MODEL_TABLE_MAX_POINTS][RC_NX * RC_NX]; /* column-major */
+    double B[RC_MODEL_TABLE_MAX_POINTS][RC_NX];
+} RcModelTable;
+
+/* Parse the identification's CSV (identified_model.csv, NUL-terminated text):
+ * a first line "# snake-identified-model/1 ...", a header naming the columns
+ * (s_h, psi0_d, A11 .. A44 row-major, B1 .. B4 are read; others ignored), one
+ * line per s_h.  Then rc_model_table_check.  RC_OK, or RC_ERROR with err filled
+ * (wrong format version, missing column, unreadable or non-finite value,
+ * too few / too many points, s_h not strictly ascending). */
+int rc_model_table_parse(const char *text, RcModelTable *table, RcError *err);
+/* n in range, every value finite, s_h strictly ascending: RC_OK or RC_ERROR. */
+int rc_model_table_check(const RcModelTable *table, RcError *err);
+/* (A column-major, B, psi0_d) at s_h, interpolated as above. */
+void rc_model_table_eval(const RcModelTable *table, double s_h, double A[RC_NX * RC_NX], double B[RC_NX],
+                         double *psi0_d);
+size_t rc_sizeof_model_table(void);
+
 /* FMI 2.0 memory callbacks (calloc-like / free). */
 typedef void *(*RcAllocate)(size_t nobj, size_t size);
 typedef void (*RcFree)(void *obj);
@@ -176,12 +215,21 @@ int rc_check_structure(const RcSettings *s, RcError *err);
  * valid interval), psi0_d(s_h(t)), and the right derivative of s_h.  RC_ERROR
  * if t or the schedule settings are not finite. */
 int rc_reference(const RcSettings *s, double t, double *s_h, double *psi0_ref, double *s_h_rate);
+/* The same for either model: psi0_d from the table when s->model = identified
+ * (RC_ERROR if the table is NULL then); the table is not read otherwise. */
+int rc_reference_model(const RcSettings *s, const RcModelTable *table, double t, double *s_h, double *psi0_ref,
+                       double *s_h_rate);
 
 /* Validate, copy the settings, solve the algebraic Riccati equation at t_end
  * and the backward Riccati differential equation over the schedule (fixed-step
  * RK4, grid of RC_RICCATI_GRID_STEP, at most RC_RICCATI_MAX_INTERVALS intervals:
  * a longer schedule gets a coarser grid).  NULL with err filled on failure. */
 RcSolver *rc_solver_create(const RcSettings *s, RcAllocate allocate, RcFree release, RcError *err);
+/* The same with the identified table (copied: the caller may free it after):
+ * needed when s->model = identified (checked by rc_model_table_check), not read
+ * otherwise (rc_solver_create(s, ...) = rc_solver_create_model(s, NULL, ...)). */
+RcSolver *rc_solver_create_model(const RcSettings *s, const RcModelTable *table, RcAllocate allocate,
+                                 RcFree release, RcError *err);
 void rc_solver_free(RcSolver *solver);
 
 /* The validated settings with the schedule ends clamped (what the solver uses). */
