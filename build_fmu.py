@@ -67,6 +67,9 @@ def main(argv=None):
     native.add_argument("--derivative", choices=DERIVATIVES,
                         help=f"C/GMRES update (default: {FMU_DERIVATIVE}: >= 5x cheaper than exact with its optimality; "
                              "exact: the reference, 5x slower)")
+    parser.add_argument("--identified-table", type=Path, metavar="CSV",
+                        help="both controller FMUs ship this identified model (identified_model.csv of "
+                             "python -m fmu_src.multibody.identification) for their parameter model = 1")
     args = parser.parse_args(argv)
     if args.n_horizon is not None and args.n_horizon < 1 or args.kmax is not None and args.kmax < 1 \
             or args.u_max is not None and not args.u_max >= 0:
@@ -86,11 +89,11 @@ def build(args):
         if args.only in (None, "native-controller"):
             print(build_native_controller_fmu(edition_folder(args.out, version), k=args.k, n_horizon=args.n_horizon,
                                               kmax=args.kmax, u_max=args.u_max, derivative=args.derivative,
-                                              fmi_version=version))
+                                              fmi_version=version, identified_table=args.identified_table))
     if 2 not in args.fmi_version:
         return
     if args.only in (None, "controller"):
-        print(build_controller_fmu(args.out, k=args.k))
+        print(build_controller_fmu(args.out, k=args.k, identified_table=args.identified_table))
     if args.only in (None, "multibody"):
         from fmu_src.multibody.build import build_multibody_fmu  # needs mujoco at build time only here
         print(build_multibody_fmu(args.out, k=args.k))

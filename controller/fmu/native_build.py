@@ -17,6 +17,7 @@ equation is solved in C.
 """
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 from fmu_src.fmi import build as fmi_build
@@ -36,6 +37,11 @@ _KINDS = {"input": "input", "output": "discrete_output", "parameter": "parameter
 # further from the optimum; "rti" (mode 2's update) is beyond the paper.
 # --derivative exact builds the reference.
 FMU_DERIVATIVE = "lean-fwc4"
+
+# The identified model's table in the FMU (parameter model = 1): this file of
+# resources/, read by model.c at initialisation (the format of
+# fmu_src/multibody/identification.py's identified_model.csv).
+IDENTIFIED_TABLE_NAME = "identified_model.csv"
 
 
 def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None = None,
@@ -82,6 +88,7 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
         f"#define RCFMU_N_HORIZON {n_horizon}",
         f"#define RCFMU_KMAX {kmax}",
         f"#define RCFMU_BOUNDED {int(bounded)}",
+        f"#define RCFMU_IDENTIFIED_TABLE {fmi_build.c_string(IDENTIFIED_TABLE_NAME)}",
     ])
     outputs = [vr for vr, v in enumerate(fmu_variables) if v.kind == "discrete_output"]
     parameters = [vr for vr, v in enumerate(fmu_variables) if v.kind == "parameter"]
@@ -119,10 +126,41 @@ def controller_spec(k: int = 5, n_horizon: int | None = None, kmax: int | None =
     )
 
 
+def identified_table_text(identified_table) -> str:
+    """The CSV text of an identified table: identified_model.csv, or the .json beside
+    which the identification writes it (fmu_src/multibody/identification.write_table).
+    Only read here: the C core checks it (a bad table is refused at initialisation)."""
+    path = Path(identified_table)
+    if path.suffix == ".json":
+        path = path.with_suffix(".csv")
+    if not path.is_file():
+        raise FileNotFoundError(f"identified table {path} not found (python -m fmu_src.multibody.identification "
+                                "--out DIR writes DIR/identified_model.csv)")
+    return path.read_text()
+
+
+def add_identified_table(fmu_path, text: str) -> None:
+    """Put the identified table's CSV text into the FMU's resources/ (IDENTIFIED_TABLE_NAME)."""
+    with zipfile.ZipFile(fmu_path, "a", zipfile.ZIP_DEFLATED) as archive:
+        if f"resources/{IDENTIFIED_TABLE_NAME}" in archive.namelist():
+            raise ValueError(f"{fmu_path} already has resources/{IDENTIFIED_TABLE_NAME}")
+        archive.writestr(f"resources/{IDENTIFIED_TABLE_NAME}", text)
+
+
 def build_native_controller_fmu(out_dir: str | Path = "build", k: int = 5, n_horizon: int | None = None,
                                 kmax: int | None = None, u_max: float | None = None,
-                                derivative: str | None = None, fmi_version: int = 2) -> Path:
+                                derivative: str | None = None, fmi_version: int = 2,
+                                identified_table=None) -> Path:
     """Build ``<out_dir>/RollingControllerNative.fmu`` (the FMI ``fmi_version`` edition:
-    2.0, or 3.0 plain fixed-step Co-Simulation); returns its path."""
-    return fmi_build.build_fmu(controller_spec(k, n_horizon, kmax, u_max, derivative), out_dir,
-                                fmi_version=fmi_version)
+    2.0, or 3.0 plain fixed-step Co-Simulation); returns its path.
+
+    identified_table: the table of parameter model = 1 (identified_model.csv of
+    fmu_src/multibody/identification.py, or its .json), shipped as
+    resources/identified_model.csv; None: the FMU has none, and model = 1 is an
+    error at initialisation naming the missing file."""
+    text = None if identified_table is None else identified_table_text(identified_table)  # before the build
+    fmu = fmi_build.build_fmu(controller_spec(k, n_horizon, kmax, u_max, derivative), out_dir,
+                              fmi_version=fmi_version)
+    if text is not None:
+        add_identified_table(fmu, text)
+    return fmu

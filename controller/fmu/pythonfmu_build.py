@@ -14,13 +14,15 @@ casadi in the host interpreter:
 * the controller bundle exported by the library for the passive joint k
   (serialised CasADi functions and the compiled C/GMRES update for this
   platform);
-* a manifest with k, the parameter tables and defaults, and the file names.
+* a manifest with k, the parameter tables and defaults, and the file names;
+* the identified model's table (parameter model = 1) as
+  ``identified_model.csv`` if the build was given one (--identified-table).
 
 The pythonfmu step runs in a fresh interpreter: the builder imports the slave
 and leaves it, and ``sys.path`` entries, behind, which would otherwise shadow
 the FMU's own copy when the caller loads the FMU in the same process.
 
-    python -m controller.fmu.pythonfmu_build --out build/ [--k 5]
+    python -m controller.fmu.pythonfmu_build --out build/ [--k 5] [--identified-table CSV]
 """
 from __future__ import annotations
 
@@ -61,16 +63,20 @@ class ControllerFmuBuildError(RuntimeError):
     pass
 
 
-def build_controller_fmu(out_dir, k: int = 5, controller_package=None) -> Path:
+def build_controller_fmu(out_dir, k: int = 5, controller_package=None, identified_table=None) -> Path:
     """Build RollingController.fmu into ``out_dir`` and return its path.
 
     ``controller_package`` is the folder of the controller package to vendor
-    (default: this repository's ``controller/``).
+    (default: this repository's ``controller/``).  ``identified_table``: the
+    table of parameter model = 1 (identified_model.csv or its .json), shipped in
+    resources/ (None: none; model = 1 is then an error at initialisation).
     """
     out_dir = Path(out_dir).resolve()
     command = [sys.executable, "-m", "controller.fmu.pythonfmu_build", "--out", str(out_dir), "--k", str(k)]
     if controller_package is not None:
         command += ["--controller-package", str(Path(controller_package).resolve())]
+    if identified_table is not None:
+        command += ["--identified-table", str(Path(identified_table).resolve())]
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
     result = subprocess.run(command, cwd=REPO_ROOT, env=env, capture_output=True, text=True)
@@ -129,8 +135,10 @@ def _this_platform() -> str:
     return pythonfmu_build.this_platform(ControllerFmuBuildError)
 
 
-def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> Path:
+def _build_in_this_process(out_dir: Path, k: int, controller_package: Path, identified_table=None) -> Path:
     import casadi
+    from controller.fmu.native_build import IDENTIFIED_TABLE_NAME, identified_table_text
+    table_text = None if identified_table is None else identified_table_text(identified_table)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu_path = out_dir / FMU_FILE_NAME
@@ -151,13 +159,18 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
             "unit_exponents": UNIT_EXPONENTS,
             "casadi_version": casadi.__version__,
             "platform": f"{platform.system()}-{platform.machine()}",
+            "identified_table": IDENTIFIED_TABLE_NAME,  # the slave looks for it there (model = 1)
         }
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+        project_files = [staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME]
+        if table_text is not None:
+            (staging / IDENTIFIED_TABLE_NAME).write_text(table_text, encoding="utf-8")
+            project_files.append(staging / IDENTIFIED_TABLE_NAME)
         # the shim (fmu_src/pythonfmu/shim/fmi2_shim.c, shared with the multibody plant) becomes the
         # FMU's binary, pythonfmu's binary moves beside it as PYTHONFMU_BINARY
         pythonfmu_build.build_pythonfmu_fmu(
             fmu_path, staging, pythonfmu_build.slave_stem(SLAVE_STEM, SLAVE_IMPLEMENTATION, manifest["build_id"]),
-            SLAVE_IMPLEMENTATION, [staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME],
+            SLAVE_IMPLEMENTATION, project_files,
             PYTHONFMU_BINARY, "numpy, scipy, casadi", "controller/fmu/pythonfmu_build.py", ControllerFmuBuildError)
     return fmu_path
 
@@ -168,8 +181,12 @@ def main(argv=None):
     parser.add_argument("--k", type=int, default=5, help="passive joint index (default: 5)")
     parser.add_argument("--controller-package", default=str(DEFAULT_CONTROLLER_PACKAGE),
                         help="controller package folder to vendor (default: this repository's)")
+    parser.add_argument("--identified-table", type=Path,
+                        help="identified_model.csv (or .json) of fmu_src/multibody/identification.py, "
+                             "shipped for parameter model = 1")
     args = parser.parse_args(argv)
-    path = _build_in_this_process(Path(args.out).resolve(), args.k, Path(args.controller_package))
+    path = _build_in_this_process(Path(args.out).resolve(), args.k, Path(args.controller_package),
+                                  args.identified_table)
     print(path)
 
 

@@ -50,7 +50,7 @@ BUILD_ID_ATTRIBUTE = "_rolling_controller_fmu_build_id"
 # time, shared with the native controller FMU), in value-reference order.
 # Settings of the controller library (the rest of the parameters are robot parameters):
 SETTINGS = ("mode", "q_theta", "q_psi0", "q_dtheta", "q_dpsi0", "r", "t_start", "t_end", "s_h_start",
-            "s_h_end", "horizon", "alpha", "n_horizon", "zeta", "kmax", "u_max", "terminal_weight")
+            "s_h_end", "horizon", "alpha", "n_horizon", "zeta", "kmax", "u_max", "terminal_weight", "model")
 STATE_INPUTS = ("theta", "psi0", "dtheta", "dpsi0")
 # Largest NMPC structures accepted: the C/GMRES update for them is generated
 # and compiled at fmi2ExitInitializationMode when neither the bundle nor the
@@ -118,6 +118,7 @@ class _ControllerLibrary:
     """Every call the slave makes into the controller library, in one place."""
 
     def __init__(self, package, manifest: dict, resources: Path):
+        self.resources = resources
         self.package = package
         self.manifest = manifest
         self.bundle_dir = resources / manifest["bundle_dir"]
@@ -127,19 +128,34 @@ class _ControllerLibrary:
         import numpy as np
         return np.array([robot[name] for name in self.manifest["robot_parameters"]], dtype=float)
 
+    def identified_table(self, settings: dict):
+        """The identified table's path for model = 1 (None otherwise: the core then
+        decides, e.g. refuses NMPC); ValueError if this FMU carries none."""
+        if int(settings.get("model", 0)) == 0:
+            return None
+        path = self.resources / self.manifest.get("identified_table", "identified_model.csv")
+        if not path.is_file():
+            raise ValueError(f"model = 1 (identified) needs the identified table {path}: this FMU was built "
+                             "without one (controller/fmu/pythonfmu_build.py --identified-table)")
+        return path
+
     def make_controller(self, settings: dict, robot: dict):
         """(controller, warnings it raised).  The library raises ValueError
-        naming the parameter for bad settings and robot parameters."""
+        naming the parameter for bad settings, robot parameters and tables."""
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             controller = self.package.RollingController.from_bundle(
                 self.bundle_dir, self.package.ControllerSettings(**settings),
-                p=self.parameter_vector(robot))
+                p=self.parameter_vector(robot), identified_table=self.identified_table(settings))
         return controller, [str(w.message) for w in caught]
 
     def reference(self, settings: dict, robot: dict, t: float):
         """(s_h(t), psi0_d(s_h(t))) of the schedule these values give, without
-        building a controller (no Riccati solve, no compilation)."""
+        building a controller (no Riccati solve, no compilation); with model = 1
+        from the controller on the identified table (the core's interpolation)."""
+        if int(settings.get("model", 0)) != 0:
+            controller, _ = self.make_controller(settings, robot)
+            return self.schedule(controller, t)
         if self._model is None:
             self._model = self.package.ModelFunctions.load(self.bundle_dir / "model")
         model = self._model.with_parameters(self.parameter_vector(robot))

@@ -68,8 +68,12 @@ SETTINGS = {  # name -> (unit, description); defaults are ControllerSettings' (s
     "terminal_weight": ("", "NMPC terminal cost weight on the LQ cost-to-go, faded as the horizon "
                             "grows; 1 (default) = recovers from the largest disturbances, 0 = the paper's "
                             "formulation (eq. 33, no terminal cost)"),
+    # beyond INTERFACES.md (last of the settings: the earlier value references stay)
+    "model": ("", "model of the NSLQC law: 0 = the paper's simplified model, 1 = the model identified from "
+                  "the multibody robot (the table resources/identified_model.csv; NSLQC only: mode = 1 with "
+                  "model = 1 is an error at initialization)"),
 }
-INTEGER_NAMES = frozenset({"mode", "n_horizon", "kmax", "fallbacks", "control_lost"})
+INTEGER_NAMES = frozenset({"mode", "model", "n_horizon", "kmax", "fallbacks", "control_lost"})
 
 
 def controller_variables(k: int = 5) -> tuple[ControllerVariable, ...]:

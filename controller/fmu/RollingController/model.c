@@ -18,9 +18,18 @@
  * Memory: `state` is the core's RcState (plain data: copied whole into FMU
  * states and their serialised bytes); `work` holds the RcSolver (the Riccati
  * solution for the parameters, from ExitInitializationMode) and the
- * settings it was made from.
+ * settings it was made from, and the identified table once read.
+ *
+ * The identified model (parameter model = 1): the table is the file
+ * resources/RCFMU_IDENTIFIED_TABLE of the FMU (identified_model.csv of
+ * fmu_src/multibody/identification.py), read when model = 1 is first needed
+ * (at ExitInitializationMode, or for the outputs in Initialization Mode) and
+ * parsed and checked by the core (rc_model_table_parse); a missing or bad file
+ * is an error with the core's message, as is model = 1 with mode = 1 (NMPC).
  */
 #include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 
 #include "fmu_model.h"
@@ -34,13 +43,69 @@
 typedef struct {
     RcSolver *solver;      /* NULL before initialization */
     RcSettings settings;   /* what the solver was made from */
+    int table_loaded;      /* 1: table holds resources/RCFMU_IDENTIFIED_TABLE */
+    RcModelTable table;    /* the identified model (model = 1) */
 } Work;
+
+/* Largest table file read (a 256-point table is ~100 kB). */
+#define TABLE_FILE_MAX_BYTES (4L << 20)
+
+/* The identified table from the FMU's resources into w->table (once per instance). */
+static int load_table(Instance *inst, Work *w) {
+    const char *folder = fmu_resource_path(inst);
+    char *path, *text = NULL;
+    FILE *file;
+    long size = -1;
+    RcError err;
+    int ok;
+    if (w->table_loaded) return 0;
+    if (folder == NULL) {
+        fmu_log_error(inst, "model = 1 (identified) reads resources/%s, but the importer gave no resource "
+                            "location", RCFMU_IDENTIFIED_TABLE);
+        return 1;
+    }
+    path = (char *)fmu_allocate(inst, strlen(folder) + strlen(RCFMU_IDENTIFIED_TABLE) + 1, 1);
+    if (path == NULL) {
+        fmu_log_error(inst, "out of memory reading the identified table");
+        return 1;
+    }
+    strcpy(path, folder);
+    strcat(path, RCFMU_IDENTIFIED_TABLE);
+    file = fopen(path, "rb");
+    if (file != NULL && fseek(file, 0, SEEK_END) == 0) size = ftell(file);
+    if (file == NULL || size < 0 || size > TABLE_FILE_MAX_BYTES || fseek(file, 0, SEEK_SET) != 0 ||
+        (text = (char *)fmu_allocate(inst, (size_t)size + 1, 1)) == NULL ||
+        fread(text, 1, (size_t)size, file) != (size_t)size) {
+        fmu_log_error(inst, "model = 1 (identified) needs the identified table %s: %s%s", path,
+                      file == NULL ? "cannot open it (an FMU built without an identified table has none: build "
+                                     "it with one, or put identified_model.csv of "
+                                     "fmu_src/multibody/identification.py there)"
+                                   : "cannot read it",
+                      size > TABLE_FILE_MAX_BYTES ? " (larger than 4 MB)" : "");
+        if (file != NULL) fclose(file);
+        fmu_release(inst, text);
+        fmu_release(inst, path);
+        return 1;
+    }
+    fclose(file);
+    text[size] = 0;
+    memset(&err, 0, sizeof err);
+    ok = rc_model_table_parse(text, &w->table, &err) == RC_OK;
+    if (!ok) fmu_log_error(inst, "%s: %s", path, err.message);
+    else fmu_log(inst, FMI_OK, LOG_EVENTS, "identified table %s: %d points, s_h %.4g .. %.4g m", path,
+                 (int)w->table.n, w->table.s_h[0], w->table.s_h[w->table.n - 1]);
+    fmu_release(inst, text);
+    fmu_release(inst, path);
+    w->table_loaded = ok;
+    return ok ? 0 : 1;
+}
 
 /* Settings from the FMU's values: the parameters set, the numerics at their defaults. */
 static void settings_from_values(const double *values, RcSettings *s) {
     memset(s, 0, sizeof *s); /* padding too: settings are compared with memcmp */
     rc_settings_default(s);
     s->mode = (int)values[VR_MODE];
+    s->model = (int)values[VR_MODEL];
     s->q_theta = values[VR_Q_THETA];
     s->q_psi0 = values[VR_Q_PSI0];
     s->q_dtheta = values[VR_Q_DTHETA];
@@ -91,11 +156,13 @@ static int check_value(Instance *inst, const double *values, FmuValueReference v
 /* Outputs before the first step: no command yet, the schedule of the parameters set so far. */
 static int initial_outputs(Instance *inst, double time, double *values, void *state, void *work) {
     RcSettings s;
+    Work *w = (Work *)work;
     double s_h, psi0_ref, s_h_rate;
     (void)state;
-    (void)work;
     settings_from_values(values, &s);
-    if (rc_reference(&s, time, &s_h, &psi0_ref, &s_h_rate) != RC_OK) {
+    if (s.model == RC_MODEL_IDENTIFIED && load_table(inst, w) != 0) return 1;
+    if (rc_reference_model(&s, s.model == RC_MODEL_IDENTIFIED ? &w->table : NULL, time, &s_h, &psi0_ref,
+                           &s_h_rate) != RC_OK) {
         fmu_log_error(inst, "the gait schedule of the parameters set so far is not valid at t = %g "
                             "(t_start, t_end, s_h_start, s_h_end and the robot parameters must be finite)", time);
         return 1;
@@ -120,16 +187,19 @@ static int make_solver(Instance *inst, const double *values, Work *w) {
         return 1;
     }
     if (w->solver != NULL && same_settings(&w->settings, &s)) return 0;
+    if (s.model == RC_MODEL_IDENTIFIED && load_table(inst, w) != 0) return 1;
     if (w->solver != NULL) rc_solver_free(w->solver);
-    w->solver = rc_solver_create(&s, fmu_allocator(inst), fmu_deallocator(inst), &err);
+    w->solver = rc_solver_create_model(&s, s.model == RC_MODEL_IDENTIFIED ? &w->table : NULL, fmu_allocator(inst),
+                                       fmu_deallocator(inst), &err);
     if (w->solver == NULL) {
         fmu_log_error(inst, "the controller could not be set up: %s%s%s", err.name[0] ? err.name : "",
                       err.name[0] ? ": " : "", err.message);
         return 1;
     }
     w->settings = s;
-    fmu_log(inst, FMI_OK, LOG_EVENTS, "controller set up in %.3g ms (Riccati grid of %d intervals, %zu bytes)",
-            1e3 * rc_solver_setup_time(w->solver), rc_solver_grid_intervals(w->solver),
+    fmu_log(inst, FMI_OK, LOG_EVENTS, "controller set up in %.3g ms (%s model, Riccati grid of %d intervals, "
+            "%zu bytes)", 1e3 * rc_solver_setup_time(w->solver),
+            s.model == RC_MODEL_IDENTIFIED ? "identified" : "simplified", rc_solver_grid_intervals(w->solver),
             rc_solver_heap_bytes(w->solver));
     return 0;
 }

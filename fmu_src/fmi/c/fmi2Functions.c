@@ -54,17 +54,19 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
                               fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
                               fmi2Boolean visible, fmi2Boolean loggingOn) {
-    (void)fmuResourceLocation; /* no model uses resources */
-    (void)visible;             /* no user interface */
+    Instance *inst;
+    (void)visible; /* no user interface */
     if (functions == NULL) return NULL;
     if (fmuType != fmi2ModelExchange && fmuType != fmi2CoSimulation) {
         fmi_log_without_instance(2, (FmiLogger2)functions->logger, NULL, functions->componentEnvironment,
                                  instanceName, "fmi2Instantiate: unknown fmuType %d", (int)fmuType);
         return NULL;
     }
-    return fmu_instantiate(2, TYPE_OF(fmuType), "fmi2Instantiate", instanceName, fmuGUID,
+    inst = fmu_instantiate(2, TYPE_OF(fmuType), "fmi2Instantiate", instanceName, fmuGUID,
                            (FmiLogger2)functions->logger, NULL, functions->componentEnvironment,
                            functions->allocateMemory, functions->freeMemory, loggingOn);
+    fmu_set_resource_location(inst, fmuResourceLocation); /* a model may read resources/ (fmu_resource_path) */
+    return inst;
 }
 
 void fmi2FreeInstance(fmi2Component c) {

@@ -47,10 +47,12 @@ fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName, fmi3String in
                                           fmi3String resourcePath, fmi3Boolean visible, fmi3Boolean loggingOn,
                                           fmi3InstanceEnvironment instanceEnvironment,
                                           fmi3LogMessageCallback logMessage) {
-    (void)resourcePath; /* no model uses resources */
-    (void)visible;      /* no user interface */
-    return fmu_instantiate(3, FMI_MODEL_EXCHANGE, "fmi3InstantiateModelExchange", instanceName, instantiationToken,
+    Instance *inst;
+    (void)visible; /* no user interface */
+    inst = fmu_instantiate(3, FMI_MODEL_EXCHANGE, "fmi3InstantiateModelExchange", instanceName, instantiationToken,
                            NULL, (FmiLogger3)logMessage, instanceEnvironment, calloc, free, loggingOn);
+    fmu_set_resource_location(inst, resourcePath); /* a model may read resources/ (fmu_resource_path) */
+    return inst;
 }
 
 fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String instantiationToken,
@@ -61,7 +63,7 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String ins
                                          fmi3InstanceEnvironment instanceEnvironment,
                                          fmi3LogMessageCallback logMessage,
                                          fmi3IntermediateUpdateCallback intermediateUpdate) {
-    (void)resourcePath;
+    Instance *inst;
     (void)visible;
     (void)requiredIntermediateVariables;
     (void)intermediateUpdate; /* never called: no intermediate update */
@@ -76,8 +78,10 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String ins
                                  nRequiredIntermediateVariables);
         return NULL;
     }
-    return fmu_instantiate(3, FMI_CO_SIMULATION, "fmi3InstantiateCoSimulation", instanceName, instantiationToken,
+    inst = fmu_instantiate(3, FMI_CO_SIMULATION, "fmi3InstantiateCoSimulation", instanceName, instantiationToken,
                            NULL, (FmiLogger3)logMessage, instanceEnvironment, calloc, free, loggingOn);
+    fmu_set_resource_location(inst, resourcePath); /* a model may read resources/ (fmu_resource_path) */
+    return inst;
 }
 
 fmi3Instance fmi3InstantiateScheduledExecution(fmi3String instanceName, fmi3String instantiationToken,

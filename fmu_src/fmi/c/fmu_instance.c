@@ -60,6 +60,43 @@ FMU_LINKAGE void *(*fmu_allocator(const Instance *inst))(size_t count, size_t si
 
 FMU_LINKAGE void (*fmu_deallocator(const Instance *inst))(void *pointer) { return inst->core.release; }
 
+FMU_LINKAGE const char *fmu_resource_path(const Instance *inst) { return inst->resources; }
+
+static int hex_digit(char c) {
+    return c >= '0' && c <= '9' ? c - '0' : c >= 'a' && c <= 'f' ? c - 'a' + 10 : c >= 'A' && c <= 'F' ? c - 'A' + 10 : -1;
+}
+
+FMU_LINKAGE void fmu_set_resource_location(Instance *inst, const char *location) {
+    const char *p = location;
+    char *out;
+    size_t n = 0;
+    int uri = 0;
+    if (inst == NULL || location == NULL || location[0] == 0) return;
+    if (strncmp(p, "file:", 5) == 0) { /* file:///path, file:/path, file://localhost/path */
+        p += 5;
+        if (strncmp(p, "//localhost/", 12) == 0) p += 11;
+        else if (strncmp(p, "///", 3) == 0) p += 2;
+        /* file:///C:/x -> C:/x (a Windows drive) */
+        if (p[0] == '/' && p[1] != 0 && p[2] == ':') ++p;
+        uri = 1;
+    } else if (strstr(p, "://") != NULL) {
+        return; /* another scheme: no file-system path */
+    }
+    out = (char *)inst->core.allocate(strlen(p) + 2, 1);
+    if (out == NULL) return;
+    for (; *p; ++p) { /* percent-decoding (a URI's %20 ...); a path has none to decode */
+        if (uri && p[0] == '%' && hex_digit(p[1]) >= 0 && hex_digit(p[2]) >= 0) {
+            out[n++] = (char)(16 * hex_digit(p[1]) + hex_digit(p[2]));
+            p += 2;
+        } else {
+            out[n++] = *p;
+        }
+    }
+    if (n == 0 || (out[n - 1] != '/' && out[n - 1] != '\\')) out[n++] = '/';
+    out[n] = 0;
+    inst->resources = out;
+}
+
 /* ---------------------------------------------------------------------------
  * variables
  * ------------------------------------------------------------------------ */
@@ -175,6 +212,7 @@ FMU_LINKAGE void fmu_free_instance(Instance *inst) {
     if (MODEL_INFO.free_model != NULL && inst->model_state != NULL && inst->model_work != NULL)
         MODEL_INFO.free_model(inst, inst->model_state, inst->model_work);
     release(inst, inst->name);
+    release(inst, inst->resources);
     release(inst, inst->values);
     release(inst, inst->model_state);
     release(inst, inst->model_work);

@@ -25,6 +25,7 @@
 struct Instance {
     FmiCore core; /* first: states, logging, time line */
     char *name;
+    char *resources; /* the resources folder as a file-system path ending in '/', or NULL */
 
     double *values; /* indexed by value reference */
     int derivatives_stale;
@@ -40,6 +41,10 @@ struct Instance {
     double *rk_start;
     double *rk_sum;
 };
+
+/* The importer's resource location (FMI 2.0: a file URI; FMI 3.0: a path) kept as a
+ * path for fmu_resource_path; NULL or another URI scheme: none. */
+FMU_LINKAGE void fmu_set_resource_location(Instance *inst, const char *location);
 
 /* NULL on refusal, logged through the given logger (no instance exists). */
 FMU_LINKAGE Instance *fmu_instantiate(int fmi_version, FmiType type, const char *function, const char *name,

@@ -85,6 +85,10 @@ FMU_LINKAGE void fmu_release(Instance *instance, void *pointer);
 FMU_LINKAGE void *(*fmu_allocator(const Instance *instance))(size_t count, size_t size);
 FMU_LINKAGE void (*fmu_deallocator(const Instance *instance))(void *pointer);
 
+/* The FMU's resources folder as a file-system path ending in '/' (from the
+ * importer's resource location at instantiation), or NULL if none was given. */
+FMU_LINKAGE const char *fmu_resource_path(const Instance *instance);
+
 /* All int-returning model callbacks return 0 on success; on failure they log
  * why (fmu_log_error) and return non-zero. NULL marks an optional one absent. */
 typedef struct {
