@@ -189,3 +189,72 @@ def test_bad_tables_are_refused_with_a_message(functions, perturbed_table, chang
     with pytest.raises(CoreError, match=message) as caught:
         RollingController(functions, NSLQC.replace(model=1), identified_table=change(perturbed_table))
     assert caught.value.name == "model_table" and str(caught.value).startswith("identified table: ")
+
+
+ASAN_DRIVER = r"""
+#include "rolling_core.h"
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+/* argv[1]: a good table; argv[2..]: texts to parse (each must be refused, never crash) */
+static char *slurp(const char *path) {
+    FILE *f = fopen(path, "rb"); long n; char *text;
+    if (!f) return NULL;
+    fseek(f, 0, SEEK_END); n = ftell(f); fseek(f, 0, SEEK_SET);
+    text = (char *)malloc((size_t)n + 1);
+    if (fread(text, 1, (size_t)n, f) != (size_t)n) { fclose(f); free(text); return NULL; }
+    fclose(f); text[n] = 0; return text;
+}
+int main(int argc, char **argv) {
+    static RcModelTable table; RcSettings s; RcError err; RcState st; RcStepOutput out; int i, k, refused = 0;
+    double x[4] = {0.02, 0.2, 0, 0};
+    char *good = slurp(argv[1]);
+    if (!good || rc_model_table_parse(good, &table, &err) != RC_OK) { printf("good: %s\n", err.message); return 1; }
+    for (i = 2; i < argc; ++i) {
+        char *text = slurp(argv[i]);
+        if (text && rc_model_table_parse(text, &table, &err) == RC_ERROR && err.message[0]) ++refused;
+        free(text);
+    }
+    if (rc_model_table_parse(good, &table, &err) != RC_OK) return 2;
+    rc_settings_default(&s);
+    s.mode = RC_NSLQC; s.model = RC_MODEL_IDENTIFIED; s.t_end = 2.0;
+    for (k = 0; k < 3; ++k) {
+        RcSolver *sv = rc_solver_create_model(&s, &table, calloc, free, &err);
+        if (!sv) { printf("create failed: %s\n", err.message); return 3; }
+        rc_reset(sv, &st);
+        for (i = 0; i < 300; ++i) rc_step(sv, &st, i * 1e-3, x, &out);
+        rc_solver_free(sv);
+    }
+    if (rc_solver_create_model(&s, NULL, calloc, free, &err) != NULL) return 4;
+    free(good);
+    printf("ok refused %d\n", refused);
+    return 0;
+}
+"""
+
+
+def test_table_parser_is_clean_under_address_sanitizer(tmp_path, perturbed_table):
+    """Bad texts (cut short, a last row without its newline and fields, empty, a huge header) through the
+    C parser with -fsanitize=address,undefined: refused, never a crash or a leak."""
+    import subprocess
+    from controller.core.codegen import write_controller_sources
+    files = write_controller_sources(tmp_path, 5, 1, 1, False, derivative="exact")  # the NSLQC structure
+    (tmp_path / "driver.c").write_text(ASAN_DRIVER)
+    good = tmp_path / "good.csv"
+    good.write_text(perturbed_table)
+    bad = ["", "#", "# snake-identified-model/1", "# snake-identified-model/1\n", perturbed_table[:200],
+           perturbed_table.rstrip("\n").rsplit(",", 3)[0], "# snake-identified-model/1 x\n" + ",".join(["A11"] * 500) + "\n",
+           perturbed_table.replace(",", ",,", 1), perturbed_table.replace("\n", "\n\n") + "1,2,3\n",
+           "\n".join(perturbed_table.splitlines()[:2] + perturbed_table.splitlines()[2:3] * 300) + "\n"]
+    paths = []
+    for i, text in enumerate(bad):
+        paths.append(tmp_path / f"bad{i}.csv")
+        paths[-1].write_text(text)
+    exe = tmp_path / "driver"
+    cmd = ["gcc", "-std=c99", "-O1", "-g", "-fsanitize=address,undefined", "-fno-omit-frame-pointer",
+           "-fno-sanitize-recover=all", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-I", str(tmp_path),
+           *map(str, files), str(tmp_path / "driver.c"), "-o", str(exe), "-lm"]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    run = subprocess.run([str(exe), str(good), *map(str, paths)], capture_output=True, text=True,
+                         env={"ASAN_OPTIONS": "detect_leaks=1"})
+    assert run.returncode == 0 and f"ok refused {len(bad)}" in run.stdout, run.stdout + run.stderr
