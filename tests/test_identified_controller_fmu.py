@@ -3,7 +3,6 @@ resources/identified_model.csv, NSLQC on it equal to the library's, the
 refusals at initialisation (NMPC, no table, a bad table) with a logged message."""
 from __future__ import annotations
 
-import shutil
 import zipfile
 from pathlib import Path
 
@@ -40,11 +39,12 @@ def table_file(tmp_path_factory, table_text):
     return path
 
 
-@pytest.fixture(scope="module", params=["native", "pythonfmu"])
+@pytest.fixture(scope="module", params=["native", "native-fmi3", "pythonfmu"])
 def fmu_with_table(request, tmp_path_factory, table_file):
     out = tmp_path_factory.mktemp(request.param)
-    build = build_native_controller_fmu if request.param == "native" else build_controller_fmu
-    return build(out, identified_table=table_file)
+    if request.param == "pythonfmu":
+        return build_controller_fmu(out, identified_table=table_file)
+    return build_native_controller_fmu(out, identified_table=table_file, fmi_version=3 if "fmi3" in request.param else 2)
 
 
 def with_resource(fmu: Path, folder: Path, text: str | None) -> Path:
@@ -61,46 +61,38 @@ def with_resource(fmu: Path, folder: Path, text: str | None) -> Path:
 
 
 class Controller:
-    """One instance through the project's FMU driver; log records kept."""
+    """One instance through the project's FMU driver (FMI 2.0 or 3.0); log records kept."""
 
     def __init__(self, fmu: Path, tmp: Path):
         unzipdir = extract(str(fmu), str(tmp / "unzipped"))
         md = read_model_description(unzipdir)
         self.driver = FmuInstance(unzipdir, "cs", "controller", "controller", description=md, unzipdir=unzipdir)
         self.fmu = self.driver.fmu
-        self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.type = {v.name: v.type for v in md.modelVariables}
         self.driver.instantiate(logging_on=True)
 
     def errors(self):
-        return [text for status, _, text in self.driver.records if status >= fmi2Error]
-
-    def set(self, **values):
-        for name, value in values.items():
-            if self.type[name] == "Integer":
-                self.fmu.setInteger([self.vr[name]], [int(value)])
-            else:
-                self.fmu.setReal([self.vr[name]], [float(value)])
+        return [text for status, _, text in self.driver.records if status >= fmi2Error]  # fmi3Error is 3 too
 
     def get(self, name):
-        return (self.fmu.getInteger if self.type[name] == "Integer" else self.fmu.getReal)([self.vr[name]])[0]
+        return self.driver.get_values([name])[0]
 
     def initialize(self, **values):
-        self.fmu.setupExperiment(startTime=0.0)
-        self.fmu.enterInitializationMode()
-        self.set(**values)
-        self.fmu.exitInitializationMode()
+        self.driver.setup_experiment(0.0)
+        self.driver.enter_initialization()
+        self.driver.set_values(values)
+        self.driver.exit_initialization()
 
     def step(self, t, x):
-        self.set(**dict(zip(STATES, x)))
-        self.fmu.doStep(t, DT)
+        self.driver.set_values(dict(zip(STATES, x)))
+        self.driver.do_step(t, DT)
         return self.get("u")
 
 
 def test_model_is_an_integer_parameter_defaulting_to_simplified(fmu_with_table, tmp_path):
     md = read_model_description(str(fmu_with_table))
     variable = next(v for v in md.modelVariables if v.name == "model")
-    assert (variable.type, variable.causality, int(variable.start)) == ("Integer", "parameter", 0)
+    assert (variable.type, variable.causality, int(variable.start)) in (("Integer", "parameter", 0),
+                                                                        ("Int32", "parameter", 0))
     assert f"resources/{IDENTIFIED_TABLE_NAME}" in zipfile.ZipFile(fmu_with_table).namelist()
 
 
@@ -127,7 +119,7 @@ def test_identified_nslqc_through_the_fmu_gives_the_librarys_u(fmu_with_table, t
 def expect_exit_error(ctrl, match, **values):
     with pytest.raises(FMICallException) as caught:
         ctrl.initialize(**values)
-    assert caught.value.status == fmi2Error
+    assert caught.value.status == fmi2Error  # fmi3Error = 3 as well
     assert any(match in text for text in ctrl.errors()), ctrl.errors()
 
 
