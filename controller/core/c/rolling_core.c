@@ -5,8 +5,9 @@
  * it equal in tests/test_rolling_core.py), the Riccati grid loop and its cubic
  * Hermite interpolation (scipy's CubicHermiteSpline formulas), the faded
  * terminal matrix (the terminal fade), the bounded zero-horizon
- * Newton (cgmres.zero_horizon_solution), and a small CARE solver (no LAPACK in
- * a dependency-free FMU).  Everything model-dependent is generated C
+ * Newton (cgmres.zero_horizon_solution), a small CARE solver (no LAPACK in
+ * a dependency-free FMU), and for model = identified the table's parser,
+ * interpolation and Riccati sweep (run-time data: see identified_interval).  Everything model-dependent is generated C
  * (rc_casadi.c) from the CasADi graphs the Python controller uses.
  */
 #include "fmu_platform.h" /* first (feature-test macros): fmu_thread_cpu_time */
