@@ -48,11 +48,13 @@ MODEL_MD_UNITS = {"n_links": "", "r0": "m", "m0": "kg", "l0": "m", "h_c": "m", "
                   "g": "m/s2"}
 # Extras beyond the tables, name -> (causality, type): the plant's Co-Simulation
 # RK4 step bound and the controller's terminal cost weight (parameters, never
-# connected), and the controller's declared loss of control (an output an
-# importer may watch; never connected to the plant).
+# connected), the controller's declared loss of control (an output an
+# importer may watch; never connected to the plant) and its model switch
+# (simplified or identified from the multibody, docs/identified-model.md).
 ALLOWED_EXTRAS = {"plant": {"cs_max_step": ("parameter", "Real")},
                   "controller": {"terminal_weight": ("parameter", "Real"),
-                                 "control_lost": ("output", "Integer")}}
+                                 "control_lost": ("output", "Integer"),
+                                 "model": ("parameter", "Integer")}}
 
 # The FMUs to check: (id, role, builder).  A builder returns the FMU path or None
 # when that FMU is not in this tree.  The native controller FMU (branch native-fmu)
