@@ -304,15 +304,10 @@ def test_a_serialised_state_restores_into_an_instance_of_the_other_mode(open_fmu
     assert np.any(continued[:, 2] != 0) == (source_mode == 1)  # the NMPC's residual, 0 for NSLQC
 
 
-def test_an_fmu_state_of_an_nmpc_instance_restores_into_an_nslqc_instance(build, open_fmu, request):
+def test_an_fmu_state_of_an_nmpc_instance_restores_into_an_nslqc_instance(open_fmu):
     """The fmi2FMUstate itself (not serialised) of one instance, given to another
     instance of the same loaded FMU initialised in the other mode: it carries the
     parameters, so that instance continues as the source."""
-    if build.name == "pythonfmu":
-        # the shim (fmu_src/pythonfmu/shim/fmi2_shim.c, registered()) keeps a registry of FMU
-        # states per instance and refuses another instance's ("foreign"); the slave itself
-        # restores such a state (the serialised test above)
-        request.applymarker(pytest.mark.xfail(strict=True, reason="the shim refuses another instance's FMU state"))
     source = open_fmu("source")
     target = open_fmu("target", unzip_dir=source.unzip_dir)  # one loaded binary
     source.initialize(0.0, drift(0.0), {"mode": 1})

@@ -27,9 +27,12 @@
  *    (an output with initial = "exact" takes a start value before
  *    initialisation, as FMI 2.0's table allows, and never after),
  *    finite parameter values, the doStep time line;
- *  - FMU states: a registry per instance, so a freed, foreign or garbage
- *    pointer is never dereferenced; serialised states carry a header with
- *    the GUID, the length and a checksum, checked before Python parses them;
+ *  - FMU states: one registry of the live states of every instance of this
+ *    FMU in the process, under a lock; the importer holds handles, so a
+ *    freed, foreign or garbage pointer is never dereferenced, and a state of
+ *    one instance restores into another instance of the same FMU (the state
+ *    carries the parameters); serialised states carry a header with the
+ *    GUID, the length and a checksum, checked before Python parses them;
  *  - statuses: the slave reports a failure by logging it (fmi2Error or
  *    fmi2Discard); the layer intercepts pythonfmu's logger, forwards the
  *    messages and returns the worst status logged.  pythonfmu's fmi2Fatal
@@ -64,7 +67,7 @@
 
 /* ---------------------------------------------------------------------------
  * pythonfmu's binary, loaded once per process (a process-wide library
- * handle is the one global state here; instances share nothing else)
+ * handle; the registry of FMU states is the only other state instances share)
  * ------------------------------------------------------------------------ */
 typedef struct {
     fmi2InstantiateTYPE *Instantiate;
@@ -184,27 +187,23 @@ static const char *const CATEGORIES[] = {SHIM_CATEGORIES};
 /* ---------------------------------------------------------------------------
  * instance
  * ------------------------------------------------------------------------ */
-typedef struct Snapshot Snapshot;
-
 typedef struct {
     FmiCore core; /* states, logging, time line */
     fmi2Component inner;
     fmi2CallbackFunctions inner_callbacks; /* ours, given to pythonfmu */
     char *name;
     fmi2Status worst_logged; /* worst status pythonfmu logged during the current call */
-    Snapshot **snapshots;    /* live FMU states of this instance */
-    size_t n_snapshots, snapshot_capacity;
 } Shim;
 
-#define SNAPSHOT_MAGIC 0x524353484d535431ull /* "RCSHMST1" */
-
-struct Snapshot {
-    uint64_t magic;
+/* An FMU state: what this layer restores, and pythonfmu's state (a Python
+ * object, made by the owner's slave and released through it). */
+typedef struct {
+    Shim *owner; /* the instance that wrote it last; its fmi2FreeInstance frees it */
     uint32_t state;
     double time;
     double start_time;
-    fmi2FMUstate inner; /* pythonfmu's state (a Python object) */
-};
+    fmi2FMUstate inner;
+} Snapshot;
 
 /* ---------------------------------------------------------------------------
  * logging
@@ -265,13 +264,10 @@ const char *fmi2GetVersion(void) { return fmi2Version; }
     fmi_log_without_instance(2, (FmiLogger2)(functions)->logger, NULL, (functions)->componentEnvironment, name,   \
                              __VA_ARGS__)
 
+static void release_states_of(const Shim *owner);
+
 static void free_shim(Shim *shim) {
-    for (size_t i = 0; i < shim->n_snapshots; i++) {
-        if (shim->inner != NULL) INNER.FreeFMUstate(shim->inner, &shim->snapshots[i]->inner);
-        shim->snapshots[i]->magic = 0;
-        free(shim->snapshots[i]);
-    }
-    free(shim->snapshots);
+    release_states_of(shim);
     if (shim->inner != NULL) INNER.FreeInstance(shim->inner);
     free(shim->name);
     free(shim);
@@ -498,102 +494,196 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
 /* ---------------------------------------------------------------------------
  * FMU states
  * ------------------------------------------------------------------------ */
-static ptrdiff_t snapshot_index(const Shim *shim, const void *pointer) {
-    for (size_t i = 0; i < shim->n_snapshots; i++)
-        if ((const void *)shim->snapshots[i] == pointer) return (ptrdiff_t)i;
+/* One registry for every instance of this FMU in the process (this binary):
+ * a state may be set, serialised, overwritten or freed through any instance of
+ * the same FMU loaded from the same folder, as in the native FMUs (it carries
+ * the parameters, so the instance continues as the one that saved it).
+ *
+ * The importer holds a handle, never one of our addresses: handles are
+ * addresses inside STATE_HANDLES (reserved, never read or written), handed out
+ * in turn, so a pointer is recognised by a lookup, never by reading what it
+ * points to.  A freed, foreign (another FMU's, or this FMU's loaded from
+ * another folder: another binary, another registry) or garbage pointer is not
+ * in the registry and gets fmi2Error with a message; a freed handle is not
+ * handed out again before 2^24 further states have been made.
+ *
+ * The lock is held through each state function, pythonfmu's call included,
+ * so no thread frees a state another one is using.  It is error-checking: a
+ * state function called back from the logger during another one in the same
+ * thread is refused instead of deadlocking. */
+#define STATE_HANDLE_SPACE ((size_t)1 << 24)
+static unsigned char STATE_HANDLES[STATE_HANDLE_SPACE]; /* address space only (.bss, never touched) */
+
+typedef struct {
+    const void *handle;
+    Snapshot *snapshot;
+} LiveState;
+
+static pthread_mutex_t STATES_LOCK = PTHREAD_ERRORCHECK_MUTEX_INITIALIZER_NP;
+static LiveState *LIVE_STATES;
+static size_t N_LIVE_STATES, LIVE_STATES_CAPACITY;
+static size_t NEXT_HANDLE; /* index into STATE_HANDLES of the next handle to try */
+
+/* Callers hold STATES_LOCK from here to the end of the section. */
+static ptrdiff_t live_index(const void *handle) {
+    for (size_t i = 0; i < N_LIVE_STATES; i++)
+        if (LIVE_STATES[i].handle == handle) return (ptrdiff_t)i;
     return -1;
 }
 
+static int lock_states(Shim *shim, const char *function) {
+    if (pthread_mutex_lock(&STATES_LOCK) == 0) return 1;
+    reject(shim, "%s: called during another FMU-state call of this FMU in the same thread", function);
+    return 0;
+}
+
 static Snapshot *registered(Shim *shim, const char *function, fmi2FMUstate state) {
+    ptrdiff_t index;
     if (state == NULL) {
         reject(shim, "%s: FMUstate is NULL", function);
         return NULL;
     }
-    if (snapshot_index(shim, state) < 0) {
-        reject(shim, "%s: not an FMU state of this instance (foreign, garbage or already freed)", function);
+    index = live_index(state);
+    if (index < 0) {
+        reject(shim, "%s: not a live FMU state of this FMU (freed, garbage, another FMU's, or of this FMU "
+                     "loaded from another folder: serialise it to move it there)", function);
         return NULL;
     }
-    return (Snapshot *)state;
+    return LIVE_STATES[index].snapshot;
 }
 
-static Snapshot *new_snapshot(Shim *shim) {
-    Snapshot *snapshot;
-    if (shim->n_snapshots == shim->snapshot_capacity) {
-        size_t capacity = shim->snapshot_capacity ? 2 * shim->snapshot_capacity : 8;
-        Snapshot **grown = realloc(shim->snapshots, capacity * sizeof *grown);
+/* A new handle for `snapshot`, NULL when out of memory or handles. */
+static fmi2FMUstate register_state(Snapshot *snapshot) {
+    const void *handle = NULL;
+    if (N_LIVE_STATES >= STATE_HANDLE_SPACE) return NULL;
+    if (N_LIVE_STATES == LIVE_STATES_CAPACITY) {
+        size_t capacity = LIVE_STATES_CAPACITY ? 2 * LIVE_STATES_CAPACITY : 16;
+        LiveState *grown = realloc(LIVE_STATES, capacity * sizeof *grown);
         if (grown == NULL) return NULL;
-        shim->snapshots = grown;
-        shim->snapshot_capacity = capacity;
+        LIVE_STATES = grown;
+        LIVE_STATES_CAPACITY = capacity;
     }
-    snapshot = calloc(1, sizeof *snapshot);
-    if (snapshot == NULL) return NULL;
-    snapshot->magic = SNAPSHOT_MAGIC;
-    shim->snapshots[shim->n_snapshots++] = snapshot;
-    return snapshot;
+    do { /* the next handle not in use (after a wrap-around some may still be live) */
+        handle = STATE_HANDLES + NEXT_HANDLE;
+        NEXT_HANDLE = (NEXT_HANDLE + 1) % STATE_HANDLE_SPACE;
+    } while (live_index(handle) >= 0);
+    LIVE_STATES[N_LIVE_STATES].handle = handle;
+    LIVE_STATES[N_LIVE_STATES].snapshot = snapshot;
+    N_LIVE_STATES++;
+    return (fmi2FMUstate)handle;
 }
 
-static void drop_snapshot(Shim *shim, Snapshot *snapshot) {
-    ptrdiff_t index = snapshot_index(shim, snapshot);
-    if (index < 0) return;
-    shim->snapshots[index] = shim->snapshots[--shim->n_snapshots];
-    if (snapshot->inner != NULL) INNER.FreeFMUstate(shim->inner, &snapshot->inner);
-    snapshot->magic = 0;
-    free(snapshot);
+static void release_inner(Snapshot *snapshot) {
+    if (snapshot->inner != NULL) INNER.FreeFMUstate(snapshot->owner->inner, &snapshot->inner);
+    snapshot->inner = NULL;
 }
 
-fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+static void drop_state(size_t index) {
+    release_inner(LIVE_STATES[index].snapshot);
+    free(LIVE_STATES[index].snapshot);
+    LIVE_STATES[index] = LIVE_STATES[--N_LIVE_STATES];
+}
+
+/* fmi2FreeInstance: the states the instance owns go with it (FMI 2.0: it
+ * frees everything its functions allocated); their handles become invalid. */
+static void release_states_of(const Shim *owner) {
+    /* locked unless called back during a state call of this thread (which then holds the lock) */
+    const int locked = pthread_mutex_lock(&STATES_LOCK) == 0;
+    for (size_t i = N_LIVE_STATES; i-- > 0;)
+        if (LIVE_STATES[i].snapshot->owner == owner) drop_state(i);
+    if (locked) pthread_mutex_unlock(&STATES_LOCK);
+}
+
+/* `inner` (made by shim's slave) with this layer's fields, as the state *FMUstate:
+ * a new one if *FMUstate is NULL, else the registered state it names (the
+ * caller checked it under the lock), overwritten and then owned by shim. */
+static fmi2Status keep_state(Shim *shim, const char *function, fmi2FMUstate *FMUstate, fmi2FMUstate inner,
+                             uint32_t state, double time, double start_time, fmi2Status status) {
+    fmi2FMUstate handle = *FMUstate;
     Snapshot *snapshot;
+    if (handle != NULL) {
+        /* looked up again: a logger called back during the slave's call may have freed its owner */
+        if ((snapshot = registered(shim, function, handle)) == NULL) {
+            INNER.FreeFMUstate(shim->inner, &inner);
+            return fmi2Error;
+        }
+        release_inner(snapshot);
+    } else if ((snapshot = calloc(1, sizeof *snapshot)) == NULL || (handle = register_state(snapshot)) == NULL) {
+        free(snapshot);
+        INNER.FreeFMUstate(shim->inner, &inner);
+        return reject(shim, "%s: out of memory", function);
+    }
+    snapshot->owner = shim;
+    snapshot->inner = inner;
+    snapshot->state = state;
+    snapshot->time = time;
+    snapshot->start_time = start_time;
+    *FMUstate = handle;
+    return status;
+}
+
+static fmi2Status get_state(Shim *shim, const char *function, fmi2FMUstate *FMUstate) {
     fmi2FMUstate inner = NULL;
     fmi2Status status;
-    ENTER(fmi2GetFMUstate);
-    REQUIRE_POINTER(function, FMUstate);
     if (*FMUstate != NULL && registered(shim, function, *FMUstate) == NULL) return fmi2Error;
     status = INNER_CALL(function, 0, INNER.GetFMUstate(shim->inner, &inner));
     if (status > fmi2Warning || inner == NULL) {
         if (inner != NULL) INNER.FreeFMUstate(shim->inner, &inner);
         return status > fmi2Warning ? status : reject(shim, "%s: the slave returned no state", function);
     }
-    snapshot = (Snapshot *)*FMUstate;
-    if (snapshot == NULL) {
-        snapshot = new_snapshot(shim);
-        if (snapshot == NULL) {
-            INNER.FreeFMUstate(shim->inner, &inner);
-            return reject(shim, "%s: out of memory", function);
-        }
-    } else if (snapshot->inner != NULL) { /* overwrite a state obtained earlier */
-        INNER.FreeFMUstate(shim->inner, &snapshot->inner);
-    }
-    snapshot->inner = inner;
-    snapshot->state = shim->core.state;
-    snapshot->time = shim->core.time;
-    snapshot->start_time = shim->core.start_time;
-    *FMUstate = snapshot;
+    return keep_state(shim, function, FMUstate, inner, shim->core.state, shim->core.time, shim->core.start_time,
+                      status);
+}
+
+static fmi2Status set_state(Shim *shim, const char *function, fmi2FMUstate FMUstate) {
+    const Snapshot *snapshot = registered(shim, function, FMUstate);
+    Snapshot saved;
+    fmi2Status status;
+    if (snapshot == NULL) return fmi2Error;
+    saved = *snapshot; /* this layer's fields, whatever a logger called back during the slave's call frees */
+    /* the slave checks the state and rebuilds its controller if the state's parameters differ */
+    status = INNER_CALL(function, 0, INNER.SetFMUstate(shim->inner, saved.inner));
+    if (status > fmi2Warning) return status;
+    shim->core.state = saved.state;
+    shim->core.time = saved.time;
+    shim->core.discard_pending = 0;
+    shim->core.start_time = saved.start_time;
     return status;
+}
+
+static fmi2Status free_state(Shim *shim, const char *function, fmi2FMUstate *FMUstate) {
+    if (registered(shim, function, *FMUstate) == NULL) return fmi2Error;
+    drop_state((size_t)live_index(*FMUstate));
+    *FMUstate = NULL;
+    return fmi2OK;
+}
+
+/* The public state functions: the entry check, then `body` under STATES_LOCK. */
+#define WITH_STATES_LOCKED(body)                                                                  \
+    do {                                                                                          \
+        fmi2Status locked_status;                                                                 \
+        if (!lock_states(shim, function)) return fmi2Error;                                       \
+        locked_status = (body);                                                                   \
+        pthread_mutex_unlock(&STATES_LOCK);                                                       \
+        return locked_status;                                                                     \
+    } while (0)
+
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
+    ENTER(fmi2GetFMUstate);
+    REQUIRE_POINTER(function, FMUstate);
+    WITH_STATES_LOCKED(get_state(shim, function, FMUstate));
 }
 
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
-    Snapshot *snapshot;
-    fmi2Status status;
     ENTER(fmi2SetFMUstate);
-    if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
-    status = INNER_CALL(function, 0, INNER.SetFMUstate(shim->inner, snapshot->inner));
-    if (status > fmi2Warning) return status;
-    shim->core.state = snapshot->state;
-    shim->core.time = snapshot->time;
-    shim->core.discard_pending = 0;
-    shim->core.start_time = snapshot->start_time;
-    return status;
+    WITH_STATES_LOCKED(set_state(shim, function, FMUstate));
 }
 
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    Snapshot *snapshot;
     ENTER(fmi2FreeFMUstate);
     REQUIRE_POINTER(function, FMUstate);
     if (*FMUstate == NULL) return fmi2OK; /* nothing to free, e.g. a second free */
-    if ((snapshot = registered(shim, function, *FMUstate)) == NULL) return fmi2Error;
-    drop_snapshot(shim, snapshot);
-    *FMUstate = NULL;
-    return fmi2OK;
+    WITH_STATES_LOCKED(free_state(shim, function, FMUstate));
 }
 
 /* Serialised layout (host byte order): magic, GUID length and bytes, this
@@ -639,12 +729,10 @@ static void take(Cursor *cursor, void *target, size_t n) {
     cursor->position += n;
 }
 
-fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
+static fmi2Status state_size(Shim *shim, const char *function, fmi2FMUstate FMUstate, size_t *size) {
     Snapshot *snapshot;
     size_t inner_size = 0;
     fmi2Status status;
-    ENTER(fmi2SerializedFMUstateSize);
-    REQUIRE_POINTER(function, size);
     if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
     status = INNER_CALL(function, 0, INNER.SerializedFMUstateSize(shim->inner, snapshot->inner, &inner_size));
     if (status > fmi2Warning) return status;
@@ -652,15 +740,14 @@ fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, si
     return status;
 }
 
-fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
+static fmi2Status serialize_state(Shim *shim, const char *function, fmi2FMUstate FMUstate,
+                                  fmi2Byte serializedState[], size_t size) {
     Snapshot *snapshot;
     size_t inner_size = 0;
     uint32_t guid_length = (uint32_t)strlen(SHIM_GUID);
     uint64_t length, checksum;
     Cursor cursor = {(unsigned char *)serializedState, size, 0, 0};
     fmi2Status status;
-    ENTER(fmi2SerializeFMUstate);
-    REQUIRE_POINTER(function, serializedState);
     if ((snapshot = registered(shim, function, FMUstate)) == NULL) return fmi2Error;
     status = INNER_CALL(function, 0, INNER.SerializedFMUstateSize(shim->inner, snapshot->inner, &inner_size));
     if (status > fmi2Warning) return status;
@@ -685,8 +772,8 @@ fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byt
     return status;
 }
 
-fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
-                                   fmi2FMUstate *FMUstate) {
+static fmi2Status deserialize_state(Shim *shim, const char *function, const fmi2Byte serializedState[],
+                                    size_t size, fmi2FMUstate *FMUstate) {
     char magic[sizeof SERIAL_MAGIC];
     char guid[256];
     uint32_t guid_length = 0, state = 0;
@@ -694,11 +781,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
     uint64_t length = 0, checksum = 0;
     Cursor cursor = {(unsigned char *)serializedState, size, 0, 0};
     fmi2FMUstate inner = NULL;
-    Snapshot *snapshot;
     fmi2Status status;
-    ENTER(fmi2DeSerializeFMUstate);
-    REQUIRE_POINTER(function, serializedState);
-    REQUIRE_POINTER(function, FMUstate);
     if (*FMUstate != NULL && registered(shim, function, *FMUstate) == NULL) return fmi2Error;
     take(&cursor, magic, sizeof magic);
     if (cursor.overflow || memcmp(magic, SERIAL_MAGIC, sizeof magic) != 0)
@@ -727,22 +810,27 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
         if (inner != NULL) INNER.FreeFMUstate(shim->inner, &inner);
         return status > fmi2Warning ? status : reject(shim, "%s: the slave returned no state", function);
     }
-    snapshot = (Snapshot *)*FMUstate;
-    if (snapshot == NULL) {
-        snapshot = new_snapshot(shim);
-        if (snapshot == NULL) {
-            INNER.FreeFMUstate(shim->inner, &inner);
-            return reject(shim, "%s: out of memory", function);
-        }
-    } else if (snapshot->inner != NULL) {
-        INNER.FreeFMUstate(shim->inner, &snapshot->inner);
-    }
-    snapshot->inner = inner;
-    snapshot->state = state;
-    snapshot->time = time;
-    snapshot->start_time = start_time;
-    *FMUstate = snapshot;
-    return status;
+    return keep_state(shim, function, FMUstate, inner, state, time, start_time, status);
+}
+
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
+    ENTER(fmi2SerializedFMUstateSize);
+    REQUIRE_POINTER(function, size);
+    WITH_STATES_LOCKED(state_size(shim, function, FMUstate, size));
+}
+
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size) {
+    ENTER(fmi2SerializeFMUstate);
+    REQUIRE_POINTER(function, serializedState);
+    WITH_STATES_LOCKED(serialize_state(shim, function, FMUstate, serializedState, size));
+}
+
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
+                                   fmi2FMUstate *FMUstate) {
+    ENTER(fmi2DeSerializeFMUstate);
+    REQUIRE_POINTER(function, serializedState);
+    REQUIRE_POINTER(function, FMUstate);
+    WITH_STATES_LOCKED(deserialize_state(shim, function, serializedState, size, FMUstate));
 }
 
 /* ---------------------------------------------------------------------------
