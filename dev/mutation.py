@@ -54,6 +54,7 @@ REPORT = "tests/test_independent_report.py"
 PLANT = "tests/test_plant_fmu.py"
 CONFORMANCE = "tests/test_fmi_conformance.py"
 RUNTIME = "tests/test_controller_runtime.py"
+CORE = "controller/core/c/rolling_core.c"
 
 MUTANTS = (
     # ---- the model (fmu_src/model/snake_model.py): caught by the MuJoCo reference and the energy balance
@@ -111,18 +112,16 @@ MUTANTS = (
            "if (!isfinite(h) || !(h >= 0.0))", (f"{PLANT}::test_non_positive_communication_steps_are_rejected",),
            "fmi2DoStep accepts a zero communication step"),
     # ---- the controllers
+    # (the step's rules live in the C core, controller/core/c/rolling_core.c; RollingController is its facade)
     Mutant("rolling-set-state-horizon-start", "controller/rolling.py",
-           'self._horizon_start = float(state["horizon_start"])',
-           'self._horizon_start = self._horizon_start  # not restored', (PATHS,),
+           'st.horizon_start = float(state["horizon_start"])', 'pass  # horizon_start not restored', (PATHS,),
            "RollingController.set_state not restoring horizon_start"),
-    Mutant("rolling-terminal-fade-rate-dropped", "controller/rolling.py",
-           "a, b = fade * (1.0 + T_rate), T_rate / s.horizon", "a, b = fade * (1.0 + T_rate), 0.0", (PATHS,),
+    Mutant("rolling-terminal-fade-rate-dropped", CORE, "    b = T_rate / s->horizon;", "    b = 0.0;", (PATHS,),
            "the time-rate term of the faded terminal cost dropped (the fade's own rate)"),
-    Mutant("rolling-terminal-horizon-rate-dropped", "controller/rolling.py",
-           "a, b = fade * (1.0 + T_rate), T_rate / s.horizon", "a, b = fade, T_rate / s.horizon", (PATHS,),
-           "the terminal matrix's rate without the growth of the horizon (t + T(t))"),
-    Mutant("rolling-residual-limit-loosened", "controller/rolling.py",
-           "if residual > self.settings.fallback_residual:", "if residual > 1e3 * self.settings.fallback_residual:",
+    Mutant("rolling-terminal-horizon-rate-dropped", CORE, "    a = fade * (1.0 + T_rate);", "    a = fade;",
+           (PATHS,), "the terminal matrix's rate without the growth of the horizon (t + T(t))"),
+    Mutant("rolling-residual-limit-loosened", CORE, "else if (residual > s->fallback_residual)",
+           "else if (residual > 1e3 * s->fallback_residual)",
            (f"{RUNTIME}::test_residual_and_input_limits_trigger_fallback",
             f"{PATHS}::test_a_step_is_rejected_exactly_when_its_residual_exceeds_the_limit"),
            "a rejected NMPC solution (large residual) reaching the plant"),
@@ -172,15 +171,27 @@ def _tree_files(root: Path) -> list[str]:
     return [p for p in out.split("\0") if p and (root / p).is_file()]
 
 
+def spec_folder() -> Path | None:
+    """The ``shared`` folder (holding ``spec/``) beside the clone, or beside a folder above it
+    (a git worktree under /work/wt/<branch> has it at /work/shared)."""
+    for parent in ROOT.parents:
+        if (parent / "shared" / "spec").is_dir():
+            return (parent / "shared").resolve()
+    return None
+
+
 def make_copy(base: Path) -> Path:
-    """The current tree under base/tree, and base/shared -> the real spec folder (as in CI)."""
+    """The current tree under base/tree, and base/shared -> the real spec folder (as in CI:
+    the tests find the spec beside the clone)."""
     tree = base / "tree"
     for rel in _tree_files(ROOT):
         target = tree / rel
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / rel, target)
-    shared = (ROOT.parent / "shared").resolve()
-    if shared.exists():
+    shared = spec_folder()
+    if shared is None:
+        print("warning: no shared/spec folder above the clone: the tests that read it skip", file=sys.stderr)
+    else:
         os.symlink(shared, base / "shared")
     return tree
 
