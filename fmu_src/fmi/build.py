@@ -217,14 +217,19 @@ def unity_source(c_files: Sequence[str]) -> str:
 # modelDescription.xml
 # ---------------------------------------------------------------------------
 
-def _unknown(unknown: Unknown) -> str:
-    deps = "" if unknown.dependencies is None else \
-        f' dependencies="{" ".join(str(d + 1) for d in sorted(unknown.dependencies))}"'
-    return f'      <Unknown index="{unknown.vr + 1}"{deps}/>'
+# What the editions write alike is written once below; they differ in the root's
+# identity attribute (2.0 guid, 3.0 instantiationToken), the interface elements,
+# how a variable is written (2.0: ScalarVariable around a typed element, 3.0: one
+# typed element) and how the model structure refers to a variable (2.0: its
+# 1-based index, 3.0: its value reference).
 
-
-def _format_start(v: Variable) -> str:
-    return str(int(v.start)) if v.type == "Integer" else repr(float(v.start))
+def _root_element(spec: FmuSpec, fmi_version: int, identity: str, extra: Sequence[str] = ()) -> list[str]:
+    """The XML declaration and the opening <fmiModelDescription> tag, an attribute a line."""
+    attributes = [f'fmiVersion="{fmi_version}.0"', f'modelName="{spec.identifier}"', identity,
+                  "description=" + quoteattr(spec.description), f'generationTool="{spec.generation_tool}"',
+                  'variableNamingConvention="structured"', *extra]
+    return ['<?xml version="1.0" encoding="UTF-8"?>', "<fmiModelDescription",
+            *[f"  {a}" for a in attributes[:-1]], f"  {attributes[-1]}>", ""]
 
 
 def _unit_definitions(spec: FmuSpec) -> list[str]:
@@ -244,6 +249,63 @@ def _log_categories() -> list[str]:
             ["  </LogCategories>"])
 
 
+def _sections_before_variables(spec: FmuSpec) -> list[str]:
+    """UnitDefinitions, LogCategories, DefaultExperiment and the opening <ModelVariables>."""
+    start, stop, step = spec.default_experiment
+    return ["", *_unit_definitions(spec), "", *_log_categories(), "",
+            f'  <DefaultExperiment startTime="{start:g}" stopTime="{stop:g}" stepSize="{step:g}"/>', "",
+            "  <ModelVariables>"]
+
+
+def _format_start(v: Variable) -> str:
+    return str(int(v.start)) if v.type == "Integer" else repr(float(v.start))
+
+
+def _variable_attributes(vr: int, v: Variable, first_index: int) -> tuple[list[str], list[str]]:
+    """(the variable's attributes, its type's attributes: unit, start, derivative); the
+    derivative names its state by index counted from ``first_index`` (2.0: 1, its index
+    in ModelVariables; 3.0: 0, its value reference)."""
+    causality, variability, initial = _FMI_ATTRIBUTES[v.kind]
+    if v.type == "Integer" and variability == "continuous":
+        variability = "discrete"
+    attributes = [f'name="{v.name}"', f'valueReference="{vr}"', f'causality="{causality}"',
+                  f'variability="{variability}"']
+    if initial:
+        attributes.append(f'initial="{initial}"')
+    attributes.append("description=" + quoteattr(v.description))
+    typed = []
+    if v.unit and v.type == "Real":
+        typed.append(f'unit="{v.unit}"')
+    if v.start is not None and initial != "calculated":
+        typed.append(f'start="{_format_start(v)}"')
+    if v.derivative_of is not None:
+        typed.append(f'derivative="{v.derivative_of + first_index}"')
+    return attributes, typed
+
+
+# ModelStructure: (2.0 group element, 3.0 element, the spec's field)
+_STRUCTURE = (("Outputs", "Output", "outputs"), ("Derivatives", "ContinuousStateDerivative", "derivatives"),
+              ("InitialUnknowns", "InitialUnknown", "initial_unknowns"))
+
+
+def _model_structure(spec: FmuSpec, fmi_version: int) -> list[str]:
+    """<ModelStructure> to the end of the file: 2.0 groups <Unknown index=...> (1-based
+    indices) under Outputs, Derivatives, InitialUnknowns; 3.0 lists Output,
+    ContinuousStateDerivative, InitialUnknown elements by value reference."""
+    first_index = 1 if fmi_version == 2 else 0
+    lines = ["  </ModelVariables>", "", "  <ModelStructure>"]
+    for group, element, name in _STRUCTURE:
+        unknowns = getattr(spec, name)
+        rows = []
+        for u in unknowns:
+            deps = "" if u.dependencies is None else \
+                f' dependencies="{" ".join(str(d + first_index) for d in sorted(u.dependencies))}"'
+            rows.append(f'      <Unknown index="{u.vr + 1}"{deps}/>' if fmi_version == 2
+                        else f'    <{element} valueReference="{u.vr}"{deps}/>')
+        lines += [f"    <{group}>", *rows, f"    </{group}>"] if fmi_version == 2 and rows else rows
+    return lines + ["  </ModelStructure>", "", "</fmiModelDescription>", ""]
+
+
 def model_description(spec: FmuSpec, guid: str, source_files: Sequence[str], fmi_version: int = 2) -> str:
     """modelDescription.xml of the edition ``fmi_version`` (2 or 3)."""
     if fmi_version == 3:
@@ -255,20 +317,9 @@ def model_description(spec: FmuSpec, guid: str, source_files: Sequence[str], fmi
     capabilities = ('canGetAndSetFMUstate="true" canSerializeFMUstate="true" '
                     f'providesDirectionalDerivative="{derivative}" canNotUseMemoryManagementFunctions="false" '
                     'canBeInstantiatedOnlyOncePerProcess="false" needsExecutionTool="false"')
-    start, stop, step = spec.default_experiment
-    lines = [
-        '<?xml version="1.0" encoding="UTF-8"?>',
-        "<fmiModelDescription",
-        '  fmiVersion="2.0"',
-        f'  modelName="{spec.identifier}"',
-        f'  guid="{guid}"',
-        "  description=" + quoteattr(spec.description),
-        f'  generationTool="{spec.generation_tool}"',
-        '  variableNamingConvention="structured"',
-        *[f"  {key}={quoteattr(value)}" for key, value in spec.extra_xml_attributes.items()],
-        f'  numberOfEventIndicators="0">',
-        "",
-    ]
+    lines = _root_element(spec, 2, f'guid="{guid}"',
+                          [*[f"{key}={quoteattr(value)}" for key, value in spec.extra_xml_attributes.items()],
+                           'numberOfEventIndicators="0"'])
     if "ModelExchange" in spec.interfaces:
         lines += [f'  <ModelExchange modelIdentifier="{spec.identifier}" completedIntegratorStepNotNeeded="true" '
                   f'{capabilities}>',
@@ -280,44 +331,17 @@ def model_description(spec: FmuSpec, guid: str, source_files: Sequence[str], fmi
                   f'{capabilities}>',
                   f"    <SourceFiles>\n{files}\n    </SourceFiles>",
                   "  </CoSimulation>"]
-    lines += ["", *_unit_definitions(spec), "", *_log_categories(), "",
-              f'  <DefaultExperiment startTime="{start:g}" stopTime="{stop:g}" stepSize="{step:g}"/>', "",
-              "  <ModelVariables>"]
+    lines += _sections_before_variables(spec)
     for vr, v in enumerate(spec.variables):
-        causality, variability, initial = _FMI_ATTRIBUTES[v.kind]
-        if v.type == "Integer" and variability == "continuous":
-            variability = "discrete"
-        attributes = f'name="{v.name}" valueReference="{vr}" causality="{causality}" variability="{variability}"'
-        if initial:
-            attributes += f' initial="{initial}"'
-        attributes += " description=" + quoteattr(v.description)
-        typed = []
-        if v.unit and v.type == "Real":
-            typed.append(f'unit="{v.unit}"')
-        if v.start is not None and initial != "calculated":
-            typed.append(f'start="{_format_start(v)}"')
-        if v.derivative_of is not None:
-            typed.append(f'derivative="{v.derivative_of + 1}"')
+        attributes, typed = _variable_attributes(vr, v, first_index=1)
         lines.append(f"    <!-- index {vr + 1} -->")
-        lines.append(f"    <ScalarVariable {attributes}>")
+        lines.append(f"    <ScalarVariable {' '.join(attributes)}>")
         lines.append(f"      <{v.type} {' '.join(typed)}/>" if typed else f"      <{v.type}/>")
         lines.append("    </ScalarVariable>")
-    lines += ["  </ModelVariables>", "", "  <ModelStructure>"]
-    for tag, unknowns in (("Outputs", spec.outputs), ("Derivatives", spec.derivatives),
-                          ("InitialUnknowns", spec.initial_unknowns)):
-        if unknowns:
-            lines += [f"    <{tag}>", *[_unknown(u) for u in unknowns], f"    </{tag}>"]
-    lines += ["  </ModelStructure>", "", "</fmiModelDescription>", ""]
-    return "\n".join(lines)
+    return "\n".join(lines + _model_structure(spec, 2))
 
 
 _FMI3_TYPES = {"Real": "Float64", "Integer": "Int32"}
-
-
-def _unknown_3(tag: str, unknown: Unknown) -> str:
-    deps = "" if unknown.dependencies is None else \
-        f' dependencies="{" ".join(str(d) for d in sorted(unknown.dependencies))}"'
-    return f'    <{tag} valueReference="{unknown.vr}"{deps}/>'
 
 
 def model_description_3(spec: FmuSpec, token: str) -> str:
@@ -327,18 +351,7 @@ def model_description_3(spec: FmuSpec, token: str) -> str:
     derivative = "true" if spec.provides_directional_derivative else "false"
     capabilities = ('canGetAndSetFMUState="true" canSerializeFMUState="true" '
                     f'providesDirectionalDerivatives="{derivative}" providesAdjointDerivatives="{derivative}"')
-    start, stop, step = spec.default_experiment
-    lines = [
-        '<?xml version="1.0" encoding="UTF-8"?>',
-        "<fmiModelDescription",
-        '  fmiVersion="3.0"',
-        f'  modelName="{spec.identifier}"',
-        f'  instantiationToken="{token}"',
-        "  description=" + quoteattr(spec.description),
-        f'  generationTool="{spec.generation_tool}"',
-        '  variableNamingConvention="structured">',
-        "",
-    ]
+    lines = _root_element(spec, 3, f'instantiationToken="{token}"')
     if "ModelExchange" in spec.interfaces:
         lines.append(f'  <ModelExchange modelIdentifier="{spec.identifier}" needsCompletedIntegratorStep="false" '
                      f'{capabilities}/>')
@@ -346,31 +359,11 @@ def model_description_3(spec: FmuSpec, token: str) -> str:
         lines.append(f'  <CoSimulation modelIdentifier="{spec.identifier}" canHandleVariableCommunicationStepSize="true" '
                      f'maxOutputDerivativeOrder="0" hasEventMode="false" '
                      f'{capabilities}/>')
-    lines += ["", *_unit_definitions(spec), "", *_log_categories(), "",
-              f'  <DefaultExperiment startTime="{start:g}" stopTime="{stop:g}" stepSize="{step:g}"/>', "",
-              "  <ModelVariables>"]
+    lines += _sections_before_variables(spec)
     for vr, v in enumerate(spec.variables):
-        causality, variability, initial = _FMI_ATTRIBUTES[v.kind]
-        if v.type == "Integer" and variability == "continuous":
-            variability = "discrete"
-        attributes = [f'name="{v.name}"', f'valueReference="{vr}"', f'causality="{causality}"',
-                      f'variability="{variability}"']
-        if initial:
-            attributes.append(f'initial="{initial}"')
-        attributes.append("description=" + quoteattr(v.description))
-        if v.unit and v.type == "Real":
-            attributes.append(f'unit="{v.unit}"')
-        if v.start is not None and initial != "calculated":
-            attributes.append(f'start="{_format_start(v)}"')
-        if v.derivative_of is not None:
-            attributes.append(f'derivative="{v.derivative_of}"')
-        lines.append(f"    <{_FMI3_TYPES[v.type]} {' '.join(attributes)}/>")
-    lines += ["  </ModelVariables>", "", "  <ModelStructure>"]
-    lines += [_unknown_3("Output", u) for u in spec.outputs]
-    lines += [_unknown_3("ContinuousStateDerivative", u) for u in spec.derivatives]
-    lines += [_unknown_3("InitialUnknown", u) for u in spec.initial_unknowns]
-    lines += ["  </ModelStructure>", "", "</fmiModelDescription>", ""]
-    return "\n".join(lines)
+        attributes, typed = _variable_attributes(vr, v, first_index=0)
+        lines.append(f"    <{_FMI3_TYPES[v.type]} {' '.join(attributes + typed)}/>")
+    return "\n".join(lines + _model_structure(spec, 3))
 
 
 def build_description(spec: FmuSpec, c_files: Sequence[str]) -> str:
