@@ -20,7 +20,7 @@ import system_deps
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Model, FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Discard, fmi2Error,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Discard,
                        fmi2LastSuccessfulTime)
 from fmpy.validation import validate_fmu
 
@@ -31,7 +31,7 @@ from controller.fmu.native_build import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_
 from controller.rolling import RollingController
 from oracle.rolling_reference import ReferenceController  # the former Python step: an independent oracle
 from controller.settings import ControllerSettings
-from harness.master.fmu_instance import FmuInstance
+from instance_support import DriverInstance, expect_error, freed_after_test
 
 STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
 DT = 1e-3
@@ -52,24 +52,12 @@ def md(unzipdir):
     return read_model_description(unzipdir)
 
 
-class Instance:
-    """The native controller through the project's FMU driver (harness.master.fmu_instance); log messages
-    in ``messages`` as (status, category, text); values by name."""
+class Instance(DriverInstance):
+    """The native controller through the project's FMU driver (tests/instance_support.py); values by name."""
 
     def __init__(self, unzipdir, md, name="controller", logging_on=True, kind="CoSimulation"):
-        self.driver = FmuInstance(unzipdir, "cs" if kind == "CoSimulation" else "me", "controller", name,
-                                  description=md, unzipdir=unzipdir)
-        self.fmu = self.driver.fmu
-        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        super().__init__(unzipdir, md, "controller", kind, name, logging_on)
         self.type = {v.name: v.type for v in md.modelVariables}
-        self.driver.instantiate(logging_on=logging_on)
-
-    @property
-    def messages(self) -> list[tuple[int, str, str]]:
-        return list(self.driver.records)
-
-    def errors(self):
-        return [text for status, _, text in self.messages if status >= fmi2Error]
 
     def set(self, **values):
         for name, value in values.items():
@@ -81,12 +69,6 @@ class Instance:
     def get(self, *names):
         return [self.fmu.getInteger([self.vr[n]])[0] if self.type[n] == "Integer"
                 else self.fmu.getReal([self.vr[n]])[0] for n in names]
-
-    def initialize(self, start_time=0.0, **values):
-        self.fmu.setupExperiment(startTime=start_time)
-        self.fmu.enterInitializationMode()
-        self.set(**values)
-        self.fmu.exitInitializationMode()
 
     def step(self, t, x, h=DT) -> int:
         """Measurement x at t, fmi2DoStep(t, h); returns the status (OK, Warning or Discard)."""
@@ -101,27 +83,7 @@ class Instance:
 
 @pytest.fixture
 def instance(unzipdir, md):
-    created = []
-
-    def make(name="controller", logging_on=True):
-        created.append(Instance(unzipdir, md, name, logging_on))
-        return created[-1]
-
-    yield make
-    for inst in created:
-        inst.fmu.freeInstance()
-
-
-def expect_error(inst, call, *args, match=None, **kwargs):
-    before = len(inst.errors())
-    with pytest.raises(FMICallException) as info:
-        call(*args, **kwargs)
-    assert info.value.status == fmi2Error
-    new = inst.errors()[before:]
-    assert new, "fmi2Error without a log message"
-    if match is not None:
-        assert any(match in text for text in new), new
-    return new
+    yield from freed_after_test(lambda name="controller", logging_on=True: Instance(unzipdir, md, name, logging_on))
 
 
 def fmu_parameters(settings: ControllerSettings) -> dict:

@@ -20,7 +20,6 @@ import pytest
 import c_driver_support
 import system_deps
 from fmpy import extract, read_model_description, simulate_fmu
-from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Error, fmi2LastSuccessfulTime)
 from fmpy.util import read_csv, read_ref_opt_file, validate_result
@@ -29,7 +28,7 @@ from fmpy.validation import validate_fmu
 import build_fmu
 from fmu_src.model import snake_model as model
 from fmu_src.plant import build as plant_fmu
-from harness.master.fmu_instance import FmuInstance
+from instance_support import DriverInstance, expect_error, freed_after_test
 
 STATES = model.STATE_NAMES
 
@@ -75,23 +74,11 @@ def reference(scenario):
     return plant_fmu.reference_solution(scenario)
 
 
-class Instance:
-    """The plant through the project's FMU driver (harness.master.fmu_instance): its own logger (no fmpy
-    proxy: messages are not cut), log messages in ``messages`` as (status, category, text)."""
+class Instance(DriverInstance):
+    """The plant through the project's FMU driver (tests/instance_support.py)."""
 
     def __init__(self, unzipdir, md, kind="CoSimulation", name="instance", logging_on=False):
-        self.driver = FmuInstance(unzipdir, "cs" if kind == "CoSimulation" else "me", "plant", name,
-                                  description=md, unzipdir=unzipdir)
-        self.fmu = self.driver.fmu
-        self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.driver.instantiate(logging_on=logging_on)
-
-    @property
-    def messages(self) -> list[tuple[int, str, str]]:
-        return list(self.driver.records)
-
-    def errors(self):
-        return [text for status, _, text in self.messages if status >= fmi2Error]
+        super().__init__(unzipdir, md, "plant", kind, name, logging_on)
 
     def set(self, **values):
         self.fmu.setReal([self.vr[n] for n in values], list(values.values()))
@@ -99,39 +86,11 @@ class Instance:
     def get(self, *names):
         return self.fmu.getReal([self.vr[n] for n in names])
 
-    def initialize(self, start_time=0.0, **values):
-        self.fmu.setupExperiment(startTime=start_time)
-        self.fmu.enterInitializationMode()
-        if values:
-            self.set(**values)
-        self.fmu.exitInitializationMode()
-
 
 @pytest.fixture
 def instance(unzipdir, md):
     """Factory of instances that are all freed after the test."""
-    created = []
-
-    def make(kind="CoSimulation", name="instance", logging_on=False):
-        created.append(Instance(unzipdir, md, kind, name, logging_on))
-        return created[-1]
-
-    yield make
-    for inst in created:
-        inst.fmu.freeInstance()
-
-
-def expect_error(inst: Instance, call, *args, match: str | None = None, **kwargs):
-    """``call(*args, **kwargs)`` returns fmi2Error and logs a message (containing ``match``)."""
-    before = len(inst.errors())
-    with pytest.raises(FMICallException) as info:
-        call(*args, **kwargs)
-    assert info.value.status == fmi2Error
-    new = inst.errors()[before:]
-    assert new, "fmi2Error without a log message"
-    if match is not None:
-        assert any(match in text for text in new), new
-    return new
+    yield from freed_after_test(lambda *args, **kwargs: Instance(unzipdir, md, *args, **kwargs))
 
 
 def raw_call(inst: Instance, function: str, *args) -> int:
