@@ -853,41 +853,39 @@ fmi2Status fmi2CancelStep(fmi2Component c) {
     return reject(shim, "fmi2CancelStep: fmi2DoStep never runs asynchronously");
 }
 
+/* Status inquiries: fmi2DoStep never runs asynchronously, so there is no pending
+ * status; of the others only fmi2LastSuccessfulTime and fmi2Terminated are answered. */
+#define NO_STATUS(F, why)                                                                        \
+    ENTER(F);                                                                                    \
+    (void)s;                                                                                     \
+    (void)value;                                                                                 \
+    return reject(shim, "%s: %s", function, why)
+
+#define ONE_STATUS(F, kind, answer)                                                              \
+    ENTER(F);                                                                                    \
+    REQUIRE_POINTER(function, value);                                                            \
+    if (s != kind) return reject(shim, "%s: only " #kind, function);                             \
+    *value = (answer);                                                                           \
+    return fmi2OK
+
 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
-    ENTER(fmi2GetStatus);
-    (void)s;
-    (void)value;
-    return reject(shim, "fmi2GetStatus: fmi2DoStep never runs asynchronously (no pending status)");
+    NO_STATUS(fmi2GetStatus, "fmi2DoStep never runs asynchronously (no pending status)");
 }
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
-    ENTER(fmi2GetRealStatus);
-    REQUIRE_POINTER("fmi2GetRealStatus", value);
-    if (s != fmi2LastSuccessfulTime) return reject(shim, "fmi2GetRealStatus: only fmi2LastSuccessfulTime");
-    *value = shim->core.time;
-    return fmi2OK;
+    ONE_STATUS(fmi2GetRealStatus, fmi2LastSuccessfulTime, shim->core.time);
 }
 
 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
-    ENTER(fmi2GetIntegerStatus);
-    (void)s;
-    (void)value;
-    return reject(shim, "fmi2GetIntegerStatus: no integer status");
+    NO_STATUS(fmi2GetIntegerStatus, "no integer status");
 }
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    ENTER(fmi2GetBooleanStatus);
-    REQUIRE_POINTER("fmi2GetBooleanStatus", value);
-    if (s != fmi2Terminated) return reject(shim, "fmi2GetBooleanStatus: only fmi2Terminated");
-    *value = fmi2False; /* neither slave ever asks to end the simulation */
-    return fmi2OK;
+    ONE_STATUS(fmi2GetBooleanStatus, fmi2Terminated, fmi2False); /* neither slave ever asks to end the simulation */
 }
 
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
-    ENTER(fmi2GetStringStatus);
-    (void)s;
-    (void)value;
-    return reject(shim, "fmi2GetStringStatus: fmi2DoStep never runs asynchronously");
+    NO_STATUS(fmi2GetStringStatus, "fmi2DoStep never runs asynchronously");
 }
 
 /* ---------------------------------------------------------------------------
