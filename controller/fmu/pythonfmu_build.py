@@ -24,10 +24,8 @@ the FMU's own copy when the caller loads the FMU in the same process.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import importlib
-import json
 import os
 import platform
 import shutil
@@ -125,10 +123,6 @@ def _tree_digest(*folders: Path) -> str:
     return digest.hexdigest()[:16]
 
 
-def _this_platform() -> str:
-    return pythonfmu_build.this_platform(ControllerFmuBuildError)
-
-
 def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> Path:
     import casadi
 
@@ -143,16 +137,14 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
             "build_id": _tree_digest(staging / VENDORED_PACKAGE, staging / BUNDLE_DIR),
             "vendored_package": VENDORED_PACKAGE,
             "bundle_dir": BUNDLE_DIR,
-            "binary_platform": _this_platform(),
             **exported,
             "robot_parameters": _robot_parameter_names(),
             "variables": controller_variables.as_manifest(controller_variables.controller_variables(k)),
-            "pythonfmu_binary": PYTHONFMU_BINARY,
-            "unit_exponents": UNIT_EXPONENTS,
             "casadi_version": casadi.__version__,
             "platform": f"{platform.system()}-{platform.machine()}",
         }
-        (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+        pythonfmu_build.write_manifest(staging / MANIFEST_NAME, PYTHONFMU_BINARY, UNIT_EXPONENTS, manifest,
+                                       ControllerFmuBuildError)
         # the shim (fmu_src/pythonfmu/shim/fmi2_shim.c, shared with the multibody plant) becomes the
         # FMU's binary, pythonfmu's binary moves beside it as PYTHONFMU_BINARY
         pythonfmu_build.build_pythonfmu_fmu(
@@ -163,9 +155,7 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path) -> P
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=f"Build {FMU_FILE_NAME} with pythonfmu")
-    parser.add_argument("--out", default="build", help="output folder (default: build/)")
-    parser.add_argument("--k", type=int, default=5, help="passive joint index (default: 5)")
+    parser = pythonfmu_build.command_line(FMU_FILE_NAME)
     parser.add_argument("--controller-package", default=str(DEFAULT_CONTROLLER_PACKAGE),
                         help="controller package folder to vendor (default: this repository's)")
     args = parser.parse_args(argv)

@@ -16,9 +16,7 @@ builder's imports do not linger in the caller's.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
-import json
 import os
 import shutil
 import subprocess
@@ -63,7 +61,7 @@ def _build_in_this_process(out_dir: Path, k: int) -> Path:
     from fmu_src.multibody.snake_multibody_core import DEFAULTS
     from fmu_src.model.units import UNIT_EXPONENTS
 
-    this_platform = pythonfmu_build.this_platform(MultibodyFmuBuildError)
+    pythonfmu_build.this_platform(MultibodyFmuBuildError)  # refused before any work where pythonfmu has no binary
     if k < 2:
         raise MultibodyFmuBuildError(f"--k must be at least 2, got {k}")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -80,14 +78,12 @@ def _build_in_this_process(out_dir: Path, k: int) -> Path:
         manifest = {
             "k": k,
             "build_id": build_id,
-            "binary_platform": this_platform,
-            "pythonfmu_binary": PYTHONFMU_BINARY,
             **variables.as_manifest(),
             "parameters": {name: list(v) for name, v in DEFAULTS.items()},
             "defaults": {name: v[0] for name, v in DEFAULTS.items()},
-            "unit_exponents": {**UNIT_EXPONENTS, **EXTRA_UNITS},
         }
-        (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+        pythonfmu_build.write_manifest(staging / MANIFEST_NAME, PYTHONFMU_BINARY, {**UNIT_EXPONENTS, **EXTRA_UNITS},
+                                       manifest, MultibodyFmuBuildError)
         pythonfmu_build.build_pythonfmu_fmu(
             fmu_path, staging, stem, SLAVE_IMPLEMENTATION, [staging / CORE_SCRIPT.name, staging / MANIFEST_NAME],
             PYTHONFMU_BINARY, "numpy, mujoco", "fmu_src/multibody/build.py", MultibodyFmuBuildError)
@@ -95,10 +91,7 @@ def _build_in_this_process(out_dir: Path, k: int) -> Path:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=f"Build {FMU_FILE_NAME} with pythonfmu")
-    parser.add_argument("--out", default="build", help="output folder (default: build/)")
-    parser.add_argument("--k", type=int, default=5, help="passive joint index (default: 5)")
-    args = parser.parse_args(argv)
+    args = pythonfmu_build.command_line(FMU_FILE_NAME).parse_args(argv)
     try:
         print(_build_in_this_process(Path(args.out).resolve(), args.k))
     except MultibodyFmuBuildError as exc:

@@ -17,7 +17,9 @@
 """
 from __future__ import annotations
 
+import argparse
 import hashlib
+import json
 import platform
 import shutil
 import subprocess
@@ -131,6 +133,25 @@ def install_shim(fmu_path: Path, inner_library: str, python_needs: str, generato
                 else:
                     target.writestr(item, data)
         rebuilt.replace(fmu_path)
+
+
+def command_line(fmu_file_name: str) -> argparse.ArgumentParser:
+    """The builders' command line: ``--out`` and ``--k`` (a builder adds its own options)."""
+    parser = argparse.ArgumentParser(description=f"Build {fmu_file_name} with pythonfmu")
+    parser.add_argument("--out", default="build", help="output folder (default: build/)")
+    parser.add_argument("--k", type=int, default=5, help="passive joint index (default: 5)")
+    return parser
+
+
+def write_manifest(path: Path, inner_library: str, unit_exponents: dict, entries: dict,
+                   error=RuntimeError) -> None:
+    """The slave's manifest (JSON, one of the FMU's resources) at ``path``: the slave's own
+    ``entries`` and what the support module reads: ``binary_platform`` (this platform's
+    folder), ``pythonfmu_binary`` (``inner_library``, the name install_shim gives
+    pythonfmu's binary) and ``unit_exponents`` (the UnitDefinitions it writes)."""
+    manifest = {**entries, "binary_platform": this_platform(error), "pythonfmu_binary": inner_library,
+                "unit_exponents": unit_exponents}
+    Path(path).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
 
 
 def slave_stem(prefix: str, implementation: Path, build_id: str) -> str:
