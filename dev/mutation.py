@@ -127,9 +127,10 @@ MUTANTS = (
            "a rejected NMPC solution (large residual) reaching the plant"),
     Mutant("nslqc-law-sign", "controller/nslqc.py", "return -float(K @ x_bar), s, psi_ref",
            "return float(K @ x_bar), s, psi_ref", ("tests/test_controller_nslqc.py",), "positive feedback"),
-    Mutant("schedule-horizon-rate", "controller/schedule.py",
-           "return horizon * alpha * math.exp(-alpha * (t - t_start)) if t >= t_start else 0.0",
-           "return horizon * math.exp(-alpha * (t - t_start)) if t >= t_start else 0.0", (PATHS,),
+    # the run-time dT/dt is the C core's (controller/schedule.horizon_rate serves the tests' oracle)
+    Mutant("schedule-horizon-rate", CORE,
+           "T_rate = t >= st->horizon_start ? s->horizon * s->alpha * exp(",
+           "T_rate = t >= st->horizon_start ? s->horizon * exp(", (PATHS,),
            "dT/dt without the factor alpha"),
     Mutant("cgmres-continuation-sign", "controller/nmpc/cgmres.py", "b = -zeta * ca.vec(F) - ca.vec(dF)",
            "b = zeta * ca.vec(F) - ca.vec(dF)", ("tests/test_controller_cgmres.py",),
