@@ -28,7 +28,7 @@ from controller.fmu.variables import SETTINGS
 from controller.fmu.native_build import FMU_DERIVATIVE, MODEL_IDENTIFIER, build_native_controller_fmu
 from oracle.rolling_reference import ReferenceController  # the former Python step: an independent oracle
 from controller.settings import ControllerSettings
-from fmi2_instance import Fmi2Instance, expect_error
+from instance_support import DriverInstance, expect_error, freed_after_test
 
 STATE_NAMES = ("theta", "psi0", "dtheta", "dpsi0")
 DT = 1e-3
@@ -49,11 +49,23 @@ def md(unzipdir):
     return read_model_description(unzipdir)
 
 
-class Instance(Fmi2Instance):
-    """The native controller, one instance (tests/fmi2_instance.py)."""
+class Instance(DriverInstance):
+    """The native controller through the project's FMU driver (tests/instance_support.py); values by name."""
 
     def __init__(self, unzipdir, md, name="controller", logging_on=True, kind="CoSimulation"):
-        super().__init__(unzipdir, md, "controller", name, logging_on, kind)
+        super().__init__(unzipdir, md, "controller", kind, name, logging_on)
+        self.type = {v.name: v.type for v in md.modelVariables}
+
+    def set(self, **values):
+        for name, value in values.items():
+            if self.type[name] == "Integer":
+                self.fmu.setInteger([self.vr[name]], [int(value)])
+            else:
+                self.fmu.setReal([self.vr[name]], [float(value)])
+
+    def get(self, *names):
+        return [self.fmu.getInteger([self.vr[n]])[0] if self.type[n] == "Integer"
+                else self.fmu.getReal([self.vr[n]])[0] for n in names]
 
     def step(self, t, x, h=DT) -> int:
         """Measurement x at t, fmi2DoStep(t, h); returns the status (OK, Warning or Discard)."""
@@ -68,15 +80,7 @@ class Instance(Fmi2Instance):
 
 @pytest.fixture
 def instance(unzipdir, md):
-    created = []
-
-    def make(name="controller", logging_on=True):
-        created.append(Instance(unzipdir, md, name, logging_on))
-        return created[-1]
-
-    yield make
-    for inst in created:
-        inst.fmu.freeInstance()
+    yield from freed_after_test(lambda name="controller", logging_on=True: Instance(unzipdir, md, name, logging_on))
 
 
 def fmu_parameters(settings: ControllerSettings) -> dict:

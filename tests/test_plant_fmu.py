@@ -28,7 +28,7 @@ from fmpy.validation import validate_fmu
 import build_fmu
 from fmu_src.model import snake_model as model
 from fmu_src.plant import build as plant_fmu
-from fmi2_instance import Fmi2Instance, expect_error
+from instance_support import DriverInstance, expect_error, freed_after_test
 
 STATES = model.STATE_NAMES
 
@@ -74,25 +74,23 @@ def reference(scenario):
     return plant_fmu.reference_solution(scenario)
 
 
-class Instance(Fmi2Instance):
-    """The plant, one instance (tests/fmi2_instance.py)."""
+class Instance(DriverInstance):
+    """The plant through the project's FMU driver (tests/instance_support.py)."""
 
     def __init__(self, unzipdir, md, kind="CoSimulation", name="instance", logging_on=False):
-        super().__init__(unzipdir, md, "plant", name, logging_on, kind)
+        super().__init__(unzipdir, md, "plant", kind, name, logging_on)
+
+    def set(self, **values):
+        self.fmu.setReal([self.vr[n] for n in values], list(values.values()))
+
+    def get(self, *names):
+        return self.fmu.getReal([self.vr[n] for n in names])
 
 
 @pytest.fixture
 def instance(unzipdir, md):
     """Factory of instances that are all freed after the test."""
-    created = []
-
-    def make(kind="CoSimulation", name="instance", logging_on=False):
-        created.append(Instance(unzipdir, md, kind, name, logging_on))
-        return created[-1]
-
-    yield make
-    for inst in created:
-        inst.fmu.freeInstance()
+    yield from freed_after_test(lambda *args, **kwargs: Instance(unzipdir, md, *args, **kwargs))
 
 
 def raw_call(inst: Instance, function: str, *args) -> int:

@@ -26,10 +26,8 @@ the FMU's own copy when the caller loads the FMU in the same process.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import importlib
-import json
 import os
 import platform
 import shutil
@@ -131,10 +129,6 @@ def _tree_digest(*folders: Path) -> str:
     return digest.hexdigest()[:16]
 
 
-def _this_platform() -> str:
-    return pythonfmu_build.this_platform(ControllerFmuBuildError)
-
-
 def _build_in_this_process(out_dir: Path, k: int, controller_package: Path, identified_table=None) -> Path:
     import casadi
     from controller.fmu.native_build import IDENTIFIED_TABLE_NAME, identified_table_text
@@ -151,17 +145,15 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path, iden
             "build_id": _tree_digest(staging / VENDORED_PACKAGE, staging / BUNDLE_DIR),
             "vendored_package": VENDORED_PACKAGE,
             "bundle_dir": BUNDLE_DIR,
-            "binary_platform": _this_platform(),
             **exported,
             "robot_parameters": _robot_parameter_names(),
             "variables": controller_variables.as_manifest(controller_variables.controller_variables(k)),
-            "pythonfmu_binary": PYTHONFMU_BINARY,
-            "unit_exponents": UNIT_EXPONENTS,
             "casadi_version": casadi.__version__,
             "platform": f"{platform.system()}-{platform.machine()}",
             "identified_table": IDENTIFIED_TABLE_NAME,  # the slave looks for it there (model = 1)
         }
-        (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+        pythonfmu_build.write_manifest(staging / MANIFEST_NAME, PYTHONFMU_BINARY, UNIT_EXPONENTS, manifest,
+                                       ControllerFmuBuildError)
         project_files = [staging / VENDORED_PACKAGE, staging / BUNDLE_DIR, staging / MANIFEST_NAME]
         if table_text is not None:
             (staging / IDENTIFIED_TABLE_NAME).write_text(table_text, encoding="utf-8")
@@ -176,9 +168,7 @@ def _build_in_this_process(out_dir: Path, k: int, controller_package: Path, iden
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=f"Build {FMU_FILE_NAME} with pythonfmu")
-    parser.add_argument("--out", default="build", help="output folder (default: build/)")
-    parser.add_argument("--k", type=int, default=5, help="passive joint index (default: 5)")
+    parser = pythonfmu_build.command_line(FMU_FILE_NAME)
     parser.add_argument("--controller-package", default=str(DEFAULT_CONTROLLER_PACKAGE),
                         help="controller package folder to vendor (default: this repository's)")
     parser.add_argument("--identified-table", type=Path,

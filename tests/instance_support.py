@@ -1,9 +1,7 @@
-"""One FMI 2.0 instance for tests that call the FMU functions one by one.
-
-The project's FMU driver (harness.master.fmu_instance) underneath: its own
-logger (no fmpy proxy, so messages are not cut), the log messages in
-``messages`` as (status, category, text), values by name and type.
-"""
+"""An FMU instance for the tests of one native FMU (tests/test_plant_fmu.py,
+tests/test_native_controller_fmu.py): the project's FMU driver
+(harness.master.fmu_instance) with the log kept whole and the checks those
+tests share.  (No tests here.)"""
 from __future__ import annotations
 
 import pytest
@@ -13,13 +11,17 @@ from fmpy.fmi2 import fmi2Error
 from harness.master.fmu_instance import FmuInstance
 
 
-class Fmi2Instance:
-    def __init__(self, unzipdir, md, role: str, name: str, logging_on: bool, kind: str = "CoSimulation"):
+class DriverInstance:
+    """One instance: ``fmu`` the fmpy object, ``vr`` value references by name,
+    ``messages`` everything logged as (status, category, text) through the
+    driver's own logger (no fmpy proxy: messages are not cut).  A subclass
+    says how values are set (``set``)."""
+
+    def __init__(self, unzipdir, md, role: str, kind: str, name: str, logging_on: bool):
         self.driver = FmuInstance(unzipdir, "cs" if kind == "CoSimulation" else "me", role, name,
                                   description=md, unzipdir=unzipdir)
         self.fmu = self.driver.fmu
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.type = {v.name: v.type for v in md.modelVariables}
         self.driver.instantiate(logging_on=logging_on)
 
     @property
@@ -30,24 +32,31 @@ class Fmi2Instance:
         return [text for status, _, text in self.messages if status >= fmi2Error]
 
     def set(self, **values):
-        for name, value in values.items():
-            if self.type[name] == "Integer":
-                self.fmu.setInteger([self.vr[name]], [int(value)])
-            else:
-                self.fmu.setReal([self.vr[name]], [float(value)])
-
-    def get(self, *names):
-        return [self.fmu.getInteger([self.vr[n]])[0] if self.type[n] == "Integer"
-                else self.fmu.getReal([self.vr[n]])[0] for n in names]
+        raise NotImplementedError
 
     def initialize(self, start_time=0.0, **values):
         self.fmu.setupExperiment(startTime=start_time)
         self.fmu.enterInitializationMode()
-        self.set(**values)
+        if values:
+            self.set(**values)
         self.fmu.exitInitializationMode()
 
 
-def expect_error(inst: Fmi2Instance, call, *args, match: str | None = None, **kwargs):
+def freed_after_test(make):
+    """The body of an ``instance`` fixture: yields ``make`` (same arguments) and frees
+    every instance it made after the test."""
+    created = []
+
+    def tracked(*args, **kwargs):
+        created.append(make(*args, **kwargs))
+        return created[-1]
+
+    yield tracked
+    for inst in created:
+        inst.fmu.freeInstance()
+
+
+def expect_error(inst: DriverInstance, call, *args, match: str | None = None, **kwargs):
     """``call(*args, **kwargs)`` returns fmi2Error and logs a message (containing ``match``)."""
     before = len(inst.errors())
     with pytest.raises(FMICallException) as info:
