@@ -49,7 +49,7 @@ INTERFACE = {
     "horizon": ("parameter", "s"), "alpha": ("parameter", "1/s"), "zeta": ("parameter", "1/s"),
     "u_max": ("parameter", "rad/s2"),
 }
-INTEGERS = ("mode", "n_horizon", "kmax", "fallbacks", "control_lost")
+INTEGERS = ("mode", "n_horizon", "kmax", "model", "fallbacks", "control_lost")
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,7 @@ def test_variables_causalities_types_units_and_defaults_follow_the_interface(bui
         assert var.causality == "parameter" and float(var.start) == par.default, par.name
         assert var.unit == (par.unit or None), par.name
     defaults = RollingController.from_model(SnakeModel(k=K)).settings  # the library's, schedule resolved
-    for name in ("q_theta", "t_end", "s_h_start", "s_h_end", "horizon", "n_horizon", "kmax"):
+    for name in ("q_theta", "t_end", "s_h_start", "s_h_end", "horizon", "n_horizon", "kmax", "model"):
         assert float(variables[name].start) == pytest.approx(float(getattr(defaults, name)), rel=1e-15), name
     outputs = {v.name for v in md.modelVariables if v.causality == "output"}
     assert {u.variable.name for u in md.outputs} == outputs
