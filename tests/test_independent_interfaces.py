@@ -40,7 +40,11 @@ import pytest
 
 from test_harness_support import project_fmus
 
-SPEC_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "spec"
+# The spec beside the clone, or beside a folder above it (a git worktree under
+# <work>/wt/<branch> has it at <work>/shared/spec).
+SPEC_DIR = next((folder / "shared" / "spec" for folder in Path(__file__).resolve().parents[1].parents
+                 if (folder / "shared" / "spec").is_dir()),
+                Path(__file__).resolve().parents[1].parent / "shared" / "spec")
 INTERFACES = SPEC_DIR / "INTERFACES.md"
 
 # MODEL.md's units of the robot and gait parameters (the table writes "–" for them).
